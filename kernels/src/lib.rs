@@ -1,0 +1,35 @@
+//! deltavla's GPU layer: wgpu device bring-up, a small harness for our own WGSL compute kernels, and the
+//! preprocessing kernels of the label models. Every kernel has a plain-Rust CPU reference; callers choose
+//! with [`Engine`].
+
+pub mod chunking;
+pub mod device;
+pub mod error;
+pub mod frames;
+pub mod harness;
+pub mod planar;
+pub mod preprocess;
+pub mod resample_f32;
+pub mod taps;
+pub mod testing;
+
+pub use device::{AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
+pub use error::{KernelError, Result};
+pub use frames::FrameBatch;
+pub use planar::PlanarBatch;
+
+/// Where a kernel runs: the plain-Rust reference on the host, or the WGSL kernel on a wgpu device.
+#[derive(Debug, Clone, Copy)]
+pub enum Engine<'a> {
+    CpuReference,
+    Wgpu(&'a GpuDevice),
+}
+
+impl Engine<'_> {
+    pub fn name(&self) -> String {
+        match self {
+            Engine::CpuReference => "cpu-reference".to_string(),
+            Engine::Wgpu(gpu) => format!("wgpu: {}", gpu.describe()),
+        }
+    }
+}

@@ -1,0 +1,253 @@
+//! Parity of the preprocessing kernels with the reference Python preprocessing, on both engines, driven by
+//! `manifest.json` of the golden fixtures (`$FIXTURES_DIR`, default `../shared/fixtures`): cases, sizes,
+//! constants and tolerances all come from the manifest.
+
+use deltavla_kernels::engine_tests;
+use deltavla_kernels::preprocess::{
+    CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
+};
+use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::{assert_close, Tolerance};
+use deltavla_kernels::{Engine, FrameBatch};
+use serde_json::Value;
+
+fn case_names(fixture: &Fixture) -> Vec<(String, Value)> {
+    fixture.config()["cases"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{}: config.cases missing", fixture.name))
+        .iter()
+        .map(|case| {
+            (
+                case["name"].as_str().expect("case name").to_string(),
+                case.clone(),
+            )
+        })
+        .collect()
+}
+
+/// Reads `key=[a, b, c]` or `key=n` out of the manifest's textual transform description.
+fn transform_numbers(transform: &str, key: &str) -> Vec<f64> {
+    let start = transform
+        .find(&format!("{key}="))
+        .unwrap_or_else(|| panic!("transform description has no '{key}='"))
+        + key.len()
+        + 1;
+    let rest = &transform[start..];
+    let text = if let Some(list) = rest.strip_prefix('[') {
+        &list[..list.find(']').expect("closing bracket")]
+    } else {
+        &rest[..rest.find([',', ')']).unwrap_or(rest.len())]
+    };
+    text.split(',')
+        .map(|n| n.trim().parse().expect("a number"))
+        .collect()
+}
+
+fn depth_config(fixture: &Fixture, input_size: usize) -> DepthAnythingPreprocess {
+    let transform = fixture.config()["transform"]
+        .as_str()
+        .expect("config.transform");
+    let mean = transform_numbers(transform, "mean");
+    let std = transform_numbers(transform, "std");
+    DepthAnythingPreprocess {
+        input_size,
+        multiple_of: transform_numbers(transform, "ensure_multiple_of")[0] as usize,
+        mean: [mean[0], mean[1], mean[2]],
+        std: [std[0], std[1], std[2]],
+    }
+}
+
+fn check_depth(engine: Engine<'_>, wanted_case: &str) {
+    let fixture = Manifest::load().fixture("depth_anything_v2_preprocess");
+    let io = fixture.tensors("io");
+    let (name, case) = case_names(&fixture)
+        .into_iter()
+        .find(|(name, _)| name == wanted_case)
+        .unwrap_or_else(|| panic!("no case '{wanted_case}'"));
+    let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
+    let config = depth_config(&fixture, as_usize(&case["input_size"], "input_size"));
+    let image = io.u8(&format!("{name}_image_rgb_u8"));
+    assert_eq!(image.shape, vec![h, w, 3]);
+    let tensor_name = format!("{name}_tensor");
+    let expected = io.f32(&tensor_name);
+    assert_eq!(expected.shape, fixture.shape(&tensor_name));
+
+    let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
+    let out = config.run(engine, &batch).unwrap();
+    assert_eq!(
+        vec![out.frames, out.channels, out.height, out.width],
+        expected.shape
+    );
+    assert_close(
+        &format!("{tensor_name} on {}", engine.name()),
+        &out.data,
+        &expected.data,
+        fixture.tolerance(&tensor_name),
+    );
+}
+
+fn check_sam(engine: Engine<'_>, wanted_case: &str) {
+    let fixture = Manifest::load().fixture("sam_preprocess");
+    let io = fixture.tensors("io");
+    let config = fixture.config();
+    let triple = |key: &str| -> [f32; 3] {
+        let values: Vec<f32> = config[key]
+            .as_array()
+            .unwrap_or_else(|| panic!("config.{key}"))
+            .iter()
+            .map(|v| v.as_f64().expect("number") as f32)
+            .collect();
+        [values[0], values[1], values[2]]
+    };
+    let sam = SamPreprocess {
+        target_length: fixture.config_usize("target_length"),
+        pixel_mean: triple("pixel_mean"),
+        pixel_std: triple("pixel_std"),
+    };
+    let (name, case) = case_names(&fixture)
+        .into_iter()
+        .find(|(name, _)| name == wanted_case)
+        .unwrap_or_else(|| panic!("no case '{wanted_case}'"));
+    let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
+    let image = io.u8(&format!("{name}_image_rgb_u8"));
+    let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
+    let out = sam.run(engine, &batch).unwrap();
+
+    let resized_name = format!("{name}_resized_u8");
+    let resized = io.u8(&resized_name);
+    assert_eq!(
+        vec![out.resized_height, out.resized_width, 3],
+        fixture.shape(&resized_name)
+    );
+    assert_close(
+        &format!("{resized_name} on {}", engine.name()),
+        &out.resized,
+        &resized.data,
+        fixture.tolerance(&resized_name),
+    );
+    let tensor_name = format!("{name}_tensor");
+    let tensor = io.f32(&tensor_name);
+    assert_eq!(
+        vec![1, out.tensor.channels, out.tensor.height, out.tensor.width],
+        fixture.shape(&tensor_name)
+    );
+    assert_close(
+        &format!("{tensor_name} on {}", engine.name()),
+        &out.tensor.data,
+        &tensor.data,
+        fixture.tolerance(&tensor_name),
+    );
+}
+
+/// The fixture's video is [B, T, 3, H, W]; kernels take HWC frames.
+fn chw_to_hwc(chw: &[u8], frames: usize, h: usize, w: usize) -> Vec<u8> {
+    let mut hwc = vec![0u8; chw.len()];
+    for f in 0..frames {
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    hwc[((f * h + y) * w + x) * 3 + c] = chw[((f * 3 + c) * h + y) * w + x];
+                }
+            }
+        }
+    }
+    hwc
+}
+
+fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
+    let fixture = Manifest::load().fixture("cotracker_resize");
+    let io = fixture.tensors("io");
+    let config = fixture.config();
+    let pair = |key: &str| {
+        (
+            as_usize(&config[key][0], key),
+            as_usize(&config[key][1], key),
+        )
+    };
+    let (h, w) = pair("hw");
+    let (model_h, model_w) = pair("model_resolution");
+    let frames = fixture.config_usize("T");
+    let video = io.u8("video_u8");
+    let pixels = chw_to_hwc(&video.data, frames, h, w);
+    let batch = FrameBatch::new("test", frames, h, w, &pixels).unwrap();
+    let cotracker = CotrackerPreprocess {
+        height: model_h,
+        width: model_w,
+        range,
+    };
+    let out = cotracker.run(engine, &batch).unwrap();
+    let expected = io.f32("resized");
+    assert_eq!(
+        vec![1, out.frames, out.channels, out.height, out.width],
+        fixture.shape("resized")
+    );
+    let tolerance = fixture.tolerance("resized");
+    match range {
+        ValueRange::Raw255 => assert_close(
+            &format!("resized on {}", engine.name()),
+            &out.data,
+            &expected.data,
+            tolerance,
+        ),
+        ValueRange::SignedUnit => {
+            // The reference stores 0..255; the network sees 2·v/255 − 1, so the tolerance scales by 2/255.
+            let mapped: Vec<f32> = expected
+                .data
+                .iter()
+                .map(|v| 2.0 * (v / 255.0) - 1.0)
+                .collect();
+            let scaled = Tolerance {
+                max_abs: tolerance.max_abs * 2.0 / 255.0 + 1e-6,
+                max_rel: tolerance.max_rel,
+            };
+            assert_close(
+                &format!("resized [-1,1] on {}", engine.name()),
+                &out.data,
+                &mapped,
+                scaled,
+            );
+        }
+    }
+
+    let queries = io.f32("queries");
+    let mut points: Vec<[f32; 3]> = queries
+        .data
+        .chunks_exact(3)
+        .map(|q| [q[0], q[1], q[2]])
+        .collect();
+    cotracker.scale_queries(&mut points, h, w).unwrap();
+    let flat: Vec<f32> = points.concat();
+    assert_close(
+        "queries_scaled",
+        &flat,
+        &io.f32("queries_scaled").data,
+        fixture.tolerance("queries_scaled"),
+    );
+}
+
+/// Every case the manifest lists has a test below: a new case in the manifest fails here until it gets one.
+#[test]
+fn preprocess_parity_covers_every_manifest_case() {
+    let manifest = Manifest::load();
+    let mut depth: Vec<String> = case_names(&manifest.fixture("depth_anything_v2_preprocess"))
+        .into_iter()
+        .map(|(name, _)| name)
+        .collect();
+    let mut sam: Vec<String> = case_names(&manifest.fixture("sam_preprocess"))
+        .into_iter()
+        .map(|(name, _)| name)
+        .collect();
+    depth.sort();
+    sam.sort();
+    assert_eq!(depth, vec!["down", "up"]);
+    assert_eq!(sam, vec!["down", "up"]);
+}
+
+engine_tests! {
+    fn depth_anything_preprocess_parity_up(engine) { check_depth(engine, "up") }
+    fn depth_anything_preprocess_parity_down(engine) { check_depth(engine, "down") }
+    fn sam_preprocess_parity_down(engine) { check_sam(engine, "down") }
+    fn sam_preprocess_parity_up(engine) { check_sam(engine, "up") }
+    fn cotracker_preprocess_parity_raw(engine) { check_cotracker(engine, ValueRange::Raw255) }
+    fn cotracker_preprocess_parity_signed(engine) { check_cotracker(engine, ValueRange::SignedUnit) }
+}
