@@ -1,1 +1,14 @@
-fn main() {}
+//! `prep`: see `prep --help`. All logic is in the `deltavla-pipeline` crate.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let cli = deltavla_pipeline::cli::Cli::parse();
+    match deltavla_pipeline::cli::main_with(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("prep: error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

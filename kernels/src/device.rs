@@ -53,6 +53,18 @@ impl DeviceSelector {
     }
 }
 
+impl std::fmt::Display for DeviceSelector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceSelector::Auto => write!(f, "auto"),
+            DeviceSelector::Cpu => write!(f, "cpu"),
+            DeviceSelector::Gpu => write!(f, "gpu"),
+            DeviceSelector::Index(index) => write!(f, "#{index}"),
+            DeviceSelector::NameContains(text) => write!(f, "{text}"),
+        }
+    }
+}
+
 /// Where to search for adapters and which one to take.
 #[derive(Debug, Clone)]
 pub struct DeviceOptions {
@@ -119,10 +131,19 @@ impl std::fmt::Debug for GpuDevice {
     }
 }
 
-fn searched_backends(options: &DeviceOptions) -> wgpu::Backends {
-    options.backends.unwrap_or_else(|| {
-        wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY | wgpu::Backends::GL)
-    })
+/// Backends to search, in rounds: an explicit choice or `WGPU_BACKEND` alone. Otherwise `#<index>` and name
+/// selectors search everything at once (so indices match `prep devices`), while auto/cpu/gpu try the native
+/// APIs first and GL only when those find nothing: GL adapters lack f16 and subgroups, and initialising EGL
+/// for nothing makes the loader print noise.
+fn backend_rounds(options: &DeviceOptions) -> Vec<wgpu::Backends> {
+    let all = wgpu::Backends::PRIMARY | wgpu::Backends::GL;
+    match options.backends.or_else(wgpu::Backends::from_env) {
+        Some(backends) => vec![backends],
+        None => match options.selector {
+            DeviceSelector::Index(_) | DeviceSelector::NameContains(_) => vec![all],
+            _ => vec![wgpu::Backends::PRIMARY, wgpu::Backends::GL],
+        },
+    }
 }
 
 fn new_instance(backends: wgpu::Backends) -> wgpu::Instance {
@@ -158,22 +179,40 @@ fn preference(summary: &AdapterSummary) -> (u8, u8) {
     (kind, backend)
 }
 
-fn enumerate(options: &DeviceOptions) -> (wgpu::Backends, Vec<(AdapterSummary, wgpu::Adapter)>) {
-    let backends = searched_backends(options);
+fn enumerate_backends(backends: wgpu::Backends) -> Vec<(AdapterSummary, wgpu::Adapter)> {
     let instance = new_instance(backends);
-    let adapters = pollster::block_on(instance.enumerate_adapters(backends));
-    let listed = adapters
+    pollster::block_on(instance.enumerate_adapters(backends))
         .into_iter()
         .enumerate()
         .map(|(index, adapter)| (summarise(index, &adapter), adapter))
-        .collect();
-    (backends, listed)
+        .collect()
 }
 
-/// Every adapter wgpu can see with these options, in the order `#<index>` selectors use.
+/// The adapters of the first backend round that finds any, and a description of what was searched.
+fn enumerate(options: &DeviceOptions) -> (String, Vec<(AdapterSummary, wgpu::Adapter)>) {
+    let rounds = backend_rounds(options);
+    let searched = rounds
+        .iter()
+        .map(|b| format!("{b:?}"))
+        .collect::<Vec<_>>()
+        .join(", then ");
+    for backends in rounds {
+        let adapters = enumerate_backends(backends);
+        if !adapters.is_empty() {
+            return (searched, adapters);
+        }
+    }
+    (searched, Vec::new())
+}
+
+/// Every adapter wgpu can see (all backends of this build, or those of the options / `WGPU_BACKEND`), numbered
+/// as `#<index>` selectors use them.
 pub fn list_adapters(options: &DeviceOptions) -> Vec<AdapterSummary> {
-    enumerate(options)
-        .1
+    let backends = options
+        .backends
+        .or_else(wgpu::Backends::from_env)
+        .unwrap_or(wgpu::Backends::PRIMARY | wgpu::Backends::GL);
+    enumerate_backends(backends)
         .into_iter()
         .map(|(summary, _)| summary)
         .collect()
@@ -206,13 +245,11 @@ impl GpuDevice {
     pub fn open(options: &DeviceOptions) -> Result<GpuDevice> {
         let (backends, candidates) = enumerate(options);
         if candidates.is_empty() {
-            return Err(KernelError::NoAdapter {
-                backends: format!("{backends:?}"),
-            });
+            return Err(KernelError::NoAdapter { backends });
         }
         let (summary, adapter) = choose(&options.selector, candidates).map_err(|available| {
             KernelError::NoMatchingAdapter {
-                selector: format!("{:?}", options.selector),
+                selector: options.selector.to_string(),
                 available: available
                     .iter()
                     .map(|a| a.to_string())

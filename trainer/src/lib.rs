@@ -1,1 +1,3 @@
+//! The `train` job: manifests, shard loader, the ΔVLA model and its three training stages.
 
+pub mod cli;

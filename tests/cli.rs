@@ -1,0 +1,68 @@
+//! End-to-end checks of the two binaries as a user runs them.
+
+use std::process::{Command, Output};
+
+fn run(binary: &str, args: &[&str]) -> Output {
+    Command::new(binary)
+        .args(args)
+        .env_remove("DELTAVLA_DEVICE")
+        .output()
+        .unwrap_or_else(|err| panic!("cannot run {binary}: {err}"))
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+#[test]
+fn prep_help_explains_each_command() {
+    let out = run(env!("CARGO_BIN_EXE_prep"), &["--help"]);
+    assert!(out.status.success());
+    let help = text(&out.stdout);
+    for expected in ["run", "devices", "Parquet"] {
+        assert!(help.contains(expected), "prep --help lacks '{expected}':\n{help}");
+    }
+    let out = run(env!("CARGO_BIN_EXE_prep"), &["run", "--help"]);
+    let help = text(&out.stdout);
+    for expected in ["--dataset", "--source", "--weights", "--out", "--device"] {
+        assert!(help.contains(expected), "prep run --help lacks '{expected}':\n{help}");
+    }
+}
+
+#[test]
+fn train_help_explains_the_manifest() {
+    let out = run(env!("CARGO_BIN_EXE_train"), &["--help"]);
+    assert!(out.status.success());
+    let help = text(&out.stdout);
+    assert!(help.contains("--manifest") && help.contains("TOML"), "{help}");
+}
+
+#[test]
+fn prep_devices_selects_an_adapter() {
+    let out = run(env!("CARGO_BIN_EXE_prep"), &["devices"]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", text(&out.stderr));
+    assert!(stdout.lines().any(|l| l.starts_with("selected: #")), "{stdout}");
+}
+
+#[test]
+fn an_unknown_device_is_a_clear_error_with_a_nonzero_exit() {
+    let out = run(
+        env!("CARGO_BIN_EXE_prep"),
+        &["run", "--dataset", "libero", "--device", "no-such-adapter"],
+    );
+    assert!(!out.status.success());
+    let stderr = text(&out.stderr);
+    assert!(
+        stderr.contains("no GPU adapter matches --device 'no-such-adapter'") && stderr.contains("available adapters"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn train_on_a_missing_manifest_fails_clearly() {
+    let out = run(env!("CARGO_BIN_EXE_train"), &["--manifest", "manifests/does-not-exist.toml"]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("does-not-exist.toml"));
+}
