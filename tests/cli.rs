@@ -20,12 +20,18 @@ fn prep_help_explains_each_command() {
     assert!(out.status.success());
     let help = text(&out.stdout);
     for expected in ["run", "devices", "Parquet"] {
-        assert!(help.contains(expected), "prep --help lacks '{expected}':\n{help}");
+        assert!(
+            help.contains(expected),
+            "prep --help lacks '{expected}':\n{help}"
+        );
     }
     let out = run(env!("CARGO_BIN_EXE_prep"), &["run", "--help"]);
     let help = text(&out.stdout);
     for expected in ["--dataset", "--source", "--weights", "--out", "--device"] {
-        assert!(help.contains(expected), "prep run --help lacks '{expected}':\n{help}");
+        assert!(
+            help.contains(expected),
+            "prep run --help lacks '{expected}':\n{help}"
+        );
     }
 }
 
@@ -34,7 +40,10 @@ fn train_help_explains_the_manifest() {
     let out = run(env!("CARGO_BIN_EXE_train"), &["--help"]);
     assert!(out.status.success());
     let help = text(&out.stdout);
-    assert!(help.contains("--manifest") && help.contains("TOML"), "{help}");
+    assert!(
+        help.contains("--manifest") && help.contains("TOML"),
+        "{help}"
+    );
 }
 
 #[test]
@@ -42,7 +51,10 @@ fn prep_devices_selects_an_adapter() {
     let out = run(env!("CARGO_BIN_EXE_prep"), &["devices"]);
     let stdout = text(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", text(&out.stderr));
-    assert!(stdout.lines().any(|l| l.starts_with("selected: #")), "{stdout}");
+    assert!(
+        stdout.lines().any(|l| l.starts_with("selected: #")),
+        "{stdout}"
+    );
 }
 
 #[test]
@@ -54,7 +66,8 @@ fn an_unknown_device_is_a_clear_error_with_a_nonzero_exit() {
     assert!(!out.status.success());
     let stderr = text(&out.stderr);
     assert!(
-        stderr.contains("no GPU adapter matches --device 'no-such-adapter'") && stderr.contains("available adapters"),
+        stderr.contains("no GPU adapter matches --device 'no-such-adapter'")
+            && stderr.contains("available adapters"),
         "{stderr}"
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
@@ -62,7 +75,10 @@ fn an_unknown_device_is_a_clear_error_with_a_nonzero_exit() {
 
 #[test]
 fn train_on_a_missing_manifest_fails_clearly() {
-    let out = run(env!("CARGO_BIN_EXE_train"), &["--manifest", "manifests/does-not-exist.toml"]);
+    let out = run(
+        env!("CARGO_BIN_EXE_train"),
+        &["--manifest", "manifests/does-not-exist.toml"],
+    );
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("does-not-exist.toml"));
 }

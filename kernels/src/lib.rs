@@ -12,6 +12,7 @@ pub mod preprocess;
 pub mod resample_f32;
 pub mod taps;
 pub mod testing;
+pub mod tracking;
 
 pub use device::{AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};

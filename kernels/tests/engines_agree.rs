@@ -1,7 +1,9 @@
 //! The WGSL kernels and their CPU references agree on batched inputs larger than the fixtures, at the
 //! resolutions the pipeline uses, within the tolerance stated per kernel below.
 
-use deltavla_kernels::preprocess::{CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange};
+use deltavla_kernels::preprocess::{
+    CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
+};
 use deltavla_kernels::testing::{assert_close, shared_gpu, synthetic_frames, Tolerance};
 use deltavla_kernels::{Engine, FrameBatch, KernelError};
 
@@ -32,7 +34,12 @@ fn engines_agree_depth_anything_preprocess_libero_frames() {
     let cpu = config.run(Engine::CpuReference, &batch).unwrap();
     let gpu = config.run(Engine::Wgpu(shared_gpu()), &batch).unwrap();
     assert_eq!((gpu.frames, gpu.height, gpu.width), (FRAMES, 196, 196));
-    assert_close("depth preprocess gpu vs cpu", &gpu.data, &cpu.data, DEPTH_TOLERANCE);
+    assert_close(
+        "depth preprocess gpu vs cpu",
+        &gpu.data,
+        &cpu.data,
+        DEPTH_TOLERANCE,
+    );
 }
 
 #[test]
@@ -43,7 +50,12 @@ fn engines_agree_depth_anything_preprocess_non_square_downscale() {
     let cpu = config.run(Engine::CpuReference, &batch).unwrap();
     let gpu = config.run(Engine::Wgpu(shared_gpu()), &batch).unwrap();
     assert_eq!((gpu.height, gpu.width), (70, 112));
-    assert_close("depth preprocess gpu vs cpu", &gpu.data, &cpu.data, DEPTH_TOLERANCE);
+    assert_close(
+        "depth preprocess gpu vs cpu",
+        &gpu.data,
+        &cpu.data,
+        DEPTH_TOLERANCE,
+    );
 }
 
 #[test]
@@ -54,8 +66,16 @@ fn engines_agree_sam_preprocess_upscale_and_downscale() {
         let sam = SamPreprocess::with_target_length(target);
         let cpu = sam.run(Engine::CpuReference, &batch).unwrap();
         let gpu = sam.run(Engine::Wgpu(shared_gpu()), &batch).unwrap();
-        assert_eq!(gpu.resized, cpu.resized, "{h}x{w}->{target}: Pillow's u8 resize must be bit-exact");
-        assert_close("sam tensor gpu vs cpu", &gpu.tensor.data, &cpu.tensor.data, SAM_TENSOR_TOLERANCE);
+        assert_eq!(
+            gpu.resized, cpu.resized,
+            "{h}x{w}->{target}: Pillow's u8 resize must be bit-exact"
+        );
+        assert_close(
+            "sam tensor gpu vs cpu",
+            &gpu.tensor.data,
+            &cpu.tensor.data,
+            SAM_TENSOR_TOLERANCE,
+        );
     }
 }
 
@@ -71,7 +91,12 @@ fn engines_agree_cotracker_preprocess_clip() {
         };
         let cpu = cotracker.run(Engine::CpuReference, &batch).unwrap();
         let gpu = cotracker.run(Engine::Wgpu(shared_gpu()), &batch).unwrap();
-        assert_close("cotracker gpu vs cpu", &gpu.data, &cpu.data, COTRACKER_TOLERANCE);
+        assert_close(
+            "cotracker gpu vs cpu",
+            &gpu.data,
+            &cpu.data,
+            COTRACKER_TOLERANCE,
+        );
     }
 }
 
@@ -108,16 +133,27 @@ fn empty_batches_and_zero_sized_images_are_clear_errors_on_every_engine() {
             let errors = [
                 DepthAnythingPreprocess::default().run(engine, &batch).err(),
                 SamPreprocess::default().run(engine, &batch).err(),
-                CotrackerPreprocess::default().run(engine, &batch).map(|_| ()).err(),
+                CotrackerPreprocess::default()
+                    .run(engine, &batch)
+                    .map(|_| ())
+                    .err(),
             ];
             for err in errors {
                 let err = err.expect("an invalid batch must be rejected");
                 assert!(matches!(err, KernelError::InvalidInput { .. }), "{err}");
                 let text = err.to_string();
-                assert!(text.contains("empty batch") || text.contains("zero-sized"), "{text}");
+                assert!(
+                    text.contains("empty batch") || text.contains("zero-sized"),
+                    "{text}"
+                );
             }
         }
     }
-    let short = FrameBatch::new("k", 2, 4, 4, &[0u8; 10]).unwrap_err().to_string();
-    assert!(short.contains("10 bytes") && short.contains("need 96"), "{short}");
+    let short = FrameBatch::new("k", 2, 4, 4, &[0u8; 10])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        short.contains("10 bytes") && short.contains("need 96"),
+        "{short}"
+    );
 }

@@ -53,7 +53,14 @@ struct Params {
 fn dispatch_beyond_65535_workgroups_covers_every_item() {
     let gpu = shared_gpu();
     let items: u32 = (1 << 22) + 3; // 65,537 workgroups of 64: must spill into y
-    let kernel = ComputeKernel::new(gpu, "fill", FILL, "main", &[Access::Uniform, Access::ReadWrite]).unwrap();
+    let kernel = ComputeKernel::new(
+        gpu,
+        "fill",
+        FILL,
+        "main",
+        &[Access::Uniform, Access::ReadWrite],
+    )
+    .unwrap();
     let grid = DispatchGrid::for_items(gpu, "fill", u64::from(items), 64).unwrap();
     assert!(grid.y > 1, "{grid:?}");
     let params = gpu.uniform_from(
@@ -67,7 +74,10 @@ fn dispatch_beyond_65535_workgroups_covers_every_item() {
     let out = gpu.storage_output("out", u64::from(items) * 4);
     kernel.dispatch(gpu, &[&params, &out], grid).unwrap();
     let values: Vec<u32> = gpu.read_back("fill", &out, items as usize).unwrap();
-    let wrong = values.iter().enumerate().find(|(i, &v)| v != *i as u32 * 3 + 1);
+    let wrong = values
+        .iter()
+        .enumerate()
+        .find(|(i, &v)| v != *i as u32 * 3 + 1);
     assert!(wrong.is_none(), "first wrong element: {wrong:?}");
 }
 
@@ -98,7 +108,9 @@ fn full_sum_of_a_million_ones_is_exact() {
         );
         let partials = gpu.storage_output("partials", u64::from(groups) * 4);
         let mut batch = CommandBatch::new(gpu, "partial_sum");
-        batch.record(&kernel, &[&params, &values, &partials], grid).unwrap();
+        batch
+            .record(&kernel, &[&params, &values, &partials], grid)
+            .unwrap();
         batch.submit().unwrap();
         values = partials;
         items = groups;
@@ -120,7 +132,14 @@ fn invalid_wgsl_is_a_compile_error_naming_the_kernel() {
 #[test]
 fn wrong_number_of_buffers_is_an_error_not_a_panic() {
     let gpu = shared_gpu();
-    let kernel = ComputeKernel::new(gpu, "fill", FILL, "main", &[Access::Uniform, Access::ReadWrite]).unwrap();
+    let kernel = ComputeKernel::new(
+        gpu,
+        "fill",
+        FILL,
+        "main",
+        &[Access::Uniform, Access::ReadWrite],
+    )
+    .unwrap();
     let out = gpu.storage_output("out", 64);
     let grid = DispatchGrid::for_items(gpu, "fill", 16, 64).unwrap();
     let err = kernel.dispatch(gpu, &[&out], grid).unwrap_err();

@@ -22,6 +22,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|| "none (model label stages will be skipped)".into())
     );
     println!("  plan   : ingest → GPU preprocessing (WGSL) → motion masks → depth → semantics → Parquet shards + data card");
-    println!("not implemented yet: the stages above land with the `prep run` work; nothing was written.");
+    println!(
+        "not implemented yet: the stages above land with the `prep run` work; nothing was written."
+    );
     Ok(())
 }

@@ -25,7 +25,10 @@ pub struct Cli {
 
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     if !cli.manifest.is_file() {
-        anyhow::bail!("manifest {} does not exist or is not a file", cli.manifest.display());
+        anyhow::bail!(
+            "manifest {} does not exist or is not a file",
+            cli.manifest.display()
+        );
     }
     anyhow::bail!(
         "the trainer is not implemented yet; {} was not read. It lands with the `train --manifest` work.",

@@ -33,7 +33,9 @@ mod tests {
 
         let sam = SamPreprocess::with_target_length(48);
         let whole = sam.run(Engine::Wgpu(gpu), &batch).unwrap();
-        let chunked = sam.run_gpu(gpu, &batch, (3 * 48 * 48 * 4) as u64 + 4).unwrap();
+        let chunked = sam
+            .run_gpu(gpu, &batch, (3 * 48 * 48 * 4) as u64 + 4)
+            .unwrap();
         assert_eq!(whole, chunked);
 
         let cotracker = CotrackerPreprocess {
@@ -42,7 +44,9 @@ mod tests {
             range: ValueRange::SignedUnit,
         };
         let whole = cotracker.run(Engine::Wgpu(gpu), &batch).unwrap();
-        let chunked = cotracker.run_gpu(gpu, &batch, (3 * 24 * 36 * 4) as u64 * 3 + 4).unwrap();
+        let chunked = cotracker
+            .run_gpu(gpu, &batch, (3 * 24 * 36 * 4) as u64 * 3 + 4)
+            .unwrap();
         assert_eq!(whole, chunked);
     }
 

@@ -1,0 +1,146 @@
+//! The Lucas–Kanade tracker recovers known motion on both engines, and the engines agree.
+
+use deltavla_kernels::engine_tests;
+use deltavla_kernels::testing::shared_gpu;
+use deltavla_kernels::tracking::LucasKanade;
+use deltavla_kernels::{Engine, KernelError, PlanarBatch};
+
+const SIZE: usize = 128;
+
+/// A smooth texture (sum of sinusoids) evaluated at continuous coordinates, so a shifted copy is exact.
+fn texture(x: f32, y: f32) -> f32 {
+    128.0
+        + 40.0 * (0.31 * x + 0.2 * y).sin()
+        + 30.0 * (0.17 * x - 0.27 * y).cos()
+        + 20.0 * (0.41 * y).sin() * (0.23 * x).cos()
+}
+
+/// Frame 0 is the texture, frame 1 the texture moved by `shift` (content at p moves to p + shift).
+fn shifted_pair(shift: [f32; 2]) -> PlanarBatch {
+    let mut frames = PlanarBatch::zeros(2, 3, SIZE, SIZE);
+    for (f, offset) in [[0.0, 0.0], shift].iter().enumerate() {
+        for y in 0..SIZE {
+            for x in 0..SIZE {
+                let v = texture(x as f32 - offset[0], y as f32 - offset[1]);
+                for c in 0..3 {
+                    let i = frames.offset(f, c, y, x);
+                    frames.data[i] = v;
+                }
+            }
+        }
+    }
+    frames
+}
+
+fn grid() -> Vec<[f32; 2]> {
+    (0..SIZE / 8)
+        .flat_map(|gy| (0..SIZE / 8).map(move |gx| [(gx * 8 + 4) as f32, (gy * 8 + 4) as f32]))
+        .collect()
+}
+
+fn check_recovers_shift(engine: Engine<'_>) {
+    let shift = [2.3, -1.7];
+    let frames = shifted_pair(shift);
+    let queries = grid();
+    let tracks = LucasKanade::default()
+        .run(engine, &frames, &[(0, 1), (1, 0), (0, 0)], &queries)
+        .unwrap();
+    assert_eq!(tracks.displacement.len(), 3 * queries.len());
+    let mut checked = 0;
+    for (k, q) in queries.iter().enumerate() {
+        // Points whose coarsest-level window (radius 5 at 1/4 scale = 20 px) stays inside the image.
+        if q[0] < 24.0 || q[1] < 24.0 || q[0] > (SIZE - 24) as f32 || q[1] > (SIZE - 24) as f32 {
+            continue;
+        }
+        let forward = tracks.displacement[k];
+        let backward = tracks.displacement[queries.len() + k];
+        let still = tracks.displacement[2 * queries.len() + k];
+        assert!(tracks.visible[k], "point {q:?} should be visible");
+        assert!(
+            (forward[0] - shift[0]).abs() < 0.05 && (forward[1] - shift[1]).abs() < 0.05,
+            "{q:?}: {forward:?}"
+        );
+        assert!(
+            (backward[0] + shift[0]).abs() < 0.05 && (backward[1] + shift[1]).abs() < 0.05,
+            "{q:?}: {backward:?}"
+        );
+        assert!(
+            still[0].abs() < 1e-3 && still[1].abs() < 1e-3,
+            "{q:?}: {still:?}"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 49, "only {checked} interior points");
+}
+
+engine_tests! {
+    fn lucas_kanade_recovers_a_known_shift(engine) { check_recovers_shift(engine) }
+}
+
+#[test]
+fn engines_agree_lucas_kanade() {
+    let frames = shifted_pair([5.5, 3.25]);
+    let queries = grid();
+    let pairs = [(0, 1), (1, 0)];
+    let lk = LucasKanade::default();
+    let cpu = lk
+        .run(Engine::CpuReference, &frames, &pairs, &queries)
+        .unwrap();
+    let gpu = lk
+        .run(Engine::Wgpu(shared_gpu()), &frames, &pairs, &queries)
+        .unwrap();
+    let mut visibility_differs = 0;
+    for i in 0..cpu.displacement.len() {
+        if cpu.visible[i] != gpu.visible[i] {
+            visibility_differs += 1;
+            continue;
+        }
+        for a in 0..2 {
+            let (c, g) = (cpu.displacement[i][a], gpu.displacement[i][a]);
+            assert!(
+                (c - g).abs() <= 1e-3 + 1e-4 * c.abs(),
+                "track {i}: cpu {c} gpu {g}"
+            );
+        }
+    }
+    assert!(
+        visibility_differs * 100 <= cpu.visible.len(),
+        "{visibility_differs} visibility flags differ"
+    );
+}
+
+#[test]
+fn flat_images_are_not_trackable() {
+    let mut frames = PlanarBatch::zeros(2, 3, 32, 32);
+    frames.data.iter_mut().for_each(|v| *v = 100.0);
+    let tracks = LucasKanade::default()
+        .run(
+            Engine::Wgpu(shared_gpu()),
+            &frames,
+            &[(0, 1)],
+            &[[16.0, 16.0]],
+        )
+        .unwrap();
+    assert!(!tracks.visible[0]);
+}
+
+#[test]
+fn bad_tracker_inputs_are_errors() {
+    let frames = shifted_pair([0.0, 0.0]);
+    let lk = LucasKanade::default();
+    let err = lk
+        .run(Engine::CpuReference, &frames, &[(0, 2)], &grid())
+        .unwrap_err();
+    assert!(
+        matches!(err, KernelError::InvalidInput { .. }) && err.to_string().contains("outside"),
+        "{err}"
+    );
+    assert!(lk.run(Engine::CpuReference, &frames, &[], &grid()).is_err());
+    let wide = LucasKanade {
+        radius: 9,
+        ..LucasKanade::default()
+    };
+    assert!(wide
+        .run(Engine::CpuReference, &frames, &[(0, 1)], &grid())
+        .is_err());
+}

@@ -1,0 +1,60 @@
+//! SHA-256 helpers: content hashes key the cache, name shards in the manifest and identify sources.
+
+use sha2::{Digest, Sha256};
+
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+/// A hasher that frames every field with its length, so `("ab", "c")` and `("a", "bc")` differ.
+#[derive(Default, Clone)]
+pub struct KeyHasher(Sha256);
+
+impl KeyHasher {
+    pub fn new(domain: &str) -> Self {
+        let mut hasher = KeyHasher(Sha256::new());
+        hasher.field(domain.as_bytes());
+        hasher
+    }
+
+    pub fn field(&mut self, bytes: &[u8]) -> &mut Self {
+        self.0.update((bytes.len() as u64).to_le_bytes());
+        self.0.update(bytes);
+        self
+    }
+
+    pub fn str(&mut self, text: &str) -> &mut Self {
+        self.field(text.as_bytes())
+    }
+
+    pub fn f32s(&mut self, values: &[f32]) -> &mut Self {
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.field(&bytes)
+    }
+
+    pub fn finish(self) -> String {
+        hex(&self.0.finalize())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn framing_separates_fields() {
+        let mut a = KeyHasher::new("t");
+        a.str("ab").str("c");
+        let mut b = KeyHasher::new("t");
+        b.str("a").str("bc");
+        assert_ne!(a.finish(), b.finish());
+        assert_eq!(
+            sha256_hex(b"abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+    }
+}
