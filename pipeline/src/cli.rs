@@ -27,6 +27,32 @@ pub enum Command {
     Run(RunArgs),
     /// List the GPU adapters wgpu can see and say which one `--device` would pick.
     Devices(DeviceArgs),
+    /// Re-hash an output directory's shards against its shard manifest and report mismatches.
+    Verify {
+        /// Output directory of `prep run` (holds shards.json).
+        dir: PathBuf,
+    },
+    /// Print the shard schema, label provenance and a summary of an output directory.
+    Inspect {
+        /// Output directory of `prep run`.
+        dir: PathBuf,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EngineArg {
+    /// WGSL kernels on the wgpu device chosen by --device.
+    Wgpu,
+    /// Plain-Rust CPU references: slow, but bit-identical on every machine.
+    Cpu,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OnErrorArg {
+    /// Stop at the first bad episode, naming its file and episode.
+    Fail,
+    /// Quarantine bad episodes (listed in the data card) and go on.
+    Skip,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -49,6 +75,36 @@ pub struct RunArgs {
     /// Output directory for shards and the data card.
     #[arg(long, default_value = "out/libero")]
     pub out: PathBuf,
+    /// Episodes processed in parallel (output bytes do not depend on it).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Where the kernels run.
+    #[arg(long, value_enum, default_value_t = EngineArg::Wgpu)]
+    pub engine: EngineArg,
+    /// What to do with an episode whose data is bad.
+    #[arg(long, value_enum, default_value_t = OnErrorArg::Fail)]
+    pub on_error: OnErrorArg,
+    /// Target number of episodes per Parquet shard.
+    #[arg(long, default_value_t = 20)]
+    pub episodes_per_shard: usize,
+    /// Motion: side of the square tracking resolution (pixels).
+    #[arg(long, default_value_t = 224)]
+    pub motion_resolution: usize,
+    /// Motion: spacing of the query-point grid (pixels of the tracking resolution).
+    #[arg(long, default_value_t = 8)]
+    pub motion_grid_step: usize,
+    /// Motion: frames between t and the frame it is tracked to.
+    #[arg(long, default_value_t = 3)]
+    pub motion_gap: usize,
+    /// Motion: τ, the displacement (pixels of the tracking resolution) above which a cell moves.
+    #[arg(long, default_value_t = 1.0)]
+    pub motion_threshold: f32,
+    /// Motion: grid points pooled per mask cell side.
+    #[arg(long, default_value_t = 2)]
+    pub motion_pool: usize,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
     #[command(flatten)]
     pub device: DeviceArgs,
 }
@@ -73,7 +129,80 @@ impl DeviceArgs {
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Devices(args) => devices(&args),
-        Command::Run(args) => crate::run::run(&args),
+        Command::Run(args) => run(&args),
+        Command::Verify { dir } => verify(&dir),
+        Command::Inspect { dir } => crate::inspect::inspect(&dir),
+    }
+}
+
+fn run(args: &RunArgs) -> anyhow::Result<()> {
+    let options = crate::run::RunOptions {
+        source: args.source.clone(),
+        weights: args.weights.clone(),
+        out: args.out.clone(),
+        jobs: args.jobs,
+        engine: match args.engine {
+            EngineArg::Wgpu => crate::run::EngineChoice::Wgpu,
+            EngineArg::Cpu => crate::run::EngineChoice::Cpu,
+        },
+        device: args.device.options()?,
+        on_error: match args.on_error {
+            OnErrorArg::Fail => crate::run::OnError::Fail,
+            OnErrorArg::Skip => crate::run::OnError::Skip,
+        },
+        episodes_per_shard: args.episodes_per_shard,
+        motion: crate::stages::motion::MotionParams {
+            resolution: args.motion_resolution,
+            grid_step: args.motion_grid_step,
+            gap: args.motion_gap,
+            threshold_px: args.motion_threshold,
+            pool: args.motion_pool,
+        },
+        progress: !args.quiet,
+    };
+    let start = std::time::Instant::now();
+    let report = crate::run::run(&options)?;
+    let seconds = start.elapsed().as_secs_f64();
+    println!(
+        "prep: {} episodes, {} frames → {} ({} shards written, {} unchanged; {} stage runs computed, {} cached; {} quarantined) in {seconds:.1} s",
+        report.episodes,
+        report.frames,
+        args.out.display(),
+        report.shards_written,
+        report.shards_unchanged,
+        report.stage_runs_computed,
+        report.stage_runs_cached,
+        report.quarantined
+    );
+    if report.shards_written == 0 && report.stage_runs_computed == 0 {
+        println!("prep: up to date: nothing was recomputed or rewritten");
+    }
+    println!(
+        "prep: data card: {}",
+        args.out.join(crate::card::CARD_MARKDOWN).display()
+    );
+    Ok(())
+}
+
+fn verify(dir: &std::path::Path) -> anyhow::Result<()> {
+    let manifest = crate::shards::manifest::ShardManifest::load(dir)?;
+    let problems = manifest.verify(dir);
+    if problems.is_empty() {
+        println!(
+            "prep verify: {} shards match {}",
+            manifest.shards.len(),
+            dir.join(crate::shards::manifest::MANIFEST_FILE).display()
+        );
+        Ok(())
+    } else {
+        for problem in &problems {
+            println!("MISMATCH {problem}");
+        }
+        anyhow::bail!(
+            "{} of {} shards do not match the manifest",
+            problems.len(),
+            manifest.shards.len()
+        )
     }
 }
 

@@ -1,0 +1,59 @@
+//! `prep inspect`: the schema, label provenance and a summary of an output directory.
+
+use std::fs::File;
+use std::path::Path;
+
+use parquet::file::reader::{FileReader, SerializedFileReader};
+
+use crate::card::CARD_JSON;
+use crate::error::PipelineError;
+use crate::shards::manifest::ShardManifest;
+
+pub fn inspect(dir: &Path) -> anyhow::Result<()> {
+    let manifest = ShardManifest::load(dir)?;
+    let first = manifest
+        .shards
+        .first()
+        .ok_or_else(|| PipelineError::input(dir, None, "the manifest lists no shards"))?;
+    let path = dir.join(&first.file);
+    let file = File::open(&path).map_err(|e| PipelineError::io(&path, e))?;
+    let reader = SerializedFileReader::new(file)
+        .map_err(|e| PipelineError::input(&path, None, e.to_string()))?;
+    let arrow_schema = parquet::arrow::parquet_to_arrow_schema(
+        reader.metadata().file_metadata().schema_descr(),
+        reader.metadata().file_metadata().key_value_metadata(),
+    )
+    .map_err(|e| PipelineError::input(&path, None, e.to_string()))?;
+    println!("schema (shard schema v{}):", manifest.schema_version);
+    for field in arrow_schema.fields() {
+        println!("  {:<32} {}", field.name(), field.data_type());
+    }
+    if let Some(columns) = arrow_schema.metadata().get("deltavla.label_columns") {
+        let value: serde_json::Value = serde_json::from_str(columns).unwrap_or_default();
+        println!("label provenance:");
+        for (name, column) in value.as_object().into_iter().flatten() {
+            println!(
+                "  {name}: {} (stage {} v{}, licence {})",
+                column["provenance"]["producer"].as_str().unwrap_or("?"),
+                column["provenance"]["stage"].as_str().unwrap_or("?"),
+                column["provenance"]["stage_version"],
+                column["provenance"]["licence"].as_str().unwrap_or("?")
+            );
+        }
+    }
+    let rows: usize = manifest.shards.iter().map(|s| s.rows).sum();
+    let episodes: usize = manifest.shards.iter().map(|s| s.episodes.len()).sum();
+    println!(
+        "{} shards, {episodes} episodes, {rows} frames",
+        manifest.shards.len()
+    );
+    if let Ok(text) = std::fs::read_to_string(dir.join(CARD_JSON)) {
+        if let Ok(card) = serde_json::from_str::<serde_json::Value>(&text) {
+            println!("statistics: {}", card["statistics"]);
+            if card["synthetic"] == serde_json::Value::Bool(true) {
+                println!("note: SYNTHETIC data (embedded sample)");
+            }
+        }
+    }
+    Ok(())
+}

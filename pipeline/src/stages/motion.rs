@@ -1,0 +1,290 @@
+//! The motion stage: where things move. The main camera's frames are resized to the tracking resolution
+//! (WGSL preprocessing kernel), query points on a regular grid are tracked from each frame t to
+//! t' = min(t + gap, last) by a `PointTracker`, and a binary mask marks grid cells whose (pooled) displacement
+//! magnitude exceeds τ. Raw displacement and visibility are stored too, so τ can change without re-tracking.
+//!
+//! Defaults follow DreamVLA's working scripts: 224×224 frames, a point every 8 px (28×28 = 784 points), gap 3,
+//! 2×2 pooling to 14×14 cells, τ = 1 px in the resized frame.
+
+use deltavla_kernels::preprocess::{CotrackerPreprocess, ValueRange};
+use deltavla_kernels::tracking::LucasKanade;
+use deltavla_kernels::{Engine, FrameBatch};
+use serde_json::json;
+
+use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
+use crate::episode::{Episode, MAIN_CAMERA};
+use crate::error::{PipelineError, Result};
+
+/// Something that tracks query points between frame pairs: the weight-free Lucas–Kanade tracker now,
+/// CoTracker3 once it is ported.
+pub trait PointTracker: Sync {
+    /// Name recorded as the producer of the motion columns.
+    fn name(&self) -> String;
+    fn params(&self) -> serde_json::Value;
+    /// Displacements `[pairs × queries]` and visibility for RGB planes (0..255) at the tracking resolution.
+    fn track(
+        &self,
+        engine: Engine<'_>,
+        frames: &deltavla_kernels::PlanarBatch,
+        pairs: &[(u32, u32)],
+        queries: &[[f32; 2]],
+    ) -> Result<(Vec<[f32; 2]>, Vec<bool>)>;
+}
+
+impl PointTracker for LucasKanade {
+    fn name(&self) -> String {
+        "pyramidal Lucas-Kanade grid tracker (deltavla, weight-free)".to_string()
+    }
+
+    fn params(&self) -> serde_json::Value {
+        json!({
+            "levels": self.levels,
+            "radius": self.radius,
+            "iterations": self.iterations,
+            "epsilon": self.epsilon,
+            "min_eigen": self.min_eigen,
+            "max_residual": self.max_residual,
+        })
+    }
+
+    fn track(
+        &self,
+        engine: Engine<'_>,
+        frames: &deltavla_kernels::PlanarBatch,
+        pairs: &[(u32, u32)],
+        queries: &[[f32; 2]],
+    ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
+        let tracks = self.run(engine, frames, pairs, queries)?;
+        Ok((tracks.displacement, tracks.visible))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MotionParams {
+    /// Side of the square tracking resolution.
+    pub resolution: usize,
+    /// Grid spacing of the query points (pixels of the tracking resolution).
+    pub grid_step: usize,
+    /// Frames between t and its target t + gap.
+    pub gap: usize,
+    /// τ: a cell moves when its mean displacement magnitude exceeds this (pixels of the tracking resolution).
+    pub threshold_px: f32,
+    /// Grid points pooled per cell side before thresholding.
+    pub pool: usize,
+}
+
+impl Default for MotionParams {
+    fn default() -> Self {
+        MotionParams {
+            resolution: 224,
+            grid_step: 8,
+            gap: 3,
+            threshold_px: 1.0,
+            pool: 2,
+        }
+    }
+}
+
+impl MotionParams {
+    pub fn grid_side(&self) -> usize {
+        self.resolution / self.grid_step
+    }
+
+    pub fn cells_side(&self) -> usize {
+        self.grid_side() / self.pool
+    }
+
+    /// Query points at the centre of each grid step, row-major.
+    pub fn queries(&self) -> Vec<[f32; 2]> {
+        let half = self.grid_step as f32 / 2.0;
+        let side = self.grid_side();
+        (0..side)
+            .flat_map(|gy| (0..side).map(move |gx| (gx, gy)))
+            .map(|(gx, gy)| {
+                [
+                    gx as f32 * self.grid_step as f32 + half,
+                    gy as f32 * self.grid_step as f32 + half,
+                ]
+            })
+            .collect()
+    }
+
+    /// The binary cell mask of one frame from its grid displacements: per `pool × pool` block, the mean
+    /// magnitude over visible points (no visible point: not moving) compared with τ.
+    pub fn mask(&self, displacement: &[[f32; 2]], visible: &[bool], threshold_px: f32) -> Vec<u8> {
+        let (side, cells) = (self.grid_side(), self.cells_side());
+        let mut mask = vec![0u8; cells * cells];
+        for cy in 0..cells {
+            for cx in 0..cells {
+                let (mut sum, mut count) = (0f32, 0u32);
+                for py in 0..self.pool {
+                    for px in 0..self.pool {
+                        let i = (cy * self.pool + py) * side + cx * self.pool + px;
+                        if visible[i] {
+                            sum += (displacement[i][0] * displacement[i][0]
+                                + displacement[i][1] * displacement[i][1])
+                                .sqrt();
+                            count += 1;
+                        }
+                    }
+                }
+                mask[cy * cells + cx] = u8::from(count > 0 && sum / count as f32 > threshold_px);
+            }
+        }
+        mask
+    }
+}
+
+pub struct MotionStage<T: PointTracker> {
+    pub params: MotionParams,
+    pub tracker: T,
+}
+
+pub const DISPLACEMENT: &str = "motion.displacement";
+pub const VISIBLE: &str = "motion.visible";
+pub const MASK: &str = "motion.mask";
+pub const TARGET_FRAME: &str = "motion.target_frame_index";
+
+impl<T: PointTracker> Stage for MotionStage<T> {
+    fn name(&self) -> &'static str {
+        "motion"
+    }
+
+    fn version(&self) -> u32 {
+        1
+    }
+
+    fn params(&self) -> serde_json::Value {
+        json!({
+            "resolution": self.params.resolution,
+            "resize": "bilinear, align_corners=True (CoTracker preprocessing kernel)",
+            "grid_step": self.params.grid_step,
+            "query_points": "grid cell centres",
+            "gap": self.params.gap,
+            "target": "min(t + gap, last frame)",
+            "threshold_px": self.params.threshold_px,
+            "pool": self.params.pool,
+            "camera": MAIN_CAMERA,
+            "tracker": self.tracker.name(),
+            "tracker_params": self.tracker.params(),
+        })
+    }
+
+    fn columns(&self) -> Vec<ColumnSpec> {
+        let (side, cells) = (self.params.grid_side(), self.params.cells_side());
+        vec![
+            ColumnSpec {
+                name: DISPLACEMENT,
+                element: Element::F32,
+                shape: vec![side * side, 2],
+                meaning: "(dx, dy) of each grid query point from frame t to its target frame, pixels of the tracking resolution",
+            },
+            ColumnSpec {
+                name: VISIBLE,
+                element: Element::U8,
+                shape: vec![side * side],
+                meaning: "1 where the tracker followed the point reliably",
+            },
+            ColumnSpec {
+                name: MASK,
+                element: Element::U8,
+                shape: vec![cells, cells],
+                meaning: "1 where the pooled displacement magnitude exceeds threshold_px",
+            },
+            ColumnSpec {
+                name: TARGET_FRAME,
+                element: Element::U32,
+                shape: vec![],
+                meaning: "the frame the displacement points to: min(t + gap, last)",
+            },
+        ]
+    }
+
+    fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput> {
+        let camera = episode.camera(MAIN_CAMERA).ok_or_else(|| {
+            PipelineError::input(&episode.source_path, Some(&episode.key), "no main camera")
+        })?;
+        let p = &self.params;
+        if p.grid_step == 0 || p.pool == 0 || p.grid_side() == 0 || p.grid_side() % p.pool != 0 {
+            return Err(PipelineError::Other(format!(
+                "invalid motion parameters {p:?}"
+            )));
+        }
+        let batch = FrameBatch::new(
+            "motion",
+            episode.frames,
+            camera.height,
+            camera.width,
+            &camera.pixels,
+        )?;
+        let resize = CotrackerPreprocess {
+            height: p.resolution,
+            width: p.resolution,
+            range: ValueRange::Raw255,
+        };
+        let frames = resize.run(context.engine, &batch)?;
+        let last = episode.frames as u32 - 1;
+        let pairs: Vec<(u32, u32)> = (0..episode.frames as u32)
+            .map(|t| (t, (t + p.gap as u32).min(last)))
+            .collect();
+        let queries = p.queries();
+        let (displacement, visible) =
+            self.tracker
+                .track(context.engine, &frames, &pairs, &queries)?;
+        let q = queries.len();
+        let mut mask = Vec::with_capacity(episode.frames * p.cells_side() * p.cells_side());
+        for t in 0..episode.frames {
+            mask.extend(p.mask(
+                &displacement[t * q..(t + 1) * q],
+                &visible[t * q..(t + 1) * q],
+                p.threshold_px,
+            ));
+        }
+        let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
+        let mut output = StageOutput::default();
+        output.push_f32(DISPLACEMENT, vec![episode.frames, q, 2], &flat);
+        output.push_u8(
+            VISIBLE,
+            vec![episode.frames, q],
+            visible.iter().map(|&v| u8::from(v)).collect(),
+        );
+        output.push_u8(
+            MASK,
+            vec![episode.frames, p.cells_side(), p.cells_side()],
+            mask,
+        );
+        output.push_u32(
+            TARGET_FRAME,
+            vec![episode.frames],
+            &pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
+        );
+        Ok(output)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_and_mask_follow_the_parameters() {
+        let p = MotionParams::default();
+        let q = p.queries();
+        assert_eq!(q.len(), 784);
+        assert_eq!(q[0], [4.0, 4.0]);
+        assert_eq!(q[29], [12.0, 12.0]);
+        let mut displacement = vec![[0.0f32, 0.0]; 784];
+        let visible = vec![true; 784];
+        // Move the four points of cell (1, 0) by 1.5 px: only that cell is set.
+        for i in [2, 3, 30, 31] {
+            displacement[i] = [1.5, 0.0];
+        }
+        let mask = p.mask(&displacement, &visible, 1.0);
+        assert_eq!(mask.len(), 196);
+        assert_eq!(mask.iter().map(|&m| m as usize).sum::<usize>(), 1);
+        assert_eq!(mask[1], 1);
+        // Invisible points do not count as moving.
+        let hidden = vec![false; 784];
+        assert!(p.mask(&displacement, &hidden, 1.0).iter().all(|&m| m == 0));
+    }
+}
