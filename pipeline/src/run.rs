@@ -349,7 +349,9 @@ fn load_and_label(
     computed: &AtomicUsize,
     cached: &AtomicUsize,
 ) -> Result<Loaded> {
-    let episode = source.load(episode_ref, index)?;
+    let episode = source
+        .load(episode_ref, index)
+        .map_err(|e| name_episode(e, episode_ref))?;
     let content_hash = episode_content_hash(&episode);
     let (motion_output, was_computed) =
         dag::run_cached(cache, motion, context, &episode, &content_hash).map_err(|e| match e {
@@ -370,6 +372,22 @@ fn load_and_label(
         content_hash,
         motion: motion_output,
     })
+}
+
+/// Errors about an episode's own file carry the episode's key, so `--on-error skip` can quarantine it.
+fn name_episode(error: PipelineError, episode_ref: &EpisodeRef) -> PipelineError {
+    match error {
+        PipelineError::Input {
+            path,
+            episode: None,
+            reason,
+        } if path == episode_ref.path => PipelineError::Input {
+            path,
+            episode: Some(episode_ref.key.clone()),
+            reason,
+        },
+        other => other,
+    }
 }
 
 /// A shard's key: its schema, its episodes (index, key, content) and the stage keys that made its columns.

@@ -88,6 +88,7 @@ impl ShardLayout {
             Field::new("timestamp", DataType::Float32, false),
             Field::new("task_index", DataType::UInt32, false),
             Field::new("instruction", DataType::Utf8, false),
+            Field::new("episode_key", DataType::Utf8, false),
         ];
         for camera in &self.cameras {
             fields.push(Field::new(
@@ -210,6 +211,7 @@ impl ShardLayout {
             )),
             Arc::new(UInt32Array::from(vec![episode.task_index; t])),
             Arc::new(StringArray::from(vec![episode.instruction.as_str(); t])),
+            Arc::new(StringArray::from(vec![episode.key.as_str(); t])),
         ];
         for name in &self.cameras {
             let camera = episode.camera(name).ok_or_else(|| {

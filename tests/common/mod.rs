@@ -1,0 +1,97 @@
+//! Helpers for the end-to-end tests: run the binaries, fresh output directories, snapshots of outputs.
+
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn prep() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_prep"));
+    command.env_remove("DELTAVLA_DEVICE");
+    command
+}
+
+pub fn run_prep(args: &[&str]) -> Output {
+    prep().args(args).output().expect("prep runs")
+}
+
+pub fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+/// A new, empty directory for one test.
+pub fn fresh_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("deltavla-e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn collect(root: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let relative = path.strip_prefix(root).unwrap().display().to_string();
+        if path.is_dir() {
+            collect(root, &path, out);
+        } else {
+            out.insert(relative, std::fs::read(&path).unwrap());
+        }
+    }
+}
+
+/// Every output file of a run (shards, manifest, card, thumbnails), by relative path; the cache and the
+/// embedded sample's own files are inputs and intermediates, not outputs.
+pub fn outputs(out: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut files = BTreeMap::new();
+    for part in ["shards", "thumbnails"] {
+        collect(out, &out.join(part), &mut files);
+    }
+    for file in ["shards.json", "data-card.json", "data-card.md"] {
+        if let Ok(bytes) = std::fs::read(out.join(file)) {
+            files.insert(file.to_string(), bytes);
+        }
+    }
+    files
+}
+
+pub fn assert_same_outputs(a: &Path, b: &Path) {
+    let (left, right) = (outputs(a), outputs(b));
+    assert!(!left.is_empty(), "{} has no outputs", a.display());
+    let names = |m: &BTreeMap<String, Vec<u8>>| m.keys().cloned().collect::<Vec<_>>();
+    assert_eq!(names(&left), names(&right), "different output files");
+    for (name, bytes) in &left {
+        assert!(
+            bytes == &right[name],
+            "{name} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
+/// Python 3 with the given modules, or `None`. In CI (CI=true) a missing module is a failure, since
+/// .ci/run installs them.
+pub fn python_with(modules: &[&str]) -> Option<&'static str> {
+    let probe = format!("import {}", modules.join(", "));
+    let ok = Command::new("python3")
+        .args(["-c", &probe])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if ok {
+        return Some("python3");
+    }
+    assert!(
+        std::env::var("CI").map(|v| v != "true").unwrap_or(true),
+        "CI must have python3 with {modules:?} (.ci/run installs them)"
+    );
+    eprintln!(
+        "skipping: python3 with {modules:?} is not installed (pip install {})",
+        modules.join(" ")
+    );
+    None
+}

@@ -1,0 +1,252 @@
+//! `prep run --source` on LIBERO data written by other tools (pyarrow, h5py): LeRobot v2 and v3 and the
+//! original HDF5 layout, good and bad. The shards are then opened with pyarrow against the documented schema.
+//! Needs python3 with pyarrow, h5py and numpy (.ci/run installs them).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use common::{fresh_dir, outputs, python_with, run_prep, text};
+
+fn scripts() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python")
+}
+
+/// The datasets, written once per test process.
+fn datasets() -> Option<&'static Path> {
+    static DIR: OnceLock<Option<PathBuf>> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let python = python_with(&["pyarrow", "h5py", "numpy"])?;
+        let dir = fresh_dir("foreign-data");
+        let status = Command::new(python)
+            .arg(scripts().join("make_foreign_libero.py"))
+            .arg(&dir)
+            .status()
+            .expect("python runs");
+        assert!(status.success(), "make_foreign_libero.py failed");
+        Some(dir)
+    })
+    .as_deref()
+}
+
+fn prep_on(source: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--source",
+        source.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run_prep(&args)
+}
+
+fn card(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("data-card.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn good_foreign_datasets_become_valid_shards() {
+    let Some(data) = datasets() else { return };
+    let python = python_with(&["pyarrow"]).unwrap();
+    let dir = fresh_dir("foreign-good");
+    for (name, episodes, frames) in [
+        ("lerobot_v2", 2, 12),
+        ("lerobot_v3", 2, 10),
+        ("hdf5", 11, 44),
+    ] {
+        let out = dir.join(name);
+        let result = prep_on(&data.join("good").join(name), &out, &[]);
+        assert!(result.status.success(), "{name}: {}", text(&result.stderr));
+        let card = card(&out);
+        assert_eq!(card["episodes"], episodes, "{name}");
+        assert_eq!(card["frames"], frames, "{name}");
+        assert_eq!(card["synthetic"], false);
+        let check = Command::new(python)
+            .arg(scripts().join("check_shards.py"))
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            check.status.success(),
+            "{name}: pyarrow check failed:\n{}{}",
+            text(&check.stdout),
+            text(&check.stderr)
+        );
+    }
+    // demo_10 sorts after demo_9, and raw HDF5 frames come out upright.
+    let out = dir.join("hdf5");
+    let check = Command::new(python)
+        .arg("-c")
+        .arg(format!(
+            "import pyarrow.parquet as pq, glob, io\n\
+             t = pq.read_table(sorted(glob.glob('{}/shards/*.parquet')))\n\
+             keys = t.column('episode_key').to_pylist()\n\
+             order = [k for i, k in enumerate(keys) if i == 0 or keys[i-1] != k]\n\
+             print('|'.join(order))",
+            out.display()
+        ))
+        .output()
+        .unwrap();
+    let order = text(&check.stdout);
+    let demos: Vec<&str> = order
+        .trim()
+        .split('|')
+        .map(|k| k.rsplit('#').next().unwrap())
+        .collect();
+    let expected: Vec<String> = (0..11).map(|d| format!("demo_{d}")).collect();
+    assert_eq!(demos, expected, "{}", text(&check.stderr));
+}
+
+#[test]
+fn bad_inputs_fail_clearly_naming_file_and_episode() {
+    let Some(data) = datasets() else { return };
+    let dir = fresh_dir("foreign-bad");
+    let cases = [
+        (
+            "truncated_parquet",
+            "episode_000001.parquet",
+            "Corrupt footer",
+        ),
+        ("missing_fps", "info.json", "'fps'"),
+        (
+            "wrong_image_size",
+            "episode_000000.parquet",
+            "info.json declares 64×64",
+        ),
+        (
+            "corrupt_png",
+            "(episode data/chunk-000/episode_000000.parquet)",
+            "frame 2: cannot decode image",
+        ),
+        (
+            "nan_actions",
+            "(episode task_demo.hdf5#demo_1)",
+            "actions of frame 2 contains NaN",
+        ),
+        (
+            "empty_instruction",
+            "task_demo.hdf5",
+            "empty language instruction",
+        ),
+        (
+            "frame_count_mismatch",
+            "(episode task_demo.hdf5#demo_0)",
+            "ee_states 2",
+        ),
+        (
+            "truncated_hdf5",
+            "task_demo.hdf5",
+            "not a readable HDF5 file",
+        ),
+    ];
+    for (case, names, says) in cases {
+        let result = prep_on(&data.join("bad").join(case), &dir.join(case), &[]);
+        let stderr = text(&result.stderr);
+        assert!(!result.status.success(), "{case} must fail");
+        assert!(
+            stderr.contains(names) && stderr.contains(says),
+            "{case}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{case}: {stderr}");
+    }
+}
+
+#[test]
+fn on_error_skip_quarantines_bad_episodes_and_records_them() {
+    let Some(data) = datasets() else { return };
+    let dir = fresh_dir("foreign-skip");
+    for (case, good, bad_key) in [
+        ("nan_actions", 2, "task_demo.hdf5#demo_1"),
+        (
+            "truncated_parquet",
+            1,
+            "data/chunk-000/episode_000001.parquet",
+        ),
+    ] {
+        let out = dir.join(case);
+        let result = prep_on(
+            &data.join("bad").join(case),
+            &out,
+            &["--on-error", "skip", "--episodes-per-shard", "1"],
+        );
+        assert!(result.status.success(), "{case}: {}", text(&result.stderr));
+        let card = card(&out);
+        assert_eq!(card["episodes"], good, "{case}");
+        let quarantined = card["quarantined"].as_array().unwrap();
+        assert_eq!(quarantined.len(), 1, "{case}");
+        assert_eq!(quarantined[0]["key"], bad_key);
+        let markdown = std::fs::read_to_string(out.join("data-card.md")).unwrap();
+        assert!(
+            markdown.contains(bad_key),
+            "{case}: the card lists the quarantined episode"
+        );
+    }
+}
+
+#[test]
+fn a_failing_run_loses_nothing_already_written() {
+    let Some(data) = datasets() else { return };
+    let dir = fresh_dir("foreign-keep");
+    let source = dir.join("source");
+    let copy = Command::new("cp")
+        .arg("-r")
+        .arg(data.join("good/lerobot_v2"))
+        .arg(&source)
+        .status()
+        .unwrap();
+    assert!(copy.success());
+    let out = dir.join("out");
+    assert!(prep_on(&source, &out, &["--episodes-per-shard", "1"])
+        .status
+        .success());
+    let before = outputs(&out);
+    // The source goes bad; the next run fails, and what the first run wrote is intact.
+    let victim = source.join("data/chunk-000/episode_000001.parquet");
+    std::fs::write(&victim, b"PAR1 not really").unwrap();
+    let result = prep_on(&source, &out, &["--episodes-per-shard", "1"]);
+    assert!(!result.status.success());
+    assert_eq!(outputs(&out), before);
+    assert!(run_prep(&["verify", out.to_str().unwrap()])
+        .status
+        .success());
+}
+
+#[test]
+fn embedded_sample_shards_open_in_pyarrow_with_the_documented_schema() {
+    let Some(python) = python_with(&["pyarrow"]) else {
+        return;
+    };
+    let dir = fresh_dir("pyarrow-embedded");
+    let out = dir.join("out");
+    let result = run_prep(&[
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(result.status.success(), "{}", text(&result.stderr));
+    let check = Command::new(python)
+        .arg(scripts().join("check_shards.py"))
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}{}",
+        text(&check.stdout),
+        text(&check.stderr)
+    );
+    assert!(
+        text(&check.stdout).starts_with("ok: 1 shards, 96 rows"),
+        "{}",
+        text(&check.stdout)
+    );
+}
