@@ -26,6 +26,8 @@ pub struct StageRecord {
     pub name: String,
     pub status: String,
     pub version: Option<u32>,
+    pub inputs: Vec<String>,
+    pub outputs: Vec<String>,
     pub params: Value,
     pub reason: Option<String>,
 }

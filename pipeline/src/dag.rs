@@ -160,6 +160,8 @@ pub trait Stage: Sync {
     fn weights_sha256(&self) -> Option<String> {
         None
     }
+    /// What the stage reads of an episode (recorded in the card; the cache key covers the whole episode).
+    fn inputs(&self) -> Vec<&'static str>;
     fn columns(&self) -> Vec<ColumnSpec>;
     fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput>;
 }

@@ -120,7 +120,7 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
     let cache = Cache::new(out);
     let context = StageContext { engine };
     let old_manifest = ShardManifest::load(out).ok();
-    let progress = progress_bar(options.progress, assignment.iter().map(Vec::len).sum());
+    let progress = Progress::new(options.progress, &assignment, shards);
     let computed = AtomicUsize::new(0);
     let cached = AtomicUsize::new(0);
 
@@ -157,8 +157,8 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
                         &context,
                         &computed,
                         &cached,
+                        &progress,
                     );
-                    progress.inc(1);
                     (*index, r, result)
                 })
                 .collect()
@@ -249,8 +249,9 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             }
         };
         entries.push(entry);
+        progress.shards.inc(1);
     }
-    progress.finish_and_clear();
+    progress.finish();
     let Some(layout) = layout else {
         return Err(PipelineError::Other(
             "every episode was quarantined; nothing to write".into(),
@@ -273,6 +274,8 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             name: "ingest".into(),
             status: "ran".into(),
             version: Some(1),
+            inputs: vec!["source files".into()],
+            outputs: vec!["episodes (frames per camera, state, actions, instruction)".into()],
             params: serde_json::json!({"orientation": CANONICAL_ORIENTATION, "validation": "frame counts, sizes, finite actions/state, non-empty instruction"}),
             reason: None,
         },
@@ -280,6 +283,12 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             name: motion.name().into(),
             status: "ran".into(),
             version: Some(motion.version()),
+            inputs: motion.inputs().into_iter().map(String::from).collect(),
+            outputs: motion
+                .columns()
+                .iter()
+                .map(|c| c.name.to_string())
+                .collect(),
             params: motion.params(),
             reason: None,
         },
@@ -290,6 +299,8 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             name: skipped.name.into(),
             status: "skipped".into(),
             version: None,
+            inputs: Vec::new(),
+            outputs: Vec::new(),
             params: serde_json::Value::Null,
             reason: Some(skipped.reason),
         });
@@ -348,10 +359,12 @@ fn load_and_label(
     context: &StageContext<'_>,
     computed: &AtomicUsize,
     cached: &AtomicUsize,
+    progress: &Progress,
 ) -> Result<Loaded> {
     let episode = source
         .load(episode_ref, index)
         .map_err(|e| name_episode(e, episode_ref))?;
+    progress.ingest.add(episode.frames);
     let content_hash = episode_content_hash(&episode);
     let (motion_output, was_computed) =
         dag::run_cached(cache, motion, context, &episode, &content_hash).map_err(|e| match e {
@@ -362,6 +375,7 @@ fn load_and_label(
             ),
             other => other,
         })?;
+    progress.motion.add(episode.frames);
     if was_computed {
         computed.fetch_add(1, Ordering::Relaxed);
     } else {
@@ -490,16 +504,67 @@ fn remove_stale_shards(out: &Path, keep: &[ShardEntry]) -> Result<()> {
     Ok(())
 }
 
-fn progress_bar(enabled: bool, total: usize) -> ProgressBar {
-    if !enabled {
-        return ProgressBar::hidden();
+/// One progress bar of a stage: episodes done out of the total, frames/s and ETA.
+struct StageBar {
+    bar: ProgressBar,
+    frames: AtomicUsize,
+    start: std::time::Instant,
+}
+
+impl StageBar {
+    fn add(&self, frames: usize) {
+        let total = self.frames.fetch_add(frames, Ordering::Relaxed) + frames;
+        let seconds = self.start.elapsed().as_secs_f64().max(1e-3);
+        self.bar
+            .set_message(format!("{:.0} frames/s", total as f64 / seconds));
+        self.bar.inc(1);
     }
-    let bar = ProgressBar::new(total as u64);
-    if let Ok(style) = ProgressStyle::with_template(
-        "{prefix} [{bar:30}] {pos}/{len} episodes ({per_sec}, eta {eta})",
-    ) {
-        bar.set_style(style.progress_chars("=> "));
+}
+
+/// One progress bar per stage, drawn on stderr when it is a terminal.
+struct Progress {
+    bars: indicatif::MultiProgress,
+    ingest: StageBar,
+    motion: StageBar,
+    shards: ProgressBar,
+}
+
+impl Progress {
+    fn new(enabled: bool, assignment: &[Vec<(u32, usize, EpisodeRef)>], shards: usize) -> Progress {
+        let bars = if enabled {
+            indicatif::MultiProgress::new()
+        } else {
+            indicatif::MultiProgress::with_draw_target(indicatif::ProgressDrawTarget::hidden())
+        };
+        let episodes: usize = assignment.iter().map(Vec::len).sum();
+        let bar = |name: &str, unit: &str, length: usize| {
+            let bar = bars.add(ProgressBar::new(length as u64));
+            let template =
+                format!("{{prefix:>7}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{msg}} eta {{eta}}");
+            if let Ok(style) = ProgressStyle::with_template(&template) {
+                bar.set_style(style.progress_chars("=> "));
+            }
+            bar.set_prefix(name.to_string());
+            bar
+        };
+        let stage = |name: &str| StageBar {
+            bar: bar(name, "episodes", episodes),
+            frames: AtomicUsize::new(0),
+            start: std::time::Instant::now(),
+        };
+        Progress {
+            ingest: stage("ingest"),
+            motion: stage("motion"),
+            shards: bar("shards", "shards", shards),
+            bars,
+        }
     }
-    bar.set_prefix("prep: ingest → preprocess → motion");
-    bar
+
+    fn abandon(&self) {
+        let _ = self.bars.clear();
+    }
+
+    fn finish(&self) {
+        let _ = self.bars.clear();
+    }
 }

@@ -4,6 +4,10 @@ use std::path::PathBuf;
 
 use clap::Parser;
 
+use crate::loader::Dataset;
+use crate::manifest::Manifest;
+use crate::shards::load_shard_dirs;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "train",
@@ -24,14 +28,37 @@ pub struct Cli {
 }
 
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
-    if !cli.manifest.is_file() {
-        anyhow::bail!(
-            "manifest {} does not exist or is not a file",
-            cli.manifest.display()
-        );
+    let manifest = Manifest::load(&cli.manifest)?;
+    let (episodes, labels) = load_shard_dirs(&manifest.data.shards, manifest.data.image_size)?;
+    let gap = match manifest.data.gap {
+        Some(gap) => gap,
+        None => episodes.iter().find_map(|e| e.motion_gap).unwrap_or(3),
+    };
+    let dataset = Dataset::new(episodes, gap, manifest.data.chunk);
+    println!(
+        "train: {} episodes, {} samples (gap {gap}, chunk {}) from {} shard director{}",
+        dataset.episodes.len(),
+        dataset.samples.len(),
+        manifest.data.chunk,
+        manifest.data.shards.len(),
+        if manifest.data.shards.len() == 1 {
+            "y"
+        } else {
+            "ies"
+        }
+    );
+    for (label, present) in [
+        ("motion", labels.motion),
+        ("depth", labels.depth),
+        ("semantics", labels.semantics),
+    ] {
+        if !present {
+            println!(
+                "train: the shards have no {label} labels: its PWKE decoder head would be disabled"
+            );
+        }
     }
     anyhow::bail!(
-        "the trainer is not implemented yet; {} was not read. It lands with the `train --manifest` work.",
-        cli.manifest.display()
+        "the manifest and the shards are valid, but the model stages (PWKE, LWVQ, policy) are not implemented in this build yet; nothing was trained"
     )
 }

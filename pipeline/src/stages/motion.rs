@@ -170,6 +170,10 @@ impl<T: PointTracker> Stage for MotionStage<T> {
         })
     }
 
+    fn inputs(&self) -> Vec<&'static str> {
+        vec!["observation.images.agentview"]
+    }
+
     fn columns(&self) -> Vec<ColumnSpec> {
         let (side, cells) = (self.params.grid_side(), self.params.cells_side());
         vec![

@@ -1,0 +1,290 @@
+//! Training manifests: one TOML file per experiment. Unknown keys are errors (a typo must not silently fall
+//! back to a default), and every section has the paper's defaults where the paper gives them.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub data: DataConfig,
+    #[serde(default)]
+    pub model: ModelConfig,
+    #[serde(default)]
+    pub train: TrainConfig,
+    #[serde(default)]
+    pub optimizer: OptimizerConfig,
+    #[serde(default)]
+    pub ablation: AblationConfig,
+    #[serde(default)]
+    pub output: OutputConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Output directories of `prep run` (each holds shards.json); relative to the manifest's directory.
+    pub shards: Vec<PathBuf>,
+    /// n: the sample pairs O_t with O_{t+n} and actions A_{t..t+n-1}. Default: the shards' motion gap.
+    #[serde(default)]
+    pub gap: Option<usize>,
+    /// K: the action chunk length the policy predicts (8 for LIBERO).
+    #[serde(default = "default_chunk")]
+    pub chunk: usize,
+    /// Episodes held out for evaluation: the last `eval_episodes` by episode index.
+    #[serde(default = "default_eval_episodes")]
+    pub eval_episodes: usize,
+    /// Image side the loader resizes frames to.
+    #[serde(default = "default_image_size")]
+    pub image_size: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    pub dim: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub patch: usize,
+    pub region_tokens: usize,
+    pub world_tokens: usize,
+    pub codebook_size: usize,
+    pub codebook_dim: usize,
+    pub variation_tokens: usize,
+    pub policy_depth: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        // The paper's token counts and codebook; small widths so the default trains on a CPU.
+        ModelConfig {
+            dim: 64,
+            depth: 2,
+            heads: 4,
+            patch: 16,
+            region_tokens: 64,
+            world_tokens: 9,
+            codebook_size: 8,
+            codebook_dim: 32,
+            variation_tokens: 4,
+            policy_depth: 2,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StageName {
+    Pwke,
+    Lwvq,
+    Policy,
+    All,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// Burn's pure-Rust CPU backend.
+    Cpu,
+    Wgpu,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub stage: StageName,
+    pub batch_size: usize,
+    /// Steps per stage.
+    pub pwke_steps: usize,
+    pub lwvq_steps: usize,
+    pub policy_steps: usize,
+    pub seed: u64,
+    pub backend: Backend,
+    /// λ_var: weight of the variation loss in the policy stage.
+    pub lambda_var: f32,
+    /// Background threads preparing batches.
+    pub loader_threads: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            stage: StageName::All,
+            batch_size: 64,
+            pwke_steps: 60_000,
+            lwvq_steps: 30_000,
+            policy_steps: 60_000,
+            seed: 0,
+            backend: Backend::Cpu,
+            lambda_var: 1.0,
+            loader_threads: 2,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    Constant,
+    Cosine,
+    Linear,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimizerConfig {
+    /// AdamW learning rate of the PWKE and policy stages (paper: 5e-4).
+    pub lr: f64,
+    /// AdamW learning rate of the LWVQ stage (paper: 1e-4).
+    pub lwvq_lr: f64,
+    pub weight_decay: f32,
+    pub warmup_steps: usize,
+    pub schedule: Schedule,
+    /// Clip the global gradient norm to this (0 = off).
+    pub grad_clip: f32,
+}
+
+impl Default for OptimizerConfig {
+    fn default() -> Self {
+        OptimizerConfig {
+            lr: 5e-4,
+            lwvq_lr: 1e-4,
+            weight_decay: 0.01,
+            warmup_steps: 500,
+            schedule: Schedule::Cosine,
+            grad_clip: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VariationKind {
+    /// ΔVLA: quantised latent variation from the frozen LWVQ encoder.
+    Latent,
+    /// Continuous (unquantised) variation features.
+    Continuous,
+    /// Reconstruct the full future world knowledge instead of its variation.
+    Future,
+}
+
+/// The paper's ablation switches.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AblationConfig {
+    /// PWKE: region tokens may not attend to world tokens (false = fully bidirectional).
+    pub masked_attention: bool,
+    /// FiLM conditioning of the region FFN on the instruction.
+    pub film: bool,
+    pub semantic_cues: bool,
+    pub depth_cues: bool,
+    /// Separate variation tokens and codebooks per modality (false = shared).
+    pub separated_variation: bool,
+    pub variation: VariationKind,
+    /// Fraction (0..0.5) of prior-label cells corrupted with noise during PWKE training.
+    pub prior_noise: f32,
+}
+
+impl Default for AblationConfig {
+    fn default() -> Self {
+        AblationConfig {
+            masked_attention: true,
+            film: true,
+            semantic_cues: true,
+            depth_cues: true,
+            separated_variation: true,
+            variation: VariationKind::Latent,
+            prior_noise: 0.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutputConfig {
+    pub checkpoint_dir: PathBuf,
+    pub log_dir: PathBuf,
+    /// Save a checkpoint every this many steps (and at the end of each stage).
+    pub checkpoint_every: usize,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        OutputConfig {
+            checkpoint_dir: PathBuf::from("runs/checkpoints"),
+            log_dir: PathBuf::from("runs/logs"),
+            checkpoint_every: 1000,
+        }
+    }
+}
+
+fn default_chunk() -> usize {
+    8
+}
+fn default_eval_episodes() -> usize {
+    1
+}
+fn default_image_size() -> usize {
+    64
+}
+
+impl Manifest {
+    /// Reads and checks a manifest; relative paths in it are resolved against its directory.
+    pub fn load(path: &Path) -> Result<Manifest> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        let mut manifest: Manifest = toml::from_str(&text).map_err(|e| TrainError::Manifest {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let resolve = |p: &PathBuf| {
+            if p.is_absolute() {
+                p.clone()
+            } else {
+                base.join(p)
+            }
+        };
+        manifest.data.shards = manifest.data.shards.iter().map(resolve).collect();
+        manifest.output.checkpoint_dir = resolve(&manifest.output.checkpoint_dir);
+        manifest.output.log_dir = resolve(&manifest.output.log_dir);
+        manifest.check(path)?;
+        Ok(manifest)
+    }
+
+    fn check(&self, path: &Path) -> Result<()> {
+        let fail = |reason: String| {
+            Err(TrainError::Manifest {
+                path: path.to_path_buf(),
+                reason,
+            })
+        };
+        if self.data.shards.is_empty() {
+            return fail("data.shards lists no shard directories".into());
+        }
+        if self.data.chunk == 0 || self.train.batch_size == 0 {
+            return fail("data.chunk and train.batch_size must be positive".into());
+        }
+        if self.model.dim % self.model.heads.max(1) != 0 {
+            return fail(format!(
+                "model.dim {} is not a multiple of model.heads {}",
+                self.model.dim, self.model.heads
+            ));
+        }
+        if self.data.image_size % self.model.patch.max(1) != 0 {
+            return fail(format!(
+                "data.image_size {} is not a multiple of model.patch {}",
+                self.data.image_size, self.model.patch
+            ));
+        }
+        if !(0.0..=0.5).contains(&self.ablation.prior_noise) {
+            return fail(format!(
+                "ablation.prior_noise must be in 0..0.5, got {}",
+                self.ablation.prior_noise
+            ));
+        }
+        Ok(())
+    }
+}

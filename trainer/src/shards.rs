@@ -1,0 +1,259 @@
+//! Reading `prep` output for training: the shard manifest is checked (schema version, every file's SHA-256)
+//! before anything is used; episodes come back with their frames decoded and resized to the model's image
+//! size, and the label columns the shards have.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow_array::{
+    Array, BinaryArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array,
+    UInt8Array,
+};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::error::{Result, TrainError};
+
+/// The shard schema version this trainer reads.
+pub const SUPPORTED_SCHEMA: u32 = 1;
+
+#[derive(Debug, Deserialize)]
+struct ManifestFile {
+    schema_version: u32,
+    shards: Vec<ManifestEntry>,
+}
+
+#[derive(Debug, Deserialize)]
+struct ManifestEntry {
+    file: String,
+    sha256: String,
+}
+
+/// One episode as the trainer uses it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainEpisode {
+    pub index: u32,
+    pub key: String,
+    pub instruction: String,
+    pub frames: usize,
+    /// `frames × 3 × size × size`, values in [0, 1], planar.
+    pub images: Vec<f32>,
+    pub image_size: usize,
+    /// `frames × action_dim`.
+    pub actions: Vec<f32>,
+    pub action_dim: usize,
+    /// Motion masks, `frames × cells²` (0/1), when the shards have them.
+    pub motion_mask: Option<Vec<f32>>,
+    pub mask_cells: usize,
+    /// The motion gap the shards were labelled with (from `motion.target_frame_index`).
+    pub motion_gap: Option<usize>,
+}
+
+/// Which label columns a shard set has; absent ones disable their PWKE decoder heads.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LabelsPresent {
+    pub motion: bool,
+    pub depth: bool,
+    pub semantics: bool,
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Reads every episode of the shard directories, in episode-index order per directory.
+pub fn load_shard_dirs(
+    dirs: &[PathBuf],
+    image_size: usize,
+) -> Result<(Vec<TrainEpisode>, LabelsPresent)> {
+    let mut episodes = Vec::new();
+    let mut present = LabelsPresent {
+        motion: true,
+        depth: true,
+        semantics: true,
+    };
+    for dir in dirs {
+        let manifest_path = dir.join("shards.json");
+        let text = std::fs::read_to_string(&manifest_path).map_err(|e| {
+            TrainError::shards(
+                &manifest_path,
+                format!("cannot read the shard manifest ({e}); run `prep run` first"),
+            )
+        })?;
+        let manifest: ManifestFile = serde_json::from_str(&text).map_err(|e| {
+            TrainError::shards(&manifest_path, format!("not a shard manifest: {e}"))
+        })?;
+        if manifest.schema_version != SUPPORTED_SCHEMA {
+            return Err(TrainError::shards(
+                &manifest_path,
+                format!(
+                    "shards use schema version {}, this trainer reads version {SUPPORTED_SCHEMA}; re-run `prep run` with this version",
+                    manifest.schema_version
+                ),
+            ));
+        }
+        for entry in &manifest.shards {
+            let path = dir.join(&entry.file);
+            let bytes = std::fs::read(&path)
+                .map_err(|e| TrainError::shards(&path, format!("missing shard: {e}")))?;
+            if sha256_hex(&bytes) != entry.sha256 {
+                return Err(TrainError::shards(
+                    &path,
+                    "SHA-256 does not match shards.json (run `prep verify`)",
+                ));
+            }
+            let (mut read, has) = read_shard(&path, image_size)?;
+            present.motion &= has.motion;
+            present.depth &= has.depth;
+            present.semantics &= has.semantics;
+            episodes.append(&mut read);
+        }
+    }
+    episodes.sort_by_key(|e| e.index);
+    Ok((episodes, present))
+}
+
+fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T> {
+    batch
+        .column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| {
+            TrainError::shards(
+                path,
+                format!("column '{name}' is missing or has another type"),
+            )
+        })
+}
+
+fn list_values<'a, T: 'static>(
+    list: &'a FixedSizeListArray,
+    name: &str,
+    path: &Path,
+) -> Result<&'a T> {
+    list.values().as_any().downcast_ref::<T>().ok_or_else(|| {
+        TrainError::shards(path, format!("column '{name}' has unexpected element type"))
+    })
+}
+
+/// Bilinear resize of an RGB u8 image to `size × size`, planar f32 in [0, 1].
+fn resize_planar(rgb: &[u8], height: usize, width: usize, size: usize, out: &mut Vec<f32>) {
+    let start = out.len();
+    out.resize(start + 3 * size * size, 0.0);
+    for c in 0..3 {
+        for y in 0..size {
+            let sy = ((y as f32 + 0.5) * height as f32 / size as f32 - 0.5)
+                .clamp(0.0, (height - 1) as f32);
+            let (y0, fy) = (sy.floor() as usize, sy - sy.floor());
+            let y1 = (y0 + 1).min(height - 1);
+            for x in 0..size {
+                let sx = ((x as f32 + 0.5) * width as f32 / size as f32 - 0.5)
+                    .clamp(0.0, (width - 1) as f32);
+                let (x0, fx) = (sx.floor() as usize, sx - sx.floor());
+                let x1 = (x0 + 1).min(width - 1);
+                let at = |yy: usize, xx: usize| f32::from(rgb[(yy * width + xx) * 3 + c]);
+                let v = (1.0 - fy) * ((1.0 - fx) * at(y0, x0) + fx * at(y0, x1))
+                    + fy * ((1.0 - fx) * at(y1, x0) + fx * at(y1, x1));
+                out[start + (c * size + y) * size + x] = v / 255.0;
+            }
+        }
+    }
+}
+
+fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, LabelsPresent)> {
+    let file = File::open(path).map_err(|e| TrainError::io(path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| TrainError::shards(path, e.to_string()))?
+        .build()
+        .map_err(|e| TrainError::shards(path, e.to_string()))?;
+    let mut episodes: Vec<TrainEpisode> = Vec::new();
+    let mut present = LabelsPresent {
+        motion: false,
+        depth: false,
+        semantics: false,
+    };
+    for batch in reader {
+        let batch = batch.map_err(|e| TrainError::shards(path, e.to_string()))?;
+        present.motion = batch.column_by_name("motion.mask").is_some();
+        present.depth = batch.column_by_name("depth").is_some();
+        present.semantics = batch.column_by_name("semantics").is_some();
+        let episode_index = column::<UInt32Array>(&batch, "episode_index", path)?;
+        let keys = column::<StringArray>(&batch, "episode_key", path)?;
+        let instructions = column::<StringArray>(&batch, "instruction", path)?;
+        let images = column::<BinaryArray>(&batch, "observation.images.agentview", path)?;
+        let actions = column::<FixedSizeListArray>(&batch, "action", path)?;
+        let action_values = list_values::<Float32Array>(actions, "action", path)?;
+        let action_dim = actions.value_length() as usize;
+        let masks = match batch.column_by_name("motion.mask") {
+            Some(c) => {
+                let list = c
+                    .as_any()
+                    .downcast_ref::<FixedSizeListArray>()
+                    .ok_or_else(|| TrainError::shards(path, "motion.mask is not a list column"))?;
+                Some((list, list_values::<UInt8Array>(list, "motion.mask", path)?))
+            }
+            None => None,
+        };
+        let targets = batch
+            .column_by_name("motion.target_frame_index")
+            .and_then(|c| c.as_any().downcast_ref::<UInt32Array>().cloned());
+        for row in 0..batch.num_rows() {
+            let index = episode_index.value(row);
+            if episodes.last().map(|e| e.index) != Some(index) {
+                episodes.push(TrainEpisode {
+                    index,
+                    key: keys.value(row).to_string(),
+                    instruction: instructions.value(row).to_string(),
+                    frames: 0,
+                    images: Vec::new(),
+                    image_size,
+                    actions: Vec::new(),
+                    action_dim,
+                    motion_mask: masks.as_ref().map(|_| Vec::new()),
+                    mask_cells: masks
+                        .as_ref()
+                        .map(|(l, _)| (l.value_length() as f64).sqrt() as usize)
+                        .unwrap_or(0),
+                    motion_gap: None,
+                });
+            }
+            let Some(episode) = episodes.last_mut() else {
+                continue;
+            };
+            let decoded = image::load_from_memory(images.value(row))
+                .map_err(|e| {
+                    TrainError::shards(path, format!("episode {index}: bad PNG frame: {e}"))
+                })?
+                .to_rgb8();
+            resize_planar(
+                decoded.as_raw(),
+                decoded.height() as usize,
+                decoded.width() as usize,
+                image_size,
+                &mut episode.images,
+            );
+            episode.actions.extend_from_slice(
+                &action_values.values()[row * action_dim..(row + 1) * action_dim],
+            );
+            if let (Some((list, values)), Some(mask)) = (&masks, episode.motion_mask.as_mut()) {
+                let n = list.value_length() as usize;
+                mask.extend(
+                    values.values()[row * n..(row + 1) * n]
+                        .iter()
+                        .map(|&v| f32::from(v)),
+                );
+            }
+            if let (Some(targets), None) = (&targets, episode.motion_gap) {
+                let gap = targets.value(row) as usize - episode.frames;
+                if gap > 0 {
+                    episode.motion_gap = Some(gap);
+                }
+            }
+            episode.frames += 1;
+        }
+    }
+    Ok((episodes, present))
+}
