@@ -323,6 +323,18 @@ impl GpuDevice {
             })
     }
 
+    /// A storage buffer holding `data` that kernels may also write (bound read-write).
+    pub fn storage_from_writable<T: bytemuck::Pod>(&self, label: &str, data: &[T]) -> wgpu::Buffer {
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: &padded(bytemuck::cast_slice(data)),
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_SRC
+                    | wgpu::BufferUsages::COPY_DST,
+            })
+    }
+
     /// A zeroed storage buffer the kernel writes and the host reads back.
     pub fn storage_output(&self, label: &str, bytes: u64) -> wgpu::Buffer {
         self.device.create_buffer(&wgpu::BufferDescriptor {

@@ -2,6 +2,7 @@
 //! preprocessing kernels of the label models. Every kernel has a plain-Rust CPU reference; callers choose
 //! with [`Engine`].
 
+pub mod attention;
 pub mod chunking;
 pub mod device;
 pub mod error;

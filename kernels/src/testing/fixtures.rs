@@ -177,6 +177,16 @@ impl TensorFile {
         Tensor { shape, data }
     }
 
+    /// A bool tensor (one byte per value, 0 or 1).
+    pub fn bool(&self, name: &str) -> Tensor<bool> {
+        let (dtype, shape, data) = self.view(name);
+        assert_eq!(dtype, safetensors::Dtype::BOOL, "{name}: expected bool");
+        Tensor {
+            shape,
+            data: data.into_iter().map(|b| b != 0).collect(),
+        }
+    }
+
     pub fn i64(&self, name: &str) -> Tensor<i64> {
         let (dtype, shape, data) = self.view(name);
         assert_eq!(dtype, safetensors::Dtype::I64, "{name}: expected int64");
