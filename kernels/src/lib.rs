@@ -14,6 +14,7 @@ pub mod resample_f32;
 pub mod taps;
 pub mod testing;
 pub mod tracking;
+pub mod vq;
 
 pub use device::{AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};

@@ -1,0 +1,86 @@
+// VQ nearest code: for each row z_i, the code e_k minimising ||z_i||² − 2 z_i·e_k + ||e_k||² (ties: lowest k),
+// the quantised row e_k and its squared error ||z_i − e_k||². The codebook is streamed through workgroup
+// memory 32 codes at a time, so any K works; D ≤ 128.
+
+const ROWS: u32 = 64u;
+const CHUNK: u32 = 32u;
+const MAX_D: u32 = 128u;
+
+struct Params {
+    rows: u32,
+    codes: u32,
+    dim: u32,
+    row_items: u32,
+    write_distances: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> z: array<f32>;
+@group(0) @binding(2) var<storage, read> codebook: array<f32>;
+@group(0) @binding(3) var<storage, read_write> indices: array<u32>;
+@group(0) @binding(4) var<storage, read_write> quantized: array<f32>;
+@group(0) @binding(5) var<storage, read_write> sq_error: array<f32>;
+@group(0) @binding(6) var<storage, read_write> distances: array<f32>;
+
+var<workgroup> chunk: array<f32, 4096>;     // CHUNK × MAX_D
+var<workgroup> chunk_norm: array<f32, 32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = gid.x + gid.y * params.row_items;
+    let valid = i < params.rows;
+    let d = params.dim;
+    let row = min(i, params.rows - 1u);
+    var zrow: array<f32, MAX_D>;
+    var z_norm = 0.0;
+    for (var c = 0u; c < d; c = c + 1u) {
+        zrow[c] = z[row * d + c];
+        z_norm = z_norm + zrow[c] * zrow[c];
+    }
+    var best = 0u;
+    var best_distance = 3.0e38;
+    for (var start = 0u; start < params.codes; start = start + CHUNK) {
+        // Cooperative load of codes start..start+CHUNK (two codes per invocation at most).
+        for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
+            let code = start + slot;
+            var norm = 0.0;
+            for (var c = 0u; c < d; c = c + 1u) {
+                var value = 0.0;
+                if (code < params.codes) { value = codebook[code * d + c]; }
+                chunk[slot * MAX_D + c] = value;
+                norm = norm + value * value;
+            }
+            chunk_norm[slot] = norm;
+        }
+        workgroupBarrier();
+        if (valid) {
+            for (var slot = 0u; slot < CHUNK; slot = slot + 1u) {
+                let code = start + slot;
+                if (code >= params.codes) { break; }
+                var dot = 0.0;
+                for (var c = 0u; c < d; c = c + 1u) { dot = dot + zrow[c] * chunk[slot * MAX_D + c]; }
+                let distance = z_norm - 2.0 * dot + chunk_norm[slot];
+                if (params.write_distances != 0u) { distances[i * params.codes + code] = distance; }
+                // Strictly smaller: the lowest index wins ties.
+                if (distance < best_distance) {
+                    best_distance = distance;
+                    best = code;
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    if (valid) {
+        indices[i] = best;
+        var error = 0.0;
+        for (var c = 0u; c < d; c = c + 1u) {
+            let e = codebook[best * d + c];
+            quantized[i * d + c] = e;
+            error = error + (zrow[c] - e) * (zrow[c] - e);
+        }
+        sq_error[i] = error;
+    }
+}
