@@ -50,6 +50,56 @@ fn card(out: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("data-card.json")).unwrap()).unwrap()
 }
 
+/// Runs tests/python/check_shards.py on an output directory.
+fn check_with_pyarrow(python: &str, out: &Path) -> String {
+    let check = Command::new(python)
+        .arg(scripts().join("check_shards.py"))
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}: pyarrow check failed:\n{}{}",
+        out.display(),
+        text(&check.stdout),
+        text(&check.stderr)
+    );
+    text(&check.stdout)
+}
+
+/// make_foreign_libero.py marks the stored top-left pixel of every HDF5 frame (blue = 200); LIBERO stores
+/// frames upside-down, so in the shards that pixel must be the bottom-right one.
+fn assert_hdf5_frames_are_upright(out: &Path) {
+    let shard = std::fs::read_dir(out.join("shards"))
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .path();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+        std::fs::File::open(shard).unwrap(),
+    )
+    .unwrap()
+    .build()
+    .unwrap();
+    let batch = reader.into_iter().next().unwrap().unwrap();
+    let images = batch
+        .column_by_name("observation.images.agentview")
+        .unwrap();
+    let images = images
+        .as_any()
+        .downcast_ref::<arrow_array::BinaryArray>()
+        .unwrap();
+    let frame = image::load_from_memory(images.value(0)).unwrap().to_rgb8();
+    let (w, h) = frame.dimensions();
+    assert_eq!(
+        frame.get_pixel(w - 1, h - 1)[2],
+        200,
+        "the marked pixel must be bottom-right"
+    );
+    assert_eq!(frame.get_pixel(0, 0)[2], 0);
+}
+
 #[test]
 fn good_foreign_datasets_become_valid_shards() {
     let Some(data) = datasets() else { return };
@@ -67,19 +117,10 @@ fn good_foreign_datasets_become_valid_shards() {
         assert_eq!(card["episodes"], episodes, "{name}");
         assert_eq!(card["frames"], frames, "{name}");
         assert_eq!(card["synthetic"], false);
-        let check = Command::new(python)
-            .arg(scripts().join("check_shards.py"))
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(
-            check.status.success(),
-            "{name}: pyarrow check failed:\n{}{}",
-            text(&check.stdout),
-            text(&check.stderr)
-        );
+        check_with_pyarrow(python, &out);
     }
-    // demo_10 sorts after demo_9, and raw HDF5 frames come out upright.
+    assert_hdf5_frames_are_upright(&dir.join("hdf5"));
+    // demo_10 sorts after demo_9.
     let out = dir.join("hdf5");
     let check = Command::new(python)
         .arg("-c")
@@ -233,20 +274,6 @@ fn embedded_sample_shards_open_in_pyarrow_with_the_documented_schema() {
         out.to_str().unwrap(),
     ]);
     assert!(result.status.success(), "{}", text(&result.stderr));
-    let check = Command::new(python)
-        .arg(scripts().join("check_shards.py"))
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        check.status.success(),
-        "{}{}",
-        text(&check.stdout),
-        text(&check.stderr)
-    );
-    assert!(
-        text(&check.stdout).starts_with("ok: 1 shards, 96 rows"),
-        "{}",
-        text(&check.stdout)
-    );
+    let summary = check_with_pyarrow(python, &out);
+    assert!(summary.starts_with("ok: 1 shards, 96 rows"), "{summary}");
 }

@@ -54,6 +54,11 @@ impl<'a> FrameBatch<'a> {
         })
     }
 
+    /// The same batch, checked again: its fields are public, so a caller may have built one by hand.
+    pub fn validated(&self, kernel: &str) -> Result<FrameBatch<'a>> {
+        FrameBatch::new(kernel, self.frames, self.height, self.width, self.pixels)
+    }
+
     pub fn frame_bytes(&self) -> usize {
         self.height * self.width * 3
     }

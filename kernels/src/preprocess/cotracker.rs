@@ -75,14 +75,7 @@ impl CotrackerPreprocess {
 
     /// Resizes a batch of frames (a clip: frame = time step) to `[frames, 3, height, width]`.
     pub fn run(&self, engine: Engine<'_>, batch: &FrameBatch<'_>) -> Result<PlanarBatch> {
-        // Batches are re-validated here: their fields are public, so a caller may have built one by hand.
-        let batch = &FrameBatch::new(
-            KERNEL,
-            batch.frames,
-            batch.height,
-            batch.width,
-            batch.pixels,
-        )?;
+        let batch = &batch.validated(KERNEL)?;
         match engine {
             Engine::CpuReference => self.run_reference(batch),
             Engine::Wgpu(gpu) => self.run_gpu(gpu, batch, gpu.max_binding_bytes()),

@@ -110,14 +110,7 @@ impl SamPreprocess {
     }
 
     pub fn run(&self, engine: Engine<'_>, batch: &FrameBatch<'_>) -> Result<SamPreprocessed> {
-        // Batches are re-validated here: their fields are public, so a caller may have built one by hand.
-        let batch = &FrameBatch::new(
-            KERNEL,
-            batch.frames,
-            batch.height,
-            batch.width,
-            batch.pixels,
-        )?;
+        let batch = &batch.validated(KERNEL)?;
         match engine {
             Engine::CpuReference => self.run_reference(batch),
             Engine::Wgpu(gpu) => self.run_gpu(gpu, batch, gpu.max_binding_bytes()),
