@@ -28,14 +28,23 @@ struct Params {
     in_w: u32,
     out_h: u32,
     out_w: u32,
-    taps_y: u32,
-    taps_x: u32,
+    taps: u32,
+    pad: u32,
     scale: [f32; 4],
     offset: [f32; 4],
 }
 
-/// Resamples every frame of `batch` with the `rows`/`cols` tables on `gpu`, splitting the batch so that no
-/// buffer exceeds `buffer_limit` bytes.
+const BINDINGS: [Access; 6] = [
+    Access::Uniform,
+    Access::ReadOnly,
+    Access::ReadOnly,
+    Access::ReadOnly,
+    Access::ReadWrite,
+    Access::ReadWrite,
+];
+
+/// Resamples every frame of `batch` with the `rows`/`cols` tables on `gpu` (horizontal pass, then vertical),
+/// splitting the batch so that no buffer exceeds `buffer_limit` bytes.
 pub fn resample_to_planar(
     gpu: &GpuDevice,
     kernel: &str,
@@ -46,55 +55,52 @@ pub fn resample_to_planar(
     buffer_limit: u64,
 ) -> Result<PlanarBatch> {
     let (out_h, out_w) = (rows.output_len, cols.output_len);
-    let compiled = gpu.kernel(
-        "resample_f32",
-        SOURCE,
-        "main",
-        &[
-            Access::Uniform,
-            Access::ReadOnly,
-            Access::ReadOnly,
-            Access::ReadOnly,
-            Access::ReadOnly,
-            Access::ReadOnly,
-            Access::ReadWrite,
-        ],
-    )?;
-    let y_index = gpu.storage_from("rows.index", &rows.index);
-    let y_weight = gpu.storage_from("rows.weight", &rows.weight);
-    let x_index = gpu.storage_from("cols.index", &cols.index);
-    let x_weight = gpu.storage_from("cols.weight", &cols.weight);
+    let horizontal = gpu.kernel("resample_f32.horizontal", SOURCE, "horizontal", &BINDINGS)?;
+    let vertical = gpu.kernel("resample_f32.vertical", SOURCE, "vertical", &BINDINGS)?;
+    let row_index = gpu.storage_from("rows.index", &rows.index);
+    let row_weight = gpu.storage_from("rows.weight", &rows.weight);
+    let col_index = gpu.storage_from("cols.index", &cols.index);
+    let col_weight = gpu.storage_from("cols.weight", &cols.weight);
 
     let in_frame = batch.frame_bytes() as u64;
+    let mid_frame = (batch.height * out_w * 3 * 4) as u64;
     let out_frame = (3 * out_h * out_w * 4) as u64;
-    let chunk = frames_per_chunk(kernel, &[in_frame, out_frame], buffer_limit)?;
+    let chunk = frames_per_chunk(kernel, &[in_frame, mid_frame, out_frame], buffer_limit)?;
     let mut out = PlanarBatch::zeros(batch.frames, 3, out_h, out_w);
     for (start, end) in chunks(batch.frames, chunk) {
         let part = batch.slice(start, end);
-        let items = (part.frames * out_h * out_w) as u64;
-        let grid = DispatchGrid::for_items(gpu, kernel, items, WORKGROUP)?;
-        let params = Params {
+        let params = |items: u64, grid: DispatchGrid, taps: usize| Params {
             items: items as u32,
             row_items: grid.row_items,
             in_h: batch.height as u32,
             in_w: batch.width as u32,
             out_h: out_h as u32,
             out_w: out_w as u32,
-            taps_y: rows.taps as u32,
-            taps_x: cols.taps as u32,
+            taps: taps as u32,
+            pad: 0,
             scale: [affine.scale[0], affine.scale[1], affine.scale[2], 0.0],
             offset: [affine.offset[0], affine.offset[1], affine.offset[2], 0.0],
         };
-        let uniform = gpu.uniform_from("params", &params);
+        let h_items = (part.frames * batch.height * out_w) as u64;
+        let h_grid = DispatchGrid::for_items(gpu, kernel, h_items, WORKGROUP)?;
+        let v_items = (part.frames * out_h * out_w) as u64;
+        let v_grid = DispatchGrid::for_items(gpu, kernel, v_items, WORKGROUP)?;
+        let h_params = gpu.uniform_from("horizontal.params", &params(h_items, h_grid, cols.taps));
+        let v_params = gpu.uniform_from("vertical.params", &params(v_items, v_grid, rows.taps));
         let pixels = gpu.storage_from("frames", part.pixels);
+        let mid = gpu.storage_output("rows", mid_frame * part.frames as u64);
         let planes = gpu.storage_output("planes", out_frame * part.frames as u64);
+        let unused = gpu.storage_output("unused", 4);
         let mut commands = CommandBatch::new(gpu, kernel);
         commands.record(
-            &compiled,
-            &[
-                &uniform, &pixels, &y_index, &y_weight, &x_index, &x_weight, &planes,
-            ],
-            grid,
+            &horizontal,
+            &[&h_params, &pixels, &col_index, &col_weight, &mid, &unused],
+            h_grid,
+        )?;
+        commands.record(
+            &vertical,
+            &[&v_params, &pixels, &row_index, &row_weight, &mid, &planes],
+            v_grid,
         )?;
         commands.submit()?;
         let values: Vec<f32> = gpu.read_back(kernel, &planes, part.frames * 3 * out_h * out_w)?;
