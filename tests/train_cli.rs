@@ -1,67 +1,200 @@
-//! `train --manifest`: manifests are checked strictly and shards are verified before use.
+//! `train --manifest`: manifests are checked strictly, shards are verified before use, all three stages
+//! train on the tiny shards, losses fall, two runs give identical metrics, and a killed run resumes to the
+//! same metrics as an uninterrupted one.
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::OnceLock;
+use std::time::Duration;
 
 use common::{fresh_dir, run_prep, text};
 
-fn train(manifest: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["--manifest", manifest.to_str().unwrap()])
-        .output()
-        .unwrap()
+fn train_command(manifest: &Path, resume: bool) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_train"));
+    command.args(["--manifest", manifest.to_str().unwrap()]);
+    if resume {
+        command.arg("--resume");
+    }
+    // Keep Burn from initialising a wgpu device for CPU runs.
+    command.env("BURN_DEVICE", "flex");
+    command
 }
 
-fn manifest_for(dir: &Path, shards: &Path, extra: &str) -> std::path::PathBuf {
+fn train(manifest: &Path, resume: bool) -> Output {
+    train_command(manifest, resume).output().unwrap()
+}
+
+/// Tiny shards from the embedded sample, made once per test process.
+fn shards() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = fresh_dir("train-shards").join("shards");
+        let made = run_prep(&[
+            "run",
+            "--dataset",
+            "libero",
+            "--quiet",
+            "--engine",
+            "cpu",
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
+        assert!(made.status.success(), "{}", text(&made.stderr));
+        dir
+    })
+}
+
+/// A small manifest for tests: every stage, 24 steps, checkpoints every 8.
+fn manifest_in(dir: &Path, shards: &Path, extra: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
     let path = dir.join("m.toml");
     let text = format!(
-        "[data]\nshards = [\"{}\"]\nimage_size = 32\n\n[model]\npatch = 8\n{extra}",
-        shards.display()
+        "[data]\nshards = [\"{}\"]\nimage_size = 32\nchunk = 8\neval_episodes = 1\n\n\
+         [model]\ndim = 32\ndepth = 1\nheads = 2\npatch = 8\nregion_tokens = 8\nworld_tokens = 9\npolicy_depth = 1\n\n\
+         [train]\nbatch_size = 8\npwke_steps = 24\nlwvq_steps = 24\npolicy_steps = 24\nseed = 3\n\n\
+         [optimizer]\nlr = 2e-3\nlwvq_lr = 2e-3\nwarmup_steps = 2\n\n\
+         [output]\ncheckpoint_dir = \"{}\"\nlog_dir = \"{}\"\ncheckpoint_every = 8\n{extra}",
+        shards.display(),
+        dir.join("checkpoints").display(),
+        dir.join("logs").display()
     );
     std::fs::write(&path, text).unwrap();
     path
 }
 
-#[test]
-fn manifests_and_shards_are_checked_before_training() {
-    let dir = fresh_dir("train");
-    let shards = dir.join("shards");
-    let made = run_prep(&[
-        "run",
-        "--dataset",
-        "libero",
-        "--quiet",
-        "--engine",
-        "cpu",
-        "--out",
-        shards.to_str().unwrap(),
-    ]);
-    assert!(made.status.success(), "{}", text(&made.stderr));
+/// The metric lines of every stage without the timing field (the only one allowed to differ).
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    let mut all = Vec::new();
+    for stage in ["pwke", "lwvq", "policy"] {
+        let text = std::fs::read_to_string(dir.join("logs").join(format!("{stage}.jsonl")))
+            .unwrap_or_default();
+        for line in text.lines() {
+            let mut value: serde_json::Value = serde_json::from_str(line).unwrap();
+            value.as_object_mut().unwrap().remove("samples_per_s");
+            all.push(value);
+        }
+    }
+    all
+}
 
-    // A valid manifest: the loader reads all 4 episodes; the stages are not built yet, which it says.
-    let out = train(&manifest_for(&dir, &shards, ""));
-    let stdout = text(&out.stdout);
+fn mean_loss(lines: &[serde_json::Value]) -> f64 {
+    lines
+        .iter()
+        .map(|l| l["terms"]["loss"].as_f64().unwrap())
+        .sum::<f64>()
+        / lines.len() as f64
+}
+
+#[test]
+fn all_three_stages_train_reproducibly_and_losses_fall() {
+    let dir = fresh_dir("train-all");
+    let manifest = manifest_in(&dir.join("a"), shards(), "");
+    let out = train(&manifest, false);
     assert!(
-        stdout.contains("train: 4 episodes, 84 samples (gap 3, chunk 8)"),
-        "{stdout}{}",
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
         text(&out.stderr)
     );
-    assert!(!out.status.success());
-    assert!(text(&out.stderr).contains("not implemented in this build yet"));
+    let first = metrics(&dir.join("a"));
+    assert_eq!(first.len(), 72);
+    for stage in ["pwke", "lwvq", "policy"] {
+        let lines: Vec<_> = first
+            .iter()
+            .filter(|l| l["stage"] == stage)
+            .cloned()
+            .collect();
+        let (early, late) = (mean_loss(&lines[..6]), mean_loss(&lines[18..]));
+        assert!(
+            late < early,
+            "{stage}: loss should fall ({early} -> {late})"
+        );
+    }
+    assert!(
+        first
+            .iter()
+            .any(|l| l["terms"].get("region_perplexity").is_some()),
+        "LWVQ logs codebook usage"
+    );
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("a/logs/eval.json")).unwrap())
+            .unwrap();
+    assert_eq!(eval["action_l1_per_dim"].as_array().unwrap().len(), 7);
+    assert!(eval["actions_per_s"].as_f64().unwrap() > 0.0);
+    assert!(dir.join("a/logs/losses.png").is_file());
+    let stderr = text(&out.stderr);
+    assert!(
+        stderr.contains("no depth labels") && stderr.contains("no semantics labels"),
+        "{stderr}"
+    );
 
-    // An unknown key is an error naming it.
-    let out = train(&manifest_for(&dir, &shards, "[train]\nbatchsize = 3\n"));
+    // Same seed → identical metrics.
+    let again = manifest_in(&dir.join("b"), shards(), "");
+    assert!(train(&again, false).status.success());
+    assert_eq!(metrics(&dir.join("b")), first);
+
+    // Existing checkpoints are not overwritten without --resume; with it, a finished run is a no-op.
+    let refused = train(&manifest, false);
+    assert!(
+        !refused.status.success() && text(&refused.stderr).contains("--resume"),
+        "{}",
+        text(&refused.stderr)
+    );
+    assert!(train(&manifest, true).status.success());
+    assert_eq!(metrics(&dir.join("a")), first);
+
+    // Killed mid-run, then resumed: the same metrics as the uninterrupted run.
+    for (k, delay_ms) in [150u64, 400, 700].into_iter().enumerate() {
+        let resumed_dir = dir.join(format!("killed-{k}"));
+        let killed = manifest_in(&resumed_dir, shards(), "");
+        let mut child = train_command(&killed, false)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        let _ = child.kill();
+        let _ = child.wait();
+        let resumed = train(&killed, true);
+        assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+        assert_eq!(metrics(&resumed_dir), first, "resumed after {delay_ms} ms");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn manifests_and_shards_are_checked_before_training() {
+    let dir = fresh_dir("train-checks");
+    let shards_copy = dir.join("shards");
+    let copied = Command::new("cp")
+        .arg("-r")
+        .arg(shards())
+        .arg(&shards_copy)
+        .status()
+        .unwrap();
+    assert!(copied.success());
+
+    let out = train(
+        &manifest_in(
+            &dir.join("unknown"),
+            &shards_copy,
+            "[ablation]\nfilm = true\nfillm = false\n",
+        ),
+        false,
+    );
     assert!(!out.status.success());
     assert!(
-        text(&out.stderr).contains("unknown field `batchsize`"),
+        text(&out.stderr).contains("unknown field `fillm`"),
         "{}",
         text(&out.stderr)
     );
 
-    // Missing shards.
-    let out = train(&manifest_for(&dir, &dir.join("nowhere"), ""));
+    let out = train(
+        &manifest_in(&dir.join("missing"), &dir.join("nowhere"), ""),
+        false,
+    );
     assert!(!out.status.success());
     assert!(
         text(&out.stderr).contains("run `prep run` first"),
@@ -69,24 +202,22 @@ fn manifests_and_shards_are_checked_before_training() {
         text(&out.stderr)
     );
 
-    // Another schema version.
-    let manifest_path = shards.join("shards.json");
+    let manifest_path = shards_copy.join("shards.json");
     let original = std::fs::read_to_string(&manifest_path).unwrap();
     std::fs::write(
         &manifest_path,
         original.replace("\"schema_version\": 1", "\"schema_version\": 2"),
     )
     .unwrap();
-    let out = train(&manifest_for(&dir, &shards, ""));
+    let out = train(&manifest_in(&dir.join("schema"), &shards_copy, ""), false);
     assert!(
-        text(&out.stderr).contains("schema version 2"),
+        !out.status.success() && text(&out.stderr).contains("schema version 2"),
         "{}",
         text(&out.stderr)
     );
     std::fs::write(&manifest_path, &original).unwrap();
 
-    // A shard that does not match its hash.
-    let shard = std::fs::read_dir(shards.join("shards"))
+    let shard = std::fs::read_dir(shards_copy.join("shards"))
         .unwrap()
         .flatten()
         .next()
@@ -96,9 +227,9 @@ fn manifests_and_shards_are_checked_before_training() {
     let last = bytes.len() - 100;
     bytes[last] ^= 1;
     std::fs::write(&shard, bytes).unwrap();
-    let out = train(&manifest_for(&dir, &shards, ""));
+    let out = train(&manifest_in(&dir.join("tampered"), &shards_copy, ""), false);
     assert!(
-        text(&out.stderr).contains("SHA-256 does not match"),
+        !out.status.success() && text(&out.stderr).contains("SHA-256 does not match"),
         "{}",
         text(&out.stderr)
     );

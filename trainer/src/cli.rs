@@ -47,18 +47,18 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
             "ies"
         }
     );
-    for (label, present) in [
-        ("motion", labels.motion),
-        ("depth", labels.depth),
-        ("semantics", labels.semantics),
-    ] {
-        if !present {
-            println!(
-                "train: the shards have no {label} labels: its PWKE decoder head would be disabled"
-            );
-        }
+    let report = crate::train::train(
+        manifest,
+        dataset.episodes.as_ref().clone(),
+        labels,
+        gap,
+        cli.resume,
+    )?;
+    for (stage, steps, first, last) in &report.stages {
+        println!("train: stage {stage}: {steps} steps, loss {first:.5} -> {last:.5}");
     }
-    anyhow::bail!(
-        "the manifest and the shards are valid, but the model stages (PWKE, LWVQ, policy) are not implemented in this build yet; nothing was trained"
-    )
+    if let Some(eval) = &report.eval {
+        println!("train: eval: {eval}");
+    }
+    Ok(())
 }

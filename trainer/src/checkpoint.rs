@@ -1,0 +1,89 @@
+//! Checkpoints: `<checkpoint_dir>/<stage>/step-NNNNNNNN/{model.bpk, optimizer.bpk, state.json}` written
+//! completely, then `<stage>/latest.json` atomically points at it (temp file + rename), then older step
+//! directories are removed. A killed run leaves at worst an unreferenced, incomplete step directory.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+use crate::loader::LoaderPosition;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointState {
+    pub stage: String,
+    /// Optimiser steps taken.
+    pub step: usize,
+    pub position: LoaderPosition,
+    /// The stage ran all its steps.
+    pub finished: bool,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Latest {
+    directory: String,
+}
+
+pub fn stage_dir(root: &Path, stage: &str) -> PathBuf {
+    root.join(stage)
+}
+
+/// The newest complete checkpoint of a stage: its directory and state.
+pub fn latest(root: &Path, stage: &str) -> Result<Option<(PathBuf, CheckpointState)>> {
+    let pointer = stage_dir(root, stage).join("latest.json");
+    let Ok(text) = std::fs::read_to_string(&pointer) else {
+        return Ok(None);
+    };
+    let latest: Latest = serde_json::from_str(&text)
+        .map_err(|e| TrainError::shards(&pointer, format!("corrupt checkpoint pointer: {e}")))?;
+    let dir = stage_dir(root, stage).join(latest.directory);
+    let state_path = dir.join("state.json");
+    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
+    let state = serde_json::from_str(&text)
+        .map_err(|e| TrainError::shards(&state_path, format!("corrupt checkpoint state: {e}")))?;
+    Ok(Some((dir, state)))
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let temporary = path.with_extension("tmp");
+    std::fs::write(&temporary, bytes).map_err(|e| TrainError::io(&temporary, e))?;
+    let file = std::fs::File::open(&temporary).map_err(|e| TrainError::io(&temporary, e))?;
+    file.sync_all().map_err(|e| TrainError::io(&temporary, e))?;
+    std::fs::rename(&temporary, path).map_err(|e| TrainError::io(path, e))
+}
+
+/// Creates the directory for a new checkpoint; the caller writes the model and optimiser into it, then
+/// calls `commit`.
+pub fn begin(root: &Path, stage: &str, step: usize) -> Result<PathBuf> {
+    let dir = stage_dir(root, stage).join(format!("step-{step:08}"));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+    Ok(dir)
+}
+
+pub fn commit(root: &Path, dir: &Path, state: &CheckpointState) -> Result<()> {
+    let text =
+        serde_json::to_string_pretty(state).map_err(|e| TrainError::shards(dir, e.to_string()))?;
+    write_atomic(&dir.join("state.json"), text.as_bytes())?;
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let pointer = stage_dir(root, &state.stage).join("latest.json");
+    let latest = serde_json::to_string(&Latest {
+        directory: name.clone(),
+    })
+    .map_err(|e| TrainError::shards(dir, e.to_string()))?;
+    write_atomic(&pointer, latest.as_bytes())?;
+    if let Ok(entries) = std::fs::read_dir(stage_dir(root, &state.stage)) {
+        for entry in entries.flatten() {
+            let other = entry.file_name().to_string_lossy().into_owned();
+            if other.starts_with("step-") && other != name {
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,159 @@
+//! LWVQ: per modality (region, semantic, depth) an encoder maps the world knowledge at t and t+n to
+//! `variation_tokens` latent vectors, quantised with that modality's codebook (size × dim from the manifest);
+//! a decoder reconstructs the (mean) world knowledge at t+n from W_t and the quantised variation. VQ-VAE
+//! objective: reconstruction + codebook + β · commitment, straight-through gradients. With
+//! `separated_variation = false` all modalities share one codebook.
+//!
+//! # Shapes
+//! - world knowledge per modality `[B, T, D]` at t and t+n; variation `[B, V, C]`
+
+use burn::module::Param;
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+
+use super::pwke::WorldKnowledge;
+use crate::manifest::{AblationConfig, ModelConfig};
+
+pub const BETA: f64 = 0.25;
+pub const MODALITIES: [&str; 3] = ["region", "semantic", "depth"];
+
+#[derive(Module, Debug)]
+pub struct ModalityVq {
+    encoder: Linear,
+    decoder: Linear,
+    tokens: usize,
+    code_dim: usize,
+}
+
+/// Per modality: reconstruction, codebook and commitment losses, and the code indices `[B·V]`.
+pub struct VqTerms {
+    pub reconstruction: Tensor<1>,
+    pub codebook: Tensor<1>,
+    pub commitment: Tensor<1>,
+    pub indices: Vec<u32>,
+    /// The quantised variation `[B, V, C]` (straight-through).
+    pub quantized: Tensor<3>,
+}
+
+#[derive(Module, Debug)]
+pub struct Lwvq {
+    modalities: Vec<ModalityVq>,
+    codebooks: Vec<Param<Tensor<2>>>,
+    shared: bool,
+}
+
+fn mean_tokens(x: &Tensor<3>) -> Tensor<2> {
+    let [b, _, d] = x.dims();
+    x.clone().mean_dim(1).reshape([b, d])
+}
+
+impl Lwvq {
+    pub fn new(model: &ModelConfig, ablation: &AblationConfig, device: &Device) -> Self {
+        let (v, c, d) = (model.variation_tokens, model.codebook_dim, model.dim);
+        let books = if ablation.separated_variation {
+            MODALITIES.len()
+        } else {
+            1
+        };
+        Lwvq {
+            modalities: (0..MODALITIES.len())
+                .map(|_| ModalityVq {
+                    encoder: LinearConfig::new(2 * d, v * c).init(device),
+                    decoder: LinearConfig::new(d + v * c, d).init(device),
+                    tokens: v,
+                    code_dim: c,
+                })
+                .collect(),
+            codebooks: (0..books)
+                .map(|_| {
+                    Param::from_tensor(Tensor::random(
+                        [model.codebook_size, c],
+                        burn::tensor::Distribution::Normal(0.0, 1.0),
+                        device,
+                    ))
+                })
+                .collect(),
+            shared: !ablation.separated_variation,
+        }
+    }
+
+    pub fn codebook_size(&self) -> usize {
+        self.codebooks[0].val().dims()[0]
+    }
+
+    fn parts(knowledge: &WorldKnowledge) -> [&Tensor<3>; 3] {
+        [&knowledge.region, &knowledge.semantic, &knowledge.depth]
+    }
+
+    /// The continuous (pre-quantisation) variation of modality m: `[B, V, C]`.
+    pub fn encode(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> Tensor<3> {
+        let module = &self.modalities[m];
+        let (a, b) = (
+            mean_tokens(Self::parts(now)[m]),
+            mean_tokens(Self::parts(later)[m]),
+        );
+        let [batch, _] = a.dims();
+        module.encoder.forward(Tensor::cat(vec![a, b], 1)).reshape([
+            batch,
+            module.tokens,
+            module.code_dim,
+        ])
+    }
+
+    /// Nearest code per row (squared L2, lowest index on ties) and the quantised rows.
+    fn quantize(&self, m: usize, z: Tensor<3>) -> (Tensor<3>, Vec<u32>, Tensor<1>, Tensor<1>) {
+        let [b, v, c] = z.dims();
+        let codebook = self.codebooks[if self.shared { 0 } else { m }].val();
+        let flat = z.clone().reshape([b * v, c]);
+        let distances = flat.clone().powi_scalar(2).sum_dim(1)
+            - flat
+                .clone()
+                .matmul(codebook.clone().transpose())
+                .mul_scalar(2.0)
+            + codebook.clone().powi_scalar(2).sum_dim(1).transpose();
+        let indices_tensor = distances.detach().argmin(1).reshape([b * v]);
+        let indices: Vec<u32> = indices_tensor
+            .clone()
+            .try_into_vec_as::<i64>()
+            .unwrap_or_default()
+            .into_iter()
+            .map(|i| i as u32)
+            .collect();
+        let q = codebook.select(0, indices_tensor).reshape([b, v, c]);
+        let codebook_loss = (z.clone().detach() - q.clone()).powi_scalar(2).mean();
+        let commitment = (z.clone() - q.clone().detach()).powi_scalar(2).mean();
+        let straight_through = z.clone() + (q - z).detach();
+        (straight_through, indices, codebook_loss, commitment)
+    }
+
+    /// All losses of modality m for a batch.
+    pub fn terms(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> VqTerms {
+        let z = self.encode(m, now, later);
+        let (quantized, indices, codebook, commitment) = self.quantize(m, z);
+        let module = &self.modalities[m];
+        let [b, v, c] = quantized.dims();
+        let base = mean_tokens(Self::parts(now)[m]);
+        let predicted = module.decoder.forward(Tensor::cat(
+            vec![base, quantized.clone().reshape([b, v * c])],
+            1,
+        ));
+        let target = mean_tokens(Self::parts(later)[m]);
+        VqTerms {
+            reconstruction: (predicted - target).powi_scalar(2).mean(),
+            codebook,
+            commitment,
+            indices,
+            quantized,
+        }
+    }
+
+    /// The quantised variation targets for the policy (no gradient): `[B, V, C]` per modality.
+    pub fn targets(&self, now: &WorldKnowledge, later: &WorldKnowledge) -> Vec<Tensor<3>> {
+        (0..MODALITIES.len())
+            .map(|m| {
+                let z = self.encode(m, now, later);
+                self.quantize(m, z).0.detach()
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,209 @@
+//! PWKE: per encoder (a semantic and a geometry ViT) the sequence [observation patches, region tokens, world
+//! tokens]; region tokens may not attend to world tokens (ablation: bidirectional); region tokens use an expert
+//! FFN modulated by FiLM from the instruction (ablation: off), the others a second expert. The final region
+//! and world tokens are the world knowledge; auxiliary decoders (training only) reconstruct the prior labels
+//! the shards have (L_cur, MSE); a decoder without labels is disabled.
+//!
+//! # Shapes
+//! - images `[B, 3, S, S]` in [0, 1], tokens `[B, L]` (0 = padding)
+//! - `WorldKnowledge`: region `[B, R, D]`, semantic `[B, W, D]`, depth `[B, W, D]`
+
+use burn::module::Param;
+use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+
+use super::block::{attention_bias, ExpertBlock};
+use crate::loader::VOCAB;
+use crate::manifest::{AblationConfig, ModelConfig};
+
+/// One ViT encoder with region and world tokens.
+#[derive(Module, Debug)]
+pub struct PwkeEncoder {
+    patch: Linear,
+    position: Param<Tensor<2>>,
+    region: Param<Tensor<2>>,
+    world: Param<Tensor<2>>,
+    blocks: Vec<ExpertBlock>,
+    norm: LayerNorm,
+    patch_size: usize,
+    image_size: usize,
+    allowed: Vec<bool>,
+    region_count: usize,
+    world_count: usize,
+}
+
+fn parameter(shape: [usize; 2], device: &Device) -> Param<Tensor<2>> {
+    Param::from_tensor(Tensor::random(
+        shape,
+        burn::tensor::Distribution::Normal(0.0, 0.02),
+        device,
+    ))
+}
+
+impl PwkeEncoder {
+    pub fn new(
+        model: &ModelConfig,
+        ablation: &AblationConfig,
+        image_size: usize,
+        device: &Device,
+    ) -> Self {
+        let patches = (image_size / model.patch).pow(2);
+        let (r, w) = (model.region_tokens, model.world_tokens);
+        let s = patches + r + w;
+        // Groups: observation, region, world. Region → world is the one forbidden pair (unless ablated).
+        let group = |i: usize| {
+            if i < patches {
+                0
+            } else if i < patches + r {
+                1
+            } else {
+                2
+            }
+        };
+        let allowed = (0..s * s)
+            .map(|k| {
+                let (gi, gj) = (group(k / s), group(k % s));
+                !(ablation.masked_attention && gi == 1 && gj == 2)
+            })
+            .collect();
+        PwkeEncoder {
+            patch: LinearConfig::new(3 * model.patch * model.patch, model.dim).init(device),
+            position: parameter([patches, model.dim], device),
+            region: parameter([r, model.dim], device),
+            world: parameter([w, model.dim], device),
+            blocks: (0..model.depth)
+                .map(|_| ExpertBlock::new(model.dim, model.heads, 2, device))
+                .collect(),
+            norm: LayerNormConfig::new(model.dim).init(device),
+            patch_size: model.patch,
+            image_size,
+            allowed,
+            region_count: r,
+            world_count: w,
+        }
+    }
+
+    /// Region tokens `[B, R, D]` and world tokens `[B, W, D]`.
+    pub fn forward(
+        &self,
+        images: Tensor<4>,
+        film: Option<(Tensor<3>, Tensor<3>)>,
+    ) -> (Tensor<3>, Tensor<3>) {
+        let [b, _, _, _] = images.dims();
+        let (p, n) = (self.patch_size, self.image_size / self.patch_size);
+        let device = images.device();
+        let patches = images
+            .reshape([b, 3, n, p, n, p])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([b, n * n, 3 * p * p]);
+        let dim = self.position.val().dims()[1];
+        let obs = self.patch.forward(patches) + self.position.val().unsqueeze::<3>();
+        let region = self
+            .region
+            .val()
+            .unsqueeze::<3>()
+            .expand([b, self.region_count, dim]);
+        let world = self
+            .world
+            .val()
+            .unsqueeze::<3>()
+            .expand([b, self.world_count, dim]);
+        let mut x = Tensor::cat(vec![obs, region, world], 1);
+        let s = n * n + self.region_count + self.world_count;
+        let bias = attention_bias(&self.allowed, s, &device);
+        let selector = |range: std::ops::Range<usize>| {
+            let values: Vec<f32> = (0..s)
+                .map(|i| if range.contains(&i) { 1.0 } else { 0.0 })
+                .collect();
+            Tensor::<3>::from_data(TensorData::new(values, [1, s, 1]), &device)
+        };
+        let region_range = n * n..n * n + self.region_count;
+        let region_selector = selector(region_range.clone());
+        let other_selector = region_selector.clone().neg().add_scalar(1.0);
+        for block in &self.blocks {
+            x = block.forward(
+                x,
+                bias.clone(),
+                &[region_selector.clone(), other_selector.clone()],
+                film.clone(),
+            );
+        }
+        let x = self.norm.forward(x);
+        let region = x.clone().slice_dim(1, region_range);
+        let world = x.slice_dim(1, n * n + self.region_count..s);
+        (region, world)
+    }
+}
+
+/// The world knowledge of one observation, per modality.
+#[derive(Debug, Clone)]
+pub struct WorldKnowledge {
+    pub region: Tensor<3>,
+    pub semantic: Tensor<3>,
+    pub depth: Tensor<3>,
+}
+
+#[derive(Module, Debug)]
+pub struct Pwke {
+    semantic: PwkeEncoder,
+    geometry: PwkeEncoder,
+    instruction: Embedding,
+    film: Linear,
+    motion_decoder: Linear,
+    use_film: bool,
+}
+
+/// Instruction embedding: the mean of the non-padding token embeddings `[B, D]`.
+pub fn instruction_embedding(embedding: &Embedding, tokens: Tensor<2, Int>) -> Tensor<2> {
+    let [b, l] = tokens.dims();
+    let present = tokens.clone().greater_elem(0).float().reshape([b, l, 1]);
+    let summed = (embedding.forward(tokens) * present.clone()).sum_dim(1);
+    let count = present.sum_dim(1).clamp_min(1.0);
+    let [_, _, d] = summed.dims();
+    (summed / count).reshape([b, d])
+}
+
+impl Pwke {
+    pub fn new(
+        model: &ModelConfig,
+        ablation: &AblationConfig,
+        image_size: usize,
+        mask_cells: usize,
+        device: &Device,
+    ) -> Self {
+        Pwke {
+            semantic: PwkeEncoder::new(model, ablation, image_size, device),
+            geometry: PwkeEncoder::new(model, ablation, image_size, device),
+            instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
+            film: LinearConfig::new(model.dim, 2 * model.dim).init(device),
+            motion_decoder: LinearConfig::new(model.dim, mask_cells.max(1)).init(device),
+            use_film: ablation.film,
+        }
+    }
+
+    pub fn forward(&self, images: Tensor<4>, tokens: Tensor<2, Int>) -> WorldKnowledge {
+        let film = self.use_film.then(|| {
+            let e = instruction_embedding(&self.instruction, tokens);
+            let [b, d] = e.dims();
+            let params = self.film.forward(e).reshape([b, 1, 2 * d]);
+            (
+                params.clone().slice_dim(2, 0..d),
+                params.slice_dim(2, d..2 * d),
+            )
+        });
+        let (region, depth) = self.geometry.forward(images.clone(), film.clone());
+        let (_, semantic) = self.semantic.forward(images, film);
+        WorldKnowledge {
+            region,
+            semantic,
+            depth,
+        }
+    }
+
+    /// The motion-mask reconstruction `[B, cells²]` from the region tokens (training only).
+    pub fn decode_motion(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
+        let [b, _, d] = knowledge.region.dims();
+        let pooled = knowledge.region.clone().mean_dim(1).reshape([b, d]);
+        self.motion_decoder.forward(pooled)
+    }
+}

@@ -1,0 +1,686 @@
+//! The three training stages of Alg. 1 (PWKE → LWVQ → policy), each resumable from its checkpoint, with
+//! per-step metrics (JSONL), a loss plot and an evaluation on held-out episodes.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use serde_json::json;
+
+use crate::checkpoint::{self, CheckpointState};
+use crate::error::{Result, TrainError};
+use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
+use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
+use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
+use crate::model::policy::Policy;
+use crate::model::pwke::{Pwke, WorldKnowledge};
+use crate::shards::{LabelsPresent, TrainEpisode};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    Pwke,
+    Lwvq,
+    Policy,
+}
+
+impl Stage {
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Pwke => "pwke",
+            Stage::Lwvq => "lwvq",
+            Stage::Policy => "policy",
+        }
+    }
+
+    fn index(self) -> u64 {
+        match self {
+            Stage::Pwke => 0,
+            Stage::Lwvq => 1,
+            Stage::Policy => 2,
+        }
+    }
+}
+
+/// What a run did, for the command's summary.
+#[derive(Debug, Clone, Default)]
+pub struct TrainReport {
+    pub stages: Vec<(String, usize, f64, f64)>,
+    pub eval: Option<serde_json::Value>,
+}
+
+struct Context {
+    manifest: Manifest,
+    device: Device,
+    train: Arc<Dataset>,
+    eval: Option<Dataset>,
+    labels: LabelsPresent,
+    action_dim: usize,
+    mask_cells: usize,
+}
+
+fn device_for(backend: Backend) -> Device {
+    match backend {
+        Backend::Cpu => Device::flex(),
+        Backend::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+    }
+}
+
+fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {
+    let data = if later {
+        &batch.images_tn
+    } else {
+        &batch.images_t
+    };
+    Tensor::from_data(
+        TensorData::new(data.clone(), [batch.size, 3, size, size]),
+        device,
+    )
+}
+
+fn tokens(batch: &Batch, device: &Device) -> Tensor<2, Int> {
+    let values: Vec<i64> = batch.tokens.iter().map(|&t| i64::from(t)).collect();
+    Tensor::from_data(TensorData::new(values, [batch.size, MAX_TOKENS]), device)
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone()
+        .try_into_vec_as::<f32>()
+        .ok()
+        .and_then(|v| v.first().copied())
+        .unwrap_or(f32::NAN) as f64
+}
+
+/// Learning rate at `step`: linear warm-up, then the schedule down to 10 % of the peak.
+fn learning_rate(peak: f64, step: usize, steps: usize, warmup: usize, schedule: Schedule) -> f64 {
+    if step < warmup {
+        return peak * (step + 1) as f64 / warmup as f64;
+    }
+    let progress = (step - warmup) as f64 / (steps.saturating_sub(warmup)).max(1) as f64;
+    let floor = 0.1 * peak;
+    match schedule {
+        Schedule::Constant => peak,
+        Schedule::Linear => peak - (peak - floor) * progress,
+        Schedule::Cosine => {
+            floor + 0.5 * (peak - floor) * (1.0 + (std::f64::consts::PI * progress).cos())
+        }
+    }
+}
+
+fn optimizer(manifest: &Manifest) -> ModuleOptimizer {
+    let o = &manifest.optimizer;
+    let config = AdamWConfig::new()
+        .with_weight_decay(o.weight_decay)
+        .with_epsilon(1e-8);
+    let config = if o.grad_clip > 0.0 {
+        config.with_grad_clipping(Some(GradientClippingConfig::Norm(o.grad_clip)))
+    } else {
+        config
+    };
+    config.init()
+}
+
+/// Host-side corruption of prior labels (the paper's noise ablation): each cell flips with probability p,
+/// drawn from a stream of (seed, step), so it is reproducible.
+fn corrupt(mask: &mut [f32], p: f32, seed: u64, step: usize) {
+    if p <= 0.0 {
+        return;
+    }
+    let mut state = seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5DEE_CE66;
+    for cell in mask {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        if ((state >> 40) as f32 / (1u64 << 24) as f32) < p {
+            *cell = 1.0 - *cell;
+        }
+    }
+}
+
+impl Context {
+    fn steps(&self, stage: Stage) -> usize {
+        let t = &self.manifest.train;
+        match stage {
+            Stage::Pwke => t.pwke_steps,
+            Stage::Lwvq => t.lwvq_steps,
+            Stage::Policy => t.policy_steps,
+        }
+    }
+
+    fn peak_lr(&self, stage: Stage) -> f64 {
+        match stage {
+            Stage::Lwvq => self.manifest.optimizer.lwvq_lr,
+            _ => self.manifest.optimizer.lr,
+        }
+    }
+
+    fn new_pwke(&self) -> Pwke {
+        let m = &self.manifest;
+        Pwke::new(
+            &m.model,
+            &m.ablation,
+            m.data.image_size,
+            self.mask_cells,
+            &self.device,
+        )
+    }
+
+    fn new_lwvq(&self) -> Lwvq {
+        Lwvq::new(&self.manifest.model, &self.manifest.ablation, &self.device)
+    }
+
+    fn new_policy(&self) -> Policy {
+        let m = &self.manifest;
+        Policy::new(
+            &m.model,
+            &m.ablation,
+            m.data.chunk,
+            self.action_dim,
+            &self.device,
+        )
+    }
+
+    fn checkpoints(&self) -> PathBuf {
+        self.manifest.output.checkpoint_dir.clone()
+    }
+
+    /// Loads the finished checkpoint of an earlier stage (frozen), or fails naming what is missing.
+    fn frozen<M: Module>(&self, stage: Stage, fresh: M) -> Result<M> {
+        match checkpoint::latest(&self.checkpoints(), stage.name())? {
+            Some((dir, state)) if state.finished => fresh
+                .try_load_file(dir.join("model.bpk"))
+                .map(|m| m.valid())
+                .map_err(|e| {
+                    TrainError::shards(
+                        dir,
+                        format!("cannot load the {} checkpoint: {e}", stage.name()),
+                    )
+                }),
+            _ => Err(TrainError::shards(
+                self.checkpoints().join(stage.name()),
+                format!(
+                    "stage {} needs the finished {} checkpoint; run that stage first",
+                    stage.name(),
+                    stage.name()
+                ),
+            )),
+        }
+    }
+}
+
+/// Runs the manifest's stages. With `resume`, each stage continues from its latest checkpoint (a finished
+/// stage is skipped); without it, existing checkpoints are an error, so no run is overwritten by accident.
+pub fn train(
+    manifest: Manifest,
+    episodes: Vec<TrainEpisode>,
+    labels: LabelsPresent,
+    gap: usize,
+    resume: bool,
+) -> Result<TrainReport> {
+    let eval_count = manifest
+        .data
+        .eval_episodes
+        .min(episodes.len().saturating_sub(1));
+    let (train_episodes, eval_episodes) = episodes.split_at(episodes.len() - eval_count);
+    let action_dim = episodes.first().map(|e| e.action_dim).unwrap_or(7);
+    let mask_cells = episodes
+        .first()
+        .map(|e| e.mask_cells * e.mask_cells)
+        .unwrap_or(0);
+    if !labels.motion {
+        eprintln!(
+            "train: warning: the shards have no motion labels; the PWKE motion decoder is disabled"
+        );
+    }
+    for (label, present) in [("depth", labels.depth), ("semantics", labels.semantics)] {
+        if !present {
+            eprintln!(
+                "train: the shards have no {label} labels; that PWKE decoder head is disabled"
+            );
+        }
+    }
+    let context = Context {
+        device: device_for(manifest.train.backend).autodiff(),
+        train: Arc::new(Dataset::new(
+            train_episodes.to_vec(),
+            gap,
+            manifest.data.chunk,
+        )),
+        eval: (!eval_episodes.is_empty())
+            .then(|| Dataset::new(eval_episodes.to_vec(), gap, manifest.data.chunk)),
+        labels,
+        action_dim,
+        mask_cells,
+        manifest,
+    };
+    if context.train.samples.is_empty() {
+        return Err(TrainError::shards(
+            &context.manifest.data.shards[0],
+            "no training samples (episodes shorter than the gap?)",
+        ));
+    }
+    let stages = match context.manifest.train.stage {
+        StageName::All => vec![Stage::Pwke, Stage::Lwvq, Stage::Policy],
+        StageName::Pwke => vec![Stage::Pwke],
+        StageName::Lwvq => vec![Stage::Lwvq],
+        StageName::Policy => vec![Stage::Policy],
+    };
+    std::fs::create_dir_all(&context.manifest.output.log_dir)
+        .map_err(|e| TrainError::io(&context.manifest.output.log_dir, e))?;
+    let mut report = TrainReport::default();
+    for stage in stages {
+        let (steps, first, last) = run_stage(&context, stage, resume)?;
+        report
+            .stages
+            .push((stage.name().to_string(), steps, first, last));
+    }
+    crate::plot::plot_losses(&context.manifest.output.log_dir)?;
+    if context.manifest.train.stage == StageName::All
+        || context.manifest.train.stage == StageName::Policy
+    {
+        report.eval = Some(evaluate(&context)?);
+    }
+    Ok(report)
+}
+
+/// The metric lines of a stage's log that a resumed run keeps (those up to the checkpoint's step).
+fn keep_metrics(path: &Path, steps: usize) -> Result<std::fs::File> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let kept: String = text.lines().take(steps).map(|l| format!("{l}\n")).collect();
+    std::fs::write(path, kept).map_err(|e| TrainError::io(path, e))?;
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(path)
+        .map_err(|e| TrainError::io(path, e))
+}
+
+fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f64, f64)> {
+    let root = context.checkpoints();
+    let steps = context.steps(stage);
+    let existing = checkpoint::latest(&root, stage.name())?;
+    if existing.is_some() && !resume {
+        return Err(TrainError::shards(
+            checkpoint::stage_dir(&root, stage.name()),
+            "checkpoints exist; pass --resume to continue, or choose another checkpoint_dir",
+        ));
+    }
+    // Each stage starts from its own seed, so a resumed run builds exactly the modules an uninterrupted one did.
+    context
+        .device
+        .seed(context.manifest.train.seed.wrapping_add(stage.index()));
+    let pwke_frozen = if stage == Stage::Pwke {
+        None
+    } else {
+        Some(context.frozen(Stage::Pwke, context.new_pwke())?)
+    };
+    let lwvq_frozen = if stage == Stage::Policy {
+        Some(context.frozen(Stage::Lwvq, context.new_lwvq())?)
+    } else {
+        None
+    };
+    let mut optim = optimizer(&context.manifest);
+    let (mut start, mut position) = (0usize, LoaderPosition::default());
+    let metrics_path = context
+        .manifest
+        .output
+        .log_dir
+        .join(format!("{}.jsonl", stage.name()));
+    enum Trained {
+        Pwke(Pwke),
+        Lwvq(Lwvq),
+        Policy(Policy),
+    }
+    let mut model = match stage {
+        Stage::Pwke => Trained::Pwke(context.new_pwke()),
+        Stage::Lwvq => Trained::Lwvq(context.new_lwvq()),
+        Stage::Policy => Trained::Policy(context.new_policy()),
+    };
+    if let Some((dir, state)) = &existing {
+        if state.finished {
+            eprintln!(
+                "train: stage {} already finished ({} steps), skipping",
+                stage.name(),
+                state.step
+            );
+            let losses = read_losses(&metrics_path);
+            return Ok((
+                state.step,
+                losses.first().copied().unwrap_or(f64::NAN),
+                losses.last().copied().unwrap_or(f64::NAN),
+            ));
+        }
+        let load = |e: burn::store::RecordError| {
+            TrainError::shards(dir, format!("cannot load checkpoint: {e}"))
+        };
+        model = match model {
+            Trained::Pwke(m) => {
+                Trained::Pwke(m.try_load_file(dir.join("model.bpk")).map_err(load)?)
+            }
+            Trained::Lwvq(m) => {
+                Trained::Lwvq(m.try_load_file(dir.join("model.bpk")).map_err(load)?)
+            }
+            Trained::Policy(m) => {
+                Trained::Policy(m.try_load_file(dir.join("model.bpk")).map_err(load)?)
+            }
+        };
+        optim = optim
+            .load(dir.join("optimizer.bpk"))
+            .map_err(|e| TrainError::shards(dir, format!("cannot load optimiser state: {e}")))?;
+        start = state.step;
+        position = state.position;
+        eprintln!("train: resuming stage {} at step {start}", stage.name());
+    }
+    let mut metrics = keep_metrics(&metrics_path, start)?;
+    let t = &context.manifest.train;
+    let mut prefetch = Prefetcher::start(
+        Arc::clone(&context.train),
+        position,
+        t.batch_size,
+        t.seed,
+        t.loader_threads,
+        4,
+    );
+    let size = context.manifest.data.image_size;
+    let device = context.device.clone();
+    let mut losses = read_losses(&metrics_path);
+    for step in start..steps {
+        let started = Instant::now();
+        let batch = prefetch
+            .next_batch()
+            .ok_or_else(|| TrainError::shards(&metrics_path, "the data loader stopped"))?;
+        let next_position = next(
+            batch.position,
+            context.train.batches_per_epoch(t.batch_size),
+        );
+        let lr = learning_rate(
+            context.peak_lr(stage),
+            step,
+            steps,
+            context.manifest.optimizer.warmup_steps,
+            context.manifest.optimizer.schedule,
+        );
+        let (images_t, tokens_t) = (
+            images(&batch, false, size, &device),
+            tokens(&batch, &device),
+        );
+        let mut terms = serde_json::Map::new();
+        model = match model {
+            Trained::Pwke(m) => {
+                let knowledge = m.forward(images_t, tokens_t);
+                let cells = context.mask_cells;
+                let loss = if context.labels.motion && cells > 0 {
+                    let mut target = batch.mask_t.clone().unwrap_or_default();
+                    corrupt(
+                        &mut target,
+                        context.manifest.ablation.prior_noise,
+                        t.seed,
+                        step,
+                    );
+                    let target = Tensor::<2>::from_data(
+                        TensorData::new(target, [batch.size, cells]),
+                        &device,
+                    );
+                    (m.decode_motion(&knowledge) - target).powi_scalar(2).mean()
+                } else {
+                    // No prior labels: keep the graph alive with a zero loss on the tokens.
+                    knowledge.region.clone().mean().mul_scalar(0.0)
+                };
+                terms.insert("l_cur_motion".into(), json!(scalar(&loss)));
+                terms.insert("loss".into(), json!(scalar(&loss)));
+                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                Trained::Pwke(optim.step(lr, m, grads))
+            }
+            Trained::Lwvq(m) => {
+                let pwke = pwke_frozen
+                    .as_ref()
+                    .ok_or_else(|| TrainError::shards(&root, "PWKE missing"))?;
+                let now = pwke.forward(images_t.inner(), tokens_t.clone().inner());
+                let later = pwke.forward(
+                    images(&batch, true, size, &device).inner(),
+                    tokens_t.inner(),
+                );
+                let mut total: Option<Tensor<1>> = None;
+                for (i, name) in MODALITIES.iter().enumerate() {
+                    let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device));
+                    let loss = vq.reconstruction.clone()
+                        + vq.codebook.clone()
+                        + vq.commitment.clone().mul_scalar(BETA);
+                    let usage = codebook_usage(&vq.indices, m.codebook_size());
+                    terms.insert(
+                        format!("{name}_reconstruction"),
+                        json!(scalar(&vq.reconstruction)),
+                    );
+                    terms.insert(format!("{name}_codebook"), json!(scalar(&vq.codebook)));
+                    terms.insert(format!("{name}_perplexity"), json!(usage.1));
+                    terms.insert(format!("{name}_codes_used"), json!(usage.0));
+                    total = Some(match total {
+                        Some(t) => t + loss,
+                        None => loss,
+                    });
+                }
+                let loss = total.ok_or_else(|| TrainError::shards(&root, "no modality"))?;
+                terms.insert("loss".into(), json!(scalar(&loss)));
+                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                Trained::Lwvq(optim.step(lr, m, grads))
+            }
+            Trained::Policy(m) => {
+                let pwke = pwke_frozen
+                    .as_ref()
+                    .ok_or_else(|| TrainError::shards(&root, "PWKE missing"))?;
+                let lwvq = lwvq_frozen
+                    .as_ref()
+                    .ok_or_else(|| TrainError::shards(&root, "LWVQ missing"))?;
+                let now = pwke.forward(images_t.inner(), tokens_t.clone().inner());
+                let later = pwke.forward(
+                    images(&batch, true, size, &device).inner(),
+                    tokens_t.clone().inner(),
+                );
+                let targets = variation_targets(
+                    lwvq,
+                    &now,
+                    &later,
+                    context.manifest.ablation.variation,
+                    context.manifest.model.variation_tokens,
+                );
+                let (actions, variation) = m.forward(&detached(&now, &device), tokens_t);
+                let chunk = context.manifest.data.chunk;
+                let target_actions = Tensor::<3>::from_data(
+                    TensorData::new(
+                        batch.actions.clone(),
+                        [batch.size, chunk, context.action_dim],
+                    ),
+                    &device,
+                );
+                let l_act = (actions - target_actions).abs().mean();
+                let l_var = (variation - Tensor::from_inner(targets))
+                    .powi_scalar(2)
+                    .mean();
+                let loss = l_act.clone() + l_var.clone().mul_scalar(f64::from(t.lambda_var));
+                terms.insert("l_act".into(), json!(scalar(&l_act)));
+                terms.insert("l_var".into(), json!(scalar(&l_var)));
+                terms.insert("loss".into(), json!(scalar(&loss)));
+                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                Trained::Policy(optim.step(lr, m, grads))
+            }
+        };
+        let seconds = started.elapsed().as_secs_f64();
+        losses.push(terms["loss"].as_f64().unwrap_or(f64::NAN));
+        let line = json!({
+            "stage": stage.name(),
+            "step": step + 1,
+            "lr": lr,
+            "terms": terms,
+            "samples_per_s": batch.size as f64 / seconds.max(1e-9),
+        });
+        writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
+        let done = step + 1 == steps;
+        if done || (step + 1) % context.manifest.output.checkpoint_every.max(1) == 0 {
+            metrics
+                .sync_all()
+                .map_err(|e| TrainError::io(&metrics_path, e))?;
+            let dir = checkpoint::begin(&root, stage.name(), step + 1)?;
+            let save = |e: burn::store::RecordError| {
+                TrainError::shards(&dir, format!("cannot save checkpoint: {e}"))
+            };
+            match &model {
+                Trained::Pwke(m) => m.clone().save_file(dir.join("model.bpk")).map_err(save)?,
+                Trained::Lwvq(m) => m.clone().save_file(dir.join("model.bpk")).map_err(save)?,
+                Trained::Policy(m) => m.clone().save_file(dir.join("model.bpk")).map_err(save)?,
+            }
+            optim
+                .save(dir.join("optimizer.bpk"))
+                .map_err(|e| TrainError::shards(&dir, format!("cannot save optimiser: {e}")))?;
+            checkpoint::commit(
+                &root,
+                &dir,
+                &CheckpointState {
+                    stage: stage.name().to_string(),
+                    step: step + 1,
+                    position: next_position,
+                    finished: done,
+                },
+            )?;
+        }
+    }
+    let first = losses.first().copied().unwrap_or(f64::NAN);
+    let last = losses.last().copied().unwrap_or(f64::NAN);
+    Ok((steps, first, last))
+}
+
+fn next(position: LoaderPosition, per_epoch: u64) -> LoaderPosition {
+    if position.batch + 1 >= per_epoch {
+        LoaderPosition {
+            epoch: position.epoch + 1,
+            batch: 0,
+        }
+    } else {
+        LoaderPosition {
+            epoch: position.epoch,
+            batch: position.batch + 1,
+        }
+    }
+}
+
+/// Frozen-stage outputs re-enter the autodiff device as constants.
+fn detached(knowledge: &WorldKnowledge, device: &Device) -> WorldKnowledge {
+    let lift = |t: &Tensor<3>| Tensor::<3>::from_data(t.to_data(), device);
+    WorldKnowledge {
+        region: lift(&knowledge.region),
+        semantic: lift(&knowledge.semantic),
+        depth: lift(&knowledge.depth),
+    }
+}
+
+/// The policy's variation targets `[B, 3·V, C']` in its order (semantic, depth, region).
+fn variation_targets(
+    lwvq: &Lwvq,
+    now: &WorldKnowledge,
+    later: &WorldKnowledge,
+    kind: VariationKind,
+    tokens: usize,
+) -> Tensor<3> {
+    let order = [1usize, 2, 0];
+    let parts: Vec<Tensor<3>> = match kind {
+        VariationKind::Latent => {
+            let all = lwvq.targets(now, later);
+            order.iter().map(|&m| all[m].clone()).collect()
+        }
+        VariationKind::Continuous => order
+            .iter()
+            .map(|&m| lwvq.encode(m, now, later).detach())
+            .collect(),
+        VariationKind::Future => {
+            let modality = [&later.region, &later.semantic, &later.depth];
+            order
+                .iter()
+                .map(|&m| {
+                    let [b, _, d] = modality[m].dims();
+                    modality[m].clone().mean_dim(1).expand([b, tokens, d])
+                })
+                .collect()
+        }
+    };
+    Tensor::cat(parts, 1)
+}
+
+/// Codes used and perplexity (exp of the assignment entropy) of one batch's assignments.
+fn codebook_usage(indices: &[u32], codes: usize) -> (usize, f64) {
+    let mut counts = vec![0usize; codes];
+    for &i in indices {
+        if let Some(c) = counts.get_mut(i as usize) {
+            *c += 1;
+        }
+    }
+    let n = indices.len().max(1) as f64;
+    let entropy: f64 = counts
+        .iter()
+        .filter(|&&c| c > 0)
+        .map(|&c| -(c as f64 / n) * (c as f64 / n).ln())
+        .sum();
+    (
+        counts.iter().filter(|&&c| c > 0).count(),
+        crate::round6(entropy.exp()),
+    )
+}
+
+fn read_losses(path: &Path) -> Vec<f64> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["terms"]["loss"].as_f64())
+        .collect()
+}
+
+/// Action L1 per dimension on the held-out episodes, inference latency (batch of 1) and actions/s.
+fn evaluate(context: &Context) -> Result<serde_json::Value> {
+    let Some(eval) = &context.eval else {
+        return Ok(
+            json!({"note": "no held-out episodes (data.eval_episodes = 0 or only one episode)"}),
+        );
+    };
+    let pwke = context.frozen(Stage::Pwke, context.new_pwke())?;
+    let policy = context.frozen(Stage::Policy, context.new_policy())?;
+    let device = context.device.clone().without_autodiff();
+    let (size, chunk, dim) = (
+        context.manifest.data.image_size,
+        context.manifest.data.chunk,
+        context.action_dim,
+    );
+    let mut error = vec![0f64; dim];
+    let mut count = 0usize;
+    let started = Instant::now();
+    for sample in &eval.samples {
+        let batch = eval.assemble(std::slice::from_ref(sample), LoaderPosition::default());
+        let knowledge = pwke.forward(
+            images(&batch, false, size, &device),
+            tokens(&batch, &device),
+        );
+        let (actions, _) = policy.forward(&knowledge, tokens(&batch, &device));
+        let predicted: Vec<f32> = actions.try_into_vec_as::<f32>().unwrap_or_default();
+        for (k, (p, t)) in predicted.iter().zip(&batch.actions).enumerate() {
+            error[k % dim] += f64::from((p - t).abs());
+        }
+        count += chunk;
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let samples = eval.samples.len();
+    let result = json!({
+        "episodes": eval.episodes.len(),
+        "samples": samples,
+        "action_l1_per_dim": error.iter().map(|e| crate::round6(e / count.max(1) as f64)).collect::<Vec<_>>(),
+        "latency_ms_per_inference": 1e3 * seconds / samples.max(1) as f64,
+        "actions_per_s": (samples * chunk) as f64 / seconds.max(1e-9),
+    });
+    let path = context.manifest.output.log_dir.join("eval.json");
+    std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&result).unwrap_or_default(),
+    )
+    .map_err(|e| TrainError::io(&path, e))?;
+    Ok(result)
+}
