@@ -161,7 +161,36 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
         assert!(resumed.status.success(), "{}", text(&resumed.stderr));
         assert_eq!(metrics(&resumed_dir), first, "resumed after {delay_ms} ms");
     }
+    // An ablation switch changes what is trained.
+    let ablated = manifest_in(
+        &dir.join("no-depth"),
+        shards(),
+        "[ablation]\ndepth_cues = false\n",
+    );
+    assert!(train(&ablated, false).status.success());
+    let ablated_metrics = metrics(&dir.join("no-depth"));
+    let policy = |m: &[serde_json::Value]| {
+        m.iter()
+            .filter(|l| l["stage"] == "policy")
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    assert_ne!(
+        policy(&ablated_metrics),
+        policy(&first),
+        "depth_cues = false must change the policy's training"
+    );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_shipped_manifests_parse() {
+    for name in ["tiny.toml", "libero_spatial.toml"] {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("manifests")
+            .join(name);
+        deltavla_trainer::manifest::Manifest::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
 }
 
 #[test]

@@ -438,11 +438,15 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let pwke = pwke_frozen
                     .as_ref()
                     .ok_or_else(|| TrainError::shards(&root, "PWKE missing"))?;
-                let now = pwke.forward(images_t.inner(), tokens_t.clone().inner());
-                let later = pwke.forward(
-                    images(&batch, true, size, &device).inner(),
-                    tokens_t.inner(),
-                );
+                let now = pwke
+                    .forward(images_t.inner(), tokens_t.clone().inner())
+                    .with_cues(&context.manifest.ablation);
+                let later = pwke
+                    .forward(
+                        images(&batch, true, size, &device).inner(),
+                        tokens_t.inner(),
+                    )
+                    .with_cues(&context.manifest.ablation);
                 let mut total: Option<Tensor<1>> = None;
                 for (i, name) in MODALITIES.iter().enumerate() {
                     let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device));
@@ -474,11 +478,15 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let lwvq = lwvq_frozen
                     .as_ref()
                     .ok_or_else(|| TrainError::shards(&root, "LWVQ missing"))?;
-                let now = pwke.forward(images_t.inner(), tokens_t.clone().inner());
-                let later = pwke.forward(
-                    images(&batch, true, size, &device).inner(),
-                    tokens_t.clone().inner(),
-                );
+                let now = pwke
+                    .forward(images_t.inner(), tokens_t.clone().inner())
+                    .with_cues(&context.manifest.ablation);
+                let later = pwke
+                    .forward(
+                        images(&batch, true, size, &device).inner(),
+                        tokens_t.clone().inner(),
+                    )
+                    .with_cues(&context.manifest.ablation);
                 let targets = variation_targets(
                     lwvq,
                     &now,
@@ -656,10 +664,12 @@ fn evaluate(context: &Context) -> Result<serde_json::Value> {
     let started = Instant::now();
     for sample in &eval.samples {
         let batch = eval.assemble(std::slice::from_ref(sample), LoaderPosition::default());
-        let knowledge = pwke.forward(
-            images(&batch, false, size, &device),
-            tokens(&batch, &device),
-        );
+        let knowledge = pwke
+            .forward(
+                images(&batch, false, size, &device),
+                tokens(&batch, &device),
+            )
+            .with_cues(&context.manifest.ablation);
         let (actions, _) = policy.forward(&knowledge, tokens(&batch, &device));
         let predicted: Vec<f32> = actions.try_into_vec_as::<f32>().unwrap_or_default();
         for (k, (p, t)) in predicted.iter().zip(&batch.actions).enumerate() {
