@@ -14,16 +14,6 @@ const STAGES: [(&str, [u8; 3]); 3] = [
     ("policy", [40, 160, 70]),
 ];
 
-fn losses(path: &Path) -> Vec<f64> {
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["terms"]["loss"].as_f64())
-        .filter(|v| v.is_finite())
-        .collect()
-}
-
 fn line(image: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), color: Rgb<u8>) {
     let steps = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
     for i in 0..=steps {
@@ -46,7 +36,10 @@ pub fn plot_losses(log_dir: &Path) -> Result<()> {
             (f64::from(WIDTH) - 1.0, top + f64::from(PANEL) - 1.0),
             frame,
         );
-        let values = losses(&log_dir.join(format!("{stage}.jsonl")));
+        let values: Vec<f64> = crate::train::read_losses(&log_dir.join(format!("{stage}.jsonl")))
+            .into_iter()
+            .filter(|v| v.is_finite())
+            .collect();
         if values.len() < 2 {
             continue;
         }

@@ -438,15 +438,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let pwke = pwke_frozen
                     .as_ref()
                     .ok_or_else(|| TrainError::shards(&root, "PWKE missing"))?;
-                let now = pwke
-                    .forward(images_t.inner(), tokens_t.clone().inner())
-                    .with_cues(&context.manifest.ablation);
-                let later = pwke
-                    .forward(
-                        images(&batch, true, size, &device).inner(),
-                        tokens_t.inner(),
-                    )
-                    .with_cues(&context.manifest.ablation);
+                let (now, later) =
+                    frozen_knowledge(pwke, &batch, size, &device, &context.manifest.ablation);
                 let mut total: Option<Tensor<1>> = None;
                 for (i, name) in MODALITIES.iter().enumerate() {
                     let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device));
@@ -478,15 +471,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let lwvq = lwvq_frozen
                     .as_ref()
                     .ok_or_else(|| TrainError::shards(&root, "LWVQ missing"))?;
-                let now = pwke
-                    .forward(images_t.inner(), tokens_t.clone().inner())
-                    .with_cues(&context.manifest.ablation);
-                let later = pwke
-                    .forward(
-                        images(&batch, true, size, &device).inner(),
-                        tokens_t.clone().inner(),
-                    )
-                    .with_cues(&context.manifest.ablation);
+                let (now, later) =
+                    frozen_knowledge(pwke, &batch, size, &device, &context.manifest.ablation);
                 let targets = variation_targets(
                     lwvq,
                     &now,
@@ -573,6 +559,25 @@ fn next(position: LoaderPosition, per_epoch: u64) -> LoaderPosition {
     }
 }
 
+/// The frozen PWKE's world knowledge at t and t+n (no gradient), with the cue ablations applied.
+fn frozen_knowledge(
+    pwke: &Pwke,
+    batch: &Batch,
+    size: usize,
+    device: &Device,
+    ablation: &crate::manifest::AblationConfig,
+) -> (WorldKnowledge, WorldKnowledge) {
+    let plain = device.clone().without_autodiff();
+    let words = tokens(batch, &plain);
+    let now = pwke
+        .forward(images(batch, false, size, &plain), words.clone())
+        .with_cues(ablation);
+    let later = pwke
+        .forward(images(batch, true, size, &plain), words)
+        .with_cues(ablation);
+    (now, later)
+}
+
 /// Frozen-stage outputs re-enter the autodiff device as constants.
 fn detached(knowledge: &WorldKnowledge, device: &Device) -> WorldKnowledge {
     let lift = |t: &Tensor<3>| Tensor::<3>::from_data(t.to_data(), device);
@@ -635,7 +640,8 @@ fn codebook_usage(indices: &[u32], codes: usize) -> (usize, f64) {
     )
 }
 
-fn read_losses(path: &Path) -> Vec<f64> {
+/// The `loss` of every logged step of a stage's metrics file.
+pub(crate) fn read_losses(path: &Path) -> Vec<f64> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
         .lines()
