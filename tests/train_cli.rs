@@ -118,6 +118,10 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
             .any(|l| l["terms"].get("region_perplexity").is_some()),
         "LWVQ logs codebook usage"
     );
+    for line in &first {
+        let norm = line["grad_norm"].as_f64().unwrap_or(f64::NAN);
+        assert!(norm.is_finite() && norm > 0.0, "every step logs its global grad norm: {line}");
+    }
     let eval: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("a/logs/eval.json")).unwrap())
             .unwrap();

@@ -16,6 +16,8 @@ pub mod testing;
 pub mod tracking;
 pub mod vq;
 
+/// The wgpu crate the kernels are built on (for adapter types in callers).
+pub use wgpu;
 pub use device::{AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};
 pub use frames::FrameBatch;

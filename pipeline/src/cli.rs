@@ -37,6 +37,27 @@ pub enum Command {
         /// Output directory of `prep run`.
         dir: PathBuf,
     },
+    /// Run one label model on one image, to look at what a checkpoint produces.
+    Infer {
+        #[command(subcommand)]
+        model: InferModel,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum InferModel {
+    /// Depth-Anything V2: writes the relative inverse depth as a colour-mapped PNG (near = bright).
+    Depth {
+        /// A checkpoint (depth_anything_v2_vits/vitb/vitl .pth or .safetensors) or a weights directory.
+        #[arg(long)]
+        weights: PathBuf,
+        /// Input image (PNG).
+        #[arg(long)]
+        image: PathBuf,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -132,6 +153,23 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
         Command::Run(args) => run(&args),
         Command::Verify { dir } => verify(&dir),
         Command::Inspect { dir } => crate::inspect::inspect(&dir),
+        Command::Infer {
+            model: InferModel::Depth { weights, image, out },
+        } => {
+            let result = crate::infer::infer_depth(&weights, &image, &out)?;
+            let (lo, hi) = result
+                .depth
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            println!(
+                "prep infer depth: {}×{} from {}; relative inverse depth {lo:.4} … {hi:.4} → {}",
+                result.width,
+                result.height,
+                result.producer,
+                out.display()
+            );
+            Ok(())
+        }
     }
 }
 

@@ -17,6 +17,8 @@ use crate::hashing::KeyHasher;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Element {
     F32,
+    /// IEEE half precision, stored as its bit pattern (model labels: depth, semantics).
+    F16,
     U8,
     U32,
 }
@@ -25,6 +27,7 @@ impl Element {
     fn safetensors(self) -> safetensors::Dtype {
         match self {
             Element::F32 => safetensors::Dtype::F32,
+            Element::F16 => safetensors::Dtype::F16,
             Element::U8 => safetensors::Dtype::U8,
             Element::U32 => safetensors::Dtype::U32,
         }
@@ -33,6 +36,7 @@ impl Element {
     pub fn size(self) -> usize {
         match self {
             Element::F32 | Element::U32 => 4,
+            Element::F16 => 2,
             Element::U8 => 1,
         }
     }
@@ -66,6 +70,16 @@ impl StageOutput {
         let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.columns
             .push((name.to_string(), Element::F32, shape, bytes));
+    }
+
+    /// Rounds to f16 (round to nearest even) and stores the bit patterns.
+    pub fn push_f16(&mut self, name: &str, shape: Vec<usize>, values: &[f32]) {
+        let bytes = values
+            .iter()
+            .flat_map(|v| half::f16::from_f32(*v).to_bits().to_le_bytes())
+            .collect();
+        self.columns
+            .push((name.to_string(), Element::F16, shape, bytes));
     }
 
     pub fn push_u8(&mut self, name: &str, shape: Vec<usize>, values: Vec<u8>) {
@@ -133,6 +147,7 @@ impl StageOutput {
             let view = file.tensor(&name).map_err(|e| corrupt(e.to_string()))?;
             let element = match view.dtype() {
                 safetensors::Dtype::F32 => Element::F32,
+                safetensors::Dtype::F16 => Element::F16,
                 safetensors::Dtype::U8 => Element::U8,
                 safetensors::Dtype::U32 => Element::U32,
                 other => return Err(corrupt(format!("unexpected dtype {other:?}"))),
@@ -163,6 +178,10 @@ pub trait Stage: Sync {
     /// What the stage reads of an episode (recorded in the card; the cache key covers the whole episode).
     fn inputs(&self) -> Vec<&'static str>;
     fn columns(&self) -> Vec<ColumnSpec>;
+    /// The columns for a dataset whose first episode is `episode` (for shapes that follow the frame size).
+    fn columns_for(&self, _episode: &Episode) -> Vec<ColumnSpec> {
+        self.columns()
+    }
     fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput>;
 }
 

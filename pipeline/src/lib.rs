@@ -7,6 +7,7 @@ pub mod dag;
 pub mod episode;
 pub mod error;
 pub mod hashing;
+pub mod infer;
 pub mod inspect;
 pub mod orientation;
 pub mod plan;

@@ -23,6 +23,7 @@ use crate::shards::manifest::{ShardEntry, ShardManifest};
 use crate::shards::{Provenance, ShardInput, ShardLayout, SCHEMA_VERSION};
 use crate::sources::{self, EpisodeRef, Source};
 use crate::stages::motion::{MotionParams, MotionStage, PointTracker, MASK, VISIBLE};
+use crate::stages::depth::DepthStage;
 use crate::stages::unavailable_stages;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -71,6 +72,8 @@ struct Loaded {
     episode: Episode,
     content_hash: String,
     motion: StageOutput,
+    /// Outputs of the model-label stages (depth), in `model_stages` order.
+    labels: Vec<StageOutput>,
 }
 
 const MOTION_LICENCE: &str = "Apache-2.0 (deltavla's own tracker; no model weights)";
@@ -107,6 +110,36 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
         params: options.motion.clone(),
         tracker: LucasKanade::default(),
     };
+    let depth = match &options.weights {
+        Some(dir) => {
+            let (device, device_name) = model_device(gpu.as_ref());
+            DepthStage::from_weights_dir(dir, device, &device_name)?
+        }
+        None => None,
+    };
+    if let Some(depth) = &depth {
+        eprintln!("prep: depth stage: {}", depth.producer());
+        if depth.random_test_weights() {
+            eprintln!("prep: warning: the depth column comes from RANDOM TEST WEIGHTS and is not a label");
+        }
+    }
+    let model_stages: Vec<(&dyn Stage, Provenance)> = depth
+        .iter()
+        .map(|d| {
+            (
+                d as &dyn Stage,
+                Provenance {
+                    stage: d.name().to_string(),
+                    stage_version: d.version(),
+                    producer: d.producer(),
+                    weights_sha256: d.weights_sha256(),
+                    licence: d.licence().to_string(),
+                    params: d.params(),
+                },
+            )
+        })
+        .collect();
+    let model_stage_refs: Vec<&dyn Stage> = model_stages.iter().map(|(s, _)| *s).collect();
     let shards = shard_count(refs.len(), options.episodes_per_shard);
     let mut assignment: Vec<Vec<(u32, usize, EpisodeRef)>> = vec![Vec::new(); shards];
     for (index, (s, r)) in refs.into_iter().enumerate() {
@@ -154,6 +187,7 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
                         *index,
                         &cache,
                         &motion,
+                        &model_stage_refs,
                         &context,
                         &computed,
                         &cached,
@@ -198,6 +232,12 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
                 .columns()
                 .into_iter()
                 .map(|c| (c, provenance.clone()))
+                .chain(model_stages.iter().flat_map(|(stage, provenance)| {
+                    stage
+                        .columns_for(&good[0].episode)
+                        .into_iter()
+                        .map(|c| (c, provenance.clone()))
+                }))
                 .collect(),
             orientation: CANONICAL_ORIENTATION.to_string(),
             engine: match engine {
@@ -206,7 +246,7 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             },
         });
         let file = shard_file(shard, shards);
-        let key = shard_key(layout, &good, &motion);
+        let key = shard_key(layout, &good, &motion, &model_stage_refs);
         for l in &good {
             content_hashes.push((l.episode.index, l.content_hash.clone()));
             report.frames += l.episode.frames;
@@ -233,7 +273,14 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             }
             None => {
                 let input = ShardInput {
-                    episodes: good.iter().map(|l| (&l.episode, vec![&l.motion])).collect(),
+                    episodes: good
+                        .iter()
+                        .map(|l| {
+                            let mut outputs = vec![&l.motion];
+                            outputs.extend(l.labels.iter());
+                            (&l.episode, outputs)
+                        })
+                        .collect(),
                 };
                 let (bytes, column_sha256, rows) = layout.write(&input)?;
                 crate::atomic::write_atomic(&path, &bytes)?;
@@ -293,7 +340,18 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             reason: None,
         },
     ];
-    for skipped in unavailable_stages(options.weights.as_deref()) {
+    for (stage, _) in &model_stages {
+        stages.push(StageRecord {
+            name: stage.name().into(),
+            status: "ran".into(),
+            version: Some(stage.version()),
+            inputs: stage.inputs().into_iter().map(String::from).collect(),
+            outputs: stage.columns().iter().map(|c| c.name.to_string()).collect(),
+            params: stage.params(),
+            reason: None,
+        });
+    }
+    for skipped in unavailable_stages(options.weights.as_deref(), depth.is_some()) {
         eprintln!("prep: stage {} skipped: {}", skipped.name, skipped.reason);
         stages.push(StageRecord {
             name: skipped.name.into(),
@@ -356,6 +414,7 @@ fn load_and_label(
     index: u32,
     cache: &Cache,
     motion: &dyn Stage,
+    model_stages: &[&dyn Stage],
     context: &StageContext<'_>,
     computed: &AtomicUsize,
     cached: &AtomicUsize,
@@ -376,16 +435,46 @@ fn load_and_label(
             other => other,
         })?;
     progress.motion.add(episode.frames);
-    if was_computed {
-        computed.fetch_add(1, Ordering::Relaxed);
-    } else {
-        cached.fetch_add(1, Ordering::Relaxed);
+    let count = |was_computed: bool| {
+        if was_computed {
+            computed.fetch_add(1, Ordering::Relaxed);
+        } else {
+            cached.fetch_add(1, Ordering::Relaxed);
+        }
+    };
+    count(was_computed);
+    let mut labels = Vec::with_capacity(model_stages.len());
+    for stage in model_stages {
+        let (output, was_computed) = dag::run_cached(cache, *stage, context, &episode, &content_hash)
+            .map_err(|e| match e {
+                PipelineError::Kernel(k) => PipelineError::input(
+                    &episode.source_path,
+                    Some(&episode.key),
+                    format!("{} stage: {k}", stage.name()),
+                ),
+                other => other,
+            })?;
+        count(was_computed);
+        labels.push(output);
     }
     Ok(Loaded {
         episode,
         content_hash,
         motion: motion_output,
+        labels,
     })
+}
+
+/// The Burn device the label models run on: the wgpu device when the engine is wgpu on a real GPU,
+/// otherwise Burn's CPU backend (lavapipe is for correctness checks, and far slower than the CPU backend).
+fn model_device(gpu: Option<&GpuDevice>) -> (burn::tensor::Device, String) {
+    match gpu {
+        Some(gpu) if gpu.adapter.device_type != deltavla_kernels::wgpu::DeviceType::Cpu => (
+            burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+            format!("burn-wgpu ({})", gpu.adapter.name),
+        ),
+        _ => (burn::tensor::Device::flex(), "burn-flex (CPU)".to_string()),
+    }
 }
 
 /// Errors about an episode's own file carry the episode's key, so `--on-error skip` can quarantine it.
@@ -405,7 +494,12 @@ fn name_episode(error: PipelineError, episode_ref: &EpisodeRef) -> PipelineError
 }
 
 /// A shard's key: its schema, its episodes (index, key, content) and the stage keys that made its columns.
-fn shard_key(layout: &ShardLayout, episodes: &[Loaded], motion: &dyn Stage) -> String {
+fn shard_key(
+    layout: &ShardLayout,
+    episodes: &[Loaded],
+    motion: &dyn Stage,
+    model_stages: &[&dyn Stage],
+) -> String {
     let mut h = KeyHasher::new("deltavla.shard.v1");
     h.str(&format!("{:?}", layout.schema()));
     for l in episodes {
@@ -413,6 +507,9 @@ fn shard_key(layout: &ShardLayout, episodes: &[Loaded], motion: &dyn Stage) -> S
             .str(&l.episode.key)
             .str(&l.content_hash)
             .str(&dag::stage_key(motion, &l.content_hash));
+        for stage in model_stages {
+            h.str(&dag::stage_key(*stage, &l.content_hash));
+        }
     }
     h.finish()
 }

@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod cli;
 pub mod error;
+pub mod grad_norm;
 pub mod loader;
 pub mod manifest;
 pub mod model;

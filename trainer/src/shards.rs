@@ -56,6 +56,8 @@ pub struct LabelsPresent {
     pub motion: bool,
     pub depth: bool,
     pub semantics: bool,
+    /// Label columns whose provenance says they come from random test weights (not labels).
+    pub random_test_columns: Vec<String>,
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
@@ -75,6 +77,7 @@ pub fn load_shard_dirs(
         motion: true,
         depth: true,
         semantics: true,
+        random_test_columns: Vec::new(),
     };
     for dir in dirs {
         let manifest_path = dir.join("shards.json");
@@ -110,11 +113,34 @@ pub fn load_shard_dirs(
             present.motion &= has.motion;
             present.depth &= has.depth;
             present.semantics &= has.semantics;
+            for column in has.random_test_columns {
+                if !present.random_test_columns.contains(&column) {
+                    present.random_test_columns.push(column);
+                }
+            }
             episodes.append(&mut read);
         }
     }
     episodes.sort_by_key(|e| e.index);
     Ok((episodes, present))
+}
+
+/// The label columns the shard's provenance marks as produced by random test weights.
+fn random_test_columns(label_columns: Option<&String>) -> Vec<String> {
+    let Some(columns) =
+        label_columns.and_then(|text| serde_json::from_str::<serde_json::Value>(text).ok())
+    else {
+        return Vec::new();
+    };
+    columns
+        .as_object()
+        .map(|o| {
+            o.iter()
+                .filter(|(_, c)| c["provenance"]["licence"] == "random test weights, not a label")
+                .map(|(name, _)| name.clone())
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T> {
@@ -165,8 +191,10 @@ fn resize_planar(rgb: &[u8], height: usize, width: usize, size: usize, out: &mut
 
 fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, LabelsPresent)> {
     let file = File::open(path).map_err(|e| TrainError::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| TrainError::shards(path, e.to_string()))?
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| TrainError::shards(path, e.to_string()))?;
+    let random_test_columns = random_test_columns(builder.schema().metadata().get("deltavla.label_columns"));
+    let reader = builder
         .build()
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
     let mut episodes: Vec<TrainEpisode> = Vec::new();
@@ -174,6 +202,7 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
         motion: false,
         depth: false,
         semantics: false,
+        random_test_columns,
     };
     for batch in reader {
         let batch = batch.map_err(|e| TrainError::shards(path, e.to_string()))?;

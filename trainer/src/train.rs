@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use burn::grad_clipping::GradientClippingConfig;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
@@ -14,6 +13,7 @@ use serde_json::json;
 
 use crate::checkpoint::{self, CheckpointState};
 use crate::error::{Result, TrainError};
+use crate::grad_norm::clip_global_norm;
 use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
 use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
 use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
@@ -113,15 +113,12 @@ fn learning_rate(peak: f64, step: usize, steps: usize, warmup: usize, schedule: 
 
 fn optimizer(manifest: &Manifest) -> ModuleOptimizer {
     let o = &manifest.optimizer;
-    let config = AdamWConfig::new()
+    // Gradient clipping is global-norm clipping done before the step (`grad_norm.rs`), not Burn's
+    // per-parameter rule.
+    AdamWConfig::new()
         .with_weight_decay(o.weight_decay)
-        .with_epsilon(1e-8);
-    let config = if o.grad_clip > 0.0 {
-        config.with_grad_clipping(Some(GradientClippingConfig::Norm(o.grad_clip)))
-    } else {
-        config
-    };
-    config.init()
+        .with_epsilon(1e-8)
+        .init()
 }
 
 /// Host-side corruption of prior labels (the paper's noise ablation): each cell flips with probability p,
@@ -237,11 +234,20 @@ pub fn train(
         );
     }
     for (label, present) in [("depth", labels.depth), ("semantics", labels.semantics)] {
-        if !present {
+        if present {
+            eprintln!(
+                "train: the shards have {label} labels, but this trainer has no PWKE {label} decoder yet; they are not used"
+            );
+        } else {
             eprintln!(
                 "train: the shards have no {label} labels; that PWKE decoder head is disabled"
             );
         }
+    }
+    for column in &labels.random_test_columns {
+        eprintln!(
+            "train: warning: shard column '{column}' was made with RANDOM TEST WEIGHTS; it is not a label"
+        );
     }
     let context = Context {
         device: device_for(manifest.train.backend).autodiff(),
@@ -408,6 +414,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
             tokens(&batch, &device),
         );
         let mut terms = serde_json::Map::new();
+        let clip = f64::from(context.manifest.optimizer.grad_clip);
+        let grad_norm;
         model = match model {
             Trained::Pwke(m) => {
                 let knowledge = m.forward(images_t, tokens_t);
@@ -431,7 +439,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 };
                 terms.insert("l_cur_motion".into(), json!(scalar(&loss)));
                 terms.insert("loss".into(), json!(scalar(&loss)));
-                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                let mut grads = GradientsParams::from_grads(loss.backward(), &m);
+                grad_norm = clip_global_norm(&m, &mut grads, clip);
                 Trained::Pwke(optim.step(lr, m, grads))
             }
             Trained::Lwvq(m) => {
@@ -461,7 +470,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 }
                 let loss = total.ok_or_else(|| TrainError::shards(&root, "no modality"))?;
                 terms.insert("loss".into(), json!(scalar(&loss)));
-                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                let mut grads = GradientsParams::from_grads(loss.backward(), &m);
+                grad_norm = clip_global_norm(&m, &mut grads, clip);
                 Trained::Lwvq(optim.step(lr, m, grads))
             }
             Trained::Policy(m) => {
@@ -497,7 +507,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 terms.insert("l_act".into(), json!(scalar(&l_act)));
                 terms.insert("l_var".into(), json!(scalar(&l_var)));
                 terms.insert("loss".into(), json!(scalar(&loss)));
-                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                let mut grads = GradientsParams::from_grads(loss.backward(), &m);
+                grad_norm = clip_global_norm(&m, &mut grads, clip);
                 Trained::Policy(optim.step(lr, m, grads))
             }
         };
@@ -507,6 +518,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
             "stage": stage.name(),
             "step": step + 1,
             "lr": lr,
+            "grad_norm": grad_norm,
             "terms": terms,
             "samples_per_s": batch.size as f64 / seconds.max(1e-9),
         });

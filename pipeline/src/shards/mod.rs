@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use arrow_array::builder::{
-    BinaryBuilder, FixedSizeListBuilder, Float32Builder, UInt32Builder, UInt8Builder,
+    BinaryBuilder, FixedSizeListBuilder, Float16Builder, Float32Builder, UInt32Builder, UInt8Builder,
 };
 use arrow_array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
 use arrow_schema::{DataType, Field, Schema};
@@ -71,6 +71,7 @@ fn png(frame: &[u8], width: usize, height: usize) -> Result<Vec<u8>> {
 fn element_type(element: Element) -> DataType {
     match element {
         Element::F32 => DataType::Float32,
+        Element::F16 => DataType::Float16,
         Element::U8 => DataType::UInt8,
         Element::U32 => DataType::UInt32,
     }
@@ -273,6 +274,24 @@ fn column_array(spec: &ColumnSpec, bytes: &[u8], n: usize) -> ArrayRef {
                 .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])),
         )),
         (Element::U8, true) => Arc::new(arrow_array::UInt8Array::from(bytes.to_vec())),
+        (Element::F16, true) => Arc::new(arrow_array::Float16Array::from_iter_values(
+            bytes
+                .chunks_exact(2)
+                .map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]]))),
+        )),
+        (Element::F16, false) => {
+            let mut builder = FixedSizeListBuilder::new(Float16Builder::new(), n as i32)
+                .with_field(field(DataType::Float16));
+            for row in bytes.chunks_exact(2 * n) {
+                builder.values().append_slice(
+                    &row.chunks_exact(2)
+                        .map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])))
+                        .collect::<Vec<_>>(),
+                );
+                builder.append(true);
+            }
+            Arc::new(builder.finish())
+        }
         (Element::F32, true) => Arc::new(Float32Array::from_iter_values(
             bytes
                 .chunks_exact(4)

@@ -1,0 +1,175 @@
+//! The few layers the label models are made of, built straight from checkpoint tensors in PyTorch's layouts
+//! (so nothing is renamed or re-indexed on the way in) and computed the way PyTorch computes them.
+
+use burn::module::Param;
+use burn::prelude::*;
+use burn::tensor::module::{conv2d, conv_transpose2d};
+use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+
+use crate::weights::{key, WeightSource};
+
+/// `nn.Linear`: y = x Wᵀ + b. The weight is kept transposed (`[in, out]`) so the forward pass is one matmul.
+#[derive(Module, Debug)]
+pub struct Linear {
+    weight_t: Param<Tensor<2>>,
+    bias: Option<Param<Tensor<1>>>,
+}
+
+impl Linear {
+    pub fn load(ws: &mut WeightSource, prefix: &str, inputs: usize, outputs: usize, bias: bool) -> Linear {
+        let weight = ws.tensor(&key(prefix, "weight"), [outputs, inputs]);
+        Linear {
+            weight_t: Param::from_tensor(weight.transpose()),
+            bias: bias.then(|| ws.param(&key(prefix, "bias"), [outputs])),
+        }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let y = x.matmul(self.weight_t.val().unsqueeze());
+        match &self.bias {
+            Some(b) => y + b.val().unsqueeze(),
+            None => y,
+        }
+    }
+}
+
+/// `nn.LayerNorm` over the last dimension (biased variance, as PyTorch).
+#[derive(Module, Debug)]
+pub struct LayerNorm {
+    weight: Param<Tensor<1>>,
+    bias: Param<Tensor<1>>,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn load(ws: &mut WeightSource, prefix: &str, dim: usize, eps: f64) -> LayerNorm {
+        LayerNorm {
+            weight: ws.param(&key(prefix, "weight"), [dim]),
+            bias: ws.param(&key(prefix, "bias"), [dim]),
+            eps,
+        }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let last = D - 1;
+        let mean = x.clone().mean_dim(last);
+        let centred = x - mean;
+        let var = centred.clone().powi_scalar(2).mean_dim(last);
+        let normed = centred / (var + self.eps).sqrt();
+        normed * self.weight.val().unsqueeze() + self.bias.val().unsqueeze()
+    }
+}
+
+/// `nn.Conv2d` (square kernel, symmetric padding, no dilation).
+#[derive(Module, Debug)]
+pub struct Conv2d {
+    weight: Param<Tensor<4>>,
+    bias: Option<Param<Tensor<1>>>,
+    stride: usize,
+    padding: usize,
+    groups: usize,
+}
+
+/// The shape of a convolution: channels, kernel, stride, padding, groups, bias.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvShape {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+    pub groups: usize,
+    pub bias: bool,
+}
+
+impl ConvShape {
+    /// A `kernel`×`kernel` convolution with bias, stride 1 and "same" padding.
+    pub fn same(inputs: usize, outputs: usize, kernel: usize) -> ConvShape {
+        ConvShape {
+            inputs,
+            outputs,
+            kernel,
+            stride: 1,
+            padding: kernel / 2,
+            groups: 1,
+            bias: true,
+        }
+    }
+
+    pub fn stride(self, stride: usize) -> ConvShape {
+        ConvShape { stride, ..self }
+    }
+
+    pub fn padding(self, padding: usize) -> ConvShape {
+        ConvShape { padding, ..self }
+    }
+
+    pub fn no_bias(self) -> ConvShape {
+        ConvShape { bias: false, ..self }
+    }
+
+    pub fn groups(self, groups: usize) -> ConvShape {
+        ConvShape { groups, ..self }
+    }
+}
+
+impl Conv2d {
+    pub fn load(ws: &mut WeightSource, prefix: &str, shape: ConvShape) -> Conv2d {
+        let weight = ws.param(
+            &key(prefix, "weight"),
+            [shape.outputs, shape.inputs / shape.groups, shape.kernel, shape.kernel],
+        );
+        Conv2d {
+            weight,
+            bias: shape
+                .bias
+                .then(|| ws.param(&key(prefix, "bias"), [shape.outputs])),
+            stride: shape.stride,
+            padding: shape.padding,
+            groups: shape.groups,
+        }
+    }
+
+    /// `[B, C_in, H, W]` → `[B, C_out, H', W']`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        conv2d(
+            x,
+            self.weight.val(),
+            self.bias.as_ref().map(|b| b.val()),
+            ConvOptions::new(
+                [self.stride; 2],
+                [self.padding; 2],
+                [1, 1],
+                self.groups,
+            ),
+        )
+    }
+}
+
+/// `nn.ConvTranspose2d` with kernel = stride and no padding (the DPT head's upsampling layers).
+#[derive(Module, Debug)]
+pub struct ConvTranspose2d {
+    weight: Param<Tensor<4>>,
+    bias: Param<Tensor<1>>,
+    stride: usize,
+}
+
+impl ConvTranspose2d {
+    pub fn load(ws: &mut WeightSource, prefix: &str, channels: usize, stride: usize) -> ConvTranspose2d {
+        // PyTorch stores transposed-convolution weights as [C_in, C_out, k, k], as Burn does.
+        ConvTranspose2d {
+            weight: ws.param(&key(prefix, "weight"), [channels, channels, stride, stride]),
+            bias: ws.param(&key(prefix, "bias"), [channels]),
+            stride,
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        conv_transpose2d(
+            x,
+            self.weight.val(),
+            Some(self.bias.val()),
+            ConvTransposeOptions::new([self.stride; 2], [0, 0], [0, 0], [1, 1], 1),
+        )
+    }
+}

@@ -1,0 +1,15 @@
+//! Label-model networks in Burn, loaded from the official checkpoints under their own key names.
+//!
+//! - [`depth_anything`]: Depth-Anything V2 ([`dinov2`] encoder + [`dpt_head`]).
+//! - [`weights`]: `.pth` / `.safetensors` reading and strict, fully reported key matching.
+//! - [`layers`], [`resample`]: the PyTorch-exact building blocks they share.
+
+pub mod depth_anything;
+pub mod dinov2;
+pub mod dpt_head;
+pub mod layers;
+pub mod resample;
+pub mod weights;
+
+pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
+pub use weights::{Checkpoint, WeightError, WeightSource};

@@ -1,0 +1,339 @@
+//! Checkpoints as they are published, read without conversion: PyTorch `.pth`/`.pt` (a zip of a pickle and raw
+//! storages, parsed by `pytorch-reader` without executing anything) and `.safetensors` with the same key names.
+//!
+//! Models are built from a [`WeightSource`]: each layer asks for its tensors by their checkpoint key and the
+//! shape its config implies. Every problem (missing key, wrong shape, key nobody asked for) is collected, and
+//! [`WeightSource::finish`] reports them all at once, naming the file. The same code run against
+//! [`WeightSource::probe`] records the keys and shapes a config needs without any weights, which is how the
+//! key-tree tests compare a config with the official checkpoints' key lists.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use burn::module::Param;
+use burn::prelude::*;
+use sha2::{Digest, Sha256};
+
+/// Why a checkpoint could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightError {
+    #[error("{path}: cannot read the checkpoint: {reason}")]
+    Read { path: PathBuf, reason: String },
+    #[error("{path}: tensor '{key}' has dtype {dtype}, which cannot be used as a weight")]
+    Dtype {
+        path: PathBuf,
+        key: String,
+        dtype: String,
+    },
+    #[error("{path}: the checkpoint does not match the model ({summary}):\n{details}")]
+    Mismatch {
+        path: PathBuf,
+        summary: String,
+        details: String,
+    },
+    #[error("{path}: {reason}")]
+    Unsupported { path: PathBuf, reason: String },
+}
+
+/// One tensor of a checkpoint, on the host, as f32 (integer buffers such as BatchNorm's
+/// `num_batches_tracked` are converted too; nothing reads them as weights).
+#[derive(Debug, Clone)]
+pub struct HostTensor {
+    pub shape: Vec<usize>,
+    pub values: Vec<f32>,
+}
+
+/// A checkpoint file's tensors by key, plus the file's SHA-256 for provenance.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub tensors: BTreeMap<String, HostTensor>,
+}
+
+impl Checkpoint {
+    /// Reads a `.safetensors` file, or anything else as a PyTorch checkpoint (`torch.save` zip or legacy).
+    pub fn open(path: &Path) -> Result<Checkpoint, WeightError> {
+        let bytes = std::fs::read(path).map_err(|err| WeightError::Read {
+            path: path.to_path_buf(),
+            reason: err.to_string(),
+        })?;
+        let sha256 = hex(&Sha256::digest(&bytes));
+        let is_safetensors = path
+            .extension()
+            .is_some_and(|ext| ext.eq_ignore_ascii_case("safetensors"));
+        let tensors = if is_safetensors {
+            read_safetensors(path, &bytes)?
+        } else {
+            drop(bytes);
+            read_pytorch(path)?
+        };
+        Ok(Checkpoint {
+            path: path.to_path_buf(),
+            sha256,
+            tensors,
+        })
+    }
+
+    /// Keeps only the keys under `prefix` (e.g. `image_encoder.`), with the prefix removed.
+    pub fn strip_prefix(mut self, prefix: &str) -> Checkpoint {
+        self.tensors = std::mem::take(&mut self.tensors)
+            .into_iter()
+            .filter_map(|(key, t)| key.strip_prefix(prefix).map(|k| (k.to_string(), t)))
+            .collect();
+        self
+    }
+
+    pub fn shape(&self, key: &str) -> Option<&[usize]> {
+        self.tensors.get(key).map(|t| t.shape.as_slice())
+    }
+}
+
+fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, HostTensor>, WeightError> {
+    let file = safetensors::SafeTensors::deserialize(bytes).map_err(|err| WeightError::Read {
+        path: path.to_path_buf(),
+        reason: format!("not a safetensors file: {err}"),
+    })?;
+    let mut tensors = BTreeMap::new();
+    for (key, view) in file.tensors() {
+        use safetensors::Dtype as S;
+        let element = match view.dtype() {
+            S::F32 => Element::F32,
+            S::F64 => Element::F64,
+            S::F16 => Element::F16,
+            S::BF16 => Element::BF16,
+            S::I64 => Element::I64,
+            other => {
+                return Err(WeightError::Dtype {
+                    path: path.to_path_buf(),
+                    key,
+                    dtype: format!("{other:?}"),
+                })
+            }
+        };
+        let values = element.decode(view.data());
+        tensors.insert(
+            key,
+            HostTensor {
+                shape: view.shape().to_vec(),
+                values,
+            },
+        );
+    }
+    Ok(tensors)
+}
+
+fn read_pytorch(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError> {
+    use pytorch_reader::DType as P;
+    let reader = pytorch_reader::PytorchReader::new(path).map_err(|err| WeightError::Read {
+        path: path.to_path_buf(),
+        reason: err.to_string(),
+    })?;
+    let mut tensors = BTreeMap::new();
+    for (key, tensor) in reader.into_tensors() {
+        let data = tensor.read().map_err(|err| WeightError::Read {
+            path: path.to_path_buf(),
+            reason: err.to_string(),
+        })?;
+        let element = match tensor.dtype() {
+            P::F32 => Element::F32,
+            P::F64 => Element::F64,
+            P::F16 => Element::F16,
+            P::BF16 => Element::BF16,
+            P::I64 => Element::I64,
+            other => {
+                return Err(WeightError::Dtype {
+                    path: path.to_path_buf(),
+                    key,
+                    dtype: format!("{other:?}"),
+                })
+            }
+        };
+        let values = element.decode(&data);
+        tensors.insert(
+            key,
+            HostTensor {
+                shape: tensor.shape().to_vec(),
+                values,
+            },
+        );
+    }
+    Ok(tensors)
+}
+
+/// The element types a weight may be stored in (all converted to f32 on reading).
+#[derive(Debug, Clone, Copy)]
+enum Element {
+    F32,
+    F64,
+    F16,
+    BF16,
+    I64,
+}
+
+impl Element {
+    fn decode(self, data: &[u8]) -> Vec<f32> {
+        match self {
+            Element::F32 => le_chunks::<4>(data).map(f32::from_le_bytes).collect(),
+            Element::F64 => le_chunks::<8>(data).map(|b| f64::from_le_bytes(b) as f32).collect(),
+            Element::F16 => le_chunks::<2>(data).map(|b| f16_to_f32(u16::from_le_bytes(b))).collect(),
+            Element::BF16 => le_chunks::<2>(data)
+                .map(|b| f32::from_bits((u16::from_le_bytes(b) as u32) << 16))
+                .collect(),
+            Element::I64 => le_chunks::<8>(data).map(|b| i64::from_le_bytes(b) as f32).collect(),
+        }
+    }
+}
+
+/// Fixed-size little-endian element chunks (safetensors is little-endian by definition; pytorch-reader
+/// returns native-endian bytes, and every target we build for is little-endian).
+fn le_chunks<const N: usize>(data: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ {
+    data.chunks_exact(N).map(|c| {
+        let mut out = [0u8; N];
+        out.copy_from_slice(c);
+        out
+    })
+}
+
+/// IEEE half → single, exact (subnormals included).
+pub fn f16_to_f32(bits: u16) -> f32 {
+    let sign = ((bits >> 15) as u32) << 31;
+    let exponent = ((bits >> 10) & 0x1f) as u32;
+    let mantissa = (bits & 0x3ff) as u32;
+    let magnitude = match (exponent, mantissa) {
+        (0, 0) => 0,
+        (0, m) => {
+            // Subnormal: value = m · 2^-24.
+            let value = m as f32 * 2f32.powi(-24);
+            return if sign != 0 { -value } else { value };
+        }
+        (0x1f, m) => 0x7f80_0000 | (m << 13),
+        (e, m) => ((e + 112) << 23) | (m << 13),
+    };
+    f32::from_bits(sign | magnitude)
+}
+
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().fold(String::new(), |mut s, b| {
+        let _ = write!(s, "{b:02x}");
+        s
+    })
+}
+
+/// Where a model's tensors come from while it is being built.
+pub struct WeightSource<'a> {
+    checkpoint: Option<&'a Checkpoint>,
+    device: Device,
+    requested: Vec<(String, Vec<usize>)>,
+    missing: Vec<String>,
+    misshaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+}
+
+impl<'a> WeightSource<'a> {
+    pub fn new(checkpoint: &'a Checkpoint, device: &Device) -> WeightSource<'a> {
+        WeightSource {
+            checkpoint: Some(checkpoint),
+            device: device.clone(),
+            requested: Vec::new(),
+            missing: Vec::new(),
+            misshaped: Vec::new(),
+        }
+    }
+
+    /// Records what is asked for and hands out 1-element placeholders: the model built this way is only good
+    /// for listing its keys (see [`WeightSource::requested`]).
+    pub fn probe(device: &Device) -> WeightSource<'static> {
+        WeightSource {
+            checkpoint: None,
+            device: device.clone(),
+            requested: Vec::new(),
+            missing: Vec::new(),
+            misshaped: Vec::new(),
+        }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The tensor stored under `key`, which must have `shape`.
+    pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Tensor<D> {
+        self.requested.push((key.to_string(), shape.to_vec()));
+        let placeholder = || Tensor::<D>::zeros([1; D], &self.device);
+        let Some(checkpoint) = self.checkpoint else {
+            return placeholder();
+        };
+        match checkpoint.tensors.get(key) {
+            None => {
+                self.missing.push(key.to_string());
+                placeholder()
+            }
+            Some(found) if found.shape != shape => {
+                self.misshaped
+                    .push((key.to_string(), shape.to_vec(), found.shape.clone()));
+                placeholder()
+            }
+            Some(found) => Tensor::from_data(
+                TensorData::new(found.values.clone(), shape),
+                &self.device,
+            ),
+        }
+    }
+
+    pub fn param<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Param<Tensor<D>> {
+        Param::from_tensor(self.tensor(key, shape))
+    }
+
+    /// Every (key, shape) asked for so far, in the order asked.
+    pub fn requested(&self) -> &[(String, Vec<usize>)] {
+        &self.requested
+    }
+
+    /// Checks that every key was found with the right shape and that the checkpoint holds nothing else
+    /// (keys for which `ignored` is true are allowed to be left over, e.g. a SAM checkpoint's prompt encoder).
+    pub fn finish(self, ignored: impl Fn(&str) -> bool) -> Result<(), WeightError> {
+        let Some(checkpoint) = self.checkpoint else {
+            return Ok(());
+        };
+        let wanted: BTreeSet<&str> = self.requested.iter().map(|(k, _)| k.as_str()).collect();
+        let unexpected: Vec<&String> = checkpoint
+            .tensors
+            .keys()
+            .filter(|k| !wanted.contains(k.as_str()) && !ignored(k))
+            .collect();
+        if self.missing.is_empty() && self.misshaped.is_empty() && unexpected.is_empty() {
+            return Ok(());
+        }
+        let mut details = String::new();
+        for key in &self.missing {
+            let _ = writeln!(details, "  missing:    {key}");
+        }
+        for (key, want, found) in &self.misshaped {
+            let _ = writeln!(details, "  mis-shaped: {key}: model expects {want:?}, file has {found:?}");
+        }
+        for key in &unexpected {
+            let shape = &checkpoint.tensors[key.as_str()].shape;
+            let _ = writeln!(details, "  unexpected: {key} {shape:?}");
+        }
+        Err(WeightError::Mismatch {
+            path: checkpoint.path.clone(),
+            summary: format!(
+                "{} missing, {} mis-shaped, {} unexpected",
+                self.missing.len(),
+                self.misshaped.len(),
+                unexpected.len()
+            ),
+            details,
+        })
+    }
+}
+
+/// `prefix.name`, or `name` when the prefix is empty.
+pub fn key(prefix: &str, name: &str) -> String {
+    if prefix.is_empty() {
+        name.to_string()
+    } else {
+        format!("{prefix}.{name}")
+    }
+}

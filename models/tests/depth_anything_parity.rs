@@ -1,0 +1,281 @@
+//! Depth-Anything V2 against the reference PyTorch run (`../shared/fixtures`, or `$FIXTURES_DIR`): every
+//! tensor the manifest lists for the square and the non-square input, with weights from the `.safetensors`
+//! and from the `.pth` copy, within the manifest's tolerances. Also: the parameter tree of the official
+//! ViT-S/B/L configs equals the official checkpoints' key lists, and bad checkpoints are reported fully.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use burn::prelude::*;
+use deltavla_kernels::testing::assert_close;
+use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Fixture, Manifest};
+use deltavla_models::dinov2::DinoV2Config;
+use deltavla_models::dpt_head::DptHeadConfig;
+use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2, WeightError};
+use serde_json::Value;
+
+const FIXTURE: &str = "depth_anything_v2_tiny";
+
+fn device() -> Device {
+    Device::flex()
+}
+
+fn usizes(value: &Value, what: &str) -> Vec<usize> {
+    value
+        .as_array()
+        .unwrap_or_else(|| panic!("{what}: expected an array"))
+        .iter()
+        .map(|v| as_usize(v, what))
+        .collect()
+}
+
+/// The reduced config, read from the manifest's constructor arguments.
+fn tiny_config(fixture: &Fixture) -> DepthAnythingConfig {
+    let config = fixture.config();
+    let section = |prefix: &str| -> &Value {
+        config
+            .as_object()
+            .and_then(|o| o.iter().find(|(k, _)| k.starts_with(prefix)).map(|(_, v)| v))
+            .unwrap_or_else(|| panic!("{FIXTURE}: config has no '{prefix} = ...' section"))
+    };
+    let vit = section("pretrained");
+    let head = section("depth_head");
+    let get = |v: &Value, k: &str| as_usize(&v[k], k);
+    assert_eq!(vit["num_register_tokens"], 0, "registers are not supported");
+    assert_eq!(head["use_bn"], false);
+    assert_eq!(head["use_clstoken"], false);
+    let out = usizes(&head["out_channels"], "out_channels");
+    let taps = usizes(&config["intermediate_layer_idx"], "intermediate_layer_idx");
+    DepthAnythingConfig {
+        encoder_name: "tiny".into(),
+        encoder: DinoV2Config {
+            patch: get(vit, "patch_size"),
+            dim: get(vit, "embed_dim"),
+            depth: get(vit, "depth"),
+            heads: get(vit, "num_heads"),
+            mlp_ratio: vit["mlp_ratio"].as_f64().expect("mlp_ratio"),
+            native_grid: get(vit, "img_size") / get(vit, "patch_size"),
+            layer_norm_eps: 1e-6,
+            interpolate_offset: vit["interpolate_offset"].as_f64().expect("interpolate_offset"),
+        },
+        head: DptHeadConfig {
+            in_channels: get(head, "in_channels"),
+            features: get(head, "features"),
+            out_channels: [out[0], out[1], out[2], out[3]],
+        },
+        taps: [taps[0], taps[1], taps[2], taps[3]],
+    }
+}
+
+fn values<const D: usize>(t: &Tensor<D>) -> (Vec<usize>, Vec<f32>) {
+    let data = t.to_data();
+    (data.shape().to_vec(), data.try_to_vec::<f32>().expect("f32 tensor"))
+}
+
+/// Runs both inputs and compares every tensor the manifest lists for them.
+fn check_against_reference(weights_role: &str) {
+    let manifest = Manifest::load();
+    let fixture = manifest.fixture(FIXTURE);
+    let cfg = tiny_config(&fixture);
+    let weights_file = fixture.json["files"][weights_role]
+        .as_str()
+        .unwrap_or_else(|| panic!("{FIXTURE}: no files.{weights_role}"));
+    let checkpoint = Checkpoint::open(&fixture.dir.join(weights_file)).expect("open fixture weights");
+    let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, &device()).expect("load fixture weights");
+    let io = fixture.tensors("io");
+    let names: Vec<String> = fixture.json["tensors"]
+        .as_object()
+        .expect("tensors")
+        .keys()
+        .cloned()
+        .collect();
+    let mut compared = 0;
+    for case in ["square", "nonsquare"] {
+        let input = io.f32(&format!("{case}_x"));
+        let shape: [usize; 4] = input.shape.clone().try_into().expect("4-d input");
+        let x = Tensor::<4>::from_data(TensorData::new(input.data, shape), &device());
+        let trace = model.trace(x);
+        let mut ours: BTreeMap<String, (Vec<usize>, Vec<f32>)> = BTreeMap::new();
+        ours.insert("pos_embed".into(), values(&trace.pos_embed));
+        for (i, layer) in trace.layers.iter().enumerate() {
+            ours.insert(format!("layer{i}_patch"), values(&layer.patches));
+            ours.insert(format!("layer{i}_cls"), values(&layer.class));
+        }
+        ours.insert("head_refinenet4".into(), values(&trace.head.refinenet4));
+        ours.insert("head_output_conv1".into(), values(&trace.head.output_conv1));
+        ours.insert("head_pre_relu".into(), values(&trace.head.pre_relu));
+        ours.insert("depth".into(), values(&trace.depth));
+        let prefix = format!("{case}_");
+        for name in names.iter().filter(|n| n.starts_with(&prefix)) {
+            if fixture.tensor_meta(name)["role"] == "input" {
+                continue;
+            }
+            let short = &name[prefix.len()..];
+            let (shape, data) = ours
+                .get(short)
+                .unwrap_or_else(|| panic!("{name}: the port does not produce this tensor"));
+            let expected = io.f32(name);
+            assert_eq!(shape, &expected.shape, "{name}: shape");
+            assert_eq!(shape, &fixture.shape(name), "{name}: manifest shape");
+            assert_close(
+                &format!("{weights_role}: {name}"),
+                data,
+                &expected.data,
+                fixture.tolerance(name),
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared >= 2 * 12, "only {compared} tensors compared");
+}
+
+#[test]
+fn depth_anything_parity_safetensors_weights() {
+    check_against_reference("weights");
+}
+
+#[test]
+fn depth_anything_parity_pth_weights() {
+    check_against_reference("weights_pth");
+}
+
+#[test]
+fn depth_anything_parity_both_weight_files_hold_the_same_tensors() {
+    let fixture = Manifest::load().fixture(FIXTURE);
+    let open = |role: &str| {
+        let file = fixture.json["files"][role].as_str().expect("file");
+        Checkpoint::open(&fixture.dir.join(file)).expect("open")
+    };
+    let (st, pth) = (open("weights"), open("weights_pth"));
+    assert_eq!(st.tensors.len(), fixture.json["weights"]["num_tensors"].as_u64().unwrap() as usize);
+    assert_eq!(st.tensors.keys().collect::<Vec<_>>(), pth.tensors.keys().collect::<Vec<_>>());
+    for (key, t) in &st.tensors {
+        assert_eq!(t.shape, pth.tensors[key].shape, "{key}");
+        assert_eq!(t.values, pth.tensors[key].values, "{key}");
+    }
+}
+
+type KeyTree = BTreeMap<String, Vec<usize>>;
+
+fn official_keys(model: &str) -> KeyTree {
+    let path = fixtures_dir().join("checkpoint_keys").join(format!("{model}.json"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let json: Value = serde_json::from_str(&text).expect("json");
+    json["keys"]
+        .as_object()
+        .expect("keys")
+        .iter()
+        .map(|(k, v)| (k.clone(), usizes(&v["shape"], k)))
+        .collect()
+}
+
+fn diff(ours: &KeyTree, theirs: &KeyTree) -> String {
+    let mut out = String::new();
+    for (k, s) in ours {
+        match theirs.get(k) {
+            None => out += &format!("  only in the port: {k} {s:?}\n"),
+            Some(t) if t != s => out += &format!("  shape differs: {k} port {s:?} checkpoint {t:?}\n"),
+            _ => {}
+        }
+    }
+    for (k, s) in theirs {
+        if !ours.contains_key(k) {
+            out += &format!("  only in the checkpoint: {k} {s:?}\n");
+        }
+    }
+    out
+}
+
+#[test]
+fn depth_anything_key_tree_matches_official_vits_vitb_vitl() {
+    for (name, cfg) in [
+        ("depth_anything_v2_vits", DepthAnythingConfig::vits()),
+        ("depth_anything_v2_vitb", DepthAnythingConfig::vitb()),
+        ("depth_anything_v2_vitl", DepthAnythingConfig::vitl()),
+    ] {
+        let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device()).into_iter().collect();
+        let theirs = official_keys(name);
+        let d = diff(&ours, &theirs);
+        assert!(d.is_empty(), "{name}: the port's parameter tree differs:\n{d}");
+        let params: usize = ours.values().map(|s| s.iter().product::<usize>()).sum();
+        let manifest = Manifest::load();
+        let expected = manifest_param_count(&manifest, name);
+        assert_eq!(params, expected, "{name}: parameter count");
+    }
+}
+
+fn manifest_param_count(_manifest: &Manifest, name: &str) -> usize {
+    let path = fixtures_dir().join("manifest.json");
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(path).expect("manifest")).expect("json");
+    as_usize(&json["checkpoint_keys"][name]["num_parameters"], name)
+}
+
+#[test]
+fn depth_anything_key_tree_of_the_tiny_config_matches_the_fixture_file() {
+    let fixture = Manifest::load().fixture(FIXTURE);
+    let cfg = tiny_config(&fixture);
+    let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device()).into_iter().collect();
+    let file = fixture.json["files"]["weights"].as_str().expect("weights");
+    let checkpoint = Checkpoint::open(&fixture.dir.join(file)).expect("open");
+    let theirs: KeyTree = checkpoint.tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
+    let d = diff(&ours, &theirs);
+    assert!(d.is_empty(), "tiny config vs fixture weights:\n{d}");
+}
+
+fn write_safetensors(path: &Path, tensors: &BTreeMap<String, (Vec<usize>, Vec<f32>)>) {
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, (s, v))| (k.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect(), s.clone()))
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
+        .iter()
+        .map(|(k, b, s)| {
+            (k.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("view"))
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None, path).expect("write safetensors");
+}
+
+#[test]
+fn depth_anything_bad_checkpoints_are_reported_with_every_problem() {
+    let fixture = Manifest::load().fixture(FIXTURE);
+    let cfg = tiny_config(&fixture);
+    let file = fixture.json["files"]["weights"].as_str().expect("weights");
+    let good = Checkpoint::open(&fixture.dir.join(file)).expect("open");
+    let mut tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)> = good
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), (t.shape.clone(), t.values.clone())))
+        .collect();
+    tensors.remove("depth_head.scratch.output_conv1.bias");
+    let qkv = tensors.remove("pretrained.blocks.1.attn.qkv.weight").expect("qkv");
+    tensors.insert("pretrained.blocks.1.attn.qkv.weight".into(), (vec![qkv.0[0] / 3, qkv.0[1] * 3], qkv.1));
+    tensors.insert("depth_head.resize_layers.2.weight".into(), (vec![1], vec![0.0]));
+    let dir = std::env::temp_dir().join(format!("deltavla-bad-ckpt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let path = dir.join("bad.safetensors");
+    write_safetensors(&path, &tensors);
+    let bad = Checkpoint::open(&path).expect("readable");
+    let err = DepthAnythingV2::from_checkpoint(&bad, &cfg, &device()).expect_err("must not load");
+    let text = err.to_string();
+    assert!(matches!(err, WeightError::Mismatch { .. }), "{text}");
+    for needle in [
+        "bad.safetensors",
+        "1 missing, 1 mis-shaped, 1 unexpected",
+        "missing:    depth_head.scratch.output_conv1.bias",
+        "mis-shaped: pretrained.blocks.1.attn.qkv.weight: model expects [96, 32], file has [32, 96]",
+        "unexpected: depth_head.resize_layers.2.weight [1]",
+    ] {
+        assert!(text.contains(needle), "error lacks '{needle}':\n{text}");
+    }
+    // Not a checkpoint at all: a clear read error naming the file, for both formats.
+    let junk_pth = dir.join("junk.pth");
+    std::fs::write(&junk_pth, b"definitely not a zip or a pickle").expect("write");
+    let err = Checkpoint::open(&junk_pth).expect_err("junk .pth");
+    assert!(err.to_string().contains("junk.pth"), "{err}");
+    let junk_st = dir.join("junk.safetensors");
+    std::fs::write(&junk_st, b"\x05\x00\x00\x00\x00\x00\x00\x00{bad}").expect("write");
+    let err = Checkpoint::open(&junk_st).expect_err("junk safetensors");
+    assert!(err.to_string().contains("junk.safetensors"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,205 @@
+//! The depth stage.
+//!
+//! Parity: the stage's whole path — u8 RGB frame → preprocessing kernel → Burn Depth-Anything V2 → bilinear
+//! (align_corners) back to the frame size — against the reference `infer_image` on the fixture pictures
+//! (`depth_anything_v2_preprocess`, reduced model `depth_anything_v2_tiny`), on both kernel engines. The model
+//! is described to the stage by `depth_anything_v2.json`, the file a user writes for a reduced model.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::{assert_close, shared_gpu};
+use deltavla_kernels::{Engine, FrameBatch};
+use deltavla_pipeline::stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};
+use serde_json::{json, Value};
+
+/// A weights directory holding the fixture's reduced model and its description.
+pub fn tiny_weights_dir(name: &str, input_size: usize) -> PathBuf {
+    let manifest = Manifest::load();
+    let tiny = manifest.fixture("depth_anything_v2_tiny");
+    let dir = std::env::temp_dir().join(format!("deltavla-depth-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let weights = tiny.json["files"]["weights_pth"].as_str().expect("weights_pth");
+    std::fs::copy(tiny.dir.join(weights), dir.join(weights)).expect("copy weights");
+    std::fs::write(dir.join(CUSTOM_CONFIG_FILE), description(&tiny, weights, input_size).to_string())
+        .expect("write description");
+    dir
+}
+
+fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
+    let config = tiny.config().as_object().expect("config");
+    let find = |prefix: &str| {
+        config
+            .iter()
+            .find(|(k, _)| k.starts_with(prefix))
+            .map(|(_, v)| v.clone())
+            .expect("config section")
+    };
+    let vit = find("pretrained");
+    let head = find("depth_head");
+    json!({
+        "weights": weights,
+        "embed_dim": vit["embed_dim"],
+        "depth": vit["depth"],
+        "num_heads": vit["num_heads"],
+        "native_grid": as_usize(&vit["img_size"], "img_size") / as_usize(&vit["patch_size"], "patch_size"),
+        "features": head["features"],
+        "out_channels": head["out_channels"],
+        "intermediate_layer_idx": config["intermediate_layer_idx"],
+        "input_size": input_size,
+        "random_test_weights": true,
+    })
+}
+
+fn check(engine: Engine<'_>, case: &str) {
+    let manifest = Manifest::load();
+    let fixture = manifest.fixture("depth_anything_v2_preprocess");
+    let cases = fixture.config()["cases"].as_array().expect("cases");
+    let spec = cases.iter().find(|c| c["name"] == case).expect("case");
+    let input_size = as_usize(&spec["input_size"], "input_size");
+    let engine_label = if matches!(engine, Engine::CpuReference) { "cpu" } else { "wgpu" };
+    let dir = tiny_weights_dir(&format!("{case}-{engine_label}"), input_size);
+    let stage = DepthStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)")
+        .expect("load")
+        .expect("weights found");
+    assert!(stage.random_test_weights());
+    let io = fixture.tensors("io");
+    let image = io.u8(&format!("{case}_image_rgb_u8"));
+    let (h, w) = (image.shape[0], image.shape[1]);
+    let batch = FrameBatch::new("depth parity", 1, h, w, &image.data).expect("batch");
+    let depth = stage.depth_of(engine, &batch).expect("depth");
+    let name = format!("{case}_depth_original_res");
+    let expected = io.f32(&name);
+    assert_eq!(expected.shape, vec![h, w]);
+    assert_close(&format!("{} {name}", engine.name()), &depth, &expected.data, fixture.tolerance(&name));
+    let _ = std::fs::remove_dir_all(Path::new(&dir));
+}
+
+#[test]
+fn depth_stage_parity_infer_image_up_cpu_reference() {
+    check(Engine::CpuReference, "up");
+}
+
+#[test]
+fn depth_stage_parity_infer_image_down_cpu_reference() {
+    check(Engine::CpuReference, "down");
+}
+
+#[test]
+fn depth_stage_parity_infer_image_up_wgpu() {
+    check(Engine::Wgpu(shared_gpu()), "up");
+}
+
+#[test]
+fn depth_stage_parity_infer_image_down_wgpu() {
+    check(Engine::Wgpu(shared_gpu()), "down");
+}
+
+/// `prep run --weights DIR` with the reduced model: a depth column of f16 frames at the camera's size,
+/// marked as random test weights in the shard metadata and the card; reruns are no-ops and the bytes do not
+/// depend on --jobs; without weights the card says the stage was skipped and why.
+#[test]
+fn prep_run_with_depth_weights_writes_a_marked_depth_column() {
+    use arrow_array::{Array, FixedSizeListArray};
+    let weights = tiny_weights_dir("e2e", 70);
+    let root = common::fresh_dir("depth-e2e");
+    let run = |out: &Path, jobs: &str| {
+        let output = common::run_prep(&[
+            "run", "--dataset", "libero", "--engine", "cpu", "--quiet", "--jobs", jobs,
+            "--weights", weights.to_str().unwrap(), "--out", out.to_str().unwrap(),
+        ]);
+        assert!(output.status.success(), "prep failed:\n{}", common::text(&output.stderr));
+        (common::text(&output.stdout), common::text(&output.stderr))
+    };
+    let (a, b) = (root.join("a"), root.join("b"));
+    let (_, stderr) = run(&a, "1");
+    assert!(stderr.contains("RANDOM TEST WEIGHTS"), "no warning:\n{stderr}");
+    run(&b, "3");
+    assert_eq!(common::outputs(&a), common::outputs(&b), "outputs depend on --jobs");
+    let (stdout, _) = run(&a, "2");
+    assert!(stdout.contains("up to date"), "{stdout}");
+
+    let shard = std::fs::read_dir(a.join("shards")).unwrap().flatten().next().unwrap().path();
+    let file = std::fs::File::open(&shard).unwrap();
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
+    let metadata = builder.schema().metadata().clone();
+    let columns: Value = serde_json::from_str(&metadata["deltavla.label_columns"]).unwrap();
+    let depth_meta = &columns["depth"];
+    assert_eq!(depth_meta["element"], "f16", "{depth_meta}");
+    assert_eq!(depth_meta["shape_per_frame"], json!([128, 128]));
+    assert!(depth_meta["meaning"].as_str().unwrap().contains("RANDOM TEST WEIGHTS"), "{depth_meta}");
+    assert_eq!(depth_meta["provenance"]["licence"], "random test weights, not a label");
+    assert_eq!(depth_meta["provenance"]["weights_sha256"].as_str().unwrap().len(), 64);
+    let batch = builder.build().unwrap().next().unwrap().unwrap();
+    let depth = batch.column_by_name("depth").unwrap();
+    let list = depth.as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+    assert_eq!(list.value_length(), 128 * 128);
+    let values = list.values().as_any().downcast_ref::<arrow_array::Float16Array>().unwrap();
+    let finite = (0..values.len()).all(|i| values.value(i).to_f32().is_finite());
+    let positive = (0..values.len()).filter(|&i| values.value(i).to_f32() > 0.0).count();
+    assert!(finite, "non-finite depth");
+    assert!(positive > 0 && positive < values.len(), "depth is constant: {positive} of {} positive", values.len());
+
+    let card: Value = serde_json::from_slice(&std::fs::read(a.join("data-card.json")).unwrap()).unwrap();
+    let stages = card["stages"].as_array().unwrap();
+    let depth_stage = stages.iter().find(|s| s["name"] == "depth").unwrap();
+    assert_eq!(depth_stage["status"], "ran", "{depth_stage}");
+    assert_eq!(depth_stage["params"]["random_test_weights"], true);
+    let markdown = std::fs::read_to_string(a.join("data-card.md")).unwrap();
+    assert!(markdown.contains("random test weights, not a label"), "card does not say so");
+
+    // An empty weights directory: the stage is skipped and the card says why.
+    let empty = root.join("no-weights");
+    std::fs::create_dir_all(&empty).unwrap();
+    let c = root.join("c");
+    let output = common::run_prep(&[
+        "run", "--dataset", "libero", "--engine", "cpu", "--quiet",
+        "--weights", empty.to_str().unwrap(), "--out", c.to_str().unwrap(),
+    ]);
+    assert!(output.status.success());
+    let card: Value = serde_json::from_slice(&std::fs::read(c.join("data-card.json")).unwrap()).unwrap();
+    let depth_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "depth").unwrap().clone();
+    assert_eq!(depth_stage["status"], "skipped");
+    assert!(depth_stage["reason"].as_str().unwrap().contains("no Depth-Anything V2 weights"), "{depth_stage}");
+    let _ = std::fs::remove_dir_all(&root);
+    let _ = std::fs::remove_dir_all(&weights);
+}
+
+/// `prep infer depth` writes a colour-mapped PNG of the image's size; a corrupt official checkpoint is
+/// refused with an error naming it.
+#[test]
+fn prep_infer_depth_writes_a_png_and_rejects_a_corrupt_checkpoint() {
+    let weights = tiny_weights_dir("infer", 70);
+    let root = common::fresh_dir("depth-infer");
+    let fixture = Manifest::load().fixture("depth_anything_v2_preprocess");
+    let image = fixture.tensors("io").u8("up_image_rgb_u8");
+    let (h, w) = (image.shape[0] as u32, image.shape[1] as u32);
+    let input = root.join("in.png");
+    image::save_buffer(&input, &image.data, w, h, image::ExtendedColorType::Rgb8).unwrap();
+    let out = root.join("depth.png");
+    let output = common::run_prep(&[
+        "infer", "depth", "--weights", weights.to_str().unwrap(),
+        "--image", input.to_str().unwrap(), "--out", out.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", common::text(&output.stderr));
+    let written = image::open(&out).unwrap().to_rgb8();
+    assert_eq!((written.width(), written.height()), (w, h));
+    let distinct: std::collections::BTreeSet<[u8; 3]> = written.pixels().map(|p| p.0).collect();
+    assert!(distinct.len() > 16, "the depth image is nearly flat ({} colours)", distinct.len());
+
+    let corrupt = root.join("depth_anything_v2_vits.pth");
+    std::fs::write(&corrupt, b"PK\x03\x04 truncated").unwrap();
+    let output = common::run_prep(&[
+        "infer", "depth", "--weights", corrupt.to_str().unwrap(),
+        "--image", input.to_str().unwrap(), "--out", root.join("x.png").to_str().unwrap(),
+    ]);
+    assert!(!output.status.success());
+    let stderr = common::text(&output.stderr);
+    assert!(stderr.contains("depth_anything_v2_vits.pth"), "{stderr}");
+    assert!(!root.join("x.png").exists());
+    let _ = std::fs::remove_dir_all(&root);
+    let _ = std::fs::remove_dir_all(&weights);
+}
