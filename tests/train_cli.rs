@@ -268,3 +268,56 @@ fn manifests_and_shards_are_checked_before_training() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `model.geometry_backbone` puts the frozen DINOv2 of a Depth-Anything V2 checkpoint under the geometry
+/// encoder (here the fixtures' reduced model with random test weights): all stages train, the run says which
+/// encoder it uses and warns about the test weights, and the result differs from the linear patch embedding;
+/// an image size that is not a multiple of 14 is refused before training.
+#[test]
+fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encoder() {
+    let weights = common::tiny_weights_dir("train-backbone", 70);
+    let dir = fresh_dir("train-backbone");
+    let with_backbone = |sub: &str, image_size: usize, backbone: bool| {
+        let path = manifest_in(&dir.join(sub), shards(), "");
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text = text
+            .replace("image_size = 32", &format!("image_size = {image_size}"))
+            .replace("patch = 8", "patch = 7")
+            .replace("pwke_steps = 24", "pwke_steps = 6")
+            .replace("lwvq_steps = 24", "lwvq_steps = 6")
+            .replace("policy_steps = 24", "policy_steps = 6");
+        if backbone {
+            text = text.replace(
+                "[model]\n",
+                &format!("[model]\ngeometry_backbone = \"{}\"\n", weights.display()),
+            );
+        }
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let out = train(&with_backbone("dino", 28, true), false);
+    let stderr = text(&out.stderr);
+    assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
+    assert!(stderr.contains("frozen DINOv2"), "{stderr}");
+    assert!(stderr.contains("RANDOM TEST WEIGHTS"), "{stderr}");
+    let dino = metrics(&dir.join("dino"));
+    assert_eq!(dino.len(), 18);
+    assert!(dino.iter().all(|l| l["terms"]["loss"].as_f64().unwrap().is_finite()));
+
+    let out = train(&with_backbone("plain", 28, false), false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let plain = metrics(&dir.join("plain"));
+    let pwke = |lines: &[serde_json::Value]| -> Vec<f64> {
+        lines
+            .iter()
+            .filter(|l| l["stage"] == "pwke")
+            .map(|l| l["terms"]["loss"].as_f64().unwrap())
+            .collect()
+    };
+    assert_ne!(pwke(&dino), pwke(&plain), "the backbone changed nothing");
+
+    let out = train(&with_backbone("bad-size", 35, true), false);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("multiple of 14"), "{}", text(&out.stderr));
+    let _ = std::fs::remove_dir_all(&weights);
+}

@@ -177,6 +177,10 @@ impl DinoV2 {
         self.blocks.len()
     }
 
+    pub fn patch(&self) -> usize {
+        self.patch
+    }
+
     /// The position embedding for a `grid_h`×`grid_w` patch grid, `[1, 1 + grid_h·grid_w, C]` (row 0 belongs
     /// to the class token). Unchanged at the native square grid; otherwise bicubic with scale factors
     /// `((grid + offset) / native)`, exactly as DINOv2's `interpolate_pos_encoding`.

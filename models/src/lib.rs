@@ -8,8 +8,10 @@ pub mod depth_anything;
 pub mod dinov2;
 pub mod dpt_head;
 pub mod layers;
+pub mod locate;
 pub mod resample;
 pub mod weights;
 
 pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
+pub use locate::{load_depth_anything, LocatedDepthModel};
 pub use weights::{Checkpoint, WeightError, WeightSource};

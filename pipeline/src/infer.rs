@@ -22,13 +22,7 @@ pub struct DepthImage {
 /// directory as `prep run --weights` takes) and writes a colour-mapped PNG to `out` (near = bright).
 pub fn infer_depth(weights: &Path, image: &Path, out: &Path) -> Result<DepthImage> {
     let device = burn::tensor::Device::flex();
-    let stage = if weights.is_dir() {
-        DepthStage::from_weights_dir(weights, device, "burn-flex (CPU)")?.ok_or_else(|| {
-            PipelineError::input(weights, None, "holds no Depth-Anything V2 weights")
-        })?
-    } else {
-        DepthStage::from_file(weights, device, "burn-flex (CPU)")?
-    };
+    let stage = DepthStage::from_file(weights, device, "burn-flex (CPU)")?;
     let decoded = image::open(image)
         .map_err(|e| PipelineError::input(image, None, format!("cannot decode the image: {e}")))?
         .to_rgb8();

@@ -6,6 +6,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_pipeline::stages::depth::CUSTOM_CONFIG_FILE;
+use serde_json::{json, Value};
+
 pub fn prep() -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_prep"));
     command.env_remove("DELTAVLA_DEVICE");
@@ -95,3 +99,43 @@ pub fn python_with(modules: &[&str]) -> Option<&'static str> {
     );
     None
 }
+
+/// A weights directory holding the fixture's reduced model and its description.
+pub fn tiny_weights_dir(name: &str, input_size: usize) -> PathBuf {
+    let manifest = Manifest::load();
+    let tiny = manifest.fixture("depth_anything_v2_tiny");
+    let dir = std::env::temp_dir().join(format!("deltavla-depth-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let weights = tiny.json["files"]["weights_pth"].as_str().expect("weights_pth");
+    std::fs::copy(tiny.dir.join(weights), dir.join(weights)).expect("copy weights");
+    std::fs::write(dir.join(CUSTOM_CONFIG_FILE), description(&tiny, weights, input_size).to_string())
+        .expect("write description");
+    dir
+}
+
+fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
+    let config = tiny.config().as_object().expect("config");
+    let find = |prefix: &str| {
+        config
+            .iter()
+            .find(|(k, _)| k.starts_with(prefix))
+            .map(|(_, v)| v.clone())
+            .expect("config section")
+    };
+    let vit = find("pretrained");
+    let head = find("depth_head");
+    json!({
+        "weights": weights,
+        "embed_dim": vit["embed_dim"],
+        "depth": vit["depth"],
+        "num_heads": vit["num_heads"],
+        "native_grid": as_usize(&vit["img_size"], "img_size") / as_usize(&vit["patch_size"], "patch_size"),
+        "features": head["features"],
+        "out_channels": head["out_channels"],
+        "intermediate_layer_idx": config["intermediate_layer_idx"],
+        "input_size": input_size,
+        "random_test_weights": true,
+    })
+}
+

@@ -42,6 +42,9 @@ pub struct DataConfig {
     pub image_size: usize,
 }
 
+/// DINOv2's patch size (a geometry backbone sees `image_size / 14` patches per side).
+pub const DINOV2_PATCH: usize = 14;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
@@ -55,6 +58,10 @@ pub struct ModelConfig {
     pub codebook_dim: usize,
     pub variation_tokens: usize,
     pub policy_depth: usize,
+    /// A Depth-Anything V2 checkpoint (file, or a weights directory as `prep run --weights` takes) whose
+    /// DINOv2 encoder, frozen, gives the geometry encoder its patch tokens instead of a linear patch
+    /// embedding. `data.image_size` must then be a multiple of 14.
+    pub geometry_backbone: Option<PathBuf>,
 }
 
 impl Default for ModelConfig {
@@ -71,6 +78,7 @@ impl Default for ModelConfig {
             codebook_dim: 32,
             variation_tokens: 4,
             policy_depth: 2,
+            geometry_backbone: None,
         }
     }
 }
@@ -250,6 +258,7 @@ impl Manifest {
         manifest.data.shards = manifest.data.shards.iter().map(resolve).collect();
         manifest.output.checkpoint_dir = resolve(&manifest.output.checkpoint_dir);
         manifest.output.log_dir = resolve(&manifest.output.log_dir);
+        manifest.model.geometry_backbone = manifest.model.geometry_backbone.as_ref().map(resolve);
         manifest.check(path)?;
         Ok(manifest)
     }
@@ -277,6 +286,12 @@ impl Manifest {
             return fail(format!(
                 "data.image_size {} is not a multiple of model.patch {}",
                 self.data.image_size, self.model.patch
+            ));
+        }
+        if self.model.geometry_backbone.is_some() && self.data.image_size % DINOV2_PATCH != 0 {
+            return fail(format!(
+                "model.geometry_backbone needs data.image_size to be a multiple of {DINOV2_PATCH}, got {}",
+                self.data.image_size
             ));
         }
         if !(0.0..=0.5).contains(&self.ablation.prior_noise) {

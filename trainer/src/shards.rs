@@ -136,7 +136,7 @@ fn random_test_columns(label_columns: Option<&String>) -> Vec<String> {
         .as_object()
         .map(|o| {
             o.iter()
-                .filter(|(_, c)| c["provenance"]["licence"] == "random test weights, not a label")
+                .filter(|(_, c)| c["provenance"]["licence"] == deltavla_models::locate::RANDOM_TEST_WEIGHTS)
                 .map(|(name, _)| name.clone())
                 .collect()
         })

@@ -18,7 +18,8 @@ use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
 use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
 use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
 use crate::model::policy::Policy;
-use crate::model::pwke::{Pwke, WorldKnowledge};
+use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
+use deltavla_models::dinov2::DinoV2;
 use crate::shards::{LabelsPresent, TrainEpisode};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,6 +62,8 @@ struct Context {
     labels: LabelsPresent,
     action_dim: usize,
     mask_cells: usize,
+    /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
+    geometry_backbone: Option<DinoV2>,
 }
 
 fn device_for(backend: Backend) -> Device {
@@ -162,6 +165,9 @@ impl Context {
             &m.ablation,
             m.data.image_size,
             self.mask_cells,
+            self.geometry_backbone
+                .as_ref()
+                .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),
             &self.device,
         )
     }
@@ -249,8 +255,30 @@ pub fn train(
             "train: warning: shard column '{column}' was made with RANDOM TEST WEIGHTS; it is not a label"
         );
     }
+    let device = device_for(manifest.train.backend).autodiff();
+    let geometry_backbone = match &manifest.model.geometry_backbone {
+        Some(path) => {
+            let located = deltavla_models::load_depth_anything(path, &device)
+                .map_err(|e| TrainError::shards(path, e.to_string()))?
+                .ok_or_else(|| TrainError::shards(path, "holds no Depth-Anything V2 weights"))?;
+            eprintln!(
+                "train: geometry encoder on the frozen DINOv2 of {} ({}, {} blocks, width {}; licence {})",
+                located.file_name,
+                located.config.encoder_name,
+                located.config.encoder.depth,
+                located.config.encoder.dim,
+                located.licence
+            );
+            if located.random_test_weights {
+                eprintln!("train: warning: the geometry backbone has RANDOM TEST WEIGHTS");
+            }
+            Some(located.model.encoder().clone())
+        }
+        None => None,
+    };
     let context = Context {
-        device: device_for(manifest.train.backend).autodiff(),
+        device,
+        geometry_backbone,
         train: Arc::new(Dataset::new(
             train_episodes.to_vec(),
             gap,

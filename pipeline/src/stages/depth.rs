@@ -10,16 +10,14 @@
 //! described by `depth_anything_v2.json` in the same directory; if that file says `random_test_weights`,
 //! the column is marked "random test weights, not a label" everywhere it is recorded.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Mutex;
 
 use burn::prelude::*;
 use deltavla_kernels::preprocess::DepthAnythingPreprocess;
 use deltavla_kernels::FrameBatch;
-use deltavla_models::dinov2::DinoV2Config;
-use deltavla_models::dpt_head::DptHeadConfig;
 use deltavla_models::resample::bilinear_align_corners;
-use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2};
+use deltavla_models::{load_depth_anything, DepthAnythingConfig, DepthAnythingV2, LocatedDepthModel};
 use serde_json::json;
 
 use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
@@ -28,27 +26,7 @@ use crate::error::{PipelineError, Result};
 
 pub const DEPTH: &str = "depth";
 
-/// Official checkpoint sizes, smallest first (the first one present is used).
-const OFFICIAL_SIZES: [&str; 3] = ["vits", "vitb", "vitl"];
-/// The optional description of a reduced model in the weights directory.
-pub const CUSTOM_CONFIG_FILE: &str = "depth_anything_v2.json";
-
-/// A reduced model's description (`depth_anything_v2.json`).
-#[derive(Debug, Clone, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CustomConfig {
-    weights: String,
-    embed_dim: usize,
-    depth: usize,
-    num_heads: usize,
-    native_grid: usize,
-    features: usize,
-    out_channels: [usize; 4],
-    intermediate_layer_idx: [usize; 4],
-    input_size: usize,
-    #[serde(default)]
-    random_test_weights: bool,
-}
+pub use deltavla_models::locate::CUSTOM_CONFIG_FILE;
 
 pub struct DepthStage {
     model: Mutex<DepthAnythingV2>,
@@ -66,76 +44,32 @@ pub struct DepthStage {
 impl DepthStage {
     /// Finds and loads the model in `dir`; `Ok(None)` when the directory holds no Depth-Anything weights.
     pub fn from_weights_dir(dir: &Path, device: Device, device_name: &str) -> Result<Option<DepthStage>> {
-        let custom_path = dir.join(CUSTOM_CONFIG_FILE);
-        if custom_path.is_file() {
-            return Self::from_custom(&custom_path, dir, device, device_name).map(Some);
-        }
-        match find_official(dir) {
-            Some(path) => Self::from_file(&path, device, device_name).map(Some),
-            None => Ok(None),
-        }
+        let located = load_depth_anything(dir, &device)
+            .map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
+        Ok(located.map(|l| DepthStage::new(l, device, device_name)))
     }
 
     /// Loads one official checkpoint file (size detected from its shapes).
     pub fn from_file(path: &Path, device: Device, device_name: &str) -> Result<DepthStage> {
-        let fail = |e: deltavla_models::WeightError| PipelineError::input(path, None, e.to_string());
-        let checkpoint = Checkpoint::open(path).map_err(fail)?;
-        let config = DepthAnythingConfig::detect(&checkpoint).map_err(fail)?;
-        let model = DepthAnythingV2::from_checkpoint(&checkpoint, &config, &device).map_err(fail)?;
-        Ok(DepthStage {
-            model: Mutex::new(model),
-            licence: config.weights_licence().to_string(),
-            config,
-            device,
-            device_name: device_name.to_string(),
-            weights_file: file_name(path),
-            weights_sha256: checkpoint.sha256,
-            input_size: 518,
-            batch: 4,
-            random_test_weights: false,
-        })
+        let located = load_depth_anything(path, &device)
+            .map_err(|e| PipelineError::input(path, None, e.to_string()))?
+            .ok_or_else(|| PipelineError::input(path, None, "holds no Depth-Anything V2 weights"))?;
+        Ok(DepthStage::new(located, device, device_name))
     }
 
-    fn from_custom(config_path: &Path, dir: &Path, device: Device, device_name: &str) -> Result<DepthStage> {
-        let text = std::fs::read_to_string(config_path).map_err(|e| PipelineError::io(config_path, e))?;
-        let custom: CustomConfig = serde_json::from_str(&text)
-            .map_err(|e| PipelineError::input(config_path, None, format!("not a valid model description: {e}")))?;
-        let path = dir.join(&custom.weights);
-        let config = DepthAnythingConfig {
-            encoder_name: "custom".into(),
-            encoder: DinoV2Config {
-                dim: custom.embed_dim,
-                depth: custom.depth,
-                heads: custom.num_heads,
-                native_grid: custom.native_grid,
-                ..DinoV2Config::vits()
-            },
-            head: DptHeadConfig {
-                in_channels: custom.embed_dim,
-                features: custom.features,
-                out_channels: custom.out_channels,
-            },
-            taps: custom.intermediate_layer_idx,
-        };
-        let fail = |e: deltavla_models::WeightError| PipelineError::input(&path, None, e.to_string());
-        let checkpoint = Checkpoint::open(&path).map_err(fail)?;
-        let model = DepthAnythingV2::from_checkpoint(&checkpoint, &config, &device).map_err(fail)?;
-        Ok(DepthStage {
-            model: Mutex::new(model),
-            licence: if custom.random_test_weights {
-                "random test weights, not a label".into()
-            } else {
-                "unknown (reduced model given by depth_anything_v2.json)".into()
-            },
-            config,
+    fn new(located: LocatedDepthModel, device: Device, device_name: &str) -> DepthStage {
+        DepthStage {
+            model: Mutex::new(located.model),
+            config: located.config,
             device,
             device_name: device_name.to_string(),
-            weights_file: custom.weights.clone(),
-            weights_sha256: checkpoint.sha256,
-            input_size: custom.input_size,
+            weights_file: located.file_name,
+            weights_sha256: located.sha256,
+            licence: located.licence,
+            input_size: located.input_size,
             batch: 4,
-            random_test_weights: custom.random_test_weights,
-        })
+            random_test_weights: located.random_test_weights,
+        }
     }
 
     pub fn producer(&self) -> String {
@@ -204,22 +138,6 @@ impl DepthStage {
             },
         }]
     }
-}
-
-fn file_name(path: &Path) -> String {
-    path.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
-}
-
-/// The first official checkpoint present in `dir`, `.pth` before `.safetensors`.
-fn find_official(dir: &Path) -> Option<PathBuf> {
-    OFFICIAL_SIZES.iter().find_map(|size| {
-        ["pth", "safetensors"]
-            .iter()
-            .map(|ext| dir.join(format!("depth_anything_v2_{size}.{ext}")))
-            .find(|p| p.is_file())
-    })
 }
 
 impl Stage for DepthStage {

@@ -12,14 +12,60 @@ use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
+use deltavla_models::dinov2::DinoV2;
+
 use super::block::{attention_bias, ExpertBlock};
 use crate::loader::VOCAB;
 use crate::manifest::{AblationConfig, ModelConfig};
+
+/// A frozen pretrained encoder that replaces the linear patch embedding: its last layer's patch tokens,
+/// projected to the model width.
+#[derive(Module, Debug)]
+pub struct Backbone {
+    encoder: DinoV2,
+    project: Linear,
+}
+
+/// ImageNet mean/std, the normalisation DINOv2 was trained with (images arrive in [0, 1]).
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+impl Backbone {
+    pub fn new(encoder: DinoV2, dim: usize, device: &Device) -> Backbone {
+        Backbone {
+            project: LinearConfig::new(encoder.dim(), dim).init(device),
+            encoder: encoder.no_grad(),
+        }
+    }
+
+    pub fn patch(&self) -> usize {
+        self.encoder.patch()
+    }
+
+    /// `[B, 3, S, S]` in [0, 1] → `[B, (S/14)², D]`.
+    fn forward(&self, images: Tensor<4>) -> Tensor<3> {
+        let device = images.device();
+        let channel = |v: [f32; 3]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), &device);
+        let normalised = (images - channel(IMAGENET_MEAN)) / channel(IMAGENET_STD);
+        let last = self.encoder.depth() - 1;
+        let tokens = self
+            .encoder
+            .intermediate_layers(normalised, &[last])
+            .into_iter()
+            .next()
+            .map(|layer| layer.patches);
+        match tokens {
+            Some(t) => self.project.forward(t.detach()),
+            None => unreachable!("intermediate_layers returns one entry per tap"),
+        }
+    }
+}
 
 /// One ViT encoder with region and world tokens.
 #[derive(Module, Debug)]
 pub struct PwkeEncoder {
     patch: Linear,
+    backbone: Option<Backbone>,
     position: Param<Tensor<2>>,
     region: Param<Tensor<2>>,
     world: Param<Tensor<2>>,
@@ -45,9 +91,11 @@ impl PwkeEncoder {
         model: &ModelConfig,
         ablation: &AblationConfig,
         image_size: usize,
+        backbone: Option<Backbone>,
         device: &Device,
     ) -> Self {
-        let patches = (image_size / model.patch).pow(2);
+        let patch_size = backbone.as_ref().map_or(model.patch, Backbone::patch);
+        let patches = (image_size / patch_size).pow(2);
         let (r, w) = (model.region_tokens, model.world_tokens);
         let s = patches + r + w;
         // Groups: observation, region, world. Region → world is the one forbidden pair (unless ablated).
@@ -75,7 +123,8 @@ impl PwkeEncoder {
                 .map(|_| ExpertBlock::new(model.dim, model.heads, 2, device))
                 .collect(),
             norm: LayerNormConfig::new(model.dim).init(device),
-            patch_size: model.patch,
+            backbone,
+            patch_size,
             image_size,
             allowed,
             region_count: r,
@@ -92,12 +141,18 @@ impl PwkeEncoder {
         let [b, _, _, _] = images.dims();
         let (p, n) = (self.patch_size, self.image_size / self.patch_size);
         let device = images.device();
-        let patches = images
-            .reshape([b, 3, n, p, n, p])
-            .permute([0, 2, 4, 1, 3, 5])
-            .reshape([b, n * n, 3 * p * p]);
         let dim = self.position.val().dims()[1];
-        let obs = self.patch.forward(patches) + self.position.val().unsqueeze::<3>();
+        let embedded = match &self.backbone {
+            Some(backbone) => backbone.forward(images),
+            None => {
+                let patches = images
+                    .reshape([b, 3, n, p, n, p])
+                    .permute([0, 2, 4, 1, 3, 5])
+                    .reshape([b, n * n, 3 * p * p]);
+                self.patch.forward(patches)
+            }
+        };
+        let obs = embedded + self.position.val().unsqueeze::<3>();
         let region = self
             .region
             .val()
@@ -188,11 +243,12 @@ impl Pwke {
         ablation: &AblationConfig,
         image_size: usize,
         mask_cells: usize,
+        geometry_backbone: Option<Backbone>,
         device: &Device,
     ) -> Self {
         Pwke {
-            semantic: PwkeEncoder::new(model, ablation, image_size, device),
-            geometry: PwkeEncoder::new(model, ablation, image_size, device),
+            semantic: PwkeEncoder::new(model, ablation, image_size, None, device),
+            geometry: PwkeEncoder::new(model, ablation, image_size, geometry_backbone, device),
             instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
             film: LinearConfig::new(model.dim, 2 * model.dim).init(device),
             motion_decoder: LinearConfig::new(model.dim, mask_cells.max(1)).init(device),
