@@ -321,3 +321,33 @@ fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encode
     assert!(text(&out.stderr).contains("multiple of 14"), "{}", text(&out.stderr));
     let _ = std::fs::remove_dir_all(&weights);
 }
+
+/// `train.backend = "wgpu"`: every stage trains on Burn's wgpu backend (llvmpipe in CI), with finite losses,
+/// and the eval runs there too.
+#[test]
+fn training_runs_on_the_wgpu_backend() {
+    let dir = fresh_dir("train-wgpu");
+    let path = manifest_in(&dir, shards(), "");
+    let text_in = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("seed = 3\n", "seed = 3\nbackend = \"wgpu\"\n")
+        .replace("pwke_steps = 24", "pwke_steps = 3")
+        .replace("lwvq_steps = 24", "lwvq_steps = 3")
+        .replace("policy_steps = 24", "policy_steps = 3");
+    std::fs::write(&path, text_in).unwrap();
+    let out = train_command(&path, false)
+        .env("BURN_DEVICE", "wgpu")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    let lines = metrics(&dir);
+    assert_eq!(lines.len(), 9);
+    for line in &lines {
+        let loss = line["terms"]["loss"].as_f64().unwrap_or(f64::NAN);
+        assert!(loss.is_finite(), "{line}");
+        assert!(line["grad_norm"].as_f64().unwrap_or(f64::NAN).is_finite(), "{line}");
+    }
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("logs/eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["action_l1_per_dim"].as_array().unwrap().len(), 7);
+}

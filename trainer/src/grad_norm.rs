@@ -6,6 +6,8 @@ use burn::module::{ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 
+use crate::reduce::sum_all;
+
 struct SquaredNorm<'a> {
     grads: &'a GradientsParams,
     sum: f64,
@@ -14,7 +16,7 @@ struct SquaredNorm<'a> {
 impl ModuleVisitor for SquaredNorm<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(grad) = self.grads.get::<D>(param.id) {
-            self.sum += f64::from(grad.powi_scalar(2).sum().into_scalar::<f32>());
+            self.sum += f64::from(sum_all(grad.powi_scalar(2)).into_scalar::<f32>());
         }
     }
 }

@@ -8,6 +8,7 @@ pub mod loader;
 pub mod manifest;
 pub mod model;
 pub mod plot;
+pub mod reduce;
 pub mod shards;
 pub mod tokenizer;
 pub mod train;

@@ -14,6 +14,7 @@ use serde_json::json;
 use crate::checkpoint::{self, CheckpointState};
 use crate::error::{Result, TrainError};
 use crate::grad_norm::clip_global_norm;
+use crate::reduce::mean_all;
 use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
 use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
 use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
@@ -460,10 +461,10 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                         TensorData::new(target, [batch.size, cells]),
                         &device,
                     );
-                    (m.decode_motion(&knowledge) - target).powi_scalar(2).mean()
+                    mean_all((m.decode_motion(&knowledge) - target).powi_scalar(2))
                 } else {
                     // No prior labels: keep the graph alive with a zero loss on the tokens.
-                    knowledge.region.clone().mean().mul_scalar(0.0)
+                    mean_all(knowledge.region.clone()).mul_scalar(0.0)
                 };
                 terms.insert("l_cur_motion".into(), json!(scalar(&loss)));
                 terms.insert("loss".into(), json!(scalar(&loss)));
@@ -527,10 +528,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                     ),
                     &device,
                 );
-                let l_act = (actions - target_actions).abs().mean();
-                let l_var = (variation - Tensor::from_inner(targets))
-                    .powi_scalar(2)
-                    .mean();
+                let l_act = mean_all((actions - target_actions).abs());
+                let l_var = mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2));
                 let loss = l_act.clone() + l_var.clone().mul_scalar(f64::from(t.lambda_var));
                 terms.insert("l_act".into(), json!(scalar(&l_act)));
                 terms.insert("l_var".into(), json!(scalar(&l_var)));

@@ -13,6 +13,7 @@ use burn::prelude::*;
 
 use super::pwke::WorldKnowledge;
 use crate::manifest::{AblationConfig, ModelConfig};
+use crate::reduce::mean_all;
 
 pub const BETA: f64 = 0.25;
 pub const MODALITIES: [&str; 3] = ["region", "semantic", "depth"];
@@ -120,8 +121,8 @@ impl Lwvq {
             .map(|i| i as u32)
             .collect();
         let q = codebook.select(0, indices_tensor).reshape([b, v, c]);
-        let codebook_loss = (z.clone().detach() - q.clone()).powi_scalar(2).mean();
-        let commitment = (z.clone() - q.clone().detach()).powi_scalar(2).mean();
+        let codebook_loss = mean_all((z.clone().detach() - q.clone()).powi_scalar(2));
+        let commitment = mean_all((z.clone() - q.clone().detach()).powi_scalar(2));
         let straight_through = z.clone() + (q - z).detach();
         (straight_through, indices, codebook_loss, commitment)
     }
@@ -139,7 +140,7 @@ impl Lwvq {
         ));
         let target = mean_tokens(Self::parts(later)[m]);
         VqTerms {
-            reconstruction: (predicted - target).powi_scalar(2).mean(),
+            reconstruction: mean_all((predicted - target).powi_scalar(2)),
             codebook,
             commitment,
             indices,
