@@ -281,6 +281,23 @@ impl<'a> WeightSource<'a> {
         }
     }
 
+    /// A tensor that must be present with `shape` but that the model does not use (BatchNorm's
+    /// `num_batches_tracked`): checked and counted as used, not loaded.
+    pub fn unused(&mut self, key: &str, shape: &[usize]) {
+        self.requested.push((key.to_string(), shape.to_vec()));
+        let Some(checkpoint) = self.checkpoint else {
+            return;
+        };
+        match checkpoint.tensors.get(key) {
+            None => self.missing.push(key.to_string()),
+            Some(found) if found.shape != shape => {
+                self.misshaped
+                    .push((key.to_string(), shape.to_vec(), found.shape.clone()));
+            }
+            Some(_) => {}
+        }
+    }
+
     pub fn param<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Param<Tensor<D>> {
         Param::from_tensor(self.tensor(key, shape))
     }
