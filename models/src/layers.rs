@@ -60,6 +60,33 @@ impl LayerNorm {
     }
 }
 
+/// SAM's `LayerNorm2d`: normalises each position of `[B, C, H, W]` over its channels.
+#[derive(Module, Debug)]
+pub struct LayerNorm2d {
+    weight: Param<Tensor<1>>,
+    bias: Param<Tensor<1>>,
+    eps: f64,
+}
+
+impl LayerNorm2d {
+    pub fn load(ws: &mut WeightSource, prefix: &str, channels: usize, eps: f64) -> LayerNorm2d {
+        LayerNorm2d {
+            weight: ws.param(&key(prefix, "weight"), [channels]),
+            bias: ws.param(&key(prefix, "bias"), [channels]),
+            eps,
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [_, c, _, _] = x.dims();
+        let mean = x.clone().mean_dim(1);
+        let centred = x - mean;
+        let var = centred.clone().powi_scalar(2).mean_dim(1);
+        let normed = centred / (var + self.eps).sqrt();
+        normed * self.weight.val().reshape([1, c, 1, 1]) + self.bias.val().reshape([1, c, 1, 1])
+    }
+}
+
 /// `nn.Conv2d` (square kernel, symmetric padding, no dilation).
 #[derive(Module, Debug)]
 pub struct Conv2d {

@@ -11,7 +11,7 @@ use burn::module::Param;
 use burn::prelude::*;
 use burn::tensor::activation::{gelu, softmax};
 
-use crate::layers::{Conv2d, ConvShape, LayerNorm, Linear};
+use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -208,31 +208,6 @@ impl Block {
     }
 }
 
-/// `LayerNorm2d`: normalises each position over channels of `[B, C, H, W]`.
-#[derive(Module, Debug)]
-struct LayerNorm2d {
-    weight: Param<Tensor<1>>,
-    bias: Param<Tensor<1>>,
-}
-
-impl LayerNorm2d {
-    fn load(ws: &mut WeightSource, prefix: &str, channels: usize) -> LayerNorm2d {
-        LayerNorm2d {
-            weight: ws.param(&key(prefix, "weight"), [channels]),
-            bias: ws.param(&key(prefix, "bias"), [channels]),
-        }
-    }
-
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let [_, c, _, _] = x.dims();
-        let mean = x.clone().mean_dim(1);
-        let centred = x - mean;
-        let var = centred.clone().powi_scalar(2).mean_dim(1);
-        let normed = centred / (var + EPS).sqrt();
-        normed * self.weight.val().reshape([1, c, 1, 1]) + self.bias.val().reshape([1, c, 1, 1])
-    }
-}
-
 /// Intermediate tensors the parity tests compare.
 #[derive(Debug, Clone)]
 pub struct SamVitTrace {
@@ -250,9 +225,15 @@ pub struct SamVit {
     neck_norm1: LayerNorm2d,
     neck_conv2: Conv2d,
     neck_norm2: LayerNorm2d,
+    out_chans: usize,
 }
 
 impl SamVit {
+    /// Channels of the output embedding.
+    pub fn out_chans(&self) -> usize {
+        self.out_chans
+    }
+
     /// Builds the encoder from the tensors under `prefix` (`image_encoder` in SAM checkpoints).
     pub fn load(ws: &mut WeightSource, prefix: &str, cfg: &SamVitConfig) -> SamVit {
         let (c, g, o) = (cfg.dim, cfg.grid(), cfg.out_chans);
@@ -270,9 +251,10 @@ impl SamVit {
                 })
                 .collect(),
             neck_conv1: Conv2d::load(ws, &key(prefix, "neck.0"), ConvShape::same(c, o, 1).no_bias()),
-            neck_norm1: LayerNorm2d::load(ws, &key(prefix, "neck.1"), o),
+            neck_norm1: LayerNorm2d::load(ws, &key(prefix, "neck.1"), o, EPS),
             neck_conv2: Conv2d::load(ws, &key(prefix, "neck.2"), ConvShape::same(o, o, 3).no_bias()),
-            neck_norm2: LayerNorm2d::load(ws, &key(prefix, "neck.3"), o),
+            neck_norm2: LayerNorm2d::load(ws, &key(prefix, "neck.3"), o, EPS),
+            out_chans: o,
         }
     }
 

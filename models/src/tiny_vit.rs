@@ -12,7 +12,7 @@ use burn::module::Param;
 use burn::prelude::*;
 use burn::tensor::activation::{gelu, softmax};
 
-use crate::layers::{Conv2d, ConvShape, LayerNorm, Linear};
+use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -270,31 +270,6 @@ impl TinyVitBlock {
     }
 }
 
-/// `LayerNorm2d` of the neck.
-#[derive(Module, Debug)]
-struct LayerNorm2d {
-    weight: Param<Tensor<1>>,
-    bias: Param<Tensor<1>>,
-}
-
-impl LayerNorm2d {
-    fn load(ws: &mut WeightSource, prefix: &str, channels: usize) -> LayerNorm2d {
-        LayerNorm2d {
-            weight: ws.param(&key(prefix, "weight"), [channels]),
-            bias: ws.param(&key(prefix, "bias"), [channels]),
-        }
-    }
-
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let [_, c, _, _] = x.dims();
-        let mean = x.clone().mean_dim(1);
-        let centred = x - mean;
-        let var = centred.clone().powi_scalar(2).mean_dim(1);
-        let normed = centred / (var + NECK_EPS).sqrt();
-        normed * self.weight.val().reshape([1, c, 1, 1]) + self.bias.val().reshape([1, c, 1, 1])
-    }
-}
-
 /// Intermediate tensors the parity tests compare.
 #[derive(Debug, Clone)]
 pub struct TinyVitTrace {
@@ -316,9 +291,15 @@ pub struct TinyVit {
     neck_conv2: Conv2d,
     neck_norm2: LayerNorm2d,
     img_size: usize,
+    neck: usize,
 }
 
 impl TinyVit {
+    /// Channels of the output embedding.
+    pub fn out_chans(&self) -> usize {
+        self.neck
+    }
+
     pub fn load(ws: &mut WeightSource, prefix: &str, cfg: &TinyVitConfig) -> TinyVit {
         let d = cfg.embed_dims;
         let p = |name: &str| key(prefix, name);
@@ -348,10 +329,11 @@ impl TinyVit {
             stages,
             merges,
             neck_conv1: Conv2d::load(ws, &p("neck.0"), ConvShape::same(d[3], cfg.neck, 1).no_bias()),
-            neck_norm1: LayerNorm2d::load(ws, &p("neck.1"), cfg.neck),
+            neck_norm1: LayerNorm2d::load(ws, &p("neck.1"), cfg.neck, NECK_EPS),
             neck_conv2: Conv2d::load(ws, &p("neck.2"), ConvShape::same(cfg.neck, cfg.neck, 3).no_bias()),
-            neck_norm2: LayerNorm2d::load(ws, &p("neck.3"), cfg.neck),
+            neck_norm2: LayerNorm2d::load(ws, &p("neck.3"), cfg.neck, NECK_EPS),
             img_size: cfg.img_size,
+            neck: cfg.neck,
         }
     }
 

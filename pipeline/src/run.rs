@@ -24,6 +24,7 @@ use crate::shards::{Provenance, ShardInput, ShardLayout, SCHEMA_VERSION};
 use crate::sources::{self, EpisodeRef, Source};
 use crate::stages::motion::{MotionParams, MotionStage, PointTracker, MASK, VISIBLE};
 use crate::stages::depth::DepthStage;
+use crate::stages::semantics::SemanticsStage;
 use crate::stages::unavailable_stages;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -123,22 +124,38 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             eprintln!("prep: warning: the depth column comes from RANDOM TEST WEIGHTS and is not a label");
         }
     }
-    let model_stages: Vec<(&dyn Stage, Provenance)> = depth
-        .iter()
-        .map(|d| {
-            (
-                d as &dyn Stage,
-                Provenance {
-                    stage: d.name().to_string(),
-                    stage_version: d.version(),
-                    producer: d.producer(),
-                    weights_sha256: d.weights_sha256(),
-                    licence: d.licence().to_string(),
-                    params: d.params(),
-                },
-            )
-        })
-        .collect();
+    let semantics = match &options.weights {
+        Some(dir) => {
+            let (device, device_name) = model_device(gpu.as_ref());
+            SemanticsStage::from_weights_dir(dir, device, &device_name)?
+        }
+        None => None,
+    };
+    if let Some(semantics) = &semantics {
+        eprintln!(
+            "prep: semantics stage: {} ({} bytes per frame before compression)",
+            semantics.producer(),
+            semantics.bytes_per_frame()
+        );
+        if semantics.random_test_weights() {
+            eprintln!("prep: warning: the semantics column comes from RANDOM TEST WEIGHTS and is not a label");
+        }
+    }
+    let provenance_of = |stage: &dyn Stage, producer: String, licence: &str| Provenance {
+        stage: stage.name().to_string(),
+        stage_version: stage.version(),
+        producer,
+        weights_sha256: stage.weights_sha256(),
+        licence: licence.to_string(),
+        params: stage.params(),
+    };
+    let mut model_stages: Vec<(&dyn Stage, Provenance)> = Vec::new();
+    if let Some(d) = &depth {
+        model_stages.push((d, provenance_of(d, d.producer(), d.licence())));
+    }
+    if let Some(s) = &semantics {
+        model_stages.push((s, provenance_of(s, s.producer(), s.licence())));
+    }
     let model_stage_refs: Vec<&dyn Stage> = model_stages.iter().map(|(s, _)| *s).collect();
     let shards = shard_count(refs.len(), options.episodes_per_shard);
     let mut assignment: Vec<Vec<(u32, usize, EpisodeRef)>> = vec![Vec::new(); shards];
@@ -351,7 +368,7 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             reason: None,
         });
     }
-    for skipped in unavailable_stages(options.weights.as_deref(), depth.is_some()) {
+    for skipped in unavailable_stages(options.weights.as_deref(), depth.is_some(), semantics.is_some()) {
         eprintln!("prep: stage {} skipped: {}", skipped.name, skipped.reason);
         stages.push(StageRecord {
             name: skipped.name.into(),

@@ -139,3 +139,33 @@ fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
     })
 }
 
+
+/// Adds the fixtures' reduced SAM encoder (`vit`: `sam_vit_tiny`, `tinyvit`: `mobilesam_tinyvit_tiny`; random
+/// test weights) and its `sam_encoder.json` description to `dir`.
+pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
+    let manifest = Manifest::load();
+    let name = if kind == "vit" { "sam_vit_tiny" } else { "mobilesam_tinyvit_tiny" };
+    let fixture = manifest.fixture(name);
+    let weights = fixture.json["files"]["weights"].as_str().expect("weights");
+    std::fs::copy(fixture.dir.join(weights), dir.join(weights)).expect("copy weights");
+    let args = &fixture.config()["args"];
+    let description = if kind == "vit" {
+        json!({
+            "kind": "vit", "weights": weights, "img_size": args["img_size"], "embed_dim": args["embed_dim"],
+            "depth": args["depth"], "num_heads": args["num_heads"], "window_size": args["window_size"],
+            "global_attn_indexes": args["global_attn_indexes"], "out_chans": args["out_chans"],
+            "random_test_weights": true,
+        })
+    } else {
+        let neck: usize = fixture.config()["neck"].as_str().expect("neck")
+            .split("Conv2d(").nth(1).and_then(|r| r.split(',').nth(1)).and_then(|n| n.trim().parse().ok())
+            .expect("neck width");
+        json!({
+            "kind": "tinyvit", "weights": weights, "img_size": args["img_size"], "embed_dims": args["embed_dims"],
+            "depths": args["depths"], "num_heads": args["num_heads"], "window_sizes": args["window_sizes"],
+            "neck": neck, "random_test_weights": true,
+        })
+    };
+    std::fs::write(dir.join(deltavla_pipeline::stages::semantics::SAM_CONFIG_FILE), description.to_string())
+        .expect("write description");
+}

@@ -17,12 +17,13 @@ use burn::prelude::*;
 use deltavla_kernels::preprocess::DepthAnythingPreprocess;
 use deltavla_kernels::FrameBatch;
 use deltavla_models::resample::bilinear_align_corners;
-use deltavla_models::{load_depth_anything, DepthAnythingConfig, DepthAnythingV2, LocatedDepthModel};
+use deltavla_models::{load_depth_anything, DepthAnythingV2, LocatedDepthModel};
 use serde_json::json;
 
 use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
+use crate::stages::model_label::{main_camera_frames, run_in_batches, WeightsOrigin};
 
 pub const DEPTH: &str = "depth";
 
@@ -30,15 +31,10 @@ pub use deltavla_models::locate::CUSTOM_CONFIG_FILE;
 
 pub struct DepthStage {
     model: Mutex<DepthAnythingV2>,
-    config: DepthAnythingConfig,
     device: Device,
-    device_name: String,
-    weights_file: String,
-    weights_sha256: String,
-    licence: String,
+    origin: WeightsOrigin,
     input_size: usize,
     batch: usize,
-    random_test_weights: bool,
 }
 
 impl DepthStage {
@@ -59,36 +55,31 @@ impl DepthStage {
 
     fn new(located: LocatedDepthModel, device: Device, device_name: &str) -> DepthStage {
         DepthStage {
+            origin: WeightsOrigin {
+                model: format!("Depth-Anything V2 {}", located.config.encoder_name),
+                file: located.file_name,
+                sha256: located.sha256,
+                licence: located.licence,
+                random_test_weights: located.random_test_weights,
+                device_name: device_name.to_string(),
+            },
             model: Mutex::new(located.model),
-            config: located.config,
             device,
-            device_name: device_name.to_string(),
-            weights_file: located.file_name,
-            weights_sha256: located.sha256,
-            licence: located.licence,
             input_size: located.input_size,
             batch: 4,
-            random_test_weights: located.random_test_weights,
         }
     }
 
     pub fn producer(&self) -> String {
-        let mut producer = format!(
-            "Depth-Anything V2 {} (deltavla Burn port), weights {}",
-            self.config.encoder_name, self.weights_file
-        );
-        if self.random_test_weights {
-            producer.push_str(" — random test weights, not a label");
-        }
-        producer
+        self.origin.producer()
     }
 
     pub fn licence(&self) -> &str {
-        &self.licence
+        &self.origin.licence
     }
 
     pub fn random_test_weights(&self) -> bool {
-        self.random_test_weights
+        self.origin.random_test_weights
     }
 
     /// Depth `[frames, H, W]` of a batch of RGB frames at their own resolution.
@@ -103,25 +94,11 @@ impl DepthStage {
             .model
             .lock()
             .map_err(|_| PipelineError::Other("depth model lock poisoned".into()))?;
-        let per_frame = planes.channels * planes.height * planes.width;
-        let mut out = Vec::with_capacity(planes.frames * height * width);
-        for start in (0..planes.frames).step_by(self.batch.max(1)) {
-            let n = self.batch.min(planes.frames - start);
-            let chunk = planes.data[start * per_frame..(start + n) * per_frame].to_vec();
-            let x = Tensor::<4>::from_data(
-                TensorData::new(chunk, [n, planes.channels, planes.height, planes.width]),
-                &self.device,
-            );
+        run_in_batches(planes, self.batch, &self.device, |x| {
             let depth = model.forward(x);
-            let [_, h, w] = depth.dims();
-            let resized = bilinear_align_corners(depth.reshape([n, 1, h, w]), height, width);
-            let values = resized
-                .into_data()
-                .try_into_vec::<f32>()
-                .map_err(|e| PipelineError::Other(format!("depth readback: {e:?}")))?;
-            out.extend(values);
-        }
-        Ok(out)
+            let [n, h, w] = depth.dims();
+            bilinear_align_corners(depth.reshape([n, 1, h, w]), height, width)
+        })
     }
 }
 
@@ -131,7 +108,7 @@ impl DepthStage {
             name: DEPTH,
             element: Element::F16,
             shape: vec![height, width],
-            meaning: if self.random_test_weights {
+            meaning: if self.origin.random_test_weights {
                 "RANDOM TEST WEIGHTS, NOT A LABEL: output of a Depth-Anything V2 network with random weights"
             } else {
                 "Depth-Anything V2 relative inverse depth of the main camera at the frame's resolution (larger = nearer)"
@@ -151,20 +128,20 @@ impl Stage for DepthStage {
 
     fn params(&self) -> serde_json::Value {
         json!({
-            "model": format!("Depth-Anything V2 {}", self.config.encoder_name),
+            "model": self.origin.model,
             "camera": MAIN_CAMERA,
             "input_size": self.input_size,
             "resize": "short side to input_size, sides multiples of 14, OpenCV cubic (preprocessing kernel)",
             "normalisation": "ImageNet mean/std",
             "output": "relative inverse depth (ReLU of the DPT head), bilinear align_corners=True back to the frame size",
             "storage": "f16",
-            "model_device": self.device_name,
-            "random_test_weights": self.random_test_weights,
+            "model_device": self.origin.device_name,
+            "random_test_weights": self.origin.random_test_weights,
         })
     }
 
     fn weights_sha256(&self) -> Option<String> {
-        Some(self.weights_sha256.clone())
+        Some(self.origin.sha256.clone())
     }
 
     fn inputs(&self) -> Vec<&'static str> {
@@ -184,19 +161,10 @@ impl Stage for DepthStage {
     }
 
     fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput> {
-        let camera = episode.camera(MAIN_CAMERA).ok_or_else(|| {
-            PipelineError::input(&episode.source_path, Some(&episode.key), "no main camera")
-        })?;
-        let batch = FrameBatch::new(
-            "depth",
-            episode.frames,
-            camera.height,
-            camera.width,
-            &camera.pixels,
-        )?;
+        let batch = main_camera_frames(episode, "depth")?;
         let depth = self.depth_of(context.engine, &batch)?;
         let mut output = StageOutput::default();
-        output.push_f16(DEPTH, vec![episode.frames, camera.height, camera.width], &depth);
+        output.push_f16(DEPTH, vec![episode.frames, batch.height, batch.width], &depth);
         Ok(output)
     }
 }

@@ -1,8 +1,10 @@
-//! The label stages. Motion runs on every input; depth needs Depth-Anything V2 weights (`--weights DIR`);
-//! semantics needs the SAM port, which is not in this build yet.
+//! The label stages. Motion runs on every input; depth needs Depth-Anything V2 weights and semantics SAM or
+//! MobileSAM weights (`--weights DIR`).
 
 pub mod depth;
+pub mod model_label;
 pub mod motion;
+pub mod semantics;
 
 /// A stage of the plan that did not run, and why; recorded in the data card.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -12,16 +14,7 @@ pub struct SkippedStage {
 }
 
 /// The model-label stages that will not run, and why.
-pub fn unavailable_stages(weights: Option<&std::path::Path>, depth_ran: bool) -> Vec<SkippedStage> {
-    let why = |model: &str| {
-        match weights {
-        None => format!("no --weights given; {model} labels also need the {model} port, which is not in this build yet"),
-        Some(dir) => format!(
-            "the {model} port is not in this build yet, so weights in {} were not used",
-            dir.display()
-        ),
-    }
-    };
+pub fn unavailable_stages(weights: Option<&std::path::Path>, depth_ran: bool, semantics_ran: bool) -> Vec<SkippedStage> {
     let mut skipped = Vec::new();
     if !depth_ran {
         skipped.push(SkippedStage {
@@ -36,9 +29,18 @@ pub fn unavailable_stages(weights: Option<&std::path::Path>, depth_ran: bool) ->
             },
         });
     }
-    skipped.push(SkippedStage {
-        name: "semantics",
-        reason: why("SAM image encoder"),
-    });
+    if !semantics_ran {
+        skipped.push(SkippedStage {
+            name: "semantics",
+            reason: match weights {
+                None => "no --weights given (SAM needs sam_vit_b_01ec64.pth, sam_vit_l_0b3195.pth, sam_vit_h_4b8939.pth or mobile_sam.pt)".to_string(),
+                Some(dir) => format!(
+                    "no SAM weights in {} (looked for sam_vit_b_01ec64/sam_vit_l_0b3195/sam_vit_h_4b8939.pth, mobile_sam.pt, their .safetensors, or {})",
+                    dir.display(),
+                    semantics::SAM_CONFIG_FILE
+                ),
+            },
+        });
+    }
     skipped
 }

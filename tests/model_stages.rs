@@ -1,4 +1,4 @@
-//! The depth stage.
+//! The model-label stages (depth, semantics).
 //!
 //! Parity: the stage's whole path — u8 RGB frame → preprocessing kernel → Burn Depth-Anything V2 → bilinear
 //! (align_corners) back to the frame size — against the reference `infer_image` on the fixture pictures
@@ -64,9 +64,10 @@ fn depth_stage_parity_infer_image_down_wgpu() {
 /// marked as random test weights in the shard metadata and the card; reruns are no-ops and the bytes do not
 /// depend on --jobs; without weights the card says the stage was skipped and why.
 #[test]
-fn prep_run_with_depth_weights_writes_a_marked_depth_column() {
+fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     use arrow_array::{Array, FixedSizeListArray};
     let weights = tiny_weights_dir("e2e", 70);
+    common::add_tiny_sam_weights(&weights, "vit");
     let root = common::fresh_dir("depth-e2e");
     let run = |out: &Path, jobs: &str| {
         let output = common::run_prep(&[
@@ -105,11 +106,26 @@ fn prep_run_with_depth_weights_writes_a_marked_depth_column() {
     assert!(finite, "non-finite depth");
     assert!(positive > 0 && positive < values.len(), "depth is constant: {positive} of {} positive", values.len());
 
+    let semantics_meta = &columns["semantics"];
+    assert_eq!(semantics_meta["element"], "f16", "{semantics_meta}");
+    // The reduced encoder: 16 channels on an 8×8 grid, pooled 4×4.
+    assert_eq!(semantics_meta["shape_per_frame"], json!([16, 2, 2]));
+    assert_eq!(semantics_meta["provenance"]["licence"], "random test weights, not a label");
+    let semantics = batch.column_by_name("semantics").unwrap();
+    let list = semantics.as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+    assert_eq!(list.value_length(), 64);
+    let values = list.values().as_any().downcast_ref::<arrow_array::Float16Array>().unwrap();
+    let distinct: std::collections::BTreeSet<u16> = (0..values.len()).map(|i| values.value(i).to_bits()).collect();
+    assert!(distinct.len() > 32, "semantic features are nearly constant");
+
     let card: Value = serde_json::from_slice(&std::fs::read(a.join("data-card.json")).unwrap()).unwrap();
     let stages = card["stages"].as_array().unwrap();
     let depth_stage = stages.iter().find(|s| s["name"] == "depth").unwrap();
     assert_eq!(depth_stage["status"], "ran", "{depth_stage}");
     assert_eq!(depth_stage["params"]["random_test_weights"], true);
+    let semantics_stage = stages.iter().find(|s| s["name"] == "semantics").unwrap();
+    assert_eq!(semantics_stage["status"], "ran", "{semantics_stage}");
+    assert_eq!(semantics_stage["params"]["pool"], 4);
     let markdown = std::fs::read_to_string(a.join("data-card.md")).unwrap();
     assert!(markdown.contains("random test weights, not a label"), "card does not say so");
 
@@ -126,6 +142,9 @@ fn prep_run_with_depth_weights_writes_a_marked_depth_column() {
     let depth_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "depth").unwrap().clone();
     assert_eq!(depth_stage["status"], "skipped");
     assert!(depth_stage["reason"].as_str().unwrap().contains("no Depth-Anything V2 weights"), "{depth_stage}");
+    let semantics_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "semantics").unwrap().clone();
+    assert_eq!(semantics_stage["status"], "skipped");
+    assert!(semantics_stage["reason"].as_str().unwrap().contains("no SAM weights"), "{semantics_stage}");
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&weights);
 }
@@ -164,4 +183,27 @@ fn prep_infer_depth_writes_a_png_and_rejects_a_corrupt_checkpoint() {
     assert!(!root.join("x.png").exists());
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&weights);
+}
+
+/// MobileSAM's TinyViT, described by `sam_encoder.json`, drives the semantics stage on both kernel engines:
+/// pooled features of the right shape, identical from the two preprocessing engines (the SAM resize is
+/// bit-exact), and different for different frames.
+#[test]
+fn semantics_stage_runs_tinyvit_on_both_engines() {
+    use deltavla_pipeline::stages::semantics::SemanticsStage;
+    let dir = common::fresh_dir("semantics-tinyvit");
+    common::add_tiny_sam_weights(&dir, "tinyvit");
+    let stage = SemanticsStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)")
+        .expect("load")
+        .expect("weights found");
+    assert!(stage.random_test_weights());
+    let frames = deltavla_kernels::testing::synthetic_frames(2, 96, 128, 5);
+    let batch = FrameBatch::new("semantics test", 2, 96, 128, &frames).unwrap();
+    let cpu = stage.features_of(Engine::CpuReference, &batch).unwrap();
+    let gpu = stage.features_of(Engine::Wgpu(shared_gpu()), &batch).unwrap();
+    assert_eq!(cpu.len(), 2 * 16 * 2 * 2);
+    assert_close("tinyvit features, wgpu vs cpu preprocessing", &gpu, &cpu, deltavla_kernels::testing::Tolerance { max_abs: 1e-4, max_rel: 1e-4 });
+    assert_ne!(cpu[..64], cpu[64..], "two different frames gave the same features");
+    assert!(cpu.iter().all(|v| v.is_finite()));
+    let _ = std::fs::remove_dir_all(&dir);
 }

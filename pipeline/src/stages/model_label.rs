@@ -1,0 +1,71 @@
+//! What the model-label stages (depth, semantics) share: where their weights came from, the main camera's
+//! frames as a kernel batch, and running a Burn model over preprocessed planes a few frames at a time.
+
+use burn::prelude::*;
+use deltavla_kernels::{FrameBatch, PlanarBatch};
+
+use crate::episode::{Episode, MAIN_CAMERA};
+use crate::error::{PipelineError, Result};
+
+/// Where a stage's weights came from, for provenance.
+#[derive(Debug, Clone)]
+pub struct WeightsOrigin {
+    /// e.g. "Depth-Anything V2 vits", "SAM image encoder vit_b".
+    pub model: String,
+    pub file: String,
+    pub sha256: String,
+    pub licence: String,
+    pub random_test_weights: bool,
+    /// The Burn device the model runs on, as recorded in the stage parameters.
+    pub device_name: String,
+}
+
+impl WeightsOrigin {
+    /// The producer recorded for the stage's columns.
+    pub fn producer(&self) -> String {
+        let mut producer = format!("{} (deltavla Burn port), weights {}", self.model, self.file);
+        if self.random_test_weights {
+            producer.push_str(" — random test weights, not a label");
+        }
+        producer
+    }
+}
+
+/// The episode's main-camera frames as one kernel batch.
+pub fn main_camera_frames<'a>(episode: &'a Episode, stage: &str) -> Result<FrameBatch<'a>> {
+    let camera = episode.camera(MAIN_CAMERA).ok_or_else(|| {
+        PipelineError::input(&episode.source_path, Some(&episode.key), "no main camera")
+    })?;
+    Ok(FrameBatch::new(
+        stage,
+        episode.frames,
+        camera.height,
+        camera.width,
+        &camera.pixels,
+    )?)
+}
+
+/// Runs `model` on `[frames, C, H, W]` planes `batch` frames at a time; returns every output, flattened.
+pub fn run_in_batches(
+    planes: &PlanarBatch,
+    batch: usize,
+    device: &Device,
+    model: impl Fn(Tensor<4>) -> Tensor<4>,
+) -> Result<Vec<f32>> {
+    let per_frame = planes.channels * planes.height * planes.width;
+    let mut out = Vec::new();
+    for start in (0..planes.frames).step_by(batch.max(1)) {
+        let n = batch.max(1).min(planes.frames - start);
+        let chunk = planes.data[start * per_frame..(start + n) * per_frame].to_vec();
+        let x = Tensor::<4>::from_data(
+            TensorData::new(chunk, [n, planes.channels, planes.height, planes.width]),
+            device,
+        );
+        let values = model(x)
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| PipelineError::Other(format!("model output readback: {e:?}")))?;
+        out.extend(values);
+    }
+    Ok(out)
+}

@@ -1,0 +1,170 @@
+//! The semantics stage: SAM image-encoder features of the main camera's frames.
+//!
+//! Frames go through the SAM preprocessing kernel (ResizeLongestSide with Pillow's bilinear, SAM mean/std,
+//! zero pad to the encoder's square input), the Burn port of the encoder (SAM ViT-B/L/H or MobileSAM's
+//! TinyViT), then `pool`×`pool` average pooling: [256, 64, 64] → [256, 16, 16] for the official models,
+//! stored as f16 per frame.
+//!
+//! Weights are found in `--weights DIR` under their official names (`sam_vit_b_01ec64.pth`,
+//! `sam_vit_l_0b3195.pth`, `sam_vit_h_4b8939.pth`, `mobile_sam.pt`, or `.safetensors` with the same stem; the
+//! first present in that order is used). A reduced encoder (for tests) is described by `sam_encoder.json`.
+
+use std::path::Path;
+use std::sync::Mutex;
+
+use burn::prelude::*;
+use deltavla_kernels::preprocess::SamPreprocess;
+use deltavla_kernels::FrameBatch;
+use deltavla_models::{load_sam_encoder, LocatedSamEncoder, SamEncoder};
+use serde_json::json;
+
+use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
+use crate::episode::{Episode, MAIN_CAMERA};
+use crate::error::{PipelineError, Result};
+use crate::stages::model_label::{main_camera_frames, run_in_batches, WeightsOrigin};
+
+pub const SEMANTICS: &str = "semantics";
+pub use deltavla_models::locate::SAM_CONFIG_FILE;
+
+/// Average-pooling factor applied to the encoder's output grid (DreamVLA-style 64 → 16).
+pub const DEFAULT_POOL: usize = 4;
+
+pub struct SemanticsStage {
+    encoder: Mutex<SamEncoder>,
+    device: Device,
+    origin: WeightsOrigin,
+    img_size: usize,
+    pool: usize,
+    batch: usize,
+    /// Channels and pooled sides of the stored features.
+    shape: [usize; 3],
+}
+
+impl SemanticsStage {
+    /// Finds and loads the encoder in `dir`; `Ok(None)` when the directory holds no SAM weights.
+    pub fn from_weights_dir(dir: &Path, device: Device, device_name: &str) -> Result<Option<SemanticsStage>> {
+        let located = load_sam_encoder(dir, &device).map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
+        located.map(|l| SemanticsStage::new(l, device, device_name)).transpose()
+    }
+
+    fn new(located: LocatedSamEncoder, device: Device, device_name: &str) -> Result<SemanticsStage> {
+        let pool = DEFAULT_POOL;
+        let grid = located.img_size / 16;
+        if grid % pool != 0 {
+            return Err(PipelineError::Other(format!(
+                "the encoder's {grid}×{grid} output grid is not divisible by the pooling factor {pool}"
+            )));
+        }
+        let channels = located.encoder.out_chans();
+        Ok(SemanticsStage {
+            origin: WeightsOrigin {
+                model: format!("SAM image encoder {}", located.name),
+                file: located.file_name,
+                sha256: located.sha256,
+                licence: located.licence,
+                random_test_weights: located.random_test_weights,
+                device_name: device_name.to_string(),
+            },
+            encoder: Mutex::new(located.encoder),
+            device,
+            img_size: located.img_size,
+            pool,
+            batch: 2,
+            shape: [channels, grid / pool, grid / pool],
+        })
+    }
+
+    pub fn producer(&self) -> String {
+        self.origin.producer()
+    }
+
+    pub fn licence(&self) -> &str {
+        &self.origin.licence
+    }
+
+    pub fn random_test_weights(&self) -> bool {
+        self.origin.random_test_weights
+    }
+
+    /// Bytes one frame's features take in the shard before compression.
+    pub fn bytes_per_frame(&self) -> usize {
+        self.shape.iter().product::<usize>() * 2
+    }
+
+    /// Pooled features `[frames, C, G, G]` (flattened) of a batch of RGB frames.
+    pub fn features_of(&self, engine: deltavla_kernels::Engine<'_>, batch: &FrameBatch<'_>) -> Result<Vec<f32>> {
+        let prepared = SamPreprocess::with_target_length(self.img_size).run(engine, batch)?;
+        let planes = &prepared.tensor;
+        let encoder = self
+            .encoder
+            .lock()
+            .map_err(|_| PipelineError::Other("SAM encoder lock poisoned".into()))?;
+        let p = self.pool;
+        run_in_batches(planes, self.batch, &self.device, |x| {
+            let features = encoder.forward(x);
+            let [n, c, g, _] = features.dims();
+            // Non-overlapping p×p means, as a reshape: [n, c, g/p, p, g/p, p] averaged over both p axes.
+            features
+                .reshape([n, c, g / p, p, g / p, p])
+                .mean_dim(5)
+                .mean_dim(3)
+                .reshape([n, c, g / p, g / p])
+        })
+    }
+}
+
+impl Stage for SemanticsStage {
+    fn name(&self) -> &'static str {
+        "semantics"
+    }
+
+    fn version(&self) -> u32 {
+        1
+    }
+
+    fn params(&self) -> serde_json::Value {
+        json!({
+            "model": self.origin.model,
+            "camera": MAIN_CAMERA,
+            "input_size": self.img_size,
+            "resize": "ResizeLongestSide (Pillow bilinear, 8-bit), SAM pixel mean/std, zero pad (preprocessing kernel)",
+            "pool": self.pool,
+            "pooling": "average",
+            "storage": "f16",
+            "shape": self.shape,
+            "model_device": self.origin.device_name,
+            "random_test_weights": self.origin.random_test_weights,
+        })
+    }
+
+    fn weights_sha256(&self) -> Option<String> {
+        Some(self.origin.sha256.clone())
+    }
+
+    fn inputs(&self) -> Vec<&'static str> {
+        vec!["observation.images.agentview"]
+    }
+
+    fn columns(&self) -> Vec<ColumnSpec> {
+        vec![ColumnSpec {
+            name: SEMANTICS,
+            element: Element::F16,
+            shape: self.shape.to_vec(),
+            meaning: if self.origin.random_test_weights {
+                "RANDOM TEST WEIGHTS, NOT A LABEL: output of a SAM image encoder with random weights"
+            } else {
+                "SAM image-encoder features of the main camera, average-pooled (channels × pooled grid)"
+            },
+        }]
+    }
+
+    fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput> {
+        let batch = main_camera_frames(episode, "semantics")?;
+        let features = self.features_of(context.engine, &batch)?;
+        let mut shape = vec![episode.frames];
+        shape.extend(self.shape);
+        let mut output = StageOutput::default();
+        output.push_f16(SEMANTICS, shape, &features);
+        Ok(output)
+    }
+}
