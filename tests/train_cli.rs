@@ -351,3 +351,43 @@ fn training_runs_on_the_wgpu_backend() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("logs/eval.json")).unwrap()).unwrap();
     assert_eq!(eval["action_l1_per_dim"].as_array().unwrap().len(), 7);
 }
+
+/// Shards with depth and semantic columns (made with the fixtures' random test weights): the PWKE depth and
+/// semantic decoders train on them (their L_cur terms are logged and fall over the stage), and `train` warns
+/// that the columns are not labels.
+#[test]
+fn depth_and_semantic_columns_train_their_pwke_decoders() {
+    let weights = common::tiny_weights_dir("train-labels", 70);
+    common::add_tiny_sam_weights(&weights, "vit");
+    let dir = fresh_dir("train-labels");
+    let shards_dir = dir.join("shards");
+    let made = run_prep(&[
+        "run", "--dataset", "libero", "--quiet", "--engine", "cpu",
+        "--weights", weights.to_str().unwrap(), "--out", shards_dir.to_str().unwrap(),
+    ]);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    let path = manifest_in(&dir.join("run"), &shards_dir, "");
+    let manifest_text = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("lwvq_steps = 24", "lwvq_steps = 2")
+        .replace("policy_steps = 24", "policy_steps = 2");
+    std::fs::write(&path, manifest_text).unwrap();
+    let out = train(&path, false);
+    let stderr = text(&out.stderr);
+    assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
+    for column in ["depth", "semantics"] {
+        assert!(
+            stderr.contains(&format!("shard column '{column}' was made with RANDOM TEST WEIGHTS")),
+            "no warning for {column}:\n{stderr}"
+        );
+    }
+    let lines: Vec<_> = metrics(&dir.join("run")).into_iter().filter(|l| l["stage"] == "pwke").collect();
+    assert_eq!(lines.len(), 24);
+    for term in ["l_cur_motion", "l_cur_depth", "l_cur_semantics"] {
+        let values: Vec<f64> = lines.iter().map(|l| l["terms"][term].as_f64().unwrap_or(f64::NAN)).collect();
+        assert!(values.iter().all(|v| v.is_finite()), "{term} missing or not finite: {values:?}");
+        let (early, late) = (values[..6].iter().sum::<f64>(), values[18..].iter().sum::<f64>());
+        assert!(late < early, "{term} should fall: {early} -> {late}");
+    }
+    let _ = std::fs::remove_dir_all(&weights);
+}

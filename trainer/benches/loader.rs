@@ -22,6 +22,9 @@ fn main() {
             motion_mask: Some(vec![0.0; frames * 196]),
             mask_cells: 14,
             motion_gap: Some(3),
+            depth: Some(vec![0.5; frames * 64]),
+            semantics: Some(vec![0.0; frames * 256]),
+            semantic_dim: 256,
         })
         .collect();
     let dataset = Arc::new(Dataset::new(episodes, 3, 8));

@@ -39,6 +39,9 @@ pub struct Batch {
     /// `size × cells²`, when the shards have motion masks.
     pub mask_t: Option<Vec<f32>>,
     pub mask_tn: Option<Vec<f32>>,
+    /// `size × DEPTH_CELLS²` and `size × semantic_dim` at t, when the shards have those labels.
+    pub depth_t: Option<Vec<f32>>,
+    pub semantics_t: Option<Vec<f32>>,
     pub position: LoaderPosition,
 }
 
@@ -119,8 +122,12 @@ impl Dataset {
             actions: Vec::with_capacity(refs.len() * self.chunk * dim),
             mask_t: has_mask.then(Vec::new),
             mask_tn: has_mask.then(Vec::new),
+            depth_t: first.depth.as_ref().map(|_| Vec::new()),
+            semantics_t: first.semantics.as_ref().map(|_| Vec::new()),
             position,
         };
+        let depth_n = crate::shards::DEPTH_CELLS * crate::shards::DEPTH_CELLS;
+        let semantic_n = first.semantic_dim;
         for r in refs {
             let ep = &self.episodes[r.episode];
             let tn = r.t + self.gap;
@@ -147,6 +154,12 @@ impl Dataset {
             ) {
                 mt.extend_from_slice(&mask[r.t * cells..(r.t + 1) * cells]);
                 mtn.extend_from_slice(&mask[tn * cells..(tn + 1) * cells]);
+            }
+            if let (Some(depth), Some(out)) = (&ep.depth, batch.depth_t.as_mut()) {
+                out.extend_from_slice(&depth[r.t * depth_n..(r.t + 1) * depth_n]);
+            }
+            if let (Some(semantics), Some(out)) = (&ep.semantics, batch.semantics_t.as_mut()) {
+                out.extend_from_slice(&semantics[r.t * semantic_n..(r.t + 1) * semantic_n]);
             }
         }
         batch
@@ -231,6 +244,9 @@ mod tests {
             motion_mask: Some(vec![0.0; frames * 4]),
             mask_cells: 2,
             motion_gap: Some(3),
+            depth: None,
+            semantics: None,
+            semantic_dim: 0,
         }
     }
 

@@ -48,6 +48,69 @@ pub struct TrainEpisode {
     pub mask_cells: usize,
     /// The motion gap the shards were labelled with (from `motion.target_frame_index`).
     pub motion_gap: Option<usize>,
+    /// Depth targets, `frames × DEPTH_CELLS²`: the relative inverse depth averaged over a `DEPTH_CELLS`²
+    /// grid and divided by the frame's largest cell (Depth-Anything's scale is arbitrary per frame).
+    pub depth: Option<Vec<f32>>,
+    /// Semantic targets, `frames × semantic_dim`: the SAM features averaged over their grid.
+    pub semantics: Option<Vec<f32>>,
+    pub semantic_dim: usize,
+}
+
+/// Side of the grid the depth labels are pooled to for the PWKE depth decoder.
+pub const DEPTH_CELLS: usize = 8;
+
+/// `[H, W]` depth → `DEPTH_CELLS`² cell means, scaled so the largest is 1 (all-zero frames stay 0).
+fn depth_targets(values: &[f32], height: usize, width: usize) -> Vec<f32> {
+    let n = DEPTH_CELLS;
+    let mut cells = vec![0f32; n * n];
+    for cy in 0..n {
+        let (y0, y1) = (cy * height / n, ((cy + 1) * height / n).max(cy * height / n + 1).min(height));
+        for cx in 0..n {
+            let (x0, x1) = (cx * width / n, ((cx + 1) * width / n).max(cx * width / n + 1).min(width));
+            let mut sum = 0f64;
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    sum += f64::from(values[y * width + x]);
+                }
+            }
+            cells[cy * n + cx] = (sum / ((y1 - y0) * (x1 - x0)).max(1) as f64) as f32;
+        }
+    }
+    let max = cells.iter().cloned().fold(0f32, f32::max);
+    if max > 0.0 {
+        cells.iter_mut().for_each(|v| *v /= max);
+    }
+    cells
+}
+
+/// `[C, G, G]` features → the `C` channel means.
+fn semantic_targets(values: &[f32], channels: usize) -> Vec<f32> {
+    let per_channel = values.len() / channels.max(1);
+    values
+        .chunks_exact(per_channel.max(1))
+        .map(|c| c.iter().sum::<f32>() / per_channel.max(1) as f32)
+        .collect()
+}
+
+/// A float16 list column as one f32 vector per row.
+fn f16_rows<'a>(
+    batch: &'a RecordBatch,
+    name: &str,
+    path: &Path,
+) -> Result<Option<(usize, &'a arrow_array::Float16Array)>> {
+    let Some(column) = batch.column_by_name(name) else {
+        return Ok(None);
+    };
+    let list = column
+        .as_any()
+        .downcast_ref::<FixedSizeListArray>()
+        .ok_or_else(|| TrainError::shards(path, format!("{name} is not a list column")))?;
+    let values = list
+        .values()
+        .as_any()
+        .downcast_ref::<arrow_array::Float16Array>()
+        .ok_or_else(|| TrainError::shards(path, format!("{name} is not a float16 list")))?;
+    Ok(Some((list.value_length() as usize, values)))
 }
 
 /// Which label columns a shard set has; absent ones disable their PWKE decoder heads.
@@ -193,7 +256,21 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
     let file = File::open(path).map_err(|e| TrainError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
-    let random_test_columns = random_test_columns(builder.schema().metadata().get("deltavla.label_columns"));
+    let label_columns = builder.schema().metadata().get("deltavla.label_columns").cloned();
+    let random_test_columns = random_test_columns(label_columns.as_ref());
+    let shape_of = |column: &str| -> Vec<usize> {
+        label_columns
+            .as_ref()
+            .and_then(|text| serde_json::from_str::<serde_json::Value>(text).ok())
+            .and_then(|v| {
+                v[column]["shape_per_frame"]
+                    .as_array()
+                    .map(|a| a.iter().filter_map(|d| d.as_u64()).map(|d| d as usize).collect())
+            })
+            .unwrap_or_default()
+    };
+    let depth_shape = shape_of("depth");
+    let semantic_shape = shape_of("semantics");
     let reader = builder
         .build()
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
@@ -226,6 +303,14 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
             }
             None => None,
         };
+        let depth = f16_rows(&batch, "depth", path)?;
+        let semantics = f16_rows(&batch, "semantics", path)?;
+        if depth.is_some() && depth_shape.len() != 2 {
+            return Err(TrainError::shards(path, "the depth column's shape is not recorded in the metadata"));
+        }
+        if semantics.is_some() && semantic_shape.is_empty() {
+            return Err(TrainError::shards(path, "the semantics column's shape is not recorded in the metadata"));
+        }
         let targets = batch
             .column_by_name("motion.target_frame_index")
             .and_then(|c| c.as_any().downcast_ref::<UInt32Array>().cloned());
@@ -247,6 +332,9 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
                         .map(|(l, _)| (l.value_length() as f64).sqrt() as usize)
                         .unwrap_or(0),
                     motion_gap: None,
+                    depth: depth.as_ref().map(|_| Vec::new()),
+                    semantics: semantics.as_ref().map(|_| Vec::new()),
+                    semantic_dim: semantic_shape.first().copied().unwrap_or(0),
                 });
             }
             let Some(episode) = episodes.last_mut() else {
@@ -274,6 +362,14 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
                         .iter()
                         .map(|&v| f32::from(v)),
                 );
+            }
+            if let (Some((n, values)), Some(out)) = (&depth, episode.depth.as_mut()) {
+                let row_values: Vec<f32> = (row * n..(row + 1) * n).map(|i| values.value(i).to_f32()).collect();
+                out.extend(depth_targets(&row_values, depth_shape[0], depth_shape[1]));
+            }
+            if let (Some((n, values)), Some(out)) = (&semantics, episode.semantics.as_mut()) {
+                let row_values: Vec<f32> = (row * n..(row + 1) * n).map(|i| values.value(i).to_f32()).collect();
+                out.extend(semantic_targets(&row_values, semantic_shape[0]));
             }
             if let (Some(targets), None) = (&targets, episode.motion_gap) {
                 let gap = targets.value(row) as usize - episode.frames;

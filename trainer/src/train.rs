@@ -21,7 +21,7 @@ use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
 use crate::model::policy::Policy;
 use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
 use deltavla_models::dinov2::DinoV2;
-use crate::shards::{LabelsPresent, TrainEpisode};
+use crate::shards::{LabelsPresent, TrainEpisode, DEPTH_CELLS};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
@@ -63,6 +63,8 @@ struct Context {
     labels: LabelsPresent,
     action_dim: usize,
     mask_cells: usize,
+    /// Width of the semantic targets (the SAM features' channels), 0 without semantic labels.
+    semantic_dim: usize,
     /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
     geometry_backbone: Option<DinoV2>,
 }
@@ -166,6 +168,8 @@ impl Context {
             &m.ablation,
             m.data.image_size,
             self.mask_cells,
+            DEPTH_CELLS * DEPTH_CELLS,
+            self.semantic_dim,
             self.geometry_backbone
                 .as_ref()
                 .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),
@@ -235,6 +239,7 @@ pub fn train(
         .first()
         .map(|e| e.mask_cells * e.mask_cells)
         .unwrap_or(0);
+    let semantic_dim = episodes.first().map(|e| e.semantic_dim).unwrap_or(0);
     if !labels.motion {
         eprintln!(
             "train: warning: the shards have no motion labels; the PWKE motion decoder is disabled"
@@ -242,9 +247,7 @@ pub fn train(
     }
     for (label, present) in [("depth", labels.depth), ("semantics", labels.semantics)] {
         if present {
-            eprintln!(
-                "train: the shards have {label} labels, but this trainer has no PWKE {label} decoder yet; they are not used"
-            );
+            eprintln!("train: the shards have {label} labels; the PWKE {label} decoder is trained on them (L_cur)");
         } else {
             eprintln!(
                 "train: the shards have no {label} labels; that PWKE decoder head is disabled"
@@ -290,6 +293,7 @@ pub fn train(
         labels,
         action_dim,
         mask_cells,
+        semantic_dim,
         manifest,
     };
     if context.train.samples.is_empty() {
@@ -449,7 +453,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
             Trained::Pwke(m) => {
                 let knowledge = m.forward(images_t, tokens_t);
                 let cells = context.mask_cells;
-                let loss = if context.labels.motion && cells > 0 {
+                let mut parts: Vec<Tensor<1>> = Vec::new();
+                if context.labels.motion && cells > 0 {
                     let mut target = batch.mask_t.clone().unwrap_or_default();
                     corrupt(
                         &mut target,
@@ -461,12 +466,29 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                         TensorData::new(target, [batch.size, cells]),
                         &device,
                     );
-                    mean_all((m.decode_motion(&knowledge) - target).powi_scalar(2))
-                } else {
-                    // No prior labels: keep the graph alive with a zero loss on the tokens.
-                    mean_all(knowledge.region.clone()).mul_scalar(0.0)
-                };
-                terms.insert("l_cur_motion".into(), json!(scalar(&loss)));
+                    let l = mean_all((m.decode_motion(&knowledge) - target).powi_scalar(2));
+                    terms.insert("l_cur_motion".into(), json!(scalar(&l)));
+                    parts.push(l);
+                }
+                if let (true, Some(depth)) = (context.labels.depth, &batch.depth_t) {
+                    let n = DEPTH_CELLS * DEPTH_CELLS;
+                    let target = Tensor::<2>::from_data(TensorData::new(depth.clone(), [batch.size, n]), &device);
+                    let l = mean_all((m.decode_depth(&knowledge) - target).powi_scalar(2));
+                    terms.insert("l_cur_depth".into(), json!(scalar(&l)));
+                    parts.push(l);
+                }
+                if let (true, Some(semantics)) = (context.labels.semantics, &batch.semantics_t) {
+                    let c = context.semantic_dim;
+                    let target = Tensor::<2>::from_data(TensorData::new(semantics.clone(), [batch.size, c]), &device);
+                    let l = mean_all((m.decode_semantics(&knowledge) - target).powi_scalar(2));
+                    terms.insert("l_cur_semantics".into(), json!(scalar(&l)));
+                    parts.push(l);
+                }
+                // No prior labels at all: keep the graph alive with a zero loss on the tokens.
+                let loss = parts
+                    .into_iter()
+                    .reduce(|a, b| a + b)
+                    .unwrap_or_else(|| mean_all(knowledge.region.clone()).mul_scalar(0.0));
                 terms.insert("loss".into(), json!(scalar(&loss)));
                 let mut grads = GradientsParams::from_grads(loss.backward(), &m);
                 grad_norm = clip_global_norm(&m, &mut grads, clip);

@@ -224,6 +224,8 @@ pub struct Pwke {
     instruction: Embedding,
     film: Linear,
     motion_decoder: Linear,
+    depth_decoder: Linear,
+    semantic_decoder: Linear,
     use_film: bool,
 }
 
@@ -243,6 +245,8 @@ impl Pwke {
         ablation: &AblationConfig,
         image_size: usize,
         mask_cells: usize,
+        depth_cells: usize,
+        semantic_dim: usize,
         geometry_backbone: Option<Backbone>,
         device: &Device,
     ) -> Self {
@@ -252,6 +256,8 @@ impl Pwke {
             instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
             film: LinearConfig::new(model.dim, 2 * model.dim).init(device),
             motion_decoder: LinearConfig::new(model.dim, mask_cells.max(1)).init(device),
+            depth_decoder: LinearConfig::new(model.dim, depth_cells.max(1)).init(device),
+            semantic_decoder: LinearConfig::new(model.dim, semantic_dim.max(1)).init(device),
             use_film: ablation.film,
         }
     }
@@ -277,8 +283,22 @@ impl Pwke {
 
     /// The motion-mask reconstruction `[B, cells²]` from the region tokens (training only).
     pub fn decode_motion(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
-        let [b, _, d] = knowledge.region.dims();
-        let pooled = knowledge.region.clone().mean_dim(1).reshape([b, d]);
-        self.motion_decoder.forward(pooled)
+        self.motion_decoder.forward(pooled(&knowledge.region))
     }
+
+    /// The pooled depth reconstruction `[B, DEPTH_CELLS²]` from the geometry world tokens (training only).
+    pub fn decode_depth(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
+        self.depth_decoder.forward(pooled(&knowledge.depth))
+    }
+
+    /// The mean SAM feature reconstruction `[B, C]` from the semantic world tokens (training only).
+    pub fn decode_semantics(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
+        self.semantic_decoder.forward(pooled(&knowledge.semantic))
+    }
+}
+
+/// The mean over tokens, `[B, S, D]` → `[B, D]`.
+fn pooled(tokens: &Tensor<3>) -> Tensor<2> {
+    let [b, _, d] = tokens.dims();
+    tokens.clone().mean_dim(1).reshape([b, d])
 }
