@@ -391,3 +391,38 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
     }
     let _ = std::fs::remove_dir_all(&weights);
 }
+
+/// The LWVQ dead-code reset (`train.codebook_reset_every`) keeps more codes in use than no reset, on the same
+/// seed and data.
+#[test]
+fn dead_code_reset_keeps_more_codes_in_use() {
+    let dir = fresh_dir("train-reset");
+    let codes_used = |sub: &str, every: usize| -> f64 {
+        let path = manifest_in(&dir.join(sub), shards(), "");
+        let text_in = std::fs::read_to_string(&path)
+            .unwrap()
+            .replace("seed = 3\n", &format!("seed = 3\ncodebook_reset_every = {every}\n"))
+            .replace("policy_steps = 24", "policy_steps = 1");
+        std::fs::write(&path, text_in).unwrap();
+        let out = train(&path, false);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let lines: Vec<_> = metrics(&dir.join(sub)).into_iter().filter(|l| l["stage"] == "lwvq").collect();
+        if every == 0 {
+            assert!(lines.iter().all(|l| l["terms"].get("region_codes_reset").is_none()));
+        } else {
+            assert!(lines.iter().any(|l| l["terms"].get("region_codes_reset").is_some()));
+        }
+        let late = &lines[lines.len() - 8..];
+        late.iter()
+            .map(|l| {
+                ["region", "semantic", "depth"]
+                    .iter()
+                    .map(|m| l["terms"][format!("{m}_codes_used")].as_f64().unwrap())
+                    .sum::<f64>()
+            })
+            .sum::<f64>()
+            / late.len() as f64
+    };
+    let (without, with) = (codes_used("off", 0), codes_used("on", 5));
+    assert!(with > without, "codes used with reset {with} vs without {without}");
+}

@@ -115,6 +115,9 @@ pub struct TrainConfig {
     pub lambda_var: f32,
     /// Background threads preparing batches.
     pub loader_threads: usize,
+    /// Every this many LWVQ steps, codes no row of the batch chose are replaced by the batch's
+    /// worst-quantised encoder outputs (dead-code reset; 0 = never).
+    pub codebook_reset_every: usize,
 }
 
 impl Default for TrainConfig {
@@ -129,6 +132,7 @@ impl Default for TrainConfig {
             backend: Backend::Cpu,
             lambda_var: 1.0,
             loader_threads: 2,
+            codebook_reset_every: 10,
         }
     }
 }

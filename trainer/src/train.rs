@@ -501,6 +501,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let (now, later) =
                     frozen_knowledge(pwke, &batch, size, &device, &context.manifest.ablation);
                 let mut total: Option<Tensor<1>> = None;
+                let mut all_terms = Vec::with_capacity(MODALITIES.len());
                 for (i, name) in MODALITIES.iter().enumerate() {
                     let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device));
                     let loss = vq.reconstruction.clone()
@@ -518,12 +519,22 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                         Some(t) => t + loss,
                         None => loss,
                     });
+                    all_terms.push(vq);
                 }
                 let loss = total.ok_or_else(|| TrainError::shards(&root, "no modality"))?;
                 terms.insert("loss".into(), json!(scalar(&loss)));
                 let mut grads = GradientsParams::from_grads(loss.backward(), &m);
                 grad_norm = clip_global_norm(&m, &mut grads, clip);
-                Trained::Lwvq(optim.step(lr, m, grads))
+                let mut m = optim.step(lr, m, grads);
+                let every = t.codebook_reset_every;
+                if every > 0 && (step + 1) % every == 0 {
+                    for (i, vq) in all_terms.iter().enumerate() {
+                        let (next, reset) = m.reset_dead_codes(i, vq);
+                        m = next;
+                        terms.insert(format!("{}_codes_reset", MODALITIES[i]), json!(reset.len()));
+                    }
+                }
+                Trained::Lwvq(m)
             }
             Trained::Policy(m) => {
                 let pwke = pwke_frozen
@@ -683,22 +694,8 @@ fn variation_targets(
 
 /// Codes used and perplexity (exp of the assignment entropy) of one batch's assignments.
 fn codebook_usage(indices: &[u32], codes: usize) -> (usize, f64) {
-    let mut counts = vec![0usize; codes];
-    for &i in indices {
-        if let Some(c) = counts.get_mut(i as usize) {
-            *c += 1;
-        }
-    }
-    let n = indices.len().max(1) as f64;
-    let entropy: f64 = counts
-        .iter()
-        .filter(|&&c| c > 0)
-        .map(|&c| -(c as f64 / n) * (c as f64 / n).ln())
-        .sum();
-    (
-        counts.iter().filter(|&&c| c > 0).count(),
-        crate::round6(entropy.exp()),
-    )
+    let usage = deltavla_kernels::vq::codebook_usage(indices, codes);
+    (usage.used, crate::round6(usage.perplexity))
 }
 
 /// The `loss` of every logged step of a stage's metrics file.

@@ -34,6 +34,20 @@ pub struct VqTerms {
     pub indices: Vec<u32>,
     /// The quantised variation `[B, V, C]` (straight-through).
     pub quantized: Tensor<3>,
+    /// On the host, for the dead-code reset: the encoder outputs `[B·V × C]` and each row's squared
+    /// quantisation error.
+    pub z: Vec<f32>,
+    pub squared_error: Vec<f32>,
+}
+
+/// What quantising a batch gives.
+struct Quantized {
+    straight_through: Tensor<3>,
+    indices: Vec<u32>,
+    codebook_loss: Tensor<1>,
+    commitment: Tensor<1>,
+    z: Vec<f32>,
+    squared_error: Vec<f32>,
 }
 
 #[derive(Module, Debug)]
@@ -102,7 +116,7 @@ impl Lwvq {
     }
 
     /// Nearest code per row (squared L2, lowest index on ties) and the quantised rows.
-    fn quantize(&self, m: usize, z: Tensor<3>) -> (Tensor<3>, Vec<u32>, Tensor<1>, Tensor<1>) {
+    fn quantize(&self, m: usize, z: Tensor<3>) -> Quantized {
         let [b, v, c] = z.dims();
         let codebook = self.codebooks[if self.shared { 0 } else { m }].val();
         let flat = z.clone().reshape([b * v, c]);
@@ -123,14 +137,69 @@ impl Lwvq {
         let q = codebook.select(0, indices_tensor).reshape([b, v, c]);
         let codebook_loss = mean_all((z.clone().detach() - q.clone()).powi_scalar(2));
         let commitment = mean_all((z.clone() - q.clone().detach()).powi_scalar(2));
+        let errors = (flat.clone() - q.clone().reshape([b * v, c]))
+            .detach()
+            .powi_scalar(2)
+            .sum_dim(1)
+            .reshape([b * v]);
         let straight_through = z.clone() + (q - z).detach();
-        (straight_through, indices, codebook_loss, commitment)
+        Quantized {
+            straight_through,
+            indices,
+            codebook_loss,
+            commitment,
+            z: flat.detach().try_into_vec_as::<f32>().unwrap_or_default(),
+            squared_error: errors.try_into_vec_as::<f32>().unwrap_or_default(),
+        }
+    }
+
+    /// Replaces the codes of modality `m`'s codebook that no row of `terms` chose by its worst-quantised
+    /// rows (deterministic; `kernels::vq::reset_dead_codes`). Returns the model and the codes reset.
+    pub fn reset_dead_codes(mut self, m: usize, terms: &VqTerms) -> (Lwvq, Vec<usize>) {
+        let book = if self.shared { 0 } else { m };
+        let codebook = self.codebooks[book].val();
+        let [k, c] = codebook.dims();
+        let usage = deltavla_kernels::vq::codebook_usage(&terms.indices, k);
+        if usage.used == k {
+            return (self, Vec::new());
+        }
+        let mut values = codebook.try_into_vec_as::<f32>().unwrap_or_default();
+        let reset = deltavla_kernels::vq::reset_dead_codes(
+            &mut values,
+            &usage.counts,
+            &terms.z,
+            &terms.squared_error,
+            c,
+            1,
+        );
+        if reset.is_empty() {
+            return (self, reset);
+        }
+        let param = self.codebooks.remove(book);
+        let replaced = param.map(|old| {
+            let device = old.device();
+            let fresh = Tensor::<2>::from_data(TensorData::new(values, [k, c]), &device);
+            if device.is_autodiff() {
+                fresh.require_grad()
+            } else {
+                fresh
+            }
+        });
+        self.codebooks.insert(book, replaced);
+        (self, reset)
     }
 
     /// All losses of modality m for a batch.
     pub fn terms(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> VqTerms {
         let z = self.encode(m, now, later);
-        let (quantized, indices, codebook, commitment) = self.quantize(m, z);
+        let Quantized {
+            straight_through: quantized,
+            indices,
+            codebook_loss: codebook,
+            commitment,
+            z,
+            squared_error,
+        } = self.quantize(m, z);
         let module = &self.modalities[m];
         let [b, v, c] = quantized.dims();
         let base = mean_tokens(Self::parts(now)[m]);
@@ -145,6 +214,8 @@ impl Lwvq {
             commitment,
             indices,
             quantized,
+            z,
+            squared_error,
         }
     }
 
@@ -153,7 +224,7 @@ impl Lwvq {
         (0..MODALITIES.len())
             .map(|m| {
                 let z = self.encode(m, now, later);
-                self.quantize(m, z).0.detach()
+                self.quantize(m, z).straight_through.detach()
             })
             .collect()
     }
