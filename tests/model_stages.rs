@@ -129,6 +129,20 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     let markdown = std::fs::read_to_string(a.join("data-card.md")).unwrap();
     assert!(markdown.contains("random test weights, not a label"), "card does not say so");
 
+    // Pooling and precision are parameters: pool 2, f32 → [16, 4, 4] f32, recorded in the card.
+    let d = root.join("d");
+    let output = common::run_prep(&[
+        "run", "--dataset", "libero", "--engine", "cpu", "--quiet", "--semantics-pool", "2",
+        "--semantics-precision", "f32", "--weights", weights.to_str().unwrap(), "--out", d.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", common::text(&output.stderr));
+    let card: Value = serde_json::from_slice(&std::fs::read(d.join("data-card.json")).unwrap()).unwrap();
+    let semantics_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "semantics").unwrap().clone();
+    assert_eq!(semantics_stage["params"]["pool"], 2);
+    assert_eq!(semantics_stage["params"]["storage"], "f32");
+    assert_eq!(card["columns"]["semantics"]["shape_per_frame"], json!([16, 4, 4]), "{}", card["columns"]);
+    assert_eq!(card["columns"]["semantics"]["element"], "f32");
+
     // An empty weights directory: the stage is skipped and the card says why.
     let empty = root.join("no-weights");
     std::fs::create_dir_all(&empty).unwrap();
@@ -193,7 +207,8 @@ fn semantics_stage_runs_tinyvit_on_both_engines() {
     use deltavla_pipeline::stages::semantics::SemanticsStage;
     let dir = common::fresh_dir("semantics-tinyvit");
     common::add_tiny_sam_weights(&dir, "tinyvit");
-    let stage = SemanticsStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)")
+    let params = deltavla_pipeline::stages::semantics::SemanticsParams::default();
+    let stage = SemanticsStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)", params)
         .expect("load")
         .expect("weights found");
     assert!(stage.random_test_weights());

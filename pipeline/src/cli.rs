@@ -69,6 +69,12 @@ pub enum EngineArg {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PrecisionArg {
+    F16,
+    F32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum OnErrorArg {
     /// Stop at the first bad episode, naming its file and episode.
     Fail,
@@ -123,6 +129,12 @@ pub struct RunArgs {
     /// Motion: grid points pooled per mask cell side.
     #[arg(long, default_value_t = 2)]
     pub motion_pool: usize,
+    /// Semantics: average-pooling factor on the SAM embedding grid (64 → 16 with 4).
+    #[arg(long, default_value_t = 4)]
+    pub semantics_pool: usize,
+    /// Semantics: storage precision of the pooled features.
+    #[arg(long, value_enum, default_value_t = PrecisionArg::F16)]
+    pub semantics_precision: PrecisionArg,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -195,6 +207,10 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
             gap: args.motion_gap,
             threshold_px: args.motion_threshold,
             pool: args.motion_pool,
+        },
+        semantics: crate::stages::semantics::SemanticsParams {
+            pool: args.semantics_pool,
+            half_precision: args.semantics_precision == PrecisionArg::F16,
         },
         progress: !args.quiet,
     };

@@ -24,7 +24,7 @@ use crate::shards::{Provenance, ShardInput, ShardLayout, SCHEMA_VERSION};
 use crate::sources::{self, EpisodeRef, Source};
 use crate::stages::motion::{MotionParams, MotionStage, PointTracker, MASK, VISIBLE};
 use crate::stages::depth::DepthStage;
-use crate::stages::semantics::SemanticsStage;
+use crate::stages::semantics::{SemanticsParams, SemanticsStage};
 use crate::stages::unavailable_stages;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -54,6 +54,7 @@ pub struct RunOptions {
     pub on_error: OnError,
     pub episodes_per_shard: usize,
     pub motion: MotionParams,
+    pub semantics: SemanticsParams,
     pub progress: bool,
 }
 
@@ -127,7 +128,7 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
     let semantics = match &options.weights {
         Some(dir) => {
             let (device, device_name) = model_device(gpu.as_ref());
-            SemanticsStage::from_weights_dir(dir, device, &device_name)?
+            SemanticsStage::from_weights_dir(dir, device, &device_name, options.semantics)?
         }
         None => None,
     };

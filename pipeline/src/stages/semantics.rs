@@ -26,8 +26,23 @@ use crate::stages::model_label::{main_camera_frames, run_in_batches, WeightsOrig
 pub const SEMANTICS: &str = "semantics";
 pub use deltavla_models::locate::SAM_CONFIG_FILE;
 
-/// Average-pooling factor applied to the encoder's output grid (DreamVLA-style 64 → 16).
-pub const DEFAULT_POOL: usize = 4;
+/// How the features are reduced and stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SemanticsParams {
+    /// Average-pooling factor applied to the encoder's output grid (4: DreamVLA's 64 → 16).
+    pub pool: usize,
+    /// `true`: f16 storage (the default); `false`: f32.
+    pub half_precision: bool,
+}
+
+impl Default for SemanticsParams {
+    fn default() -> Self {
+        SemanticsParams {
+            pool: 4,
+            half_precision: true,
+        }
+    }
+}
 
 pub struct SemanticsStage {
     encoder: Mutex<SamEncoder>,
@@ -35,6 +50,7 @@ pub struct SemanticsStage {
     origin: WeightsOrigin,
     img_size: usize,
     pool: usize,
+    half_precision: bool,
     batch: usize,
     /// Channels and pooled sides of the stored features.
     shape: [usize; 3],
@@ -42,15 +58,25 @@ pub struct SemanticsStage {
 
 impl SemanticsStage {
     /// Finds and loads the encoder in `dir`; `Ok(None)` when the directory holds no SAM weights.
-    pub fn from_weights_dir(dir: &Path, device: Device, device_name: &str) -> Result<Option<SemanticsStage>> {
+    pub fn from_weights_dir(
+        dir: &Path,
+        device: Device,
+        device_name: &str,
+        params: SemanticsParams,
+    ) -> Result<Option<SemanticsStage>> {
         let located = load_sam_encoder(dir, &device).map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
-        located.map(|l| SemanticsStage::new(l, device, device_name)).transpose()
+        located.map(|l| SemanticsStage::new(l, device, device_name, params)).transpose()
     }
 
-    fn new(located: LocatedSamEncoder, device: Device, device_name: &str) -> Result<SemanticsStage> {
-        let pool = DEFAULT_POOL;
+    fn new(
+        located: LocatedSamEncoder,
+        device: Device,
+        device_name: &str,
+        params: SemanticsParams,
+    ) -> Result<SemanticsStage> {
+        let pool = params.pool;
         let grid = located.img_size / 16;
-        if grid % pool != 0 {
+        if pool == 0 || grid % pool != 0 {
             return Err(PipelineError::Other(format!(
                 "the encoder's {grid}×{grid} output grid is not divisible by the pooling factor {pool}"
             )));
@@ -69,6 +95,7 @@ impl SemanticsStage {
             device,
             img_size: located.img_size,
             pool,
+            half_precision: params.half_precision,
             batch: 2,
             shape: [channels, grid / pool, grid / pool],
         })
@@ -88,7 +115,7 @@ impl SemanticsStage {
 
     /// Bytes one frame's features take in the shard before compression.
     pub fn bytes_per_frame(&self) -> usize {
-        self.shape.iter().product::<usize>() * 2
+        self.shape.iter().product::<usize>() * if self.half_precision { 2 } else { 4 }
     }
 
     /// Pooled features `[frames, C, G, G]` (flattened) of a batch of RGB frames.
@@ -130,7 +157,7 @@ impl Stage for SemanticsStage {
             "resize": "ResizeLongestSide (Pillow bilinear, 8-bit), SAM pixel mean/std, zero pad (preprocessing kernel)",
             "pool": self.pool,
             "pooling": "average",
-            "storage": "f16",
+            "storage": if self.half_precision { "f16" } else { "f32" },
             "shape": self.shape,
             "model_device": self.origin.device_name,
             "random_test_weights": self.origin.random_test_weights,
@@ -148,7 +175,7 @@ impl Stage for SemanticsStage {
     fn columns(&self) -> Vec<ColumnSpec> {
         vec![ColumnSpec {
             name: SEMANTICS,
-            element: Element::F16,
+            element: if self.half_precision { Element::F16 } else { Element::F32 },
             shape: self.shape.to_vec(),
             meaning: if self.origin.random_test_weights {
                 "RANDOM TEST WEIGHTS, NOT A LABEL: output of a SAM image encoder with random weights"
@@ -164,7 +191,11 @@ impl Stage for SemanticsStage {
         let mut shape = vec![episode.frames];
         shape.extend(self.shape);
         let mut output = StageOutput::default();
-        output.push_f16(SEMANTICS, shape, &features);
+        if self.half_precision {
+            output.push_f16(SEMANTICS, shape, &features);
+        } else {
+            output.push_f32(SEMANTICS, shape, &features);
+        }
         Ok(output)
     }
 }
