@@ -9,10 +9,10 @@ mod common;
 
 use std::path::Path;
 
+use common::tiny_weights_dir;
 use deltavla_kernels::testing::fixtures::{as_usize, Manifest};
 use deltavla_kernels::testing::{assert_close, shared_gpu};
 use deltavla_kernels::{Engine, FrameBatch};
-use common::tiny_weights_dir;
 use deltavla_pipeline::stages::depth::DepthStage;
 use serde_json::{json, Value};
 
@@ -22,7 +22,11 @@ fn check(engine: Engine<'_>, case: &str) {
     let cases = fixture.config()["cases"].as_array().expect("cases");
     let spec = cases.iter().find(|c| c["name"] == case).expect("case");
     let input_size = as_usize(&spec["input_size"], "input_size");
-    let engine_label = if matches!(engine, Engine::CpuReference) { "cpu" } else { "wgpu" };
+    let engine_label = if matches!(engine, Engine::CpuReference) {
+        "cpu"
+    } else {
+        "wgpu"
+    };
     let dir = tiny_weights_dir(&format!("{case}-{engine_label}"), input_size);
     let stage = DepthStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)")
         .expect("load")
@@ -36,7 +40,12 @@ fn check(engine: Engine<'_>, case: &str) {
     let name = format!("{case}_depth_original_res");
     let expected = io.f32(&name);
     assert_eq!(expected.shape, vec![h, w]);
-    assert_close(&format!("{} {name}", engine.name()), &depth, &expected.data, fixture.tolerance(&name));
+    assert_close(
+        &format!("{} {name}", engine.name()),
+        &depth,
+        &expected.data,
+        fixture.tolerance(&name),
+    );
     let _ = std::fs::remove_dir_all(Path::new(&dir));
 }
 
@@ -71,54 +80,119 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     let root = common::fresh_dir("depth-e2e");
     let run = |out: &Path, jobs: &str| {
         let output = common::run_prep(&[
-            "run", "--dataset", "libero", "--engine", "cpu", "--quiet", "--jobs", jobs,
-            "--weights", weights.to_str().unwrap(), "--out", out.to_str().unwrap(),
+            "run",
+            "--dataset",
+            "libero",
+            "--engine",
+            "cpu",
+            "--quiet",
+            "--jobs",
+            jobs,
+            "--weights",
+            weights.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
         ]);
-        assert!(output.status.success(), "prep failed:\n{}", common::text(&output.stderr));
+        assert!(
+            output.status.success(),
+            "prep failed:\n{}",
+            common::text(&output.stderr)
+        );
         (common::text(&output.stdout), common::text(&output.stderr))
     };
     let (a, b) = (root.join("a"), root.join("b"));
     let (_, stderr) = run(&a, "1");
-    assert!(stderr.contains("RANDOM TEST WEIGHTS"), "no warning:\n{stderr}");
+    assert!(
+        stderr.contains("RANDOM TEST WEIGHTS"),
+        "no warning:\n{stderr}"
+    );
     run(&b, "3");
-    assert_eq!(common::outputs(&a), common::outputs(&b), "outputs depend on --jobs");
+    assert_eq!(
+        common::outputs(&a),
+        common::outputs(&b),
+        "outputs depend on --jobs"
+    );
     let (stdout, _) = run(&a, "2");
     assert!(stdout.contains("up to date"), "{stdout}");
 
-    let shard = std::fs::read_dir(a.join("shards")).unwrap().flatten().next().unwrap().path();
+    let shard = std::fs::read_dir(a.join("shards"))
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .path();
     let file = std::fs::File::open(&shard).unwrap();
-    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
+    let builder =
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
     let metadata = builder.schema().metadata().clone();
     let columns: Value = serde_json::from_str(&metadata["deltavla.label_columns"]).unwrap();
     let depth_meta = &columns["depth"];
     assert_eq!(depth_meta["element"], "f16", "{depth_meta}");
     assert_eq!(depth_meta["shape_per_frame"], json!([128, 128]));
-    assert!(depth_meta["meaning"].as_str().unwrap().contains("RANDOM TEST WEIGHTS"), "{depth_meta}");
-    assert_eq!(depth_meta["provenance"]["licence"], "random test weights, not a label");
-    assert_eq!(depth_meta["provenance"]["weights_sha256"].as_str().unwrap().len(), 64);
+    assert!(
+        depth_meta["meaning"]
+            .as_str()
+            .unwrap()
+            .contains("RANDOM TEST WEIGHTS"),
+        "{depth_meta}"
+    );
+    assert_eq!(
+        depth_meta["provenance"]["licence"],
+        "random test weights, not a label"
+    );
+    assert_eq!(
+        depth_meta["provenance"]["weights_sha256"]
+            .as_str()
+            .unwrap()
+            .len(),
+        64
+    );
     let batch = builder.build().unwrap().next().unwrap().unwrap();
     let depth = batch.column_by_name("depth").unwrap();
     let list = depth.as_any().downcast_ref::<FixedSizeListArray>().unwrap();
     assert_eq!(list.value_length(), 128 * 128);
-    let values = list.values().as_any().downcast_ref::<arrow_array::Float16Array>().unwrap();
+    let values = list
+        .values()
+        .as_any()
+        .downcast_ref::<arrow_array::Float16Array>()
+        .unwrap();
     let finite = (0..values.len()).all(|i| values.value(i).to_f32().is_finite());
-    let positive = (0..values.len()).filter(|&i| values.value(i).to_f32() > 0.0).count();
+    let positive = (0..values.len())
+        .filter(|&i| values.value(i).to_f32() > 0.0)
+        .count();
     assert!(finite, "non-finite depth");
-    assert!(positive > 0 && positive < values.len(), "depth is constant: {positive} of {} positive", values.len());
+    assert!(
+        positive > 0 && positive < values.len(),
+        "depth is constant: {positive} of {} positive",
+        values.len()
+    );
 
     let semantics_meta = &columns["semantics"];
     assert_eq!(semantics_meta["element"], "f16", "{semantics_meta}");
     // The reduced encoder: 16 channels on an 8×8 grid, pooled 4×4.
     assert_eq!(semantics_meta["shape_per_frame"], json!([16, 2, 2]));
-    assert_eq!(semantics_meta["provenance"]["licence"], "random test weights, not a label");
+    assert_eq!(
+        semantics_meta["provenance"]["licence"],
+        "random test weights, not a label"
+    );
     let semantics = batch.column_by_name("semantics").unwrap();
-    let list = semantics.as_any().downcast_ref::<FixedSizeListArray>().unwrap();
+    let list = semantics
+        .as_any()
+        .downcast_ref::<FixedSizeListArray>()
+        .unwrap();
     assert_eq!(list.value_length(), 64);
-    let values = list.values().as_any().downcast_ref::<arrow_array::Float16Array>().unwrap();
-    let distinct: std::collections::BTreeSet<u16> = (0..values.len()).map(|i| values.value(i).to_bits()).collect();
+    let values = list
+        .values()
+        .as_any()
+        .downcast_ref::<arrow_array::Float16Array>()
+        .unwrap();
+    let distinct: std::collections::BTreeSet<u16> = (0..values.len())
+        .map(|i| values.value(i).to_bits())
+        .collect();
     assert!(distinct.len() > 32, "semantic features are nearly constant");
 
-    let card: Value = serde_json::from_slice(&std::fs::read(a.join("data-card.json")).unwrap()).unwrap();
+    let card: Value =
+        serde_json::from_slice(&std::fs::read(a.join("data-card.json")).unwrap()).unwrap();
     let stages = card["stages"].as_array().unwrap();
     let depth_stage = stages.iter().find(|s| s["name"] == "depth").unwrap();
     assert_eq!(depth_stage["status"], "ran", "{depth_stage}");
@@ -127,20 +201,47 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     assert_eq!(semantics_stage["status"], "ran", "{semantics_stage}");
     assert_eq!(semantics_stage["params"]["pool"], 4);
     let markdown = std::fs::read_to_string(a.join("data-card.md")).unwrap();
-    assert!(markdown.contains("random test weights, not a label"), "card does not say so");
+    assert!(
+        markdown.contains("random test weights, not a label"),
+        "card does not say so"
+    );
 
     // Pooling and precision are parameters: pool 2, f32 → [16, 4, 4] f32, recorded in the card.
     let d = root.join("d");
     let output = common::run_prep(&[
-        "run", "--dataset", "libero", "--engine", "cpu", "--quiet", "--semantics-pool", "2",
-        "--semantics-precision", "f32", "--weights", weights.to_str().unwrap(), "--out", d.to_str().unwrap(),
+        "run",
+        "--dataset",
+        "libero",
+        "--engine",
+        "cpu",
+        "--quiet",
+        "--semantics-pool",
+        "2",
+        "--semantics-precision",
+        "f32",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        d.to_str().unwrap(),
     ]);
     assert!(output.status.success(), "{}", common::text(&output.stderr));
-    let card: Value = serde_json::from_slice(&std::fs::read(d.join("data-card.json")).unwrap()).unwrap();
-    let semantics_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "semantics").unwrap().clone();
+    let card: Value =
+        serde_json::from_slice(&std::fs::read(d.join("data-card.json")).unwrap()).unwrap();
+    let semantics_stage = card["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "semantics")
+        .unwrap()
+        .clone();
     assert_eq!(semantics_stage["params"]["pool"], 2);
     assert_eq!(semantics_stage["params"]["storage"], "f32");
-    assert_eq!(card["columns"]["semantics"]["shape_per_frame"], json!([16, 4, 4]), "{}", card["columns"]);
+    assert_eq!(
+        card["columns"]["semantics"]["shape_per_frame"],
+        json!([16, 4, 4]),
+        "{}",
+        card["columns"]
+    );
     assert_eq!(card["columns"]["semantics"]["element"], "f32");
 
     // An empty weights directory: the stage is skipped and the card says why.
@@ -148,17 +249,50 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     std::fs::create_dir_all(&empty).unwrap();
     let c = root.join("c");
     let output = common::run_prep(&[
-        "run", "--dataset", "libero", "--engine", "cpu", "--quiet",
-        "--weights", empty.to_str().unwrap(), "--out", c.to_str().unwrap(),
+        "run",
+        "--dataset",
+        "libero",
+        "--engine",
+        "cpu",
+        "--quiet",
+        "--weights",
+        empty.to_str().unwrap(),
+        "--out",
+        c.to_str().unwrap(),
     ]);
     assert!(output.status.success());
-    let card: Value = serde_json::from_slice(&std::fs::read(c.join("data-card.json")).unwrap()).unwrap();
-    let depth_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "depth").unwrap().clone();
+    let card: Value =
+        serde_json::from_slice(&std::fs::read(c.join("data-card.json")).unwrap()).unwrap();
+    let depth_stage = card["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "depth")
+        .unwrap()
+        .clone();
     assert_eq!(depth_stage["status"], "skipped");
-    assert!(depth_stage["reason"].as_str().unwrap().contains("no Depth-Anything V2 weights"), "{depth_stage}");
-    let semantics_stage = card["stages"].as_array().unwrap().iter().find(|s| s["name"] == "semantics").unwrap().clone();
+    assert!(
+        depth_stage["reason"]
+            .as_str()
+            .unwrap()
+            .contains("no Depth-Anything V2 weights"),
+        "{depth_stage}"
+    );
+    let semantics_stage = card["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "semantics")
+        .unwrap()
+        .clone();
     assert_eq!(semantics_stage["status"], "skipped");
-    assert!(semantics_stage["reason"].as_str().unwrap().contains("no SAM weights"), "{semantics_stage}");
+    assert!(
+        semantics_stage["reason"]
+            .as_str()
+            .unwrap()
+            .contains("no SAM weights"),
+        "{semantics_stage}"
+    );
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&weights);
 }
@@ -176,20 +310,36 @@ fn prep_infer_depth_writes_a_png_and_rejects_a_corrupt_checkpoint() {
     image::save_buffer(&input, &image.data, w, h, image::ExtendedColorType::Rgb8).unwrap();
     let out = root.join("depth.png");
     let output = common::run_prep(&[
-        "infer", "depth", "--weights", weights.to_str().unwrap(),
-        "--image", input.to_str().unwrap(), "--out", out.to_str().unwrap(),
+        "infer",
+        "depth",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--image",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(output.status.success(), "{}", common::text(&output.stderr));
     let written = image::open(&out).unwrap().to_rgb8();
     assert_eq!((written.width(), written.height()), (w, h));
     let distinct: std::collections::BTreeSet<[u8; 3]> = written.pixels().map(|p| p.0).collect();
-    assert!(distinct.len() > 16, "the depth image is nearly flat ({} colours)", distinct.len());
+    assert!(
+        distinct.len() > 16,
+        "the depth image is nearly flat ({} colours)",
+        distinct.len()
+    );
 
     let corrupt = root.join("depth_anything_v2_vits.pth");
     std::fs::write(&corrupt, b"PK\x03\x04 truncated").unwrap();
     let output = common::run_prep(&[
-        "infer", "depth", "--weights", corrupt.to_str().unwrap(),
-        "--image", input.to_str().unwrap(), "--out", root.join("x.png").to_str().unwrap(),
+        "infer",
+        "depth",
+        "--weights",
+        corrupt.to_str().unwrap(),
+        "--image",
+        input.to_str().unwrap(),
+        "--out",
+        root.join("x.png").to_str().unwrap(),
     ]);
     assert!(!output.status.success());
     let stderr = common::text(&output.stderr);
@@ -208,17 +358,36 @@ fn semantics_stage_runs_tinyvit_on_both_engines() {
     let dir = common::fresh_dir("semantics-tinyvit");
     common::add_tiny_sam_weights(&dir, "tinyvit");
     let params = deltavla_pipeline::stages::semantics::SemanticsParams::default();
-    let stage = SemanticsStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)", params)
-        .expect("load")
-        .expect("weights found");
+    let stage = SemanticsStage::from_weights_dir(
+        &dir,
+        burn::tensor::Device::flex(),
+        "burn-flex (CPU)",
+        params,
+    )
+    .expect("load")
+    .expect("weights found");
     assert!(stage.random_test_weights());
     let frames = deltavla_kernels::testing::synthetic_frames(2, 96, 128, 5);
     let batch = FrameBatch::new("semantics test", 2, 96, 128, &frames).unwrap();
     let cpu = stage.features_of(Engine::CpuReference, &batch).unwrap();
-    let gpu = stage.features_of(Engine::Wgpu(shared_gpu()), &batch).unwrap();
+    let gpu = stage
+        .features_of(Engine::Wgpu(shared_gpu()), &batch)
+        .unwrap();
     assert_eq!(cpu.len(), 2 * 16 * 2 * 2);
-    assert_close("tinyvit features, wgpu vs cpu preprocessing", &gpu, &cpu, deltavla_kernels::testing::Tolerance { max_abs: 1e-4, max_rel: 1e-4 });
-    assert_ne!(cpu[..64], cpu[64..], "two different frames gave the same features");
+    assert_close(
+        "tinyvit features, wgpu vs cpu preprocessing",
+        &gpu,
+        &cpu,
+        deltavla_kernels::testing::Tolerance {
+            max_abs: 1e-4,
+            max_rel: 1e-4,
+        },
+    );
+    assert_ne!(
+        cpu[..64],
+        cpu[64..],
+        "two different frames gave the same features"
+    );
     assert!(cpu.iter().all(|v| v.is_finite()));
     let _ = std::fs::remove_dir_all(&dir);
 }

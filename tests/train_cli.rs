@@ -120,7 +120,10 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
     );
     for line in &first {
         let norm = line["grad_norm"].as_f64().unwrap_or(f64::NAN);
-        assert!(norm.is_finite() && norm > 0.0, "every step logs its global grad norm: {line}");
+        assert!(
+            norm.is_finite() && norm > 0.0,
+            "every step logs its global grad norm: {line}"
+        );
     }
     let eval: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("a/logs/eval.json")).unwrap())
@@ -302,7 +305,9 @@ fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encode
     assert!(stderr.contains("RANDOM TEST WEIGHTS"), "{stderr}");
     let dino = metrics(&dir.join("dino"));
     assert_eq!(dino.len(), 18);
-    assert!(dino.iter().all(|l| l["terms"]["loss"].as_f64().unwrap().is_finite()));
+    assert!(dino
+        .iter()
+        .all(|l| l["terms"]["loss"].as_f64().unwrap().is_finite()));
 
     let out = train(&with_backbone("plain", 28, false), false);
     assert!(out.status.success(), "{}", text(&out.stderr));
@@ -318,7 +323,11 @@ fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encode
 
     let out = train(&with_backbone("bad-size", 35, true), false);
     assert!(!out.status.success());
-    assert!(text(&out.stderr).contains("multiple of 14"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("multiple of 14"),
+        "{}",
+        text(&out.stderr)
+    );
     let _ = std::fs::remove_dir_all(&weights);
 }
 
@@ -339,16 +348,25 @@ fn training_runs_on_the_wgpu_backend() {
         .env("BURN_DEVICE", "wgpu")
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
     let lines = metrics(&dir);
     assert_eq!(lines.len(), 9);
     for line in &lines {
         let loss = line["terms"]["loss"].as_f64().unwrap_or(f64::NAN);
         assert!(loss.is_finite(), "{line}");
-        assert!(line["grad_norm"].as_f64().unwrap_or(f64::NAN).is_finite(), "{line}");
+        assert!(
+            line["grad_norm"].as_f64().unwrap_or(f64::NAN).is_finite(),
+            "{line}"
+        );
     }
     let eval: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("logs/eval.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join("logs/eval.json")).unwrap())
+            .unwrap();
     assert_eq!(eval["action_l1_per_dim"].as_array().unwrap().len(), 7);
 }
 
@@ -362,8 +380,16 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
     let dir = fresh_dir("train-labels");
     let shards_dir = dir.join("shards");
     let made = run_prep(&[
-        "run", "--dataset", "libero", "--quiet", "--engine", "cpu",
-        "--weights", weights.to_str().unwrap(), "--out", shards_dir.to_str().unwrap(),
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--engine",
+        "cpu",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        shards_dir.to_str().unwrap(),
     ]);
     assert!(made.status.success(), "{}", text(&made.stderr));
     let path = manifest_in(&dir.join("run"), &shards_dir, "");
@@ -377,16 +403,30 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
     assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
     for column in ["depth", "semantics"] {
         assert!(
-            stderr.contains(&format!("shard column '{column}' was made with RANDOM TEST WEIGHTS")),
+            stderr.contains(&format!(
+                "shard column '{column}' was made with RANDOM TEST WEIGHTS"
+            )),
             "no warning for {column}:\n{stderr}"
         );
     }
-    let lines: Vec<_> = metrics(&dir.join("run")).into_iter().filter(|l| l["stage"] == "pwke").collect();
+    let lines: Vec<_> = metrics(&dir.join("run"))
+        .into_iter()
+        .filter(|l| l["stage"] == "pwke")
+        .collect();
     assert_eq!(lines.len(), 24);
     for term in ["l_cur_motion", "l_cur_depth", "l_cur_semantics"] {
-        let values: Vec<f64> = lines.iter().map(|l| l["terms"][term].as_f64().unwrap_or(f64::NAN)).collect();
-        assert!(values.iter().all(|v| v.is_finite()), "{term} missing or not finite: {values:?}");
-        let (early, late) = (values[..6].iter().sum::<f64>(), values[18..].iter().sum::<f64>());
+        let values: Vec<f64> = lines
+            .iter()
+            .map(|l| l["terms"][term].as_f64().unwrap_or(f64::NAN))
+            .collect();
+        assert!(
+            values.iter().all(|v| v.is_finite()),
+            "{term} missing or not finite: {values:?}"
+        );
+        let (early, late) = (
+            values[..6].iter().sum::<f64>(),
+            values[18..].iter().sum::<f64>(),
+        );
         assert!(late < early, "{term} should fall: {early} -> {late}");
     }
     let _ = std::fs::remove_dir_all(&weights);
@@ -401,16 +441,26 @@ fn dead_code_reset_keeps_more_codes_in_use() {
         let path = manifest_in(&dir.join(sub), shards(), "");
         let text_in = std::fs::read_to_string(&path)
             .unwrap()
-            .replace("seed = 3\n", &format!("seed = 3\ncodebook_reset_every = {every}\n"))
+            .replace(
+                "seed = 3\n",
+                &format!("seed = 3\ncodebook_reset_every = {every}\n"),
+            )
             .replace("policy_steps = 24", "policy_steps = 1");
         std::fs::write(&path, text_in).unwrap();
         let out = train(&path, false);
         assert!(out.status.success(), "{}", text(&out.stderr));
-        let lines: Vec<_> = metrics(&dir.join(sub)).into_iter().filter(|l| l["stage"] == "lwvq").collect();
+        let lines: Vec<_> = metrics(&dir.join(sub))
+            .into_iter()
+            .filter(|l| l["stage"] == "lwvq")
+            .collect();
         if every == 0 {
-            assert!(lines.iter().all(|l| l["terms"].get("region_codes_reset").is_none()));
+            assert!(lines
+                .iter()
+                .all(|l| l["terms"].get("region_codes_reset").is_none()));
         } else {
-            assert!(lines.iter().any(|l| l["terms"].get("region_codes_reset").is_some()));
+            assert!(lines
+                .iter()
+                .any(|l| l["terms"].get("region_codes_reset").is_some()));
         }
         let late = &lines[lines.len() - 8..];
         late.iter()
@@ -424,5 +474,8 @@ fn dead_code_reset_keeps_more_codes_in_use() {
             / late.len() as f64
     };
     let (without, with) = (codes_used("off", 0), codes_used("on", 5));
-    assert!(with > without, "codes used with reset {with} vs without {without}");
+    assert!(
+        with > without,
+        "codes used with reset {with} vs without {without}"
+    );
 }

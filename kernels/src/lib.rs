@@ -16,12 +16,12 @@ pub mod testing;
 pub mod tracking;
 pub mod vq;
 
-/// The wgpu crate the kernels are built on (for adapter types in callers).
-pub use wgpu;
 pub use device::{AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};
 pub use frames::FrameBatch;
 pub use planar::PlanarBatch;
+/// The wgpu crate the kernels are built on (for adapter types in callers).
+pub use wgpu;
 
 /// Where a kernel runs: the plain-Rust reference on the host, or the WGSL kernel on a wgpu device.
 #[derive(Debug, Clone, Copy)]

@@ -11,8 +11,8 @@ use std::process::Command;
 use std::time::Instant;
 
 use burn::prelude::*;
-use deltavla_models::weights::HostTensor;
 use deltavla_models::tiny_vit::{TinyVit, TinyVitConfig};
+use deltavla_models::weights::HostTensor;
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2};
 
 fn random_checkpoint(keys: Vec<(String, Vec<usize>)>) -> Checkpoint {
@@ -77,11 +77,16 @@ fn main() {
 
     let cfg = TinyVitConfig::mobile_sam();
     let mut checkpoint = random_checkpoint(TinyVit::expected_keys(&cfg, &device));
-    for t in checkpoint.tensors.iter_mut().filter(|(k, _)| k.ends_with("running_var")) {
+    for t in checkpoint
+        .tensors
+        .iter_mut()
+        .filter(|(k, _)| k.ends_with("running_var"))
+    {
         // Variances must be positive.
         t.1.values.iter_mut().for_each(|v| *v = 1.0 + v.abs());
     }
-    let model = TinyVit::from_checkpoint(&checkpoint, &cfg, &device).expect("random weights fit the config");
+    let model = TinyVit::from_checkpoint(&checkpoint, &cfg, &device)
+        .expect("random weights fit the config");
     let x = Tensor::<4>::zeros([1, 3, 1024, 1024], &device).add_scalar(0.1);
     let _ = model.forward(x.clone()).into_data();
     let start = Instant::now();
@@ -124,7 +129,11 @@ fn pytorch_reference_fps(construct: &str, h: usize, w: usize, frames: usize) -> 
          \x20   for _ in range({frames}): m(x)\n\
          \x20   print({frames} / (time.perf_counter() - t))\n"
     );
-    let output = Command::new("python3").arg("-c").arg(script).output().ok()?;
+    let output = Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .output()
+        .ok()?;
     if !output.status.success() {
         return None;
     }

@@ -45,15 +45,33 @@ impl DepthAnythingConfig {
     }
 
     pub fn vits() -> DepthAnythingConfig {
-        Self::official("vits", DinoV2Config::vits(), 64, [48, 96, 192, 384], [2, 5, 8, 11])
+        Self::official(
+            "vits",
+            DinoV2Config::vits(),
+            64,
+            [48, 96, 192, 384],
+            [2, 5, 8, 11],
+        )
     }
 
     pub fn vitb() -> DepthAnythingConfig {
-        Self::official("vitb", DinoV2Config::vitb(), 128, [96, 192, 384, 768], [2, 5, 8, 11])
+        Self::official(
+            "vitb",
+            DinoV2Config::vitb(),
+            128,
+            [96, 192, 384, 768],
+            [2, 5, 8, 11],
+        )
     }
 
     pub fn vitl() -> DepthAnythingConfig {
-        Self::official("vitl", DinoV2Config::vitl(), 256, [256, 512, 1024, 1024], [4, 11, 17, 23])
+        Self::official(
+            "vitl",
+            DinoV2Config::vitl(),
+            256,
+            [256, 512, 1024, 1024],
+            [4, 11, 17, 23],
+        )
     }
 
     /// The official size whose embedding width matches the checkpoint's position embedding.
@@ -130,7 +148,10 @@ impl DepthAnythingV2 {
     }
 
     /// Opens `path` (`.pth` or `.safetensors`), detects the official size and loads it.
-    pub fn from_file(path: &Path, device: &Device) -> Result<(DepthAnythingV2, DepthAnythingConfig, Checkpoint), WeightError> {
+    pub fn from_file(
+        path: &Path,
+        device: &Device,
+    ) -> Result<(DepthAnythingV2, DepthAnythingConfig, Checkpoint), WeightError> {
         let checkpoint = Checkpoint::open(path)?;
         let cfg = DepthAnythingConfig::detect(&checkpoint)?;
         let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, device)?;

@@ -75,8 +75,14 @@ impl Attention {
             .forward(x)
             .reshape([b, n, 3, self.heads, hd])
             .permute([2, 0, 3, 1, 4]);
-        let q: Tensor<4> = qkv.clone().slice_dim(0, 0..1).reshape([b, self.heads, n, hd]);
-        let k: Tensor<4> = qkv.clone().slice_dim(0, 1..2).reshape([b, self.heads, n, hd]);
+        let q: Tensor<4> = qkv
+            .clone()
+            .slice_dim(0, 0..1)
+            .reshape([b, self.heads, n, hd]);
+        let k: Tensor<4> = qkv
+            .clone()
+            .slice_dim(0, 1..2)
+            .reshape([b, self.heads, n, hd]);
         let v: Tensor<4> = qkv.slice_dim(0, 2..3).reshape([b, self.heads, n, hd]);
         let q = q.mul_scalar((hd as f64).powf(-0.5));
         let attn = softmax(q.matmul(k.swap_dims(2, 3)), 3);
@@ -116,7 +122,9 @@ impl Block {
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = x.clone() + self.attn.forward(self.norm1.forward(x)) * self.ls1.val().unsqueeze();
-        let mlp = self.fc2.forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
+        let mlp = self
+            .fc2
+            .forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
         x + mlp * self.ls2.val().unsqueeze()
     }
 }
@@ -156,7 +164,9 @@ impl DinoV2 {
             patch_embed: Conv2d::load(
                 ws,
                 &key(prefix, "patch_embed.proj"),
-                ConvShape::same(3, c, cfg.patch).stride(cfg.patch).padding(0),
+                ConvShape::same(3, c, cfg.patch)
+                    .stride(cfg.patch)
+                    .padding(0),
             ),
             blocks: (0..cfg.depth)
                 .map(|i| Block::load(ws, &key(prefix, &format!("blocks.{i}")), cfg))
@@ -199,7 +209,9 @@ impl DinoV2 {
         let scale_h = (grid_h as f64 + self.interpolate_offset) / native as f64;
         let scale_w = (grid_w as f64 + self.interpolate_offset) / native as f64;
         let resized = bicubic_scale_factor(grid, scale_h, scale_w);
-        let patches = resized.permute([0, 2, 3, 1]).reshape([1, grid_h * grid_w, c]);
+        let patches = resized
+            .permute([0, 2, 3, 1])
+            .reshape([1, grid_h * grid_w, c]);
         Tensor::cat(vec![class_pos, patches], 1)
     }
 

@@ -62,13 +62,22 @@ impl FusionBlock {
         FusionBlock {
             res_conf_unit1: ResidualConvUnit::load(ws, &key(prefix, "resConfUnit1"), features),
             res_conf_unit2: ResidualConvUnit::load(ws, &key(prefix, "resConfUnit2"), features),
-            out_conv: Conv2d::load(ws, &key(prefix, "out_conv"), ConvShape::same(features, features, 1)),
+            out_conv: Conv2d::load(
+                ws,
+                &key(prefix, "out_conv"),
+                ConvShape::same(features, features, 1),
+            ),
         }
     }
 
     /// `path` from the coarser level, `skip` from this level (absent for the coarsest), upsampled to `size`
     /// (or 2× when `None`).
-    fn forward(&self, path: Tensor<4>, skip: Option<Tensor<4>>, size: Option<[usize; 2]>) -> Tensor<4> {
+    fn forward(
+        &self,
+        path: Tensor<4>,
+        skip: Option<Tensor<4>>,
+        size: Option<[usize; 2]>,
+    ) -> Tensor<4> {
         let mut out = path;
         if let Some(skip) = skip {
             out = out + self.res_conf_unit1.forward(skip);
@@ -169,7 +178,10 @@ impl DptHead {
             .enumerate()
             .map(|(i, (tokens, project))| {
                 let [b, _, c] = tokens.dims();
-                let grid = tokens.clone().swap_dims(1, 2).reshape([b, c, grid_h, grid_w]);
+                let grid = tokens
+                    .clone()
+                    .swap_dims(1, 2)
+                    .reshape([b, c, grid_h, grid_w]);
                 let x = project.forward(grid);
                 match i {
                     0 => self.resize_up4.forward(x),
@@ -189,7 +201,8 @@ impl DptHead {
             [h, w]
         };
         let path4 = self.refinenets[3].forward(rn[3].clone(), None, Some(size(&rn[2])));
-        let path3 = self.refinenets[2].forward(path4.clone(), Some(rn[2].clone()), Some(size(&rn[1])));
+        let path3 =
+            self.refinenets[2].forward(path4.clone(), Some(rn[2].clone()), Some(size(&rn[1])));
         let path2 = self.refinenets[1].forward(path3, Some(rn[1].clone()), Some(size(&rn[0])));
         let path1 = self.refinenets[0].forward(path2, Some(rn[0].clone()), None);
         let output_conv1 = self.output_conv1.forward(path1);

@@ -16,7 +16,13 @@ pub struct Linear {
 }
 
 impl Linear {
-    pub fn load(ws: &mut WeightSource, prefix: &str, inputs: usize, outputs: usize, bias: bool) -> Linear {
+    pub fn load(
+        ws: &mut WeightSource,
+        prefix: &str,
+        inputs: usize,
+        outputs: usize,
+        bias: bool,
+    ) -> Linear {
         let weight = ws.tensor(&key(prefix, "weight"), [outputs, inputs]);
         Linear {
             weight_t: Param::from_tensor(weight.transpose()),
@@ -132,7 +138,10 @@ impl ConvShape {
     }
 
     pub fn no_bias(self) -> ConvShape {
-        ConvShape { bias: false, ..self }
+        ConvShape {
+            bias: false,
+            ..self
+        }
     }
 
     pub fn groups(self, groups: usize) -> ConvShape {
@@ -144,7 +153,12 @@ impl Conv2d {
     pub fn load(ws: &mut WeightSource, prefix: &str, shape: ConvShape) -> Conv2d {
         let weight = ws.param(
             &key(prefix, "weight"),
-            [shape.outputs, shape.inputs / shape.groups, shape.kernel, shape.kernel],
+            [
+                shape.outputs,
+                shape.inputs / shape.groups,
+                shape.kernel,
+                shape.kernel,
+            ],
         );
         Conv2d {
             weight,
@@ -163,12 +177,7 @@ impl Conv2d {
             x,
             self.weight.val(),
             self.bias.as_ref().map(|b| b.val()),
-            ConvOptions::new(
-                [self.stride; 2],
-                [self.padding; 2],
-                [1, 1],
-                self.groups,
-            ),
+            ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], self.groups),
         )
     }
 }
@@ -182,7 +191,12 @@ pub struct ConvTranspose2d {
 }
 
 impl ConvTranspose2d {
-    pub fn load(ws: &mut WeightSource, prefix: &str, channels: usize, stride: usize) -> ConvTranspose2d {
+    pub fn load(
+        ws: &mut WeightSource,
+        prefix: &str,
+        channels: usize,
+        stride: usize,
+    ) -> ConvTranspose2d {
         // PyTorch stores transposed-convolution weights as [C_in, C_out, k, k], as Burn does.
         ConvTranspose2d {
             weight: ws.param(&key(prefix, "weight"), [channels, channels, stride, stride]),

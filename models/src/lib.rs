@@ -17,5 +17,7 @@ pub mod tiny_vit;
 pub mod weights;
 
 pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
-pub use locate::{load_depth_anything, load_sam_encoder, LocatedDepthModel, LocatedSamEncoder, SamEncoder};
+pub use locate::{
+    load_depth_anything, load_sam_encoder, LocatedDepthModel, LocatedSamEncoder, SamEncoder,
+};
 pub use weights::{Checkpoint, WeightError, WeightSource};

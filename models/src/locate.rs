@@ -50,7 +50,10 @@ pub struct LocatedDepthModel {
 }
 
 /// Loads the model at `path` (file or directory); `Ok(None)` for a directory without Depth-Anything weights.
-pub fn load_depth_anything(path: &Path, device: &Device) -> Result<Option<LocatedDepthModel>, WeightError> {
+pub fn load_depth_anything(
+    path: &Path,
+    device: &Device,
+) -> Result<Option<LocatedDepthModel>, WeightError> {
     if !path.is_dir() {
         return load_official(path, device).map(Some);
     }
@@ -94,14 +97,18 @@ fn load_official(path: &Path, device: &Device) -> Result<LocatedDepthModel, Weig
     })
 }
 
-fn load_custom(config_path: &Path, dir: &Path, device: &Device) -> Result<LocatedDepthModel, WeightError> {
+fn load_custom(
+    config_path: &Path,
+    dir: &Path,
+    device: &Device,
+) -> Result<LocatedDepthModel, WeightError> {
     let unsupported = |reason: String| WeightError::Unsupported {
         path: config_path.to_path_buf(),
         reason,
     };
     let text = std::fs::read_to_string(config_path).map_err(|e| unsupported(e.to_string()))?;
-    let custom: CustomConfig =
-        serde_json::from_str(&text).map_err(|e| unsupported(format!("not a valid model description: {e}")))?;
+    let custom: CustomConfig = serde_json::from_str(&text)
+        .map_err(|e| unsupported(format!("not a valid model description: {e}")))?;
     let config = DepthAnythingConfig {
         encoder_name: "custom".into(),
         encoder: DinoV2Config {
@@ -177,7 +184,12 @@ pub struct LocatedSamEncoder {
 pub const SAM_CONFIG_FILE: &str = "sam_encoder.json";
 
 /// Official SAM / MobileSAM checkpoint names, in order of preference.
-const SAM_FILES: [&str; 4] = ["sam_vit_b_01ec64", "sam_vit_l_0b3195", "sam_vit_h_4b8939", "mobile_sam"];
+const SAM_FILES: [&str; 4] = [
+    "sam_vit_b_01ec64",
+    "sam_vit_l_0b3195",
+    "sam_vit_h_4b8939",
+    "mobile_sam",
+];
 
 #[derive(Debug, Clone, serde::Deserialize)]
 #[serde(deny_unknown_fields, tag = "kind", rename_all = "lowercase")]
@@ -209,7 +221,10 @@ enum SamDescription {
 
 /// Loads the SAM image encoder at `path` (checkpoint file or weights directory); `Ok(None)` for a directory
 /// without SAM weights.
-pub fn load_sam_encoder(path: &Path, device: &Device) -> Result<Option<LocatedSamEncoder>, WeightError> {
+pub fn load_sam_encoder(
+    path: &Path,
+    device: &Device,
+) -> Result<Option<LocatedSamEncoder>, WeightError> {
     if !path.is_dir() {
         return load_official_sam(path, device).map(Some);
     }
@@ -234,7 +249,10 @@ fn load_official_sam(path: &Path, device: &Device) -> Result<LocatedSamEncoder, 
     use crate::sam_vit::{SamVit, SamVitConfig};
     use crate::tiny_vit::{TinyVit, TinyVitConfig};
     let checkpoint = Checkpoint::open(path)?;
-    let (encoder, name) = if checkpoint.shape("image_encoder.patch_embed.seq.0.c.weight").is_some() {
+    let (encoder, name) = if checkpoint
+        .shape("image_encoder.patch_embed.seq.0.c.weight")
+        .is_some()
+    {
         let model = TinyVit::from_checkpoint(&checkpoint, &TinyVitConfig::mobile_sam(), device)?;
         (SamEncoder::Tiny(model), "tinyvit")
     } else {
@@ -251,7 +269,10 @@ fn load_official_sam(path: &Path, device: &Device) -> Result<LocatedSamEncoder, 
                 })
             }
         };
-        (SamEncoder::Vit(SamVit::from_checkpoint(&checkpoint, &cfg, device)?), name)
+        (
+            SamEncoder::Vit(SamVit::from_checkpoint(&checkpoint, &cfg, device)?),
+            name,
+        )
     };
     Ok(LocatedSamEncoder {
         encoder,
@@ -264,17 +285,22 @@ fn load_official_sam(path: &Path, device: &Device) -> Result<LocatedSamEncoder, 
     })
 }
 
-fn load_custom_sam(config_path: &Path, dir: &Path, device: &Device) -> Result<LocatedSamEncoder, WeightError> {
+fn load_custom_sam(
+    config_path: &Path,
+    dir: &Path,
+    device: &Device,
+) -> Result<LocatedSamEncoder, WeightError> {
     use crate::sam_vit::{SamVit, SamVitConfig};
     use crate::tiny_vit::{TinyVit, TinyVitConfig};
     let text = std::fs::read_to_string(config_path).map_err(|e| WeightError::Unsupported {
         path: config_path.to_path_buf(),
         reason: e.to_string(),
     })?;
-    let description: SamDescription = serde_json::from_str(&text).map_err(|e| WeightError::Unsupported {
-        path: config_path.to_path_buf(),
-        reason: format!("not a valid encoder description: {e}"),
-    })?;
+    let description: SamDescription =
+        serde_json::from_str(&text).map_err(|e| WeightError::Unsupported {
+            path: config_path.to_path_buf(),
+            reason: format!("not a valid encoder description: {e}"),
+        })?;
     let (encoder, weights, img_size, random) = match description {
         SamDescription::Vit {
             weights,
@@ -299,7 +325,12 @@ fn load_custom_sam(config_path: &Path, dir: &Path, device: &Device) -> Result<Lo
             };
             let checkpoint = Checkpoint::open(&dir.join(&weights))?;
             let model = SamVit::from_checkpoint(&checkpoint, &cfg, device)?;
-            ((SamEncoder::Vit(model), checkpoint.sha256), weights, img_size, random_test_weights)
+            (
+                (SamEncoder::Vit(model), checkpoint.sha256),
+                weights,
+                img_size,
+                random_test_weights,
+            )
         }
         SamDescription::Tinyvit {
             weights,
@@ -322,7 +353,12 @@ fn load_custom_sam(config_path: &Path, dir: &Path, device: &Device) -> Result<Lo
             };
             let checkpoint = Checkpoint::open(&dir.join(&weights))?;
             let model = TinyVit::from_checkpoint(&checkpoint, &cfg, device)?;
-            ((SamEncoder::Tiny(model), checkpoint.sha256), weights, img_size, random_test_weights)
+            (
+                (SamEncoder::Tiny(model), checkpoint.sha256),
+                weights,
+                img_size,
+                random_test_weights,
+            )
         }
     };
     Ok(LocatedSamEncoder {

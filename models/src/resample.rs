@@ -101,8 +101,12 @@ pub fn resample_axis(x: Tensor<4>, axis: usize, taps: &AxisTaps) -> Tensor<4> {
     weight_shape[axis] = outputs;
     let mut acc: Option<Tensor<4>> = None;
     for j in 0..taps.taps {
-        let index: Vec<i64> = (0..outputs).map(|o| taps.index[o * taps.taps + j] as i64).collect();
-        let weight: Vec<f32> = (0..outputs).map(|o| taps.weight[o * taps.taps + j]).collect();
+        let index: Vec<i64> = (0..outputs)
+            .map(|o| taps.index[o * taps.taps + j] as i64)
+            .collect();
+        let weight: Vec<f32> = (0..outputs)
+            .map(|o| taps.weight[o * taps.taps + j])
+            .collect();
         let index = Tensor::<1, Int>::from_data(TensorData::new(index, [outputs]), &device);
         let weight = Tensor::<4>::from_data(TensorData::new(weight, weight_shape), &device);
         let term = x.clone().select(axis, index) * weight;

@@ -77,7 +77,8 @@ fn relative_table(rel_pos: Tensor<2>, size: usize) -> Tensor<3> {
     let index: Vec<i64> = (0..size)
         .flat_map(|q| (0..size).map(move |k| (q + size - 1 - k) as i64))
         .collect();
-    let index = Tensor::<1, Int>::from_data(TensorData::new(index, [size * size]), &rel_pos.device());
+    let index =
+        Tensor::<1, Int>::from_data(TensorData::new(index, [size * size]), &rel_pos.device());
     rel_pos.select(0, index).reshape([size, size, c])
 }
 
@@ -93,8 +94,14 @@ impl Attention {
             .reshape([n, h * w, 3, heads, hd])
             .permute([2, 0, 3, 1, 4])
             .reshape([3, n * heads, h * w, hd]);
-        let q: Tensor<3> = qkv.clone().slice_dim(0, 0..1).reshape([n * heads, h * w, hd]);
-        let k: Tensor<3> = qkv.clone().slice_dim(0, 1..2).reshape([n * heads, h * w, hd]);
+        let q: Tensor<3> = qkv
+            .clone()
+            .slice_dim(0, 0..1)
+            .reshape([n * heads, h * w, hd]);
+        let k: Tensor<3> = qkv
+            .clone()
+            .slice_dim(0, 1..2)
+            .reshape([n * heads, h * w, hd]);
         let v: Tensor<3> = qkv.slice_dim(0, 2..3).reshape([n * heads, h * w, hd]);
         let scale = (hd as f64).powf(-0.5);
         let attn = q.clone().mul_scalar(scale).matmul(k.swap_dims(1, 2));
@@ -160,7 +167,12 @@ fn window_partition(x: Tensor<4>, window: usize) -> (Tensor<4>, usize, usize) {
 }
 
 /// The inverse of [`window_partition`], dropping the padding.
-fn window_unpartition(windows: Tensor<4>, window: usize, padded: (usize, usize), size: (usize, usize)) -> Tensor<4> {
+fn window_unpartition(
+    windows: Tensor<4>,
+    window: usize,
+    padded: (usize, usize),
+    size: (usize, usize),
+) -> Tensor<4> {
     let (ph, pw) = padded;
     let [n, _, _, c] = windows.dims();
     let b = n / ((ph / window) * (pw / window));
@@ -203,7 +215,9 @@ impl Block {
             self.attn.forward(normed)
         };
         let x = x + attended;
-        let mlp = self.lin2.forward(gelu(self.lin1.forward(self.norm2.forward(x.clone()))));
+        let mlp = self
+            .lin2
+            .forward(gelu(self.lin1.forward(self.norm2.forward(x.clone()))));
         x + mlp
     }
 }
@@ -242,17 +256,31 @@ impl SamVit {
             patch_embed: Conv2d::load(
                 ws,
                 &key(prefix, "patch_embed.proj"),
-                ConvShape::same(3, c, cfg.patch).stride(cfg.patch).padding(0),
+                ConvShape::same(3, c, cfg.patch)
+                    .stride(cfg.patch)
+                    .padding(0),
             ),
             blocks: (0..cfg.depth)
                 .map(|i| {
-                    let window = if cfg.global_blocks.contains(&i) { 0 } else { cfg.window };
+                    let window = if cfg.global_blocks.contains(&i) {
+                        0
+                    } else {
+                        cfg.window
+                    };
                     Block::load(ws, &key(prefix, &format!("blocks.{i}")), cfg, window)
                 })
                 .collect(),
-            neck_conv1: Conv2d::load(ws, &key(prefix, "neck.0"), ConvShape::same(c, o, 1).no_bias()),
+            neck_conv1: Conv2d::load(
+                ws,
+                &key(prefix, "neck.0"),
+                ConvShape::same(c, o, 1).no_bias(),
+            ),
             neck_norm1: LayerNorm2d::load(ws, &key(prefix, "neck.1"), o, EPS),
-            neck_conv2: Conv2d::load(ws, &key(prefix, "neck.2"), ConvShape::same(o, o, 3).no_bias()),
+            neck_conv2: Conv2d::load(
+                ws,
+                &key(prefix, "neck.2"),
+                ConvShape::same(o, o, 3).no_bias(),
+            ),
             neck_norm2: LayerNorm2d::load(ws, &key(prefix, "neck.3"), o, EPS),
             out_chans: o,
         }
@@ -260,7 +288,11 @@ impl SamVit {
 
     /// Loads the image encoder of a SAM checkpoint strictly; the prompt encoder and mask decoder keys are
     /// ignored on purpose, anything else left over is an error.
-    pub fn from_checkpoint(checkpoint: &Checkpoint, cfg: &SamVitConfig, device: &Device) -> Result<SamVit, WeightError> {
+    pub fn from_checkpoint(
+        checkpoint: &Checkpoint,
+        cfg: &SamVitConfig,
+        device: &Device,
+    ) -> Result<SamVit, WeightError> {
         let mut ws = WeightSource::new(checkpoint, device);
         let model = SamVit::load(&mut ws, "image_encoder", cfg);
         ws.finish(|k| k.starts_with("prompt_encoder.") || k.starts_with("mask_decoder."))?;

@@ -79,7 +79,8 @@ impl ConvBn {
         let y = self.conv.forward(x);
         let [_, c, _, _] = y.dims();
         let per_channel = |p: &Param<Tensor<1>>| p.val().reshape([1, c, 1, 1]);
-        (y - per_channel(&self.mean)) / (per_channel(&self.var) + BN_EPS).sqrt() * per_channel(&self.weight)
+        (y - per_channel(&self.mean)) / (per_channel(&self.var) + BN_EPS).sqrt()
+            * per_channel(&self.weight)
             + per_channel(&self.bias)
     }
 }
@@ -96,7 +97,11 @@ impl MbConv {
         let hidden = (dim as f64 * expand) as usize;
         MbConv {
             conv1: ConvBn::load(ws, &key(prefix, "conv1"), ConvShape::same(dim, hidden, 1)),
-            conv2: ConvBn::load(ws, &key(prefix, "conv2"), ConvShape::same(hidden, hidden, 3).groups(hidden)),
+            conv2: ConvBn::load(
+                ws,
+                &key(prefix, "conv2"),
+                ConvShape::same(hidden, hidden, 3).groups(hidden),
+            ),
             conv3: ConvBn::load(ws, &key(prefix, "conv3"), ConvShape::same(hidden, dim, 1)),
         }
     }
@@ -122,7 +127,11 @@ impl PatchMerging {
         let stride = if matches!(out, 320 | 448 | 576) { 1 } else { 2 };
         PatchMerging {
             conv1: ConvBn::load(ws, &key(prefix, "conv1"), ConvShape::same(dim, out, 1)),
-            conv2: ConvBn::load(ws, &key(prefix, "conv2"), ConvShape::same(out, out, 3).stride(stride).groups(out)),
+            conv2: ConvBn::load(
+                ws,
+                &key(prefix, "conv2"),
+                ConvShape::same(out, out, 3).stride(stride).groups(out),
+            ),
             conv3: ConvBn::load(ws, &key(prefix, "conv3"), ConvShape::same(out, out, 1)),
         }
     }
@@ -140,7 +149,9 @@ impl PatchMerging {
 /// The offset table of a `window`×`window` attention: for each (query, key) position pair the index of
 /// their (|Δy|, |Δx|) offset in order of first appearance, as TinyViT builds `attention_bias_idxs`.
 fn offset_indices(window: usize) -> (Vec<i64>, usize) {
-    let points: Vec<(usize, usize)> = (0..window).flat_map(|y| (0..window).map(move |x| (y, x))).collect();
+    let points: Vec<(usize, usize)> = (0..window)
+        .flat_map(|y| (0..window).map(move |x| (y, x)))
+        .collect();
     let mut offsets: Vec<(usize, usize)> = Vec::new();
     let mut indices = Vec::with_capacity(points.len() * points.len());
     for p in &points {
@@ -171,7 +182,13 @@ struct Attention {
 }
 
 impl Attention {
-    fn load(ws: &mut WeightSource, prefix: &str, dim: usize, heads: usize, window: usize) -> Attention {
+    fn load(
+        ws: &mut WeightSource,
+        prefix: &str,
+        dim: usize,
+        heads: usize,
+        window: usize,
+    ) -> Attention {
         let (indices, offsets) = offset_indices(window);
         let n = indices.len();
         Attention {
@@ -190,16 +207,29 @@ impl Attention {
         let [b, n, c] = x.dims();
         let (h, hd) = (self.heads, c / self.heads);
         // Per head the projection holds [q | k | v] contiguously (key_dim = head dim, attn_ratio 1).
-        let qkv = self.qkv.forward(self.norm.forward(x)).reshape([b, n, h, 3 * hd]);
-        let part = |i: usize| qkv.clone().slice_dim(3, i * hd..(i + 1) * hd).swap_dims(1, 2);
+        let qkv = self
+            .qkv
+            .forward(self.norm.forward(x))
+            .reshape([b, n, h, 3 * hd]);
+        let part = |i: usize| {
+            qkv.clone()
+                .slice_dim(3, i * hd..(i + 1) * hd)
+                .swap_dims(1, 2)
+        };
         let (q, k, v) = (part(0), part(1), part(2));
         let bias = self
             .attention_biases
             .val()
             .select(1, self.bias_index.clone())
             .reshape([1, h, n, n]);
-        let attn = q.matmul(k.swap_dims(2, 3)).mul_scalar((hd as f64).powf(-0.5)) + bias;
-        let out = softmax(attn, 3).matmul(v).swap_dims(1, 2).reshape([b, n, c]);
+        let attn = q
+            .matmul(k.swap_dims(2, 3))
+            .mul_scalar((hd as f64).powf(-0.5))
+            + bias;
+        let out = softmax(attn, 3)
+            .matmul(v)
+            .swap_dims(1, 2)
+            .reshape([b, n, c]);
         self.proj.forward(out)
     }
 }
@@ -215,7 +245,12 @@ struct TinyVitBlock {
 }
 
 impl TinyVitBlock {
-    fn load(ws: &mut WeightSource, prefix: &str, cfg: &TinyVitConfig, stage: usize) -> TinyVitBlock {
+    fn load(
+        ws: &mut WeightSource,
+        prefix: &str,
+        cfg: &TinyVitConfig,
+        stage: usize,
+    ) -> TinyVitBlock {
         let dim = cfg.embed_dims[stage];
         let hidden = (dim as f64 * cfg.mlp_ratio) as usize;
         let window = cfg.window_sizes[stage];
@@ -264,8 +299,14 @@ impl TinyVitBlock {
         };
         let x = x + attended;
         let map = x.swap_dims(1, 2).reshape([b, c, h, w]);
-        let x = self.local_conv.forward(map).reshape([b, c, l]).swap_dims(1, 2);
-        let mlp = self.fc2.forward(gelu(self.fc1.forward(self.norm.forward(x.clone()))));
+        let x = self
+            .local_conv
+            .forward(map)
+            .reshape([b, c, l])
+            .swap_dims(1, 2);
+        let mlp = self
+            .fc2
+            .forward(gelu(self.fc1.forward(self.norm.forward(x.clone()))));
         x + mlp
     }
 }
@@ -303,10 +344,25 @@ impl TinyVit {
     pub fn load(ws: &mut WeightSource, prefix: &str, cfg: &TinyVitConfig) -> TinyVit {
         let d = cfg.embed_dims;
         let p = |name: &str| key(prefix, name);
-        let patch_embed1 = ConvBn::load(ws, &p("patch_embed.seq.0"), ConvShape::same(3, d[0] / 2, 3).stride(2));
-        let patch_embed2 = ConvBn::load(ws, &p("patch_embed.seq.2"), ConvShape::same(d[0] / 2, d[0], 3).stride(2));
+        let patch_embed1 = ConvBn::load(
+            ws,
+            &p("patch_embed.seq.0"),
+            ConvShape::same(3, d[0] / 2, 3).stride(2),
+        );
+        let patch_embed2 = ConvBn::load(
+            ws,
+            &p("patch_embed.seq.2"),
+            ConvShape::same(d[0] / 2, d[0], 3).stride(2),
+        );
         let mbconv = (0..cfg.depths[0])
-            .map(|i| MbConv::load(ws, &p(&format!("layers.0.blocks.{i}")), d[0], cfg.mbconv_expand_ratio))
+            .map(|i| {
+                MbConv::load(
+                    ws,
+                    &p(&format!("layers.0.blocks.{i}")),
+                    d[0],
+                    cfg.mbconv_expand_ratio,
+                )
+            })
             .collect();
         let mut stages = Vec::new();
         let mut merges = Vec::new();
@@ -314,12 +370,24 @@ impl TinyVit {
             if stage > 0 {
                 stages.push(
                     (0..cfg.depths[stage])
-                        .map(|i| TinyVitBlock::load(ws, &p(&format!("layers.{stage}.blocks.{i}")), cfg, stage))
+                        .map(|i| {
+                            TinyVitBlock::load(
+                                ws,
+                                &p(&format!("layers.{stage}.blocks.{i}")),
+                                cfg,
+                                stage,
+                            )
+                        })
                         .collect(),
                 );
             }
             if stage < 3 {
-                merges.push(PatchMerging::load(ws, &p(&format!("layers.{stage}.downsample")), d[stage], d[stage + 1]));
+                merges.push(PatchMerging::load(
+                    ws,
+                    &p(&format!("layers.{stage}.downsample")),
+                    d[stage],
+                    d[stage + 1],
+                ));
             }
         }
         TinyVit {
@@ -328,9 +396,17 @@ impl TinyVit {
             mbconv,
             stages,
             merges,
-            neck_conv1: Conv2d::load(ws, &p("neck.0"), ConvShape::same(d[3], cfg.neck, 1).no_bias()),
+            neck_conv1: Conv2d::load(
+                ws,
+                &p("neck.0"),
+                ConvShape::same(d[3], cfg.neck, 1).no_bias(),
+            ),
             neck_norm1: LayerNorm2d::load(ws, &p("neck.1"), cfg.neck, NECK_EPS),
-            neck_conv2: Conv2d::load(ws, &p("neck.2"), ConvShape::same(cfg.neck, cfg.neck, 3).no_bias()),
+            neck_conv2: Conv2d::load(
+                ws,
+                &p("neck.2"),
+                ConvShape::same(cfg.neck, cfg.neck, 3).no_bias(),
+            ),
             neck_norm2: LayerNorm2d::load(ws, &p("neck.3"), cfg.neck, NECK_EPS),
             img_size: cfg.img_size,
             neck: cfg.neck,
@@ -339,7 +415,11 @@ impl TinyVit {
 
     /// Loads the image encoder of a MobileSAM checkpoint strictly; prompt encoder, mask decoder and the
     /// classification head are ignored on purpose.
-    pub fn from_checkpoint(checkpoint: &Checkpoint, cfg: &TinyVitConfig, device: &Device) -> Result<TinyVit, WeightError> {
+    pub fn from_checkpoint(
+        checkpoint: &Checkpoint,
+        cfg: &TinyVitConfig,
+        device: &Device,
+    ) -> Result<TinyVit, WeightError> {
         let mut ws = WeightSource::new(checkpoint, device);
         let model = TinyVit::load(&mut ws, "image_encoder", cfg);
         ws.finish(is_ignored)?;
@@ -357,7 +437,9 @@ impl TinyVit {
     }
 
     pub fn trace(&self, x: Tensor<4>) -> TinyVitTrace {
-        let patch_embed = self.patch_embed2.forward(gelu(self.patch_embed1.forward(x)));
+        let patch_embed = self
+            .patch_embed2
+            .forward(gelu(self.patch_embed1.forward(x)));
         let mut map = patch_embed.clone();
         for block in &self.mbconv {
             map = block.forward(map);
@@ -390,7 +472,12 @@ impl TinyVit {
 
 /// Checkpoint keys outside the encoder.
 pub fn is_ignored(key: &str) -> bool {
-    ["prompt_encoder.", "mask_decoder.", "image_encoder.norm_head.", "image_encoder.head."]
-        .iter()
-        .any(|p| key.starts_with(p))
+    [
+        "prompt_encoder.",
+        "mask_decoder.",
+        "image_encoder.norm_head.",
+        "image_encoder.head.",
+    ]
+    .iter()
+    .any(|p| key.starts_with(p))
 }

@@ -90,7 +90,10 @@ impl Checkpoint {
     }
 }
 
-fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, HostTensor>, WeightError> {
+fn read_safetensors(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<BTreeMap<String, HostTensor>, WeightError> {
     let file = safetensors::SafeTensors::deserialize(bytes).map_err(|err| WeightError::Read {
         path: path.to_path_buf(),
         reason: format!("not a safetensors file: {err}"),
@@ -176,12 +179,18 @@ impl Element {
     fn decode(self, data: &[u8]) -> Vec<f32> {
         match self {
             Element::F32 => le_chunks::<4>(data).map(f32::from_le_bytes).collect(),
-            Element::F64 => le_chunks::<8>(data).map(|b| f64::from_le_bytes(b) as f32).collect(),
-            Element::F16 => le_chunks::<2>(data).map(|b| f16_to_f32(u16::from_le_bytes(b))).collect(),
+            Element::F64 => le_chunks::<8>(data)
+                .map(|b| f64::from_le_bytes(b) as f32)
+                .collect(),
+            Element::F16 => le_chunks::<2>(data)
+                .map(|b| f16_to_f32(u16::from_le_bytes(b)))
+                .collect(),
             Element::BF16 => le_chunks::<2>(data)
                 .map(|b| f32::from_bits((u16::from_le_bytes(b) as u32) << 16))
                 .collect(),
-            Element::I64 => le_chunks::<8>(data).map(|b| i64::from_le_bytes(b) as f32).collect(),
+            Element::I64 => le_chunks::<8>(data)
+                .map(|b| i64::from_le_bytes(b) as f32)
+                .collect(),
         }
     }
 }
@@ -274,10 +283,9 @@ impl<'a> WeightSource<'a> {
                     .push((key.to_string(), shape.to_vec(), found.shape.clone()));
                 placeholder()
             }
-            Some(found) => Tensor::from_data(
-                TensorData::new(found.values.clone(), shape),
-                &self.device,
-            ),
+            Some(found) => {
+                Tensor::from_data(TensorData::new(found.values.clone(), shape), &self.device)
+            }
         }
     }
 
@@ -327,7 +335,10 @@ impl<'a> WeightSource<'a> {
             let _ = writeln!(details, "  missing:    {key}");
         }
         for (key, want, found) in &self.misshaped {
-            let _ = writeln!(details, "  mis-shaped: {key}: model expects {want:?}, file has {found:?}");
+            let _ = writeln!(
+                details,
+                "  mis-shaped: {key}: model expects {want:?}, file has {found:?}"
+            );
         }
         for key in &unexpected {
             let shape = &checkpoint.tensors[key.as_str()].shape;

@@ -35,7 +35,11 @@ fn tiny_config(fixture: &Fixture) -> DepthAnythingConfig {
     let section = |prefix: &str| -> &Value {
         config
             .as_object()
-            .and_then(|o| o.iter().find(|(k, _)| k.starts_with(prefix)).map(|(_, v)| v))
+            .and_then(|o| {
+                o.iter()
+                    .find(|(k, _)| k.starts_with(prefix))
+                    .map(|(_, v)| v)
+            })
             .unwrap_or_else(|| panic!("{FIXTURE}: config has no '{prefix} = ...' section"))
     };
     let vit = section("pretrained");
@@ -56,7 +60,9 @@ fn tiny_config(fixture: &Fixture) -> DepthAnythingConfig {
             mlp_ratio: vit["mlp_ratio"].as_f64().expect("mlp_ratio"),
             native_grid: get(vit, "img_size") / get(vit, "patch_size"),
             layer_norm_eps: 1e-6,
-            interpolate_offset: vit["interpolate_offset"].as_f64().expect("interpolate_offset"),
+            interpolate_offset: vit["interpolate_offset"]
+                .as_f64()
+                .expect("interpolate_offset"),
         },
         head: DptHeadConfig {
             in_channels: get(head, "in_channels"),
@@ -69,7 +75,10 @@ fn tiny_config(fixture: &Fixture) -> DepthAnythingConfig {
 
 fn values<const D: usize>(t: &Tensor<D>) -> (Vec<usize>, Vec<f32>) {
     let data = t.to_data();
-    (data.shape().to_vec(), data.try_to_vec::<f32>().expect("f32 tensor"))
+    (
+        data.shape().to_vec(),
+        data.try_to_vec::<f32>().expect("f32 tensor"),
+    )
 }
 
 /// Runs both inputs and compares every tensor the manifest lists for them.
@@ -80,8 +89,10 @@ fn check_against_reference(weights_role: &str) {
     let weights_file = fixture.json["files"][weights_role]
         .as_str()
         .unwrap_or_else(|| panic!("{FIXTURE}: no files.{weights_role}"));
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights_file)).expect("open fixture weights");
-    let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, &device()).expect("load fixture weights");
+    let checkpoint =
+        Checkpoint::open(&fixture.dir.join(weights_file)).expect("open fixture weights");
+    let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, &device())
+        .expect("load fixture weights");
     let io = fixture.tensors("io");
     let names: Vec<String> = fixture.json["tensors"]
         .as_object()
@@ -147,8 +158,14 @@ fn depth_anything_parity_both_weight_files_hold_the_same_tensors() {
         Checkpoint::open(&fixture.dir.join(file)).expect("open")
     };
     let (st, pth) = (open("weights"), open("weights_pth"));
-    assert_eq!(st.tensors.len(), fixture.json["weights"]["num_tensors"].as_u64().unwrap() as usize);
-    assert_eq!(st.tensors.keys().collect::<Vec<_>>(), pth.tensors.keys().collect::<Vec<_>>());
+    assert_eq!(
+        st.tensors.len(),
+        fixture.json["weights"]["num_tensors"].as_u64().unwrap() as usize
+    );
+    assert_eq!(
+        st.tensors.keys().collect::<Vec<_>>(),
+        pth.tensors.keys().collect::<Vec<_>>()
+    );
     for (key, t) in &st.tensors {
         assert_eq!(t.shape, pth.tensors[key].shape, "{key}");
         assert_eq!(t.values, pth.tensors[key].values, "{key}");
@@ -158,7 +175,9 @@ fn depth_anything_parity_both_weight_files_hold_the_same_tensors() {
 type KeyTree = BTreeMap<String, Vec<usize>>;
 
 fn official_keys(model: &str) -> KeyTree {
-    let path = fixtures_dir().join("checkpoint_keys").join(format!("{model}.json"));
+    let path = fixtures_dir()
+        .join("checkpoint_keys")
+        .join(format!("{model}.json"));
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let json: Value = serde_json::from_str(&text).expect("json");
     json["keys"]
@@ -174,7 +193,9 @@ fn diff(ours: &KeyTree, theirs: &KeyTree) -> String {
     for (k, s) in ours {
         match theirs.get(k) {
             None => out += &format!("  only in the port: {k} {s:?}\n"),
-            Some(t) if t != s => out += &format!("  shape differs: {k} port {s:?} checkpoint {t:?}\n"),
+            Some(t) if t != s => {
+                out += &format!("  shape differs: {k} port {s:?} checkpoint {t:?}\n")
+            }
             _ => {}
         }
     }
@@ -193,10 +214,15 @@ fn depth_anything_key_tree_matches_official_vits_vitb_vitl() {
         ("depth_anything_v2_vitb", DepthAnythingConfig::vitb()),
         ("depth_anything_v2_vitl", DepthAnythingConfig::vitl()),
     ] {
-        let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device()).into_iter().collect();
+        let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device())
+            .into_iter()
+            .collect();
         let theirs = official_keys(name);
         let d = diff(&ours, &theirs);
-        assert!(d.is_empty(), "{name}: the port's parameter tree differs:\n{d}");
+        assert!(
+            d.is_empty(),
+            "{name}: the port's parameter tree differs:\n{d}"
+        );
         let params: usize = ours.values().map(|s| s.iter().product::<usize>()).sum();
         let manifest = Manifest::load();
         let expected = manifest_param_count(&manifest, name);
@@ -206,7 +232,8 @@ fn depth_anything_key_tree_matches_official_vits_vitb_vitl() {
 
 fn manifest_param_count(_manifest: &Manifest, name: &str) -> usize {
     let path = fixtures_dir().join("manifest.json");
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(path).expect("manifest")).expect("json");
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(path).expect("manifest")).expect("json");
     as_usize(&json["checkpoint_keys"][name]["num_parameters"], name)
 }
 
@@ -214,10 +241,16 @@ fn manifest_param_count(_manifest: &Manifest, name: &str) -> usize {
 fn depth_anything_key_tree_of_the_tiny_config_matches_the_fixture_file() {
     let fixture = Manifest::load().fixture(FIXTURE);
     let cfg = tiny_config(&fixture);
-    let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device()).into_iter().collect();
+    let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device())
+        .into_iter()
+        .collect();
     let file = fixture.json["files"]["weights"].as_str().expect("weights");
     let checkpoint = Checkpoint::open(&fixture.dir.join(file)).expect("open");
-    let theirs: KeyTree = checkpoint.tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
+    let theirs: KeyTree = checkpoint
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), t.shape.clone()))
+        .collect();
     let d = diff(&ours, &theirs);
     assert!(d.is_empty(), "tiny config vs fixture weights:\n{d}");
 }
@@ -225,12 +258,22 @@ fn depth_anything_key_tree_of_the_tiny_config_matches_the_fixture_file() {
 fn write_safetensors(path: &Path, tensors: &BTreeMap<String, (Vec<usize>, Vec<f32>)>) {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(k, (s, v))| (k.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect(), s.clone()))
+        .map(|(k, (s, v))| {
+            (
+                k.clone(),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                s.clone(),
+            )
+        })
         .collect();
     let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
         .iter()
         .map(|(k, b, s)| {
-            (k.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("view"))
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .expect("view"),
+            )
         })
         .collect();
     safetensors::serialize_to_file(views, None, path).expect("write safetensors");
@@ -248,9 +291,17 @@ fn depth_anything_bad_checkpoints_are_reported_with_every_problem() {
         .map(|(k, t)| (k.clone(), (t.shape.clone(), t.values.clone())))
         .collect();
     tensors.remove("depth_head.scratch.output_conv1.bias");
-    let qkv = tensors.remove("pretrained.blocks.1.attn.qkv.weight").expect("qkv");
-    tensors.insert("pretrained.blocks.1.attn.qkv.weight".into(), (vec![qkv.0[0] / 3, qkv.0[1] * 3], qkv.1));
-    tensors.insert("depth_head.resize_layers.2.weight".into(), (vec![1], vec![0.0]));
+    let qkv = tensors
+        .remove("pretrained.blocks.1.attn.qkv.weight")
+        .expect("qkv");
+    tensors.insert(
+        "pretrained.blocks.1.attn.qkv.weight".into(),
+        (vec![qkv.0[0] / 3, qkv.0[1] * 3], qkv.1),
+    );
+    tensors.insert(
+        "depth_head.resize_layers.2.weight".into(),
+        (vec![1], vec![0.0]),
+    );
     let dir = std::env::temp_dir().join(format!("deltavla-bad-ckpt-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp");
     let path = dir.join("bad.safetensors");

@@ -47,7 +47,12 @@ fn sam_vit_parity_blocks_and_embedding() {
     let x = io.f32("x");
     let shape: [usize; 4] = x.shape.clone().try_into().expect("4-d");
     let trace = model.trace(Tensor::from_data(TensorData::new(x.data, shape), &device));
-    let names: Vec<String> = fixture.json["tensors"].as_object().expect("tensors").keys().cloned().collect();
+    let names: Vec<String> = fixture.json["tensors"]
+        .as_object()
+        .expect("tensors")
+        .keys()
+        .cloned()
+        .collect();
     let mut compared = 0;
     for name in names {
         if fixture.tensor_meta(&name)["role"] == "input" {
@@ -75,20 +80,34 @@ fn sam_vit_parity_blocks_and_embedding() {
 #[test]
 fn sam_vit_key_tree_matches_official_vit_b() {
     let path = fixtures_dir().join("checkpoint_keys/sam_vit_b_image_encoder.json");
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
     let theirs: BTreeMap<String, Vec<usize>> = json["keys"]
         .as_object()
         .expect("keys")
         .iter()
         .map(|(k, v)| {
-            let shape = v["shape"].as_array().expect("shape").iter().map(|d| as_usize(d, k)).collect();
+            let shape = v["shape"]
+                .as_array()
+                .expect("shape")
+                .iter()
+                .map(|d| as_usize(d, k))
+                .collect();
             (k.clone(), shape)
         })
         .collect();
     let ours: BTreeMap<String, Vec<usize>> =
-        SamVit::expected_keys(&SamVitConfig::vit_b(), &Device::flex()).into_iter().collect();
-    let only_ours: Vec<_> = ours.iter().filter(|(k, s)| theirs.get(*k) != Some(s)).collect();
-    let only_theirs: Vec<_> = theirs.iter().filter(|(k, s)| ours.get(*k) != Some(s)).collect();
+        SamVit::expected_keys(&SamVitConfig::vit_b(), &Device::flex())
+            .into_iter()
+            .collect();
+    let only_ours: Vec<_> = ours
+        .iter()
+        .filter(|(k, s)| theirs.get(*k) != Some(s))
+        .collect();
+    let only_theirs: Vec<_> = theirs
+        .iter()
+        .filter(|(k, s)| ours.get(*k) != Some(s))
+        .collect();
     assert!(
         only_ours.is_empty() && only_theirs.is_empty(),
         "port only: {only_ours:?}\ncheckpoint only: {only_theirs:?}"
@@ -103,13 +122,29 @@ fn sam_vit_checkpoint_prompt_and_mask_keys_are_ignored_but_others_are_not() {
     let cfg = tiny_config(&fixture.config()["args"]);
     let weights = fixture.json["files"]["weights"].as_str().expect("weights");
     let mut checkpoint = Checkpoint::open(&fixture.dir.join(weights)).expect("open");
-    let extra = checkpoint.tensors.values().next().expect("a tensor").clone();
-    checkpoint.tensors.insert("prompt_encoder.pe_layer.gaussian".into(), extra.clone());
-    checkpoint.tensors.insert("mask_decoder.iou_token.weight".into(), extra.clone());
-    SamVit::from_checkpoint(&checkpoint, &cfg, &Device::flex()).expect("prompt/mask keys are ignored");
-    checkpoint.tensors.insert("image_encoder.extra.weight".into(), extra);
+    let extra = checkpoint
+        .tensors
+        .values()
+        .next()
+        .expect("a tensor")
+        .clone();
+    checkpoint
+        .tensors
+        .insert("prompt_encoder.pe_layer.gaussian".into(), extra.clone());
+    checkpoint
+        .tensors
+        .insert("mask_decoder.iou_token.weight".into(), extra.clone());
+    SamVit::from_checkpoint(&checkpoint, &cfg, &Device::flex())
+        .expect("prompt/mask keys are ignored");
+    checkpoint
+        .tensors
+        .insert("image_encoder.extra.weight".into(), extra);
     let err = SamVit::from_checkpoint(&checkpoint, &cfg, &Device::flex()).expect_err("stray key");
-    assert!(err.to_string().contains("unexpected: image_encoder.extra.weight"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("unexpected: image_encoder.extra.weight"),
+        "{err}"
+    );
 }
 
 mod tinyvit {
@@ -119,7 +154,12 @@ mod tinyvit {
     const FIXTURE: &str = "mobilesam_tinyvit_tiny";
 
     fn four(args: &Value, k: &str) -> [usize; 4] {
-        let v: Vec<usize> = args[k].as_array().expect(k).iter().map(|d| as_usize(d, k)).collect();
+        let v: Vec<usize> = args[k]
+            .as_array()
+            .expect(k)
+            .iter()
+            .map(|d| as_usize(d, k))
+            .collect();
         [v[0], v[1], v[2], v[3]]
     }
 
@@ -140,7 +180,9 @@ mod tinyvit {
             num_heads: four(args, "num_heads"),
             window_sizes: four(args, "window_sizes"),
             mlp_ratio: args["mlp_ratio"].as_f64().expect("mlp_ratio"),
-            mbconv_expand_ratio: args["mbconv_expand_ratio"].as_f64().expect("mbconv_expand_ratio"),
+            mbconv_expand_ratio: args["mbconv_expand_ratio"]
+                .as_f64()
+                .expect("mbconv_expand_ratio"),
             local_conv_size: as_usize(&args["local_conv_size"], "local_conv_size"),
             neck,
         }
@@ -158,21 +200,34 @@ mod tinyvit {
         let x = io.f32("x");
         let shape: [usize; 4] = x.shape.clone().try_into().expect("4-d");
         let trace = model.trace(Tensor::from_data(TensorData::new(x.data, shape), &device));
-        let names: Vec<String> = fixture.json["tensors"].as_object().expect("tensors").keys().cloned().collect();
+        let names: Vec<String> = fixture.json["tensors"]
+            .as_object()
+            .expect("tensors")
+            .keys()
+            .cloned()
+            .collect();
         let mut compared = 0;
         for name in names {
             if fixture.tensor_meta(&name)["role"] == "input" {
                 continue;
             }
             let (dims, data): (Vec<usize>, Vec<f32>) = match name.as_str() {
-                "patch_embed_out" => (trace.patch_embed.dims().to_vec(), trace.patch_embed.to_data().try_into_vec().expect("f32")),
-                "embedding" => (trace.embedding.dims().to_vec(), trace.embedding.to_data().try_into_vec().expect("f32")),
+                "patch_embed_out" => (
+                    trace.patch_embed.dims().to_vec(),
+                    trace.patch_embed.to_data().try_into_vec().expect("f32"),
+                ),
+                "embedding" => (
+                    trace.embedding.dims().to_vec(),
+                    trace.embedding.to_data().try_into_vec().expect("f32"),
+                ),
                 other => {
                     let index: usize = other
                         .strip_prefix("layer")
                         .and_then(|r| r.strip_suffix("_out"))
                         .and_then(|i| i.parse().ok())
-                        .unwrap_or_else(|| panic!("{other}: the port does not produce this tensor"));
+                        .unwrap_or_else(|| {
+                            panic!("{other}: the port does not produce this tensor")
+                        });
                     let t = &trace.layers[index];
                     (t.dims().to_vec(), t.to_data().try_into_vec().expect("f32"))
                 }
@@ -188,27 +243,46 @@ mod tinyvit {
     #[test]
     fn tinyvit_key_tree_matches_official_mobile_sam() {
         let path = fixtures_dir().join("checkpoint_keys/mobile_sam_image_encoder.json");
-        let json: Value = serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+        let json: Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
         let theirs: BTreeMap<String, Vec<usize>> = json["keys"]
             .as_object()
             .expect("keys")
             .iter()
             .filter(|(k, _)| !is_ignored(k))
             .map(|(k, v)| {
-                let shape = v["shape"].as_array().expect("shape").iter().map(|d| as_usize(d, k)).collect();
+                let shape = v["shape"]
+                    .as_array()
+                    .expect("shape")
+                    .iter()
+                    .map(|d| as_usize(d, k))
+                    .collect();
                 (k.clone(), shape)
             })
             .collect();
         let ours: BTreeMap<String, Vec<usize>> =
-            TinyVit::expected_keys(&TinyVitConfig::mobile_sam(), &Device::flex()).into_iter().collect();
-        let only_ours: Vec<_> = ours.iter().filter(|(k, s)| theirs.get(*k) != Some(s)).collect();
-        let only_theirs: Vec<_> = theirs.iter().filter(|(k, s)| ours.get(*k) != Some(s)).collect();
+            TinyVit::expected_keys(&TinyVitConfig::mobile_sam(), &Device::flex())
+                .into_iter()
+                .collect();
+        let only_ours: Vec<_> = ours
+            .iter()
+            .filter(|(k, s)| theirs.get(*k) != Some(s))
+            .collect();
+        let only_theirs: Vec<_> = theirs
+            .iter()
+            .filter(|(k, s)| ours.get(*k) != Some(s))
+            .collect();
         assert!(
             only_ours.is_empty() && only_theirs.is_empty(),
             "port only: {only_ours:?}\ncheckpoint only: {only_theirs:?}"
         );
         // Only the classification head was left out.
-        let ignored = json["keys"].as_object().expect("keys").keys().filter(|k| is_ignored(k)).count();
+        let ignored = json["keys"]
+            .as_object()
+            .expect("keys")
+            .keys()
+            .filter(|k| is_ignored(k))
+            .count();
         assert_eq!(ignored, 4);
     }
 }

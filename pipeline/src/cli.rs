@@ -166,13 +166,20 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
         Command::Verify { dir } => verify(&dir),
         Command::Inspect { dir } => crate::inspect::inspect(&dir),
         Command::Infer {
-            model: InferModel::Depth { weights, image, out },
+            model:
+                InferModel::Depth {
+                    weights,
+                    image,
+                    out,
+                },
         } => {
             let result = crate::infer::infer_depth(&weights, &image, &out)?;
             let (lo, hi) = result
                 .depth
                 .iter()
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                    (lo.min(v), hi.max(v))
+                });
             println!(
                 "prep infer depth: {}×{} from {}; relative inverse depth {lo:.4} … {hi:.4} → {}",
                 result.width,

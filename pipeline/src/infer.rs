@@ -51,7 +51,9 @@ fn colour_map(depth: &[f32], width: usize, height: usize) -> Result<Vec<u8>> {
     ];
     let (lo, hi) = depth
         .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
     let span = if hi > lo { hi - lo } else { 1.0 };
     let mut rgb = Vec::with_capacity(depth.len() * 3);
     for &v in depth {
@@ -64,7 +66,12 @@ fn colour_map(depth: &[f32], width: usize, height: usize) -> Result<Vec<u8>> {
     }
     let mut bytes = Vec::new();
     image::codecs::png::PngEncoder::new(&mut bytes)
-        .write_image(&rgb, width as u32, height as u32, image::ExtendedColorType::Rgb8)
+        .write_image(
+            &rgb,
+            width as u32,
+            height as u32,
+            image::ExtendedColorType::Rgb8,
+        )
         .map_err(|e| PipelineError::Other(format!("PNG encoding: {e}")))?;
     Ok(bytes)
 }

@@ -22,8 +22,8 @@ use crate::sample::{write_embedded_sample, SampleSpec};
 use crate::shards::manifest::{ShardEntry, ShardManifest};
 use crate::shards::{Provenance, ShardInput, ShardLayout, SCHEMA_VERSION};
 use crate::sources::{self, EpisodeRef, Source};
-use crate::stages::motion::{MotionParams, MotionStage, PointTracker, MASK, VISIBLE};
 use crate::stages::depth::DepthStage;
+use crate::stages::motion::{MotionParams, MotionStage, PointTracker, MASK, VISIBLE};
 use crate::stages::semantics::{SemanticsParams, SemanticsStage};
 use crate::stages::unavailable_stages;
 
@@ -122,7 +122,9 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
     if let Some(depth) = &depth {
         eprintln!("prep: depth stage: {}", depth.producer());
         if depth.random_test_weights() {
-            eprintln!("prep: warning: the depth column comes from RANDOM TEST WEIGHTS and is not a label");
+            eprintln!(
+                "prep: warning: the depth column comes from RANDOM TEST WEIGHTS and is not a label"
+            );
         }
     }
     let semantics = match &options.weights {
@@ -369,7 +371,11 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
             reason: None,
         });
     }
-    for skipped in unavailable_stages(options.weights.as_deref(), depth.is_some(), semantics.is_some()) {
+    for skipped in unavailable_stages(
+        options.weights.as_deref(),
+        depth.is_some(),
+        semantics.is_some(),
+    ) {
         eprintln!("prep: stage {} skipped: {}", skipped.name, skipped.reason);
         stages.push(StageRecord {
             name: skipped.name.into(),
@@ -463,15 +469,17 @@ fn load_and_label(
     count(was_computed);
     let mut labels = Vec::with_capacity(model_stages.len());
     for stage in model_stages {
-        let (output, was_computed) = dag::run_cached(cache, *stage, context, &episode, &content_hash)
-            .map_err(|e| match e {
-                PipelineError::Kernel(k) => PipelineError::input(
-                    &episode.source_path,
-                    Some(&episode.key),
-                    format!("{} stage: {k}", stage.name()),
-                ),
-                other => other,
-            })?;
+        let (output, was_computed) =
+            dag::run_cached(cache, *stage, context, &episode, &content_hash).map_err(
+                |e| match e {
+                    PipelineError::Kernel(k) => PipelineError::input(
+                        &episode.source_path,
+                        Some(&episode.key),
+                        format!("{} stage: {k}", stage.name()),
+                    ),
+                    other => other,
+                },
+            )?;
         count(was_computed);
         labels.push(output);
     }

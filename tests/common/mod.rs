@@ -107,10 +107,15 @@ pub fn tiny_weights_dir(name: &str, input_size: usize) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("deltavla-depth-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("tmp");
-    let weights = tiny.json["files"]["weights_pth"].as_str().expect("weights_pth");
+    let weights = tiny.json["files"]["weights_pth"]
+        .as_str()
+        .expect("weights_pth");
     std::fs::copy(tiny.dir.join(weights), dir.join(weights)).expect("copy weights");
-    std::fs::write(dir.join(CUSTOM_CONFIG_FILE), description(&tiny, weights, input_size).to_string())
-        .expect("write description");
+    std::fs::write(
+        dir.join(CUSTOM_CONFIG_FILE),
+        description(&tiny, weights, input_size).to_string(),
+    )
+    .expect("write description");
     dir
 }
 
@@ -139,12 +144,15 @@ fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
     })
 }
 
-
 /// Adds the fixtures' reduced SAM encoder (`vit`: `sam_vit_tiny`, `tinyvit`: `mobilesam_tinyvit_tiny`; random
 /// test weights) and its `sam_encoder.json` description to `dir`.
 pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
     let manifest = Manifest::load();
-    let name = if kind == "vit" { "sam_vit_tiny" } else { "mobilesam_tinyvit_tiny" };
+    let name = if kind == "vit" {
+        "sam_vit_tiny"
+    } else {
+        "mobilesam_tinyvit_tiny"
+    };
     let fixture = manifest.fixture(name);
     let weights = fixture.json["files"]["weights"].as_str().expect("weights");
     std::fs::copy(fixture.dir.join(weights), dir.join(weights)).expect("copy weights");
@@ -157,8 +165,13 @@ pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
             "random_test_weights": true,
         })
     } else {
-        let neck: usize = fixture.config()["neck"].as_str().expect("neck")
-            .split("Conv2d(").nth(1).and_then(|r| r.split(',').nth(1)).and_then(|n| n.trim().parse().ok())
+        let neck: usize = fixture.config()["neck"]
+            .as_str()
+            .expect("neck")
+            .split("Conv2d(")
+            .nth(1)
+            .and_then(|r| r.split(',').nth(1))
+            .and_then(|n| n.trim().parse().ok())
             .expect("neck width");
         json!({
             "kind": "tinyvit", "weights": weights, "img_size": args["img_size"], "embed_dims": args["embed_dims"],
@@ -166,6 +179,9 @@ pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
             "neck": neck, "random_test_weights": true,
         })
     };
-    std::fs::write(dir.join(deltavla_pipeline::stages::semantics::SAM_CONFIG_FILE), description.to_string())
-        .expect("write description");
+    std::fs::write(
+        dir.join(deltavla_pipeline::stages::semantics::SAM_CONFIG_FILE),
+        description.to_string(),
+    )
+    .expect("write description");
 }

@@ -70,13 +70,21 @@ mod tests {
         let loss = layer.forward(x).powi_scalar(2).sum();
         let mut grads = GradientsParams::from_grads(loss.backward(), &layer);
         let weight = grads.get::<2>(layer.weight.id).expect("weight grad");
-        let bias = grads.get::<1>(layer.bias.as_ref().expect("bias").id).expect("bias grad");
+        let bias = grads
+            .get::<1>(layer.bias.as_ref().expect("bias").id)
+            .expect("bias grad");
         let by_hand = (f64::from(weight.powi_scalar(2).sum().into_scalar::<f32>())
             + f64::from(bias.powi_scalar(2).sum().into_scalar::<f32>()))
         .sqrt();
         let before = clip_global_norm(&layer, &mut grads, 1.0);
-        assert!((before - by_hand).abs() < 1e-6 * by_hand, "{before} vs {by_hand}");
-        assert!(before > 1.0, "the test needs a norm above the limit, got {before}");
+        assert!(
+            (before - by_hand).abs() < 1e-6 * by_hand,
+            "{before} vs {by_hand}"
+        );
+        assert!(
+            before > 1.0,
+            "the test needs a norm above the limit, got {before}"
+        );
         let after = global_norm(&layer, &grads);
         assert!((after - 1.0).abs() < 1e-4, "norm after clipping {after}");
         // Below the limit nothing changes.

@@ -42,7 +42,9 @@ mod tests {
             let sum = sum_all(ones).into_scalar::<f32>();
             assert_eq!(sum, n as f32, "sum of {n} ones on {device:?}");
         }
-        let ramp = Tensor::<1, Int>::arange(0..4096, device).float().reshape([64, 64]);
+        let ramp = Tensor::<1, Int>::arange(0..4096, device)
+            .float()
+            .reshape([64, 64]);
         assert_eq!(mean_all(ramp).into_scalar::<f32>(), 2047.5);
     }
 
@@ -57,7 +59,9 @@ mod tests {
     fn full_reductions_are_exact_on_the_wgpu_backend() {
         let device = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
         check(&device);
-        let direct = Tensor::<1>::ones([1 << 20], &device).sum().into_scalar::<f32>();
+        let direct = Tensor::<1>::ones([1 << 20], &device)
+            .sum()
+            .into_scalar::<f32>();
         if direct != (1 << 20) as f32 {
             eprintln!("[deltavla tests] Burn's single-pass sum of 2^20 ones on this wgpu device: {direct} (known lavapipe bug; sum_all avoids it)");
         }

@@ -64,9 +64,15 @@ fn depth_targets(values: &[f32], height: usize, width: usize) -> Vec<f32> {
     let n = DEPTH_CELLS;
     let mut cells = vec![0f32; n * n];
     for cy in 0..n {
-        let (y0, y1) = (cy * height / n, ((cy + 1) * height / n).max(cy * height / n + 1).min(height));
+        let (y0, y1) = (
+            cy * height / n,
+            ((cy + 1) * height / n).max(cy * height / n + 1).min(height),
+        );
         for cx in 0..n {
-            let (x0, x1) = (cx * width / n, ((cx + 1) * width / n).max(cx * width / n + 1).min(width));
+            let (x0, x1) = (
+                cx * width / n,
+                ((cx + 1) * width / n).max(cx * width / n + 1).min(width),
+            );
             let mut sum = 0f64;
             for y in y0..y1 {
                 for x in x0..x1 {
@@ -199,7 +205,9 @@ fn random_test_columns(label_columns: Option<&String>) -> Vec<String> {
         .as_object()
         .map(|o| {
             o.iter()
-                .filter(|(_, c)| c["provenance"]["licence"] == deltavla_models::locate::RANDOM_TEST_WEIGHTS)
+                .filter(|(_, c)| {
+                    c["provenance"]["licence"] == deltavla_models::locate::RANDOM_TEST_WEIGHTS
+                })
                 .map(|(name, _)| name.clone())
                 .collect()
         })
@@ -256,16 +264,23 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
     let file = File::open(path).map_err(|e| TrainError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
-    let label_columns = builder.schema().metadata().get("deltavla.label_columns").cloned();
+    let label_columns = builder
+        .schema()
+        .metadata()
+        .get("deltavla.label_columns")
+        .cloned();
     let random_test_columns = random_test_columns(label_columns.as_ref());
     let shape_of = |column: &str| -> Vec<usize> {
         label_columns
             .as_ref()
             .and_then(|text| serde_json::from_str::<serde_json::Value>(text).ok())
             .and_then(|v| {
-                v[column]["shape_per_frame"]
-                    .as_array()
-                    .map(|a| a.iter().filter_map(|d| d.as_u64()).map(|d| d as usize).collect())
+                v[column]["shape_per_frame"].as_array().map(|a| {
+                    a.iter()
+                        .filter_map(|d| d.as_u64())
+                        .map(|d| d as usize)
+                        .collect()
+                })
             })
             .unwrap_or_default()
     };
@@ -306,10 +321,16 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
         let depth = f16_rows(&batch, "depth", path)?;
         let semantics = f16_rows(&batch, "semantics", path)?;
         if depth.is_some() && depth_shape.len() != 2 {
-            return Err(TrainError::shards(path, "the depth column's shape is not recorded in the metadata"));
+            return Err(TrainError::shards(
+                path,
+                "the depth column's shape is not recorded in the metadata",
+            ));
         }
         if semantics.is_some() && semantic_shape.is_empty() {
-            return Err(TrainError::shards(path, "the semantics column's shape is not recorded in the metadata"));
+            return Err(TrainError::shards(
+                path,
+                "the semantics column's shape is not recorded in the metadata",
+            ));
         }
         let targets = batch
             .column_by_name("motion.target_frame_index")
@@ -364,11 +385,15 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
                 );
             }
             if let (Some((n, values)), Some(out)) = (&depth, episode.depth.as_mut()) {
-                let row_values: Vec<f32> = (row * n..(row + 1) * n).map(|i| values.value(i).to_f32()).collect();
+                let row_values: Vec<f32> = (row * n..(row + 1) * n)
+                    .map(|i| values.value(i).to_f32())
+                    .collect();
                 out.extend(depth_targets(&row_values, depth_shape[0], depth_shape[1]));
             }
             if let (Some((n, values)), Some(out)) = (&semantics, episode.semantics.as_mut()) {
-                let row_values: Vec<f32> = (row * n..(row + 1) * n).map(|i| values.value(i).to_f32()).collect();
+                let row_values: Vec<f32> = (row * n..(row + 1) * n)
+                    .map(|i| values.value(i).to_f32())
+                    .collect();
                 out.extend(semantic_targets(&row_values, semantic_shape[0]));
             }
             if let (Some(targets), None) = (&targets, episode.motion_gap) {

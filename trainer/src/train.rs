@@ -14,14 +14,14 @@ use serde_json::json;
 use crate::checkpoint::{self, CheckpointState};
 use crate::error::{Result, TrainError};
 use crate::grad_norm::clip_global_norm;
-use crate::reduce::mean_all;
 use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
 use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
 use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
 use crate::model::policy::Policy;
 use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
-use deltavla_models::dinov2::DinoV2;
+use crate::reduce::mean_all;
 use crate::shards::{LabelsPresent, TrainEpisode, DEPTH_CELLS};
+use deltavla_models::dinov2::DinoV2;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
@@ -472,14 +472,20 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 }
                 if let (true, Some(depth)) = (context.labels.depth, &batch.depth_t) {
                     let n = DEPTH_CELLS * DEPTH_CELLS;
-                    let target = Tensor::<2>::from_data(TensorData::new(depth.clone(), [batch.size, n]), &device);
+                    let target = Tensor::<2>::from_data(
+                        TensorData::new(depth.clone(), [batch.size, n]),
+                        &device,
+                    );
                     let l = mean_all((m.decode_depth(&knowledge) - target).powi_scalar(2));
                     terms.insert("l_cur_depth".into(), json!(scalar(&l)));
                     parts.push(l);
                 }
                 if let (true, Some(semantics)) = (context.labels.semantics, &batch.semantics_t) {
                     let c = context.semantic_dim;
-                    let target = Tensor::<2>::from_data(TensorData::new(semantics.clone(), [batch.size, c]), &device);
+                    let target = Tensor::<2>::from_data(
+                        TensorData::new(semantics.clone(), [batch.size, c]),
+                        &device,
+                    );
                     let l = mean_all((m.decode_semantics(&knowledge) - target).powi_scalar(2));
                     terms.insert("l_cur_semantics".into(), json!(scalar(&l)));
                     parts.push(l);

@@ -8,7 +8,8 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use arrow_array::builder::{
-    BinaryBuilder, FixedSizeListBuilder, Float16Builder, Float32Builder, UInt32Builder, UInt8Builder,
+    BinaryBuilder, FixedSizeListBuilder, Float16Builder, Float32Builder, UInt32Builder,
+    UInt8Builder,
 };
 use arrow_array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array};
 use arrow_schema::{DataType, Field, Schema};

@@ -39,7 +39,11 @@ pub struct DepthStage {
 
 impl DepthStage {
     /// Finds and loads the model in `dir`; `Ok(None)` when the directory holds no Depth-Anything weights.
-    pub fn from_weights_dir(dir: &Path, device: Device, device_name: &str) -> Result<Option<DepthStage>> {
+    pub fn from_weights_dir(
+        dir: &Path,
+        device: Device,
+        device_name: &str,
+    ) -> Result<Option<DepthStage>> {
         let located = load_depth_anything(dir, &device)
             .map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
         Ok(located.map(|l| DepthStage::new(l, device, device_name)))
@@ -49,7 +53,9 @@ impl DepthStage {
     pub fn from_file(path: &Path, device: Device, device_name: &str) -> Result<DepthStage> {
         let located = load_depth_anything(path, &device)
             .map_err(|e| PipelineError::input(path, None, e.to_string()))?
-            .ok_or_else(|| PipelineError::input(path, None, "holds no Depth-Anything V2 weights"))?;
+            .ok_or_else(|| {
+                PipelineError::input(path, None, "holds no Depth-Anything V2 weights")
+            })?;
         Ok(DepthStage::new(located, device, device_name))
     }
 
@@ -83,13 +89,23 @@ impl DepthStage {
     }
 
     /// Depth `[frames, H, W]` of a batch of RGB frames at their own resolution.
-    pub fn depth_of(&self, engine: deltavla_kernels::Engine<'_>, batch: &FrameBatch<'_>) -> Result<Vec<f32>> {
-        let planes = DepthAnythingPreprocess::with_input_size(self.input_size).run(engine, batch)?;
+    pub fn depth_of(
+        &self,
+        engine: deltavla_kernels::Engine<'_>,
+        batch: &FrameBatch<'_>,
+    ) -> Result<Vec<f32>> {
+        let planes =
+            DepthAnythingPreprocess::with_input_size(self.input_size).run(engine, batch)?;
         self.infer(&planes, batch.height, batch.width)
     }
 
     /// Depth of `[frames, 3, H', W']` preprocessed planes, resized to `height × width`.
-    fn infer(&self, planes: &deltavla_kernels::PlanarBatch, height: usize, width: usize) -> Result<Vec<f32>> {
+    fn infer(
+        &self,
+        planes: &deltavla_kernels::PlanarBatch,
+        height: usize,
+        width: usize,
+    ) -> Result<Vec<f32>> {
         let model = self
             .model
             .lock()
@@ -164,7 +180,11 @@ impl Stage for DepthStage {
         let batch = main_camera_frames(episode, "depth")?;
         let depth = self.depth_of(context.engine, &batch)?;
         let mut output = StageOutput::default();
-        output.push_f16(DEPTH, vec![episode.frames, batch.height, batch.width], &depth);
+        output.push_f16(
+            DEPTH,
+            vec![episode.frames, batch.height, batch.width],
+            &depth,
+        );
         Ok(output)
     }
 }

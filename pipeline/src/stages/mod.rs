@@ -14,7 +14,11 @@ pub struct SkippedStage {
 }
 
 /// The model-label stages that will not run, and why.
-pub fn unavailable_stages(weights: Option<&std::path::Path>, depth_ran: bool, semantics_ran: bool) -> Vec<SkippedStage> {
+pub fn unavailable_stages(
+    weights: Option<&std::path::Path>,
+    depth_ran: bool,
+    semantics_ran: bool,
+) -> Vec<SkippedStage> {
     let mut skipped = Vec::new();
     if !depth_ran {
         skipped.push(SkippedStage {

@@ -64,8 +64,11 @@ impl SemanticsStage {
         device_name: &str,
         params: SemanticsParams,
     ) -> Result<Option<SemanticsStage>> {
-        let located = load_sam_encoder(dir, &device).map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
-        located.map(|l| SemanticsStage::new(l, device, device_name, params)).transpose()
+        let located = load_sam_encoder(dir, &device)
+            .map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
+        located
+            .map(|l| SemanticsStage::new(l, device, device_name, params))
+            .transpose()
     }
 
     fn new(
@@ -119,7 +122,11 @@ impl SemanticsStage {
     }
 
     /// Pooled features `[frames, C, G, G]` (flattened) of a batch of RGB frames.
-    pub fn features_of(&self, engine: deltavla_kernels::Engine<'_>, batch: &FrameBatch<'_>) -> Result<Vec<f32>> {
+    pub fn features_of(
+        &self,
+        engine: deltavla_kernels::Engine<'_>,
+        batch: &FrameBatch<'_>,
+    ) -> Result<Vec<f32>> {
         let prepared = SamPreprocess::with_target_length(self.img_size).run(engine, batch)?;
         let planes = &prepared.tensor;
         let encoder = self
@@ -175,7 +182,11 @@ impl Stage for SemanticsStage {
     fn columns(&self) -> Vec<ColumnSpec> {
         vec![ColumnSpec {
             name: SEMANTICS,
-            element: if self.half_precision { Element::F16 } else { Element::F32 },
+            element: if self.half_precision {
+                Element::F16
+            } else {
+                Element::F32
+            },
             shape: self.shape.to_vec(),
             meaning: if self.origin.random_test_weights {
                 "RANDOM TEST WEIGHTS, NOT A LABEL: output of a SAM image encoder with random weights"

@@ -45,7 +45,9 @@ impl Backbone {
     /// `[B, 3, S, S]` in [0, 1] → `[B, (S/14)², D]`.
     fn forward(&self, images: Tensor<4>) -> Tensor<3> {
         let device = images.device();
-        let channel = |v: [f32; 3]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), &device);
+        let channel = |v: [f32; 3]| {
+            Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), &device)
+        };
         let normalised = (images - channel(IMAGENET_MEAN)) / channel(IMAGENET_STD);
         let last = self.encoder.depth() - 1;
         let tokens = self
