@@ -67,6 +67,17 @@ pub fn load_depth_anything(
     }
 }
 
+/// Reads a reduced model's JSON description; unreadable or invalid files name themselves in the error.
+fn read_description<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, WeightError> {
+    let unsupported = |reason: String| WeightError::Unsupported {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| unsupported(e.to_string()))?;
+    serde_json::from_str(&text)
+        .map_err(|e| unsupported(format!("not a valid model description: {e}")))
+}
+
 fn file_name(path: &Path) -> String {
     path.file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -102,13 +113,7 @@ fn load_custom(
     dir: &Path,
     device: &Device,
 ) -> Result<LocatedDepthModel, WeightError> {
-    let unsupported = |reason: String| WeightError::Unsupported {
-        path: config_path.to_path_buf(),
-        reason,
-    };
-    let text = std::fs::read_to_string(config_path).map_err(|e| unsupported(e.to_string()))?;
-    let custom: CustomConfig = serde_json::from_str(&text)
-        .map_err(|e| unsupported(format!("not a valid model description: {e}")))?;
+    let custom: CustomConfig = read_description(config_path)?;
     let config = DepthAnythingConfig {
         encoder_name: "custom".into(),
         encoder: DinoV2Config {
@@ -292,15 +297,7 @@ fn load_custom_sam(
 ) -> Result<LocatedSamEncoder, WeightError> {
     use crate::sam_vit::{SamVit, SamVitConfig};
     use crate::tiny_vit::{TinyVit, TinyVitConfig};
-    let text = std::fs::read_to_string(config_path).map_err(|e| WeightError::Unsupported {
-        path: config_path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    let description: SamDescription =
-        serde_json::from_str(&text).map_err(|e| WeightError::Unsupported {
-            path: config_path.to_path_buf(),
-            reason: format!("not a valid encoder description: {e}"),
-        })?;
+    let description: SamDescription = read_description(config_path)?;
     let (encoder, weights, img_size, random) = match description {
         SamDescription::Vit {
             weights,

@@ -77,15 +77,19 @@ fn sam_vit_parity_blocks_and_embedding() {
     assert_eq!(compared, 3);
 }
 
-#[test]
-fn sam_vit_key_tree_matches_official_vit_b() {
-    let path = fixtures_dir().join("checkpoint_keys/sam_vit_b_image_encoder.json");
+type KeyTree = BTreeMap<String, Vec<usize>>;
+
+/// An official checkpoint's key list (`checkpoint_keys/<file>`): the parsed JSON and its keys and shapes,
+/// minus the keys `ignored` says the port leaves out on purpose.
+fn official_key_tree(file: &str, ignored: impl Fn(&str) -> bool) -> (Value, KeyTree) {
+    let path = fixtures_dir().join("checkpoint_keys").join(file);
     let json: Value =
         serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
-    let theirs: BTreeMap<String, Vec<usize>> = json["keys"]
+    let tree = json["keys"]
         .as_object()
         .expect("keys")
         .iter()
+        .filter(|(k, _)| !ignored(k))
         .map(|(k, v)| {
             let shape = v["shape"]
                 .as_array()
@@ -96,10 +100,11 @@ fn sam_vit_key_tree_matches_official_vit_b() {
             (k.clone(), shape)
         })
         .collect();
-    let ours: BTreeMap<String, Vec<usize>> =
-        SamVit::expected_keys(&SamVitConfig::vit_b(), &Device::flex())
-            .into_iter()
-            .collect();
+    (json, tree)
+}
+
+/// Panics with both differences unless the port's tree equals the checkpoint's.
+fn assert_same_tree(ours: &KeyTree, theirs: &KeyTree) {
     let only_ours: Vec<_> = ours
         .iter()
         .filter(|(k, s)| theirs.get(*k) != Some(s))
@@ -112,6 +117,15 @@ fn sam_vit_key_tree_matches_official_vit_b() {
         only_ours.is_empty() && only_theirs.is_empty(),
         "port only: {only_ours:?}\ncheckpoint only: {only_theirs:?}"
     );
+}
+
+#[test]
+fn sam_vit_key_tree_matches_official_vit_b() {
+    let (json, theirs) = official_key_tree("sam_vit_b_image_encoder.json", |_| false);
+    let ours: KeyTree = SamVit::expected_keys(&SamVitConfig::vit_b(), &Device::flex())
+        .into_iter()
+        .collect();
+    assert_same_tree(&ours, &theirs);
     let params: usize = ours.values().map(|s| s.iter().product::<usize>()).sum();
     assert_eq!(params, as_usize(&json["num_parameters"], "num_parameters"));
 }
@@ -242,40 +256,12 @@ mod tinyvit {
 
     #[test]
     fn tinyvit_key_tree_matches_official_mobile_sam() {
-        let path = fixtures_dir().join("checkpoint_keys/mobile_sam_image_encoder.json");
-        let json: Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
-        let theirs: BTreeMap<String, Vec<usize>> = json["keys"]
-            .as_object()
-            .expect("keys")
-            .iter()
-            .filter(|(k, _)| !is_ignored(k))
-            .map(|(k, v)| {
-                let shape = v["shape"]
-                    .as_array()
-                    .expect("shape")
-                    .iter()
-                    .map(|d| as_usize(d, k))
-                    .collect();
-                (k.clone(), shape)
-            })
-            .collect();
+        let (json, theirs) = official_key_tree("mobile_sam_image_encoder.json", is_ignored);
         let ours: BTreeMap<String, Vec<usize>> =
             TinyVit::expected_keys(&TinyVitConfig::mobile_sam(), &Device::flex())
                 .into_iter()
                 .collect();
-        let only_ours: Vec<_> = ours
-            .iter()
-            .filter(|(k, s)| theirs.get(*k) != Some(s))
-            .collect();
-        let only_theirs: Vec<_> = theirs
-            .iter()
-            .filter(|(k, s)| ours.get(*k) != Some(s))
-            .collect();
-        assert!(
-            only_ours.is_empty() && only_theirs.is_empty(),
-            "port only: {only_ours:?}\ncheckpoint only: {only_theirs:?}"
-        );
+        assert_same_tree(&ours, &theirs);
         // Only the classification head was left out.
         let ignored = json["keys"]
             .as_object()

@@ -112,11 +112,9 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
         params: options.motion.clone(),
         tracker: LucasKanade::default(),
     };
+    let (model_device, model_device_name) = model_device(gpu.as_ref());
     let depth = match &options.weights {
-        Some(dir) => {
-            let (device, device_name) = model_device(gpu.as_ref());
-            DepthStage::from_weights_dir(dir, device, &device_name)?
-        }
+        Some(dir) => DepthStage::from_weights_dir(dir, model_device.clone(), &model_device_name)?,
         None => None,
     };
     if let Some(depth) = &depth {
@@ -128,10 +126,12 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
         }
     }
     let semantics = match &options.weights {
-        Some(dir) => {
-            let (device, device_name) = model_device(gpu.as_ref());
-            SemanticsStage::from_weights_dir(dir, device, &device_name, options.semantics)?
-        }
+        Some(dir) => SemanticsStage::from_weights_dir(
+            dir,
+            model_device,
+            &model_device_name,
+            options.semantics,
+        )?,
         None => None,
     };
     if let Some(semantics) = &semantics {

@@ -195,13 +195,8 @@ pub fn load_shard_dirs(
 }
 
 /// The label columns the shard's provenance marks as produced by random test weights.
-fn random_test_columns(label_columns: Option<&String>) -> Vec<String> {
-    let Some(columns) =
-        label_columns.and_then(|text| serde_json::from_str::<serde_json::Value>(text).ok())
-    else {
-        return Vec::new();
-    };
-    columns
+fn random_test_columns(label_columns: &serde_json::Value) -> Vec<String> {
+    label_columns
         .as_object()
         .map(|o| {
             o.iter()
@@ -264,23 +259,22 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
     let file = File::open(path).map_err(|e| TrainError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
-    let label_columns = builder
+    // The shard's label-column metadata, parsed once (`Null` when absent or unreadable).
+    let label_columns: serde_json::Value = builder
         .schema()
         .metadata()
         .get("deltavla.label_columns")
-        .cloned();
-    let random_test_columns = random_test_columns(label_columns.as_ref());
+        .and_then(|text| serde_json::from_str(text).ok())
+        .unwrap_or_default();
+    let random_test_columns = random_test_columns(&label_columns);
     let shape_of = |column: &str| -> Vec<usize> {
-        label_columns
-            .as_ref()
-            .and_then(|text| serde_json::from_str::<serde_json::Value>(text).ok())
-            .and_then(|v| {
-                v[column]["shape_per_frame"].as_array().map(|a| {
-                    a.iter()
-                        .filter_map(|d| d.as_u64())
-                        .map(|d| d as usize)
-                        .collect()
-                })
+        label_columns[column]["shape_per_frame"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|d| d.as_u64())
+                    .map(|d| d as usize)
+                    .collect()
             })
             .unwrap_or_default()
     };
