@@ -370,6 +370,61 @@ fn training_runs_on_the_wgpu_backend() {
     assert_eq!(eval["action_l1_per_dim"].as_array().unwrap().len(), 7);
 }
 
+/// The fused kernels on wgpu (our WGSL attention and VQ ops, the hand-written attention backward) against
+/// the plain-Burn formulation (`model.fused_kernels = false`: dense bias, autodiff-derived backward) on the
+/// same device: every logged loss of a short run on the tiny shards agrees within 1e-3 (relative), and so
+/// do the gradient norms — the two paths differ only by f32 rounding.
+#[test]
+fn fused_kernels_on_wgpu_match_the_plain_burn_path() {
+    let run = |name: &str, fused_kernels: bool| {
+        let dir = fresh_dir(name);
+        let path = manifest_in(&dir, shards(), "");
+        let text_in = std::fs::read_to_string(&path)
+            .unwrap()
+            .replace(
+                "policy_depth = 1\n",
+                &format!("policy_depth = 1\nfused_kernels = {fused_kernels}\n"),
+            )
+            .replace("seed = 3\n", "seed = 3\nbackend = \"wgpu\"\n")
+            .replace("pwke_steps = 24", "pwke_steps = 3")
+            .replace("lwvq_steps = 24", "lwvq_steps = 3")
+            .replace("policy_steps = 24", "policy_steps = 3");
+        std::fs::write(&path, text_in).unwrap();
+        let out = train_command(&path, false)
+            .env("BURN_DEVICE", "wgpu")
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}{}",
+            text(&out.stdout),
+            text(&out.stderr)
+        );
+        metrics(&dir)
+    };
+    let fused = run("train-fused", true);
+    let plain = run("train-plain-burn", false);
+    assert_eq!(fused.len(), 9);
+    assert_eq!(fused.len(), plain.len());
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-3 * b.abs().max(1e-3);
+    for (f, p) in fused.iter().zip(&plain) {
+        let terms = p["terms"].as_object().unwrap();
+        assert!(!terms.is_empty());
+        for (name, expected) in terms {
+            let (a, b) = (
+                f["terms"][name].as_f64().unwrap_or(f64::NAN),
+                expected.as_f64().unwrap_or(f64::NAN),
+            );
+            assert!(close(a, b), "{name}: fused {a} vs plain {b}\n{f}\n{p}");
+        }
+        let (a, b) = (
+            f["grad_norm"].as_f64().unwrap_or(f64::NAN),
+            p["grad_norm"].as_f64().unwrap_or(f64::NAN),
+        );
+        assert!(close(a, b), "grad_norm: fused {a} vs plain {b}");
+    }
+}
+
 /// Shards with depth and semantic columns (made with the fixtures' random test weights): the PWKE depth and
 /// semantic decoders train on them (their L_cur terms are logged and fall over the stage), and `train` warns
 /// that the columns are not labels.

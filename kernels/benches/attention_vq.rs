@@ -1,20 +1,30 @@
-//! Fused masked attention (forward + backward) with the PWKE, CV-Atten and all-allowed masks, and VQ nearest
-//! code, on the wgpu device; baselines measured in the same run: the all-allowed mask for attention (what a
-//! kernel without tile skipping does), the CPU reference for VQ.
+//! The fused ops against Burn's own, same process, same device (Burn's wgpu backend: the GPU where there is
+//! one, lavapipe otherwise):
+//! - attention fwd+bwd under Autodiff: the fused op vs Burn's `attention` with the same mask as a dense
+//!   boolean tensor, for the PWKE, CV-Atten and all-allowed masks; time, and device memory held by the
+//!   autodiff graph after the forward (what the backward has to keep: our q, k, v, out, lse vs Burn's
+//!   S × S scores). Achieved GFLOP/s counts only allowed score pairs (4·B·H·S²·D forward, 2.5× backward).
+//! - VQ nearest code: the fused op vs the same computation in plain Burn ops (distance matrix, argmin,
+//!   gather).
 //!
-//! `cargo bench -p deltavla-kernels --bench attention_vq` (set DELTAVLA_BENCH_LARGE=1 for S = 2048).
+//! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
+//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`; the defaults fit a 2-core CI machine).
 
 use std::time::Instant;
 
-use deltavla_kernels::attention::{AttentionShape, GroupMask, MaskedAttention};
-use deltavla_kernels::testing::shared_gpu;
-use deltavla_kernels::vq::VqNearest;
-use deltavla_kernels::Engine;
+use burn::backend::DispatchDevice;
+use burn::cubecl::MemoryScope;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::{Bool, Device, DeviceKind, Distribution, Int, Tensor, TensorData};
+use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
+use deltavla_kernels::vq::nearest_codes;
 
-fn values(n: usize, salt: usize) -> Vec<f32> {
-    (0..n)
-        .map(|i| (((i * 2654435761 + salt * 97) % 2000) as f32 / 1000.0) - 1.0)
-        .collect()
+fn list(name: &str, default: &[usize]) -> Vec<usize> {
+    std::env::var(name)
+        .ok()
+        .map(|v| v.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+        .unwrap_or_else(|| default.to_vec())
 }
 
 /// Group layouts scaled to `seq` tokens, in the proportions of the fixtures' masks.
@@ -48,75 +58,188 @@ fn masks(seq: usize) -> Vec<(&'static str, GroupMask)> {
     ]
 }
 
-fn main() {
-    let gpu = shared_gpu();
-    println!("device: {}", gpu.describe());
-    let engine = Engine::Wgpu(gpu);
-    let mut sizes = vec![256, 1024];
-    if std::env::var("DELTAVLA_BENCH_LARGE").is_ok() {
-        sizes.push(2048);
+/// Bytes the device's memory pools hold right now (None off the cubecl backend).
+fn device_bytes_in_use(device: &Device) -> Option<u64> {
+    match device.clone().inner().as_dispatch() {
+        DispatchDevice::Cube(cube) => Some(
+            cube.client()
+                .memory_report(MemoryScope::Device)
+                .usage()
+                .bytes_in_use,
+        ),
+        _ => None,
     }
-    let batch_heads = 4;
-    for &seq in &sizes {
-        for dim in [64, 128] {
-            let shape = AttentionShape {
-                batch_heads,
-                seq,
-                dim,
-            };
-            let (q, k, v, dout) = (
-                values(shape.len(), 1),
-                values(shape.len(), 2),
-                values(shape.len(), 3),
-                values(shape.len(), 4),
-            );
-            let mut dense_seconds = 0.0;
+}
+
+fn sync(device: &Device) {
+    device.sync().expect("device sync");
+}
+
+struct Measured {
+    seconds: f64,
+    graph_bytes: Option<u64>,
+}
+
+/// Median of `runs` timed fwd+bwd passes after one warm-up; graph bytes = in use after the forward minus
+/// before it (inputs excluded).
+fn measure(
+    device: &Device,
+    runs: usize,
+    mut pass: impl FnMut() -> (Tensor<4>, Box<dyn FnOnce(Tensor<4>)>),
+) -> Measured {
+    let mut times = Vec::new();
+    let mut graph_bytes = None;
+    for run in 0..=runs {
+        sync(device);
+        let before = device_bytes_in_use(device);
+        let start = Instant::now();
+        let (out, finish) = pass();
+        if run == 1 {
+            // Only on a measured run: reading the pools syncs the device.
+            let after = device_bytes_in_use(device);
+            graph_bytes = before.zip(after).map(|(b, a)| a.saturating_sub(b));
+        }
+        finish(out);
+        sync(device);
+        if run > 0 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Measured {
+        seconds: times[times.len() / 2],
+        graph_bytes,
+    }
+}
+
+fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
+    println!("\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}");
+    println!("| S | D | mask | skipped tiles | fused ms | Burn ms | speed-up | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let ad = device.clone().autodiff();
+    for seq in list("DELTAVLA_BENCH_SEQ", &[256, 1024]) {
+        for dim in list("DELTAVLA_BENCH_DIM", &[64]) {
+            let shape = [batch, heads, seq, dim];
+            let input =
+                || Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
+            let (q, k, v, g) = (input(), input(), input(), input().detach());
             for (name, mask) in masks(seq) {
-                let skipped = mask.skipped_tile_fraction();
-                let attention = MaskedAttention::new(mask, dim);
-                let run = || {
-                    let (out, lse) = attention
-                        .forward(engine, shape, &q, &k, &v)
-                        .expect("forward");
-                    attention
-                        .backward(engine, shape, &q, &k, &v, &out, &lse, &dout)
-                        .expect("backward");
+                let layout = AttentionLayout::new(mask.clone(), dim).expect("layout");
+                let fused = measure(&ad, runs, || {
+                    let out = fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
+                        .expect("fused attention");
+                    let g = g.clone();
+                    (
+                        out,
+                        Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
+                    )
+                });
+                // Burn's mask: true = masked out, dense [B, H, S, S].
+                let forbidden: Vec<bool> = (0..seq * seq)
+                    .map(|p| !mask.allows(p / seq, p % seq))
+                    .collect();
+                let dense =
+                    Tensor::<2, Bool>::from_data(TensorData::new(forbidden, [seq, seq]), &ad)
+                        .unsqueeze::<4>()
+                        .expand([batch, heads, seq, seq]);
+                let burn = measure(&ad, runs, || {
+                    let out = attention(
+                        q.clone(),
+                        k.clone(),
+                        v.clone(),
+                        Some(dense.clone()),
+                        None,
+                        AttentionModuleOptions::default(),
+                    );
+                    let g = g.clone();
+                    (
+                        out,
+                        Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
+                    )
+                });
+                let flops = 4.0
+                    * (batch * heads * seq * seq * dim) as f64
+                    * layout.allowed_fraction()
+                    * 3.5;
+                let mib = |b: Option<u64>| {
+                    b.map_or("n/a".into(), |b| format!("{:.1}", b as f64 / 1048576.0))
                 };
-                run(); // warm-up: shader compilation
-                let start = Instant::now();
-                run();
-                let seconds = start.elapsed().as_secs_f64();
-                if name == "all-allowed" {
-                    dense_seconds = seconds;
-                }
-                let flops = 4.0 * (batch_heads * seq * seq * dim) as f64 * (1.0 - skipped) * 3.5;
+                let ratio = match (fused.graph_bytes, burn.graph_bytes) {
+                    (Some(f), Some(b)) if b > 0 => format!("{:.3}", f as f64 / b as f64),
+                    _ => "n/a".into(),
+                };
                 println!(
-                    "attention fwd+bwd S={seq:<5} D={dim:<4} {name:<12} skipped tiles {:>5.1}%  {:>8.1} ms  {:>6.2} GFLOP/s  vs all-allowed {:.2}x",
-                    100.0 * skipped,
-                    seconds * 1e3,
-                    flops / seconds / 1e9,
-                    dense_seconds / seconds
+                    "| {seq} | {dim} | {name} | {:.0} % | {:.2} | {:.2} | {:.2}× | {} | {} | {ratio} | {:.2} |",
+                    100.0 * mask.skipped_tile_fraction(),
+                    fused.seconds * 1e3,
+                    burn.seconds * 1e3,
+                    burn.seconds / fused.seconds,
+                    mib(fused.graph_bytes),
+                    mib(burn.graph_bytes),
+                    flops / fused.seconds / 1e9,
                 );
             }
         }
     }
-    for (rows, codes) in [(4096, 8), (4096, 512), (65536, 8), (65536, 512)] {
-        let dim = 32;
-        let (z, codebook) = (values(rows * dim, 5), values(codes * dim, 6));
-        let vq = VqNearest { rows, codes, dim };
-        vq.run(engine, &z, &codebook, false).expect("warm-up");
-        let start = Instant::now();
-        vq.run(engine, &z, &codebook, false).expect("gpu");
-        let gpu_seconds = start.elapsed().as_secs_f64();
-        let start = Instant::now();
-        vq.run(Engine::CpuReference, &z, &codebook, false)
-            .expect("cpu");
-        let cpu_seconds = start.elapsed().as_secs_f64();
-        println!(
-            "vq nearest N={rows:<6} K={codes:<4} D={dim}: wgpu {:>8.2} ms, cpu-reference {:>8.2} ms, ratio {:.2}x",
-            gpu_seconds * 1e3,
-            cpu_seconds * 1e3,
-            cpu_seconds / gpu_seconds
-        );
+}
+
+fn vq_bench(device: &Device, runs: usize) {
+    println!("\n## VQ nearest code, D=32, median of {runs}");
+    println!("| N | K | fused ms | plain Burn ms | speed-up | indices equal |");
+    println!("|---|---|---|---|---|---|");
+    let dim = 32;
+    for rows in list("DELTAVLA_BENCH_ROWS", &[4096, 65536]) {
+        for codes in [8, 512] {
+            let z = Tensor::<2>::random([rows, dim], Distribution::Normal(0.0, 1.0), device);
+            let codebook =
+                Tensor::<2>::random([codes, dim], Distribution::Normal(0.0, 1.0), device);
+            let plain = || -> (Tensor<1, Int>, Tensor<2>) {
+                let distances = z.clone().powi_scalar(2).sum_dim(1)
+                    - z.clone()
+                        .matmul(codebook.clone().transpose())
+                        .mul_scalar(2.0)
+                    + codebook.clone().powi_scalar(2).sum_dim(1).transpose();
+                let indices = distances.argmin(1).reshape([rows]);
+                let quantized = codebook.clone().select(0, indices.clone());
+                (indices, quantized)
+            };
+            let fused = || {
+                let n = nearest_codes(z.clone(), codebook.clone(), false).expect("vq");
+                (n.indices, n.quantized)
+            };
+            let time = |f: &dyn Fn() -> (Tensor<1, Int>, Tensor<2>)| {
+                let mut times = Vec::new();
+                for run in 0..=runs {
+                    sync(device);
+                    let start = Instant::now();
+                    let out = f();
+                    sync(device);
+                    if run > 0 {
+                        times.push(start.elapsed().as_secs_f64());
+                    }
+                    drop(out);
+                }
+                times.sort_by(f64::total_cmp);
+                times[times.len() / 2]
+            };
+            let (t_fused, t_plain) = (time(&fused), time(&plain));
+            let same =
+                fused().0.try_into_vec_as::<i64>().ok() == plain().0.try_into_vec_as::<i64>().ok();
+            println!(
+                "| {rows} | {codes} | {:.2} | {:.2} | {:.2}× | {same} |",
+                t_fused * 1e3,
+                t_plain * 1e3,
+                t_plain / t_fused
+            );
+        }
     }
+}
+
+fn main() {
+    let device = Device::wgpu(DeviceKind::DefaultDevice);
+    println!("device: {device:?}");
+    let runs = list("DELTAVLA_BENCH_RUNS", &[3])[0].max(1);
+    let (batch, heads) = (1, 4);
+    attention_bench(&device, batch, heads, runs);
+    vq_bench(&device, runs);
 }

@@ -4,12 +4,14 @@
 
 pub mod attention;
 pub mod chunking;
+pub mod cube_wgsl;
 pub mod device;
 pub mod error;
 pub mod frames;
 pub mod harness;
 pub mod planar;
 pub mod preprocess;
+pub mod reduce;
 pub mod resample_f32;
 pub mod taps;
 pub mod testing;

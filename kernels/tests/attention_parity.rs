@@ -1,103 +1,174 @@
 //! Parity of the fused masked attention (forward, log-sum-exp, dq, dk, dv) with the float64 PyTorch reference
-//! in the golden fixtures, on both engines, for the PWKE and the CV-Atten masks. Everything (shapes, masks,
-//! tolerances) is read from manifest.json.
+//! in the golden fixtures, for the PWKE and the CV-Atten masks: the Burn op on wgpu (our WGSL kernels;
+//! lavapipe in CI) and on Flex (the plain-Burn path), both as forward/backward building blocks and through
+//! Autodiff (the hand-written backward); and the f64 CPU reference. Everything (shapes, masks, tolerances) is
+//! read from manifest.json.
 
-use deltavla_kernels::attention::{AttentionShape, GroupMask, MaskedAttention};
-use deltavla_kernels::engine_tests;
-use deltavla_kernels::testing::assert_close;
-use deltavla_kernels::testing::fixtures::{as_usize, Manifest};
-use deltavla_kernels::{Engine, KernelError};
+use burn::tensor::{Device, Tensor, TensorData};
+use deltavla_kernels::attention::{
+    fused_masked_attention, fused_masked_attention_backward, fused_masked_attention_forward,
+    AttentionLayout, AttentionShape, GroupMask, MaskedAttention,
+};
+use deltavla_kernels::burn_device_tests;
+use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::{assert_close, host_values};
+use deltavla_kernels::KernelError;
 
-fn check(engine: Engine<'_>, mask_name: &str) {
-    let fixture = Manifest::load().fixture("masked_attention");
-    let io = fixture.tensors("io");
-    let config = fixture.config();
-    let (b, h, s, d) = (
-        fixture.config_usize("B"),
-        fixture.config_usize("H"),
-        fixture.config_usize("S"),
-        fixture.config_usize("D"),
-    );
-    let layout = &config["masks"][mask_name];
-    let sizes: Vec<usize> = layout["group_sizes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| as_usize(v, "group_sizes"))
-        .collect();
-    let allowed: Vec<bool> = layout["allowed"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|row| {
-            row.as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_u64() == Some(1))
-                .collect::<Vec<_>>()
-        })
-        .collect();
-    let mask = GroupMask::from_sizes(&sizes, allowed).unwrap();
-    // The group layout must reproduce the fixture's dense mask exactly.
-    let dense = io.bool(&format!("{mask_name}_mask"));
-    for i in 0..s {
-        for j in 0..s {
-            assert_eq!(mask.allows(i, j), dense.data[i * s + j], "mask[{i}][{j}]");
+struct Case {
+    fixture: Fixture,
+    mask_name: &'static str,
+    mask: GroupMask,
+    dims: [usize; 4],
+}
+
+impl Case {
+    fn load(mask_name: &'static str) -> Case {
+        let fixture = Manifest::load().fixture("masked_attention");
+        let config = fixture.config();
+        let layout = &config["masks"][mask_name];
+        let sizes: Vec<usize> = layout["group_sizes"]
+            .as_array()
+            .expect("group_sizes")
+            .iter()
+            .map(|v| as_usize(v, "group_sizes"))
+            .collect();
+        let allowed: Vec<bool> = layout["allowed"]
+            .as_array()
+            .expect("allowed")
+            .iter()
+            .flat_map(|row| {
+                row.as_array()
+                    .expect("allowed row")
+                    .iter()
+                    .map(|v| v.as_u64() == Some(1))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let mask = GroupMask::from_sizes(&sizes, allowed).expect("fixture mask");
+        let dims = [
+            fixture.config_usize("B"),
+            fixture.config_usize("H"),
+            fixture.config_usize("S"),
+            fixture.config_usize("D"),
+        ];
+        // The group layout must reproduce the fixture's dense mask exactly.
+        let s = dims[2];
+        let dense = fixture.tensors("io").bool(&format!("{mask_name}_mask"));
+        for i in 0..s {
+            for j in 0..s {
+                assert_eq!(mask.allows(i, j), dense.data[i * s + j], "mask[{i}][{j}]");
+            }
+        }
+        Case {
+            fixture,
+            mask_name,
+            mask,
+            dims,
         }
     }
-    let attention = MaskedAttention::new(mask, d);
+
+    fn input(&self, name: &str) -> Vec<f32> {
+        self.fixture.tensors("io").f32(name).data
+    }
+
+    fn check(&self, what: &str, on: &str, actual: &[f32]) {
+        let name = format!("{}_{what}", self.mask_name);
+        assert_close(
+            &format!("{name} on {on}"),
+            actual,
+            &self.fixture.tensors("io").f32(&name).data,
+            self.fixture.tolerance(&name),
+        );
+    }
+
+    fn tensor(&self, name: &str, device: &Device) -> Tensor<4> {
+        Tensor::from_data(TensorData::new(self.input(name), self.dims), device)
+    }
+
+    fn layout(&self) -> AttentionLayout {
+        AttentionLayout::new(self.mask.clone(), self.dims[3]).expect("layout")
+    }
+}
+
+/// The building blocks: forward (out, lse) and backward (dq, dk, dv) from the saved lse.
+fn blocks(device: Device, mask_name: &'static str) {
+    let case = Case::load(mask_name);
+    let layout = case.layout();
+    let on = format!("{device:?}");
+    let (q, k, v, dout) = (
+        case.tensor("q", &device),
+        case.tensor("k", &device),
+        case.tensor("v", &device),
+        case.tensor("dout", &device),
+    );
+    let (out, lse) =
+        fused_masked_attention_forward(q.clone(), k.clone(), v.clone(), &layout).unwrap();
+    case.check("out", &on, &host_values(out.clone()));
+    case.check("lse", &on, &host_values(lse.clone()));
+    let (dq, dk, dv) = fused_masked_attention_backward(q, k, v, out, lse, dout, &layout).unwrap();
+    case.check("dq", &on, &host_values(dq));
+    case.check("dk", &on, &host_values(dk));
+    case.check("dv", &on, &host_values(dv));
+}
+
+/// Through Autodiff: `sum(out · dout)`'s gradients come from the hand-written backward.
+fn autodiff(device: Device, mask_name: &'static str) {
+    let case = Case::load(mask_name);
+    let layout = case.layout();
+    let device = device.autodiff();
+    let on = format!("{device:?} (autodiff)");
+    let (q, k, v) = (
+        case.tensor("q", &device).require_grad(),
+        case.tensor("k", &device).require_grad(),
+        case.tensor("v", &device).require_grad(),
+    );
+    let dout = case.tensor("dout", &device);
+    let out = fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout).unwrap();
+    case.check("out", &on, &host_values(out.clone()));
+    let grads = (out * dout).sum().backward();
+    let grad = |t: &Tensor<4>| host_values(t.grad(&grads).expect("a gradient"));
+    case.check("dq", &on, &grad(&q));
+    case.check("dk", &on, &grad(&k));
+    case.check("dv", &on, &grad(&v));
+}
+
+fn reference(mask_name: &'static str) {
+    let case = Case::load(mask_name);
+    let [b, h, s, d] = case.dims;
+    let attention = MaskedAttention::new(case.mask.clone(), d);
     let shape = AttentionShape {
         batch_heads: b * h,
         seq: s,
         dim: d,
     };
     let (q, k, v, dout) = (
-        io.f32("q").data,
-        io.f32("k").data,
-        io.f32("v").data,
-        io.f32("dout").data,
+        case.input("q"),
+        case.input("k"),
+        case.input("v"),
+        case.input("dout"),
     );
-    let (out, lse) = attention.forward(engine, shape, &q, &k, &v).unwrap();
-    let name = |t: &str| format!("{mask_name}_{t}");
-    let on = |t: &str| format!("{} on {}", name(t), engine.name());
-    assert_close(
-        &on("out"),
-        &out,
-        &io.f32(&name("out")).data,
-        fixture.tolerance(&name("out")),
-    );
-    assert_close(
-        &on("lse"),
-        &lse,
-        &io.f32(&name("lse")).data,
-        fixture.tolerance(&name("lse")),
-    );
+    let (out, lse) = attention.forward(shape, &q, &k, &v).unwrap();
+    case.check("out", "cpu reference", &out);
+    case.check("lse", "cpu reference", &lse);
     let grads = attention
-        .backward(engine, shape, &q, &k, &v, &out, &lse, &dout)
+        .backward(shape, &q, &k, &v, &out, &lse, &dout)
         .unwrap();
-    assert_close(
-        &on("dq"),
-        &grads.dq,
-        &io.f32(&name("dq")).data,
-        fixture.tolerance(&name("dq")),
-    );
-    assert_close(
-        &on("dk"),
-        &grads.dk,
-        &io.f32(&name("dk")).data,
-        fixture.tolerance(&name("dk")),
-    );
-    assert_close(
-        &on("dv"),
-        &grads.dv,
-        &io.f32(&name("dv")).data,
-        fixture.tolerance(&name("dv")),
-    );
+    case.check("dq", "cpu reference", &grads.dq);
+    case.check("dk", "cpu reference", &grads.dk);
+    case.check("dv", "cpu reference", &grads.dv);
 }
 
-engine_tests! {
-    fn masked_attention_parity_pwke(engine) { check(engine, "pwke") }
-    fn masked_attention_parity_cv(engine) { check(engine, "cv") }
+burn_device_tests! {
+    fn masked_attention_parity_pwke(device) { blocks(device, "pwke") }
+    fn masked_attention_parity_cv(device) { blocks(device, "cv") }
+    fn masked_attention_parity_autodiff_pwke(device) { autodiff(device, "pwke") }
+    fn masked_attention_parity_autodiff_cv(device) { autodiff(device, "cv") }
+}
+
+#[test]
+fn masked_attention_parity_cpu_reference() {
+    reference("pwke");
+    reference("cv");
 }
 
 #[test]
@@ -121,17 +192,60 @@ fn rows_with_no_allowed_key_are_an_error_not_nan() {
         "{err}"
     );
     let mask = GroupMask::from_sizes(&[4], vec![true]).unwrap();
-    let attention = MaskedAttention::new(mask, 200);
-    let shape = AttentionShape {
-        batch_heads: 1,
-        seq: 4,
-        dim: 200,
+    let layout = AttentionLayout::new(mask, 200).unwrap();
+    let device = Device::flex();
+    let x = || Tensor::<4>::zeros([1, 1, 4, 200], &device);
+    let err = fused_masked_attention(x(), x(), x(), &layout).unwrap_err();
+    assert!(err.to_string().contains("exceeds 128"), "{err}");
+    let short = Tensor::<4>::zeros([1, 1, 3, 8], &device);
+    let err = fused_masked_attention(short.clone(), short.clone(), short, &layout).unwrap_err();
+    assert!(err.to_string().contains("covers 4 tokens"), "{err}");
+}
+
+/// Any S (not a multiple of the 16-token tile) and D up to 128: the wgpu kernels and the plain-Burn path
+/// agree with the f64 reference on a ragged layout with skipped, full and mixed tiles.
+fn ragged(device: Device) {
+    let (b, h, s, d) = (1, 2, 37, 128);
+    let sizes = [13, 11, 13];
+    let allowed = vec![true, false, true, true, true, false, false, true, true];
+    let mask = GroupMask::from_sizes(&sizes, allowed).unwrap();
+    let layout = AttentionLayout::new(mask.clone(), d).unwrap();
+    let n = b * h * s * d;
+    let values = |seed: u32| -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| {
+                let x = (i.wrapping_mul(2_654_435_761).wrapping_add(seed * 97)) % 1000;
+                x as f32 / 500.0 - 1.0
+            })
+            .collect()
     };
-    let x = vec![0.0; 800];
-    assert!(
-        attention
-            .forward(Engine::CpuReference, shape, &x, &x, &x)
-            .is_err(),
-        "dim > 128 is rejected"
-    );
+    let (q, k, v, dout) = (values(1), values(2), values(3), values(4));
+    let reference = MaskedAttention::new(mask, d);
+    let shape = AttentionShape {
+        batch_heads: b * h,
+        seq: s,
+        dim: d,
+    };
+    let (out_ref, lse_ref) = reference.forward(shape, &q, &k, &v).unwrap();
+    let grads_ref = reference
+        .backward(shape, &q, &k, &v, &out_ref, &lse_ref, &dout)
+        .unwrap();
+    let t = |x: &[f32]| Tensor::<4>::from_data(TensorData::new(x.to_vec(), [b, h, s, d]), &device);
+    let (out, lse) = fused_masked_attention_forward(t(&q), t(&k), t(&v), &layout).unwrap();
+    // f32 kernels against the f64 reference over 128-long dot products.
+    let tolerance = deltavla_kernels::testing::Tolerance {
+        max_abs: 1e-4,
+        max_rel: 1e-4,
+    };
+    assert_close("ragged out", &host_values(out.clone()), &out_ref, tolerance);
+    assert_close("ragged lse", &host_values(lse.clone()), &lse_ref, tolerance);
+    let (dq, dk, dv) =
+        fused_masked_attention_backward(t(&q), t(&k), t(&v), out, lse, t(&dout), &layout).unwrap();
+    assert_close("ragged dq", &host_values(dq), &grads_ref.dq, tolerance);
+    assert_close("ragged dk", &host_values(dk), &grads_ref.dk, tolerance);
+    assert_close("ragged dv", &host_values(dv), &grads_ref.dv, tolerance);
+}
+
+burn_device_tests! {
+    fn any_sequence_length_and_head_dim_128(device) { ragged(device) }
 }

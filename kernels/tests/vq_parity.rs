@@ -1,15 +1,118 @@
-//! Parity of the VQ nearest-code kernel and the VQ-VAE training pieces with the fixture (assignments exact,
-//! including the constructed ties), on both engines; everything read from manifest.json.
+//! Parity of the VQ nearest-code op and the VQ-VAE training pieces with the fixture (assignments exact,
+//! including the constructed ties); everything read from manifest.json. The Burn op and the Burn-level
+//! straight-through quantiser (losses and gradients through Autodiff) run on wgpu (our WGSL kernel) and on
+//! Flex (plain Burn); the host pieces (f64 reference, losses, gradients, one EMA step, usage) run once.
 
-use deltavla_kernels::engine_tests;
-use deltavla_kernels::testing::assert_close;
+use burn::tensor::{Device, Tensor, TensorData};
+use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::Manifest;
+use deltavla_kernels::testing::{assert_close, host_values};
 use deltavla_kernels::vq::{
-    codebook_usage, ema_update, vq_gradients, vq_losses, EmaState, VqNearest,
+    codebook_usage, ema_update, nearest_codes, vector_quantize, vq_gradients, vq_losses, EmaState,
+    VqNearest,
 };
-use deltavla_kernels::Engine;
 
-fn check(engine: Engine<'_>) {
+fn check_burn(device: Device) {
+    let fixture = Manifest::load().fixture("vq_nearest_code");
+    let io = fixture.tensors("io");
+    let (n, d, k) = (
+        fixture.config_usize("N"),
+        fixture.config_usize("D"),
+        fixture.config_usize("K"),
+    );
+    let config = fixture.config();
+    let beta = config["beta"].as_f64().expect("config.beta");
+    let on = |t: &str| format!("{t} on {device:?}");
+    let tensor = |name: &str, rows: usize, device: &Device| {
+        Tensor::<2>::from_data(TensorData::new(io.f32(name).data, [rows, d]), device)
+    };
+
+    let nearest = nearest_codes(
+        tensor("z", n, &device),
+        tensor("codebook", k, &device),
+        true,
+    )
+    .unwrap();
+    assert_close(
+        &on("distances"),
+        &host_values(nearest.distances.clone().expect("distances asked for")),
+        &io.f32("distances").data,
+        fixture.tolerance("distances"),
+    );
+    let indices: Vec<i64> = nearest.indices.clone().try_into_vec_as::<i64>().unwrap();
+    assert_eq!(indices, io.i64("indices").data, "{}", on("indices"));
+    assert_close(
+        &on("quantized"),
+        &host_values(nearest.quantized.clone()),
+        &io.f32("quantized").data,
+        fixture.tolerance("quantized"),
+    );
+    for tie in config["ties"]["rows"].as_array().into_iter().flatten() {
+        let row = tie["row"].as_u64().unwrap() as usize;
+        assert_eq!(
+            indices[row] as u64,
+            tie["codes"][0].as_u64().unwrap(),
+            "tie row {row} on {device:?}"
+        );
+    }
+
+    // Losses and gradients through Autodiff: downstream loss sum(st · g), then + codebook + β · commitment.
+    let device = device.clone().autodiff();
+    let g = tensor("g", n, &device);
+    for (with_vq_loss, z_name, codebook_name) in [
+        (false, "grad_z_downstream", "grad_codebook_downstream"),
+        (true, "grad_z_total", "grad_codebook_total"),
+    ] {
+        let z = tensor("z", n, &device).require_grad();
+        let codebook = tensor("codebook", k, &device).require_grad();
+        let vq = vector_quantize(z.clone(), codebook.clone()).unwrap();
+        if with_vq_loss {
+            for (name, value) in [
+                ("codebook_loss", vq.codebook_loss.clone()),
+                ("commitment_loss", vq.commitment_loss.clone()),
+                ("loss_vq", vq.loss(beta)),
+            ] {
+                assert_close(
+                    &on(name),
+                    &host_values(value),
+                    &io.f32(name).data,
+                    fixture.tolerance(name),
+                );
+            }
+        }
+        let downstream = (vq.straight_through.clone() * g.clone()).sum();
+        let loss = if with_vq_loss {
+            downstream + vq.loss(beta)
+        } else {
+            downstream
+        };
+        let grads = loss.backward();
+        assert_close(
+            &on(z_name),
+            &host_values(z.grad(&grads).expect("z has a gradient")),
+            &io.f32(z_name).data,
+            fixture.tolerance(z_name),
+        );
+        // The straight-through path alone gives the codebook no gradient at all.
+        let codebook_grad = codebook
+            .grad(&grads)
+            .map(host_values)
+            .unwrap_or_else(|| vec![0.0; k * d]);
+        assert_close(
+            &on(codebook_name),
+            &codebook_grad,
+            &io.f32(codebook_name).data,
+            fixture.tolerance(codebook_name),
+        );
+    }
+}
+
+burn_device_tests! {
+    fn vq_nearest_code_parity(device) { check_burn(device) }
+}
+
+#[test]
+fn vq_parity_cpu_reference_and_host_training_pieces() {
     let fixture = Manifest::load().fixture("vq_nearest_code");
     let io = fixture.tensors("io");
     let (n, d, k) = (
@@ -25,14 +128,14 @@ fn check(engine: Engine<'_>) {
     };
     let (beta, decay, eps) = (number("beta"), number("decay"), number("eps"));
     let (z, codebook) = (io.f32("z").data, io.f32("codebook").data);
-    let on = |t: &str| format!("{t} on {}", engine.name());
+    let on = |t: &str| format!("{t} on the cpu reference");
 
     let nearest = VqNearest {
         rows: n,
         codes: k,
         dim: d,
     }
-    .run(engine, &z, &codebook, true)
+    .run(&z, &codebook, true)
     .unwrap();
     assert_close(
         &on("distances"),
@@ -136,12 +239,8 @@ fn check(engine: Engine<'_>) {
     assert_eq!(usage.used, k - 1);
 }
 
-engine_tests! {
-    fn vq_nearest_code_parity(engine) { check(engine) }
-}
-
-#[test]
-fn engines_agree_vq_with_a_large_codebook() {
+/// K = 512 streams the codebook through workgroup memory in 16 chunks; the op agrees with the reference.
+fn large_codebook(device: Device) {
     // K = 512 streams the codebook through workgroup memory in 16 chunks.
     let (n, k, d) = (700, 512, 32);
     let value =
@@ -153,21 +252,31 @@ fn engines_agree_vq_with_a_large_codebook() {
         codes: k,
         dim: d,
     };
-    let cpu = vq.run(Engine::CpuReference, &z, &codebook, false).unwrap();
-    let gpu = vq
-        .run(
-            Engine::Wgpu(deltavla_kernels::testing::shared_gpu()),
-            &z,
-            &codebook,
-            false,
-        )
-        .unwrap();
+    let cpu = vq.run(&z, &codebook, false).unwrap();
+    let op = nearest_codes(
+        Tensor::<2>::from_data(TensorData::new(z.clone(), [n, d]), &device),
+        Tensor::<2>::from_data(TensorData::new(codebook.clone(), [k, d]), &device),
+        false,
+    )
+    .unwrap();
     // Rows whose two best codes are closer than the f32 error of the norm expansion may differ; none here.
-    assert_eq!(cpu.indices, gpu.indices);
-    assert_eq!(cpu.quantized, gpu.quantized);
+    let indices: Vec<u32> = op
+        .indices
+        .try_into_vec_as::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|i| i as u32)
+        .collect();
+    assert_eq!(cpu.indices, indices);
+    assert_eq!(cpu.quantized, host_values(op.quantized));
     assert!(
-        vq.run(Engine::CpuReference, &z[..10], &codebook, false)
-            .is_err(),
+        vq.run(&z[..10], &codebook, false).is_err(),
         "mismatched sizes are rejected"
     );
+    let wrong = Tensor::<2>::zeros([4, d + 1], &device);
+    assert!(nearest_codes(wrong, Tensor::<2>::zeros([k, d], &device), false).is_err());
+}
+
+burn_device_tests! {
+    fn vq_op_agrees_with_the_reference_on_a_large_codebook(device) { large_codebook(device) }
 }

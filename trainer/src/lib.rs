@@ -8,7 +8,8 @@ pub mod loader;
 pub mod manifest;
 pub mod model;
 pub mod plot;
-pub mod reduce;
+/// Full reductions that stay exact on lavapipe (shared with the kernels crate's VQ losses).
+pub use deltavla_kernels::reduce;
 pub mod shards;
 pub mod tokenizer;
 pub mod train;

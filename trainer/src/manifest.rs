@@ -62,6 +62,10 @@ pub struct ModelConfig {
     /// DINOv2 encoder, frozen, gives the geometry encoder its patch tokens instead of a linear patch
     /// embedding. `data.image_size` must then be a multiple of 14.
     pub geometry_backbone: Option<PathBuf>,
+    /// Run attention and the VQ nearest-code search as the fused ops (WGSL kernels on wgpu, the same ops in
+    /// plain Burn on the CPU). `false`: the plain Burn formulation (dense attention bias, distance matrix +
+    /// argmin), kept as the baseline the fused path is tested and benchmarked against.
+    pub fused_kernels: bool,
 }
 
 impl Default for ModelConfig {
@@ -79,6 +83,7 @@ impl Default for ModelConfig {
             variation_tokens: 4,
             policy_depth: 2,
             geometry_backbone: None,
+            fused_kernels: true,
         }
     }
 }
@@ -284,6 +289,14 @@ impl Manifest {
             return fail(format!(
                 "model.dim {} is not a multiple of model.heads {}",
                 self.model.dim, self.model.heads
+            ));
+        }
+        let head_dim = self.model.dim / self.model.heads.max(1);
+        let widest = deltavla_kernels::attention::MAX_DIM;
+        if self.model.fused_kernels && (head_dim > widest || self.model.codebook_dim > widest) {
+            return fail(format!(
+                "model.fused_kernels supports head widths (dim / heads = {head_dim}) and codebook_dim ({}) up to {widest}; set model.fused_kernels = false for wider ones",
+                self.model.codebook_dim
             ));
         }
         if self.data.image_size % self.model.patch.max(1) != 0 {

@@ -1,8 +1,95 @@
 //! CPU reference of the masked attention: the textbook two-pass softmax per row in f64, and its exact
 //! gradients, computed densely (no tiles, no online softmax) so it shares nothing with the kernels but the
-//! definition.
+//! definition. The parity tests hold the fused op (on wgpu and on the plain-Burn path) against it and the
+//! fixtures.
 
-use super::masked_attention::{AttentionShape, Gradients, MaskedAttention};
+use super::group_mask::{AttentionShape, Gradients, GroupMask, KERNEL, MAX_DIM};
+use crate::error::{KernelError, Result};
+
+/// Softmax attention `softmax(q kᵀ · scale + mask) v` with a group mask.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MaskedAttention {
+    pub mask: GroupMask,
+    pub scale: f32,
+}
+
+impl MaskedAttention {
+    /// The usual scale `1 / sqrt(dim)`.
+    pub fn new(mask: GroupMask, dim: usize) -> Self {
+        MaskedAttention {
+            mask,
+            scale: 1.0 / (dim as f32).sqrt(),
+        }
+    }
+
+    pub(crate) fn check(&self, shape: AttentionShape, tensors: &[&[f32]]) -> Result<()> {
+        self.mask.check()?;
+        if shape.is_empty() {
+            return Err(KernelError::invalid(KERNEL, "empty input"));
+        }
+        if shape.seq != self.mask.seq() {
+            return Err(KernelError::invalid(
+                KERNEL,
+                format!(
+                    "sequence length {} but the mask covers {} tokens",
+                    shape.seq,
+                    self.mask.seq()
+                ),
+            ));
+        }
+        if shape.dim > MAX_DIM {
+            return Err(KernelError::invalid(
+                KERNEL,
+                format!("head dimension {} exceeds {MAX_DIM}", shape.dim),
+            ));
+        }
+        if let Some(t) = tensors.iter().find(|t| t.len() != shape.len()) {
+            return Err(KernelError::invalid(
+                KERNEL,
+                format!(
+                    "a tensor has {} values, the shape needs {}",
+                    t.len(),
+                    shape.len()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Output `[BH, S, D]` and the natural-log log-sum-exp of each row `[BH, S]`.
+    pub fn forward(
+        &self,
+        shape: AttentionShape,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        self.check(shape, &[q, k, v])?;
+        Ok(self.forward_reference(shape, q, k, v))
+    }
+
+    /// Gradients of `sum(out · dout)` with respect to q, k and v, from the forward pass's out and lse.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        shape: AttentionShape,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        out: &[f32],
+        lse: &[f32],
+        dout: &[f32],
+    ) -> Result<Gradients> {
+        self.check(shape, &[q, k, v, out, dout])?;
+        if lse.len() != shape.batch_heads * shape.seq {
+            return Err(KernelError::invalid(
+                KERNEL,
+                "lse must have one value per row",
+            ));
+        }
+        Ok(self.backward_reference(shape, q, k, v, lse, dout, out))
+    }
+}
 
 impl MaskedAttention {
     fn probabilities(
@@ -32,7 +119,7 @@ impl MaskedAttention {
         (scores.iter().map(|&x| (x - lse).exp()).collect(), lse)
     }
 
-    pub(crate) fn forward_reference(
+    fn forward_reference(
         &self,
         shape: AttentionShape,
         q: &[f32],
@@ -59,7 +146,7 @@ impl MaskedAttention {
     /// Exact gradients: dv_j = Σ_i p_ij dout_i, dp_ij = dout_i · v_j, ds_ij = p_ij (dp_ij − Σ_j' p_ij' dp_ij'),
     /// dq_i = scale Σ_j ds_ij k_j, dk_j = scale Σ_i ds_ij q_i. `lse` and `out` are not used: recomputed here.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn backward_reference(
+    fn backward_reference(
         &self,
         shape: AttentionShape,
         q: &[f32],

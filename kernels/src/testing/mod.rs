@@ -133,6 +133,39 @@ macro_rules! engine_tests {
     };
 }
 
+/// Runs a case on each Burn device the fused ops have an implementation for: `flex` (the plain-Burn path)
+/// and `wgpu` (our WGSL kernels; lavapipe where there is no GPU). `$device` is a `burn::tensor::Device`.
+#[macro_export]
+macro_rules! burn_device_tests {
+    ($(fn $case:ident($device:ident) $body:block)*) => {
+        $(
+            mod $case {
+                #[allow(unused_imports)]
+                use super::*;
+
+                #[test]
+                fn flex() {
+                    let $device = burn::tensor::Device::flex();
+                    $body
+                }
+
+                #[test]
+                fn wgpu() {
+                    let $device = burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
+                    $body
+                }
+            }
+        )*
+    };
+}
+
+/// A tensor's values as f32 on the host (test helper; panics on a failed read).
+pub fn host_values<const D: usize>(tensor: burn::tensor::Tensor<D>) -> Vec<f32> {
+    tensor
+        .try_into_vec_as::<f32>()
+        .expect("reading a tensor back to the host")
+}
+
 /// Deterministic test frames: smooth gradients, a hard-edged square and hashed noise, so resizes see both
 /// flat regions and edges. Same `seed` → same bytes.
 pub fn synthetic_frames(frames: usize, height: usize, width: usize, seed: u64) -> Vec<u8> {

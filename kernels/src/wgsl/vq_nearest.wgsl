@@ -1,6 +1,7 @@
 // VQ nearest code: for each row z_i, the code e_k minimising ||z_i||² − 2 z_i·e_k + ||e_k||² (ties: lowest k),
 // the quantised row e_k and its squared error ||z_i − e_k||². The codebook is streamed through workgroup
-// memory 32 codes at a time, so any K works; D ≤ 128.
+// memory 32 codes at a time, so any K works; D ≤ 128. Bindings are all read_write (see
+// masked_attention/common.wgsl: cubecl's tensors share buffers) and numbered in launch order.
 
 const ROWS: u32 = 64u;
 const CHUNK: u32 = 32u;
@@ -17,9 +18,9 @@ struct Params {
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> z: array<f32>;
-@group(0) @binding(2) var<storage, read> codebook: array<f32>;
+@group(0) @binding(0) var<storage, read_write> params: Params;
+@group(0) @binding(1) var<storage, read_write> z: array<f32>;
+@group(0) @binding(2) var<storage, read_write> codebook: array<f32>;
 @group(0) @binding(3) var<storage, read_write> indices: array<u32>;
 @group(0) @binding(4) var<storage, read_write> quantized: array<f32>;
 @group(0) @binding(5) var<storage, read_write> sq_error: array<f32>;

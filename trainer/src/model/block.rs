@@ -1,12 +1,66 @@
-//! A pre-norm transformer block whose attention takes a dense boolean permission matrix (true = may attend)
-//! and whose feed-forward network can be chosen per token (expert FFNs) and modulated by FiLM.
+//! A pre-norm transformer block whose attention follows a token-group mask and whose feed-forward network
+//! can be chosen per token (expert FFNs) and modulated by FiLM. The attention runs either as the fused op
+//! (`deltavla_kernels::attention`: WGSL kernels on wgpu, plain Burn on the CPU, hand-written backward) or,
+//! with `model.fused_kernels = false`, as plain Burn ops on a dense additive bias (autodiff-derived
+//! backward) — the baseline the fused path is tested against.
 //!
 //! # Shapes
-//! - input `[B, S, D]`, permission `[S, S]`, output `[B, S, D]`
+//! - input `[B, S, D]`, output `[B, S, D]`
 
 use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
+use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
+
+/// A model's attention mask: the group layout and which implementation runs it.
+#[derive(Debug, Clone)]
+pub struct AttentionMask {
+    groups: GroupMask,
+    fused: bool,
+}
+
+impl AttentionMask {
+    /// Contiguous groups of `sizes` tokens; `allowed[gq · G + gk]` says whether group gq may see group gk.
+    /// The model's layouts let every group see itself, so no row is ever without a key; a layout that
+    /// breaks this is a bug in the model code, not bad input.
+    pub fn new(sizes: &[usize], allowed: Vec<bool>, fused: bool) -> Self {
+        match GroupMask::from_sizes(sizes, allowed) {
+            Ok(groups) => AttentionMask { groups, fused },
+            Err(err) => panic!("the model's attention layout is invalid: {err}"),
+        }
+    }
+
+    pub fn allows(&self, query: usize, key: usize) -> bool {
+        self.groups.allows(query, key)
+    }
+
+    pub fn seq(&self) -> usize {
+        self.groups.seq()
+    }
+
+    /// What one forward pass needs: the fused op's layout (scale from the head width) or the dense bias.
+    pub fn prepare(&self, head_dim: usize, device: &Device) -> PreparedMask {
+        if self.fused {
+            // The mask was checked when it was built, so the layout cannot fail here.
+            match AttentionLayout::new(self.groups.clone(), head_dim) {
+                Ok(layout) => return PreparedMask::Fused(layout),
+                Err(err) => unreachable!("a checked group mask: {err}"),
+            }
+        }
+        let s = self.seq();
+        let values: Vec<f32> = (0..s * s)
+            .map(|p| if self.allows(p / s, p % s) { 0.0 } else { -1e9 })
+            .collect();
+        PreparedMask::Dense(Tensor::from_data(TensorData::new(values, [s, s]), device))
+    }
+}
+
+#[derive(Debug, Clone)]
+pub enum PreparedMask {
+    Fused(AttentionLayout),
+    /// `[S, S]`: 0 where attention is allowed, −1e9 where it is not.
+    Dense(Tensor<2>),
+}
 
 #[derive(Module, Debug)]
 pub struct Attention {
@@ -24,8 +78,7 @@ impl Attention {
         }
     }
 
-    /// `bias` is `[S, S]`: 0 where attention is allowed, a large negative number where it is not.
-    pub fn forward(&self, x: Tensor<3>, bias: Tensor<2>) -> Tensor<3> {
+    pub fn forward(&self, x: Tensor<3>, mask: &PreparedMask) -> Tensor<3> {
         let [b, s, d] = x.dims();
         let h = self.heads;
         let hd = d / h;
@@ -37,11 +90,20 @@ impl Attention {
         let q: Tensor<4> = qkv.clone().slice_dim(0, 0..1).reshape([b, h, s, hd]);
         let k: Tensor<4> = qkv.clone().slice_dim(0, 1..2).reshape([b, h, s, hd]);
         let v: Tensor<4> = qkv.slice_dim(0, 2..3).reshape([b, h, s, hd]);
-        let scores = q
-            .matmul(k.swap_dims(2, 3))
-            .mul_scalar(1.0 / (hd as f64).sqrt());
-        let scores = scores + bias.unsqueeze::<4>();
-        let context = softmax(scores, 3).matmul(v);
+        let context = match mask {
+            PreparedMask::Fused(layout) => match fused_masked_attention(q, k, v, layout) {
+                Ok(context) => context,
+                // Shapes come from the model's own config, checked against the layout when it was built.
+                Err(err) => panic!("fused attention: {err}"),
+            },
+            PreparedMask::Dense(bias) => {
+                let scores = q
+                    .matmul(k.swap_dims(2, 3))
+                    .mul_scalar(1.0 / (hd as f64).sqrt());
+                let scores = scores + bias.clone().unsqueeze::<4>();
+                softmax(scores, 3).matmul(v)
+            }
+        };
         self.out.forward(context.swap_dims(1, 2).reshape([b, s, d]))
     }
 }
@@ -65,15 +127,6 @@ impl FeedForward {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.down.forward(self.act.forward(self.up.forward(x)))
     }
-}
-
-/// The additive attention bias of a permission matrix: 0 where allowed, −1e9 where forbidden.
-pub fn attention_bias(allowed: &[bool], seq: usize, device: &Device) -> Tensor<2> {
-    let values: Vec<f32> = allowed
-        .iter()
-        .map(|&a| if a { 0.0 } else { -1e9 })
-        .collect();
-    Tensor::from_data(TensorData::new(values, [seq, seq]), device)
 }
 
 /// A block with one shared attention and `experts` feed-forward networks; `expert_of[token]` picks each
@@ -102,11 +155,11 @@ impl ExpertBlock {
     pub fn forward(
         &self,
         x: Tensor<3>,
-        bias: Tensor<2>,
+        mask: &PreparedMask,
         selectors: &[Tensor<3>],
         film: Option<(Tensor<3>, Tensor<3>)>,
     ) -> Tensor<3> {
-        let x = x.clone() + self.attention.forward(self.norm1.forward(x), bias);
+        let x = x.clone() + self.attention.forward(self.norm1.forward(x), mask);
         let normed = self.norm2.forward(x.clone());
         let mut update = Tensor::zeros(x.dims(), &x.device());
         for (e, (expert, selector)) in self.experts.iter().zip(selectors).enumerate() {

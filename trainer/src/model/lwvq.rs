@@ -14,6 +14,7 @@ use burn::prelude::*;
 use super::pwke::WorldKnowledge;
 use crate::manifest::{AblationConfig, ModelConfig};
 use crate::reduce::mean_all;
+use deltavla_kernels::vq::vector_quantize;
 
 pub const BETA: f64 = 0.25;
 pub const MODALITIES: [&str; 3] = ["region", "semantic", "depth"];
@@ -55,6 +56,8 @@ pub struct Lwvq {
     modalities: Vec<ModalityVq>,
     codebooks: Vec<Param<Tensor<2>>>,
     shared: bool,
+    /// The fused nearest-code op (`deltavla_kernels::vq`) instead of the plain Burn distance matrix.
+    fused: bool,
 }
 
 fn mean_tokens(x: &Tensor<3>) -> Tensor<2> {
@@ -89,6 +92,7 @@ impl Lwvq {
                 })
                 .collect(),
             shared: !ablation.separated_variation,
+            fused: model.fused_kernels,
         }
     }
 
@@ -120,6 +124,9 @@ impl Lwvq {
         let [b, v, c] = z.dims();
         let codebook = self.codebooks[if self.shared { 0 } else { m }].val();
         let flat = z.clone().reshape([b * v, c]);
+        if self.fused {
+            return Self::quantize_fused(flat, codebook, [b, v, c]);
+        }
         let distances = flat.clone().powi_scalar(2).sum_dim(1)
             - flat
                 .clone()
@@ -150,6 +157,31 @@ impl Lwvq {
             commitment,
             z: flat.detach().try_into_vec_as::<f32>().unwrap_or_default(),
             squared_error: errors.try_into_vec_as::<f32>().unwrap_or_default(),
+        }
+    }
+
+    fn quantize_fused(flat: Tensor<2>, codebook: Tensor<2>, [b, v, c]: [usize; 3]) -> Quantized {
+        let vq = match vector_quantize(flat.clone(), codebook) {
+            Ok(vq) => vq,
+            // Shapes come from the model config (code_dim ≤ 128 is checked by the manifest).
+            Err(err) => panic!("fused VQ: {err}"),
+        };
+        Quantized {
+            straight_through: vq.straight_through.reshape([b, v, c]),
+            indices: vq
+                .indices
+                .try_into_vec_as::<i64>()
+                .unwrap_or_default()
+                .into_iter()
+                .map(|i| i as u32)
+                .collect(),
+            codebook_loss: vq.codebook_loss,
+            commitment: vq.commitment_loss,
+            z: flat.detach().try_into_vec_as::<f32>().unwrap_or_default(),
+            squared_error: vq
+                .squared_error
+                .try_into_vec_as::<f32>()
+                .unwrap_or_default(),
         }
     }
 

@@ -11,7 +11,7 @@ use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::block::{attention_bias, ExpertBlock};
+use super::block::{AttentionMask, ExpertBlock};
 use super::pwke::WorldKnowledge;
 use crate::loader::{MAX_TOKENS, VOCAB};
 use crate::manifest::{AblationConfig, ModelConfig, VariationKind};
@@ -25,7 +25,9 @@ pub struct Policy {
     norm: LayerNorm,
     action_head: Linear,
     variation_head: Linear,
-    allowed: Vec<bool>,
+    #[module(skip)]
+    mask: AttentionMask,
+    head_dim: usize,
     sizes: Vec<usize>,
 }
 
@@ -47,7 +49,8 @@ fn layout(model: &ModelConfig, chunk: usize) -> Vec<usize> {
 
 /// The CV-Atten permission matrix over those groups (`separated = false`: the three variation groups form
 /// one group that sees every world-prior group).
-pub fn cv_atten(sizes: &[usize], separated: bool) -> Vec<bool> {
+/// CV-Atten's group-permission matrix, `[8 × 8]`: `allowed[gq · 8 + gk]`.
+pub fn cv_atten(separated: bool) -> Vec<bool> {
     // Group indices: 0 region, 1 semantic, 2 depth, 3 instruction, 4 var-semantic, 5 var-depth, 6 var-region, 7 action.
     let allowed_groups = |gq: usize, gk: usize| -> bool {
         match gq {
@@ -67,15 +70,7 @@ pub fn cv_atten(sizes: &[usize], separated: bool) -> Vec<bool> {
             _ => true,
         }
     };
-    let group_of: Vec<usize> = sizes
-        .iter()
-        .enumerate()
-        .flat_map(|(g, &n)| std::iter::repeat_n(g, n))
-        .collect();
-    let s = group_of.len();
-    (0..s * s)
-        .map(|k| allowed_groups(group_of[k / s], group_of[k % s]))
-        .collect()
+    (0..64).map(|k| allowed_groups(k / 8, k % 8)).collect()
 }
 
 impl Policy {
@@ -106,7 +101,12 @@ impl Policy {
             norm: LayerNormConfig::new(model.dim).init(device),
             action_head: LinearConfig::new(model.dim, action_dim).init(device),
             variation_head: LinearConfig::new(model.dim, variation_dim).init(device),
-            allowed: cv_atten(&sizes, ablation.separated_variation),
+            mask: AttentionMask::new(
+                &sizes,
+                cv_atten(ablation.separated_variation),
+                model.fused_kernels,
+            ),
+            head_dim: model.dim / model.heads,
             sizes,
         }
     }
@@ -142,10 +142,10 @@ impl Policy {
             1,
         );
         let s: usize = self.sizes.iter().sum();
-        let bias = attention_bias(&self.allowed, s, &device);
+        let mask = self.mask.prepare(self.head_dim, &device);
         let all = Tensor::<3>::ones([1, s, 1], &device);
         for block in &self.blocks {
-            x = block.forward(x, bias.clone(), std::slice::from_ref(&all), None);
+            x = block.forward(x, &mask, std::slice::from_ref(&all), None);
         }
         let x = self.norm.forward(x);
         let variation_start: usize = self.sizes[..4].iter().sum();
@@ -164,9 +164,8 @@ mod tests {
 
     #[test]
     fn cv_atten_follows_the_paper() {
-        let sizes = [1, 1, 1, 1, 1, 1, 1, 1];
-        let allowed = cv_atten(&sizes, true);
-        let can = |q: usize, k: usize| allowed[q * 8 + k];
+        let mask = AttentionMask::new(&[1, 1, 1, 1, 1, 1, 1, 1], cv_atten(true), true);
+        let can = |q: usize, k: usize| mask.allows(q, k);
         assert!(
             can(0, 3) && !can(0, 4) && !can(3, 7),
             "priors and instruction never see variation or actions"

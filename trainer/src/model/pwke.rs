@@ -14,7 +14,7 @@ use burn::prelude::*;
 
 use deltavla_models::dinov2::DinoV2;
 
-use super::block::{attention_bias, ExpertBlock};
+use super::block::{AttentionMask, ExpertBlock};
 use crate::loader::VOCAB;
 use crate::manifest::{AblationConfig, ModelConfig};
 
@@ -75,7 +75,9 @@ pub struct PwkeEncoder {
     norm: LayerNorm,
     patch_size: usize,
     image_size: usize,
-    allowed: Vec<bool>,
+    #[module(skip)]
+    mask: AttentionMask,
+    head_dim: usize,
     region_count: usize,
     world_count: usize,
 }
@@ -99,23 +101,11 @@ impl PwkeEncoder {
         let patch_size = backbone.as_ref().map_or(model.patch, Backbone::patch);
         let patches = (image_size / patch_size).pow(2);
         let (r, w) = (model.region_tokens, model.world_tokens);
-        let s = patches + r + w;
         // Groups: observation, region, world. Region → world is the one forbidden pair (unless ablated).
-        let group = |i: usize| {
-            if i < patches {
-                0
-            } else if i < patches + r {
-                1
-            } else {
-                2
-            }
-        };
-        let allowed = (0..s * s)
-            .map(|k| {
-                let (gi, gj) = (group(k / s), group(k % s));
-                !(ablation.masked_attention && gi == 1 && gj == 2)
-            })
+        let allowed = (0..9)
+            .map(|k| !(ablation.masked_attention && k / 3 == 1 && k % 3 == 2))
             .collect();
+        let mask = AttentionMask::new(&[patches, r, w], allowed, model.fused_kernels);
         PwkeEncoder {
             patch: LinearConfig::new(3 * model.patch * model.patch, model.dim).init(device),
             position: parameter([patches, model.dim], device),
@@ -128,7 +118,8 @@ impl PwkeEncoder {
             backbone,
             patch_size,
             image_size,
-            allowed,
+            mask,
+            head_dim: model.dim / model.heads,
             region_count: r,
             world_count: w,
         }
@@ -167,7 +158,7 @@ impl PwkeEncoder {
             .expand([b, self.world_count, dim]);
         let mut x = Tensor::cat(vec![obs, region, world], 1);
         let s = n * n + self.region_count + self.world_count;
-        let bias = attention_bias(&self.allowed, s, &device);
+        let mask = self.mask.prepare(self.head_dim, &device);
         let selector = |range: std::ops::Range<usize>| {
             let values: Vec<f32> = (0..s)
                 .map(|i| if range.contains(&i) { 1.0 } else { 0.0 })
@@ -180,7 +171,7 @@ impl PwkeEncoder {
         for block in &self.blocks {
             x = block.forward(
                 x,
-                bias.clone(),
+                &mask,
                 &[region_selector.clone(), other_selector.clone()],
                 film.clone(),
             );

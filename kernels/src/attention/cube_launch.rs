@@ -1,0 +1,206 @@
+//! The fused attention on Burn's cubecl backend: launches `wgsl/masked_attention/*.wgsl` on the tensors'
+//! own buffers (no host round trip). Forward: one kernel; backward: row deltas, then dq, then dk/dv.
+
+use burn::backend::wgpu::{CubeBackend, CubeTensor};
+use burn::backend::{tensor::FloatTensor, TensorMetadata};
+use burn::cubecl::client::Client;
+use burn::cubecl::server::Handle;
+
+use super::fused_op::{AttentionLayout, FusedAttentionBackend};
+use super::group_mask::TILE;
+use crate::cube_wgsl::{
+    bindable, empty_f32, grid_for_items, launch, upload, WgslKernel, MAX_WORKGROUPS,
+};
+
+const COMMON: &str = include_str!("../wgsl/masked_attention/common.wgsl");
+const TILES: &str = include_str!("../wgsl/masked_attention/tiles.wgsl");
+
+const FORWARD: WgslKernel = WgslKernel {
+    name: "masked_attention.forward",
+    parts: &[
+        COMMON,
+        TILES,
+        include_str!("../wgsl/masked_attention/forward.wgsl"),
+    ],
+    workgroup: TILE as u32,
+};
+const ROW_DELTA: WgslKernel = WgslKernel {
+    name: "masked_attention.row_delta",
+    parts: &[
+        COMMON,
+        include_str!("../wgsl/masked_attention/row_delta.wgsl"),
+    ],
+    workgroup: 64,
+};
+const BACKWARD_DQ: WgslKernel = WgslKernel {
+    name: "masked_attention.backward_dq",
+    parts: &[
+        COMMON,
+        TILES,
+        include_str!("../wgsl/masked_attention/backward_dq.wgsl"),
+    ],
+    workgroup: TILE as u32,
+};
+const BACKWARD_DKDV: WgslKernel = WgslKernel {
+    name: "masked_attention.backward_dkdv",
+    parts: &[
+        COMMON,
+        TILES,
+        include_str!("../wgsl/masked_attention/backward_dkdv.wgsl"),
+    ],
+    workgroup: TILE as u32,
+};
+
+/// `Params` of common.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    seq: u32,
+    dim: u32,
+    tiles: u32,
+    groups: u32,
+    scale: f32,
+    rows: u32,
+    row_items: u32,
+    pad: u32,
+}
+
+/// Everything the kernels read besides the tensors: parameters and the mask buffers.
+struct Setup {
+    params: Handle,
+    group_of: Handle,
+    allowed: Handle,
+    tile_class: Handle,
+    tile_grid: [u32; 2],
+    delta_grid: [u32; 2],
+    dims: [usize; 4],
+}
+
+fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
+    let shape = q.shape();
+    let dims = [shape[0], shape[1], shape[2], shape[3]];
+    let [b, h, s, d] = dims;
+    let tiles = s.div_ceil(TILE);
+    assert!(
+        tiles <= MAX_WORKGROUPS as usize && b * h <= MAX_WORKGROUPS as usize,
+        "masked attention: {tiles} tiles × {} batch·heads exceed the dispatch limit {MAX_WORKGROUPS}",
+        b * h
+    );
+    let rows = (b * h * s) as u64;
+    let (delta_grid, row_items) = grid_for_items(rows, ROW_DELTA.workgroup);
+    let params = Params {
+        seq: s as u32,
+        dim: d as u32,
+        tiles: tiles as u32,
+        groups: layout.mask().groups as u32,
+        scale: layout.scale(),
+        rows: rows as u32,
+        row_items,
+        pad: 0,
+    };
+    Setup {
+        params: upload(client, &[params]),
+        group_of: upload(client, &layout.mask().group_of),
+        allowed: upload(client, layout.allowed_u32()),
+        tile_class: upload(client, layout.tile_classes()),
+        tile_grid: [tiles as u32, (b * h) as u32],
+        delta_grid,
+        dims,
+    }
+}
+
+impl FusedAttentionBackend for CubeBackend {
+    fn fused_masked_attention_forward(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        layout: AttentionLayout,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (q, k, v) = (bindable(q), bindable(k), bindable(v));
+        let client = q.client.clone();
+        let setup = setup(&client, &q, &layout);
+        let [b, h, s, _] = setup.dims;
+        let out = empty_f32(&q, &setup.dims);
+        let lse = empty_f32(&q, &[b, h, s]);
+        launch(
+            &client,
+            FORWARD,
+            setup.tile_grid,
+            &[
+                &setup.params,
+                &q.handle,
+                &k.handle,
+                &v.handle,
+                &setup.group_of,
+                &setup.allowed,
+                &setup.tile_class,
+                &out.handle,
+                &lse.handle,
+            ],
+        );
+        (out, lse)
+    }
+
+    fn fused_masked_attention_backward(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        out: FloatTensor<Self>,
+        lse: FloatTensor<Self>,
+        dout: FloatTensor<Self>,
+        layout: AttentionLayout,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (q, k, v) = (bindable(q), bindable(k), bindable(v));
+        let (out, lse, dout) = (bindable(out), bindable(lse), bindable(dout));
+        let client = q.client.clone();
+        let setup = setup(&client, &q, &layout);
+        let [b, h, s, _] = setup.dims;
+        let delta = empty_f32(&q, &[b, h, s]);
+        launch(
+            &client,
+            ROW_DELTA,
+            setup.delta_grid,
+            &[&setup.params, &dout.handle, &out.handle, &delta.handle],
+        );
+        let dq = empty_f32(&q, &setup.dims);
+        launch(
+            &client,
+            BACKWARD_DQ,
+            setup.tile_grid,
+            &[
+                &setup.params,
+                &q.handle,
+                &k.handle,
+                &v.handle,
+                &setup.group_of,
+                &setup.allowed,
+                &setup.tile_class,
+                &dout.handle,
+                &lse.handle,
+                &delta.handle,
+                &dq.handle,
+            ],
+        );
+        let (dk, dv) = (empty_f32(&q, &setup.dims), empty_f32(&q, &setup.dims));
+        launch(
+            &client,
+            BACKWARD_DKDV,
+            setup.tile_grid,
+            &[
+                &setup.params,
+                &q.handle,
+                &k.handle,
+                &v.handle,
+                &setup.group_of,
+                &setup.allowed,
+                &setup.tile_class,
+                &dout.handle,
+                &lse.handle,
+                &delta.handle,
+                &dk.handle,
+                &dv.handle,
+            ],
+        );
+        (dq, dk, dv)
+    }
+}

@@ -1,0 +1,237 @@
+//! The fused masked attention as a Burn op, through Burn's backend-extension API: one trait, implemented by
+//! the cubecl backend with our WGSL kernels (`cube_launch.rs`), by Flex with plain Burn ops (`plain_burn.rs`)
+//! and by `Autodiff<B, C>` with a hand-written backward (`autodiff.rs`). Callers use [`fused_masked_attention`]
+//! on `Tensor<4>` values of any device; it validates the shapes against the layout first.
+
+use std::sync::Arc;
+
+use burn::backend::{backend_extension, tensor::FloatTensor, Backend};
+use burn::tensor::Tensor;
+
+use super::group_mask::{GroupMask, KERNEL, MAX_DIM};
+use crate::error::{KernelError, Result};
+
+/// The group layout and softmax scale of one attention, with what the kernels derive from it (tile classes,
+/// the permission matrix as u32) computed once. Cheap to clone: models build it once and pass it every step.
+#[derive(Debug, Clone)]
+pub struct AttentionLayout {
+    inner: Arc<LayoutInner>,
+}
+
+#[derive(Debug)]
+struct LayoutInner {
+    mask: GroupMask,
+    scale: f32,
+    tile_classes: Vec<u32>,
+    allowed_u32: Vec<u32>,
+}
+
+impl AttentionLayout {
+    /// A checked layout (every group may attend to some present group) with the usual scale `1/sqrt(dim)`.
+    pub fn new(mask: GroupMask, head_dim: usize) -> Result<Self> {
+        Self::with_scale(mask, 1.0 / (head_dim as f32).sqrt())
+    }
+
+    pub fn with_scale(mask: GroupMask, scale: f32) -> Result<Self> {
+        mask.check()?;
+        let tile_classes = mask.tile_classes();
+        let allowed_u32 = mask.allowed.iter().map(|&a| u32::from(a)).collect();
+        Ok(AttentionLayout {
+            inner: Arc::new(LayoutInner {
+                mask,
+                scale,
+                tile_classes,
+                allowed_u32,
+            }),
+        })
+    }
+
+    pub fn mask(&self) -> &GroupMask {
+        &self.inner.mask
+    }
+
+    pub fn scale(&self) -> f32 {
+        self.inner.scale
+    }
+
+    pub fn seq(&self) -> usize {
+        self.inner.mask.seq()
+    }
+
+    /// Per 16 × 16 score tile: 0 skipped, 1 fully allowed, 2 mixed.
+    pub fn tile_classes(&self) -> &[u32] {
+        &self.inner.tile_classes
+    }
+
+    pub(crate) fn allowed_u32(&self) -> &[u32] {
+        &self.inner.allowed_u32
+    }
+
+    /// Fraction of the S × S score pairs that are allowed (the FLOP share the kernels compute).
+    pub fn allowed_fraction(&self) -> f64 {
+        let s = self.seq();
+        let allowed = (0..s)
+            .flat_map(|i| (0..s).map(move |j| (i, j)))
+            .filter(|&(i, j)| self.inner.mask.allows(i, j))
+            .count();
+        allowed as f64 / (s * s).max(1) as f64
+    }
+
+    /// The dense additive bias `[S, S]` of the mask: 0 where allowed, −∞ where forbidden.
+    pub fn dense_bias(&self) -> Vec<f32> {
+        let s = self.seq();
+        (0..s * s)
+            .map(|p| {
+                if self.inner.mask.allows(p / s, p % s) {
+                    0.0
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+            .collect()
+    }
+
+    /// Checks `[B, H, S, D]` inputs against the layout (same shape, S = the layout's tokens, D ≤ 128).
+    pub fn check_dims(&self, dims: &[[usize; 4]]) -> Result<()> {
+        let first = dims[0];
+        if let Some(other) = dims.iter().find(|&&d| d != first) {
+            return Err(KernelError::invalid(
+                KERNEL,
+                format!("q, k and v must have one shape, got {first:?} and {other:?}"),
+            ));
+        }
+        let [b, h, s, d] = first;
+        if b * h * s * d == 0 {
+            return Err(KernelError::invalid(KERNEL, "empty input"));
+        }
+        if s != self.seq() {
+            return Err(KernelError::invalid(
+                KERNEL,
+                format!(
+                    "sequence length {s} but the layout covers {} tokens",
+                    self.seq()
+                ),
+            ));
+        }
+        if d > MAX_DIM {
+            return Err(KernelError::invalid(
+                KERNEL,
+                format!("head dimension {d} exceeds {MAX_DIM}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+// The layout is compared by identity of its contents where Burn needs equality (never on a hot path).
+impl PartialEq for AttentionLayout {
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.inner, &other.inner)
+            || (self.inner.mask == other.inner.mask && self.inner.scale == other.inner.scale)
+    }
+}
+
+/// Fused group-masked softmax attention. q, k, v: `[B, H, S, D]` f32; out `[B, H, S, D]`; lse `[B, H, S]`.
+#[backend_extension(Cube, Flex, Autodiff)]
+pub trait FusedAttentionBackend: Backend {
+    /// `softmax(q kᵀ · scale | mask) v`, differentiable in q, k and v.
+    fn fused_masked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        layout: AttentionLayout,
+    ) -> FloatTensor<Self> {
+        Self::fused_masked_attention_forward(q, k, v, layout).0
+    }
+
+    /// The output and the natural-log log-sum-exp of every score row (saved for the backward).
+    fn fused_masked_attention_forward(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        layout: AttentionLayout,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+
+    /// dq, dk, dv of `sum(out · dout)`, scores recomputed from q, k and the saved lse.
+    #[allow(clippy::too_many_arguments)]
+    fn fused_masked_attention_backward(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        out: FloatTensor<Self>,
+        lse: FloatTensor<Self>,
+        dout: FloatTensor<Self>,
+        layout: AttentionLayout,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+type Dispatch = burn::backend::Dispatch;
+
+/// Differentiable fused masked attention on any device (wgpu: WGSL kernels; CPU: plain Burn ops).
+pub fn fused_masked_attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    layout: &AttentionLayout,
+) -> Result<Tensor<4>> {
+    layout.check_dims(&[q.dims(), k.dims(), v.dims()])?;
+    let out = <Dispatch as FusedAttentionBackend>::fused_masked_attention(
+        q.into_dispatch(),
+        k.into_dispatch(),
+        v.into_dispatch(),
+        layout.clone(),
+    );
+    Ok(Tensor::from_dispatch(out))
+}
+
+/// The forward alone: `(out [B, H, S, D], lse [B, H, S])`.
+pub fn fused_masked_attention_forward(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    layout: &AttentionLayout,
+) -> Result<(Tensor<4>, Tensor<3>)> {
+    layout.check_dims(&[q.dims(), k.dims(), v.dims()])?;
+    let (out, lse) = <Dispatch as FusedAttentionBackend>::fused_masked_attention_forward(
+        q.into_dispatch(),
+        k.into_dispatch(),
+        v.into_dispatch(),
+        layout.clone(),
+    );
+    Ok((Tensor::from_dispatch(out), Tensor::from_dispatch(lse)))
+}
+
+/// The backward alone, from the forward's out and lse: `(dq, dk, dv)`.
+#[allow(clippy::too_many_arguments)]
+pub fn fused_masked_attention_backward(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    out: Tensor<4>,
+    lse: Tensor<3>,
+    dout: Tensor<4>,
+    layout: &AttentionLayout,
+) -> Result<(Tensor<4>, Tensor<4>, Tensor<4>)> {
+    layout.check_dims(&[q.dims(), k.dims(), v.dims(), out.dims(), dout.dims()])?;
+    let [b, h, s, _] = q.dims();
+    if lse.dims() != [b, h, s] {
+        return Err(KernelError::invalid(
+            KERNEL,
+            "lse must have one value per score row",
+        ));
+    }
+    let (dq, dk, dv) = <Dispatch as FusedAttentionBackend>::fused_masked_attention_backward(
+        q.into_dispatch(),
+        k.into_dispatch(),
+        v.into_dispatch(),
+        out.into_dispatch(),
+        lse.into_dispatch(),
+        dout.into_dispatch(),
+        layout.clone(),
+    );
+    Ok((
+        Tensor::from_dispatch(dq),
+        Tensor::from_dispatch(dk),
+        Tensor::from_dispatch(dv),
+    ))
+}

@@ -1,0 +1,116 @@
+//! Running our hand-written WGSL on Burn's cubecl wgpu runtime (Burn's `template` feature): a kernel's source
+//! is assembled from snippets, its buffers are bound in the order its `@binding`s are numbered (the pipeline
+//! layout is derived from the shader, so every declared binding must be used), and tensors are made
+//! contiguous f32 at an aligned offset before they are bound.
+
+use burn::backend::wgpu::{
+    into_contiguous, CubeTensor, KernelSource, SourceKernel, SourceTemplate,
+};
+use burn::backend::DType;
+use burn::cubecl::client::Client;
+use burn::cubecl::prelude::KernelId;
+use burn::cubecl::server::{Handle, KernelArguments};
+use burn::cubecl::{CubeCount, CubeDim};
+
+/// wgpu's minimum storage-buffer offset alignment on every adapter we target.
+const BINDING_ALIGNMENT: u64 = 256;
+/// Workgroups per dispatch dimension (WebGPU's default limit, lavapipe's too).
+pub const MAX_WORKGROUPS: u32 = 65_535;
+
+/// One entry point: `fn main` in the concatenation of `parts`.
+#[derive(Debug, Clone, Copy)]
+pub struct WgslKernel {
+    pub name: &'static str,
+    pub parts: &'static [&'static str],
+    pub workgroup: u32,
+}
+
+struct Source(WgslKernel);
+
+impl KernelSource for Source {
+    fn source(&self) -> SourceTemplate {
+        let (first, rest) = self
+            .0
+            .parts
+            .split_first()
+            .expect("a WGSL kernel has at least one source part");
+        rest.iter()
+            .fold(SourceTemplate::new(*first), |t, part| t.add_template(*part))
+    }
+
+    fn id(&self) -> KernelId {
+        KernelId::new::<Self>().info(self.0.name)
+    }
+
+    fn lang(&self) -> &'static str {
+        "wgsl"
+    }
+}
+
+/// Enqueues `kernel` over `grid` workgroups with `buffers` bound as @binding(0..).
+pub fn launch(client: &Client, kernel: WgslKernel, grid: [u32; 2], buffers: &[&Handle]) {
+    let arguments = buffers.iter().fold(KernelArguments::new(), |args, handle| {
+        args.with_buffer((*handle).clone().binding())
+    });
+    client.launch(
+        Box::new(SourceKernel::new(
+            Source(kernel),
+            CubeDim::new_1d(kernel.workgroup),
+        )),
+        CubeCount::Static(grid[0], grid[1], 1),
+        arguments,
+    );
+}
+
+/// A 2-D grid covering `items` invocations of `workgroup` each, and the row stride (`gid.y * row_items`).
+pub fn grid_for_items(items: u64, workgroup: u32) -> ([u32; 2], u32) {
+    let groups = items.div_ceil(u64::from(workgroup)).max(1);
+    let x = groups.min(u64::from(MAX_WORKGROUPS)) as u32;
+    let y = groups.div_ceil(u64::from(x)) as u32;
+    ([x, y], x * workgroup)
+}
+
+/// `tensor` as a kernel can bind it: f32, contiguous, starting at an aligned offset (a contiguous view into a
+/// larger buffer may not; it is then copied).
+pub fn bindable(tensor: CubeTensor) -> CubeTensor {
+    assert_eq!(
+        tensor.dtype,
+        DType::F32,
+        "the fused kernels take f32 tensors, got {:?}",
+        tensor.dtype
+    );
+    let tensor = into_contiguous(tensor);
+    if tensor.handle.offset_start.unwrap_or(0) % BINDING_ALIGNMENT == 0 {
+        return tensor;
+    }
+    let bytes = tensor
+        .client
+        .read_one(tensor.handle.clone())
+        .expect("reading a tensor back to realign it");
+    let handle = tensor.client.create_from_slice(&bytes);
+    CubeTensor::new_contiguous(
+        tensor.client.clone(),
+        tensor.device.clone(),
+        tensor.meta.shape().clone(),
+        handle,
+        DType::F32,
+    )
+}
+
+/// A fresh f32 output tensor of `shape` on `like`'s device.
+pub fn empty_f32(like: &CubeTensor, shape: &[usize]) -> CubeTensor {
+    let elements: usize = shape.iter().product();
+    let handle = like.client.empty(elements * 4);
+    CubeTensor::new_contiguous(
+        like.client.clone(),
+        like.device.clone(),
+        burn::tensor::Shape::from(shape.to_vec()),
+        handle,
+        DType::F32,
+    )
+}
+
+/// A small read-only buffer (parameters, masks) uploaded from the host.
+pub fn upload<T: bytemuck::Pod>(client: &Client, values: &[T]) -> Handle {
+    client.create_from_slice(bytemuck::cast_slice(values))
+}

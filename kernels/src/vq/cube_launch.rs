@@ -1,0 +1,94 @@
+//! The nearest-code op on Burn's cubecl backend: `wgsl/vq_nearest.wgsl` on the tensors' own buffers.
+
+use burn::backend::ops::IntTensorOps;
+use burn::backend::wgpu::{CubeBackend, CubeTensor};
+use burn::backend::{
+    get_or_init_device_settings,
+    tensor::{FloatTensor, IntTensor},
+    DType, TensorMetadata,
+};
+
+use super::nearest::MAX_DIM;
+use super::nearest_op::VqBackend;
+use crate::cube_wgsl::{bindable, empty_f32, grid_for_items, launch, upload, WgslKernel};
+
+const NEAREST: WgslKernel = WgslKernel {
+    name: "vq_nearest",
+    parts: &[include_str!("../wgsl/vq_nearest.wgsl")],
+    workgroup: 64,
+};
+
+/// `Params` of vq_nearest.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    codes: u32,
+    dim: u32,
+    row_items: u32,
+    write_distances: u32,
+    pad: [u32; 3],
+}
+
+impl VqBackend for CubeBackend {
+    fn vq_nearest_code(
+        z: FloatTensor<Self>,
+        codebook: FloatTensor<Self>,
+        with_distances: bool,
+    ) -> (
+        IntTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+    ) {
+        let (z, codebook) = (bindable(z), bindable(codebook));
+        let (n, d, k) = (z.shape()[0], z.shape()[1], codebook.shape()[0]);
+        assert!(d <= MAX_DIM, "vq_nearest: dimension {d} exceeds {MAX_DIM}");
+        let client = z.client.clone();
+        let (grid, row_items) = grid_for_items(n as u64, NEAREST.workgroup);
+        let params = upload(
+            &client,
+            &[Params {
+                rows: n as u32,
+                codes: k as u32,
+                dim: d as u32,
+                row_items,
+                write_distances: u32::from(with_distances),
+                pad: [0; 3],
+            }],
+        );
+        let indices_handle = client.empty(n * 4);
+        let quantized = empty_f32(&z, &[n, d]);
+        let error = empty_f32(&z, &[n]);
+        let distance_shape = if with_distances { [n, k] } else { [1, 1] };
+        let distances = empty_f32(&z, &distance_shape);
+        launch(
+            &client,
+            NEAREST,
+            grid,
+            &[
+                &params,
+                &z.handle,
+                &codebook.handle,
+                &indices_handle,
+                &quantized.handle,
+                &error.handle,
+                &distances.handle,
+            ],
+        );
+        let indices = CubeTensor::new_contiguous(
+            client,
+            z.device.clone(),
+            burn::tensor::Shape::new([n]),
+            indices_handle,
+            DType::U32,
+        );
+        let int_dtype = get_or_init_device_settings::<Self>(&z.device).int_dtype;
+        let indices = if DType::from(int_dtype) == DType::U32 {
+            indices
+        } else {
+            Self::int_cast(indices, int_dtype)
+        };
+        (indices, quantized, error, distances)
+    }
+}

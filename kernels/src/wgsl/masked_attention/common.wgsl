@@ -1,0 +1,27 @@
+// Shared by the four masked-attention kernels (forward, row_delta, backward_dq, backward_dkdv); each kernel's
+// source is this file + (for the tile kernels) tiles.wgsl + its own file, which declares exactly the bindings
+// it uses, numbered from 0 in order (the pipeline layout is derived from the shader). Every binding is
+// read_write, inputs too: cubecl sub-allocates tensors from shared buffers, and wgpu tracks usage per buffer,
+// so a read-only and a writable slice of one buffer in the same dispatch would conflict.
+//
+// q, k, v, out, dout: [BH, S, D] f32 (BH = batch × heads), lse and delta: [BH, S].
+// A token's group is group_of[token]; query i may attend to key j when allowed[g(i) * G + g(j)] != 0.
+// tile_class[qt * tiles + kt] classifies each 16 × 16 tile of the score matrix on the host:
+// 0 = no allowed pair (skipped: neither loaded nor computed), 1 = all pairs allowed (no per-element test),
+// 2 = mixed (per-element test). One workgroup handles 16 rows (or keys) of one (batch, head).
+
+const TILE: u32 = 16u;
+const MAX_D: u32 = 128u;
+const NEG_INF: f32 = -3.0e38;
+
+// Read from a storage buffer (the runtime binds storage buffers only), so the layout is plain u32/f32.
+struct Params {
+    seq: u32,
+    dim: u32,
+    tiles: u32,
+    groups: u32,
+    scale: f32,
+    rows: u32,        // BH * S, for the delta kernel
+    row_items: u32,   // dispatch stride of the delta kernel
+    _pad: u32,
+}
