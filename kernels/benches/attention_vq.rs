@@ -80,30 +80,29 @@ struct Measured {
     graph_bytes: Option<u64>,
 }
 
-/// Median of `runs` timed fwd+bwd passes after one warm-up; graph bytes = in use after the forward minus
-/// before it (inputs excluded).
+/// One warm-up pass that also reads the graph's device memory (bytes in use after the forward minus before
+/// it: what the autodiff graph holds for the backward, inputs excluded), then the median of `runs` timed
+/// fwd+bwd passes (no memory reads inside them: a read syncs the device).
 fn measure(
     device: &Device,
     runs: usize,
     mut pass: impl FnMut() -> (Tensor<4>, Box<dyn FnOnce(Tensor<4>)>),
 ) -> Measured {
+    sync(device);
+    let before = device_bytes_in_use(device);
+    let (out, finish) = pass();
+    sync(device);
+    let after = device_bytes_in_use(device);
+    finish(out);
+    let graph_bytes = before.zip(after).map(|(b, a)| a.saturating_sub(b));
     let mut times = Vec::new();
-    let mut graph_bytes = None;
-    for run in 0..=runs {
+    for _ in 0..runs {
         sync(device);
-        let before = device_bytes_in_use(device);
         let start = Instant::now();
         let (out, finish) = pass();
-        if run == 1 {
-            // Only on a measured run: reading the pools syncs the device.
-            let after = device_bytes_in_use(device);
-            graph_bytes = before.zip(after).map(|(b, a)| a.saturating_sub(b));
-        }
         finish(out);
         sync(device);
-        if run > 0 {
-            times.push(start.elapsed().as_secs_f64());
-        }
+        times.push(start.elapsed().as_secs_f64());
     }
     times.sort_by(f64::total_cmp);
     Measured {

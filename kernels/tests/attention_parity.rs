@@ -202,10 +202,17 @@ fn rows_with_no_allowed_key_are_an_error_not_nan() {
     assert!(err.to_string().contains("covers 4 tokens"), "{err}");
 }
 
-/// Any S (not a multiple of the 16-token tile) and D up to 128: the wgpu kernels and the plain-Burn path
-/// agree with the f64 reference on a ragged layout with skipped, full and mixed tiles.
+/// Any S (not a multiple of the 16-token tile) and D up to 128 (also not a multiple of the kernels' 4-wide
+/// lanes): the wgpu kernels and the plain-Burn path agree with the f64 reference on a ragged layout with
+/// skipped, full and mixed tiles.
 fn ragged(device: Device) {
-    let (b, h, s, d) = (1, 2, 37, 128);
+    for d in [128, 13] {
+        ragged_case(&device, d);
+    }
+}
+
+fn ragged_case(device: &Device, d: usize) {
+    let (b, h, s) = (1, 2, 37);
     let sizes = [13, 11, 13];
     let allowed = vec![true, false, true, true, true, false, false, true, true];
     let mask = GroupMask::from_sizes(&sizes, allowed).unwrap();
@@ -230,20 +237,45 @@ fn ragged(device: Device) {
     let grads_ref = reference
         .backward(shape, &q, &k, &v, &out_ref, &lse_ref, &dout)
         .unwrap();
-    let t = |x: &[f32]| Tensor::<4>::from_data(TensorData::new(x.to_vec(), [b, h, s, d]), &device);
+    let t = |x: &[f32]| Tensor::<4>::from_data(TensorData::new(x.to_vec(), [b, h, s, d]), device);
     let (out, lse) = fused_masked_attention_forward(t(&q), t(&k), t(&v), &layout).unwrap();
     // f32 kernels against the f64 reference over 128-long dot products.
     let tolerance = deltavla_kernels::testing::Tolerance {
         max_abs: 1e-4,
         max_rel: 1e-4,
     };
-    assert_close("ragged out", &host_values(out.clone()), &out_ref, tolerance);
-    assert_close("ragged lse", &host_values(lse.clone()), &lse_ref, tolerance);
+    assert_close(
+        &format!("ragged out D={d}"),
+        &host_values(out.clone()),
+        &out_ref,
+        tolerance,
+    );
+    assert_close(
+        &format!("ragged lse D={d}"),
+        &host_values(lse.clone()),
+        &lse_ref,
+        tolerance,
+    );
     let (dq, dk, dv) =
         fused_masked_attention_backward(t(&q), t(&k), t(&v), out, lse, t(&dout), &layout).unwrap();
-    assert_close("ragged dq", &host_values(dq), &grads_ref.dq, tolerance);
-    assert_close("ragged dk", &host_values(dk), &grads_ref.dk, tolerance);
-    assert_close("ragged dv", &host_values(dv), &grads_ref.dv, tolerance);
+    assert_close(
+        &format!("ragged dq D={d}"),
+        &host_values(dq),
+        &grads_ref.dq,
+        tolerance,
+    );
+    assert_close(
+        &format!("ragged dk D={d}"),
+        &host_values(dk),
+        &grads_ref.dk,
+        tolerance,
+    );
+    assert_close(
+        &format!("ragged dv D={d}"),
+        &host_values(dv),
+        &grads_ref.dv,
+        tolerance,
+    );
 }
 
 burn_device_tests! {

@@ -6,6 +6,7 @@
 const ROWS: u32 = 64u;
 const CHUNK: u32 = 32u;
 const MAX_D: u32 = 128u;
+const MAX_D4: u32 = 32u;      // rows are handled as vec4 lanes, zero-padded past D
 
 struct Params {
     rows: u32,
@@ -26,44 +27,67 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> sq_error: array<f32>;
 @group(0) @binding(6) var<storage, read_write> distances: array<f32>;
 
-var<workgroup> chunk: array<f32, 4096>;     // CHUNK × MAX_D
+var<workgroup> chunk: array<vec4<f32>, 1024>;     // CHUNK × MAX_D4
 var<workgroup> chunk_norm: array<f32, 32>;
+
+// Elements 4·c4 .. 4·c4+3 of a row of width d starting at `start`, zero past d.
+fn read4_z(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        if (c4 * 4u + e < d) { r[e] = z[start + c4 * 4u + e]; }
+    }
+    return r;
+}
+
+fn read4_codebook(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        if (c4 * 4u + e < d) { r[e] = codebook[start + c4 * 4u + e]; }
+    }
+    return r;
+}
+
+fn lane_sum(x: vec4<f32>) -> f32 {
+    return (x.x + x.y) + (x.z + x.w);
+}
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gid.x + gid.y * params.row_items;
     let valid = i < params.rows;
     let d = params.dim;
+    let d4 = (d + 3u) / 4u;
     let row = min(i, params.rows - 1u);
-    var zrow: array<f32, MAX_D>;
-    var z_norm = 0.0;
-    for (var c = 0u; c < d; c = c + 1u) {
-        zrow[c] = z[row * d + c];
-        z_norm = z_norm + zrow[c] * zrow[c];
+    var zrow: array<vec4<f32>, MAX_D4>;
+    var z_norm4 = vec4<f32>(0.0);
+    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+        zrow[c4] = read4_z(row * d, c4, d);
+        z_norm4 = z_norm4 + zrow[c4] * zrow[c4];
     }
+    let z_norm = lane_sum(z_norm4);
     var best = 0u;
     var best_distance = 3.0e38;
     for (var start = 0u; start < params.codes; start = start + CHUNK) {
         // Cooperative load of codes start..start+CHUNK (two codes per invocation at most).
         for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
             let code = start + slot;
-            var norm = 0.0;
-            for (var c = 0u; c < d; c = c + 1u) {
-                var value = 0.0;
-                if (code < params.codes) { value = codebook[code * d + c]; }
-                chunk[slot * MAX_D + c] = value;
-                norm = norm + value * value;
+            var norm4 = vec4<f32>(0.0);
+            for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+                var value = vec4<f32>(0.0);
+                if (code < params.codes) { value = read4_codebook(code * d, c4, d); }
+                chunk[slot * MAX_D4 + c4] = value;
+                norm4 = norm4 + value * value;
             }
-            chunk_norm[slot] = norm;
+            chunk_norm[slot] = lane_sum(norm4);
         }
         workgroupBarrier();
         if (valid) {
             for (var slot = 0u; slot < CHUNK; slot = slot + 1u) {
                 let code = start + slot;
                 if (code >= params.codes) { break; }
-                var dot = 0.0;
-                for (var c = 0u; c < d; c = c + 1u) { dot = dot + zrow[c] * chunk[slot * MAX_D + c]; }
-                let distance = z_norm - 2.0 * dot + chunk_norm[slot];
+                var dot4 = vec4<f32>(0.0);
+                for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { dot4 = dot4 + zrow[c4] * chunk[slot * MAX_D4 + c4]; }
+                let distance = z_norm - 2.0 * lane_sum(dot4) + chunk_norm[slot];
                 if (params.write_distances != 0u) { distances[i * params.codes + code] = distance; }
                 // Strictly smaller: the lowest index wins ties.
                 if (distance < best_distance) {
@@ -76,12 +100,15 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
     }
     if (valid) {
         indices[i] = best;
-        var error = 0.0;
-        for (var c = 0u; c < d; c = c + 1u) {
-            let e = codebook[best * d + c];
-            quantized[i * d + c] = e;
-            error = error + (zrow[c] - e) * (zrow[c] - e);
+        var error4 = vec4<f32>(0.0);
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+            let e = read4_codebook(best * d, c4, d);
+            for (var lane = 0u; lane < 4u; lane = lane + 1u) {
+                if (c4 * 4u + lane < d) { quantized[i * d + c4 * 4u + lane] = e[lane]; }
+            }
+            let diff = zrow[c4] - e;
+            error4 = error4 + diff * diff;
         }
-        sq_error[i] = error;
+        sq_error[i] = lane_sum(error4);
     }
 }

@@ -15,38 +15,84 @@
 
 var<workgroup> tile_rows: array<f32, 32>;  // lse and delta of the 16 query rows
 
+fn read4_q(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = q[start + c]; }
+    }
+    return r;
+}
+fn read4_k(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = k[start + c]; }
+    }
+    return r;
+}
+fn read4_v(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = v[start + c]; }
+    }
+    return r;
+}
+fn read4_dout(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = dout[start + c]; }
+    }
+    return r;
+}
+fn write4_dk(start: u32, c4: u32, d: u32, value: vec4<f32>) {
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { dk[start + c] = value[e]; }
+    }
+}
+fn write4_dv(start: u32, c4: u32, d: u32, value: vec4<f32>) {
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { dv[start + c] = value[e]; }
+    }
+}
+
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let kt = wid.x;
     let bh = wid.y;
     let d = params.dim;
+    let d4 = lanes(d);
     let base = bh * params.seq * d;
     let j = kt * TILE + lid;
     let valid = j < params.seq;
     let row = min(j, params.seq - 1u);
-    var krow: array<f32, MAX_D>;
-    var vrow: array<f32, MAX_D>;
-    var dk_acc: array<f32, MAX_D>;
-    var dv_acc: array<f32, MAX_D>;
-    for (var c = 0u; c < d; c = c + 1u) {
-        krow[c] = k[base + row * d + c];
-        vrow[c] = v[base + row * d + c];
-        dk_acc[c] = 0.0;
-        dv_acc[c] = 0.0;
+    var krow: array<vec4<f32>, MAX_D4>;
+    var vrow: array<vec4<f32>, MAX_D4>;
+    var dk_acc: array<vec4<f32>, MAX_D4>;
+    var dv_acc: array<vec4<f32>, MAX_D4>;
+    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+        krow[c4] = read4_k(base + row * d, c4, d);
+        vrow[c4] = read4_v(base + row * d, c4, d);
+        dk_acc[c4] = vec4<f32>(0.0);
+        dv_acc[c4] = vec4<f32>(0.0);
     }
     for (var qt = 0u; qt < params.tiles; qt = qt + 1u) {
         let kind = tile_kind(qt, kt, lid);
         if (kind == 0u) { continue; }
         let i_load = qt * TILE + lid;
-        for (var c = 0u; c < d; c = c + 1u) {
-            var qv = 0.0;
-            var dv_in = 0.0;
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+            var qv = vec4<f32>(0.0);
+            var gv = vec4<f32>(0.0);
             if (i_load < params.seq) {
-                qv = q[base + i_load * d + c];
-                dv_in = dout[base + i_load * d + c];
+                qv = read4_q(base + i_load * d, c4, d);
+                gv = read4_dout(base + i_load * d, c4, d);
             }
-            tile_a[lid * MAX_D + c] = qv;
-            tile_b[lid * MAX_D + c] = dv_in;
+            tile_a[lid * MAX_D4 + c4] = qv;
+            tile_b[lid * MAX_D4 + c4] = gv;
         }
         let r = min(i_load, params.seq - 1u);
         tile_rows[lid] = lse[bh * params.seq + r];
@@ -56,17 +102,19 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             for (var ii = 0u; ii < TILE; ii = ii + 1u) {
                 let i = qt * TILE + ii;
                 if (i < params.seq && (kind == 1u || pair_allowed(i, j))) {
-                    var s = 0.0;
-                    var dp = 0.0;
-                    for (var c = 0u; c < d; c = c + 1u) {
-                        s = s + tile_a[ii * MAX_D + c] * krow[c];
-                        dp = dp + tile_b[ii * MAX_D + c] * vrow[c];
+                    var s4 = vec4<f32>(0.0);
+                    var dp4 = vec4<f32>(0.0);
+                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+                        s4 = s4 + tile_a[ii * MAX_D4 + c4] * krow[c4];
+                        dp4 = dp4 + tile_b[ii * MAX_D4 + c4] * vrow[c4];
                     }
+                    let s = s4.x + s4.y + s4.z + s4.w;
+                    let dp = dp4.x + dp4.y + dp4.z + dp4.w;
                     let p = exp(s * params.scale - tile_rows[ii]);
                     let ds = p * (dp - tile_rows[16u + ii]);
-                    for (var c = 0u; c < d; c = c + 1u) {
-                        dv_acc[c] = dv_acc[c] + p * tile_b[ii * MAX_D + c];
-                        dk_acc[c] = dk_acc[c] + ds * tile_a[ii * MAX_D + c];
+                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+                        dv_acc[c4] = dv_acc[c4] + p * tile_b[ii * MAX_D4 + c4];
+                        dk_acc[c4] = dk_acc[c4] + ds * tile_a[ii * MAX_D4 + c4];
                     }
                 }
             }
@@ -74,9 +122,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         workgroupBarrier();
     }
     if (valid) {
-        for (var c = 0u; c < d; c = c + 1u) {
-            dk[base + j * d + c] = dk_acc[c] * params.scale;
-            dv[base + j * d + c] = dv_acc[c];
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+            write4_dk(base + j * d, c4, d, dk_acc[c4] * params.scale);
+            write4_dv(base + j * d, c4, d, dv_acc[c4]);
         }
     }
 }

@@ -11,22 +11,62 @@
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
 @group(0) @binding(10) var<storage, read_write> dq: array<f32>;
 
+fn read4_q(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = q[start + c]; }
+    }
+    return r;
+}
+fn read4_k(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = k[start + c]; }
+    }
+    return r;
+}
+fn read4_v(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = v[start + c]; }
+    }
+    return r;
+}
+fn read4_dout(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = dout[start + c]; }
+    }
+    return r;
+}
+fn write4_dq(start: u32, c4: u32, d: u32, value: vec4<f32>) {
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { dq[start + c] = value[e]; }
+    }
+}
+
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let qt = wid.x;
     let bh = wid.y;
     let d = params.dim;
+    let d4 = lanes(d);
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;
     let row = min(i, params.seq - 1u);
-    var qrow: array<f32, MAX_D>;
-    var drow: array<f32, MAX_D>;
-    var acc: array<f32, MAX_D>;
-    for (var c = 0u; c < d; c = c + 1u) {
-        qrow[c] = q[base + row * d + c];
-        drow[c] = dout[base + row * d + c];
-        acc[c] = 0.0;
+    var qrow: array<vec4<f32>, MAX_D4>;
+    var drow: array<vec4<f32>, MAX_D4>;
+    var acc: array<vec4<f32>, MAX_D4>;
+    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+        qrow[c4] = read4_q(base + row * d, c4, d);
+        drow[c4] = read4_dout(base + row * d, c4, d);
+        acc[c4] = vec4<f32>(0.0);
     }
     let row_lse = lse[bh * params.seq + row];
     let row_delta = delta[bh * params.seq + row];
@@ -34,36 +74,38 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let kind = tile_kind(qt, kt, lid);
         if (kind == 0u) { continue; }
         let key = kt * TILE + lid;
-        for (var c = 0u; c < d; c = c + 1u) {
-            var kv = 0.0;
-            var vv = 0.0;
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+            var kv = vec4<f32>(0.0);
+            var vv = vec4<f32>(0.0);
             if (key < params.seq) {
-                kv = k[base + key * d + c];
-                vv = v[base + key * d + c];
+                kv = read4_k(base + key * d, c4, d);
+                vv = read4_v(base + key * d, c4, d);
             }
-            tile_a[lid * MAX_D + c] = kv;
-            tile_b[lid * MAX_D + c] = vv;
+            tile_a[lid * MAX_D4 + c4] = kv;
+            tile_b[lid * MAX_D4 + c4] = vv;
         }
         workgroupBarrier();
         if (valid) {
             for (var jj = 0u; jj < TILE; jj = jj + 1u) {
                 let j = kt * TILE + jj;
                 if (j < params.seq && (kind == 1u || pair_allowed(i, j))) {
-                    var s = 0.0;
-                    var dp = 0.0;
-                    for (var c = 0u; c < d; c = c + 1u) {
-                        s = s + qrow[c] * tile_a[jj * MAX_D + c];
-                        dp = dp + drow[c] * tile_b[jj * MAX_D + c];
+                    var s4 = vec4<f32>(0.0);
+                    var dp4 = vec4<f32>(0.0);
+                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+                        s4 = s4 + qrow[c4] * tile_a[jj * MAX_D4 + c4];
+                        dp4 = dp4 + drow[c4] * tile_b[jj * MAX_D4 + c4];
                     }
+                    let s = s4.x + s4.y + s4.z + s4.w;
+                    let dp = dp4.x + dp4.y + dp4.z + dp4.w;
                     let p = exp(s * params.scale - row_lse);
                     let ds = p * (dp - row_delta);
-                    for (var c = 0u; c < d; c = c + 1u) { acc[c] = acc[c] + ds * tile_a[jj * MAX_D + c]; }
+                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { acc[c4] = acc[c4] + ds * tile_a[jj * MAX_D4 + c4]; }
                 }
             }
         }
         workgroupBarrier();
     }
     if (valid) {
-        for (var c = 0u; c < d; c = c + 1u) { dq[base + i * d + c] = acc[c] * params.scale; }
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { write4_dq(base + i * d, c4, d, acc[c4] * params.scale); }
     }
 }

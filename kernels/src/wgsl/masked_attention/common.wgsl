@@ -12,6 +12,9 @@
 
 const TILE: u32 = 16u;
 const MAX_D: u32 = 128u;
+// Rows are handled as vec4 lanes (dot products and updates 4 wide); a head width that is not a multiple of
+// 4 is zero-padded in registers and workgroup memory, never read or written past D.
+const MAX_D4: u32 = 32u;
 const NEG_INF: f32 = -3.0e38;
 
 // Read from a storage buffer (the runtime binds storage buffers only), so the layout is plain u32/f32.

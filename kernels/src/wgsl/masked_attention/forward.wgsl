@@ -9,19 +9,52 @@
 @group(0) @binding(7) var<storage, read_write> out: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 
+fn read4_q(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = q[start + c]; }
+    }
+    return r;
+}
+fn read4_k(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = k[start + c]; }
+    }
+    return r;
+}
+fn read4_v(start: u32, c4: u32, d: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { r[e] = v[start + c]; }
+    }
+    return r;
+}
+fn write4_out(start: u32, c4: u32, d: u32, value: vec4<f32>) {
+    for (var e = 0u; e < 4u; e = e + 1u) {
+        let c = c4 * 4u + e;
+        if (c < d) { out[start + c] = value[e]; }
+    }
+}
+
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let qt = wid.x;
     let bh = wid.y;
     let d = params.dim;
+    let d4 = lanes(d);
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;
-    var qrow: array<f32, MAX_D>;
-    var acc: array<f32, MAX_D>;
-    for (var c = 0u; c < d; c = c + 1u) {
-        acc[c] = 0.0;
-        qrow[c] = select(0.0, q[base + min(i, params.seq - 1u) * d + c], valid);
+    let row = min(i, params.seq - 1u);
+    var qrow: array<vec4<f32>, MAX_D4>;
+    var acc: array<vec4<f32>, MAX_D4>;
+    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+        acc[c4] = vec4<f32>(0.0);
+        qrow[c4] = read4_q(base + row * d, c4, d);
     }
     var m = NEG_INF;
     var l = 0.0;
@@ -29,15 +62,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let kind = tile_kind(qt, kt, lid);
         if (kind == 0u) { continue; }
         let key = kt * TILE + lid;
-        for (var c = 0u; c < d; c = c + 1u) {
-            var kv = 0.0;
-            var vv = 0.0;
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+            var kv = vec4<f32>(0.0);
+            var vv = vec4<f32>(0.0);
             if (key < params.seq) {
-                kv = k[base + key * d + c];
-                vv = v[base + key * d + c];
+                kv = read4_k(base + key * d, c4, d);
+                vv = read4_v(base + key * d, c4, d);
             }
-            tile_a[lid * MAX_D + c] = kv;
-            tile_b[lid * MAX_D + c] = vv;
+            tile_a[lid * MAX_D4 + c4] = kv;
+            tile_b[lid * MAX_D4 + c4] = vv;
         }
         workgroupBarrier();
         if (valid) {
@@ -47,9 +80,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 let j = kt * TILE + jj;
                 s[jj] = NEG_INF;
                 if (j < params.seq && (kind == 1u || pair_allowed(i, j))) {
-                    var dot = 0.0;
-                    for (var c = 0u; c < d; c = c + 1u) { dot = dot + qrow[c] * tile_a[jj * MAX_D + c]; }
-                    s[jj] = dot * params.scale;
+                    var dot4 = vec4<f32>(0.0);
+                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { dot4 = dot4 + qrow[c4] * tile_a[jj * MAX_D4 + c4]; }
+                    s[jj] = (dot4.x + dot4.y + dot4.z + dot4.w) * params.scale;
                     tile_max = max(tile_max, s[jj]);
                 }
             }
@@ -57,12 +90,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 let m_new = max(m, tile_max);
                 let correction = exp(m - m_new);
                 l = l * correction;
-                for (var c = 0u; c < d; c = c + 1u) { acc[c] = acc[c] * correction; }
+                for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { acc[c4] = acc[c4] * correction; }
                 for (var jj = 0u; jj < TILE; jj = jj + 1u) {
                     if (s[jj] > NEG_INF) {
                         let p = exp(s[jj] - m_new);
                         l = l + p;
-                        for (var c = 0u; c < d; c = c + 1u) { acc[c] = acc[c] + p * tile_b[jj * MAX_D + c]; }
+                        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { acc[c4] = acc[c4] + p * tile_b[jj * MAX_D4 + c4]; }
                     }
                 }
                 m = m_new;
@@ -71,7 +104,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         workgroupBarrier();
     }
     if (valid) {
-        for (var c = 0u; c < d; c = c + 1u) { out[base + i * d + c] = acc[c] / l; }
+        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { write4_out(base + i * d, c4, d, acc[c4] / l); }
         lse[bh * params.seq + i] = m + log(l);
     }
 }
