@@ -425,6 +425,53 @@ fn fused_kernels_on_wgpu_match_the_plain_burn_path() {
     }
 }
 
+/// `train.codebook_ema_decay`: the codebook follows the running means of its assignments (no codebook
+/// loss in the objective), so the quantisation error it logs falls over the LWVQ stage; a decay outside
+/// (0, 1) is a manifest error naming the key.
+#[test]
+fn ema_codebook_updates_pull_codes_towards_their_assignments() {
+    let dir = fresh_dir("train-ema");
+    let path = manifest_in(&dir, shards(), "");
+    let text_in = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace(
+            "seed = 3\n",
+            "seed = 3\ncodebook_ema_decay = 0.8\ncodebook_reset_every = 0\n",
+        )
+        .replace("policy_steps = 24", "policy_steps = 1");
+    std::fs::write(&path, &text_in).unwrap();
+    let out = train(&path, false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<_> = metrics(&dir)
+        .into_iter()
+        .filter(|l| l["stage"] == "lwvq")
+        .collect();
+    let error = |l: &serde_json::Value| {
+        ["region", "semantic", "depth"]
+            .iter()
+            .map(|m| l["terms"][format!("{m}_codebook")].as_f64().unwrap())
+            .sum::<f64>()
+    };
+    let (first, last) = (error(&lines[0]), error(&lines[lines.len() - 1]));
+    assert!(
+        last.is_finite() && last < 0.5 * first,
+        "codebook error {first} → {last}"
+    );
+
+    std::fs::write(
+        &path,
+        text_in.replace("codebook_ema_decay = 0.8", "codebook_ema_decay = 1.5"),
+    )
+    .unwrap();
+    let out = train(&path, false);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("codebook_ema_decay"),
+        "{}",
+        text(&out.stderr)
+    );
+}
+
 /// Shards with depth and semantic columns (made with the fixtures' random test weights): the PWKE depth and
 /// semantic decoders train on them (their L_cur terms are logged and fall over the stage), and `train` warns
 /// that the columns are not labels.

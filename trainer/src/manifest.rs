@@ -123,6 +123,13 @@ pub struct TrainConfig {
     /// Every this many LWVQ steps, codes no row of the batch chose are replaced by the batch's
     /// worst-quantised encoder outputs (dead-code reset; 0 = never).
     pub codebook_reset_every: usize,
+    /// β of the LWVQ loss `reconstruction + codebook + β · commitment`.
+    pub commitment_beta: f64,
+    /// EMA codebook updates instead of the codebook loss: after each LWVQ step every code moves to the
+    /// running mean of the encoder outputs assigned to it (this decay, Laplace smoothing
+    /// `codebook_ema_eps`). Unset: the codebook learns through the codebook loss.
+    pub codebook_ema_decay: Option<f64>,
+    pub codebook_ema_eps: f64,
 }
 
 impl Default for TrainConfig {
@@ -138,6 +145,9 @@ impl Default for TrainConfig {
             lambda_var: 1.0,
             loader_threads: 2,
             codebook_reset_every: 10,
+            commitment_beta: 0.25,
+            codebook_ema_decay: None,
+            codebook_ema_eps: 1e-5,
         }
     }
 }
@@ -310,6 +320,20 @@ impl Manifest {
                 "model.geometry_backbone needs data.image_size to be a multiple of {DINOV2_PATCH}, got {}",
                 self.data.image_size
             ));
+        }
+        if self.train.commitment_beta < 0.0 || !self.train.commitment_beta.is_finite() {
+            return fail(format!(
+                "train.commitment_beta must be a non-negative number, got {}",
+                self.train.commitment_beta
+            ));
+        }
+        if let Some(decay) = self.train.codebook_ema_decay {
+            if !(decay > 0.0 && decay < 1.0) || self.train.codebook_ema_eps <= 0.0 {
+                return fail(format!(
+                    "train.codebook_ema_decay must be in (0, 1) and train.codebook_ema_eps positive, got {decay} and {}",
+                    self.train.codebook_ema_eps
+                ));
+            }
         }
         if !(0.0..=0.5).contains(&self.ablation.prior_noise) {
             return fail(format!(

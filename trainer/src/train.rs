@@ -16,7 +16,7 @@ use crate::error::{Result, TrainError};
 use crate::grad_norm::clip_global_norm;
 use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
 use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
-use crate::model::lwvq::{Lwvq, BETA, MODALITIES};
+use crate::model::lwvq::{Lwvq, MODALITIES};
 use crate::model::policy::Policy;
 use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
 use crate::reduce::mean_all;
@@ -510,9 +510,13 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let mut all_terms = Vec::with_capacity(MODALITIES.len());
                 for (i, name) in MODALITIES.iter().enumerate() {
                     let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device));
-                    let loss = vq.reconstruction.clone()
-                        + vq.codebook.clone()
-                        + vq.commitment.clone().mul_scalar(BETA);
+                    let commitment = vq.commitment.clone().mul_scalar(t.commitment_beta);
+                    // Under EMA the codebook follows its assignments instead of the codebook loss.
+                    let loss = if t.codebook_ema_decay.is_some() {
+                        vq.reconstruction.clone() + commitment
+                    } else {
+                        vq.reconstruction.clone() + vq.codebook.clone() + commitment
+                    };
                     let usage = codebook_usage(&vq.indices, m.codebook_size());
                     terms.insert(
                         format!("{name}_reconstruction"),
@@ -532,6 +536,11 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let mut grads = GradientsParams::from_grads(loss.backward(), &m);
                 grad_norm = clip_global_norm(&m, &mut grads, clip);
                 let mut m = optim.step(lr, m, grads);
+                if let Some(decay) = t.codebook_ema_decay {
+                    for (i, vq) in all_terms.iter().enumerate() {
+                        m = m.ema_update(i, vq, decay, t.codebook_ema_eps);
+                    }
+                }
                 let every = t.codebook_reset_every;
                 if every > 0 && (step + 1) % every == 0 {
                     for (i, vq) in all_terms.iter().enumerate() {

@@ -16,7 +16,6 @@ use crate::manifest::{AblationConfig, ModelConfig};
 use crate::reduce::mean_all;
 use deltavla_kernels::vq::vector_quantize;
 
-pub const BETA: f64 = 0.25;
 pub const MODALITIES: [&str; 3] = ["region", "semantic", "depth"];
 
 #[derive(Module, Debug)]
@@ -55,9 +54,30 @@ struct Quantized {
 pub struct Lwvq {
     modalities: Vec<ModalityVq>,
     codebooks: Vec<Param<Tensor<2>>>,
+    /// EMA statistics per codebook (cluster sizes `[K]`, running sums `[K, C]`), used only with
+    /// `train.codebook_ema_decay`; parameters so checkpoints carry them, but never given gradients.
+    ema_cluster_size: Vec<Param<Tensor<1>>>,
+    ema_embed_sum: Vec<Param<Tensor<2>>>,
     shared: bool,
     /// The fused nearest-code op (`deltavla_kernels::vq`) instead of the plain Burn distance matrix.
     fused: bool,
+}
+
+/// The parameter with new host values (same id, device and gradient tracking).
+fn replace_values<const D: usize>(
+    param: Param<Tensor<D>>,
+    values: Vec<f32>,
+    shape: [usize; D],
+) -> Param<Tensor<D>> {
+    param.map(|old| {
+        let device = old.device();
+        let fresh = Tensor::<D>::from_data(TensorData::new(values, shape), &device);
+        if device.is_autodiff() {
+            fresh.require_grad()
+        } else {
+            fresh
+        }
+    })
 }
 
 fn mean_tokens(x: &Tensor<3>) -> Tensor<2> {
@@ -73,6 +93,16 @@ impl Lwvq {
         } else {
             1
         };
+        let initial: Vec<Tensor<2>> = (0..books)
+            .map(|_| {
+                Tensor::random(
+                    [model.codebook_size, c],
+                    burn::tensor::Distribution::Normal(0.0, 1.0),
+                    device,
+                )
+            })
+            .collect();
+        let codebooks = initial.iter().cloned().map(Param::from_tensor).collect();
         Lwvq {
             modalities: (0..MODALITIES.len())
                 .map(|_| ModalityVq {
@@ -82,15 +112,13 @@ impl Lwvq {
                     code_dim: c,
                 })
                 .collect(),
-            codebooks: (0..books)
-                .map(|_| {
-                    Param::from_tensor(Tensor::random(
-                        [model.codebook_size, c],
-                        burn::tensor::Distribution::Normal(0.0, 1.0),
-                        device,
-                    ))
-                })
+            codebooks,
+            // Cluster sizes start at one and sums at the codes themselves, so an unused code stays where
+            // it is under EMA (sum / size) instead of blowing up as its size decays towards zero.
+            ema_cluster_size: (0..books)
+                .map(|_| Param::from_tensor(Tensor::ones([model.codebook_size], device)))
                 .collect(),
+            ema_embed_sum: initial.into_iter().map(Param::from_tensor).collect(),
             shared: !ablation.separated_variation,
             fused: model.fused_kernels,
         }
@@ -185,6 +213,38 @@ impl Lwvq {
         }
     }
 
+    /// One EMA codebook step from modality `m`'s batch (`kernels::vq::ema_update`: decay, Laplace
+    /// smoothing `eps`); the codebook then follows the running means of its assigned encoder outputs.
+    pub fn ema_update(mut self, m: usize, terms: &VqTerms, decay: f64, eps: f64) -> Lwvq {
+        let book = if self.shared { 0 } else { m };
+        let [k, c] = self.codebooks[book].val().dims();
+        let mut state = deltavla_kernels::vq::EmaState {
+            cluster_size: self.ema_cluster_size[book]
+                .val()
+                .try_into_vec_as::<f32>()
+                .unwrap_or_default(),
+            embed_avg: self.ema_embed_sum[book]
+                .val()
+                .try_into_vec_as::<f32>()
+                .unwrap_or_default(),
+        };
+        let (_, _, codebook) = deltavla_kernels::vq::ema_update(
+            &mut state,
+            &terms.z,
+            &terms.indices,
+            c,
+            decay as f32,
+            eps as f32,
+        );
+        let codebook = replace_values(self.codebooks.remove(book), codebook, [k, c]);
+        self.codebooks.insert(book, codebook);
+        let sizes = replace_values(self.ema_cluster_size.remove(book), state.cluster_size, [k]);
+        self.ema_cluster_size.insert(book, sizes);
+        let sums = replace_values(self.ema_embed_sum.remove(book), state.embed_avg, [k, c]);
+        self.ema_embed_sum.insert(book, sums);
+        self
+    }
+
     /// Replaces the codes of modality `m`'s codebook that no row of `terms` chose by its worst-quantised
     /// rows (deterministic; `kernels::vq::reset_dead_codes`). Returns the model and the codes reset.
     pub fn reset_dead_codes(mut self, m: usize, terms: &VqTerms) -> (Lwvq, Vec<usize>) {
@@ -207,17 +267,26 @@ impl Lwvq {
         if reset.is_empty() {
             return (self, reset);
         }
-        let param = self.codebooks.remove(book);
-        let replaced = param.map(|old| {
-            let device = old.device();
-            let fresh = Tensor::<2>::from_data(TensorData::new(values, [k, c]), &device);
-            if device.is_autodiff() {
-                fresh.require_grad()
-            } else {
-                fresh
-            }
-        });
+        // A reset code restarts its EMA statistics too (size 1, sum = its new value), so an EMA step does
+        // not pull it back to where it died.
+        let mut sizes = self.ema_cluster_size[book]
+            .val()
+            .try_into_vec_as::<f32>()
+            .unwrap_or_default();
+        let mut sums = self.ema_embed_sum[book]
+            .val()
+            .try_into_vec_as::<f32>()
+            .unwrap_or_default();
+        for &code in &reset {
+            sizes[code] = 1.0;
+            sums[code * c..(code + 1) * c].copy_from_slice(&values[code * c..(code + 1) * c]);
+        }
+        let replaced = replace_values(self.codebooks.remove(book), values, [k, c]);
         self.codebooks.insert(book, replaced);
+        let sizes = replace_values(self.ema_cluster_size.remove(book), sizes, [k]);
+        self.ema_cluster_size.insert(book, sizes);
+        let sums = replace_values(self.ema_embed_sum.remove(book), sums, [k, c]);
+        self.ema_embed_sum.insert(book, sums);
         (self, reset)
     }
 
