@@ -1,7 +1,8 @@
 //! Running our hand-written WGSL on Burn's cubecl wgpu runtime (Burn's `template` feature): a kernel's source
-//! is assembled from snippets, its buffers are bound in the order its `@binding`s are numbered (the pipeline
-//! layout is derived from the shader, so every declared binding must be used), and tensors are made
-//! contiguous f32 at an aligned offset before they are bound.
+//! is assembled from snippets, `{{name}}` placeholders are filled with compile-time constants (each set of
+//! values is its own cached pipeline), its buffers are bound in the order its `@binding`s are numbered (the
+//! pipeline layout is derived from the shader, so every declared binding must be used), and tensors are
+//! made contiguous f32 at an aligned offset before they are bound.
 
 use burn::backend::wgpu::{
     into_contiguous, CubeTensor, KernelSource, SourceKernel, SourceTemplate,
@@ -25,21 +26,31 @@ pub struct WgslKernel {
     pub workgroup: u32,
 }
 
-struct Source(WgslKernel);
+/// Compile-time constants of one launch: `{{name}}` in the source becomes the value.
+pub type Constants = Vec<(&'static str, u32)>;
+
+struct Source {
+    kernel: WgslKernel,
+    constants: Constants,
+}
 
 impl KernelSource for Source {
     fn source(&self) -> SourceTemplate {
         let (first, rest) = self
-            .0
+            .kernel
             .parts
             .split_first()
             .expect("a WGSL kernel has at least one source part");
-        rest.iter()
-            .fold(SourceTemplate::new(*first), |t, part| t.add_template(*part))
+        let template = rest
+            .iter()
+            .fold(SourceTemplate::new(*first), |t, part| t.add_template(*part));
+        self.constants.iter().fold(template, |t, (name, value)| {
+            t.register(*name, value.to_string())
+        })
     }
 
     fn id(&self) -> KernelId {
-        KernelId::new::<Self>().info(self.0.name)
+        KernelId::new::<Self>().info((self.kernel.name, self.constants.clone()))
     }
 
     fn lang(&self) -> &'static str {
@@ -47,14 +58,21 @@ impl KernelSource for Source {
     }
 }
 
-/// Enqueues `kernel` over `grid` workgroups with `buffers` bound as @binding(0..).
-pub fn launch(client: &Client, kernel: WgslKernel, grid: [u32; 2], buffers: &[&Handle]) {
+/// Enqueues `kernel` (its placeholders filled from `constants`) over `grid` workgroups with `buffers` bound
+/// as @binding(0..).
+pub fn launch(
+    client: &Client,
+    kernel: WgslKernel,
+    constants: Constants,
+    grid: [u32; 2],
+    buffers: &[&Handle],
+) {
     let arguments = buffers.iter().fold(KernelArguments::new(), |args, handle| {
         args.with_buffer((*handle).clone().binding())
     });
     client.launch(
         Box::new(SourceKernel::new(
-            Source(kernel),
+            Source { kernel, constants },
             CubeDim::new_1d(kernel.workgroup),
         )),
         CubeCount::Static(grid[0], grid[1], 1),

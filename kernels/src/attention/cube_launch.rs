@@ -9,7 +9,7 @@ use burn::cubecl::server::Handle;
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 use super::group_mask::TILE;
 use crate::cube_wgsl::{
-    bindable, empty_f32, grid_for_items, launch, upload, WgslKernel, MAX_WORKGROUPS,
+    bindable, empty_f32, grid_for_items, launch, upload, Constants, WgslKernel, MAX_WORKGROUPS,
 };
 
 const COMMON: &str = include_str!("../wgsl/masked_attention/common.wgsl");
@@ -74,6 +74,8 @@ struct Setup {
     tile_grid: [u32; 2],
     delta_grid: [u32; 2],
     dims: [usize; 4],
+    /// The head width the kernels are compiled for.
+    constants: Constants,
 }
 
 fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
@@ -106,6 +108,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
         tile_grid: [tiles as u32, (b * h) as u32],
         delta_grid,
         dims,
+        constants: vec![("lanes", d.div_ceil(4) as u32)],
     }
 }
 
@@ -125,6 +128,7 @@ impl FusedAttentionBackend for CubeBackend {
         launch(
             &client,
             FORWARD,
+            setup.constants.clone(),
             setup.tile_grid,
             &[
                 &setup.params,
@@ -159,6 +163,7 @@ impl FusedAttentionBackend for CubeBackend {
         launch(
             &client,
             ROW_DELTA,
+            setup.constants.clone(),
             setup.delta_grid,
             &[&setup.params, &dout.handle, &out.handle, &delta.handle],
         );
@@ -166,6 +171,7 @@ impl FusedAttentionBackend for CubeBackend {
         launch(
             &client,
             BACKWARD_DQ,
+            setup.constants.clone(),
             setup.tile_grid,
             &[
                 &setup.params,
@@ -185,6 +191,7 @@ impl FusedAttentionBackend for CubeBackend {
         launch(
             &client,
             BACKWARD_DKDV,
+            setup.constants.clone(),
             setup.tile_grid,
             &[
                 &setup.params,

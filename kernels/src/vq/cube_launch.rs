@@ -65,6 +65,7 @@ impl VqBackend for CubeBackend {
         launch(
             &client,
             NEAREST,
+            Vec::new(),
             grid,
             &[
                 &params,

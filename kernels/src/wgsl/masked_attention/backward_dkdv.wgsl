@@ -65,15 +65,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let kt = wid.x;
     let bh = wid.y;
     let d = params.dim;
-    let d4 = lanes(d);
+    let d4 = (d + 3u) / 4u;
     let base = bh * params.seq * d;
     let j = kt * TILE + lid;
     let valid = j < params.seq;
     let row = min(j, params.seq - 1u);
-    var krow: array<vec4<f32>, MAX_D4>;
-    var vrow: array<vec4<f32>, MAX_D4>;
-    var dk_acc: array<vec4<f32>, MAX_D4>;
-    var dv_acc: array<vec4<f32>, MAX_D4>;
+    var krow: array<vec4<f32>, LANES>;
+    var vrow: array<vec4<f32>, LANES>;
+    var dk_acc: array<vec4<f32>, LANES>;
+    var dv_acc: array<vec4<f32>, LANES>;
     for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
         krow[c4] = read4_k(base + row * d, c4, d);
         vrow[c4] = read4_v(base + row * d, c4, d);

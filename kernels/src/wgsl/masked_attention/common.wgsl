@@ -11,10 +11,13 @@
 // 2 = mixed (per-element test). One workgroup handles 16 rows (or keys) of one (batch, head).
 
 const TILE: u32 = 16u;
-const MAX_D: u32 = 128u;
-// Rows are handled as vec4 lanes (dot products and updates 4 wide); a head width that is not a multiple of
-// 4 is zero-padded in registers and workgroup memory, never read or written past D.
-const MAX_D4: u32 = 32u;
+const MAX_D4: u32 = 32u;   // workgroup tiles are sized for D ≤ 128
+// Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
+// workgroup memory, never read or written past D. The per-row register arrays are sized for the launch's
+// head width (the launcher fills {{lanes}} = ceil(D / 4), one cached pipeline per width) so a narrow head
+// does not reserve registers for 128 columns; loop bounds stay runtime values, which keeps shader
+// compilation fast (constant bounds get fully unrolled, and lavapipe then spends minutes compiling).
+const LANES: u32 = {{lanes}}u;
 const NEG_INF: f32 = -3.0e38;
 
 // Read from a storage buffer (the runtime binds storage buffers only), so the layout is plain u32/f32.

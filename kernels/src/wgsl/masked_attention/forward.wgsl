@@ -45,13 +45,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let qt = wid.x;
     let bh = wid.y;
     let d = params.dim;
-    let d4 = lanes(d);
+    let d4 = (d + 3u) / 4u;
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;
     let row = min(i, params.seq - 1u);
-    var qrow: array<vec4<f32>, MAX_D4>;
-    var acc: array<vec4<f32>, MAX_D4>;
+    var qrow: array<vec4<f32>, LANES>;
+    var acc: array<vec4<f32>, LANES>;
     for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
         acc[c4] = vec4<f32>(0.0);
         qrow[c4] = read4_q(base + row * d, c4, d);

@@ -13,7 +13,3 @@ fn tile_kind(qt: u32, kt: u32, lid: u32) -> u32 {
     if (lid == 0u) { class_shared = tile_class[qt * params.tiles + kt]; }
     return workgroupUniformLoad(&class_shared);
 }
-
-fn lanes(d: u32) -> u32 {
-    return (d + 3u) / 4u;
-}
