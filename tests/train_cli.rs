@@ -331,14 +331,17 @@ fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encode
     let _ = std::fs::remove_dir_all(&weights);
 }
 
-/// `train.backend = "wgpu"`: every stage trains on Burn's wgpu backend (llvmpipe in CI), with finite losses,
-/// and the eval runs there too.
-#[test]
-fn training_runs_on_the_wgpu_backend() {
-    let dir = fresh_dir("train-wgpu");
+/// Trains every stage for 3 steps on Burn's wgpu backend (llvmpipe in CI), `model_extra` appended to the
+/// manifest's [model] table; returns the metrics lines.
+fn train_on_wgpu(name: &str, model_extra: &str) -> (PathBuf, Vec<serde_json::Value>) {
+    let dir = fresh_dir(name);
     let path = manifest_in(&dir, shards(), "");
     let text_in = std::fs::read_to_string(&path)
         .unwrap()
+        .replace(
+            "policy_depth = 1\n",
+            &format!("policy_depth = 1\n{model_extra}"),
+        )
         .replace("seed = 3\n", "seed = 3\nbackend = \"wgpu\"\n")
         .replace("pwke_steps = 24", "pwke_steps = 3")
         .replace("lwvq_steps = 24", "lwvq_steps = 3")
@@ -355,6 +358,14 @@ fn training_runs_on_the_wgpu_backend() {
         text(&out.stderr)
     );
     let lines = metrics(&dir);
+    (dir, lines)
+}
+
+/// `train.backend = "wgpu"`: every stage trains on Burn's wgpu backend (llvmpipe in CI), with finite losses,
+/// and the eval runs there too.
+#[test]
+fn training_runs_on_the_wgpu_backend() {
+    let (dir, lines) = train_on_wgpu("train-wgpu", "");
     assert_eq!(lines.len(), 9);
     for line in &lines {
         let loss = line["terms"]["loss"].as_f64().unwrap_or(f64::NAN);
@@ -376,34 +387,8 @@ fn training_runs_on_the_wgpu_backend() {
 /// do the gradient norms — the two paths differ only by f32 rounding.
 #[test]
 fn fused_kernels_on_wgpu_match_the_plain_burn_path() {
-    let run = |name: &str, fused_kernels: bool| {
-        let dir = fresh_dir(name);
-        let path = manifest_in(&dir, shards(), "");
-        let text_in = std::fs::read_to_string(&path)
-            .unwrap()
-            .replace(
-                "policy_depth = 1\n",
-                &format!("policy_depth = 1\nfused_kernels = {fused_kernels}\n"),
-            )
-            .replace("seed = 3\n", "seed = 3\nbackend = \"wgpu\"\n")
-            .replace("pwke_steps = 24", "pwke_steps = 3")
-            .replace("lwvq_steps = 24", "lwvq_steps = 3")
-            .replace("policy_steps = 24", "policy_steps = 3");
-        std::fs::write(&path, text_in).unwrap();
-        let out = train_command(&path, false)
-            .env("BURN_DEVICE", "wgpu")
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}{}",
-            text(&out.stdout),
-            text(&out.stderr)
-        );
-        metrics(&dir)
-    };
-    let fused = run("train-fused", true);
-    let plain = run("train-plain-burn", false);
+    let (_, fused) = train_on_wgpu("train-fused", "fused_kernels = true\n");
+    let (_, plain) = train_on_wgpu("train-plain-burn", "fused_kernels = false\n");
     assert_eq!(fused.len(), 9);
     assert_eq!(fused.len(), plain.len());
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-3 * b.abs().max(1e-3);

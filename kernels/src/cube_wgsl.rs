@@ -18,11 +18,16 @@ const BINDING_ALIGNMENT: u64 = 256;
 /// Workgroups per dispatch dimension (WebGPU's default limit, lavapipe's too).
 pub const MAX_WORKGROUPS: u32 = 65_535;
 
-/// One entry point: `fn main` in the concatenation of `parts`.
+/// `wgsl/row_access.wgsl`: vec4 row readers/writers, instantiated per buffer (`BUFFER` → its name).
+const ROW_ACCESS: &str = include_str!("wgsl/row_access.wgsl");
+
+/// One entry point: `fn main` in the concatenation of `parts`, plus `read4_<b>`/`write4_<b>` for each
+/// buffer `b` in `row_buffers`.
 #[derive(Debug, Clone, Copy)]
 pub struct WgslKernel {
     pub name: &'static str,
     pub parts: &'static [&'static str],
+    pub row_buffers: &'static [&'static str],
     pub workgroup: u32,
 }
 
@@ -44,6 +49,9 @@ impl KernelSource for Source {
         let template = rest
             .iter()
             .fold(SourceTemplate::new(*first), |t, part| t.add_template(*part));
+        let template = self.kernel.row_buffers.iter().fold(template, |t, buffer| {
+            t.add_template(ROW_ACCESS.replace("BUFFER", buffer))
+        });
         self.constants.iter().fold(template, |t, (name, value)| {
             t.register(*name, value.to_string())
         })

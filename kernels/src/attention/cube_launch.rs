@@ -22,6 +22,7 @@ const FORWARD: WgslKernel = WgslKernel {
         TILES,
         include_str!("../wgsl/masked_attention/forward.wgsl"),
     ],
+    row_buffers: &["q", "k", "v", "out"],
     workgroup: TILE as u32,
 };
 const ROW_DELTA: WgslKernel = WgslKernel {
@@ -30,6 +31,7 @@ const ROW_DELTA: WgslKernel = WgslKernel {
         COMMON,
         include_str!("../wgsl/masked_attention/row_delta.wgsl"),
     ],
+    row_buffers: &[],
     workgroup: 64,
 };
 const BACKWARD_DQ: WgslKernel = WgslKernel {
@@ -39,6 +41,7 @@ const BACKWARD_DQ: WgslKernel = WgslKernel {
         TILES,
         include_str!("../wgsl/masked_attention/backward_dq.wgsl"),
     ],
+    row_buffers: &["q", "k", "v", "dout", "dq"],
     workgroup: TILE as u32,
 };
 const BACKWARD_DKDV: WgslKernel = WgslKernel {
@@ -48,6 +51,7 @@ const BACKWARD_DKDV: WgslKernel = WgslKernel {
         TILES,
         include_str!("../wgsl/masked_attention/backward_dkdv.wgsl"),
     ],
+    row_buffers: &["q", "k", "v", "dout", "dk", "dv"],
     workgroup: TILE as u32,
 };
 
@@ -112,6 +116,35 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
     }
 }
 
+impl Setup {
+    /// Launches a tile kernel: tiles.wgsl's bindings 0..6 (params, q, k, v, mask), then `own` from 7 on.
+    fn launch_tiles(
+        &self,
+        client: &Client,
+        kernel: WgslKernel,
+        [q, k, v]: [&CubeTensor; 3],
+        own: &[&Handle],
+    ) {
+        let shared = [
+            &self.params,
+            &q.handle,
+            &k.handle,
+            &v.handle,
+            &self.group_of,
+            &self.allowed,
+            &self.tile_class,
+        ];
+        let buffers: Vec<&Handle> = shared.into_iter().chain(own.iter().copied()).collect();
+        launch(
+            client,
+            kernel,
+            self.constants.clone(),
+            self.tile_grid,
+            &buffers,
+        );
+    }
+}
+
 impl FusedAttentionBackend for CubeBackend {
     fn fused_masked_attention_forward(
         q: FloatTensor<Self>,
@@ -125,23 +158,7 @@ impl FusedAttentionBackend for CubeBackend {
         let [b, h, s, _] = setup.dims;
         let out = empty_f32(&q, &setup.dims);
         let lse = empty_f32(&q, &[b, h, s]);
-        launch(
-            &client,
-            FORWARD,
-            setup.constants.clone(),
-            setup.tile_grid,
-            &[
-                &setup.params,
-                &q.handle,
-                &k.handle,
-                &v.handle,
-                &setup.group_of,
-                &setup.allowed,
-                &setup.tile_class,
-                &out.handle,
-                &lse.handle,
-            ],
-        );
+        setup.launch_tiles(&client, FORWARD, [&q, &k, &v], &[&out.handle, &lse.handle]);
         (out, lse)
     }
 
@@ -168,39 +185,18 @@ impl FusedAttentionBackend for CubeBackend {
             &[&setup.params, &dout.handle, &out.handle, &delta.handle],
         );
         let dq = empty_f32(&q, &setup.dims);
-        launch(
+        setup.launch_tiles(
             &client,
             BACKWARD_DQ,
-            setup.constants.clone(),
-            setup.tile_grid,
-            &[
-                &setup.params,
-                &q.handle,
-                &k.handle,
-                &v.handle,
-                &setup.group_of,
-                &setup.allowed,
-                &setup.tile_class,
-                &dout.handle,
-                &lse.handle,
-                &delta.handle,
-                &dq.handle,
-            ],
+            [&q, &k, &v],
+            &[&dout.handle, &lse.handle, &delta.handle, &dq.handle],
         );
         let (dk, dv) = (empty_f32(&q, &setup.dims), empty_f32(&q, &setup.dims));
-        launch(
+        setup.launch_tiles(
             &client,
             BACKWARD_DKDV,
-            setup.constants.clone(),
-            setup.tile_grid,
+            [&q, &k, &v],
             &[
-                &setup.params,
-                &q.handle,
-                &k.handle,
-                &v.handle,
-                &setup.group_of,
-                &setup.allowed,
-                &setup.tile_class,
                 &dout.handle,
                 &lse.handle,
                 &delta.handle,

@@ -15,6 +15,7 @@ use crate::cube_wgsl::{bindable, empty_f32, grid_for_items, launch, upload, Wgsl
 const NEAREST: WgslKernel = WgslKernel {
     name: "vq_nearest",
     parts: &[include_str!("../wgsl/vq_nearest.wgsl")],
+    row_buffers: &["z", "codebook", "quantized"],
     workgroup: 64,
 };
 

@@ -30,23 +30,6 @@ struct Params {
 var<workgroup> chunk: array<vec4<f32>, 1024>;     // CHUNK × MAX_D4
 var<workgroup> chunk_norm: array<f32, 32>;
 
-// Elements 4·c4 .. 4·c4+3 of a row of width d starting at `start`, zero past d.
-fn read4_z(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        if (c4 * 4u + e < d) { r[e] = z[start + c4 * 4u + e]; }
-    }
-    return r;
-}
-
-fn read4_codebook(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        if (c4 * 4u + e < d) { r[e] = codebook[start + c4 * 4u + e]; }
-    }
-    return r;
-}
-
 fn lane_sum(x: vec4<f32>) -> f32 {
     return (x.x + x.y) + (x.z + x.w);
 }
@@ -103,9 +86,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         var error4 = vec4<f32>(0.0);
         for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
             let e = read4_codebook(best * d, c4, d);
-            for (var lane = 0u; lane < 4u; lane = lane + 1u) {
-                if (c4 * 4u + lane < d) { quantized[i * d + c4 * 4u + lane] = e[lane]; }
-            }
+            write4_quantized(i * d, c4, d, e);
             let diff = zrow[c4] - e;
             error4 = error4 + diff * diff;
         }

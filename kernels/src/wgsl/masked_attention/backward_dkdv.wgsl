@@ -1,12 +1,5 @@
 // dv[j] = Σ_i p_ij dout_i;  dk[j] = scale · Σ_i p_ij (dout_i · v_j − delta_i) q_i. One invocation per key row,
 // query tiles streamed through workgroup memory; forbidden tiles are skipped.
-@group(0) @binding(0) var<storage, read_write> params: Params;
-@group(0) @binding(1) var<storage, read_write> q: array<f32>;
-@group(0) @binding(2) var<storage, read_write> k: array<f32>;
-@group(0) @binding(3) var<storage, read_write> v: array<f32>;
-@group(0) @binding(4) var<storage, read_write> group_of: array<u32>;
-@group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
-@group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 @group(0) @binding(7) var<storage, read_write> dout: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
@@ -14,51 +7,6 @@
 @group(0) @binding(11) var<storage, read_write> dv: array<f32>;
 
 var<workgroup> tile_rows: array<f32, 32>;  // lse and delta of the 16 query rows
-
-fn read4_q(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = q[start + c]; }
-    }
-    return r;
-}
-fn read4_k(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = k[start + c]; }
-    }
-    return r;
-}
-fn read4_v(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = v[start + c]; }
-    }
-    return r;
-}
-fn read4_dout(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = dout[start + c]; }
-    }
-    return r;
-}
-fn write4_dk(start: u32, c4: u32, d: u32, value: vec4<f32>) {
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { dk[start + c] = value[e]; }
-    }
-}
-fn write4_dv(start: u32, c4: u32, d: u32, value: vec4<f32>) {
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { dv[start + c] = value[e]; }
-    }
-}
 
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

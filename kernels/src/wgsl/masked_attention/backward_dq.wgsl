@@ -1,54 +1,8 @@
 // dq[i] = scale · Σ_j p_ij (dout_i · v_j − delta_i) k_j, scores recomputed tile by tile from q, k and lse.
-@group(0) @binding(0) var<storage, read_write> params: Params;
-@group(0) @binding(1) var<storage, read_write> q: array<f32>;
-@group(0) @binding(2) var<storage, read_write> k: array<f32>;
-@group(0) @binding(3) var<storage, read_write> v: array<f32>;
-@group(0) @binding(4) var<storage, read_write> group_of: array<u32>;
-@group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
-@group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 @group(0) @binding(7) var<storage, read_write> dout: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
 @group(0) @binding(10) var<storage, read_write> dq: array<f32>;
-
-fn read4_q(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = q[start + c]; }
-    }
-    return r;
-}
-fn read4_k(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = k[start + c]; }
-    }
-    return r;
-}
-fn read4_v(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = v[start + c]; }
-    }
-    return r;
-}
-fn read4_dout(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = dout[start + c]; }
-    }
-    return r;
-}
-fn write4_dq(start: u32, c4: u32, d: u32, value: vec4<f32>) {
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { dq[start + c] = value[e]; }
-    }
-}
 
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

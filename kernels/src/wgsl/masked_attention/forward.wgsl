@@ -1,44 +1,6 @@
 // Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row.
-@group(0) @binding(0) var<storage, read_write> params: Params;
-@group(0) @binding(1) var<storage, read_write> q: array<f32>;
-@group(0) @binding(2) var<storage, read_write> k: array<f32>;
-@group(0) @binding(3) var<storage, read_write> v: array<f32>;
-@group(0) @binding(4) var<storage, read_write> group_of: array<u32>;
-@group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
-@group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 @group(0) @binding(7) var<storage, read_write> out: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
-
-fn read4_q(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = q[start + c]; }
-    }
-    return r;
-}
-fn read4_k(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = k[start + c]; }
-    }
-    return r;
-}
-fn read4_v(start: u32, c4: u32, d: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { r[e] = v[start + c]; }
-    }
-    return r;
-}
-fn write4_out(start: u32, c4: u32, d: u32, value: vec4<f32>) {
-    for (var e = 0u; e < 4u; e = e + 1u) {
-        let c = c4 * 4u + e;
-        if (c < d) { out[start + c] = value[e]; }
-    }
-}
 
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

@@ -1,4 +1,12 @@
-// Mask helpers of the tile kernels; they expect `params`, `group_of`, `allowed` and `tile_class` bindings.
+// What the three tile kernels (forward, backward_dq, backward_dkdv) share: their first seven bindings, the
+// workgroup tiles and the mask helpers. Each kernel's own file declares bindings 7 and up.
+@group(0) @binding(0) var<storage, read_write> params: Params;
+@group(0) @binding(1) var<storage, read_write> q: array<f32>;
+@group(0) @binding(2) var<storage, read_write> k: array<f32>;
+@group(0) @binding(3) var<storage, read_write> v: array<f32>;
+@group(0) @binding(4) var<storage, read_write> group_of: array<u32>;
+@group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
+@group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 
 var<workgroup> tile_a: array<vec4<f32>, 512>;   // 16 rows × MAX_D4
 var<workgroup> tile_b: array<vec4<f32>, 512>;
