@@ -27,17 +27,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     for (var kt = 0u; kt < params.tiles; kt = kt + 1u) {
         let kind = tile_kind(qt, kt, lid);
         if (kind == 0u) { continue; }
-        let key = kt * TILE + lid;
-        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
-            var kv = vec4<f32>(0.0);
-            var vv = vec4<f32>(0.0);
-            if (key < params.seq) {
-                kv = read4_k(base + key * d, c4, d);
-                vv = read4_v(base + key * d, c4, d);
-            }
-            tile_a[lid * MAX_D4 + c4] = kv;
-            tile_b[lid * MAX_D4 + c4] = vv;
-        }
+        load_key_tile(kt, lid, base, d, d4);
         workgroupBarrier();
         if (valid) {
             for (var jj = 0u; jj < TILE; jj = jj + 1u) {

@@ -1,5 +1,6 @@
 // What the three tile kernels (forward, backward_dq, backward_dkdv) share: their first seven bindings, the
-// workgroup tiles and the mask helpers. Each kernel's own file declares bindings 7 and up.
+// workgroup tiles, the mask helpers and the key-tile load (which uses the q/k/v row access every tile
+// kernel instantiates). Each kernel's own file declares bindings 7 and up.
 @group(0) @binding(0) var<storage, read_write> params: Params;
 @group(0) @binding(1) var<storage, read_write> q: array<f32>;
 @group(0) @binding(2) var<storage, read_write> k: array<f32>;
@@ -20,4 +21,19 @@ fn pair_allowed(i: u32, j: u32) -> bool {
 fn tile_kind(qt: u32, kt: u32, lid: u32) -> u32 {
     if (lid == 0u) { class_shared = tile_class[qt * params.tiles + kt]; }
     return workgroupUniformLoad(&class_shared);
+}
+
+// Keys (into tile_a) and values (into tile_b) of key tile kt: invocation lid loads one row, zeros past S.
+fn load_key_tile(kt: u32, lid: u32, base: u32, d: u32, d4: u32) {
+    let key = kt * TILE + lid;
+    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+        var kv = vec4<f32>(0.0);
+        var vv = vec4<f32>(0.0);
+        if (key < params.seq) {
+            kv = read4_k(base + key * d, c4, d);
+            vv = read4_v(base + key * d, c4, d);
+        }
+        tile_a[lid * MAX_D4 + c4] = kv;
+        tile_b[lid * MAX_D4 + c4] = vv;
+    }
 }
