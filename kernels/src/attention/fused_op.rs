@@ -123,14 +123,6 @@ impl AttentionLayout {
     }
 }
 
-// The layout is compared by identity of its contents where Burn needs equality (never on a hot path).
-impl PartialEq for AttentionLayout {
-    fn eq(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.inner, &other.inner)
-            || (self.inner.mask == other.inner.mask && self.inner.scale == other.inner.scale)
-    }
-}
-
 /// Fused group-masked softmax attention. q, k, v: `[B, H, S, D]` f32; out `[B, H, S, D]`; lse `[B, H, S]`.
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait FusedAttentionBackend: Backend {
