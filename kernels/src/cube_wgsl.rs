@@ -96,8 +96,9 @@ pub fn grid_for_items(items: u64, workgroup: u32) -> ([u32; 2], u32) {
     ([x, y], x * workgroup)
 }
 
-/// `tensor` as a kernel can bind it: f32, contiguous, starting at an aligned offset (a contiguous view into a
-/// larger buffer may not; it is then copied).
+/// `tensor` as a kernel can bind it: f32, contiguous, starting at an aligned offset. A contiguous view that
+/// starts mid-buffer would be copied; Burn 0.22's slices arrive as fresh buffers (see the attention parity
+/// test with views), so that copy is a guard, not a path the trainer takes.
 pub fn bindable(tensor: CubeTensor) -> CubeTensor {
     assert_eq!(
         tensor.dtype,

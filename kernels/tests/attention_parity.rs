@@ -281,3 +281,31 @@ fn ragged_case(device: &Device, d: usize) {
 burn_device_tests! {
     fn any_sequence_length_and_head_dim_128(device) { ragged(device) }
 }
+
+/// A slice of a larger tensor (its rows start 60 bytes in, not a multiple of wgpu's 256-byte binding
+/// alignment) gives the same result as a fresh tensor with the same values. (Burn 0.22 hands such a slice
+/// to the op as a fresh buffer, so `cube_wgsl::bindable`'s realignment copy stays a guard.)
+fn offset_views(device: Device) {
+    let (s, d) = (5, 3);
+    let values: Vec<f32> = (0..2 * s * d).map(|i| (i as f32 * 0.37).sin()).collect();
+    let big = Tensor::<4>::from_data(TensorData::new(values.clone(), [2, 1, s, d]), &device);
+    let view = big.slice([1..2, 0..1, 0..s, 0..d]);
+    let fresh = Tensor::<4>::from_data(
+        TensorData::new(values[s * d..].to_vec(), [1, 1, s, d]),
+        &device,
+    );
+    let layout = AttentionLayout::new(
+        GroupMask::from_sizes(&[2, 3], vec![true, false, true, true]).unwrap(),
+        d,
+    )
+    .unwrap();
+    let (from_view, _) =
+        fused_masked_attention_forward(view.clone(), view.clone(), view, &layout).unwrap();
+    let (from_fresh, _) =
+        fused_masked_attention_forward(fresh.clone(), fresh.clone(), fresh, &layout).unwrap();
+    assert_eq!(host_values(from_view), host_values(from_fresh));
+}
+
+burn_device_tests! {
+    fn views_into_a_larger_buffer_work(device) { offset_views(device) }
+}
