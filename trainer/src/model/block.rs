@@ -12,40 +12,39 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
 
-/// A model's attention mask: the group layout and which implementation runs it.
+/// A model's attention mask: the group layout (built and checked once, with its tile classes) and which
+/// implementation runs it.
 #[derive(Debug, Clone)]
 pub struct AttentionMask {
-    groups: GroupMask,
+    layout: AttentionLayout,
     fused: bool,
 }
 
 impl AttentionMask {
-    /// Contiguous groups of `sizes` tokens; `allowed[gq · G + gk]` says whether group gq may see group gk.
-    /// The model's layouts let every group see itself, so no row is ever without a key; a layout that
-    /// breaks this is a bug in the model code, not bad input.
-    pub fn new(sizes: &[usize], allowed: Vec<bool>, fused: bool) -> Self {
-        match GroupMask::from_sizes(sizes, allowed) {
-            Ok(groups) => AttentionMask { groups, fused },
+    /// Contiguous groups of `sizes` tokens; `allowed[gq · G + gk]` says whether group gq may see group gk;
+    /// scores are scaled by `1/sqrt(head_dim)`. The model's layouts let every group see itself, so no row
+    /// is ever without a key; a layout that breaks this is a bug in the model code, not bad input.
+    pub fn new(sizes: &[usize], allowed: Vec<bool>, head_dim: usize, fused: bool) -> Self {
+        match GroupMask::from_sizes(sizes, allowed)
+            .and_then(|groups| AttentionLayout::new(groups, head_dim))
+        {
+            Ok(layout) => AttentionMask { layout, fused },
             Err(err) => panic!("the model's attention layout is invalid: {err}"),
         }
     }
 
     pub fn allows(&self, query: usize, key: usize) -> bool {
-        self.groups.allows(query, key)
+        self.layout.mask().allows(query, key)
     }
 
     pub fn seq(&self) -> usize {
-        self.groups.seq()
+        self.layout.seq()
     }
 
-    /// What one forward pass needs: the fused op's layout (scale from the head width) or the dense bias.
-    pub fn prepare(&self, head_dim: usize, device: &Device) -> PreparedMask {
+    /// What one forward pass needs: the fused op's layout or the dense bias tensor on `device`.
+    pub fn prepare(&self, device: &Device) -> PreparedMask {
         if self.fused {
-            // The mask was checked when it was built, so the layout cannot fail here.
-            match AttentionLayout::new(self.groups.clone(), head_dim) {
-                Ok(layout) => return PreparedMask::Fused(layout),
-                Err(err) => unreachable!("a checked group mask: {err}"),
-            }
+            return PreparedMask::Fused(self.layout.clone());
         }
         let s = self.seq();
         let values: Vec<f32> = (0..s * s)

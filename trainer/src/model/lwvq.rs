@@ -80,6 +80,17 @@ fn replace_values<const D: usize>(
     })
 }
 
+/// Replaces `params[i]`'s values in place (see [`replace_values`]).
+fn replace_at<const D: usize>(
+    params: &mut Vec<Param<Tensor<D>>>,
+    i: usize,
+    values: Vec<f32>,
+    shape: [usize; D],
+) {
+    let old = params.remove(i);
+    params.insert(i, replace_values(old, values, shape));
+}
+
 fn mean_tokens(x: &Tensor<3>) -> Tensor<2> {
     let [b, _, d] = x.dims();
     x.clone().mean_dim(1).reshape([b, d])
@@ -213,12 +224,9 @@ impl Lwvq {
         }
     }
 
-    /// One EMA codebook step from modality `m`'s batch (`kernels::vq::ema_update`: decay, Laplace
-    /// smoothing `eps`); the codebook then follows the running means of its assigned encoder outputs.
-    pub fn ema_update(mut self, m: usize, terms: &VqTerms, decay: f64, eps: f64) -> Lwvq {
-        let book = if self.shared { 0 } else { m };
-        let [k, c] = self.codebooks[book].val().dims();
-        let mut state = deltavla_kernels::vq::EmaState {
+    /// Codebook `book`'s EMA statistics on the host.
+    fn ema_state(&self, book: usize) -> deltavla_kernels::vq::EmaState {
+        deltavla_kernels::vq::EmaState {
             cluster_size: self.ema_cluster_size[book]
                 .val()
                 .try_into_vec_as::<f32>()
@@ -227,7 +235,28 @@ impl Lwvq {
                 .val()
                 .try_into_vec_as::<f32>()
                 .unwrap_or_default(),
-        };
+        }
+    }
+
+    /// Stores new host values of codebook `book` and its EMA statistics.
+    fn store_book(
+        &mut self,
+        book: usize,
+        codebook: Vec<f32>,
+        state: deltavla_kernels::vq::EmaState,
+        [k, c]: [usize; 2],
+    ) {
+        replace_at(&mut self.codebooks, book, codebook, [k, c]);
+        replace_at(&mut self.ema_cluster_size, book, state.cluster_size, [k]);
+        replace_at(&mut self.ema_embed_sum, book, state.embed_avg, [k, c]);
+    }
+
+    /// One EMA codebook step from modality `m`'s batch (`kernels::vq::ema_update`: decay, Laplace
+    /// smoothing `eps`); the codebook then follows the running means of its assigned encoder outputs.
+    pub fn ema_update(mut self, m: usize, terms: &VqTerms, decay: f64, eps: f64) -> Lwvq {
+        let book = if self.shared { 0 } else { m };
+        let [k, c] = self.codebooks[book].val().dims();
+        let mut state = self.ema_state(book);
         let (_, _, codebook) = deltavla_kernels::vq::ema_update(
             &mut state,
             &terms.z,
@@ -236,12 +265,7 @@ impl Lwvq {
             decay as f32,
             eps as f32,
         );
-        let codebook = replace_values(self.codebooks.remove(book), codebook, [k, c]);
-        self.codebooks.insert(book, codebook);
-        let sizes = replace_values(self.ema_cluster_size.remove(book), state.cluster_size, [k]);
-        self.ema_cluster_size.insert(book, sizes);
-        let sums = replace_values(self.ema_embed_sum.remove(book), state.embed_avg, [k, c]);
-        self.ema_embed_sum.insert(book, sums);
+        self.store_book(book, codebook, state, [k, c]);
         self
     }
 
@@ -269,24 +293,13 @@ impl Lwvq {
         }
         // A reset code restarts its EMA statistics too (size 1, sum = its new value), so an EMA step does
         // not pull it back to where it died.
-        let mut sizes = self.ema_cluster_size[book]
-            .val()
-            .try_into_vec_as::<f32>()
-            .unwrap_or_default();
-        let mut sums = self.ema_embed_sum[book]
-            .val()
-            .try_into_vec_as::<f32>()
-            .unwrap_or_default();
+        let mut state = self.ema_state(book);
         for &code in &reset {
-            sizes[code] = 1.0;
-            sums[code * c..(code + 1) * c].copy_from_slice(&values[code * c..(code + 1) * c]);
+            state.cluster_size[code] = 1.0;
+            state.embed_avg[code * c..(code + 1) * c]
+                .copy_from_slice(&values[code * c..(code + 1) * c]);
         }
-        let replaced = replace_values(self.codebooks.remove(book), values, [k, c]);
-        self.codebooks.insert(book, replaced);
-        let sizes = replace_values(self.ema_cluster_size.remove(book), sizes, [k]);
-        self.ema_cluster_size.insert(book, sizes);
-        let sums = replace_values(self.ema_embed_sum.remove(book), sums, [k, c]);
-        self.ema_embed_sum.insert(book, sums);
+        self.store_book(book, values, state, [k, c]);
         (self, reset)
     }
 

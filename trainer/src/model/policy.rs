@@ -27,7 +27,6 @@ pub struct Policy {
     variation_head: Linear,
     #[module(skip)]
     mask: AttentionMask,
-    head_dim: usize,
     sizes: Vec<usize>,
 }
 
@@ -104,9 +103,9 @@ impl Policy {
             mask: AttentionMask::new(
                 &sizes,
                 cv_atten(ablation.separated_variation),
+                model.dim / model.heads,
                 model.fused_kernels,
             ),
-            head_dim: model.dim / model.heads,
             sizes,
         }
     }
@@ -142,7 +141,7 @@ impl Policy {
             1,
         );
         let s: usize = self.sizes.iter().sum();
-        let mask = self.mask.prepare(self.head_dim, &device);
+        let mask = self.mask.prepare(&device);
         let all = Tensor::<3>::ones([1, s, 1], &device);
         for block in &self.blocks {
             x = block.forward(x, &mask, std::slice::from_ref(&all), None);
@@ -164,7 +163,7 @@ mod tests {
 
     #[test]
     fn cv_atten_follows_the_paper() {
-        let mask = AttentionMask::new(&[1, 1, 1, 1, 1, 1, 1, 1], cv_atten(true), true);
+        let mask = AttentionMask::new(&[1, 1, 1, 1, 1, 1, 1, 1], cv_atten(true), 8, true);
         let can = |q: usize, k: usize| mask.allows(q, k);
         assert!(
             can(0, 3) && !can(0, 4) && !can(3, 7),

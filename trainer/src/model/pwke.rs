@@ -77,7 +77,6 @@ pub struct PwkeEncoder {
     image_size: usize,
     #[module(skip)]
     mask: AttentionMask,
-    head_dim: usize,
     region_count: usize,
     world_count: usize,
 }
@@ -105,7 +104,12 @@ impl PwkeEncoder {
         let allowed = (0..9)
             .map(|k| !(ablation.masked_attention && k / 3 == 1 && k % 3 == 2))
             .collect();
-        let mask = AttentionMask::new(&[patches, r, w], allowed, model.fused_kernels);
+        let mask = AttentionMask::new(
+            &[patches, r, w],
+            allowed,
+            model.dim / model.heads,
+            model.fused_kernels,
+        );
         PwkeEncoder {
             patch: LinearConfig::new(3 * model.patch * model.patch, model.dim).init(device),
             position: parameter([patches, model.dim], device),
@@ -119,7 +123,6 @@ impl PwkeEncoder {
             patch_size,
             image_size,
             mask,
-            head_dim: model.dim / model.heads,
             region_count: r,
             world_count: w,
         }
@@ -158,7 +161,7 @@ impl PwkeEncoder {
             .expand([b, self.world_count, dim]);
         let mut x = Tensor::cat(vec![obs, region, world], 1);
         let s = n * n + self.region_count + self.world_count;
-        let mask = self.mask.prepare(self.head_dim, &device);
+        let mask = self.mask.prepare(&device);
         let selector = |range: std::ops::Range<usize>| {
             let values: Vec<f32> = (0..s)
                 .map(|i| if range.contains(&i) { 1.0 } else { 0.0 })
