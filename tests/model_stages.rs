@@ -13,7 +13,7 @@ use common::tiny_weights_dir;
 use deltavla_kernels::testing::fixtures::{as_usize, Manifest};
 use deltavla_kernels::testing::{assert_close, shared_gpu};
 use deltavla_kernels::{Engine, FrameBatch};
-use deltavla_pipeline::stages::depth::DepthStage;
+use deltavla_pipeline::DepthStage;
 use serde_json::{json, Value};
 
 fn check(engine: Engine<'_>, case: &str) {
@@ -354,10 +354,10 @@ fn prep_infer_depth_writes_a_png_and_rejects_a_corrupt_checkpoint() {
 /// bit-exact), and different for different frames.
 #[test]
 fn semantics_stage_runs_tinyvit_on_both_engines() {
-    use deltavla_pipeline::stages::semantics::SemanticsStage;
+    use deltavla_pipeline::SemanticsStage;
     let dir = common::fresh_dir("semantics-tinyvit");
     common::add_tiny_sam_weights(&dir, "tinyvit");
-    let params = deltavla_pipeline::stages::semantics::SemanticsParams::default();
+    let params = deltavla_pipeline::SemanticsParams::default();
     let stage = SemanticsStage::from_weights_dir(
         &dir,
         burn::tensor::Device::flex(),

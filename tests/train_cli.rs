@@ -196,7 +196,7 @@ fn the_shipped_manifests_parse() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("manifests")
             .join(name);
-        deltavla_trainer::manifest::Manifest::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+        deltavla_trainer::Manifest::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
 }
 

@@ -3,22 +3,26 @@
 //! with [`Engine`].
 
 pub mod attention;
-pub mod chunking;
-pub mod cube_wgsl;
-pub mod device;
-pub mod error;
-pub mod frames;
+mod chunking;
+mod cube_wgsl;
+mod device;
+mod error;
+mod frames;
 pub mod harness;
-pub mod planar;
+mod planar;
 pub mod preprocess;
 pub mod reduce;
-pub mod resample_f32;
-pub mod taps;
+mod resample_f32;
+/// The resampling tap tables the preprocessing kernels gather with (defined in `deltavla-core`).
+use deltavla_core::taps;
+/// Test helpers (fixtures, tolerances, the shared test device, per-engine test macros), for this crate's tests
+/// and its dependents' (`features = ["testing"]`); not part of the library.
+#[cfg(any(test, feature = "testing"))]
 pub mod testing;
 pub mod tracking;
 pub mod vq;
 
-pub use device::{AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
+pub use device::{list_adapters, AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};
 pub use frames::FrameBatch;
 pub use planar::PlanarBatch;

@@ -17,7 +17,7 @@ const OFFICIAL_SIZES: [&str; 3] = ["vits", "vitb", "vitl"];
 /// The description of a reduced model in a weights directory.
 pub const CUSTOM_CONFIG_FILE: &str = "depth_anything_v2.json";
 /// The licence recorded for weights that are random test values.
-pub const RANDOM_TEST_WEIGHTS: &str = "random test weights, not a label";
+pub use deltavla_core::RANDOM_TEST_WEIGHTS;
 
 /// A reduced model's description (`depth_anything_v2.json`).
 #[derive(Debug, Clone, serde::Deserialize)]

@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Param;
 use burn::prelude::*;
-use sha2::{Digest, Sha256};
+use deltavla_core::f16::{f32_from_bf16_bits, f32_from_f16_bits};
+use deltavla_core::hashing::sha256_hex;
 
 /// Why a checkpoint could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -59,7 +60,7 @@ impl Checkpoint {
             path: path.to_path_buf(),
             reason: err.to_string(),
         })?;
-        let sha256 = hex(&Sha256::digest(&bytes));
+        let sha256 = sha256_hex(&bytes);
         let is_safetensors = path
             .extension()
             .is_some_and(|ext| ext.eq_ignore_ascii_case("safetensors"));
@@ -183,10 +184,10 @@ impl Element {
                 .map(|b| f64::from_le_bytes(b) as f32)
                 .collect(),
             Element::F16 => le_chunks::<2>(data)
-                .map(|b| f16_to_f32(u16::from_le_bytes(b)))
+                .map(|b| f32_from_f16_bits(u16::from_le_bytes(b)))
                 .collect(),
             Element::BF16 => le_chunks::<2>(data)
-                .map(|b| f32::from_bits((u16::from_le_bytes(b) as u32) << 16))
+                .map(|b| f32_from_bf16_bits(u16::from_le_bytes(b)))
                 .collect(),
             Element::I64 => le_chunks::<8>(data)
                 .map(|b| i64::from_le_bytes(b) as f32)
@@ -202,31 +203,6 @@ fn le_chunks<const N: usize>(data: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ 
         let mut out = [0u8; N];
         out.copy_from_slice(c);
         out
-    })
-}
-
-/// IEEE half → single, exact (subnormals included).
-pub fn f16_to_f32(bits: u16) -> f32 {
-    let sign = ((bits >> 15) as u32) << 31;
-    let exponent = ((bits >> 10) & 0x1f) as u32;
-    let mantissa = (bits & 0x3ff) as u32;
-    let magnitude = match (exponent, mantissa) {
-        (0, 0) => 0,
-        (0, m) => {
-            // Subnormal: value = m · 2^-24.
-            let value = m as f32 * 2f32.powi(-24);
-            return if sign != 0 { -value } else { value };
-        }
-        (0x1f, m) => 0x7f80_0000 | (m << 13),
-        (e, m) => ((e + 112) << 23) | (m << 13),
-    };
-    f32::from_bits(sign | magnitude)
-}
-
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().fold(String::new(), |mut s, b| {
-        let _ = write!(s, "{b:02x}");
-        s
     })
 }
 

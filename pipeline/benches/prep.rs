@@ -8,12 +8,10 @@ use std::time::Instant;
 
 use deltavla_kernels::tracking::LucasKanade;
 use deltavla_kernels::{DeviceOptions, Engine, GpuDevice};
-use deltavla_pipeline::dag::{Stage, StageContext};
-use deltavla_pipeline::episode::Episode;
-use deltavla_pipeline::sample::{write_embedded_sample, SampleSpec};
-use deltavla_pipeline::shards::{Provenance, ShardInput, ShardLayout};
-use deltavla_pipeline::sources::{self, Source};
-use deltavla_pipeline::stages::motion::{MotionParams, MotionStage};
+use deltavla_pipeline::{
+    open_source, write_embedded_sample, Episode, MotionParams, MotionStage, SampleSpec, ShardInput,
+    ShardLayout, Source, Stage, StageContext, Upstream,
+};
 
 fn main() {
     let dir = std::env::temp_dir().join(format!("deltavla-bench-{}", std::process::id()));
@@ -24,8 +22,8 @@ fn main() {
     };
     let (lerobot, hdf5) = write_embedded_sample(&dir, &spec).expect("sample");
     let sources: Vec<Box<dyn Source>> = vec![
-        sources::open(&lerobot).expect("lerobot"),
-        sources::open(&hdf5).expect("hdf5"),
+        open_source(&lerobot).expect("lerobot"),
+        open_source(&hdf5).expect("hdf5"),
     ];
 
     let start = Instant::now();
@@ -54,11 +52,14 @@ fn main() {
     };
     let time_motion = |engine: Engine<'_>| {
         let context = StageContext { engine };
-        motion.run(&context, &episodes[0]).expect("warm-up");
+        let upstream = Upstream::new(Vec::new());
+        motion
+            .run(&context, &episodes[0], &upstream)
+            .expect("warm-up");
         let start = Instant::now();
         let outputs: Vec<_> = episodes
             .iter()
-            .map(|e| motion.run(&context, e).expect("motion"))
+            .map(|e| motion.run(&context, e, &upstream).expect("motion"))
             .collect();
         (start.elapsed().as_secs_f64(), outputs)
     };
@@ -72,20 +73,13 @@ fn main() {
         cpu_seconds / gpu_seconds
     );
 
-    let provenance = Provenance {
-        stage: "motion".into(),
-        stage_version: motion.version(),
-        producer: "bench".into(),
-        weights_sha256: None,
-        licence: "n/a".into(),
-        params: motion.params(),
-    };
+    let provenance = motion.provenance();
     let layout = ShardLayout {
         cameras: episodes[0].cameras.iter().map(|c| c.name.clone()).collect(),
         state_dim: 8,
         action_dim: 7,
         label_columns: motion
-            .columns()
+            .columns_for(&episodes[0])
             .into_iter()
             .map(|c| (c, provenance.clone()))
             .collect(),

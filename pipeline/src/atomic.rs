@@ -1,55 +1,9 @@
-//! Atomic file writes: a file is written under a temporary name in the same directory, fsynced, renamed into
-//! place and the directory fsynced. A killed process leaves either the old file, no file, or a `*.tmp` that
-//! nothing reads; never a partial file under the final name.
+//! Atomic writes (see `deltavla_core::atomic`) with the pipeline's error, which names the file.
 
-use std::io::Write;
 use std::path::Path;
 
 use crate::error::{PipelineError, Result};
 
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| PipelineError::io(dir, e))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "file".to_string());
-    let temporary = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let result = (|| -> std::io::Result<()> {
-        let mut file = std::fs::File::create(&temporary)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        drop(file);
-        std::fs::rename(&temporary, path)?;
-        // Make the rename itself durable.
-        std::fs::File::open(dir)?.sync_all()
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&temporary);
-        PipelineError::io(path, e)
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn writes_replace_and_leave_no_temporaries() {
-        let dir = std::env::temp_dir().join(format!("deltavla-atomic-{}", std::process::id()));
-        let path = dir.join("a.bin");
-        write_atomic(&path, b"one").unwrap();
-        write_atomic(&path, b"two").unwrap();
-        assert_eq!(std::fs::read(&path).unwrap(), b"two");
-        let leftovers: Vec<_> = std::fs::read_dir(&dir)
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
-            .collect();
-        assert!(leftovers.is_empty());
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    deltavla_core::atomic::write_atomic(path, bytes).map_err(|e| PipelineError::io(path, e))
 }

@@ -9,7 +9,9 @@ use serde_json::{json, Value};
 
 use crate::atomic::write_atomic;
 use crate::error::{PipelineError, Result};
-use crate::shards::manifest::ShardManifest;
+pub use deltavla_core::round6;
+use deltavla_core::schema::column::{MOTION_DISPLACEMENT, MOTION_MASK, MOTION_VISIBLE};
+use deltavla_core::ShardManifest;
 
 pub const CARD_JSON: &str = "data-card.json";
 pub const CARD_MARKDOWN: &str = "data-card.md";
@@ -53,23 +55,19 @@ impl MotionStatistics {
 
     pub fn to_json(&self) -> Value {
         json!({
-            "motion.mask": {"coverage": Self::ratio(self.cells_moving, self.cells)},
-            "motion.visible": {"fraction": Self::ratio(self.points_visible, self.points)},
-            "motion.displacement": {
+            MOTION_MASK: {"coverage": Self::ratio(self.cells_moving, self.cells)},
+            MOTION_VISIBLE: {"fraction": Self::ratio(self.points_visible, self.points)},
+            MOTION_DISPLACEMENT: {
                 "mean_magnitude_px_over_visible": (self.points_visible > 0)
                     .then(|| round6(self.displacement_sum / self.points_visible as f64)),
             },
-            "motion.mask_vs_true_motion": {
+            format!("{MOTION_MASK}_vs_true_motion"): {
                 "iou": Self::ratio(self.true_intersection, self.true_union),
                 "episodes": self.episodes_with_truth,
                 "definition": "cell-level IoU over all frames; a cell truly moves when at least 25% of its source pixels move",
             },
         })
     }
-}
-
-pub fn round6(x: f64) -> f64 {
-    (x * 1e6).round() / 1e6
 }
 
 pub struct CardInput<'a> {

@@ -4,7 +4,11 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+use deltavla_core::ShardManifest;
 use deltavla_kernels::{DeviceOptions, DeviceSelector, GpuDevice};
+
+use crate::run::{EngineChoice, OnError};
+use crate::stages::semantics::Precision;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -19,6 +23,12 @@ use deltavla_kernels::{DeviceOptions, DeviceSelector, GpuDevice};
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Say more (-v: debug notes, -vv: everything).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// Say only warnings and errors, and draw no progress bars.
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -61,28 +71,6 @@ pub enum InferModel {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum EngineArg {
-    /// WGSL kernels on the wgpu device chosen by --device.
-    Wgpu,
-    /// Plain-Rust CPU references: slow, but bit-identical on every machine.
-    Cpu,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum PrecisionArg {
-    F16,
-    F32,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum OnErrorArg {
-    /// Stop at the first bad episode, naming its file and episode.
-    Fail,
-    /// Quarantine bad episodes (listed in the data card) and go on.
-    Skip,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Dataset {
     /// LIBERO (LeRobot-format or the original HDF5 files; the embedded sample without --source).
     Libero,
@@ -106,11 +94,11 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
     /// Where the kernels run.
-    #[arg(long, value_enum, default_value_t = EngineArg::Wgpu)]
-    pub engine: EngineArg,
+    #[arg(long, value_enum, default_value_t = EngineChoice::Wgpu)]
+    pub engine: EngineChoice,
     /// What to do with an episode whose data is bad.
-    #[arg(long, value_enum, default_value_t = OnErrorArg::Fail)]
-    pub on_error: OnErrorArg,
+    #[arg(long, value_enum, default_value_t = OnError::Fail)]
+    pub on_error: OnError,
     /// Target number of episodes per Parquet shard.
     #[arg(long, default_value_t = 20)]
     pub episodes_per_shard: usize,
@@ -133,11 +121,8 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 4)]
     pub semantics_pool: usize,
     /// Semantics: storage precision of the pooled features.
-    #[arg(long, value_enum, default_value_t = PrecisionArg::F16)]
-    pub semantics_precision: PrecisionArg,
-    /// Hide the progress bar.
-    #[arg(long)]
-    pub quiet: bool,
+    #[arg(long, value_enum, default_value_t = Precision::F16)]
+    pub semantics_precision: Precision,
     #[command(flatten)]
     pub device: DeviceArgs,
 }
@@ -162,7 +147,7 @@ impl DeviceArgs {
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Devices(args) => devices(&args),
-        Command::Run(args) => run(&args),
+        Command::Run(args) => run(&args, !cli.quiet),
         Command::Verify { dir } => verify(&dir),
         Command::Inspect { dir } => crate::inspect::inspect(&dir),
         Command::Infer {
@@ -192,21 +177,15 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn run(args: &RunArgs) -> anyhow::Result<()> {
+fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
     let options = crate::run::RunOptions {
         source: args.source.clone(),
         weights: args.weights.clone(),
         out: args.out.clone(),
         jobs: args.jobs,
-        engine: match args.engine {
-            EngineArg::Wgpu => crate::run::EngineChoice::Wgpu,
-            EngineArg::Cpu => crate::run::EngineChoice::Cpu,
-        },
+        engine: args.engine,
         device: args.device.options()?,
-        on_error: match args.on_error {
-            OnErrorArg::Fail => crate::run::OnError::Fail,
-            OnErrorArg::Skip => crate::run::OnError::Skip,
-        },
+        on_error: args.on_error,
         episodes_per_shard: args.episodes_per_shard,
         motion: crate::stages::motion::MotionParams {
             resolution: args.motion_resolution,
@@ -217,9 +196,9 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
         },
         semantics: crate::stages::semantics::SemanticsParams {
             pool: args.semantics_pool,
-            half_precision: args.semantics_precision == PrecisionArg::F16,
+            precision: args.semantics_precision,
         },
-        progress: !args.quiet,
+        progress,
     };
     let start = std::time::Instant::now();
     let report = crate::run::run(&options)?;
@@ -246,13 +225,13 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
 }
 
 fn verify(dir: &std::path::Path) -> anyhow::Result<()> {
-    let manifest = crate::shards::manifest::ShardManifest::load(dir)?;
+    let manifest = ShardManifest::load(dir)?;
     let problems = manifest.verify(dir);
     if problems.is_empty() {
         println!(
             "prep verify: {} shards match {}",
             manifest.shards.len(),
-            dir.join(crate::shards::manifest::MANIFEST_FILE).display()
+            ShardManifest::path(dir).display()
         );
         Ok(())
     } else {
@@ -269,7 +248,7 @@ fn verify(dir: &std::path::Path) -> anyhow::Result<()> {
 
 fn devices(args: &DeviceArgs) -> anyhow::Result<()> {
     let options = args.options()?;
-    let adapters = deltavla_kernels::device::list_adapters(&options);
+    let adapters = deltavla_kernels::list_adapters(&options);
     for adapter in &adapters {
         println!("{adapter}");
     }

@@ -1,5 +1,5 @@
-//! The staged DAG's building blocks: a stage declares its name, version, parameters, inputs and output
-//! columns; its per-episode output is cached under a content key, so reruns only compute what is missing.
+//! The staged DAG's building blocks: a stage declares its name, version, parameters, inputs (cameras and
+//! earlier stages), producer and output columns; its per-episode output is cached under a content key, so reruns only compute what is missing.
 //!
 //! Cache layout: `<out>/.cache/<stage>/<key>.safetensors`, one file per (stage, episode), written atomically.
 //! The key hashes the episode's content, the stage's name, version and parameters, the weights' SHA-256 and
@@ -11,34 +11,16 @@ use std::path::{Path, PathBuf};
 use crate::atomic::write_atomic;
 use crate::episode::Episode;
 use crate::error::{PipelineError, Result};
-use crate::hashing::KeyHasher;
+use deltavla_core::hashing::KeyHasher;
+pub use deltavla_core::{Element, Provenance};
 
-/// Element type of a stage output column.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Element {
-    F32,
-    /// IEEE half precision, stored as its bit pattern (model labels: depth, semantics).
-    F16,
-    U8,
-    U32,
-}
-
-impl Element {
-    fn safetensors(self) -> safetensors::Dtype {
-        match self {
-            Element::F32 => safetensors::Dtype::F32,
-            Element::F16 => safetensors::Dtype::F16,
-            Element::U8 => safetensors::Dtype::U8,
-            Element::U32 => safetensors::Dtype::U32,
-        }
-    }
-
-    pub fn size(self) -> usize {
-        match self {
-            Element::F32 | Element::U32 => 4,
-            Element::F16 => 2,
-            Element::U8 => 1,
-        }
+/// The safetensors dtype a column element is cached as.
+fn safetensors_dtype(element: Element) -> safetensors::Dtype {
+    match element {
+        Element::F32 => safetensors::Dtype::F32,
+        Element::F16 => safetensors::Dtype::F16,
+        Element::U8 => safetensors::Dtype::U8,
+        Element::U32 => safetensors::Dtype::U32,
     }
 }
 
@@ -74,12 +56,12 @@ impl StageOutput {
 
     /// Rounds to f16 (round to nearest even) and stores the bit patterns.
     pub fn push_f16(&mut self, name: &str, shape: Vec<usize>, values: &[f32]) {
-        let bytes = values
-            .iter()
-            .flat_map(|v| half::f16::from_f32(*v).to_bits().to_le_bytes())
-            .collect();
-        self.columns
-            .push((name.to_string(), Element::F16, shape, bytes));
+        self.columns.push((
+            name.to_string(),
+            Element::F16,
+            shape,
+            deltavla_core::f16::f16_le_bytes(values),
+        ));
     }
 
     pub fn push_u8(&mut self, name: &str, shape: Vec<usize>, values: Vec<u8>) {
@@ -116,9 +98,13 @@ impl StageOutput {
             .columns
             .iter()
             .map(|(name, element, shape, bytes)| {
-                safetensors::tensor::TensorView::new(element.safetensors(), shape.clone(), bytes)
-                    .map(|view| (name.clone(), view))
-                    .map_err(|e| PipelineError::Other(format!("stage output column {name}: {e}")))
+                safetensors::tensor::TensorView::new(
+                    safetensors_dtype(*element),
+                    shape.clone(),
+                    bytes,
+                )
+                .map(|view| (name.clone(), view))
+                .map_err(|e| PipelineError::Other(format!("stage output column {name}: {e}")))
             })
             .collect::<Result<_>>()?;
         safetensors::serialize(views, Some(metadata))
@@ -165,24 +151,105 @@ pub struct StageContext<'a> {
     pub engine: deltavla_kernels::Engine<'a>,
 }
 
+/// Something a stage reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StageInput {
+    /// A camera's frames (`observation.images.<camera>`).
+    Camera(&'static str),
+    /// The output of an earlier stage, by name: its cache key is part of this stage's key, so a change
+    /// upstream recomputes this stage too, and `run` receives its output.
+    Stage(&'static str),
+}
+
+impl StageInput {
+    /// How the input is named in the data card.
+    pub fn describe(&self) -> String {
+        match self {
+            StageInput::Camera(camera) => deltavla_core::schema::column::image(camera),
+            StageInput::Stage(stage) => format!("stage {stage}"),
+        }
+    }
+}
+
+/// Who made a stage's columns: recorded, with the stage's name, version and parameters, as the columns'
+/// [`Provenance`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Producer {
+    /// The algorithm or model (with its weights file).
+    pub name: String,
+    pub licence: String,
+    /// SHA-256 of the weights, for model stages; part of the cache key.
+    pub weights_sha256: Option<String>,
+}
+
+/// The outputs of the stages an episode's stage declared as inputs.
+pub struct Upstream<'a> {
+    outputs: Vec<(&'static str, &'a StageOutput)>,
+}
+
+impl<'a> Upstream<'a> {
+    pub fn new(outputs: Vec<(&'static str, &'a StageOutput)>) -> Self {
+        Upstream { outputs }
+    }
+
+    /// The output of stage `name`; an error if the stage did not declare it as an input.
+    pub fn output(&self, name: &str) -> Result<&'a StageOutput> {
+        self.outputs
+            .iter()
+            .find(|(stage, _)| *stage == name)
+            .map(|(_, output)| *output)
+            .ok_or_else(|| {
+                PipelineError::Other(format!(
+                    "stage output '{name}' was read but not declared as an input"
+                ))
+            })
+    }
+}
+
+/// A node of the DAG: one file under `stages/` and one line in the registry (`stages/mod.rs`).
 pub trait Stage: Sync {
     fn name(&self) -> &'static str;
     /// Bumped whenever the stage's output for the same inputs and parameters changes.
     fn version(&self) -> u32;
     /// Canonical parameters (keys sorted), recorded in the key, the shard metadata and the data card.
     fn params(&self) -> serde_json::Value;
-    /// SHA-256 of the weights the stage uses, if any.
-    fn weights_sha256(&self) -> Option<String> {
-        None
+    /// What the stage reads. Stage inputs must come earlier in the registry.
+    fn inputs(&self) -> Vec<StageInput>;
+    /// Who makes the columns: algorithm or model, licence, weights.
+    fn producer(&self) -> Producer;
+    /// The columns for a dataset whose first episode is `episode` (shapes may follow the frame size).
+    fn columns_for(&self, episode: &Episode) -> Vec<ColumnSpec>;
+    /// The stage's output for one episode; `upstream` holds the outputs of its declared stage inputs.
+    fn run(
+        &self,
+        context: &StageContext<'_>,
+        episode: &Episode,
+        upstream: &Upstream<'_>,
+    ) -> Result<StageOutput>;
+
+    /// The provenance recorded for every column the stage makes.
+    fn provenance(&self) -> Provenance {
+        let producer = self.producer();
+        Provenance {
+            licence: producer.licence,
+            params: self.params(),
+            producer: producer.name,
+            stage: self.name().to_string(),
+            stage_version: self.version(),
+            weights_sha256: producer.weights_sha256,
+        }
     }
-    /// What the stage reads of an episode (recorded in the card; the cache key covers the whole episode).
-    fn inputs(&self) -> Vec<&'static str>;
-    fn columns(&self) -> Vec<ColumnSpec>;
-    /// The columns for a dataset whose first episode is `episode` (for shapes that follow the frame size).
-    fn columns_for(&self, _episode: &Episode) -> Vec<ColumnSpec> {
-        self.columns()
+
+    /// The names of the stages this one reads.
+    fn upstream_stages(&self) -> Vec<&'static str> {
+        self.inputs()
+            .into_iter()
+            .filter_map(|input| match input {
+                StageInput::Stage(name) => Some(name),
+                StageInput::Camera(_) => None,
+            })
+            .collect()
     }
-    fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput>;
 }
 
 /// The content hash of an episode: everything a stage can read, nothing about where it came from.
@@ -209,14 +276,24 @@ pub fn episode_content_hash(episode: &Episode) -> String {
     h.finish()
 }
 
-/// The cache key of `stage` on an episode with this content hash.
-pub fn stage_key(stage: &dyn Stage, content_hash: &str) -> String {
+/// The cache key of `stage` on an episode with this content hash, given the keys of its stage inputs
+/// (in the order it declares them).
+pub fn stage_key(stage: &dyn Stage, content_hash: &str, upstream_keys: &[&str]) -> String {
     let mut h = KeyHasher::new("deltavla.stage.v1");
     h.str(stage.name())
         .field(&stage.version().to_le_bytes())
         .str(&stage.params().to_string())
-        .str(stage.weights_sha256().as_deref().unwrap_or("no weights"))
+        .str(
+            stage
+                .producer()
+                .weights_sha256
+                .as_deref()
+                .unwrap_or("no weights"),
+        )
         .str(content_hash);
+    for key in upstream_keys {
+        h.str("upstream").str(key);
+    }
     h.finish()
 }
 
@@ -234,10 +311,6 @@ impl Cache {
 
     fn path(&self, stage: &str, key: &str) -> PathBuf {
         self.root.join(stage).join(format!("{key}.safetensors"))
-    }
-
-    pub fn contains(&self, stage: &str, key: &str) -> bool {
-        self.path(stage, key).is_file()
     }
 
     /// The cached output, or `None` when absent. An entry that does not parse or carries another key is
@@ -259,19 +332,20 @@ impl Cache {
     }
 }
 
-/// Runs `stage` on `episode` unless its output is cached; returns the output and whether it was computed.
+/// Runs `stage` on `episode` unless its output under `key` is cached; returns the output and whether it was
+/// computed.
 pub fn run_cached(
     cache: &Cache,
     stage: &dyn Stage,
+    key: &str,
     context: &StageContext<'_>,
     episode: &Episode,
-    content_hash: &str,
+    upstream: &Upstream<'_>,
 ) -> Result<(StageOutput, bool)> {
-    let key = stage_key(stage, content_hash);
-    if let Some(output) = cache.load(stage.name(), &key) {
+    if let Some(output) = cache.load(stage.name(), key) {
         return Ok((output, false));
     }
-    let output = stage.run(context, episode)?;
-    cache.store(stage.name(), &key, &output)?;
+    let output = stage.run(context, episode, upstream)?;
+    cache.store(stage.name(), key, &output)?;
     Ok((output, true))
 }

@@ -56,10 +56,8 @@ pub struct Episode {
     pub true_motion: Option<Vec<u8>>,
 }
 
-/// Canonical name of the main camera (LIBERO's agent view); motion masks are computed on it.
-pub const MAIN_CAMERA: &str = "agentview";
-/// Canonical name of the wrist camera (LIBERO's eye-in-hand view).
-pub const WRIST_CAMERA: &str = "wrist";
+/// Canonical camera names (defined with the shard schema).
+pub use deltavla_core::schema::camera::{MAIN as MAIN_CAMERA, WRIST as WRIST_CAMERA};
 
 impl Episode {
     pub fn camera(&self, name: &str) -> Option<&CameraFrames> {

@@ -60,4 +60,17 @@ impl PipelineError {
     }
 }
 
+impl From<deltavla_core::ManifestError> for PipelineError {
+    fn from(error: deltavla_core::ManifestError) -> Self {
+        match error {
+            deltavla_core::ManifestError::Io { path, source } => PipelineError::Io { path, source },
+            deltavla_core::ManifestError::Format { path, reason } => PipelineError::Input {
+                path,
+                episode: None,
+                reason: format!("not a shard manifest: {reason}"),
+            },
+        }
+    }
+}
+
 pub type Result<T, E = PipelineError> = std::result::Result<T, E>;

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use deltavla_kernels::{Engine, FrameBatch};
 
+use crate::dag::Stage;
 use crate::error::{PipelineError, Result};
 use crate::stages::depth::DepthStage;
 
@@ -36,7 +37,7 @@ pub fn infer_depth(weights: &Path, image: &Path, out: &Path) -> Result<DepthImag
         height,
         width,
         depth,
-        producer: stage.producer(),
+        producer: stage.producer().name,
     })
 }
 

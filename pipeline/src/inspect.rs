@@ -7,7 +7,8 @@ use parquet::file::reader::{FileReader, SerializedFileReader};
 
 use crate::card::CARD_JSON;
 use crate::error::PipelineError;
-use crate::shards::manifest::ShardManifest;
+use deltavla_core::schema::{metadata, parse_label_columns};
+use deltavla_core::ShardManifest;
 
 pub fn inspect(dir: &Path) -> anyhow::Result<()> {
     let manifest = ShardManifest::load(dir)?;
@@ -28,16 +29,20 @@ pub fn inspect(dir: &Path) -> anyhow::Result<()> {
     for field in arrow_schema.fields() {
         println!("  {:<32} {}", field.name(), field.data_type());
     }
-    if let Some(columns) = arrow_schema.metadata().get("deltavla.label_columns") {
-        let value: serde_json::Value = serde_json::from_str(columns).unwrap_or_default();
+    if let Some(text) = arrow_schema.metadata().get(metadata::LABEL_COLUMNS) {
+        let columns = parse_label_columns(text).map_err(|e| {
+            PipelineError::input(
+                &path,
+                None,
+                format!("unreadable {}: {e}", metadata::LABEL_COLUMNS),
+            )
+        })?;
         println!("label provenance:");
-        for (name, column) in value.as_object().into_iter().flatten() {
+        for (name, column) in &columns {
+            let p = &column.provenance;
             println!(
                 "  {name}: {} (stage {} v{}, licence {})",
-                column["provenance"]["producer"].as_str().unwrap_or("?"),
-                column["provenance"]["stage"].as_str().unwrap_or("?"),
-                column["provenance"]["stage_version"],
-                column["provenance"]["licence"].as_str().unwrap_or("?")
+                p.producer, p.stage, p.stage_version, p.licence
             );
         }
     }

@@ -1,19 +1,36 @@
 //! The `prep` job: dataset sources, the staged DAG, label stages, Parquet shards and data cards.
+//!
+//! The contract, re-exported here: a [`Source`] lists and loads [`Episode`]s; a [`Stage`] turns an episode
+//! (and the outputs of the stages it reads) into label columns; [`run`] drives the whole job from
+//! [`RunOptions`]. Everything else is internal; ARCHITECTURE.md at the repository root is the map.
 
-pub mod atomic;
-pub mod card;
+mod atomic;
+mod card;
 pub mod cli;
-pub mod dag;
-pub mod episode;
-pub mod error;
-pub mod hashing;
-pub mod infer;
-pub mod inspect;
-pub mod orientation;
-pub mod plan;
-pub mod run;
-pub mod sample;
-pub mod shards;
-pub mod sources;
-pub mod stages;
-pub mod validate;
+mod dag;
+mod episode;
+mod error;
+mod infer;
+mod inspect;
+mod orientation;
+mod plan;
+mod run;
+mod sample;
+mod shards;
+mod sources;
+mod stages;
+mod validate;
+
+pub use card::{CARD_JSON, CARD_MARKDOWN};
+pub use dag::{
+    ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
+};
+pub use episode::{CameraFrames, Episode, MAIN_CAMERA, WRIST_CAMERA};
+pub use error::{PipelineError, Result};
+pub use run::{run, EngineChoice, OnError, RunOptions, RunReport};
+pub use sample::{write_embedded_sample, SampleSpec};
+pub use shards::{ShardInput, ShardLayout};
+pub use sources::{open as open_source, EpisodeRef, Source};
+pub use stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};
+pub use stages::motion::{MotionParams, MotionStage, PointTracker};
+pub use stages::semantics::{Precision, SemanticsParams, SemanticsStage, SAM_CONFIG_FILE};

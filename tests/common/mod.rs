@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
-use deltavla_pipeline::stages::depth::CUSTOM_CONFIG_FILE;
+use deltavla_pipeline::CUSTOM_CONFIG_FILE;
 use serde_json::{json, Value};
 
 pub fn prep() -> Command {
@@ -180,7 +180,7 @@ pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
         })
     };
     std::fs::write(
-        dir.join(deltavla_pipeline::stages::semantics::SAM_CONFIG_FILE),
+        dir.join(deltavla_pipeline::SAM_CONFIG_FILE),
         description.to_string(),
     )
     .expect("write description");

@@ -4,8 +4,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use deltavla_trainer::loader::{Dataset, LoaderPosition, Prefetcher};
-use deltavla_trainer::shards::TrainEpisode;
+use deltavla_trainer::{Dataset, LoaderPosition, Prefetcher, TrainEpisode};
 
 fn main() {
     let (frames, size) = (200, 64);

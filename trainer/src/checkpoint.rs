@@ -45,11 +45,7 @@ pub fn latest(root: &Path, stage: &str) -> Result<Option<(PathBuf, CheckpointSta
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let temporary = path.with_extension("tmp");
-    std::fs::write(&temporary, bytes).map_err(|e| TrainError::io(&temporary, e))?;
-    let file = std::fs::File::open(&temporary).map_err(|e| TrainError::io(&temporary, e))?;
-    file.sync_all().map_err(|e| TrainError::io(&temporary, e))?;
-    std::fs::rename(&temporary, path).map_err(|e| TrainError::io(path, e))
+    deltavla_core::atomic::write_atomic(path, bytes).map_err(|e| TrainError::io(path, e))
 }
 
 /// Creates the directory for a new checkpoint; the caller writes the model and optimiser into it, then

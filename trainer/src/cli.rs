@@ -25,6 +25,12 @@ pub struct Cli {
     /// Continue from the latest checkpoint in the manifest's checkpoint directory.
     #[arg(long)]
     pub resume: bool,
+    /// Say more (-v: debug notes, -vv: everything).
+    #[arg(short, long, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// Say only warnings and errors.
+    #[arg(short, long)]
+    pub quiet: bool,
 }
 
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {

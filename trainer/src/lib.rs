@@ -1,20 +1,25 @@
 //! The `train` job: manifests, shard loader, the ΔVLA model and its three training stages.
+//!
+//! The contract, re-exported here: a [`Manifest`] describes an experiment; [`load_shard_dirs`] reads `prep`'s
+//! shards through the shared schema (`deltavla_core::schema`); [`train()`] runs the stages; [`cli`] is the
+//! `train` command. Everything else is internal.
 
-pub mod checkpoint;
+mod checkpoint;
 pub mod cli;
-pub mod error;
-pub mod grad_norm;
-pub mod loader;
-pub mod manifest;
-pub mod model;
-pub mod plot;
+mod error;
+mod grad_norm;
+mod loader;
+mod manifest;
+mod model;
+mod plot;
 /// Full reductions that stay exact on lavapipe (shared with the kernels crate's VQ losses).
-pub use deltavla_kernels::reduce;
-pub mod shards;
-pub mod tokenizer;
-pub mod train;
+use deltavla_kernels::reduce;
+mod shards;
+mod tokenizer;
+mod train;
 
-/// Rounds to 6 decimals, for logged statistics that should read cleanly.
-pub fn round6(x: f64) -> f64 {
-    (x * 1e6).round() / 1e6
-}
+pub use error::{Result, TrainError};
+pub use loader::{Dataset, LoaderPosition, Prefetcher};
+pub use manifest::Manifest;
+pub use shards::{load_shard_dirs, LabelsPresent, TrainEpisode};
+pub use train::{train, TrainReport};

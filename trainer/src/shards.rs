@@ -9,26 +9,11 @@ use arrow_array::{
     Array, BinaryArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array,
     UInt8Array,
 };
+use deltavla_core::schema::{camera, column, metadata, parse_label_columns, LabelColumns};
+use deltavla_core::{ManifestError, ShardManifest, ShardProblem, SCHEMA_VERSION};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use serde::Deserialize;
-use sha2::{Digest, Sha256};
 
 use crate::error::{Result, TrainError};
-
-/// The shard schema version this trainer reads.
-pub const SUPPORTED_SCHEMA: u32 = 1;
-
-#[derive(Debug, Deserialize)]
-struct ManifestFile {
-    schema_version: u32,
-    shards: Vec<ManifestEntry>,
-}
-
-#[derive(Debug, Deserialize)]
-struct ManifestEntry {
-    file: String,
-    sha256: String,
-}
 
 /// One episode as the trainer uses it.
 #[derive(Debug, Clone, PartialEq)]
@@ -129,13 +114,6 @@ pub struct LabelsPresent {
     pub random_test_columns: Vec<String>,
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
-
 /// Reads every episode of the shard directories, in episode-index order per directory.
 pub fn load_shard_dirs(
     dirs: &[PathBuf],
@@ -149,35 +127,35 @@ pub fn load_shard_dirs(
         random_test_columns: Vec::new(),
     };
     for dir in dirs {
-        let manifest_path = dir.join("shards.json");
-        let text = std::fs::read_to_string(&manifest_path).map_err(|e| {
-            TrainError::shards(
-                &manifest_path,
-                format!("cannot read the shard manifest ({e}); run `prep run` first"),
-            )
+        let manifest = ShardManifest::load(dir).map_err(|e| match e {
+            ManifestError::Io { path, source } => TrainError::shards(
+                path,
+                format!("cannot read the shard manifest ({source}); run `prep run` first"),
+            ),
+            ManifestError::Format { path, reason } => {
+                TrainError::shards(path, format!("not a shard manifest: {reason}"))
+            }
         })?;
-        let manifest: ManifestFile = serde_json::from_str(&text).map_err(|e| {
-            TrainError::shards(&manifest_path, format!("not a shard manifest: {e}"))
-        })?;
-        if manifest.schema_version != SUPPORTED_SCHEMA {
+        if manifest.schema_version != SCHEMA_VERSION {
             return Err(TrainError::shards(
-                &manifest_path,
+                ShardManifest::path(dir),
                 format!(
-                    "shards use schema version {}, this trainer reads version {SUPPORTED_SCHEMA}; re-run `prep run` with this version",
+                    "shards use schema version {}, this trainer reads version {SCHEMA_VERSION}; re-run `prep run` with this version",
                     manifest.schema_version
                 ),
             ));
         }
         for entry in &manifest.shards {
-            let path = dir.join(&entry.file);
-            let bytes = std::fs::read(&path)
-                .map_err(|e| TrainError::shards(&path, format!("missing shard: {e}")))?;
-            if sha256_hex(&bytes) != entry.sha256 {
-                return Err(TrainError::shards(
-                    &path,
+            ShardManifest::read_verified(dir, entry).map_err(|problem| match problem {
+                ShardProblem::Unreadable { path, reason } => {
+                    TrainError::shards(path, format!("missing shard: {reason}"))
+                }
+                ShardProblem::HashMismatch { path, .. } => TrainError::shards(
+                    path,
                     "SHA-256 does not match shards.json (run `prep verify`)",
-                ));
-            }
+                ),
+            })?;
+            let path = dir.join(&entry.file);
             let (mut read, has) = read_shard(&path, image_size)?;
             present.motion &= has.motion;
             present.depth &= has.depth;
@@ -195,21 +173,15 @@ pub fn load_shard_dirs(
 }
 
 /// The label columns the shard's provenance marks as produced by random test weights.
-fn random_test_columns(label_columns: &serde_json::Value) -> Vec<String> {
+fn random_test_columns(label_columns: &LabelColumns) -> Vec<String> {
     label_columns
-        .as_object()
-        .map(|o| {
-            o.iter()
-                .filter(|(_, c)| {
-                    c["provenance"]["licence"] == deltavla_models::locate::RANDOM_TEST_WEIGHTS
-                })
-                .map(|(name, _)| name.clone())
-                .collect()
-        })
-        .unwrap_or_default()
+        .iter()
+        .filter(|(_, c)| c.provenance.is_random_test_weights())
+        .map(|(name, _)| name.clone())
+        .collect()
 }
 
-fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T> {
+fn typed_column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T> {
     batch
         .column_by_name(name)
         .and_then(|c| c.as_any().downcast_ref::<T>())
@@ -259,27 +231,22 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
     let file = File::open(path).map_err(|e| TrainError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
-    // The shard's label-column metadata, parsed once (`Null` when absent or unreadable).
-    let label_columns: serde_json::Value = builder
-        .schema()
-        .metadata()
-        .get("deltavla.label_columns")
-        .and_then(|text| serde_json::from_str(text).ok())
-        .unwrap_or_default();
+    // The shard's label-column metadata, parsed once; a shard without label columns has none.
+    let label_columns = match builder.schema().metadata().get(metadata::LABEL_COLUMNS) {
+        Some(text) => parse_label_columns(text).map_err(|e| {
+            TrainError::shards(path, format!("unreadable {}: {e}", metadata::LABEL_COLUMNS))
+        })?,
+        None => LabelColumns::new(),
+    };
     let random_test_columns = random_test_columns(&label_columns);
-    let shape_of = |column: &str| -> Vec<usize> {
-        label_columns[column]["shape_per_frame"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .filter_map(|d| d.as_u64())
-                    .map(|d| d as usize)
-                    .collect()
-            })
+    let shape_of = |name: &str| -> Vec<usize> {
+        label_columns
+            .get(name)
+            .map(|c| c.shape_per_frame.clone())
             .unwrap_or_default()
     };
-    let depth_shape = shape_of("depth");
-    let semantic_shape = shape_of("semantics");
+    let depth_shape = shape_of(column::DEPTH);
+    let semantic_shape = shape_of(column::SEMANTICS);
     let reader = builder
         .build()
         .map_err(|e| TrainError::shards(path, e.to_string()))?;
@@ -292,28 +259,36 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
     };
     for batch in reader {
         let batch = batch.map_err(|e| TrainError::shards(path, e.to_string()))?;
-        present.motion = batch.column_by_name("motion.mask").is_some();
-        present.depth = batch.column_by_name("depth").is_some();
-        present.semantics = batch.column_by_name("semantics").is_some();
-        let episode_index = column::<UInt32Array>(&batch, "episode_index", path)?;
-        let keys = column::<StringArray>(&batch, "episode_key", path)?;
-        let instructions = column::<StringArray>(&batch, "instruction", path)?;
-        let images = column::<BinaryArray>(&batch, "observation.images.agentview", path)?;
-        let actions = column::<FixedSizeListArray>(&batch, "action", path)?;
-        let action_values = list_values::<Float32Array>(actions, "action", path)?;
+        present.motion = batch.column_by_name(column::MOTION_MASK).is_some();
+        present.depth = batch.column_by_name(column::DEPTH).is_some();
+        present.semantics = batch.column_by_name(column::SEMANTICS).is_some();
+        let episode_index = typed_column::<UInt32Array>(&batch, column::EPISODE_INDEX, path)?;
+        let keys = typed_column::<StringArray>(&batch, column::EPISODE_KEY, path)?;
+        let instructions = typed_column::<StringArray>(&batch, column::INSTRUCTION, path)?;
+        let images = typed_column::<BinaryArray>(&batch, &column::image(camera::MAIN), path)?;
+        let actions = typed_column::<FixedSizeListArray>(&batch, column::ACTION, path)?;
+        let action_values = list_values::<Float32Array>(actions, column::ACTION, path)?;
         let action_dim = actions.value_length() as usize;
-        let masks = match batch.column_by_name("motion.mask") {
+        let masks = match batch.column_by_name(column::MOTION_MASK) {
             Some(c) => {
                 let list = c
                     .as_any()
                     .downcast_ref::<FixedSizeListArray>()
-                    .ok_or_else(|| TrainError::shards(path, "motion.mask is not a list column"))?;
-                Some((list, list_values::<UInt8Array>(list, "motion.mask", path)?))
+                    .ok_or_else(|| {
+                        TrainError::shards(
+                            path,
+                            format!("{} is not a list column", column::MOTION_MASK),
+                        )
+                    })?;
+                Some((
+                    list,
+                    list_values::<UInt8Array>(list, column::MOTION_MASK, path)?,
+                ))
             }
             None => None,
         };
-        let depth = f16_rows(&batch, "depth", path)?;
-        let semantics = f16_rows(&batch, "semantics", path)?;
+        let depth = f16_rows(&batch, column::DEPTH, path)?;
+        let semantics = f16_rows(&batch, column::SEMANTICS, path)?;
         if depth.is_some() && depth_shape.len() != 2 {
             return Err(TrainError::shards(
                 path,
@@ -327,7 +302,7 @@ fn read_shard(path: &Path, image_size: usize) -> Result<(Vec<TrainEpisode>, Labe
             ));
         }
         let targets = batch
-            .column_by_name("motion.target_frame_index")
+            .column_by_name(column::MOTION_TARGET_FRAME)
             .and_then(|c| c.as_any().downcast_ref::<UInt32Array>().cloned());
         for row in 0..batch.num_rows() {
             let index = episode_index.value(row);

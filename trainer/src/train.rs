@@ -9,6 +9,8 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
+use deltavla_core::round6;
+use deltavla_core::schema::column;
 use serde_json::json;
 
 use crate::checkpoint::{self, CheckpointState};
@@ -241,22 +243,22 @@ pub fn train(
         .unwrap_or(0);
     let semantic_dim = episodes.first().map(|e| e.semantic_dim).unwrap_or(0);
     if !labels.motion {
-        eprintln!(
-            "train: warning: the shards have no motion labels; the PWKE motion decoder is disabled"
-        );
+        tracing::warn!("the shards have no motion labels; the PWKE motion decoder is disabled");
     }
-    for (label, present) in [("depth", labels.depth), ("semantics", labels.semantics)] {
+    for (label, present) in [
+        (column::DEPTH, labels.depth),
+        (column::SEMANTICS, labels.semantics),
+    ] {
         if present {
-            eprintln!("train: the shards have {label} labels; the PWKE {label} decoder is trained on them (L_cur)");
+            tracing::info!(
+            "the shards have {label} labels; the PWKE {label} decoder is trained on them (L_cur)");
         } else {
-            eprintln!(
-                "train: the shards have no {label} labels; that PWKE decoder head is disabled"
-            );
+            tracing::info!("the shards have no {label} labels; that PWKE decoder head is disabled");
         }
     }
     for column in &labels.random_test_columns {
-        eprintln!(
-            "train: warning: shard column '{column}' was made with RANDOM TEST WEIGHTS; it is not a label"
+        tracing::warn!(
+            "shard column '{column}' was made with RANDOM TEST WEIGHTS; it is not a label"
         );
     }
     let device = device_for(manifest.train.backend).autodiff();
@@ -265,8 +267,8 @@ pub fn train(
             let located = deltavla_models::load_depth_anything(path, &device)
                 .map_err(|e| TrainError::shards(path, e.to_string()))?
                 .ok_or_else(|| TrainError::shards(path, "holds no Depth-Anything V2 weights"))?;
-            eprintln!(
-                "train: geometry encoder on the frozen DINOv2 of {} ({}, {} blocks, width {}; licence {})",
+            tracing::info!(
+                "geometry encoder on the frozen DINOv2 of {} ({}, {} blocks, width {}; licence {})",
                 located.file_name,
                 located.config.encoder_name,
                 located.config.encoder.depth,
@@ -274,7 +276,7 @@ pub fn train(
                 located.licence
             );
             if located.random_test_weights {
-                eprintln!("train: warning: the geometry backbone has RANDOM TEST WEIGHTS");
+                tracing::warn!("the geometry backbone has RANDOM TEST WEIGHTS");
             }
             Some(located.model.encoder().clone())
         }
@@ -380,8 +382,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
     };
     if let Some((dir, state)) = &existing {
         if state.finished {
-            eprintln!(
-                "train: stage {} already finished ({} steps), skipping",
+            tracing::info!(
+                "stage {} already finished ({} steps), skipping",
                 stage.name(),
                 state.step
             );
@@ -411,7 +413,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
             .map_err(|e| TrainError::shards(dir, format!("cannot load optimiser state: {e}")))?;
         start = state.step;
         position = state.position;
-        eprintln!("train: resuming stage {} at step {start}", stage.name());
+        tracing::info!("resuming stage {} at step {start}", stage.name());
     }
     let mut metrics = keep_metrics(&metrics_path, start)?;
     let t = &context.manifest.train;
@@ -710,7 +712,7 @@ fn variation_targets(
 /// Codes used and perplexity (exp of the assignment entropy) of one batch's assignments.
 fn codebook_usage(indices: &[u32], codes: usize) -> (usize, f64) {
     let usage = deltavla_kernels::vq::codebook_usage(indices, codes);
-    (usage.used, crate::round6(usage.perplexity))
+    (usage.used, round6(usage.perplexity))
 }
 
 /// The `loss` of every logged step of a stage's metrics file.
@@ -761,7 +763,7 @@ fn evaluate(context: &Context) -> Result<serde_json::Value> {
     let result = json!({
         "episodes": eval.episodes.len(),
         "samples": samples,
-        "action_l1_per_dim": error.iter().map(|e| crate::round6(e / count.max(1) as f64)).collect::<Vec<_>>(),
+        "action_l1_per_dim": error.iter().map(|e| round6(e / count.max(1) as f64)).collect::<Vec<_>>(),
         "latency_ms_per_inference": 1e3 * seconds / samples.max(1) as f64,
         "actions_per_s": (samples * chunk) as f64 / seconds.max(1e-9),
     });

@@ -1,8 +1,7 @@
 //! Parquet shards: one row per frame, one row group per episode, zstd, schema and label provenance in the
-//! file's key-value metadata, `created_by` pinned so bytes do not depend on the crate version. Written
-//! atomically; the shard manifest (`manifest.rs`) records each file's SHA-256.
-
-pub mod manifest;
+//! file's key-value metadata, `created_by` pinned so bytes do not depend on the crate version. Column names
+//! and metadata keys come from `deltavla_core::schema`, the definition the trainer reads with. Written
+//! atomically; the shard manifest (`deltavla_core::manifest`) records each file's SHA-256.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -17,24 +16,14 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 
+use deltavla_core::f16::f16s_from_le_bytes;
+use deltavla_core::hashing::KeyHasher;
+use deltavla_core::schema::{column, metadata, LabelColumn, LabelColumns, CREATED_BY};
+use deltavla_core::{Provenance, SCHEMA_VERSION};
+
 use crate::dag::{ColumnSpec, Element, StageOutput};
 use crate::episode::Episode;
 use crate::error::{PipelineError, Result};
-use crate::hashing::KeyHasher;
-
-pub const SCHEMA_VERSION: u32 = 1;
-pub const CREATED_BY: &str = "deltavla prep (shard schema v1)";
-
-/// Where a label column came from, as recorded in the shard metadata and the card.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Provenance {
-    pub stage: String,
-    pub stage_version: u32,
-    pub producer: String,
-    pub weights_sha256: Option<String>,
-    pub licence: String,
-    pub params: serde_json::Value,
-}
 
 /// Everything needed to write one shard.
 pub struct ShardInput<'a> {
@@ -83,29 +72,43 @@ fn list_of(element: DataType, len: usize) -> DataType {
 }
 
 impl ShardLayout {
-    pub fn schema(&self) -> Schema {
+    /// The label columns' record stored under `deltavla.label_columns` (and shown in the data card).
+    pub fn label_columns(&self) -> LabelColumns {
+        self.label_columns
+            .iter()
+            .map(|(spec, provenance)| {
+                (
+                    spec.name.to_string(),
+                    LabelColumn {
+                        element: spec.element,
+                        meaning: spec.meaning.to_string(),
+                        provenance: provenance.clone(),
+                        shape_per_frame: spec.shape.clone(),
+                    },
+                )
+            })
+            .collect()
+    }
+
+    pub fn schema(&self) -> Result<Schema> {
         let mut fields = vec![
-            Field::new("episode_index", DataType::UInt32, false),
-            Field::new("frame_index", DataType::UInt32, false),
-            Field::new("timestamp", DataType::Float32, false),
-            Field::new("task_index", DataType::UInt32, false),
-            Field::new("instruction", DataType::Utf8, false),
-            Field::new("episode_key", DataType::Utf8, false),
+            Field::new(column::EPISODE_INDEX, DataType::UInt32, false),
+            Field::new(column::FRAME_INDEX, DataType::UInt32, false),
+            Field::new(column::TIMESTAMP, DataType::Float32, false),
+            Field::new(column::TASK_INDEX, DataType::UInt32, false),
+            Field::new(column::INSTRUCTION, DataType::Utf8, false),
+            Field::new(column::EPISODE_KEY, DataType::Utf8, false),
         ];
         for camera in &self.cameras {
-            fields.push(Field::new(
-                format!("observation.images.{camera}"),
-                DataType::Binary,
-                false,
-            ));
+            fields.push(Field::new(column::image(camera), DataType::Binary, false));
         }
         fields.push(Field::new(
-            "observation.state",
+            column::STATE,
             list_of(DataType::Float32, self.state_dim),
             false,
         ));
         fields.push(Field::new(
-            "action",
+            column::ACTION,
             list_of(DataType::Float32, self.action_dim),
             false,
         ));
@@ -118,33 +121,18 @@ impl ShardLayout {
             };
             fields.push(Field::new(spec.name, data_type, false));
         }
-        let mut metadata = std::collections::HashMap::new();
-        metadata.insert(
-            "deltavla.schema_version".to_string(),
-            SCHEMA_VERSION.to_string(),
-        );
-        metadata.insert("deltavla.orientation".to_string(), self.orientation.clone());
-        metadata.insert("deltavla.engine".to_string(), self.engine.clone());
-        let columns: BTreeMap<&str, serde_json::Value> = self
-            .label_columns
-            .iter()
-            .map(|(spec, provenance)| {
-                (
-                    spec.name,
-                    serde_json::json!({
-                        "shape_per_frame": spec.shape,
-                        "element": format!("{:?}", spec.element).to_lowercase(),
-                        "meaning": spec.meaning,
-                        "provenance": provenance,
-                    }),
-                )
-            })
-            .collect();
-        metadata.insert(
-            "deltavla.label_columns".to_string(),
-            serde_json::to_string(&columns).unwrap_or_default(),
-        );
-        Schema::new(fields).with_metadata(metadata)
+        let label_columns = deltavla_core::schema::label_columns_json(&self.label_columns())
+            .map_err(|e| PipelineError::Other(format!("label column metadata: {e}")))?;
+        let metadata: std::collections::HashMap<String, String> = [
+            (metadata::SCHEMA_VERSION, SCHEMA_VERSION.to_string()),
+            (metadata::ORIENTATION, self.orientation.clone()),
+            (metadata::ENGINE, self.engine.clone()),
+            (metadata::LABEL_COLUMNS, label_columns),
+        ]
+        .into_iter()
+        .map(|(key, value)| (key.to_string(), value))
+        .collect();
+        Ok(Schema::new(fields).with_metadata(metadata))
     }
 
     /// Writes the shard to bytes and returns them with the SHA-256 of every column's content.
@@ -152,7 +140,7 @@ impl ShardLayout {
         &self,
         input: &ShardInput<'_>,
     ) -> Result<(Vec<u8>, BTreeMap<String, String>, usize)> {
-        let schema = Arc::new(self.schema());
+        let schema = Arc::new(self.schema()?);
         let properties = WriterProperties::builder()
             .set_compression(Compression::ZSTD(
                 ZstdLevel::try_new(3).map_err(|e| PipelineError::Other(e.to_string()))?,
@@ -276,19 +264,15 @@ fn column_array(spec: &ColumnSpec, bytes: &[u8], n: usize) -> ArrayRef {
         )),
         (Element::U8, true) => Arc::new(arrow_array::UInt8Array::from(bytes.to_vec())),
         (Element::F16, true) => Arc::new(arrow_array::Float16Array::from_iter_values(
-            bytes
-                .chunks_exact(2)
-                .map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]]))),
+            f16s_from_le_bytes(bytes),
         )),
         (Element::F16, false) => {
             let mut builder = FixedSizeListBuilder::new(Float16Builder::new(), n as i32)
                 .with_field(field(DataType::Float16));
             for row in bytes.chunks_exact(2 * n) {
-                builder.values().append_slice(
-                    &row.chunks_exact(2)
-                        .map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])))
-                        .collect::<Vec<_>>(),
-                );
+                builder
+                    .values()
+                    .append_slice(&f16s_from_le_bytes(row).collect::<Vec<_>>());
                 builder.append(true);
             }
             Arc::new(builder.finish())

@@ -27,11 +27,6 @@ pub trait Source: Send + Sync {
     fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode>;
 }
 
-/// Several sources read one after the other, episode indices continuing across them.
-pub struct Chain {
-    pub sources: Vec<Box<dyn Source>>,
-}
-
 /// Opens `path` as whatever source it is: a LeRobot dataset (has `meta/info.json`), an HDF5 file, or a
 /// directory of LIBERO HDF5 files.
 pub fn open(path: &Path) -> Result<Box<dyn Source>> {

@@ -20,12 +20,16 @@ use deltavla_models::resample::bilinear_align_corners;
 use deltavla_models::{load_depth_anything, DepthAnythingV2, LocatedDepthModel};
 use serde_json::json;
 
-use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
+use deltavla_core::schema::column::DEPTH;
+use deltavla_core::WeightsOrigin;
+
+use crate::dag::{
+    ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
+};
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
-use crate::stages::model_label::{main_camera_frames, run_in_batches, WeightsOrigin};
-
-pub const DEPTH: &str = "depth";
+use crate::stages::model_label::{main_camera_frames, producer_of, run_in_batches};
+use crate::stages::{Planned, StageSetup};
 
 pub use deltavla_models::locate::CUSTOM_CONFIG_FILE;
 
@@ -33,8 +37,30 @@ pub struct DepthStage {
     model: Mutex<DepthAnythingV2>,
     device: Device,
     origin: WeightsOrigin,
+    /// The Burn device the model runs on, as recorded in the stage parameters.
+    device_name: String,
     input_size: usize,
     batch: usize,
+}
+
+/// The registry's entry: runs when `--weights` holds a Depth-Anything V2 checkpoint.
+pub(crate) fn plan(setup: &StageSetup<'_>) -> Result<Planned> {
+    let stage = match setup.weights {
+        Some(dir) => {
+            DepthStage::from_weights_dir(dir, setup.model_device.clone(), setup.model_device_name)?
+        }
+        None => None,
+    };
+    Ok(match stage {
+        Some(stage) => Planned::Runs(Box::new(stage)),
+        None => Planned::Skipped(match setup.weights {
+            None => "no --weights given (Depth-Anything V2 needs depth_anything_v2_vits.pth, _vitb or _vitl)".to_string(),
+            Some(dir) => format!(
+                "no Depth-Anything V2 weights in {} (looked for depth_anything_v2_vits/vitb/vitl.pth or .safetensors, or {CUSTOM_CONFIG_FILE})",
+                dir.display(),
+            ),
+        }),
+    })
 }
 
 impl DepthStage {
@@ -67,21 +93,13 @@ impl DepthStage {
                 sha256: located.sha256,
                 licence: located.licence,
                 random_test_weights: located.random_test_weights,
-                device_name: device_name.to_string(),
             },
+            device_name: device_name.to_string(),
             model: Mutex::new(located.model),
             device,
             input_size: located.input_size,
             batch: 4,
         }
-    }
-
-    pub fn producer(&self) -> String {
-        self.origin.producer()
-    }
-
-    pub fn licence(&self) -> &str {
-        &self.origin.licence
     }
 
     pub fn random_test_weights(&self) -> bool {
@@ -151,32 +169,33 @@ impl Stage for DepthStage {
             "normalisation": "ImageNet mean/std",
             "output": "relative inverse depth (ReLU of the DPT head), bilinear align_corners=True back to the frame size",
             "storage": "f16",
-            "model_device": self.origin.device_name,
+            "model_device": self.device_name,
             "random_test_weights": self.origin.random_test_weights,
         })
     }
 
-    fn weights_sha256(&self) -> Option<String> {
-        Some(self.origin.sha256.clone())
+    fn inputs(&self) -> Vec<StageInput> {
+        vec![StageInput::Camera(MAIN_CAMERA)]
     }
 
-    fn inputs(&self) -> Vec<&'static str> {
-        vec!["observation.images.agentview"]
+    fn producer(&self) -> Producer {
+        producer_of(&self.origin)
     }
 
-    /// `[0, 0]` here: the stored resolution is the main camera's frame size (see `columns_for`).
-    fn columns(&self) -> Vec<ColumnSpec> {
-        self.columns_at(0, 0)
-    }
-
+    /// Stored at the main camera's frame size.
     fn columns_for(&self, episode: &Episode) -> Vec<ColumnSpec> {
         match episode.camera(MAIN_CAMERA) {
             Some(camera) => self.columns_at(camera.height, camera.width),
-            None => self.columns(),
+            None => self.columns_at(0, 0),
         }
     }
 
-    fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput> {
+    fn run(
+        &self,
+        context: &StageContext<'_>,
+        episode: &Episode,
+        _upstream: &Upstream<'_>,
+    ) -> Result<StageOutput> {
         let batch = main_camera_frames(episode, "depth")?;
         let depth = self.depth_of(context.engine, &batch)?;
         let mut output = StageOutput::default();

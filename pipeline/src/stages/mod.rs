@@ -1,50 +1,112 @@
-//! The label stages. Motion runs on every input; depth needs Depth-Anything V2 weights and semantics SAM or
-//! MobileSAM weights (`--weights DIR`).
+//! The label stages and their registry. Motion runs on every input; depth needs Depth-Anything V2 weights
+//! and semantics SAM or MobileSAM weights (`--weights DIR`).
+//!
+//! Adding a stage takes one file here (the [`Stage`] and a `plan` function that builds it from the run's
+//! [`StageSetup`], or says why it cannot run) and one line in [`REGISTRY`].
+
+use std::path::Path;
+
+use crate::dag::Stage;
+use crate::error::{PipelineError, Result};
 
 pub mod depth;
 pub mod model_label;
 pub mod motion;
 pub mod semantics;
+#[cfg(test)]
+mod upstream_example;
 
-/// A stage of the plan that did not run, and why; recorded in the data card.
+/// What the registry's stages are built from: the run's options and the label models' device.
+pub struct StageSetup<'a> {
+    /// `--weights DIR`, where the label models' checkpoints are looked for.
+    pub weights: Option<&'a Path>,
+    pub motion: &'a motion::MotionParams,
+    pub semantics: semantics::SemanticsParams,
+    /// The Burn device the label models run on, and its name as recorded in their parameters.
+    pub model_device: &'a burn::tensor::Device,
+    pub model_device_name: &'a str,
+}
+
+/// A registry entry's answer: the stage, or why it does not run (recorded in the data card).
+pub enum Planned {
+    Runs(Box<dyn Stage>),
+    Skipped(String),
+}
+
+/// Builds one stage of the registry from the run's setup.
+type PlanStage = fn(&StageSetup<'_>) -> Result<Planned>;
+
+/// Every stage, in the order they run and their columns appear in the shards. A stage may read only
+/// stages above it.
+const REGISTRY: &[(&str, PlanStage)] = &[
+    ("motion", motion::plan),
+    ("depth", depth::plan),
+    ("semantics", semantics::plan),
+    #[cfg(test)]
+    ("motion_coverage", upstream_example::plan),
+];
+
+/// A stage of the registry that does not run, and why; recorded in the data card.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct SkippedStage {
     pub name: &'static str,
     pub reason: String,
 }
 
-/// The model-label stages that will not run, and why.
-pub fn unavailable_stages(
-    weights: Option<&std::path::Path>,
-    depth_ran: bool,
-    semantics_ran: bool,
-) -> Vec<SkippedStage> {
-    let mut skipped = Vec::new();
-    if !depth_ran {
-        skipped.push(SkippedStage {
-            name: "depth",
-            reason: match weights {
-                None => "no --weights given (Depth-Anything V2 needs depth_anything_v2_vits.pth, _vitb or _vitl)".to_string(),
-                Some(dir) => format!(
-                    "no Depth-Anything V2 weights in {} (looked for depth_anything_v2_vits/vitb/vitl.pth or .safetensors, or {})",
-                    dir.display(),
-                    depth::CUSTOM_CONFIG_FILE
-                ),
-            },
-        });
+/// The stages of one run, in registry order, and the ones that do not run.
+pub struct StageSet {
+    pub stages: Vec<Box<dyn Stage>>,
+    pub skipped: Vec<SkippedStage>,
+}
+
+impl StageSet {
+    /// Builds every registry entry; fails if a stage reads a stage that does not run before it.
+    pub fn plan(setup: &StageSetup<'_>) -> Result<StageSet> {
+        let mut set = StageSet {
+            stages: Vec::new(),
+            skipped: Vec::new(),
+        };
+        for (name, plan) in REGISTRY {
+            match plan(setup)? {
+                Planned::Runs(stage) => {
+                    if stage.name() != *name {
+                        return Err(PipelineError::Other(format!(
+                            "the registry entry {name} built a stage named {}",
+                            stage.name()
+                        )));
+                    }
+                    for upstream in stage.upstream_stages() {
+                        if !set.stages.iter().any(|s| s.name() == upstream) {
+                            return Err(PipelineError::Other(format!(
+                                "stage {} reads stage {upstream}, which does not run before it{}",
+                                stage.name(),
+                                set.skipped
+                                    .iter()
+                                    .find(|s| s.name == upstream)
+                                    .map(|s| format!(" ({})", s.reason))
+                                    .unwrap_or_default()
+                            )));
+                        }
+                    }
+                    set.stages.push(stage);
+                }
+                Planned::Skipped(reason) => set.skipped.push(SkippedStage { name, reason }),
+            }
+        }
+        Ok(set)
     }
-    if !semantics_ran {
-        skipped.push(SkippedStage {
-            name: "semantics",
-            reason: match weights {
-                None => "no --weights given (SAM needs sam_vit_b_01ec64.pth, sam_vit_l_0b3195.pth, sam_vit_h_4b8939.pth or mobile_sam.pt)".to_string(),
-                Some(dir) => format!(
-                    "no SAM weights in {} (looked for sam_vit_b_01ec64/sam_vit_l_0b3195/sam_vit_h_4b8939.pth, mobile_sam.pt, their .safetensors, or {})",
-                    dir.display(),
-                    semantics::SAM_CONFIG_FILE
-                ),
-            },
-        });
+
+    /// Where each stage's stage inputs sit in `stages` (registry order guarantees they come first).
+    pub fn upstream_indices(&self) -> Vec<Vec<usize>> {
+        self.stages
+            .iter()
+            .map(|stage| {
+                stage
+                    .upstream_stages()
+                    .iter()
+                    .filter_map(|name| self.stages.iter().position(|s| s.name() == *name))
+                    .collect()
+            })
+            .collect()
     }
-    skipped
 }

@@ -1,33 +1,21 @@
-//! What the model-label stages (depth, semantics) share: where their weights came from, the main camera's
+//! What the model-label stages (depth, semantics) share: who produced their columns, the main camera's
 //! frames as a kernel batch, and running a Burn model over preprocessed planes a few frames at a time.
 
 use burn::prelude::*;
 use deltavla_kernels::{FrameBatch, PlanarBatch};
 
+use deltavla_core::WeightsOrigin;
+
+use crate::dag::Producer;
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
 
-/// Where a stage's weights came from, for provenance.
-#[derive(Debug, Clone)]
-pub struct WeightsOrigin {
-    /// e.g. "Depth-Anything V2 vits", "SAM image encoder vit_b".
-    pub model: String,
-    pub file: String,
-    pub sha256: String,
-    pub licence: String,
-    pub random_test_weights: bool,
-    /// The Burn device the model runs on, as recorded in the stage parameters.
-    pub device_name: String,
-}
-
-impl WeightsOrigin {
-    /// The producer recorded for the stage's columns.
-    pub fn producer(&self) -> String {
-        let mut producer = format!("{} (deltavla Burn port), weights {}", self.model, self.file);
-        if self.random_test_weights {
-            producer.push_str(" — random test weights, not a label");
-        }
-        producer
+/// The producer of a model stage's columns: the model and its weights file, their licence and SHA-256.
+pub fn producer_of(origin: &WeightsOrigin) -> Producer {
+    Producer {
+        name: origin.producer(),
+        licence: origin.licence.clone(),
+        weights_sha256: Some(origin.sha256.clone()),
     }
 }
 

@@ -11,16 +11,29 @@ use deltavla_kernels::tracking::LucasKanade;
 use deltavla_kernels::{Engine, FrameBatch};
 use serde_json::json;
 
-use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
+use deltavla_core::schema::column::{
+    MOTION_DISPLACEMENT, MOTION_MASK, MOTION_TARGET_FRAME, MOTION_VISIBLE,
+};
+
+use crate::dag::{
+    ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
+};
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
+use crate::stages::{Planned, StageSetup};
 
 /// Something that tracks query points between frame pairs: the weight-free Lucas–Kanade tracker now,
-/// CoTracker3 once it is ported.
+/// CoTracker3 once it is ported. The tracker reports its own provenance; the motion stage records it.
 pub trait PointTracker: Sync {
     /// Name recorded as the producer of the motion columns.
     fn name(&self) -> String;
     fn params(&self) -> serde_json::Value;
+    /// Licence of the tracker and its weights, recorded with the motion columns.
+    fn licence(&self) -> String;
+    /// SHA-256 of the tracker's weights, if it has any (part of the cache key).
+    fn weights_sha256(&self) -> Option<String> {
+        None
+    }
     /// Displacements `[pairs × queries]` and visibility for RGB planes (0..255) at the tracking resolution.
     fn track(
         &self,
@@ -34,6 +47,10 @@ pub trait PointTracker: Sync {
 impl PointTracker for LucasKanade {
     fn name(&self) -> String {
         "pyramidal Lucas-Kanade grid tracker (deltavla, weight-free)".to_string()
+    }
+
+    fn licence(&self) -> String {
+        "Apache-2.0 (deltavla's own tracker; no model weights)".to_string()
     }
 
     fn params(&self) -> serde_json::Value {
@@ -140,10 +157,13 @@ pub struct MotionStage<T: PointTracker> {
     pub tracker: T,
 }
 
-pub const DISPLACEMENT: &str = "motion.displacement";
-pub const VISIBLE: &str = "motion.visible";
-pub const MASK: &str = "motion.mask";
-pub const TARGET_FRAME: &str = "motion.target_frame_index";
+/// The registry's entry: motion always runs, with the weight-free tracker.
+pub(crate) fn plan(setup: &StageSetup<'_>) -> Result<Planned> {
+    Ok(Planned::Runs(Box::new(MotionStage {
+        params: setup.motion.clone(),
+        tracker: LucasKanade::default(),
+    })))
+}
 
 impl<T: PointTracker> Stage for MotionStage<T> {
     fn name(&self) -> &'static str {
@@ -170,33 +190,41 @@ impl<T: PointTracker> Stage for MotionStage<T> {
         })
     }
 
-    fn inputs(&self) -> Vec<&'static str> {
-        vec!["observation.images.agentview"]
+    fn inputs(&self) -> Vec<StageInput> {
+        vec![StageInput::Camera(MAIN_CAMERA)]
     }
 
-    fn columns(&self) -> Vec<ColumnSpec> {
+    fn producer(&self) -> Producer {
+        Producer {
+            name: self.tracker.name(),
+            licence: self.tracker.licence(),
+            weights_sha256: self.tracker.weights_sha256(),
+        }
+    }
+
+    fn columns_for(&self, _episode: &Episode) -> Vec<ColumnSpec> {
         let (side, cells) = (self.params.grid_side(), self.params.cells_side());
         vec![
             ColumnSpec {
-                name: DISPLACEMENT,
+                name: MOTION_DISPLACEMENT,
                 element: Element::F32,
                 shape: vec![side * side, 2],
                 meaning: "(dx, dy) of each grid query point from frame t to its target frame, pixels of the tracking resolution",
             },
             ColumnSpec {
-                name: VISIBLE,
+                name: MOTION_VISIBLE,
                 element: Element::U8,
                 shape: vec![side * side],
                 meaning: "1 where the tracker followed the point reliably",
             },
             ColumnSpec {
-                name: MASK,
+                name: MOTION_MASK,
                 element: Element::U8,
                 shape: vec![cells, cells],
                 meaning: "1 where the pooled displacement magnitude exceeds threshold_px",
             },
             ColumnSpec {
-                name: TARGET_FRAME,
+                name: MOTION_TARGET_FRAME,
                 element: Element::U32,
                 shape: vec![],
                 meaning: "the frame the displacement points to: min(t + gap, last)",
@@ -204,7 +232,12 @@ impl<T: PointTracker> Stage for MotionStage<T> {
         ]
     }
 
-    fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput> {
+    fn run(
+        &self,
+        context: &StageContext<'_>,
+        episode: &Episode,
+        _upstream: &Upstream<'_>,
+    ) -> Result<StageOutput> {
         let camera = episode.camera(MAIN_CAMERA).ok_or_else(|| {
             PipelineError::input(&episode.source_path, Some(&episode.key), "no main camera")
         })?;
@@ -246,19 +279,19 @@ impl<T: PointTracker> Stage for MotionStage<T> {
         }
         let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
         let mut output = StageOutput::default();
-        output.push_f32(DISPLACEMENT, vec![episode.frames, q, 2], &flat);
+        output.push_f32(MOTION_DISPLACEMENT, vec![episode.frames, q, 2], &flat);
         output.push_u8(
-            VISIBLE,
+            MOTION_VISIBLE,
             vec![episode.frames, q],
             visible.iter().map(|&v| u8::from(v)).collect(),
         );
         output.push_u8(
-            MASK,
+            MOTION_MASK,
             vec![episode.frames, p.cells_side(), p.cells_side()],
             mask,
         );
         output.push_u32(
-            TARGET_FRAME,
+            MOTION_TARGET_FRAME,
             vec![episode.frames],
             &pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
         );

@@ -18,28 +18,39 @@ use deltavla_kernels::FrameBatch;
 use deltavla_models::{load_sam_encoder, LocatedSamEncoder, SamEncoder};
 use serde_json::json;
 
-use crate::dag::{ColumnSpec, Element, Stage, StageContext, StageOutput};
+use deltavla_core::schema::column::SEMANTICS;
+use deltavla_core::WeightsOrigin;
+
+use crate::dag::{
+    ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
+};
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
-use crate::stages::model_label::{main_camera_frames, run_in_batches, WeightsOrigin};
-
-pub const SEMANTICS: &str = "semantics";
+use crate::stages::model_label::{main_camera_frames, producer_of, run_in_batches};
+use crate::stages::{Planned, StageSetup};
 pub use deltavla_models::locate::SAM_CONFIG_FILE;
+
+/// Storage precision of the pooled features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Precision {
+    F16,
+    F32,
+}
 
 /// How the features are reduced and stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SemanticsParams {
     /// Average-pooling factor applied to the encoder's output grid (4: DreamVLA's 64 → 16).
     pub pool: usize,
-    /// `true`: f16 storage (the default); `false`: f32.
-    pub half_precision: bool,
+    /// f16 (the default) or f32.
+    pub precision: Precision,
 }
 
 impl Default for SemanticsParams {
     fn default() -> Self {
         SemanticsParams {
             pool: 4,
-            half_precision: true,
+            precision: Precision::F16,
         }
     }
 }
@@ -48,12 +59,41 @@ pub struct SemanticsStage {
     encoder: Mutex<SamEncoder>,
     device: Device,
     origin: WeightsOrigin,
+    /// The Burn device the model runs on, as recorded in the stage parameters.
+    device_name: String,
     img_size: usize,
     pool: usize,
     half_precision: bool,
     batch: usize,
     /// Channels and pooled sides of the stored features.
     shape: [usize; 3],
+}
+
+/// The registry's entry: runs when `--weights` holds SAM or MobileSAM weights.
+pub(crate) fn plan(setup: &StageSetup<'_>) -> Result<Planned> {
+    let stage = match setup.weights {
+        Some(dir) => SemanticsStage::from_weights_dir(
+            dir,
+            setup.model_device.clone(),
+            setup.model_device_name,
+            setup.semantics,
+        )?,
+        None => None,
+    };
+    let Some(stage) = stage else {
+        return Ok(Planned::Skipped(match setup.weights {
+            None => "no --weights given (SAM needs sam_vit_b_01ec64.pth, sam_vit_l_0b3195.pth, sam_vit_h_4b8939.pth or mobile_sam.pt)".to_string(),
+            Some(dir) => format!(
+                "no SAM weights in {} (looked for sam_vit_b_01ec64/sam_vit_l_0b3195/sam_vit_h_4b8939.pth, mobile_sam.pt, their .safetensors, or {SAM_CONFIG_FILE})",
+                dir.display(),
+            ),
+        }));
+    };
+    tracing::info!(
+        "semantics: {} bytes per frame before compression",
+        stage.bytes_per_frame()
+    );
+    Ok(Planned::Runs(Box::new(stage)))
 }
 
 impl SemanticsStage {
@@ -92,24 +132,16 @@ impl SemanticsStage {
                 sha256: located.sha256,
                 licence: located.licence,
                 random_test_weights: located.random_test_weights,
-                device_name: device_name.to_string(),
             },
+            device_name: device_name.to_string(),
             encoder: Mutex::new(located.encoder),
             device,
             img_size: located.img_size,
             pool,
-            half_precision: params.half_precision,
+            half_precision: params.precision == Precision::F16,
             batch: 2,
             shape: [channels, grid / pool, grid / pool],
         })
-    }
-
-    pub fn producer(&self) -> String {
-        self.origin.producer()
-    }
-
-    pub fn licence(&self) -> &str {
-        &self.origin.licence
     }
 
     pub fn random_test_weights(&self) -> bool {
@@ -166,20 +198,20 @@ impl Stage for SemanticsStage {
             "pooling": "average",
             "storage": if self.half_precision { "f16" } else { "f32" },
             "shape": self.shape,
-            "model_device": self.origin.device_name,
+            "model_device": self.device_name,
             "random_test_weights": self.origin.random_test_weights,
         })
     }
 
-    fn weights_sha256(&self) -> Option<String> {
-        Some(self.origin.sha256.clone())
+    fn inputs(&self) -> Vec<StageInput> {
+        vec![StageInput::Camera(MAIN_CAMERA)]
     }
 
-    fn inputs(&self) -> Vec<&'static str> {
-        vec!["observation.images.agentview"]
+    fn producer(&self) -> Producer {
+        producer_of(&self.origin)
     }
 
-    fn columns(&self) -> Vec<ColumnSpec> {
+    fn columns_for(&self, _episode: &Episode) -> Vec<ColumnSpec> {
         vec![ColumnSpec {
             name: SEMANTICS,
             element: if self.half_precision {
@@ -196,7 +228,12 @@ impl Stage for SemanticsStage {
         }]
     }
 
-    fn run(&self, context: &StageContext<'_>, episode: &Episode) -> Result<StageOutput> {
+    fn run(
+        &self,
+        context: &StageContext<'_>,
+        episode: &Episode,
+        _upstream: &Upstream<'_>,
+    ) -> Result<StageOutput> {
         let batch = main_camera_frames(episode, "semantics")?;
         let features = self.features_of(context.engine, &batch)?;
         let mut shape = vec![episode.frames];

@@ -32,8 +32,6 @@ pub struct VqTerms {
     pub codebook: Tensor<1>,
     pub commitment: Tensor<1>,
     pub indices: Vec<u32>,
-    /// The quantised variation `[B, V, C]` (straight-through).
-    pub quantized: Tensor<3>,
     /// On the host, for the dead-code reset: the encoder outputs `[B·V × C]` and each row's squared
     /// quantisation error.
     pub z: Vec<f32>,
@@ -317,17 +315,15 @@ impl Lwvq {
         let module = &self.modalities[m];
         let [b, v, c] = quantized.dims();
         let base = mean_tokens(Self::parts(now)[m]);
-        let predicted = module.decoder.forward(Tensor::cat(
-            vec![base, quantized.clone().reshape([b, v * c])],
-            1,
-        ));
+        let predicted = module
+            .decoder
+            .forward(Tensor::cat(vec![base, quantized.reshape([b, v * c])], 1));
         let target = mean_tokens(Self::parts(later)[m]);
         VqTerms {
             reconstruction: mean_all((predicted - target).powi_scalar(2)),
             codebook,
             commitment,
             indices,
-            quantized,
             z,
             squared_error,
         }

@@ -148,6 +148,43 @@ pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
     }
 }
 
+/// PyTorch `F.interpolate(mode="bicubic", align_corners=False)` along one axis when it is given a *scale
+/// factor* (DINOv2's position embedding): `output = floor(input · scale_factor)` outputs, source coordinate
+/// `(dst + 0.5) / scale_factor − 0.5` with `1 / scale_factor` rounded to f32 first, the cubic convolution
+/// coefficients (A = −0.75) evaluated in f32, taps `floor − 1 … floor + 2` clamped to the border.
+pub fn pytorch_bicubic_scale_factor(
+    input_len: usize,
+    output_len: usize,
+    scale_factor: f64,
+) -> AxisTaps<f32> {
+    const A: f32 = -0.75;
+    let near = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let far = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    let scale = (1.0 / scale_factor) as f32;
+    let mut index = Vec::with_capacity(output_len * 4);
+    let mut weight = Vec::with_capacity(output_len * 4);
+    for o in 0..output_len {
+        let source = scale * (o as f32 + 0.5) - 0.5;
+        // PyTorch's `guard_index_and_lambda`: the integer part clamped to the last input, the fraction to [0, 1].
+        let base = (source.floor() as i64).min(input_len as i64 - 1);
+        let t = (source - base as f32).clamp(0.0, 1.0);
+        for (k, w) in [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
+            .into_iter()
+            .enumerate()
+        {
+            index.push(clamp_index(base - 1 + k as i64, input_len));
+            weight.push(w);
+        }
+    }
+    AxisTaps {
+        input_len,
+        output_len,
+        taps: 4,
+        index,
+        weight,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -171,6 +208,22 @@ mod tests {
         }
         // Borders are clamped, never out of range.
         assert!(down.index.iter().all(|&i| i < 100));
+    }
+
+    #[test]
+    fn pytorch_cubic_weights_sum_to_one_and_interpolate_at_integer_positions() {
+        // Scale factor 1: every output reads its own input with weight 1.
+        let identity = pytorch_bicubic_scale_factor(9, 9, 1.0);
+        for o in 0..9 {
+            let row: Vec<_> = identity.row(o).collect();
+            assert_eq!(row[1], (o, 1.0));
+        }
+        let up = pytorch_bicubic_scale_factor(7, 17, 17.0 / 7.0);
+        for o in 0..17 {
+            let sum: f32 = up.row(o).map(|(_, w)| w).sum();
+            assert!((sum - 1.0).abs() < 1e-5);
+        }
+        assert!(up.index.iter().all(|&i| i < 7));
     }
 
     #[test]

@@ -1,11 +1,19 @@
-//! SHA-256 helpers: content hashes key the cache, name shards in the manifest and identify sources.
+//! SHA-256 helpers: content hashes key the cache, name shards in the manifest, identify sources and weights.
 
 use sha2::{Digest, Sha256};
 
+/// Lower-case hexadecimal of `bytes`.
 pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    use std::fmt::Write;
+    bytes
+        .iter()
+        .fold(String::with_capacity(2 * bytes.len()), |mut s, b| {
+            let _ = write!(s, "{b:02x}");
+            s
+        })
 }
 
+/// SHA-256 of `bytes`, lower-case hexadecimal.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }

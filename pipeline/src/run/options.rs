@@ -1,0 +1,55 @@
+//! What `prep run` is asked to do, and what it reports back.
+
+use std::path::PathBuf;
+
+use crate::stages::motion::MotionParams;
+use crate::stages::semantics::SemanticsParams;
+
+/// What to do with an episode whose data is bad.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnError {
+    /// Stop at the first bad episode, naming its file and episode (the default).
+    Fail,
+    /// Quarantine bad episodes (listed in the data card) and go on.
+    Skip,
+}
+
+/// Where the kernels run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EngineChoice {
+    /// WGSL kernels on the wgpu device chosen by --device.
+    Wgpu,
+    /// Plain-Rust CPU references: slow, but bit-identical on every machine.
+    Cpu,
+}
+
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Dataset to read; `None`: the embedded synthetic sample, written under `out`.
+    pub source: Option<PathBuf>,
+    /// Directory holding label-model weights under their official file names.
+    pub weights: Option<PathBuf>,
+    pub out: PathBuf,
+    /// Episodes processed in parallel (output bytes do not depend on it).
+    pub jobs: usize,
+    pub engine: EngineChoice,
+    pub device: deltavla_kernels::DeviceOptions,
+    pub on_error: OnError,
+    pub episodes_per_shard: usize,
+    pub motion: MotionParams,
+    pub semantics: SemanticsParams,
+    /// Draw progress bars on stderr (when it is a terminal).
+    pub progress: bool,
+}
+
+/// What a run did, for the command's summary and for tests.
+#[derive(Debug, Clone, Default)]
+pub struct RunReport {
+    pub episodes: usize,
+    pub frames: usize,
+    pub shards_written: usize,
+    pub shards_unchanged: usize,
+    pub stage_runs_computed: usize,
+    pub stage_runs_cached: usize,
+    pub quarantined: usize,
+}
