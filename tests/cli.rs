@@ -1,5 +1,7 @@
 //! End-to-end checks of the two binaries as a user runs them.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use std::process::{Command, Output};
 
 fn run(binary: &str, args: &[&str]) -> Output {

@@ -2,6 +2,8 @@
 //! original HDF5 layout, good and bad. The shards are then opened with pyarrow against the documented schema.
 //! Needs python3 with pyarrow, h5py and numpy (.ci/run installs them).
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 mod common;
 
 use std::path::{Path, PathBuf};

@@ -5,6 +5,8 @@
 //! (`depth_anything_v2_preprocess`, reduced model `depth_anything_v2_tiny`), on both kernel engines. The model
 //! is described to the stage by `depth_anything_v2.json`, the file a user writes for a reduced model.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 mod common;
 
 use std::path::Path;

@@ -1,6 +1,8 @@
 //! `prep run` end to end on the embedded sample: determinism across --jobs, no-op reruns, resume after
 //! SIGKILL at many moments, verify, and the committed reproducibility card.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 mod common;
 
 use std::path::Path;

@@ -2,6 +2,8 @@
 //! train on the tiny shards, losses fall, two runs give identical metrics, and a killed run resumes to the
 //! same metrics as an uninterrupted one.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 mod common;
 
 use std::path::{Path, PathBuf};

@@ -37,9 +37,7 @@ pub fn opencv_cubic(input_len: usize, output_len: usize) -> AxisTaps<f32> {
     const A: f32 = -0.75;
     // OpenCV derives the scale as 1 / (dst / src), in double.
     let scale = 1.0 / (output_len as f64 / input_len as f64);
-    let mut index = Vec::with_capacity(output_len * 4);
-    let mut weight = Vec::with_capacity(output_len * 4);
-    for o in 0..output_len {
+    cubic_table(input_len, output_len, |o| {
         let coordinate = ((o as f64 + 0.5) * scale - 0.5) as f32;
         let floor = coordinate.floor();
         let x = coordinate - floor;
@@ -47,8 +45,22 @@ pub fn opencv_cubic(input_len: usize, output_len: usize) -> AxisTaps<f32> {
         let w1 = ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
         let w2 = ((A + 2.0) * (1.0 - x) - (A + 3.0)) * (1.0 - x) * (1.0 - x) + 1.0;
         let w3 = 1.0 - w0 - w1 - w2;
-        let base = floor as i64;
-        for (k, w) in [w0, w1, w2, w3].into_iter().enumerate() {
+        (floor as i64, [w0, w1, w2, w3])
+    })
+}
+
+/// A four-tap table: output `o` reads inputs `base − 1 … base + 2` (clamped to the border) with the weights
+/// `taps_of(o)` returns along with `base`.
+fn cubic_table(
+    input_len: usize,
+    output_len: usize,
+    taps_of: impl Fn(usize) -> (i64, [f32; 4]),
+) -> AxisTaps<f32> {
+    let mut index = Vec::with_capacity(output_len * 4);
+    let mut weight = Vec::with_capacity(output_len * 4);
+    for o in 0..output_len {
+        let (base, weights) = taps_of(o);
+        for (k, w) in weights.into_iter().enumerate() {
             index.push(clamp_index(base - 1 + k as i64, input_len));
             weight.push(w);
         }
@@ -161,28 +173,13 @@ pub fn pytorch_bicubic_scale_factor(
     let near = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
     let far = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
     let scale = (1.0 / scale_factor) as f32;
-    let mut index = Vec::with_capacity(output_len * 4);
-    let mut weight = Vec::with_capacity(output_len * 4);
-    for o in 0..output_len {
+    cubic_table(input_len, output_len, |o| {
         let source = scale * (o as f32 + 0.5) - 0.5;
         // PyTorch's `guard_index_and_lambda`: the integer part clamped to the last input, the fraction to [0, 1].
         let base = (source.floor() as i64).min(input_len as i64 - 1);
         let t = (source - base as f32).clamp(0.0, 1.0);
-        for (k, w) in [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
-            .into_iter()
-            .enumerate()
-        {
-            index.push(clamp_index(base - 1 + k as i64, input_len));
-            weight.push(w);
-        }
-    }
-    AxisTaps {
-        input_len,
-        output_len,
-        taps: 4,
-        index,
-        weight,
-    }
+        (base, [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)])
+    })
 }
 
 #[cfg(test)]

@@ -10,6 +10,8 @@
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
 //! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`; the defaults fit a 2-core CI machine).
 
+#![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
+
 use std::time::Instant;
 
 use burn::backend::DispatchDevice;

@@ -5,6 +5,8 @@
 //! Each timing is the median of several repetitions after one warm-up run (which pays shader compilation).
 //! GPU timings include upload and read-back: that is what a pipeline stage pays.
 
+#![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
+
 use std::time::{Duration, Instant};
 
 use deltavla_kernels::preprocess::{CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess};

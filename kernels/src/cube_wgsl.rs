@@ -107,7 +107,12 @@ pub fn bindable(tensor: CubeTensor) -> CubeTensor {
         tensor.dtype
     );
     let tensor = into_contiguous(tensor);
-    if tensor.handle.offset_start.unwrap_or(0) % BINDING_ALIGNMENT == 0 {
+    if tensor
+        .handle
+        .offset_start
+        .unwrap_or(0)
+        .is_multiple_of(BINDING_ALIGNMENT)
+    {
         return tensor;
     }
     let bytes = tensor

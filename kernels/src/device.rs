@@ -289,7 +289,9 @@ impl GpuDevice {
 
     /// Largest buffer a single binding may hold on this device.
     pub fn max_binding_bytes(&self) -> u64 {
-        u64::from(self.limits.max_storage_buffer_binding_size).min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// One line for logs and test output: which adapter ran the work.

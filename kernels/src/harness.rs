@@ -277,7 +277,7 @@ impl DispatchGrid {
 
 /// Buffers are never created empty (wgpu rejects zero-sized bindings); kernels know their real lengths.
 fn padded(bytes: &[u8]) -> std::borrow::Cow<'_, [u8]> {
-    if bytes.len() % 4 == 0 && !bytes.is_empty() {
+    if bytes.len().is_multiple_of(4) && !bytes.is_empty() {
         std::borrow::Cow::Borrowed(bytes)
     } else {
         let mut owned = bytes.to_vec();

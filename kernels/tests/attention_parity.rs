@@ -4,6 +4,8 @@
 //! Autodiff (the hand-written backward); and the f64 CPU reference. Everything (shapes, masks, tolerances) is
 //! read from manifest.json.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::attention::{
     fused_masked_attention, fused_masked_attention_backward, fused_masked_attention_forward,

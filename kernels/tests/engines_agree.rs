@@ -1,6 +1,8 @@
 //! The WGSL kernels and their CPU references agree on batched inputs larger than the fixtures, at the
 //! resolutions the pipeline uses, within the tolerance stated per kernel below.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use deltavla_kernels::preprocess::{
     CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
 };

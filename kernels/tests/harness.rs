@@ -2,6 +2,8 @@
 //! full reductions are wrong on lavapipe above ~2^18 elements; ours must not be), and clear errors for bad
 //! WGSL and mismatched bindings.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use deltavla_kernels::harness::{Access, CommandBatch, ComputeKernel, DispatchGrid};
 use deltavla_kernels::testing::shared_gpu;
 use deltavla_kernels::KernelError;

@@ -2,6 +2,8 @@
 //! `manifest.json` of the golden fixtures (`$FIXTURES_DIR`, default `../shared/fixtures`): cases, sizes,
 //! constants and tolerances all come from the manifest.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use deltavla_kernels::engine_tests;
 use deltavla_kernels::preprocess::{
     CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,

@@ -1,5 +1,7 @@
 //! The Lucas–Kanade tracker recovers known motion on both engines, and the engines agree.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use deltavla_kernels::engine_tests;
 use deltavla_kernels::testing::shared_gpu;
 use deltavla_kernels::tracking::LucasKanade;

@@ -3,6 +3,8 @@
 //! straight-through quantiser (losses and gradients through Autodiff) run on wgpu (our WGSL kernel) and on
 //! Flex (plain Burn); the host pieces (f64 reference, losses, gradients, one EMA step, usage) run once.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::Manifest;

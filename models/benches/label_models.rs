@@ -6,14 +6,15 @@
 //!
 //!     cargo bench --workspace --bench label_models        (add `-- --frames N`, default 2)
 
+#![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
+
 use std::collections::BTreeMap;
 use std::process::Command;
 use std::time::Instant;
 
 use burn::prelude::*;
-use deltavla_models::tiny_vit::{TinyVit, TinyVitConfig};
-use deltavla_models::weights::HostTensor;
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2};
+use deltavla_models::{HostTensor, TinyVit, TinyVitConfig};
 
 fn random_checkpoint(keys: Vec<(String, Vec<usize>)>) -> Checkpoint {
     let mut state = 0x2545_f491_4f6c_dd1du64;

@@ -1,23 +1,30 @@
 //! Label-model networks in Burn, loaded from the official checkpoints under their own key names.
 //!
-//! - [`depth_anything`]: Depth-Anything V2 ([`dinov2`] encoder + [`dpt_head`]).
-//! - [`sam_vit`]: SAM's image encoder (ViT-B/L/H and reduced sizes).
-//! - [`tiny_vit`]: MobileSAM's TinyViT image encoder.
-//! - [`weights`]: `.pth` / `.safetensors` reading and strict, fully reported key matching.
-//! - [`layers`], [`resample`]: the PyTorch-exact building blocks they share.
+//! - [`DepthAnythingV2`] (`depth_anything.rs`): Depth-Anything V2, a [`DinoV2`] encoder + the DPT head.
+//! - [`SamVit`] (`sam_vit.rs`): SAM's image encoder (ViT-B/L/H and reduced sizes).
+//! - [`TinyVit`] (`tiny_vit.rs`): MobileSAM's TinyViT image encoder.
+//! - [`Checkpoint`] (`weights.rs`): `.pth` / `.safetensors` reading and strict, fully reported key matching.
+//! - [`load_depth_anything`], [`load_sam_encoder`] (`locate.rs`): finding a model in a weights directory.
+//! - `layers.rs`, `resample.rs`: the PyTorch-exact building blocks they share.
 
-pub mod depth_anything;
-pub mod dinov2;
-pub mod dpt_head;
-pub mod layers;
-pub mod locate;
-pub mod resample;
-pub mod sam_vit;
-pub mod tiny_vit;
-pub mod weights;
+mod depth_anything;
+mod dinov2;
+mod dpt_head;
+mod layers;
+mod locate;
+mod resample;
+mod sam_vit;
+mod tiny_vit;
+mod weights;
 
 pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
+pub use dinov2::{DinoV2, DinoV2Config};
+pub use dpt_head::DptHeadConfig;
 pub use locate::{
     load_depth_anything, load_sam_encoder, LocatedDepthModel, LocatedSamEncoder, SamEncoder,
+    CUSTOM_CONFIG_FILE, SAM_CONFIG_FILE,
 };
-pub use weights::{Checkpoint, WeightError, WeightSource};
+pub use resample::bilinear_align_corners;
+pub use sam_vit::{SamVit, SamVitConfig};
+pub use tiny_vit::{is_ignored as tiny_vit_key_is_ignored, TinyVit, TinyVitConfig};
+pub use weights::{Checkpoint, HostTensor, WeightError, WeightSource};

@@ -148,6 +148,8 @@ fn load_custom(
 }
 
 /// SAM's image encoder, either the ViT or MobileSAM's TinyViT.
+// One encoder exists per run; the size difference between the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum SamEncoder {
     Vit(crate::sam_vit::SamVit),

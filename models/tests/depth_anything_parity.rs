@@ -3,15 +3,16 @@
 //! and from the `.pth` copy, within the manifest's tolerances. Also: the parameter tree of the official
 //! ViT-S/B/L configs equals the official checkpoints' key lists, and bad checkpoints are reported fully.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::prelude::*;
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Fixture, Manifest};
-use deltavla_models::dinov2::DinoV2Config;
-use deltavla_models::dpt_head::DptHeadConfig;
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2, WeightError};
+use deltavla_models::{DinoV2Config, DptHeadConfig};
 use serde_json::Value;
 
 const FIXTURE: &str = "depth_anything_v2_tiny";

@@ -2,13 +2,15 @@
 //! `$FIXTURES_DIR`): the windowed block, the global block and the neck's embedding within the manifest's
 //! tolerances; the ViT-B parameter tree equals the official checkpoint's image-encoder keys.
 
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
 use std::collections::BTreeMap;
 
 use burn::prelude::*;
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Manifest};
-use deltavla_models::sam_vit::{SamVit, SamVitConfig};
 use deltavla_models::Checkpoint;
+use deltavla_models::{SamVit, SamVitConfig};
 use serde_json::Value;
 
 const FIXTURE: &str = "sam_vit_tiny";
@@ -163,7 +165,7 @@ fn sam_vit_checkpoint_prompt_and_mask_keys_are_ignored_but_others_are_not() {
 
 mod tinyvit {
     use super::*;
-    use deltavla_models::tiny_vit::{is_ignored, TinyVit, TinyVitConfig};
+    use deltavla_models::{tiny_vit_key_is_ignored as is_ignored, TinyVit, TinyVitConfig};
 
     const FIXTURE: &str = "mobilesam_tinyvit_tiny";
 

@@ -4,6 +4,8 @@
 //!
 //! `cargo bench -p deltavla-pipeline --bench prep`
 
+#![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
+
 use std::time::Instant;
 
 use deltavla_kernels::tracking::LucasKanade;

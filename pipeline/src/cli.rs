@@ -129,7 +129,7 @@ pub struct RunArgs {
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct DeviceArgs {
-    /// GPU adapter: auto (best), cpu (software, e.g. llvmpipe), gpu, #<index>, or part of its name.
+    /// GPU adapter: auto (best), cpu (software, e.g. llvmpipe), gpu, #N (the N-th adapter `prep devices` lists), or part of its name.
     /// Defaults to $DELTAVLA_DEVICE, else auto.
     #[arg(long)]
     pub device: Option<String>,

@@ -61,8 +61,8 @@ fn colour_map(depth: &[f32], width: usize, height: usize) -> Result<Vec<u8>> {
         let t = ((v - lo) / span).clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
         let i = (t.floor() as usize).min(STOPS.len() - 2);
         let f = t - i as f32;
-        for c in 0..3 {
-            rgb.push((STOPS[i][c] * (1.0 - f) + STOPS[i + 1][c] * f).round() as u8);
+        for (low, high) in STOPS[i].iter().zip(&STOPS[i + 1]) {
+            rgb.push((low * (1.0 - f) + high * f).round() as u8);
         }
     }
     let mut bytes = Vec::new();

@@ -1,6 +1,8 @@
 //! Samples/s of the training loader alone (shard read excluded): batch assembly with 1 and 2 prefetch
 //! threads, same dataset, same run. `cargo bench -p deltavla-trainer --bench loader`
 
+#![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
+
 use std::sync::Arc;
 use std::time::Instant;
 

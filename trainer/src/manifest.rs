@@ -295,7 +295,7 @@ impl Manifest {
         if self.data.chunk == 0 || self.train.batch_size == 0 {
             return fail("data.chunk and train.batch_size must be positive".into());
         }
-        if self.model.dim % self.model.heads.max(1) != 0 {
+        if !self.model.dim.is_multiple_of(self.model.heads.max(1)) {
             return fail(format!(
                 "model.dim {} is not a multiple of model.heads {}",
                 self.model.dim, self.model.heads
@@ -309,13 +309,15 @@ impl Manifest {
                 self.model.codebook_dim
             ));
         }
-        if self.data.image_size % self.model.patch.max(1) != 0 {
+        if !self.data.image_size.is_multiple_of(self.model.patch.max(1)) {
             return fail(format!(
                 "data.image_size {} is not a multiple of model.patch {}",
                 self.data.image_size, self.model.patch
             ));
         }
-        if self.model.geometry_backbone.is_some() && self.data.image_size % DINOV2_PATCH != 0 {
+        if self.model.geometry_backbone.is_some()
+            && !self.data.image_size.is_multiple_of(DINOV2_PATCH)
+        {
             return fail(format!(
                 "model.geometry_backbone needs data.image_size to be a multiple of {DINOV2_PATCH}, got {}",
                 self.data.image_size

@@ -34,6 +34,6 @@ mod tests {
         assert_eq!(a.len(), 8);
         assert_eq!(a[1], a[4], "the same word gets the same token");
         assert_eq!(&a[6..], &[0, 0]);
-        assert!(a[..6].iter().all(|&t| t >= 1 && t < 1024));
+        assert!(a[..6].iter().all(|t| (1..1024).contains(t)));
     }
 }

@@ -23,7 +23,7 @@ use crate::model::policy::Policy;
 use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
 use crate::reduce::mean_all;
 use crate::shards::{LabelsPresent, TrainEpisode, DEPTH_CELLS};
-use deltavla_models::dinov2::DinoV2;
+use deltavla_models::DinoV2;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
@@ -370,6 +370,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
         .output
         .log_dir
         .join(format!("{}.jsonl", stage.name()));
+    // One model per stage run; the size difference between the variants costs nothing.
+    #[allow(clippy::large_enum_variant)]
     enum Trained {
         Pwke(Pwke),
         Lwvq(Lwvq),

@@ -1,10 +1,10 @@
 //! The image preprocessing of the three label models, each a WGSL launcher plus a CPU reference.
 
-pub mod cotracker;
+mod cotracker;
 mod cotracker_reference;
-pub mod depth_anything;
+mod depth_anything;
 mod depth_anything_reference;
-pub mod sam;
+mod sam;
 mod sam_reference;
 
 pub use cotracker::{CotrackerPreprocess, ValueRange};

@@ -90,6 +90,9 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
     Ok(report)
 }
 
+/// An episode of a shard: its index in the shards, its source (a position in `Input::sources`), where it is.
+type Member<'a> = (u32, usize, &'a EpisodeRef);
+
 /// The run's sources and their episodes, in a stable order.
 struct Input {
     sources: Vec<Box<dyn Source>>,
@@ -132,7 +135,7 @@ impl Input {
 
     /// The shard count and each shard's (episode index, source, episode). Which shard an episode goes to
     /// depends only on its key and the shard count, never on threads or workers.
-    fn assign_shards(&self, per_shard: usize) -> (usize, Vec<Vec<(u32, usize, &EpisodeRef)>>) {
+    fn assign_shards(&self, per_shard: usize) -> (usize, Vec<Vec<Member<'_>>>) {
         let shards = shard_count(self.refs.len(), per_shard);
         let mut assignment = vec![Vec::new(); shards];
         for (index, (s, r)) in self.refs.iter().enumerate() {

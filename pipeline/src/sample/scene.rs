@@ -86,7 +86,7 @@ impl Scene {
             objects.push(SceneObject {
                 name,
                 color,
-                shape: if (seed as usize + k) % 2 == 0 {
+                shape: if (seed as usize + k).is_multiple_of(2) {
                     Shape::Block
                 } else {
                     Shape::Disc
@@ -271,6 +271,9 @@ impl Scene {
     }
 
     /// 8-d state as LeRobot's LIBERO copy has it: end-effector position (3), axis-angle (3), gripper (2).
+    /// The axis-angle is a rounded half turn about x, as the sample has always written it (the committed
+    /// card's bytes depend on it), not π.
+    #[allow(clippy::approx_constant)]
     pub fn state(&self, t: usize) -> [f32; 8] {
         let (p, holding) = self.gripper(t);
         let opening = if holding { 0.01 } else { 0.04 };

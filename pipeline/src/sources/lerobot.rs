@@ -155,7 +155,8 @@ impl LeRobot {
             ));
         };
         let fps = info["fps"].as_f64().ok_or_else(|| missing("fps"))? as f32;
-        if !(fps > 0.0) {
+        // Written so that NaN is refused too.
+        if fps.is_nan() || fps <= 0.0 {
             return Err(bad(
                 &info_path,
                 None,

@@ -16,7 +16,7 @@ use std::sync::Mutex;
 use burn::prelude::*;
 use deltavla_kernels::preprocess::DepthAnythingPreprocess;
 use deltavla_kernels::FrameBatch;
-use deltavla_models::resample::bilinear_align_corners;
+use deltavla_models::bilinear_align_corners;
 use deltavla_models::{load_depth_anything, DepthAnythingV2, LocatedDepthModel};
 use serde_json::json;
 
@@ -31,7 +31,7 @@ use crate::error::{PipelineError, Result};
 use crate::stages::model_label::{main_camera_frames, producer_of, run_in_batches};
 use crate::stages::{Planned, StageSetup};
 
-pub use deltavla_models::locate::CUSTOM_CONFIG_FILE;
+pub use deltavla_models::CUSTOM_CONFIG_FILE;
 
 pub struct DepthStage {
     model: Mutex<DepthAnythingV2>,

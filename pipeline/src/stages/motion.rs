@@ -242,7 +242,11 @@ impl<T: PointTracker> Stage for MotionStage<T> {
             PipelineError::input(&episode.source_path, Some(&episode.key), "no main camera")
         })?;
         let p = &self.params;
-        if p.grid_step == 0 || p.pool == 0 || p.grid_side() == 0 || p.grid_side() % p.pool != 0 {
+        if p.grid_step == 0
+            || p.pool == 0
+            || p.grid_side() == 0
+            || !p.grid_side().is_multiple_of(p.pool)
+        {
             return Err(PipelineError::Other(format!(
                 "invalid motion parameters {p:?}"
             )));

@@ -28,7 +28,7 @@ use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
 use crate::stages::model_label::{main_camera_frames, producer_of, run_in_batches};
 use crate::stages::{Planned, StageSetup};
-pub use deltavla_models::locate::SAM_CONFIG_FILE;
+pub use deltavla_models::SAM_CONFIG_FILE;
 
 /// Storage precision of the pooled features.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -119,7 +119,7 @@ impl SemanticsStage {
     ) -> Result<SemanticsStage> {
         let pool = params.pool;
         let grid = located.img_size / 16;
-        if pool == 0 || grid % pool != 0 {
+        if pool == 0 || !grid.is_multiple_of(pool) {
             return Err(PipelineError::Other(format!(
                 "the encoder's {grid}×{grid} output grid is not divisible by the pooling factor {pool}"
             )));

@@ -54,6 +54,8 @@ impl AttentionMask {
     }
 }
 
+// One mask per model; the size difference between the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum PreparedMask {
     Fused(AttentionLayout),

@@ -12,7 +12,7 @@ use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use deltavla_models::dinov2::DinoV2;
+use deltavla_models::DinoV2;
 
 use super::block::{AttentionMask, ExpertBlock};
 use crate::loader::VOCAB;
@@ -236,6 +236,8 @@ pub fn instruction_embedding(embedding: &Embedding, tokens: Tensor<2, Int>) -> T
 }
 
 impl Pwke {
+    // The model's sizes come from the manifest and the shards; a struct for them would only rename these.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         model: &ModelConfig,
         ablation: &AblationConfig,
