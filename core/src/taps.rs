@@ -160,6 +160,31 @@ pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
     }
 }
 
+/// PyTorch `F.interpolate(mode="linear" or "bilinear", align_corners=False)` along one axis when it is given
+/// an output *size*: source `(dst + 0.5) · (in / out) − 0.5` in f32 with the scale `in / out` rounded to f32,
+/// clamped below at 0; taps `floor` and `floor + 1` (the latter clamped), weights `1 − λ` and `λ`.
+pub fn pytorch_linear(input_len: usize, output_len: usize) -> AxisTaps<f32> {
+    let scale = input_len as f32 / output_len.max(1) as f32;
+    let mut index = Vec::with_capacity(output_len * 2);
+    let mut weight = Vec::with_capacity(output_len * 2);
+    for o in 0..output_len {
+        let source = (scale * (o as f32 + 0.5) - 0.5).max(0.0);
+        let floor = (source.floor() as i64).min(input_len as i64 - 1);
+        let lambda = (source - floor as f32).clamp(0.0, 1.0);
+        index.push(clamp_index(floor, input_len));
+        index.push(clamp_index(floor + 1, input_len));
+        weight.push(1.0 - lambda);
+        weight.push(lambda);
+    }
+    AxisTaps {
+        input_len,
+        output_len,
+        taps: 2,
+        index,
+        weight,
+    }
+}
+
 /// PyTorch `F.interpolate(mode="bicubic", align_corners=False)` along one axis when it is given a *scale
 /// factor* (DINOv2's position embedding): `output = floor(input · scale_factor)` outputs, source coordinate
 /// `(dst + 0.5) / scale_factor − 0.5` with `1 / scale_factor` rounded to f32 first, the cubic convolution
@@ -221,6 +246,23 @@ mod tests {
             assert!((sum - 1.0).abs() < 1e-5);
         }
         assert!(up.index.iter().all(|&i| i < 7));
+    }
+
+    #[test]
+    fn pytorch_linear_keeps_the_identity_and_clamps_the_left_border() {
+        let identity = pytorch_linear(6, 6);
+        for o in 0..6 {
+            assert_eq!(identity.row(o).next(), Some((o, 1.0)));
+        }
+        // 8 → 6: output 0 reads source 0.1667 (between inputs 0 and 1); upsampling 2 → 4 clamps output 0
+        // to the first input.
+        let down = pytorch_linear(8, 6);
+        let first: Vec<_> = down.row(0).collect();
+        assert_eq!((first[0].0, first[1].0), (0, 1));
+        assert!((first[1].1 - 1.0 / 6.0).abs() < 1e-6);
+        let up = pytorch_linear(2, 4);
+        assert_eq!(up.row(0).collect::<Vec<_>>(), vec![(0, 1.0), (1, 0.0)]);
+        assert_eq!(up.row(3).collect::<Vec<_>>()[0].0, 1);
     }
 
     #[test]

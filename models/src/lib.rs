@@ -5,8 +5,13 @@
 //! - [`TinyVit`] (`tiny_vit.rs`): MobileSAM's TinyViT image encoder.
 //! - [`Checkpoint`] (`weights.rs`): `.pth` / `.safetensors` reading and strict, fully reported key matching.
 //! - [`load_depth_anything`], [`load_sam_encoder`] (`locate.rs`): finding a model in a weights directory.
+//! - [`Cotracker3`] (`cotracker3.rs`, with `cotracker_encoder.rs` and `cotracker_update.rs`): CoTracker3's
+//!   offline tracker (the model; the predictor, the online mode and the motion stage follow).
 //! - `layers.rs`, `resample.rs`: the PyTorch-exact building blocks they share.
 
+mod cotracker3;
+mod cotracker_encoder;
+mod cotracker_update;
 mod depth_anything;
 mod dinov2;
 mod dpt_head;
@@ -17,6 +22,9 @@ mod sam_vit;
 mod tiny_vit;
 mod weights;
 
+pub use cotracker3::{Cotracker3, Cotracker3Config, TrackTrace};
+pub use cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
+pub use cotracker_update::{UpdateFormer, UpdateFormerConfig};
 pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
 pub use dinov2::{DinoV2, DinoV2Config};
 pub use dpt_head::DptHeadConfig;
