@@ -261,6 +261,11 @@ impl Cotracker3 {
         ws.requested().to_vec()
     }
 
+    /// `(height, width)` the model runs at.
+    pub fn model_resolution(&self) -> [usize; 2] {
+        self.model_resolution
+    }
+
     /// The reference's `interpolate_time_embed`: the embedding at `frames` rows (linear,
     /// align_corners=False); the stored one when `frames` is the window.
     pub fn time_embedding(&self, frames: usize) -> Tensor<3> {

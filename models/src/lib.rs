@@ -11,6 +11,7 @@
 
 mod cotracker3;
 mod cotracker_encoder;
+mod cotracker_predictor;
 mod cotracker_update;
 mod depth_anything;
 mod dinov2;
@@ -24,6 +25,9 @@ mod weights;
 
 pub use cotracker3::{Cotracker3, Cotracker3Config, TrackTrace};
 pub use cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
+pub use cotracker_predictor::{
+    points_on_a_grid, Prediction, PREDICTOR_ITERS, SUPPORT_GRID, VISIBILITY_THRESHOLD,
+};
 pub use cotracker_update::{UpdateFormer, UpdateFormerConfig};
 pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
 pub use dinov2::{DinoV2, DinoV2Config};

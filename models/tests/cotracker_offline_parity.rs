@@ -3,7 +3,7 @@
 //! the interpolated time embedding, the correlation MLP's input and output and the update transformer's input
 //! and output of refinement iteration 0, and the final tracks, visibility and confidence, each within the
 //! manifest's tolerance. Sizes come from the manifest's config (and the encoder's widths from the weights).
-//! The predictor case (`predictor_*`) and `grid_points` belong to the predictor, which is not ported yet.
+//! The predictor case (`predictor_*`, `grid_points`) runs the offline predictor end to end.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
@@ -17,7 +17,7 @@ use serde_json::Value;
 
 const FIXTURE: &str = "cotracker3_offline_tiny";
 
-/// The tensors this test compares; the others are the predictor's (not ported yet) or inputs.
+/// The tensors the model test compares; `check_predictor` compares the predictor's.
 const COMPARED: [&str; 9] = [
     "fnet_frame0",
     "time_emb_used",
@@ -80,11 +80,7 @@ fn config(fixture: &Fixture, checkpoint: &Checkpoint) -> Cotracker3Config {
 }
 
 fn check_offline(device: &Device) {
-    let fixture = Manifest::load().fixture(FIXTURE);
-    let weights = fixture.json["files"]["weights"].as_str().unwrap();
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
-    let cfg = config(&fixture, &checkpoint);
-    let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    let (fixture, _, model) = offline_model(device);
     let io = fixture.tensors("io");
 
     let video = io.u8("video_u8");
@@ -199,5 +195,119 @@ fn cotracker_offline_parity_time_embedding_is_the_sincos_table() {
             assert!((f64::from(sin) - angle.sin()).abs() < 1e-6, "t {t} i {i}");
             assert!((f64::from(cos) - angle.cos()).abs() < 1e-6, "t {t} i {i}");
         }
+    }
+}
+
+/// The official offline and online configurations ask for exactly the keys and shapes of the official
+/// checkpoints (`checkpoint_keys/cotracker3_*.json`), and for as many parameters. A listing the manifest
+/// names must exist; one it does not name is not expected.
+#[test]
+fn cotracker_offline_and_online_key_trees_match_the_official_checkpoints() {
+    let manifest = Manifest::load();
+    let device = Device::flex();
+    let mut checked = 0;
+    for (model, cfg) in [
+        ("cotracker3_offline", Cotracker3Config::official_offline()),
+        ("cotracker3_online", Cotracker3Config::official_online()),
+    ] {
+        let Some(entry) = manifest.checkpoint_keys(model) else {
+            eprintln!(
+                "[deltavla tests] the manifest lists no checkpoint keys for {model}: not expected"
+            );
+            continue;
+        };
+        let file = entry["file"].as_str().unwrap();
+        let name = std::path::Path::new(file).file_name().unwrap();
+        let path = deltavla_kernels::testing::fixtures::checkpoint_keys_dir().join(name);
+        let text = std::fs::read_to_string(&path)
+            .unwrap_or_else(|e| panic!("{}: expected by the manifest ({e})", path.display()));
+        let json: Value = serde_json::from_str(&text).unwrap();
+        let theirs: std::collections::BTreeMap<String, Vec<usize>> = json["keys"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| {
+                let shape = v["shape"].as_array().unwrap();
+                (k.clone(), shape.iter().map(|d| as_usize(d, k)).collect())
+            })
+            .collect();
+        let ours: std::collections::BTreeMap<String, Vec<usize>> =
+            Cotracker3::expected_keys(&cfg, &device)
+                .into_iter()
+                .collect();
+        let only_ours: Vec<_> = ours.keys().filter(|k| !theirs.contains_key(*k)).collect();
+        let only_theirs: Vec<_> = theirs.keys().filter(|k| !ours.contains_key(*k)).collect();
+        let misshaped: Vec<_> = ours
+            .iter()
+            .filter(|(k, s)| theirs.get(*k).is_some_and(|t| t != *s))
+            .collect();
+        assert!(
+            only_ours.is_empty() && only_theirs.is_empty() && misshaped.is_empty(),
+            "{model}: only in the port {only_ours:?}; only in the checkpoint {only_theirs:?}; shapes differ {misshaped:?}"
+        );
+        assert_eq!(
+            ours.len(),
+            as_usize(&entry["num_state_dict_tensors"], "num_state_dict_tensors")
+        );
+        // The port's tensors that the listing marks as parameters (time_emb is a buffer).
+        let parameters: usize = ours
+            .iter()
+            .filter(|(k, _)| json["keys"][k.as_str()]["kind"] == "parameter")
+            .map(|(_, shape)| shape.iter().product::<usize>())
+            .sum();
+        assert_eq!(
+            parameters,
+            as_usize(&entry["num_parameters"], "num_parameters")
+        );
+        checked += 1;
+    }
+    eprintln!("[deltavla tests] CoTracker3 key trees checked: {checked}");
+}
+
+fn offline_model(device: &Device) -> (Fixture, Cotracker3Config, Cotracker3) {
+    let fixture = Manifest::load().fixture(FIXTURE);
+    let weights = fixture.json["files"]["weights"].as_str().unwrap();
+    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
+    let cfg = config(&fixture, &checkpoint);
+    let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    (fixture, cfg, model)
+}
+
+/// The predictor end to end: resize, query scaling, support grid, the model, query correction, rescaling
+/// and the 0.9 visibility threshold; and the grid helper against the reference's `get_points_on_a_grid`.
+fn check_predictor(device: &Device) {
+    let (fixture, cfg, model) = offline_model(device);
+    let io = fixture.tensors("io");
+    let grid = io.f32("grid_points");
+    let size = as_usize(&fixture.config()["run"]["grid_size"], "grid_size");
+    let [h, w] = cfg.model_resolution;
+    let ours: Vec<f32> = deltavla_models::points_on_a_grid(size, h, w).concat();
+    assert_close(
+        "grid_points",
+        &ours,
+        &grid.data,
+        fixture.tolerance("grid_points"),
+    );
+
+    let video = io.u8("predictor_video_u8");
+    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
+    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
+    let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
+    let queries = io.f32("predictor_queries");
+    let prediction = model.predict(video, &queries.data, shape[0]).unwrap();
+    for (name, ours) in [
+        ("predictor_tracks", &prediction.tracks),
+        ("predictor_model_vis_raw", &prediction.raw_visibility),
+    ] {
+        let expected = io.f32(name);
+        assert_close(name, ours, &expected.data, fixture.tolerance(name));
+    }
+    let expected = io.bool("predictor_visibility");
+    assert_eq!(prediction.visible, expected.data, "predictor_visibility");
+}
+
+deltavla_kernels::burn_device_tests! {
+    fn cotracker_offline_parity_predictor(device) {
+        check_predictor(&device)
     }
 }

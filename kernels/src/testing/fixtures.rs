@@ -21,6 +21,21 @@ pub fn fixtures_dir() -> PathBuf {
     }
 }
 
+/// The folder of official checkpoint key listings: `$CHECKPOINT_KEYS_DIR` if set, else
+/// `../shared/fixtures/checkpoint_keys` beside the repository. It is found on its own path, not through
+/// `$FIXTURES_DIR`, so another fixture set can be tested against the same listings.
+pub fn checkpoint_keys_dir() -> PathBuf {
+    let repo_root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let configured = std::env::var_os("CHECKPOINT_KEYS_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared/fixtures/checkpoint_keys"));
+    if configured.is_absolute() {
+        configured
+    } else {
+        repo_root.join(configured)
+    }
+}
+
 /// `manifest.json`, parsed.
 pub struct Manifest {
     dir: PathBuf,
@@ -40,6 +55,11 @@ impl Manifest {
         let root = serde_json::from_str(&text)
             .unwrap_or_else(|err| panic!("{}: not valid JSON: {err}", path.display()));
         Manifest { dir, root }
+    }
+
+    /// The manifest's `checkpoint_keys` entry for `model`, if this fixture set lists one.
+    pub fn checkpoint_keys(&self, model: &str) -> Option<&Value> {
+        self.root["checkpoint_keys"].get(model)
     }
 
     pub fn fixture(&self, name: &str) -> Fixture {
