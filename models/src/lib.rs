@@ -11,6 +11,7 @@
 
 mod cotracker3;
 mod cotracker_encoder;
+mod cotracker_locate;
 mod cotracker_predictor;
 mod cotracker_update;
 mod depth_anything;
@@ -25,6 +26,9 @@ mod weights;
 
 pub use cotracker3::{Cotracker3, Cotracker3Config, TrackTrace};
 pub use cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
+pub use cotracker_locate::{
+    load_cotracker3, LocatedTracker, COTRACKER_CONFIG_FILE, COTRACKER_LICENCE,
+};
 pub use cotracker_predictor::{
     points_on_a_grid, Prediction, PREDICTOR_ITERS, SUPPORT_GRID, VISIBILITY_THRESHOLD,
 };

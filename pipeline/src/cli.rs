@@ -8,6 +8,7 @@ use deltavla_core::ShardManifest;
 use deltavla_kernels::{DeviceOptions, DeviceSelector, GpuDevice};
 
 use crate::run::{EngineChoice, OnError};
+use crate::stages::motion::TrackerChoice;
 use crate::stages::semantics::Precision;
 
 #[derive(Debug, Parser)]
@@ -102,6 +103,9 @@ pub struct RunArgs {
     /// Target number of episodes per Parquet shard.
     #[arg(long, default_value_t = 20)]
     pub episodes_per_shard: usize,
+    /// Motion: the point tracker.
+    #[arg(long, value_enum, default_value_t = TrackerChoice::Auto)]
+    pub tracker: TrackerChoice,
     /// Motion: side of the square tracking resolution (pixels).
     #[arg(long, default_value_t = 224)]
     pub motion_resolution: usize,
@@ -194,6 +198,7 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
             threshold_px: args.motion_threshold,
             pool: args.motion_pool,
         },
+        tracker: args.tracker,
         semantics: crate::stages::semantics::SemanticsParams {
             pool: args.semantics_pool,
             precision: args.semantics_precision,

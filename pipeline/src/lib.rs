@@ -32,5 +32,6 @@ pub use sample::{write_embedded_sample, SampleSpec};
 pub use shards::{ShardInput, ShardLayout};
 pub use sources::{open as open_source, EpisodeRef, Source};
 pub use stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};
-pub use stages::motion::{MotionParams, MotionStage, PointTracker};
+pub use stages::cotracker::CotrackerTracker;
+pub use stages::motion::{MotionParams, MotionStage, PointTracker, TrackerChoice};
 pub use stages::semantics::{Precision, SemanticsParams, SemanticsStage, SAM_CONFIG_FILE};

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::stages::motion::MotionParams;
+use crate::stages::motion::{MotionParams, TrackerChoice};
 use crate::stages::semantics::SemanticsParams;
 
 /// What to do with an episode whose data is bad.
@@ -37,6 +37,7 @@ pub struct RunOptions {
     pub on_error: OnError,
     pub episodes_per_shard: usize,
     pub motion: MotionParams,
+    pub tracker: TrackerChoice,
     pub semantics: SemanticsParams,
     /// Draw progress bars on stderr (when it is a terminal).
     pub progress: bool,

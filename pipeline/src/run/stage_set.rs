@@ -17,6 +17,7 @@ pub(super) fn plan_stages(options: &RunOptions, gpu: Option<&GpuDevice>) -> Resu
     let set = StageSet::plan(&StageSetup {
         weights: options.weights.as_deref(),
         motion: &options.motion,
+        tracker: options.tracker,
         semantics: options.semantics,
         model_device: &model_device,
         model_device_name: &model_device_name,

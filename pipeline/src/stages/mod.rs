@@ -9,6 +9,7 @@ use std::path::Path;
 use crate::dag::Stage;
 use crate::error::{PipelineError, Result};
 
+pub mod cotracker;
 pub mod depth;
 pub mod model_label;
 pub mod motion;
@@ -21,6 +22,7 @@ pub struct StageSetup<'a> {
     /// `--weights DIR`, where the label models' checkpoints are looked for.
     pub weights: Option<&'a Path>,
     pub motion: &'a motion::MotionParams,
+    pub tracker: motion::TrackerChoice,
     pub semantics: semantics::SemanticsParams,
     /// The Burn device the label models run on, and its name as recorded in their parameters.
     pub model_device: &'a burn::tensor::Device,

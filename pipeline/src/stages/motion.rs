@@ -20,7 +20,9 @@ use crate::dag::{
 };
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
+use crate::stages::cotracker::CotrackerTracker;
 use crate::stages::{Planned, StageSetup};
+use deltavla_models::COTRACKER_CONFIG_FILE;
 
 /// Something that tracks query points between frame pairs: the weight-free Lucas–Kanade tracker now,
 /// CoTracker3 once it is ported. The tracker reports its own provenance; the motion stage records it.
@@ -33,6 +35,10 @@ pub trait PointTracker: Sync {
     /// SHA-256 of the tracker's weights, if it has any (part of the cache key).
     fn weights_sha256(&self) -> Option<String> {
         None
+    }
+    /// Whether the tracker's weights are random test values (its columns are then not labels).
+    fn random_test_weights(&self) -> bool {
+        false
     }
     /// Displacements `[pairs × queries]` and visibility for RGB planes (0..255) at the tracking resolution.
     fn track(
@@ -157,12 +163,87 @@ pub struct MotionStage<T: PointTracker> {
     pub tracker: T,
 }
 
-/// The registry's entry: motion always runs, with the weight-free tracker.
+/// Which point tracker labels motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TrackerChoice {
+    /// CoTracker3 when its weights are in --weights, else Lucas–Kanade.
+    Auto,
+    /// CoTracker3 (the paper's labels); its weights must be in --weights.
+    Cotracker3,
+    /// The weight-free pyramidal Lucas–Kanade tracker.
+    Lk,
+}
+
+impl<T: PointTracker + ?Sized> PointTracker for Box<T> {
+    fn name(&self) -> String {
+        (**self).name()
+    }
+    fn params(&self) -> serde_json::Value {
+        (**self).params()
+    }
+    fn licence(&self) -> String {
+        (**self).licence()
+    }
+    fn weights_sha256(&self) -> Option<String> {
+        (**self).weights_sha256()
+    }
+    fn random_test_weights(&self) -> bool {
+        (**self).random_test_weights()
+    }
+    fn track(
+        &self,
+        engine: Engine<'_>,
+        frames: &deltavla_kernels::PlanarBatch,
+        pairs: &[(u32, u32)],
+        queries: &[[f32; 2]],
+    ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
+        (**self).track(engine, frames, pairs, queries)
+    }
+}
+
+/// The registry's entry: motion always runs, with CoTracker3 or the weight-free tracker (`--tracker`).
 pub(crate) fn plan(setup: &StageSetup<'_>) -> Result<Planned> {
+    let cotracker = match (setup.tracker, setup.weights) {
+        (TrackerChoice::Lk, _) => None,
+        (_, Some(dir)) => CotrackerTracker::from_weights_dir(
+            dir,
+            setup.model_device.clone(),
+            setup.model_device_name,
+        )?,
+        (_, None) => None,
+    };
+    let tracker: Box<dyn PointTracker> = match (setup.tracker, cotracker) {
+        (_, Some(cotracker)) => Box::new(cotracker),
+        (TrackerChoice::Cotracker3, None) => {
+            return Err(PipelineError::Other(format!(
+                "--tracker cotracker3 needs CoTracker3 weights in --weights ({}: scaled_offline.pth, \
+                 baseline_offline.pth, their .safetensors, or {COTRACKER_CONFIG_FILE})",
+                setup
+                    .weights
+                    .map(|d| d.display().to_string())
+                    .unwrap_or_else(|| "no --weights given".into())
+            )))
+        }
+        (choice, None) => {
+            if choice == TrackerChoice::Auto && setup.weights.is_some() {
+                tracing::info!("motion: no CoTracker3 weights in --weights; using the Lucas-Kanade tracker");
+            }
+            Box::new(LucasKanade::default())
+        }
+    };
     Ok(Planned::Runs(Box::new(MotionStage {
         params: setup.motion.clone(),
-        tracker: LucasKanade::default(),
+        tracker,
     })))
+}
+
+/// A motion column's meaning, marked when the tracker's weights are random test values.
+fn meaning(random: bool, label: &'static str, marked: &'static str) -> &'static str {
+    if random {
+        marked
+    } else {
+        label
+    }
 }
 
 impl<T: PointTracker> Stage for MotionStage<T> {
@@ -204,24 +285,37 @@ impl<T: PointTracker> Stage for MotionStage<T> {
 
     fn columns_for(&self, _episode: &Episode) -> Vec<ColumnSpec> {
         let (side, cells) = (self.params.grid_side(), self.params.cells_side());
+        let random = self.tracker.random_test_weights();
         vec![
             ColumnSpec {
                 name: MOTION_DISPLACEMENT,
                 element: Element::F32,
                 shape: vec![side * side, 2],
-                meaning: "(dx, dy) of each grid query point from frame t to its target frame, pixels of the tracking resolution",
+                meaning: meaning(
+                    random,
+                    "(dx, dy) of each grid query point from frame t to its target frame, pixels of the tracking resolution",
+                    "RANDOM TEST WEIGHTS, NOT A LABEL: (dx, dy) from a tracker with random weights",
+                ),
             },
             ColumnSpec {
                 name: MOTION_VISIBLE,
                 element: Element::U8,
                 shape: vec![side * side],
-                meaning: "1 where the tracker followed the point reliably",
+                meaning: meaning(
+                    random,
+                    "1 where the tracker followed the point reliably",
+                    "RANDOM TEST WEIGHTS, NOT A LABEL: visibility from a tracker with random weights",
+                ),
             },
             ColumnSpec {
                 name: MOTION_MASK,
                 element: Element::U8,
                 shape: vec![cells, cells],
-                meaning: "1 where the pooled displacement magnitude exceeds threshold_px",
+                meaning: meaning(
+                    random,
+                    "1 where the pooled displacement magnitude exceeds threshold_px",
+                    "RANDOM TEST WEIGHTS, NOT A LABEL: motion mask from a tracker with random weights",
+                ),
             },
             ColumnSpec {
                 name: MOTION_TARGET_FRAME,

@@ -99,6 +99,7 @@ mod tests {
             on_error: OnError::Fail,
             episodes_per_shard: 20,
             motion,
+            tracker: crate::stages::motion::TrackerChoice::Auto,
             semantics: Default::default(),
             progress: false,
         }

@@ -1,0 +1,141 @@
+//! CoTracker3 as the motion stage's point tracker, with DreamVLA's recipe (which the paper's labels come
+//! from): each (t, t′) pair is a two-frame clip of the tracking-resolution frames, the grid points are queried
+//! at the clip's first frame, and the offline predictor runs on it (model resolution, 6 × 6 support grid,
+//! 6 iterations, visibility > 0.9). The displacement is the track at t′ minus the query point.
+//!
+//! Weights come from `--weights DIR` (`scaled_offline.pth`, `baseline_offline.pth`, or a reduced model in
+//! `cotracker3.json`); CoTracker3's code and weights are CC-BY-NC 4.0, and the motion columns say so.
+
+use std::sync::Mutex;
+
+use burn::prelude::*;
+use deltavla_core::WeightsOrigin;
+use deltavla_kernels::{Engine, PlanarBatch};
+use deltavla_models::{
+    load_cotracker3, Cotracker3, PREDICTOR_ITERS, SUPPORT_GRID, VISIBILITY_THRESHOLD,
+};
+use serde_json::json;
+
+use crate::error::{PipelineError, Result};
+use crate::stages::motion::PointTracker;
+
+/// Clips per forward pass. Fixed, so the output does not depend on how work is split.
+const CLIPS_PER_BATCH: usize = 8;
+
+pub struct CotrackerTracker {
+    model: Mutex<Cotracker3>,
+    device: Device,
+    origin: WeightsOrigin,
+    /// The Burn device the model runs on, as recorded in the tracker's parameters.
+    device_name: String,
+}
+
+impl CotrackerTracker {
+    /// Finds and loads CoTracker3 in `dir`; `Ok(None)` when the directory holds no CoTracker3 weights.
+    pub fn from_weights_dir(
+        dir: &std::path::Path,
+        device: Device,
+        device_name: &str,
+    ) -> Result<Option<CotrackerTracker>> {
+        let located = load_cotracker3(dir, &device)
+            .map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
+        Ok(located.map(|l| CotrackerTracker {
+            origin: WeightsOrigin {
+                model: "CoTracker3 offline".into(),
+                file: l.file_name,
+                sha256: l.sha256,
+                licence: l.licence,
+                random_test_weights: l.random_test_weights,
+            },
+            model: Mutex::new(l.model),
+            device,
+            device_name: device_name.to_string(),
+        }))
+    }
+
+    pub fn random_test_weights(&self) -> bool {
+        self.origin.random_test_weights
+    }
+}
+
+impl PointTracker for CotrackerTracker {
+    fn name(&self) -> String {
+        self.origin.producer()
+    }
+
+    fn params(&self) -> serde_json::Value {
+        let resolution = self
+            .model
+            .lock()
+            .map(|m| m.model_resolution().to_vec())
+            .unwrap_or_default();
+        json!({
+            "clips": "two frames (t, target), queried at the first",
+            "model_resolution": resolution,
+            "support_grid": SUPPORT_GRID,
+            "iterations": PREDICTOR_ITERS,
+            "visibility_threshold": VISIBILITY_THRESHOLD,
+            "model_device": self.device_name,
+            "random_test_weights": self.origin.random_test_weights,
+        })
+    }
+
+    fn licence(&self) -> String {
+        self.origin.licence.clone()
+    }
+
+    fn weights_sha256(&self) -> Option<String> {
+        Some(self.origin.sha256.clone())
+    }
+
+    fn random_test_weights(&self) -> bool {
+        self.origin.random_test_weights
+    }
+
+    fn track(
+        &self,
+        _engine: Engine<'_>,
+        frames: &PlanarBatch,
+        pairs: &[(u32, u32)],
+        queries: &[[f32; 2]],
+    ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
+        let model = self
+            .model
+            .lock()
+            .map_err(|_| PipelineError::Other("CoTracker3 model lock poisoned".into()))?;
+        let (c, h, w) = (frames.channels, frames.height, frames.width);
+        let frame_len = c * h * w;
+        let mut displacement = Vec::with_capacity(pairs.len() * queries.len());
+        let mut visible = Vec::with_capacity(pairs.len() * queries.len());
+        for chunk in pairs.chunks(CLIPS_PER_BATCH) {
+            let mut clips = Vec::with_capacity(chunk.len() * 2 * frame_len);
+            for &(t, target) in chunk {
+                clips.extend_from_slice(frames.frame(t as usize));
+                clips.extend_from_slice(frames.frame(target as usize));
+            }
+            let video = Tensor::<5>::from_data(
+                TensorData::new(clips, [chunk.len(), 2, c, h, w]),
+                &self.device,
+            );
+            let query_values: Vec<f32> = (0..chunk.len())
+                .flat_map(|_| queries.iter().flat_map(|q| [0.0, q[0], q[1]]))
+                .collect();
+            let prediction = model
+                .predict(video, &query_values, chunk.len())
+                .map_err(|e| PipelineError::Other(format!("CoTracker3 output readback: {e:?}")))?;
+            let n = queries.len();
+            for clip in 0..chunk.len() {
+                for (i, q) in queries.iter().enumerate() {
+                    // Frame 1 of the clip is the target frame.
+                    let at = (clip * 2 + 1) * n + i;
+                    displacement.push([
+                        prediction.tracks[2 * at] - q[0],
+                        prediction.tracks[2 * at + 1] - q[1],
+                    ]);
+                    visible.push(prediction.visible[at]);
+                }
+            }
+        }
+        Ok((displacement, visible))
+    }
+}
