@@ -92,8 +92,8 @@ fn file_name(path: &Path) -> String {
 /// The checkpoint's tensors, with a `model.` wrapper removed when every key has it.
 fn open_unwrapped(path: &Path) -> Result<Checkpoint, WeightError> {
     let checkpoint = Checkpoint::open(path)?;
-    let wrapped =
-        !checkpoint.tensors.is_empty() && checkpoint.tensors.keys().all(|k| k.starts_with("model."));
+    let wrapped = !checkpoint.tensors.is_empty()
+        && checkpoint.tensors.keys().all(|k| k.starts_with("model."));
     Ok(if wrapped {
         checkpoint.strip_prefix("model.")
     } else {

@@ -25,13 +25,14 @@ pub use card::{CARD_JSON, CARD_MARKDOWN};
 pub use dag::{
     ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
 };
+pub use deltavla_models::COTRACKER_CONFIG_FILE;
 pub use episode::{CameraFrames, Episode, MAIN_CAMERA, WRIST_CAMERA};
 pub use error::{PipelineError, Result};
 pub use run::{run, EngineChoice, OnError, RunOptions, RunReport};
 pub use sample::{write_embedded_sample, SampleSpec};
 pub use shards::{ShardInput, ShardLayout};
 pub use sources::{open as open_source, EpisodeRef, Source};
-pub use stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};
 pub use stages::cotracker::CotrackerTracker;
+pub use stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};
 pub use stages::motion::{MotionParams, MotionStage, PointTracker, TrackerChoice};
 pub use stages::semantics::{Precision, SemanticsParams, SemanticsStage, SAM_CONFIG_FILE};

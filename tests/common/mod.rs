@@ -185,3 +185,41 @@ pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
     )
     .expect("write description");
 }
+
+/// Adds the fixtures' reduced CoTracker3 (`cotracker3_offline_tiny`, random test weights) and its
+/// `cotracker3.json` description to `dir`; returns the weights' SHA-256.
+pub fn add_tiny_cotracker_weights(dir: &Path) -> String {
+    let fixture = Manifest::load().fixture("cotracker3_offline_tiny");
+    let weights = fixture.json["files"]["weights"].as_str().expect("weights");
+    let bytes = std::fs::read(fixture.dir.join(weights)).expect("read weights");
+    std::fs::write(dir.join(weights), &bytes).expect("copy weights");
+    let config = fixture.config().as_object().expect("config");
+    let find = |prefix: &str| {
+        config
+            .iter()
+            .find(|(k, _)| k.starts_with(prefix))
+            .map(|(_, v)| v.clone())
+            .expect("config section")
+    };
+    let base = find("CoTrackerThreeBase");
+    let former = find("updateformer");
+    let description = json!({
+        "weights": weights,
+        "stride": base["stride"],
+        "corr_radius": base["corr_radius"],
+        "corr_levels": base["corr_levels"],
+        "model_resolution": base["model_resolution"],
+        "hidden_size": former["hidden_size"],
+        "num_heads": former["num_heads"],
+        "time_depth": former["time_depth"],
+        "space_depth": former["space_depth"],
+        "mlp_ratio": former["mlp_ratio"],
+        "random_test_weights": true,
+    });
+    std::fs::write(
+        dir.join(deltavla_pipeline::COTRACKER_CONFIG_FILE),
+        description.to_string(),
+    )
+    .expect("write description");
+    deltavla_core::hashing::sha256_hex(&bytes)
+}

@@ -1,0 +1,124 @@
+//! `prep run` with CoTracker3 as the motion tracker, on the embedded sample with the fixtures' reduced
+//! CoTracker3 (random test weights): the motion columns name CoTracker3, its weights' SHA-256 and the
+//! random-test-weights marking in the shard metadata and the card; outputs do not depend on --jobs; a rerun
+//! is a no-op; `--tracker lk` keeps the weight-free tracker; `--tracker cotracker3` without weights is an
+//! error that says what is missing.
+
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
+mod common;
+
+use std::path::Path;
+
+use serde_json::Value;
+
+fn prep_run(weights: Option<&Path>, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "run",
+        "--dataset",
+        "libero",
+        "--engine",
+        "cpu",
+        "--quiet",
+        // 14 × 14 query points instead of 28 × 28 keep the CPU run short; the recipe is otherwise the same.
+        "--motion-grid-step",
+        "16",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    if let Some(weights) = weights {
+        args.extend(["--weights", weights.to_str().unwrap()]);
+    }
+    args.extend_from_slice(extra);
+    common::run_prep(&args)
+}
+
+fn read_card(out: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(out.join("data-card.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
+    let root = common::fresh_dir("cotracker-motion");
+    let weights = root.join("weights");
+    std::fs::create_dir_all(&weights).unwrap();
+    let sha256 = common::add_tiny_cotracker_weights(&weights);
+
+    let (a, b) = (root.join("a"), root.join("b"));
+    let first = prep_run(Some(&weights), &a, &["--jobs", "1"]);
+    assert!(first.status.success(), "{}", common::text(&first.stderr));
+    let stderr = common::text(&first.stderr);
+    assert!(
+        stderr.contains("RANDOM TEST WEIGHTS"),
+        "no warning:\n{stderr}"
+    );
+    let second = prep_run(Some(&weights), &b, &["--jobs", "3"]);
+    assert!(second.status.success(), "{}", common::text(&second.stderr));
+    assert_eq!(
+        common::outputs(&a),
+        common::outputs(&b),
+        "outputs depend on --jobs"
+    );
+    let again = prep_run(Some(&weights), &a, &["--jobs", "2"]);
+    assert!(common::text(&again.stdout).contains("up to date"));
+
+    let card = read_card(&a);
+    let motion = card["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "motion")
+        .unwrap()
+        .clone();
+    assert!(
+        motion["params"]["tracker"]
+            .as_str()
+            .unwrap()
+            .contains("CoTracker3"),
+        "{motion}"
+    );
+    assert_eq!(
+        motion["params"]["tracker_params"]["random_test_weights"],
+        true
+    );
+    for column in ["motion.mask", "motion.displacement", "motion.visible"] {
+        let provenance = &card["columns"][column]["provenance"];
+        assert_eq!(provenance["weights_sha256"], sha256.as_str(), "{column}");
+        assert_eq!(
+            provenance["licence"], "random test weights, not a label",
+            "{column}"
+        );
+        assert!(
+            card["columns"][column]["meaning"]
+                .as_str()
+                .unwrap()
+                .starts_with("RANDOM TEST WEIGHTS"),
+            "{column}"
+        );
+    }
+    assert!(card["statistics"]["motion.mask_vs_true_motion"]["iou"].is_number());
+
+    // The weight-free tracker on request, with the same weights directory.
+    let lk = root.join("lk");
+    let output = prep_run(Some(&weights), &lk, &["--tracker", "lk"]);
+    assert!(output.status.success(), "{}", common::text(&output.stderr));
+    let lk_card = read_card(&lk);
+    let provenance = &lk_card["columns"]["motion.mask"]["provenance"];
+    assert!(provenance["producer"]
+        .as_str()
+        .unwrap()
+        .contains("Lucas-Kanade"));
+    assert_eq!(provenance["weights_sha256"], Value::Null);
+
+    // CoTracker3 asked for without its weights: an error naming what is missing, nothing written.
+    let none = root.join("none");
+    let output = prep_run(None, &none, &["--tracker", "cotracker3"]);
+    assert!(!output.status.success());
+    let stderr = common::text(&output.stderr);
+    assert!(
+        stderr.contains("--tracker cotracker3 needs CoTracker3 weights"),
+        "{stderr}"
+    );
+    assert!(!none.join("shards.json").exists());
+    let _ = std::fs::remove_dir_all(&root);
+}
