@@ -216,6 +216,62 @@ fn motion_encoding(x: Tensor<4>) -> Tensor<4> {
     Tensor::cat(vec![x, scaled.sin(), shifted.sin()], 3)
 }
 
+/// What every mode computes once per clip.
+struct Prepared {
+    features: Tensor<4>,
+    pyramid: Vec<Tensor<4>>,
+    /// `[B, N]`: each query's frame.
+    frame_of: Tensor<2, Int>,
+    /// `[B, N, 2]`: the query points in feature pixels.
+    start: Tensor<3>,
+    /// Per level, `[B·N, C, (2r+1)²]`.
+    support: Vec<Tensor<3>>,
+}
+
+/// Iteration 0's intermediates.
+struct FirstIteration {
+    corr_in: Vec<Tensor<4>>,
+    corr_out: Vec<Tensor<4>>,
+    update_in: Tensor<4>,
+    update_out: Tensor<4>,
+}
+
+/// One window's refined estimates: coords in feature pixels, logits.
+struct Refined {
+    coords: Tensor<4>,
+    visibility: Tensor<3>,
+    confidence: Tensor<3>,
+    time_embedding: Tensor<3>,
+    first: Option<FirstIteration>,
+}
+
+impl TrackTrace {
+    fn new(
+        features: Tensor<4>,
+        refined: Refined,
+        stride: usize,
+        [b, n, t]: [usize; 3],
+    ) -> TrackTrace {
+        let device = features.device();
+        let empty = || Tensor::<4>::zeros([b, n, t, 0], &device);
+        let (corr_in, corr_out, update_in, update_out) = match refined.first {
+            Some(f) => (f.corr_in, f.corr_out, f.update_in, f.update_out),
+            None => (Vec::new(), Vec::new(), empty(), empty()),
+        };
+        TrackTrace {
+            features,
+            time_embedding: refined.time_embedding,
+            corr_in,
+            corr_out,
+            update_in,
+            update_out,
+            coords: refined.coords.mul_scalar(stride as f32),
+            visibility: sigmoid(refined.visibility),
+            confidence: sigmoid(refined.confidence),
+        }
+    }
+}
+
 impl Cotracker3 {
     /// Builds the model from a checkpoint's tensors (the state dict's own keys, no prefix).
     pub fn load(ws: &mut WeightSource, cfg: &Cotracker3Config) -> Cotracker3 {
@@ -299,8 +355,9 @@ impl Cotracker3 {
             .collect()
     }
 
-    /// Tracks `queries` through `video` with `iters` refinement iterations, keeping the intermediates.
-    pub fn trace(&self, video: Tensor<5>, queries: Tensor<3>, iters: usize) -> TrackTrace {
+    /// Features of every frame (raw and as the normalised pyramid), each query's frame as an index into
+    /// the `B·frames` feature maps, its start point in feature pixels and its support patches.
+    fn prepare(&self, video: Tensor<5>, queries: Tensor<3>) -> Prepared {
         let [b, t, c, h, w] = video.dims();
         let n = queries.dims()[1];
         let device = video.device();
@@ -309,8 +366,6 @@ impl Cotracker3 {
             "video frames {h}×{w} are not multiples of the stride {}",
             self.stride
         );
-        let r2 = (2 * self.radius + 1).pow(2);
-
         let features = self.fnet.forward(
             video
                 .reshape([b * t, c, h, w])
@@ -323,22 +378,49 @@ impl Cotracker3 {
             let coarser = average_pool2(pyramid[pyramid.len() - 1].clone());
             pyramid.push(coarser);
         }
-
-        // Each query's frame (truncated, as `.long()`) as an index into the B·T frames.
+        // Each query's frame (truncated, as `.long()`), and as an index into the B·T frames.
         let frame_of: Tensor<2, Int> = queries.clone().slice_dim(2, 0..1).reshape([b, n]).int();
         let batch_base = Tensor::<1, Int>::arange(0..b as i64, &device)
             .mul_scalar(t as i64)
             .reshape([b, 1]);
-        let frames_of_queries = (frame_of + batch_base).reshape([b * n]);
+        let frames_of_queries = (frame_of.clone() + batch_base).reshape([b * n]);
         let start = queries.slice_dim(2, 1..3).div_scalar(self.stride as f32);
-        let support = self.query_patches(
-            &pyramid,
-            frames_of_queries,
-            start.clone().reshape([b * n, 1, 2]),
-        );
-        // [B·N, C, (2r+1)²] per level, for the correlation matmul.
-        let support: Vec<Tensor<3>> = support.into_iter().map(|s| s.swap_dims(1, 2)).collect();
+        let support = self
+            .query_patches(
+                &pyramid,
+                frames_of_queries,
+                start.clone().reshape([b * n, 1, 2]),
+            )
+            .into_iter()
+            .map(|s| s.swap_dims(1, 2))
+            .collect();
+        Prepared {
+            features,
+            pyramid,
+            frame_of,
+            start,
+            support,
+        }
+    }
 
+    /// The refinement loop over one window of `s` frames: `pyramid` holds the window's `B·s` feature maps
+    /// per level, `support` the queries' patches `[B·N, C, (2r+1)²]`; `coords` (feature pixels),
+    /// `visibility` and `confidence` (logits) are the starting estimates. Returns the refined ones and, when
+    /// `keep` is set, the intermediates of iteration 0.
+    #[allow(clippy::too_many_arguments)]
+    fn refine(
+        &self,
+        pyramid: &[Tensor<4>],
+        support: &[Tensor<3>],
+        mut coords: Tensor<4>,
+        mut visibility: Tensor<3>,
+        mut confidence: Tensor<3>,
+        iters: usize,
+        keep: bool,
+    ) -> Refined {
+        let [b, t, n, _] = coords.dims();
+        let device = coords.device();
+        let r2 = (2 * self.radius + 1).pow(2);
         let time_embedding = self.time_embedding(t);
         let [model_h, model_w] = self.model_resolution;
         let motion_scale = Tensor::<1>::from_data(
@@ -352,13 +434,9 @@ impl Cotracker3 {
             &device,
         )
         .reshape([1, 1, 1, 2]);
-
-        let mut coords: Tensor<4> = start.reshape([b, 1, n, 2]).expand([b, t, n, 2]);
-        let mut visibility = Tensor::<3>::zeros([b, t, n], &device);
-        let mut confidence = Tensor::<3>::zeros([b, t, n], &device);
-        let (mut corr_in0, mut corr_out0) = (Vec::new(), Vec::new());
-        let (mut update_in0, mut update_out0) = (None, None);
+        let mut first = None;
         for iteration in 0..iters {
+            let (mut corr_in, mut corr_out) = (Vec::new(), Vec::new());
             let mut embeddings = Vec::with_capacity(self.levels);
             for (level, maps) in pyramid.iter().enumerate() {
                 let centres = coords
@@ -379,9 +457,9 @@ impl Cotracker3 {
                 let embedded = self
                     .corr_fc2
                     .forward(gelu(self.corr_fc1.forward(volume.clone())));
-                if iteration == 0 {
-                    corr_in0.push(volume);
-                    corr_out0.push(embedded.clone());
+                if keep && iteration == 0 {
+                    corr_in.push(volume);
+                    corr_out.push(embedded.clone());
                 }
                 embeddings.push(embedded);
             }
@@ -414,26 +492,191 @@ impl Cotracker3 {
                     .clone()
                     .reshape([1, 1, t, time_embedding.dims()[2]]);
             let delta = self.updateformer.forward(input.clone());
-            if iteration == 0 {
-                update_in0 = Some(input);
-                update_out0 = Some(delta.clone());
+            if keep && iteration == 0 {
+                first = Some(FirstIteration {
+                    corr_in,
+                    corr_out,
+                    update_in: input,
+                    update_out: delta.clone(),
+                });
             }
             let delta = delta.swap_dims(1, 2);
             coords = coords + delta.clone().slice_dim(3, 0..2);
             visibility = visibility + delta.clone().slice_dim(3, 2..3).reshape([b, t, n]);
             confidence = confidence + delta.slice_dim(3, 3..4).reshape([b, t, n]);
         }
-        let empty = || Tensor::<4>::zeros([b, n, t, 0], &device);
-        TrackTrace {
-            features,
+        Refined {
+            coords,
+            visibility,
+            confidence,
             time_embedding,
-            corr_in: corr_in0,
-            corr_out: corr_out0,
-            update_in: update_in0.unwrap_or_else(empty),
-            update_out: update_out0.unwrap_or_else(empty),
-            coords: coords.mul_scalar(self.stride as f32),
-            visibility: sigmoid(visibility),
-            confidence: sigmoid(confidence),
+            first,
+        }
+    }
+
+    /// Tracks `queries` through `video` in one window (the offline model) with `iters` refinement
+    /// iterations, keeping the intermediates.
+    pub fn trace(&self, video: Tensor<5>, queries: Tensor<3>, iters: usize) -> TrackTrace {
+        let [b, t, ..] = video.dims();
+        let n = queries.dims()[1];
+        let device = video.device();
+        let prepared = self.prepare(video, queries);
+        let coords = prepared
+            .start
+            .clone()
+            .reshape([b, 1, n, 2])
+            .expand([b, t, n, 2]);
+        let zeros = Tensor::<3>::zeros([b, t, n], &device);
+        let refined = self.refine(
+            &prepared.pyramid,
+            &prepared.support,
+            coords,
+            zeros.clone(),
+            zeros,
+            iters,
+            true,
+        );
+        TrackTrace::new(prepared.features, refined, self.stride, [b, n, t])
+    }
+
+    /// The online model's sliding windows over a whole clip (the reference's `forward(…, is_online=False)`
+    /// of `CoTrackerThreeOnline`): the clip is padded with its last frame to a multiple of the window,
+    /// windows of `window_len` frames advance by half a window, each starts from the previous window's
+    /// estimates for the queries already seen, and a query's support patch takes part only once its frame
+    /// has been reached. The intermediates are those of the first window.
+    pub fn trace_windows(&self, video: Tensor<5>, queries: Tensor<3>, iters: usize) -> TrackTrace {
+        let [b, t, c, h, w] = video.dims();
+        let n = queries.dims()[1];
+        let device = video.device();
+        let window = self.time_emb.val().dims()[1];
+        let step = (window / 2).max(1);
+        let pad = (window - t % window) % window;
+        let video = if pad > 0 {
+            let last = video
+                .clone()
+                .slice_dim(1, t - 1..t)
+                .expand([b, pad, c, h, w]);
+            Tensor::cat(vec![video, last], 1)
+        } else {
+            video
+        };
+        let padded = t + pad;
+        let prepared = self.prepare(video, queries);
+        // Python's floor division: a clip shorter than half a window gets no window.
+        let windows = (t as i64 - window as i64 + step as i64 - 1).div_euclid(step as i64) + 1;
+        let mut coords_out = Tensor::<4>::zeros([b, t, n, 2], &device);
+        let mut vis_out = Tensor::<3>::zeros([b, t, n], &device);
+        let mut conf_out = Tensor::<3>::zeros([b, t, n], &device);
+        let mut coords = prepared
+            .start
+            .clone()
+            .reshape([b, 1, n, 2])
+            .expand([b, window, n, 2]);
+        let mut visibility = Tensor::<3>::zeros([b, window, n], &device);
+        let mut confidence = Tensor::<3>::zeros([b, window, n], &device);
+        let mut first: Option<Refined> = None;
+        for index in 0..windows.max(0) as usize {
+            let start = index * step;
+            if start > 0 {
+                let overlap = window - step;
+                let seen = prepared
+                    .frame_of
+                    .clone()
+                    .lower_elem((start + overlap) as i64)
+                    .reshape([b, 1, n]);
+                let carried = |values: Tensor<3>| -> Tensor<3> {
+                    let kept = values.slice_dim(1, start..start + overlap);
+                    let last = kept
+                        .clone()
+                        .slice_dim(1, overlap - 1..overlap)
+                        .expand([b, step, n]);
+                    Tensor::cat(vec![kept, last], 1)
+                };
+                let previous = coords_out.clone().div_scalar(self.stride as f32);
+                let kept = previous.slice_dim(1, start..start + overlap);
+                let last = kept
+                    .clone()
+                    .slice_dim(1, overlap - 1..overlap)
+                    .expand([b, step, n, 2]);
+                let carried_coords = Tensor::cat(vec![kept, last], 1);
+                coords = coords.mask_where(
+                    seen.clone().reshape([b, 1, n, 1]).expand([b, window, n, 2]),
+                    carried_coords,
+                );
+                let seen3 = seen.expand([b, window, n]);
+                visibility = visibility.mask_where(seen3.clone(), carried(vis_out.clone()));
+                confidence = confidence.mask_where(seen3, carried(conf_out.clone()));
+            }
+            // The window's frames of every batch element, and the patches of the queries it has reached.
+            let rows: Vec<i64> = (0..b)
+                .flat_map(|bi| (start..start + window).map(move |f| (bi * padded + f) as i64))
+                .collect();
+            let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [b * window]), &device);
+            let pyramid: Vec<Tensor<4>> = prepared
+                .pyramid
+                .iter()
+                .map(|level| level.clone().select(0, rows.clone()))
+                .collect();
+            let reached = prepared
+                .frame_of
+                .clone()
+                .lower_elem((start + window) as i64)
+                .float()
+                .reshape([b * n, 1, 1]);
+            let support: Vec<Tensor<3>> = prepared
+                .support
+                .iter()
+                .map(|s| s.clone() * reached.clone())
+                .collect();
+            let refined = self.refine(
+                &pyramid,
+                &support,
+                coords.clone(),
+                visibility.clone(),
+                confidence.clone(),
+                iters,
+                index == 0,
+            );
+            let kept = (t - start).min(window);
+            coords_out = coords_out.slice_assign(
+                [0..b, start..start + kept, 0..n, 0..2],
+                refined
+                    .coords
+                    .clone()
+                    .slice_dim(1, 0..kept)
+                    .mul_scalar(self.stride as f32),
+            );
+            vis_out = vis_out.slice_assign(
+                [0..b, start..start + kept, 0..n],
+                refined.visibility.clone().slice_dim(1, 0..kept),
+            );
+            conf_out = conf_out.slice_assign(
+                [0..b, start..start + kept, 0..n],
+                refined.confidence.clone().slice_dim(1, 0..kept),
+            );
+            if index == 0 {
+                first = Some(refined);
+            }
+        }
+        let first_iteration = first.as_mut().and_then(|f| f.first.take());
+        let time_embedding = first
+            .map(|f| f.time_embedding)
+            .unwrap_or_else(|| self.time_embedding(window));
+        let empty = || Tensor::<4>::zeros([b, n, window, 0], &device);
+        let (corr_in, corr_out, update_in, update_out) = match first_iteration {
+            Some(f) => (f.corr_in, f.corr_out, f.update_in, f.update_out),
+            None => (Vec::new(), Vec::new(), empty(), empty()),
+        };
+        TrackTrace {
+            features: prepared.features,
+            time_embedding,
+            corr_in,
+            corr_out,
+            update_in,
+            update_out,
+            coords: coords_out,
+            visibility: sigmoid(vis_out),
+            confidence: sigmoid(conf_out),
         }
     }
 

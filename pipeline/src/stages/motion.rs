@@ -214,14 +214,16 @@ pub(crate) fn plan(setup: &StageSetup<'_>) -> Result<Planned> {
     };
     let tracker: Box<dyn PointTracker> = match (setup.tracker, cotracker) {
         (_, Some(cotracker)) => Box::new(cotracker),
-        (TrackerChoice::Cotracker3, None) => return Err(PipelineError::Other(format!(
+        (TrackerChoice::Cotracker3, None) => {
+            return Err(PipelineError::Other(format!(
             "--tracker cotracker3 needs CoTracker3 weights in --weights ({}: scaled_offline.pth, \
                  baseline_offline.pth, their .safetensors, or {COTRACKER_CONFIG_FILE})",
             setup
                 .weights
                 .map(|d| d.display().to_string())
                 .unwrap_or_else(|| "no --weights given".into())
-        ))),
+        )))
+        }
         (choice, None) => {
             if choice == TrackerChoice::Auto && setup.weights.is_some() {
                 tracing::info!(

@@ -1,0 +1,167 @@
+//! CoTracker3 offline at the official size on DreamVLA's motion-label workload: a batch of two-frame 224²
+//! clips, 784 grid queries at the first frame, through the predictor (384×512, 6 × 6 support grid,
+//! 6 iterations). Frames/s (one labelled frame per clip) on Burn's CPU backend, on the wgpu device with
+//! `-- --wgpu`, and — when PyTorch and the reference `cotracker` package are importable — the reference
+//! on the same input, single-threaded like the CPU backend, as a ratio.
+//!
+//! Weights are seeded random values under the official keys (speed does not depend on them).
+//!
+//!     cargo bench --workspace --bench cotracker        (add `-- --clips N`, default 2; `-- --wgpu`)
+
+#![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
+
+use std::collections::BTreeMap;
+use std::process::Command;
+use std::time::Instant;
+
+use burn::prelude::*;
+use deltavla_models::{Checkpoint, Cotracker3, Cotracker3Config, HostTensor};
+
+const SIDE: usize = 224;
+const GRID_STEP: usize = 8;
+
+fn random_checkpoint(keys: Vec<(String, Vec<usize>)>) -> Checkpoint {
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.1
+    };
+    let tensors: BTreeMap<String, HostTensor> = keys
+        .into_iter()
+        .map(|(key, shape)| {
+            let n = shape.iter().product();
+            let values = (0..n).map(|_| next()).collect();
+            (key, HostTensor { shape, values })
+        })
+        .collect();
+    Checkpoint {
+        path: "random-cotracker3".into(),
+        sha256: String::new(),
+        tensors,
+    }
+}
+
+/// `clips` two-frame clips of a moving gradient, `[clips, 2, 3, 224, 224]`, values 0..255.
+fn video(clips: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(clips * 2 * 3 * SIDE * SIDE);
+    for clip in 0..clips {
+        for frame in 0..2 {
+            for c in 0..3 {
+                for y in 0..SIDE {
+                    for x in 0..SIDE {
+                        let shift = clip * 5 + frame * 3;
+                        out.push((((x + shift) * 255 / SIDE + y + c * 40) % 256) as f32);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+fn queries(clips: usize) -> Vec<f32> {
+    let side = SIDE / GRID_STEP;
+    let half = GRID_STEP as f32 / 2.0;
+    (0..clips)
+        .flat_map(|_| {
+            (0..side * side).flat_map(move |i| {
+                [
+                    0.0,
+                    (i % side * GRID_STEP) as f32 + half,
+                    (i / side * GRID_STEP) as f32 + half,
+                ]
+            })
+        })
+        .collect()
+}
+
+fn time_on(device: &Device, clips: usize) -> f64 {
+    let cfg = Cotracker3Config::official_offline();
+    let keys = Cotracker3::expected_keys(&cfg, device);
+    let model = Cotracker3::from_checkpoint(&random_checkpoint(keys), &cfg, device)
+        .expect("random weights fit the config");
+    let run = || {
+        let video = Tensor::<5>::from_data(
+            TensorData::new(video(clips), [clips, 2, 3, SIDE, SIDE]),
+            device,
+        );
+        model
+            .predict(video, &queries(clips), clips)
+            .expect("readback")
+    };
+    let _ = run(); // warm-up
+    let start = Instant::now();
+    let _ = run();
+    clips as f64 / start.elapsed().as_secs_f64()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let clips: usize = args
+        .iter()
+        .skip_while(|a| *a != "--clips")
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
+    let ours = time_on(&Device::flex(), clips);
+    println!(
+        "cotracker3 offline predictor, {clips} two-frame 224² clips × 784 points, 6 iterations at 384×512:"
+    );
+    match pytorch_reference_fps(clips) {
+        Some(reference) => println!(
+            "  burn-flex {ours:.4} frames/s, PyTorch reference {reference:.4} frames/s, ratio {:.2}x",
+            ours / reference
+        ),
+        None => println!(
+            "  burn-flex {ours:.4} frames/s (PyTorch reference not importable: no ratio)"
+        ),
+    }
+    if args.iter().any(|a| a == "--wgpu") {
+        let gpu = time_on(
+            &Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+            clips,
+        );
+        println!(
+            "  burn-wgpu {gpu:.4} frames/s, {:.2}x burn-flex (same run)",
+            gpu / ours
+        );
+    }
+}
+
+/// Frames/s of the reference predictor on the same workload, single-threaded, or `None` when torch or the
+/// `cotracker` package cannot be imported.
+fn pytorch_reference_fps(clips: usize) -> Option<f64> {
+    let script = format!(
+        "import time, torch\n\
+         from cotracker.models.core.cotracker.cotracker3_offline import CoTrackerThreeOffline\n\
+         from cotracker.predictor import CoTrackerPredictor\n\
+         torch.set_num_threads(1)\n\
+         p = CoTrackerPredictor.__new__(CoTrackerPredictor)\n\
+         torch.nn.Module.__init__(p)\n\
+         p.v2 = False\n\
+         p.support_grid_size = 6\n\
+         p.model = CoTrackerThreeOffline(stride=4, corr_radius=3, window_len=60).eval()\n\
+         p.interp_shape = p.model.model_resolution\n\
+         s = {SIDE}; n = s // {GRID_STEP}\n\
+         x = torch.arange(s).float()\n\
+         video = ((x[None, :] * 255 / s + x[:, None]) % 256).expand({clips}, 2, 3, s, s).contiguous()\n\
+         g = torch.arange(n).float() * {GRID_STEP} + {GRID_STEP} / 2\n\
+         q = torch.stack([torch.zeros(n * n), g.repeat(n), g.repeat_interleave(n)], -1)[None].repeat({clips}, 1, 1)\n\
+         with torch.no_grad():\n\
+         \x20   p(video, queries=q)\n\
+         \x20   t = time.perf_counter()\n\
+         \x20   p(video, queries=q)\n\
+         \x20   print({clips} / (time.perf_counter() - t))\n"
+    );
+    let output = Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .output()
+        .ok()?;
+    if !output.status.success() {
+        return None;
+    }
+    String::from_utf8_lossy(&output.stdout).trim().parse().ok()
+}

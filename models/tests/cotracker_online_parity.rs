@@ -1,0 +1,57 @@
+//! CoTracker3 online against the reference PyTorch run (`cotracker3_online_tiny` in `../shared/fixtures`, or
+//! `$FIXTURES_DIR`), sliding windows over the whole clip (`sliding_*`, the reference's
+//! `forward(…, is_online=False)`), on Burn's CPU backend and on the wgpu device: the first window's
+//! intermediates and the tracks, visibility and confidence of the clip, within the manifest's tolerance.
+//! The streaming case (`stream_*`, chunk by chunk with state) is not ported yet.
+
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
+mod cotracker_common;
+
+use burn::prelude::*;
+use cotracker_common::{config, section, trace_tensor};
+use deltavla_kernels::testing::assert_close;
+use deltavla_kernels::testing::fixtures::{as_usize, Manifest};
+use deltavla_models::{Checkpoint, Cotracker3};
+
+const FIXTURE: &str = "cotracker3_online_tiny";
+const PREFIX: &str = "sliding_";
+
+fn check_sliding(device: &Device) {
+    let fixture = Manifest::load().fixture(FIXTURE);
+    let weights = fixture.json["files"]["weights"].as_str().unwrap();
+    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
+    let cfg = config(&fixture, &checkpoint);
+    let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    let io = fixture.tensors("io");
+    let sliding = section(fixture.config(), "sliding");
+    let video = io.u8("video_u8");
+    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
+    assert_eq!(shape[1], as_usize(&sliding["T"], "T"));
+    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
+    let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
+    let queries = io.f32("queries");
+    let query_shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
+    let queries = Tensor::<3>::from_data(TensorData::new(queries.data, query_shape), device);
+    let trace = model.trace_windows(video, queries, as_usize(&sliding["iters"], "iters"));
+    let names: Vec<String> = fixture.json["tensors"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .filter(|k| k.starts_with(PREFIX))
+        .cloned()
+        .collect();
+    assert!(names.len() >= 9, "{names:?}");
+    for name in &names {
+        let expected = io.f32(name);
+        let (shape, ours) = trace_tensor(&trace, &name[PREFIX.len()..]);
+        assert_eq!(shape, expected.shape, "{name}: shape");
+        assert_close(name, &ours, &expected.data, fixture.tolerance(name));
+    }
+}
+
+deltavla_kernels::burn_device_tests! {
+    fn cotracker_online_parity_sliding(device) {
+        check_sliding(&device)
+    }
+}
