@@ -122,3 +122,100 @@ fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
     assert!(!none.join("shards.json").exists());
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// `prep infer track` draws the tracks of a grid over the first frame of a clip; frames of another size are
+/// refused naming the file.
+#[test]
+fn prep_infer_track_draws_tracks_and_rejects_mismatched_frames() {
+    use deltavla_kernels::testing::fixtures::Manifest;
+    let root = common::fresh_dir("infer-track");
+    let weights = root.join("weights");
+    std::fs::create_dir_all(&weights).unwrap();
+    common::add_tiny_cotracker_weights(&weights);
+    let video = Manifest::load()
+        .fixture("cotracker3_offline_tiny")
+        .tensors("io")
+        .u8("predictor_video_u8");
+    let [_, t, c, h, w]: [usize; 5] = video.shape.clone().try_into().unwrap();
+    let mut frames = Vec::new();
+    for f in 0..t {
+        // CHW → HWC.
+        let mut hwc = vec![0u8; h * w * c];
+        for ch in 0..c {
+            for i in 0..h * w {
+                hwc[i * c + ch] = video.data[(f * c + ch) * h * w + i];
+            }
+        }
+        let path = root.join(format!("frame_{f}.png"));
+        image::save_buffer(
+            &path,
+            &hwc,
+            w as u32,
+            h as u32,
+            image::ExtendedColorType::Rgb8,
+        )
+        .unwrap();
+        frames.push(path);
+    }
+    let out = root.join("tracks.png");
+    let step = 10;
+    let mut args = vec![
+        "infer".to_string(),
+        "track".into(),
+        "--weights".into(),
+        weights.display().to_string(),
+        "--grid-step".into(),
+        step.to_string(),
+        "--out".into(),
+        out.display().to_string(),
+        "--frames".into(),
+    ];
+    args.extend(frames.iter().map(|f| f.display().to_string()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let output = common::run_prep(&refs);
+    assert!(output.status.success(), "{}", common::text(&output.stderr));
+    let stdout = common::text(&output.stdout);
+    let points = (h / step) * (w / step);
+    assert!(
+        stdout.contains(&format!("{points} points over {t} frames")),
+        "{stdout}"
+    );
+    let drawn = image::open(&out).unwrap().to_rgb8();
+    assert_eq!((drawn.width() as usize, drawn.height() as usize), (w, h));
+    let first = image::open(&frames[0]).unwrap().to_rgb8();
+    let changed = drawn
+        .pixels()
+        .zip(first.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        changed >= points,
+        "only {changed} pixels drawn for {points} tracks"
+    );
+
+    // A frame of another size.
+    let odd = root.join("odd.png");
+    image::save_buffer(
+        &odd,
+        &vec![0u8; 12 * 10 * 3],
+        12,
+        10,
+        image::ExtendedColorType::Rgb8,
+    )
+    .unwrap();
+    let output = common::run_prep(&[
+        "infer",
+        "track",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        root.join("x.png").to_str().unwrap(),
+        "--frames",
+        frames[0].to_str().unwrap(),
+        odd.to_str().unwrap(),
+    ]);
+    assert!(!output.status.success());
+    assert!(common::text(&output.stderr).contains("odd.png"));
+    assert!(!root.join("x.png").exists());
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -57,6 +57,21 @@ pub enum Command {
 
 #[derive(Debug, Subcommand)]
 pub enum InferModel {
+    /// CoTracker3: tracks a grid of points from the first frame through a clip and draws them over it.
+    Track {
+        /// A weights directory with CoTracker3 (scaled_offline.pth, baseline_offline.pth, or cotracker3.json).
+        #[arg(long)]
+        weights: PathBuf,
+        /// The clip's frames, in order (PNG, same size; at least two).
+        #[arg(long, num_args = 2..)]
+        frames: Vec<PathBuf>,
+        /// Spacing of the query grid on the first frame (pixels).
+        #[arg(long, default_value_t = 16)]
+        grid_step: usize,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Depth-Anything V2: writes the relative inverse depth as a colour-mapped PNG (near = bright).
     Depth {
         /// A checkpoint (depth_anything_v2_vits/vitb/vitl .pth or .safetensors) or a weights directory.
@@ -154,6 +169,29 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
         Command::Run(args) => run(&args, !cli.quiet),
         Command::Verify { dir } => verify(&dir),
         Command::Inspect { dir } => crate::inspect::inspect(&dir),
+        Command::Infer {
+            model:
+                InferModel::Track {
+                    weights,
+                    frames,
+                    grid_step,
+                    out,
+                },
+        } => {
+            let result = crate::infer_track::infer_track(&weights, &frames, grid_step, &out)?;
+            println!(
+                "prep infer track: {} points over {} frames of {}×{} with {}; {} visible at the end, mean displacement {:.2} px → {}",
+                result.points,
+                frames.len(),
+                result.width,
+                result.height,
+                result.weights,
+                result.visible_at_end,
+                result.mean_displacement,
+                out.display()
+            );
+            Ok(())
+        }
         Command::Infer {
             model:
                 InferModel::Depth {

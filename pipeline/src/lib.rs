@@ -11,6 +11,7 @@ mod dag;
 mod episode;
 mod error;
 mod infer;
+mod infer_track;
 mod inspect;
 mod orientation;
 mod plan;
