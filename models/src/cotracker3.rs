@@ -20,13 +20,13 @@ use burn::tensor::activation::{gelu, sigmoid};
 use deltavla_core::taps::pytorch_linear;
 
 use crate::cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
+use crate::cotracker_sampling::{
+    average_pool2, motion_encoding, normalise_channels, patch_points, sample_border, POSENC_DEGREES,
+};
 use crate::cotracker_update::{UpdateFormer, UpdateFormerConfig};
 use crate::layers::Linear;
 use crate::resample::resample_axis;
 use crate::weights::{Checkpoint, WeightError, WeightSource};
-
-/// Frequencies of the motion encoding: `2^0 … 2^(POSENC_DEGREES − 1)`.
-const POSENC_DEGREES: usize = 10;
 
 /// CoTracker3's sizes: every number the reference hard-codes is a field (the fixtures use reduced ones).
 #[derive(Debug, Clone, PartialEq)]
@@ -115,134 +115,40 @@ pub struct Cotracker3 {
     corr_fc2: Linear,
     updateformer: UpdateFormer,
     /// `[1, window_len, input_dim]`, a buffer of the checkpoint.
-    time_emb: burn::module::Param<Tensor<3>>,
-    stride: usize,
+    pub(crate) time_emb: burn::module::Param<Tensor<3>>,
+    pub(crate) stride: usize,
     radius: usize,
     levels: usize,
     model_resolution: [usize; 2],
 }
 
-/// Bilinear samples of `maps` `[M, C, H, W]` at `points` `[M, P, 2]` (x, y in pixels; align_corners=True;
-/// coordinates clamped to the border, as `grid_sample` with border padding) → `[M, P, C]`.
-fn sample_border(maps: Tensor<4>, points: Tensor<3>) -> Tensor<3> {
-    let [m, c, h, w] = maps.dims();
-    let p = points.dims()[1];
-    let x = points
-        .clone()
-        .slice_dim(2, 0..1)
-        .reshape([m, p])
-        .clamp(0.0, (w - 1) as f32);
-    let y = points
-        .slice_dim(2, 1..2)
-        .reshape([m, p])
-        .clamp(0.0, (h - 1) as f32);
-    let (x0, y0) = (x.clone().floor(), y.clone().floor());
-    let (fx, fy) = (
-        (x - x0.clone()).reshape([m, 1, p]),
-        (y - y0.clone()).reshape([m, 1, p]),
-    );
-    let (x0, y0) = (x0.int(), y0.int());
-    let x1 = x0.clone().add_scalar(1).clamp_max((w - 1) as i32);
-    let y1 = y0.clone().add_scalar(1).clamp_max((h - 1) as i32);
-    let flat = maps.reshape([m, c, h * w]);
-    let at = |yi: Tensor<2, Int>, xi: Tensor<2, Int>| -> Tensor<3> {
-        let index = (yi.mul_scalar(w as i32) + xi)
-            .reshape([m, 1, p])
-            .expand([m, c, p]);
-        flat.clone().gather(2, index)
-    };
-    let (gx, gy) = (fx.clone().neg() + 1.0, fy.clone().neg() + 1.0);
-    let sampled = at(y0.clone(), x0.clone()) * gx.clone() * gy.clone()
-        + at(y0, x1.clone()) * fx.clone() * gy
-        + at(y1.clone(), x0) * gx * fy.clone()
-        + at(y1, x1) * fx * fy;
-    sampled.swap_dims(1, 2)
-}
-
-/// The `(2r+1)²` offsets of a support patch, `(a − r, b − r)` for a, b in 0..2r+1, as (x, y) pairs in
-/// row-major (a, b) order.
-fn patch_offsets(radius: usize) -> Vec<[f32; 2]> {
-    let side = 2 * radius + 1;
-    (0..side * side)
-        .map(|k| {
-            [
-                (k / side) as f32 - radius as f32,
-                (k % side) as f32 - radius as f32,
-            ]
-        })
-        .collect()
-}
-
-/// `[M, P, 2]` centres → `[M, P·(2r+1)², 2]` patch points around each centre.
-fn patch_points(centres: Tensor<3>, radius: usize) -> Tensor<3> {
-    let [m, p, _] = centres.dims();
-    let offsets = patch_offsets(radius);
-    let r2 = offsets.len();
-    let offsets = Tensor::<3>::from_data(
-        TensorData::new(offsets.concat(), [1, r2, 2]),
-        &centres.device(),
-    );
-    (centres.reshape([m, p, 1, 2]) + offsets.unsqueeze::<4>()).reshape([m, p * r2, 2])
-}
-
-/// Per-pixel L2 normalisation over channels of `[M, C, H, W]` (norms below 1e-6 are taken as 1e-6).
-fn normalise_channels(x: Tensor<4>) -> Tensor<4> {
-    let norm = x.clone().powi_scalar(2).sum_dim(1).clamp_min(1e-12).sqrt();
-    x / norm
-}
-
-/// 2 × 2 average pooling with stride 2 (`F.avg_pool2d(x, 2, stride=2)`: an odd last row or column is dropped).
-fn average_pool2(x: Tensor<4>) -> Tensor<4> {
-    let [m, c, h, w] = x.dims();
-    let (h2, w2) = (h / 2, w / 2);
-    x.slice([0..m, 0..c, 0..2 * h2, 0..2 * w2])
-        .reshape([m, c, h2, 2, w2, 2])
-        .mean_dim(5)
-        .mean_dim(3)
-        .reshape([m, c, h2, w2])
-}
-
-/// `posenc(x, 0, POSENC_DEGREES)` of the last axis (4 values): `[x, sin(x·2^s), sin(x·2^s + π/2)]`, the
-/// scaled copies ordered scale-major.
-fn motion_encoding(x: Tensor<4>) -> Tensor<4> {
-    let d = x.dims()[3];
-    let scales: Vec<f32> = (0..POSENC_DEGREES)
-        .flat_map(|s| std::iter::repeat_n((1u32 << s) as f32, d))
-        .collect();
-    let scales = Tensor::<1>::from_data(TensorData::new(scales, [POSENC_DEGREES * d]), &x.device())
-        .reshape([1, 1, 1, POSENC_DEGREES * d]);
-    let scaled = x.clone().repeat_dim(3, POSENC_DEGREES) * scales;
-    let shifted = scaled.clone() + std::f32::consts::FRAC_PI_2;
-    Tensor::cat(vec![x, scaled.sin(), shifted.sin()], 3)
-}
-
 /// What every mode computes once per clip.
-struct Prepared {
-    features: Tensor<4>,
-    pyramid: Vec<Tensor<4>>,
+pub(crate) struct Prepared {
+    pub(crate) features: Tensor<4>,
+    pub(crate) pyramid: Vec<Tensor<4>>,
     /// `[B, N]`: each query's frame.
-    frame_of: Tensor<2, Int>,
+    pub(crate) frame_of: Tensor<2, Int>,
     /// `[B, N, 2]`: the query points in feature pixels.
-    start: Tensor<3>,
+    pub(crate) start: Tensor<3>,
     /// Per level, `[B·N, C, (2r+1)²]`.
-    support: Vec<Tensor<3>>,
+    pub(crate) support: Vec<Tensor<3>>,
 }
 
 /// Iteration 0's intermediates.
-struct FirstIteration {
-    corr_in: Vec<Tensor<4>>,
-    corr_out: Vec<Tensor<4>>,
-    update_in: Tensor<4>,
-    update_out: Tensor<4>,
+pub(crate) struct FirstIteration {
+    pub(crate) corr_in: Vec<Tensor<4>>,
+    pub(crate) corr_out: Vec<Tensor<4>>,
+    pub(crate) update_in: Tensor<4>,
+    pub(crate) update_out: Tensor<4>,
 }
 
 /// One window's refined estimates: coords in feature pixels, logits.
-struct Refined {
-    coords: Tensor<4>,
-    visibility: Tensor<3>,
-    confidence: Tensor<3>,
-    time_embedding: Tensor<3>,
-    first: Option<FirstIteration>,
+pub(crate) struct Refined {
+    pub(crate) coords: Tensor<4>,
+    pub(crate) visibility: Tensor<3>,
+    pub(crate) confidence: Tensor<3>,
+    pub(crate) time_embedding: Tensor<3>,
+    pub(crate) first: Option<FirstIteration>,
 }
 
 impl TrackTrace {
@@ -335,7 +241,7 @@ impl Cotracker3 {
     }
 
     /// The features of one support patch per query at its own frame: `[B·N, (2r+1)², C]` per level.
-    fn query_patches(
+    pub(crate) fn query_patches(
         &self,
         pyramid: &[Tensor<4>],
         frames_of_queries: Tensor<1, Int>,
@@ -357,7 +263,19 @@ impl Cotracker3 {
 
     /// Features of every frame (raw and as the normalised pyramid), each query's frame as an index into
     /// the `B·frames` feature maps, its start point in feature pixels and its support patches.
-    fn prepare(&self, video: Tensor<5>, queries: Tensor<3>) -> Prepared {
+    pub(crate) fn prepare(&self, video: Tensor<5>, queries: Tensor<3>) -> Prepared {
+        self.prepare_from(video, queries, 0)
+    }
+
+    /// [`Cotracker3::prepare`] for a chunk whose first frame is frame `offset` of the stream: each query's
+    /// support patch is sampled at its frame minus `offset`, clamped to the chunk (as the reference's
+    /// border-padded sampling does; patches outside the chunk are masked by the caller).
+    pub(crate) fn prepare_from(
+        &self,
+        video: Tensor<5>,
+        queries: Tensor<3>,
+        offset: usize,
+    ) -> Prepared {
         let [b, t, c, h, w] = video.dims();
         let n = queries.dims()[1];
         let device = video.device();
@@ -383,7 +301,11 @@ impl Cotracker3 {
         let batch_base = Tensor::<1, Int>::arange(0..b as i64, &device)
             .mul_scalar(t as i64)
             .reshape([b, 1]);
-        let frames_of_queries = (frame_of.clone() + batch_base).reshape([b * n]);
+        let local = frame_of
+            .clone()
+            .sub_scalar(offset as i64)
+            .clamp(0, t as i64 - 1);
+        let frames_of_queries = (local + batch_base).reshape([b * n]);
         let start = queries.slice_dim(2, 1..3).div_scalar(self.stride as f32);
         let support = self
             .query_patches(
@@ -408,7 +330,7 @@ impl Cotracker3 {
     /// `visibility` and `confidence` (logits) are the starting estimates. Returns the refined ones and, when
     /// `keep` is set, the intermediates of iteration 0.
     #[allow(clippy::too_many_arguments)]
-    fn refine(
+    pub(crate) fn refine(
         &self,
         pyramid: &[Tensor<4>],
         support: &[Tensor<3>],
@@ -537,147 +459,6 @@ impl Cotracker3 {
             true,
         );
         TrackTrace::new(prepared.features, refined, self.stride, [b, n, t])
-    }
-
-    /// The online model's sliding windows over a whole clip (the reference's `forward(…, is_online=False)`
-    /// of `CoTrackerThreeOnline`): the clip is padded with its last frame to a multiple of the window,
-    /// windows of `window_len` frames advance by half a window, each starts from the previous window's
-    /// estimates for the queries already seen, and a query's support patch takes part only once its frame
-    /// has been reached. The intermediates are those of the first window.
-    pub fn trace_windows(&self, video: Tensor<5>, queries: Tensor<3>, iters: usize) -> TrackTrace {
-        let [b, t, c, h, w] = video.dims();
-        let n = queries.dims()[1];
-        let device = video.device();
-        let window = self.time_emb.val().dims()[1];
-        let step = (window / 2).max(1);
-        let pad = (window - t % window) % window;
-        let video = if pad > 0 {
-            let last = video
-                .clone()
-                .slice_dim(1, t - 1..t)
-                .expand([b, pad, c, h, w]);
-            Tensor::cat(vec![video, last], 1)
-        } else {
-            video
-        };
-        let padded = t + pad;
-        let prepared = self.prepare(video, queries);
-        // Python's floor division: a clip shorter than half a window gets no window.
-        let windows = (t as i64 - window as i64 + step as i64 - 1).div_euclid(step as i64) + 1;
-        let mut coords_out = Tensor::<4>::zeros([b, t, n, 2], &device);
-        let mut vis_out = Tensor::<3>::zeros([b, t, n], &device);
-        let mut conf_out = Tensor::<3>::zeros([b, t, n], &device);
-        let mut coords = prepared
-            .start
-            .clone()
-            .reshape([b, 1, n, 2])
-            .expand([b, window, n, 2]);
-        let mut visibility = Tensor::<3>::zeros([b, window, n], &device);
-        let mut confidence = Tensor::<3>::zeros([b, window, n], &device);
-        let mut first: Option<Refined> = None;
-        for index in 0..windows.max(0) as usize {
-            let start = index * step;
-            if start > 0 {
-                let overlap = window - step;
-                let seen = prepared
-                    .frame_of
-                    .clone()
-                    .lower_elem((start + overlap) as i64)
-                    .reshape([b, 1, n]);
-                let carried = |values: Tensor<3>| -> Tensor<3> {
-                    let kept = values.slice_dim(1, start..start + overlap);
-                    let last = kept
-                        .clone()
-                        .slice_dim(1, overlap - 1..overlap)
-                        .expand([b, step, n]);
-                    Tensor::cat(vec![kept, last], 1)
-                };
-                let previous = coords_out.clone().div_scalar(self.stride as f32);
-                let kept = previous.slice_dim(1, start..start + overlap);
-                let last = kept
-                    .clone()
-                    .slice_dim(1, overlap - 1..overlap)
-                    .expand([b, step, n, 2]);
-                let carried_coords = Tensor::cat(vec![kept, last], 1);
-                coords = coords.mask_where(
-                    seen.clone().reshape([b, 1, n, 1]).expand([b, window, n, 2]),
-                    carried_coords,
-                );
-                let seen3 = seen.expand([b, window, n]);
-                visibility = visibility.mask_where(seen3.clone(), carried(vis_out.clone()));
-                confidence = confidence.mask_where(seen3, carried(conf_out.clone()));
-            }
-            // The window's frames of every batch element, and the patches of the queries it has reached.
-            let rows: Vec<i64> = (0..b)
-                .flat_map(|bi| (start..start + window).map(move |f| (bi * padded + f) as i64))
-                .collect();
-            let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [b * window]), &device);
-            let pyramid: Vec<Tensor<4>> = prepared
-                .pyramid
-                .iter()
-                .map(|level| level.clone().select(0, rows.clone()))
-                .collect();
-            let reached = prepared
-                .frame_of
-                .clone()
-                .lower_elem((start + window) as i64)
-                .float()
-                .reshape([b * n, 1, 1]);
-            let support: Vec<Tensor<3>> = prepared
-                .support
-                .iter()
-                .map(|s| s.clone() * reached.clone())
-                .collect();
-            let refined = self.refine(
-                &pyramid,
-                &support,
-                coords.clone(),
-                visibility.clone(),
-                confidence.clone(),
-                iters,
-                index == 0,
-            );
-            let kept = (t - start).min(window);
-            coords_out = coords_out.slice_assign(
-                [0..b, start..start + kept, 0..n, 0..2],
-                refined
-                    .coords
-                    .clone()
-                    .slice_dim(1, 0..kept)
-                    .mul_scalar(self.stride as f32),
-            );
-            vis_out = vis_out.slice_assign(
-                [0..b, start..start + kept, 0..n],
-                refined.visibility.clone().slice_dim(1, 0..kept),
-            );
-            conf_out = conf_out.slice_assign(
-                [0..b, start..start + kept, 0..n],
-                refined.confidence.clone().slice_dim(1, 0..kept),
-            );
-            if index == 0 {
-                first = Some(refined);
-            }
-        }
-        let first_iteration = first.as_mut().and_then(|f| f.first.take());
-        let time_embedding = first
-            .map(|f| f.time_embedding)
-            .unwrap_or_else(|| self.time_embedding(window));
-        let empty = || Tensor::<4>::zeros([b, n, window, 0], &device);
-        let (corr_in, corr_out, update_in, update_out) = match first_iteration {
-            Some(f) => (f.corr_in, f.corr_out, f.update_in, f.update_out),
-            None => (Vec::new(), Vec::new(), empty(), empty()),
-        };
-        TrackTrace {
-            features: prepared.features,
-            time_embedding,
-            corr_in,
-            corr_out,
-            update_in,
-            update_out,
-            coords: coords_out,
-            visibility: sigmoid(vis_out),
-            confidence: sigmoid(conf_out),
-        }
     }
 
     /// Tracks and visibility/confidence only (see [`Cotracker3::trace`]).

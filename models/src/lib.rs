@@ -12,7 +12,9 @@
 mod cotracker3;
 mod cotracker_encoder;
 mod cotracker_locate;
+mod cotracker_online;
 mod cotracker_predictor;
+mod cotracker_sampling;
 mod cotracker_update;
 mod depth_anything;
 mod dinov2;
@@ -29,6 +31,7 @@ pub use cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
 pub use cotracker_locate::{
     load_cotracker3, LocatedTracker, COTRACKER_CONFIG_FILE, COTRACKER_LICENCE,
 };
+pub use cotracker_online::OnlineSession;
 pub use cotracker_predictor::{
     points_on_a_grid, Prediction, PREDICTOR_ITERS, SUPPORT_GRID, VISIBILITY_THRESHOLD,
 };

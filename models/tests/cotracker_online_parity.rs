@@ -2,7 +2,7 @@
 //! `$FIXTURES_DIR`), sliding windows over the whole clip (`sliding_*`, the reference's
 //! `forward(…, is_online=False)`), on Burn's CPU backend and on the wgpu device: the first window's
 //! intermediates and the tracks, visibility and confidence of the clip, within the manifest's tolerance.
-//! The streaming case (`stream_*`, chunk by chunk with state) is not ported yet.
+//! And the streaming case (`stream_*`): chunk by chunk through one session, the outputs of the last call.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
@@ -53,5 +53,47 @@ fn check_sliding(device: &Device) {
 deltavla_kernels::burn_device_tests! {
     fn cotracker_online_parity_sliding(device) {
         check_sliding(&device)
+    }
+}
+
+/// The streaming schedule of the manifest (`stream.chunks`), one session; the outputs of the last call.
+fn check_stream(device: &Device) {
+    let fixture = Manifest::load().fixture(FIXTURE);
+    let weights = fixture.json["files"]["weights"].as_str().unwrap();
+    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
+    let cfg = config(&fixture, &checkpoint);
+    let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    let io = fixture.tensors("io");
+    let stream = section(fixture.config(), "stream");
+    let video = io.u8("video_u8");
+    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
+    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
+    let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
+    let queries = io.f32("queries");
+    let query_shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
+    let queries = Tensor::<3>::from_data(TensorData::new(queries.data, query_shape), device);
+    let iters = as_usize(&stream["iters"], "iters");
+    let mut session = model.online();
+    let mut last = None;
+    for chunk in stream["chunks"].as_array().unwrap() {
+        let (a, b) = (as_usize(&chunk[0], "chunk"), as_usize(&chunk[1], "chunk"));
+        last = Some(session.step(video.clone().slice_dim(1, a..b), queries.clone(), iters));
+    }
+    let (coords, vis, conf) = last.unwrap();
+    for (name, shape, values) in [
+        ("stream_coords", coords.dims().to_vec(), coords.into_data()),
+        ("stream_vis", vis.dims().to_vec(), vis.into_data()),
+        ("stream_conf", conf.dims().to_vec(), conf.into_data()),
+    ] {
+        let expected = io.f32(name);
+        assert_eq!(shape, expected.shape, "{name}: shape");
+        let ours = values.try_into_vec::<f32>().unwrap();
+        assert_close(name, &ours, &expected.data, fixture.tolerance(name));
+    }
+}
+
+deltavla_kernels::burn_device_tests! {
+    fn cotracker_online_parity_stream(device) {
+        check_stream(&device)
     }
 }
