@@ -122,6 +122,30 @@ pub struct Cotracker3 {
     model_resolution: [usize; 2],
 }
 
+/// Encoded frames: the raw encoder output `[F, C, H/stride, W/stride]` and the normalised pyramid.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    pub features: Tensor<4>,
+    pub pyramid: Vec<Tensor<4>>,
+}
+
+impl Encoded {
+    /// The rows `frames` of every level, in that order.
+    pub fn select(&self, frames: &[usize]) -> Encoded {
+        let device = self.features.device();
+        let rows: Vec<i64> = frames.iter().map(|&f| f as i64).collect();
+        let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [frames.len()]), &device);
+        Encoded {
+            features: self.features.clone().select(0, rows.clone()),
+            pyramid: self
+                .pyramid
+                .iter()
+                .map(|level| level.clone().select(0, rows.clone()))
+                .collect(),
+        }
+    }
+}
+
 /// What every mode computes once per clip.
 pub(crate) struct Prepared {
     pub(crate) features: Tensor<4>,
@@ -277,25 +301,43 @@ impl Cotracker3 {
         offset: usize,
     ) -> Prepared {
         let [b, t, c, h, w] = video.dims();
-        let n = queries.dims()[1];
-        let device = video.device();
+        let encoded = self.encode(video.reshape([b * t, c, h, w]));
+        self.prepare_encoded(encoded, b, t, queries, offset)
+    }
+
+    /// The features of `frames` `[F, 3, H, W]` (values 0..255, H and W multiples of the stride): the raw
+    /// encoder output and the normalised pyramid. Frames are independent, so a frame shared by several
+    /// clips is encoded once and its rows selected per clip ([`Encoded::select`]).
+    pub fn encode(&self, frames: Tensor<4>) -> Encoded {
+        let [_, _, h, w] = frames.dims();
         assert!(
             h % self.stride == 0 && w % self.stride == 0,
             "video frames {h}×{w} are not multiples of the stride {}",
             self.stride
         );
-        let features = self.fnet.forward(
-            video
-                .reshape([b * t, c, h, w])
-                .div_scalar(255.0)
-                .mul_scalar(2.0)
-                - 1.0,
-        );
+        let features = self
+            .fnet
+            .forward(frames.div_scalar(255.0).mul_scalar(2.0) - 1.0);
         let mut pyramid = vec![normalise_channels(features.clone())];
         for _ in 1..self.levels {
             let coarser = average_pool2(pyramid[pyramid.len() - 1].clone());
             pyramid.push(coarser);
         }
+        Encoded { features, pyramid }
+    }
+
+    /// [`Cotracker3::prepare_from`] on frames already encoded, `b` clips of `t` frames.
+    pub(crate) fn prepare_encoded(
+        &self,
+        encoded: Encoded,
+        b: usize,
+        t: usize,
+        queries: Tensor<3>,
+        offset: usize,
+    ) -> Prepared {
+        let Encoded { features, pyramid } = encoded;
+        let n = queries.dims()[1];
+        let device = queries.device();
         // Each query's frame (truncated, as `.long()`), and as an index into the B·T frames.
         let frame_of: Tensor<2, Int> = queries.clone().slice_dim(2, 0..1).reshape([b, n]).int();
         let batch_base = Tensor::<1, Int>::arange(0..b as i64, &device)
@@ -440,9 +482,13 @@ impl Cotracker3 {
     /// iterations, keeping the intermediates.
     pub fn trace(&self, video: Tensor<5>, queries: Tensor<3>, iters: usize) -> TrackTrace {
         let [b, t, ..] = video.dims();
-        let n = queries.dims()[1];
-        let device = video.device();
         let prepared = self.prepare(video, queries);
+        self.trace_prepared(prepared, b, t, iters)
+    }
+
+    fn trace_prepared(&self, prepared: Prepared, b: usize, t: usize, iters: usize) -> TrackTrace {
+        let n = prepared.start.dims()[1];
+        let device = prepared.start.device();
         let coords = prepared
             .start
             .clone()
@@ -459,6 +505,21 @@ impl Cotracker3 {
             true,
         );
         TrackTrace::new(prepared.features, refined, self.stride, [b, n, t])
+    }
+
+    /// Tracks, visibility and confidence of `b` clips of `t` encoded frames in one window (the offline
+    /// model).
+    pub fn track_encoded(
+        &self,
+        encoded: Encoded,
+        b: usize,
+        t: usize,
+        queries: Tensor<3>,
+        iters: usize,
+    ) -> (Tensor<4>, Tensor<3>, Tensor<3>) {
+        let trace =
+            self.trace_prepared(self.prepare_encoded(encoded, b, t, queries, 0), b, t, iters);
+        (trace.coords, trace.visibility, trace.confidence)
     }
 
     /// Tracks and visibility/confidence only (see [`Cotracker3::trace`]).

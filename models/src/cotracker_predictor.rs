@@ -85,11 +85,30 @@ impl Cotracker3 {
     ) -> Result<Prediction, burn::tensor::DataError> {
         let [b, t, c, h, w] = video.dims();
         assert_eq!(b, batch, "video and queries disagree on the batch size");
+        let encoded = self.encode(self.resize_for_model(video.reshape([b * t, c, h, w])));
+        self.predict_encoded(encoded, b, t, [h, w], queries)
+    }
+
+    /// Frames `[F, 3, H, W]` resized to the model's resolution as the predictor does (bilinear,
+    /// align_corners=True).
+    pub fn resize_for_model(&self, frames: Tensor<4>) -> Tensor<4> {
+        let [model_h, model_w] = self.model_resolution();
+        bilinear_align_corners(frames, model_h, model_w)
+    }
+
+    /// The predictor on `b` clips of `t` frames already resized ([`Cotracker3::resize_for_model`]) and
+    /// encoded ([`Cotracker3::encode`]); `size` is the original `[H, W]` the queries and tracks are in.
+    pub fn predict_encoded(
+        &self,
+        encoded: crate::cotracker3::Encoded,
+        b: usize,
+        t: usize,
+        [h, w]: [usize; 2],
+        queries: &[f32],
+    ) -> Result<Prediction, burn::tensor::DataError> {
         let n = queries.len() / (3 * b.max(1));
         let [model_h, model_w] = self.model_resolution();
-        let device = video.device();
-        let resized = bilinear_align_corners(video.reshape([b * t, c, h, w]), model_h, model_w)
-            .reshape([b, t, c, model_h, model_w]);
+        let device = encoded.features.device();
         // Query scaling and back, as the reference: the factors in double, applied in f32.
         let (to_x, to_y) = (
             ((model_w - 1) as f64 / (w - 1).max(1) as f64) as f32,
@@ -112,7 +131,8 @@ impl Cotracker3 {
         }
         let query_tensor =
             Tensor::<3>::from_data(TensorData::new(scaled.clone(), [b, all, 3]), &device);
-        let (coords, visibility, _) = self.track(resized, query_tensor, PREDICTOR_ITERS);
+        let (coords, visibility, _) =
+            self.track_encoded(encoded, b, t, query_tensor, PREDICTOR_ITERS);
         let coords = coords.into_data().try_into_vec::<f32>()?;
         let raw_visibility = visibility.into_data().try_into_vec::<f32>()?;
 

@@ -26,7 +26,7 @@ mod sam_vit;
 mod tiny_vit;
 mod weights;
 
-pub use cotracker3::{Cotracker3, Cotracker3Config, TrackTrace};
+pub use cotracker3::{Cotracker3, Cotracker3Config, Encoded, TrackTrace};
 pub use cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
 pub use cotracker_locate::{
     load_cotracker3, LocatedTracker, COTRACKER_CONFIG_FILE, COTRACKER_LICENCE,

@@ -19,8 +19,11 @@ use serde_json::json;
 use crate::error::{PipelineError, Result};
 use crate::stages::motion::PointTracker;
 
-/// Clips per forward pass. Fixed, so the output does not depend on how work is split.
-const CLIPS_PER_BATCH: usize = 8;
+/// Clips per refinement pass, and clips whose frames are encoded together (each frame once, though it
+/// belongs to two clips). Fixed, so the output does not depend on how work is split; the refinement batch
+/// is small because the correlation samples `(2r+1)²` features per point and frame.
+const CLIPS_PER_BATCH: usize = 4;
+const CLIPS_PER_ENCODING: usize = 32;
 
 pub struct CotrackerTracker {
     model: Mutex<Cotracker3>,
@@ -105,34 +108,40 @@ impl PointTracker for CotrackerTracker {
             .map_err(|_| PipelineError::Other("CoTracker3 model lock poisoned".into()))?;
         let (c, h, w) = (frames.channels, frames.height, frames.width);
         let frame_len = c * h * w;
-        let mut displacement = Vec::with_capacity(pairs.len() * queries.len());
-        let mut visible = Vec::with_capacity(pairs.len() * queries.len());
-        for chunk in pairs.chunks(CLIPS_PER_BATCH) {
-            let mut clips = Vec::with_capacity(chunk.len() * 2 * frame_len);
-            for &(t, target) in chunk {
-                clips.extend_from_slice(frames.frame(t as usize));
-                clips.extend_from_slice(frames.frame(target as usize));
-            }
-            let video = Tensor::<5>::from_data(
-                TensorData::new(clips, [chunk.len(), 2, c, h, w]),
+        let n = queries.len();
+        let query_values: Vec<f32> = queries.iter().flat_map(|q| [0.0, q[0], q[1]]).collect();
+        let mut displacement = Vec::with_capacity(pairs.len() * n);
+        let mut visible = Vec::with_capacity(pairs.len() * n);
+        for group in pairs.chunks(CLIPS_PER_ENCODING) {
+            let first = group.iter().map(|p| p.0.min(p.1)).min().unwrap_or(0) as usize;
+            let last = group.iter().map(|p| p.0.max(p.1)).max().unwrap_or(0) as usize;
+            let span = last + 1 - first;
+            let pixels = frames.data[first * frame_len..(last + 1) * frame_len].to_vec();
+            let encoded = model.encode(model.resize_for_model(Tensor::<4>::from_data(
+                TensorData::new(pixels, [span, c, h, w]),
                 &self.device,
-            );
-            let query_values: Vec<f32> = (0..chunk.len())
-                .flat_map(|_| queries.iter().flat_map(|q| [0.0, q[0], q[1]]))
-                .collect();
-            let prediction = model
-                .predict(video, &query_values, chunk.len())
-                .map_err(|e| PipelineError::Other(format!("CoTracker3 output readback: {e:?}")))?;
-            let n = queries.len();
-            for clip in 0..chunk.len() {
-                for (i, q) in queries.iter().enumerate() {
-                    // Frame 1 of the clip is the target frame.
-                    let at = (clip * 2 + 1) * n + i;
-                    displacement.push([
-                        prediction.tracks[2 * at] - q[0],
-                        prediction.tracks[2 * at + 1] - q[1],
-                    ]);
-                    visible.push(prediction.visible[at]);
+            )));
+            for chunk in group.chunks(CLIPS_PER_BATCH) {
+                let rows: Vec<usize> = chunk
+                    .iter()
+                    .flat_map(|&(t, target)| [t as usize - first, target as usize - first])
+                    .collect();
+                let clip_queries = query_values.repeat(chunk.len());
+                let prediction = model
+                    .predict_encoded(encoded.select(&rows), chunk.len(), 2, [h, w], &clip_queries)
+                    .map_err(|e| {
+                        PipelineError::Other(format!("CoTracker3 output readback: {e:?}"))
+                    })?;
+                for clip in 0..chunk.len() {
+                    for (i, q) in queries.iter().enumerate() {
+                        // Frame 1 of the clip is the target frame.
+                        let at = (clip * 2 + 1) * n + i;
+                        displacement.push([
+                            prediction.tracks[2 * at] - q[0],
+                            prediction.tracks[2 * at + 1] - q[1],
+                        ]);
+                        visible.push(prediction.visible[at]);
+                    }
                 }
             }
         }
