@@ -8,7 +8,7 @@ use deltavla_core::ShardManifest;
 use deltavla_kernels::{DeviceOptions, DeviceSelector, GpuDevice};
 
 use crate::run::{EngineChoice, OnError};
-use crate::stages::motion::TrackerChoice;
+use crate::stages::motion::{MotionEnd, TrackerChoice};
 use crate::stages::semantics::Precision;
 
 #[derive(Debug, Parser)]
@@ -133,6 +133,10 @@ pub struct RunArgs {
     /// Motion: τ, the displacement (pixels of the tracking resolution) above which a cell moves.
     #[arg(long, default_value_t = 1.0)]
     pub motion_threshold: f32,
+    /// Motion: the last `gap` frames of an episode: clamp the target to the last frame, or leave them
+    /// untracked (zero, as DreamVLA pads them).
+    #[arg(long, value_enum, default_value_t = MotionEnd::Clamp)]
+    pub motion_end: MotionEnd,
     /// Motion: grid points pooled per mask cell side.
     #[arg(long, default_value_t = 2)]
     pub motion_pool: usize,
@@ -235,6 +239,7 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
             gap: args.motion_gap,
             threshold_px: args.motion_threshold,
             pool: args.motion_pool,
+            end: args.motion_end,
         },
         tracker: args.tracker,
         semantics: crate::stages::semantics::SemanticsParams {

@@ -35,5 +35,5 @@ pub use shards::{ShardInput, ShardLayout};
 pub use sources::{open as open_source, EpisodeRef, Source};
 pub use stages::cotracker::CotrackerTracker;
 pub use stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};
-pub use stages::motion::{MotionParams, MotionStage, PointTracker, TrackerChoice};
+pub use stages::motion::{MotionEnd, MotionParams, MotionStage, PointTracker, TrackerChoice};
 pub use stages::semantics::{Precision, SemanticsParams, SemanticsStage, SAM_CONFIG_FILE};

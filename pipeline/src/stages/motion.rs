@@ -82,6 +82,15 @@ impl PointTracker for LucasKanade {
     }
 }
 
+/// What the last `gap` frames of an episode, which have no frame `gap` ahead, are tracked to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MotionEnd {
+    /// Track to the last frame (a shorter gap).
+    Clamp,
+    /// No tracking: zero displacement, no visible point, no motion (DreamVLA's zero padding).
+    Zero,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct MotionParams {
     /// Side of the square tracking resolution.
@@ -94,6 +103,8 @@ pub struct MotionParams {
     pub threshold_px: f32,
     /// Grid points pooled per cell side before thresholding.
     pub pool: usize,
+    /// The episode's end: clamp the target, or zero the last `gap` frames.
+    pub end: MotionEnd,
 }
 
 impl Default for MotionParams {
@@ -104,6 +115,7 @@ impl Default for MotionParams {
             gap: 3,
             threshold_px: 1.0,
             pool: 2,
+            end: MotionEnd::Clamp,
         }
     }
 }
@@ -264,7 +276,10 @@ impl<T: PointTracker> Stage for MotionStage<T> {
             "grid_step": self.params.grid_step,
             "query_points": "grid cell centres",
             "gap": self.params.gap,
-            "target": "min(t + gap, last frame)",
+            "target": match self.params.end {
+                MotionEnd::Clamp => "min(t + gap, last frame)",
+                MotionEnd::Zero => "t + gap; the last gap frames are not tracked (zero displacement, not visible)",
+            },
             "threshold_px": self.params.threshold_px,
             "pool": self.params.pool,
             "camera": MAIN_CAMERA,
@@ -365,9 +380,21 @@ impl<T: PointTracker> Stage for MotionStage<T> {
             .map(|t| (t, (t + p.gap as u32).min(last)))
             .collect();
         let queries = p.queries();
-        let (displacement, visible) =
+        // With `--motion-end zero`, frames without a frame `gap` ahead are not tracked.
+        let tracked = match p.end {
+            MotionEnd::Clamp => pairs.len(),
+            MotionEnd::Zero => episode.frames.saturating_sub(p.gap),
+        };
+        let (mut displacement, mut visible) =
             self.tracker
-                .track(context.engine, &frames, &pairs, &queries)?;
+                .track(context.engine, &frames, &pairs[..tracked], &queries)?;
+        displacement.resize(pairs.len() * queries.len(), [0.0, 0.0]);
+        visible.resize(pairs.len() * queries.len(), false);
+        let pairs: Vec<(u32, u32)> = pairs
+            .iter()
+            .enumerate()
+            .map(|(i, &(t, target))| if i < tracked { (t, target) } else { (t, t) })
+            .collect();
         let q = queries.len();
         let mut mask = Vec::with_capacity(episode.frames * p.cells_side() * p.cells_side());
         for t in 0..episode.frames {
@@ -423,5 +450,107 @@ mod tests {
         // Invisible points do not count as moving.
         let hidden = vec![false; 784];
         assert!(p.mask(&displacement, &hidden, 1.0).iter().all(|&m| m == 0));
+    }
+
+    /// `--motion-end zero`: the last `gap` frames of every episode are untracked — no visible point, no
+    /// motion, the frame itself as target — while the others are tracked `gap` ahead; the card says so.
+    #[test]
+    fn zero_end_leaves_the_last_gap_frames_untracked() {
+        use arrow_array::{Array, FixedSizeListArray, UInt32Array, UInt8Array};
+        use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+        let out = std::env::temp_dir().join(format!("deltavla-motion-end-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let params = MotionParams {
+            end: MotionEnd::Zero,
+            ..MotionParams::default()
+        };
+        let options = crate::run::RunOptions {
+            source: None,
+            weights: None,
+            out: out.clone(),
+            jobs: 2,
+            engine: crate::run::EngineChoice::Cpu,
+            device: Default::default(),
+            on_error: crate::run::OnError::Fail,
+            episodes_per_shard: 20,
+            motion: params.clone(),
+            tracker: TrackerChoice::Lk,
+            semantics: Default::default(),
+            progress: false,
+        };
+        crate::run::run(&options).unwrap();
+        let manifest = deltavla_core::ShardManifest::load(&out).unwrap();
+        // (episode, frame, target, any point visible) of every row.
+        let mut rows = Vec::new();
+        for shard in &manifest.shards {
+            let file = std::fs::File::open(out.join(&shard.file)).unwrap();
+            for batch in ParquetRecordBatchReaderBuilder::try_new(file)
+                .unwrap()
+                .build()
+                .unwrap()
+            {
+                let batch = batch.unwrap();
+                let column = |name: &str| batch.column_by_name(name).unwrap().clone();
+                let episode = column("episode_index");
+                let episode = episode.as_any().downcast_ref::<UInt32Array>().unwrap();
+                let frame = column("frame_index");
+                let frame = frame.as_any().downcast_ref::<UInt32Array>().unwrap();
+                let target = column(MOTION_TARGET_FRAME);
+                let target = target.as_any().downcast_ref::<UInt32Array>().unwrap();
+                let visible = column(MOTION_VISIBLE);
+                let visible = visible
+                    .as_any()
+                    .downcast_ref::<FixedSizeListArray>()
+                    .unwrap();
+                for row in 0..batch.num_rows() {
+                    let seen = visible.value(row);
+                    let seen = seen.as_any().downcast_ref::<UInt8Array>().unwrap();
+                    rows.push((
+                        episode.value(row),
+                        frame.value(row),
+                        target.value(row),
+                        seen.values().contains(&1),
+                    ));
+                }
+            }
+        }
+        let mut untracked = 0;
+        for &(episode, frame, target, any_visible) in &rows {
+            let frames = rows.iter().filter(|r| r.0 == episode).count() as u32;
+            if frame + params.gap as u32 >= frames {
+                assert_eq!(target, frame, "episode {episode} frame {frame}");
+                assert!(
+                    !any_visible,
+                    "episode {episode} frame {frame}: untracked points are not visible"
+                );
+                untracked += 1;
+            } else {
+                assert_eq!(target, frame + params.gap as u32);
+            }
+        }
+        assert_eq!(
+            untracked,
+            params.gap
+                * manifest
+                    .shards
+                    .iter()
+                    .map(|s| s.episodes.len())
+                    .sum::<usize>()
+        );
+        let card: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join(crate::card::CARD_JSON)).unwrap())
+                .unwrap();
+        let motion = card["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == "motion")
+            .unwrap();
+        assert!(motion["params"]["target"]
+            .as_str()
+            .unwrap()
+            .contains("not tracked"));
+        std::fs::remove_dir_all(&out).unwrap();
     }
 }
