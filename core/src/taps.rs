@@ -82,13 +82,23 @@ pub fn align_corners_linear(input_len: usize, output_len: usize) -> AxisTaps<f32
     } else {
         0.0
     };
+    linear_table(input_len, output_len, |o| scale * o as f32)
+}
+
+/// A two-tap table: output `o` reads `floor(s)` and `floor(s) + 1` (clamped to the border) with weights
+/// `1 − λ` and `λ`, where `s = source_of(o)` and λ its fraction (PyTorch's `guard_index_and_lambda`).
+fn linear_table(
+    input_len: usize,
+    output_len: usize,
+    source_of: impl Fn(usize) -> f32,
+) -> AxisTaps<f32> {
     let mut index = Vec::with_capacity(output_len * 2);
     let mut weight = Vec::with_capacity(output_len * 2);
     for o in 0..output_len {
-        let source = scale * o as f32;
+        let source = source_of(o);
         let floor = (source.floor() as i64).clamp(0, input_len as i64 - 1);
         let lambda = (source - floor as f32).clamp(0.0, 1.0);
-        index.push(floor as u32);
+        index.push(clamp_index(floor, input_len));
         index.push(clamp_index(floor + 1, input_len));
         weight.push(1.0 - lambda);
         weight.push(lambda);
@@ -165,24 +175,9 @@ pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
 /// clamped below at 0; taps `floor` and `floor + 1` (the latter clamped), weights `1 − λ` and `λ`.
 pub fn pytorch_linear(input_len: usize, output_len: usize) -> AxisTaps<f32> {
     let scale = input_len as f32 / output_len.max(1) as f32;
-    let mut index = Vec::with_capacity(output_len * 2);
-    let mut weight = Vec::with_capacity(output_len * 2);
-    for o in 0..output_len {
-        let source = (scale * (o as f32 + 0.5) - 0.5).max(0.0);
-        let floor = (source.floor() as i64).min(input_len as i64 - 1);
-        let lambda = (source - floor as f32).clamp(0.0, 1.0);
-        index.push(clamp_index(floor, input_len));
-        index.push(clamp_index(floor + 1, input_len));
-        weight.push(1.0 - lambda);
-        weight.push(lambda);
-    }
-    AxisTaps {
-        input_len,
-        output_len,
-        taps: 2,
-        index,
-        weight,
-    }
+    linear_table(input_len, output_len, |o| {
+        (scale * (o as f32 + 0.5) - 0.5).max(0.0)
+    })
 }
 
 /// PyTorch `F.interpolate(mode="bicubic", align_corners=False)` along one axis when it is given a *scale

@@ -10,37 +10,17 @@
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
-use std::collections::BTreeMap;
 use std::process::Command;
 use std::time::Instant;
 
 use burn::prelude::*;
-use deltavla_models::{Checkpoint, Cotracker3, Cotracker3Config, HostTensor};
+use deltavla_models::{Checkpoint, Cotracker3, Cotracker3Config};
 
 const SIDE: usize = 224;
 const GRID_STEP: usize = 8;
 
 fn random_checkpoint(keys: Vec<(String, Vec<usize>)>) -> Checkpoint {
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.1
-    };
-    let tensors: BTreeMap<String, HostTensor> = keys
-        .into_iter()
-        .map(|(key, shape)| {
-            let n = shape.iter().product();
-            let values = (0..n).map(|_| next()).collect();
-            (key, HostTensor { shape, values })
-        })
-        .collect();
-    Checkpoint {
-        path: "random-cotracker3".into(),
-        sha256: String::new(),
-        tensors,
-    }
+    Checkpoint::seeded_random(keys, 0x9e37_79b9_7f4a_7c15u64)
 }
 
 /// `clips` two-frame clips of a moving gradient, `[clips, 2, 3, 224, 224]`, values 0..255.

@@ -8,35 +8,15 @@
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
-use std::collections::BTreeMap;
 use std::process::Command;
 use std::time::Instant;
 
 use burn::prelude::*;
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2};
-use deltavla_models::{HostTensor, TinyVit, TinyVitConfig};
+use deltavla_models::{TinyVit, TinyVitConfig};
 
 fn random_checkpoint(keys: Vec<(String, Vec<usize>)>) -> Checkpoint {
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.1
-    };
-    let tensors: BTreeMap<String, HostTensor> = keys
-        .into_iter()
-        .map(|(key, shape)| {
-            let n = shape.iter().product();
-            let values = (0..n).map(|_| next()).collect();
-            (key, HostTensor { shape, values })
-        })
-        .collect();
-    Checkpoint {
-        path: "random-vits".into(),
-        sha256: String::new(),
-        tensors,
-    }
+    Checkpoint::seeded_random(keys, 0x2545_f491_4f6c_dd1du64)
 }
 
 fn main() {

@@ -7,7 +7,7 @@
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 
-use crate::cotracker3::{Cotracker3, Refined, TrackTrace};
+use crate::cotracker3::{Cotracker3, Prepared, Refined, TrackTrace};
 
 /// The online model fed chunk by chunk (the reference's `init_video_online_processing()` then
 /// `forward(…, is_online=True)` on chunks `[0, S)`, `[S/2, 3S/2)`, …): query patches are gathered as their
@@ -18,10 +18,146 @@ pub struct OnlineSession<'m> {
     index: usize,
     /// Per level, the accumulated support patches `[B·N, C, (2r+1)²]`.
     support: Option<Vec<Tensor<3>>>,
-    /// Estimates so far: tracks in pixels `[B, frames, N, 2]`, visibility and confidence logits.
-    coords: Option<Tensor<4>>,
-    visibility: Option<Tensor<3>>,
-    confidence: Option<Tensor<3>>,
+    /// Estimates so far.
+    estimates: Option<Estimates>,
+}
+
+/// Estimates so far: tracks in pixels `[B, frames, N, 2]`, visibility and confidence logits `[B, frames, N]`.
+#[derive(Clone)]
+struct Estimates {
+    coords: Tensor<4>,
+    visibility: Tensor<3>,
+    confidence: Tensor<3>,
+}
+
+impl Estimates {
+    fn zeros(b: usize, frames: usize, n: usize, device: &Device) -> Estimates {
+        Estimates {
+            coords: Tensor::zeros([b, frames, n, 2], device),
+            visibility: Tensor::zeros([b, frames, n], device),
+            confidence: Tensor::zeros([b, frames, n], device),
+        }
+    }
+
+    /// `extra` more frames of zeros.
+    fn grow(self, extra: usize) -> Estimates {
+        if extra == 0 {
+            return self;
+        }
+        let [b, _, n, _] = self.coords.dims();
+        let device = self.coords.device();
+        Estimates {
+            coords: Tensor::cat(
+                vec![self.coords, Tensor::zeros([b, extra, n, 2], &device)],
+                1,
+            ),
+            visibility: Tensor::cat(
+                vec![self.visibility, Tensor::zeros([b, extra, n], &device)],
+                1,
+            ),
+            confidence: Tensor::cat(
+                vec![self.confidence, Tensor::zeros([b, extra, n], &device)],
+                1,
+            ),
+        }
+    }
+
+    /// The starting estimates of the window at frame `start` (feature pixels, logits): the query points
+    /// and zeros, except for the queries whose frame comes before the end of the overlap with the previous
+    /// window, which start from that window's estimates (the last overlapping frame repeated).
+    fn window_start(
+        &self,
+        prepared: &Prepared,
+        start: usize,
+        window: usize,
+        step: usize,
+        stride: usize,
+    ) -> (Tensor<4>, Tensor<3>, Tensor<3>) {
+        let [b, n, _] = prepared.start.dims();
+        let device = prepared.start.device();
+        let coords = prepared
+            .start
+            .clone()
+            .reshape([b, 1, n, 2])
+            .expand([b, window, n, 2]);
+        let zeros = Tensor::<3>::zeros([b, window, n], &device);
+        if start == 0 {
+            return (coords, zeros.clone(), zeros);
+        }
+        let overlap = window - step;
+        let seen = prepared
+            .frame_of
+            .clone()
+            .lower_elem((start + overlap) as i64)
+            .reshape([b, 1, n]);
+        let carried = |values: Tensor<3>| -> Tensor<3> {
+            let kept = values.slice_dim(1, start..start + overlap);
+            let last = kept
+                .clone()
+                .slice_dim(1, overlap - 1..overlap)
+                .expand([b, step, n]);
+            Tensor::cat(vec![kept, last], 1)
+        };
+        let kept = self
+            .coords
+            .clone()
+            .div_scalar(stride as f32)
+            .slice_dim(1, start..start + overlap);
+        let last = kept
+            .clone()
+            .slice_dim(1, overlap - 1..overlap)
+            .expand([b, step, n, 2]);
+        let coords = coords.mask_where(
+            seen.clone().reshape([b, 1, n, 1]).expand([b, window, n, 2]),
+            Tensor::cat(vec![kept, last], 1),
+        );
+        let seen = seen.expand([b, window, n]);
+        (
+            coords,
+            zeros
+                .clone()
+                .mask_where(seen.clone(), carried(self.visibility.clone())),
+            zeros.mask_where(seen, carried(self.confidence.clone())),
+        )
+    }
+
+    /// Writes the first `kept` frames of a window's refined estimates (feature pixels) at frame `start`.
+    fn write(self, refined: &Refined, start: usize, kept: usize, stride: usize) -> Estimates {
+        let [b, _, n, _] = self.coords.dims();
+        Estimates {
+            coords: self.coords.slice_assign(
+                [0..b, start..start + kept, 0..n, 0..2],
+                refined
+                    .coords
+                    .clone()
+                    .slice_dim(1, 0..kept)
+                    .mul_scalar(stride as f32),
+            ),
+            visibility: self.visibility.slice_assign(
+                [0..b, start..start + kept, 0..n],
+                refined.visibility.clone().slice_dim(1, 0..kept),
+            ),
+            confidence: self.confidence.slice_assign(
+                [0..b, start..start + kept, 0..n],
+                refined.confidence.clone().slice_dim(1, 0..kept),
+            ),
+        }
+    }
+}
+
+/// The patches of the queries whose frame comes before `end`; the others are zero.
+fn reached_before(prepared: &Prepared, support: &[Tensor<3>], end: usize) -> Vec<Tensor<3>> {
+    let [b, n, _] = prepared.start.dims();
+    let reached = prepared
+        .frame_of
+        .clone()
+        .lower_elem(end as i64)
+        .float()
+        .reshape([b * n, 1, 1]);
+    support
+        .iter()
+        .map(|s| s.clone() * reached.clone())
+        .collect()
 }
 
 impl Cotracker3 {
@@ -47,49 +183,12 @@ impl Cotracker3 {
         let prepared = self.prepare(video, queries);
         // Python's floor division: a clip shorter than half a window gets no window.
         let windows = (t as i64 - window as i64 + step as i64 - 1).div_euclid(step as i64) + 1;
-        let mut coords_out = Tensor::<4>::zeros([b, t, n, 2], &device);
-        let mut vis_out = Tensor::<3>::zeros([b, t, n], &device);
-        let mut conf_out = Tensor::<3>::zeros([b, t, n], &device);
-        let mut coords = prepared
-            .start
-            .clone()
-            .reshape([b, 1, n, 2])
-            .expand([b, window, n, 2]);
-        let mut visibility = Tensor::<3>::zeros([b, window, n], &device);
-        let mut confidence = Tensor::<3>::zeros([b, window, n], &device);
+        let mut estimates = Estimates::zeros(b, t, n, &device);
         let mut first: Option<Refined> = None;
         for index in 0..windows.max(0) as usize {
             let start = index * step;
-            if start > 0 {
-                let overlap = window - step;
-                let seen = prepared
-                    .frame_of
-                    .clone()
-                    .lower_elem((start + overlap) as i64)
-                    .reshape([b, 1, n]);
-                let carried = |values: Tensor<3>| -> Tensor<3> {
-                    let kept = values.slice_dim(1, start..start + overlap);
-                    let last = kept
-                        .clone()
-                        .slice_dim(1, overlap - 1..overlap)
-                        .expand([b, step, n]);
-                    Tensor::cat(vec![kept, last], 1)
-                };
-                let previous = coords_out.clone().div_scalar(self.stride as f32);
-                let kept = previous.slice_dim(1, start..start + overlap);
-                let last = kept
-                    .clone()
-                    .slice_dim(1, overlap - 1..overlap)
-                    .expand([b, step, n, 2]);
-                let carried_coords = Tensor::cat(vec![kept, last], 1);
-                coords = coords.mask_where(
-                    seen.clone().reshape([b, 1, n, 1]).expand([b, window, n, 2]),
-                    carried_coords,
-                );
-                let seen3 = seen.expand([b, window, n]);
-                visibility = visibility.mask_where(seen3.clone(), carried(vis_out.clone()));
-                confidence = confidence.mask_where(seen3, carried(conf_out.clone()));
-            }
+            let (coords, visibility, confidence) =
+                estimates.window_start(&prepared, start, window, step, self.stride);
             // The window's frames of every batch element, and the patches of the queries it has reached.
             let rows: Vec<i64> = (0..b)
                 .flat_map(|bi| (start..start + window).map(move |f| (bi * padded + f) as i64))
@@ -100,43 +199,17 @@ impl Cotracker3 {
                 .iter()
                 .map(|level| level.clone().select(0, rows.clone()))
                 .collect();
-            let reached = prepared
-                .frame_of
-                .clone()
-                .lower_elem((start + window) as i64)
-                .float()
-                .reshape([b * n, 1, 1]);
-            let support: Vec<Tensor<3>> = prepared
-                .support
-                .iter()
-                .map(|s| s.clone() * reached.clone())
-                .collect();
+            let support = reached_before(&prepared, &prepared.support, start + window);
             let refined = self.refine(
                 &pyramid,
                 &support,
-                coords.clone(),
-                visibility.clone(),
-                confidence.clone(),
+                coords,
+                visibility,
+                confidence,
                 iters,
                 index == 0,
             );
-            let kept = (t - start).min(window);
-            coords_out = coords_out.slice_assign(
-                [0..b, start..start + kept, 0..n, 0..2],
-                refined
-                    .coords
-                    .clone()
-                    .slice_dim(1, 0..kept)
-                    .mul_scalar(self.stride as f32),
-            );
-            vis_out = vis_out.slice_assign(
-                [0..b, start..start + kept, 0..n],
-                refined.visibility.clone().slice_dim(1, 0..kept),
-            );
-            conf_out = conf_out.slice_assign(
-                [0..b, start..start + kept, 0..n],
-                refined.confidence.clone().slice_dim(1, 0..kept),
-            );
+            estimates = estimates.write(&refined, start, (t - start).min(window), self.stride);
             if index == 0 {
                 first = Some(refined);
             }
@@ -157,9 +230,9 @@ impl Cotracker3 {
             corr_out,
             update_in,
             update_out,
-            coords: coords_out,
-            visibility: sigmoid(vis_out),
-            confidence: sigmoid(conf_out),
+            coords: estimates.coords,
+            visibility: sigmoid(estimates.visibility),
+            confidence: sigmoid(estimates.confidence),
         }
     }
 
@@ -169,9 +242,7 @@ impl Cotracker3 {
             model: self,
             index: 0,
             support: None,
-            coords: None,
-            visibility: None,
-            confidence: None,
+            estimates: None,
         }
     }
 }
@@ -204,24 +275,10 @@ impl OnlineSession<'_> {
         } else {
             chunk
         };
-        let grow = |previous: &Option<Tensor<3>>| -> Tensor<3> {
-            match previous {
-                None => Tensor::zeros([b, t, n], &device),
-                Some(p) => {
-                    let extra = step.min(t.saturating_sub(step));
-                    Tensor::cat(vec![p.clone(), Tensor::zeros([b, extra, n], &device)], 1)
-                }
-            }
+        let estimates = match self.estimates.take() {
+            None => Estimates::zeros(b, t, n, &device),
+            Some(previous) => previous.grow(step.min(t.saturating_sub(step))),
         };
-        let mut coords_out = match &self.coords {
-            None => Tensor::<4>::zeros([b, t, n, 2], &device),
-            Some(p) => {
-                let extra = step.min(t.saturating_sub(step));
-                Tensor::cat(vec![p.clone(), Tensor::zeros([b, extra, n, 2], &device)], 1)
-            }
-        };
-        let mut vis_out = grow(&self.visibility);
-        let mut conf_out = grow(&self.confidence);
 
         let index = self.index;
         let prepared = model.prepare_from(chunk, queries, index);
@@ -251,54 +308,9 @@ impl OnlineSession<'_> {
                 .collect(),
         };
 
-        let mut coords = prepared
-            .start
-            .clone()
-            .reshape([b, 1, n, 2])
-            .expand([b, window, n, 2]);
-        let mut visibility = Tensor::<3>::zeros([b, window, n], &device);
-        let mut confidence = Tensor::<3>::zeros([b, window, n], &device);
-        if index > 0 {
-            let overlap = window - step;
-            let seen = prepared
-                .frame_of
-                .clone()
-                .lower_elem((index + overlap) as i64)
-                .reshape([b, 1, n]);
-            let carried = |values: Tensor<3>| -> Tensor<3> {
-                let kept = values.slice_dim(1, index..index + overlap);
-                let last = kept
-                    .clone()
-                    .slice_dim(1, overlap - 1..overlap)
-                    .expand([b, step, n]);
-                Tensor::cat(vec![kept, last], 1)
-            };
-            let kept = coords_out
-                .clone()
-                .div_scalar(model.stride as f32)
-                .slice_dim(1, index..index + overlap);
-            let last = kept
-                .clone()
-                .slice_dim(1, overlap - 1..overlap)
-                .expand([b, step, n, 2]);
-            coords = coords.mask_where(
-                seen.clone().reshape([b, 1, n, 1]).expand([b, window, n, 2]),
-                Tensor::cat(vec![kept, last], 1),
-            );
-            let seen = seen.expand([b, window, n]);
-            visibility = visibility.mask_where(seen.clone(), carried(vis_out.clone()));
-            confidence = confidence.mask_where(seen, carried(conf_out.clone()));
-        }
-        let reached = prepared
-            .frame_of
-            .clone()
-            .lower_elem((index + window) as i64)
-            .float()
-            .reshape([b * n, 1, 1]);
-        let masked: Vec<Tensor<3>> = support
-            .iter()
-            .map(|s| s.clone() * reached.clone())
-            .collect();
+        let (coords, visibility, confidence) =
+            estimates.window_start(&prepared, index, window, step, model.stride);
+        let masked = reached_before(&prepared, &support, index + window);
         let refined = model.refine(
             &prepared.pyramid,
             &masked,
@@ -308,26 +320,14 @@ impl OnlineSession<'_> {
             iters,
             false,
         );
-        coords_out = coords_out.slice_assign(
-            [0..b, index..index + t, 0..n, 0..2],
-            refined
-                .coords
-                .slice_dim(1, 0..t)
-                .mul_scalar(model.stride as f32),
-        );
-        vis_out = vis_out.slice_assign(
-            [0..b, index..index + t, 0..n],
-            refined.visibility.slice_dim(1, 0..t),
-        );
-        conf_out = conf_out.slice_assign(
-            [0..b, index..index + t, 0..n],
-            refined.confidence.slice_dim(1, 0..t),
-        );
+        let estimates = estimates.write(&refined, index, t, model.stride);
         self.index += step;
         self.support = Some(support);
-        self.coords = Some(coords_out.clone());
-        self.visibility = Some(vis_out.clone());
-        self.confidence = Some(conf_out.clone());
-        (coords_out, sigmoid(vis_out), sigmoid(conf_out))
+        self.estimates = Some(estimates.clone());
+        (
+            estimates.coords,
+            sigmoid(estimates.visibility),
+            sigmoid(estimates.confidence),
+        )
     }
 }

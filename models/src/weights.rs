@@ -77,6 +77,31 @@ impl Checkpoint {
         })
     }
 
+    /// A checkpoint of seeded pseudo-random values (uniform in ±0.05) under `keys`, for benchmarks, where
+    /// speed does not depend on the weights. Same `seed` → same values.
+    pub fn seeded_random(keys: Vec<(String, Vec<usize>)>, seed: u64) -> Checkpoint {
+        let mut state = seed.max(1);
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.1
+        };
+        let tensors = keys
+            .into_iter()
+            .map(|(key, shape)| {
+                let n = shape.iter().product();
+                let values = (0..n).map(|_| next()).collect();
+                (key, HostTensor { shape, values })
+            })
+            .collect();
+        Checkpoint {
+            path: PathBuf::from(format!("seeded-random-{seed:x}")),
+            sha256: String::new(),
+            tensors,
+        }
+    }
+
     /// Keeps only the keys under `prefix` (e.g. `image_encoder.`), with the prefix removed.
     pub fn strip_prefix(mut self, prefix: &str) -> Checkpoint {
         self.tensors = std::mem::take(&mut self.tensors)

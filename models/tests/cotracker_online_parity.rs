@@ -11,28 +11,35 @@ mod cotracker_common;
 use burn::prelude::*;
 use cotracker_common::{config, section, trace_tensor};
 use deltavla_kernels::testing::assert_close;
-use deltavla_kernels::testing::fixtures::{as_usize, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
 use deltavla_models::{Checkpoint, Cotracker3};
 
 const FIXTURE: &str = "cotracker3_online_tiny";
 const PREFIX: &str = "sliding_";
 
-fn check_sliding(device: &Device) {
+/// The fixture, the model from its weights, and its video and queries as tensors on `device`.
+fn setup(device: &Device) -> (Fixture, Cotracker3, Tensor<5>, Tensor<3>) {
     let fixture = Manifest::load().fixture(FIXTURE);
     let weights = fixture.json["files"]["weights"].as_str().unwrap();
     let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
     let cfg = config(&fixture, &checkpoint);
     let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
     let io = fixture.tensors("io");
-    let sliding = section(fixture.config(), "sliding");
     let video = io.u8("video_u8");
     let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
-    assert_eq!(shape[1], as_usize(&sliding["T"], "T"));
     let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
     let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
     let queries = io.f32("queries");
     let query_shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
     let queries = Tensor::<3>::from_data(TensorData::new(queries.data, query_shape), device);
+    (fixture, model, video, queries)
+}
+
+fn check_sliding(device: &Device) {
+    let (fixture, model, video, queries) = setup(device);
+    let io = fixture.tensors("io");
+    let sliding = section(fixture.config(), "sliding");
+    assert_eq!(video.dims()[1], as_usize(&sliding["T"], "T"));
     let trace = model.trace_windows(video, queries, as_usize(&sliding["iters"], "iters"));
     let names: Vec<String> = fixture.json["tensors"]
         .as_object()
@@ -58,20 +65,9 @@ deltavla_kernels::burn_device_tests! {
 
 /// The streaming schedule of the manifest (`stream.chunks`), one session; the outputs of the last call.
 fn check_stream(device: &Device) {
-    let fixture = Manifest::load().fixture(FIXTURE);
-    let weights = fixture.json["files"]["weights"].as_str().unwrap();
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
-    let cfg = config(&fixture, &checkpoint);
-    let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    let (fixture, model, video, queries) = setup(device);
     let io = fixture.tensors("io");
     let stream = section(fixture.config(), "stream");
-    let video = io.u8("video_u8");
-    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
-    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
-    let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
-    let queries = io.f32("queries");
-    let query_shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
-    let queries = Tensor::<3>::from_data(TensorData::new(queries.data, query_shape), device);
     let iters = as_usize(&stream["iters"], "iters");
     let mut session = model.online();
     let mut last = None;
