@@ -31,6 +31,8 @@ pub struct CotrackerTracker {
     origin: WeightsOrigin,
     /// The Burn device the model runs on, as recorded in the tracker's parameters.
     device_name: String,
+    /// `(height, width)` the model runs at.
+    model_resolution: [usize; 2],
 }
 
 impl CotrackerTracker {
@@ -43,6 +45,7 @@ impl CotrackerTracker {
         let located = load_cotracker3(dir, &device)
             .map_err(|e| PipelineError::input(dir, None, e.to_string()))?;
         Ok(located.map(|l| CotrackerTracker {
+            model_resolution: l.model.model_resolution(),
             origin: WeightsOrigin {
                 model: "CoTracker3 offline".into(),
                 file: l.file_name,
@@ -67,14 +70,9 @@ impl PointTracker for CotrackerTracker {
     }
 
     fn params(&self) -> serde_json::Value {
-        let resolution = self
-            .model
-            .lock()
-            .map(|m| m.model_resolution().to_vec())
-            .unwrap_or_default();
         json!({
             "clips": "two frames (t, target), queried at the first",
-            "model_resolution": resolution,
+            "model_resolution": self.model_resolution,
             "support_grid": SUPPORT_GRID,
             "iterations": PREDICTOR_ITERS,
             "visibility_threshold": VISIBILITY_THRESHOLD,
