@@ -219,3 +219,18 @@ fn prep_infer_track_draws_tracks_and_rejects_mismatched_frames() {
     assert!(!root.join("x.png").exists());
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// `--motion-cameras` must keep the main camera: the trainer reads its labels.
+#[test]
+fn motion_cameras_without_main_is_refused() {
+    let root = common::fresh_dir("motion-cameras");
+    let output = prep_run(None, &root.join("out"), &["--motion-cameras", "wrist"]);
+    assert!(!output.status.success());
+    let stderr = common::text(&output.stderr);
+    assert!(
+        stderr.contains("--motion-cameras must include main"),
+        "{stderr}"
+    );
+    assert!(!root.join("out").join("shards.json").exists());
+    let _ = std::fs::remove_dir_all(&root);
+}

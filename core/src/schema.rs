@@ -40,6 +40,10 @@ pub mod column {
     pub const MOTION_VISIBLE: &str = "motion.visible";
     pub const MOTION_MASK: &str = "motion.mask";
     pub const MOTION_TARGET_FRAME: &str = "motion.target_frame_index";
+    /// The wrist camera's motion columns (`--motion-cameras main,wrist`), as the main camera's.
+    pub const MOTION_WRIST_DISPLACEMENT: &str = "motion.wrist.displacement";
+    pub const MOTION_WRIST_VISIBLE: &str = "motion.wrist.visible";
+    pub const MOTION_WRIST_MASK: &str = "motion.wrist.mask";
     pub const DEPTH: &str = "depth";
     pub const SEMANTICS: &str = "semantics";
 

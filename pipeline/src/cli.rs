@@ -86,6 +86,15 @@ pub enum InferModel {
     },
 }
 
+/// A camera the motion stage can track.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MotionCamera {
+    /// The main camera (LIBERO's agent view).
+    Main,
+    /// The wrist camera (LIBERO's eye-in-hand view).
+    Wrist,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Dataset {
     /// LIBERO (LeRobot-format or the original HDF5 files; the embedded sample without --source).
@@ -137,6 +146,9 @@ pub struct RunArgs {
     /// untracked (zero, as DreamVLA pads them).
     #[arg(long, value_enum, default_value_t = MotionEnd::Clamp)]
     pub motion_end: MotionEnd,
+    /// Motion: the cameras tracked (`main`, or `main,wrist` for the wrist camera's columns too).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "main")]
+    pub motion_cameras: Vec<MotionCamera>,
     /// Motion: grid points pooled per mask cell side.
     #[arg(long, default_value_t = 2)]
     pub motion_pool: usize,
@@ -224,6 +236,9 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
+    if !args.motion_cameras.contains(&MotionCamera::Main) {
+        anyhow::bail!("--motion-cameras must include main (the labels the trainer reads are the main camera's)");
+    }
     let options = crate::run::RunOptions {
         source: args.source.clone(),
         weights: args.weights.clone(),
@@ -240,6 +255,7 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
             threshold_px: args.motion_threshold,
             pool: args.motion_pool,
             end: args.motion_end,
+            wrist: args.motion_cameras.contains(&MotionCamera::Wrist),
         },
         tracker: args.tracker,
         semantics: crate::stages::semantics::SemanticsParams {

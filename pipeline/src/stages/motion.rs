@@ -13,12 +13,13 @@ use serde_json::json;
 
 use deltavla_core::schema::column::{
     MOTION_DISPLACEMENT, MOTION_MASK, MOTION_TARGET_FRAME, MOTION_VISIBLE,
+    MOTION_WRIST_DISPLACEMENT, MOTION_WRIST_MASK, MOTION_WRIST_VISIBLE,
 };
 
 use crate::dag::{
     ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
 };
-use crate::episode::{Episode, MAIN_CAMERA};
+use crate::episode::{Episode, MAIN_CAMERA, WRIST_CAMERA};
 use crate::error::{PipelineError, Result};
 use crate::stages::cotracker::CotrackerTracker;
 use crate::stages::{Planned, StageSetup};
@@ -105,6 +106,8 @@ pub struct MotionParams {
     pub pool: usize,
     /// The episode's end: clamp the target, or zero the last `gap` frames.
     pub end: MotionEnd,
+    /// Track the wrist camera too (its own displacement, visibility and mask columns).
+    pub wrist: bool,
 }
 
 impl Default for MotionParams {
@@ -116,6 +119,7 @@ impl Default for MotionParams {
             threshold_px: 1.0,
             pool: 2,
             end: MotionEnd::Clamp,
+            wrist: false,
         }
     }
 }
@@ -270,7 +274,7 @@ impl<T: PointTracker> Stage for MotionStage<T> {
     }
 
     fn params(&self) -> serde_json::Value {
-        json!({
+        let mut params = json!({
             "resolution": self.params.resolution,
             "resize": "bilinear, align_corners=True (CoTracker preprocessing kernel)",
             "grid_step": self.params.grid_step,
@@ -285,11 +289,23 @@ impl<T: PointTracker> Stage for MotionStage<T> {
             "camera": MAIN_CAMERA,
             "tracker": self.tracker.name(),
             "tracker_params": self.tracker.params(),
-        })
+        });
+        // Recorded only when used, so the main camera's labels keep their keys.
+        if self.params.wrist {
+            params["cameras"] = json!([MAIN_CAMERA, WRIST_CAMERA]);
+        }
+        params
     }
 
     fn inputs(&self) -> Vec<StageInput> {
-        vec![StageInput::Camera(MAIN_CAMERA)]
+        if self.params.wrist {
+            vec![
+                StageInput::Camera(MAIN_CAMERA),
+                StageInput::Camera(WRIST_CAMERA),
+            ]
+        } else {
+            vec![StageInput::Camera(MAIN_CAMERA)]
+        }
     }
 
     fn producer(&self) -> Producer {
@@ -303,7 +319,7 @@ impl<T: PointTracker> Stage for MotionStage<T> {
     fn columns_for(&self, _episode: &Episode) -> Vec<ColumnSpec> {
         let (side, cells) = (self.params.grid_side(), self.params.cells_side());
         let random = self.tracker.random_test_weights();
-        vec![
+        let mut columns = vec![
             ColumnSpec {
                 name: MOTION_DISPLACEMENT,
                 element: Element::F32,
@@ -340,7 +356,42 @@ impl<T: PointTracker> Stage for MotionStage<T> {
                 shape: vec![],
                 meaning: "the frame the displacement points to: min(t + gap, last)",
             },
-        ]
+        ];
+        if self.params.wrist {
+            columns.extend([
+                ColumnSpec {
+                    name: MOTION_WRIST_DISPLACEMENT,
+                    element: Element::F32,
+                    shape: vec![side * side, 2],
+                    meaning: meaning(
+                        random,
+                        "the wrist camera's (dx, dy) of each grid query point to the target frame",
+                        "RANDOM TEST WEIGHTS, NOT A LABEL: wrist (dx, dy) from a tracker with random weights",
+                    ),
+                },
+                ColumnSpec {
+                    name: MOTION_WRIST_VISIBLE,
+                    element: Element::U8,
+                    shape: vec![side * side],
+                    meaning: meaning(
+                        random,
+                        "the wrist camera's visibility of each grid query point",
+                        "RANDOM TEST WEIGHTS, NOT A LABEL: wrist visibility from a tracker with random weights",
+                    ),
+                },
+                ColumnSpec {
+                    name: MOTION_WRIST_MASK,
+                    element: Element::U8,
+                    shape: vec![cells, cells],
+                    meaning: meaning(
+                        random,
+                        "the wrist camera's motion mask",
+                        "RANDOM TEST WEIGHTS, NOT A LABEL: wrist motion mask from a tracker with random weights",
+                    ),
+                },
+            ]);
+        }
+        columns
     }
 
     fn run(
@@ -349,9 +400,6 @@ impl<T: PointTracker> Stage for MotionStage<T> {
         episode: &Episode,
         _upstream: &Upstream<'_>,
     ) -> Result<StageOutput> {
-        let camera = episode.camera(MAIN_CAMERA).ok_or_else(|| {
-            PipelineError::input(&episode.source_path, Some(&episode.key), "no main camera")
-        })?;
         let p = &self.params;
         if p.grid_step == 0
             || p.pool == 0
@@ -362,6 +410,66 @@ impl<T: PointTracker> Stage for MotionStage<T> {
                 "invalid motion parameters {p:?}"
             )));
         }
+        let (pairs, displacement, visible, mask) =
+            self.track_camera(context, episode, MAIN_CAMERA)?;
+        let q = p.queries().len();
+        let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
+        let mut output = StageOutput::default();
+        output.push_f32(MOTION_DISPLACEMENT, vec![episode.frames, q, 2], &flat);
+        output.push_u8(
+            MOTION_VISIBLE,
+            vec![episode.frames, q],
+            visible.iter().map(|&v| u8::from(v)).collect(),
+        );
+        output.push_u8(
+            MOTION_MASK,
+            vec![episode.frames, p.cells_side(), p.cells_side()],
+            mask,
+        );
+        output.push_u32(
+            MOTION_TARGET_FRAME,
+            vec![episode.frames],
+            &pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
+        );
+        if p.wrist {
+            let (_, displacement, visible, mask) =
+                self.track_camera(context, episode, WRIST_CAMERA)?;
+            let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
+            output.push_f32(MOTION_WRIST_DISPLACEMENT, vec![episode.frames, q, 2], &flat);
+            output.push_u8(
+                MOTION_WRIST_VISIBLE,
+                vec![episode.frames, q],
+                visible.iter().map(|&v| u8::from(v)).collect(),
+            );
+            output.push_u8(
+                MOTION_WRIST_MASK,
+                vec![episode.frames, p.cells_side(), p.cells_side()],
+                mask,
+            );
+        }
+        Ok(output)
+    }
+}
+
+/// One camera's tracks: the frame pairs, displacement and visibility per pair and query, and the mask.
+type CameraTracks = (Vec<(u32, u32)>, Vec<[f32; 2]>, Vec<bool>, Vec<u8>);
+
+impl<T: PointTracker> MotionStage<T> {
+    /// Tracks the grid through `camera`'s frames from each t to its target.
+    fn track_camera(
+        &self,
+        context: &StageContext<'_>,
+        episode: &Episode,
+        name: &str,
+    ) -> Result<CameraTracks> {
+        let p = &self.params;
+        let camera = episode.camera(name).ok_or_else(|| {
+            PipelineError::input(
+                &episode.source_path,
+                Some(&episode.key),
+                format!("no '{name}' camera, which the motion stage tracks"),
+            )
+        })?;
         let batch = FrameBatch::new(
             "motion",
             episode.frames,
@@ -404,25 +512,7 @@ impl<T: PointTracker> Stage for MotionStage<T> {
                 p.threshold_px,
             ));
         }
-        let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
-        let mut output = StageOutput::default();
-        output.push_f32(MOTION_DISPLACEMENT, vec![episode.frames, q, 2], &flat);
-        output.push_u8(
-            MOTION_VISIBLE,
-            vec![episode.frames, q],
-            visible.iter().map(|&v| u8::from(v)).collect(),
-        );
-        output.push_u8(
-            MOTION_MASK,
-            vec![episode.frames, p.cells_side(), p.cells_side()],
-            mask,
-        );
-        output.push_u32(
-            MOTION_TARGET_FRAME,
-            vec![episode.frames],
-            &pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
-        );
-        Ok(output)
+        Ok((pairs, displacement, visible, mask))
     }
 }
 
@@ -551,6 +641,94 @@ mod tests {
             .as_str()
             .unwrap()
             .contains("not tracked"));
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    /// With the wrist camera tracked too, the shards carry its displacement, visibility and mask beside the
+    /// main camera's, from its own frames; the card records both cameras.
+    #[test]
+    fn the_wrist_camera_gets_its_own_motion_columns() {
+        use arrow_array::{Array, FixedSizeListArray, Float32Array};
+        use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+        let out =
+            std::env::temp_dir().join(format!("deltavla-motion-wrist-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let params = MotionParams {
+            wrist: true,
+            ..MotionParams::default()
+        };
+        let options = crate::run::RunOptions {
+            source: None,
+            weights: None,
+            out: out.clone(),
+            jobs: 2,
+            engine: crate::run::EngineChoice::Cpu,
+            device: Default::default(),
+            on_error: crate::run::OnError::Fail,
+            episodes_per_shard: 20,
+            motion: params.clone(),
+            tracker: TrackerChoice::Lk,
+            semantics: Default::default(),
+            progress: false,
+        };
+        crate::run::run(&options).unwrap();
+        let manifest = deltavla_core::ShardManifest::load(&out).unwrap();
+        let (mut rows, mut differing) = (0, 0);
+        for shard in &manifest.shards {
+            let file = std::fs::File::open(out.join(&shard.file)).unwrap();
+            for batch in ParquetRecordBatchReaderBuilder::try_new(file)
+                .unwrap()
+                .build()
+                .unwrap()
+            {
+                let batch = batch.unwrap();
+                let list = |name: &str| {
+                    batch
+                        .column_by_name(name)
+                        .unwrap_or_else(|| panic!("no column {name}"))
+                        .as_any()
+                        .downcast_ref::<FixedSizeListArray>()
+                        .unwrap()
+                        .clone()
+                };
+                let (main, wrist) = (list(MOTION_DISPLACEMENT), list(MOTION_WRIST_DISPLACEMENT));
+                assert_eq!(wrist.value_length(), main.value_length());
+                assert_eq!(
+                    list(MOTION_WRIST_MASK).value_length() as usize,
+                    params.cells_side().pow(2)
+                );
+                for row in 0..batch.num_rows() {
+                    let (a, b) = (main.value(row), wrist.value(row));
+                    let a = a.as_any().downcast_ref::<Float32Array>().unwrap();
+                    let b = b.as_any().downcast_ref::<Float32Array>().unwrap();
+                    differing += usize::from(a.values() != b.values());
+                    rows += 1;
+                }
+            }
+        }
+        assert!(
+            differing * 2 > rows,
+            "the wrist tracks equal the main camera's in {} of {rows} rows",
+            rows - differing
+        );
+        let card: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join(crate::card::CARD_JSON)).unwrap())
+                .unwrap();
+        let motion = card["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == "motion")
+            .unwrap();
+        assert_eq!(
+            motion["params"]["cameras"],
+            json!([MAIN_CAMERA, WRIST_CAMERA])
+        );
+        assert_eq!(
+            card["columns"][MOTION_WRIST_MASK]["provenance"]["stage"],
+            "motion"
+        );
         std::fs::remove_dir_all(&out).unwrap();
     }
 }
