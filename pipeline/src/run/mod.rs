@@ -22,6 +22,8 @@ use crate::sample::{write_embedded_sample, SampleSpec};
 use crate::sources::{self, EpisodeRef, Source};
 
 use episode_task::{EpisodeTask, Labelled};
+#[cfg(test)]
+pub(crate) use options::sample_options;
 pub use options::{EngineChoice, OnError, RunOptions, RunReport};
 use progress::Progress;
 use shard_task::ShardTask;

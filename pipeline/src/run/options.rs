@@ -54,3 +54,22 @@ pub struct RunReport {
     pub stage_runs_cached: usize,
     pub quarantined: usize,
 }
+
+/// Options for a run of the embedded sample into `out` on the CPU references, for the pipeline's tests.
+#[cfg(test)]
+pub(crate) fn sample_options(out: &std::path::Path, motion: MotionParams) -> RunOptions {
+    RunOptions {
+        source: None,
+        weights: None,
+        out: out.to_path_buf(),
+        jobs: 2,
+        engine: EngineChoice::Cpu,
+        device: Default::default(),
+        on_error: OnError::Fail,
+        episodes_per_shard: 20,
+        motion,
+        tracker: TrackerChoice::Lk,
+        semantics: Default::default(),
+        progress: false,
+    }
+}

@@ -555,21 +555,7 @@ mod tests {
             end: MotionEnd::Zero,
             ..MotionParams::default()
         };
-        let options = crate::run::RunOptions {
-            source: None,
-            weights: None,
-            out: out.clone(),
-            jobs: 2,
-            engine: crate::run::EngineChoice::Cpu,
-            device: Default::default(),
-            on_error: crate::run::OnError::Fail,
-            episodes_per_shard: 20,
-            motion: params.clone(),
-            tracker: TrackerChoice::Lk,
-            semantics: Default::default(),
-            progress: false,
-        };
-        crate::run::run(&options).unwrap();
+        crate::run::run(&crate::run::sample_options(&out, params.clone())).unwrap();
         let manifest = deltavla_core::ShardManifest::load(&out).unwrap();
         // (episode, frame, target, any point visible) of every row.
         let mut rows = Vec::new();
@@ -658,21 +644,7 @@ mod tests {
             wrist: true,
             ..MotionParams::default()
         };
-        let options = crate::run::RunOptions {
-            source: None,
-            weights: None,
-            out: out.clone(),
-            jobs: 2,
-            engine: crate::run::EngineChoice::Cpu,
-            device: Default::default(),
-            on_error: crate::run::OnError::Fail,
-            episodes_per_shard: 20,
-            motion: params.clone(),
-            tracker: TrackerChoice::Lk,
-            semantics: Default::default(),
-            progress: false,
-        };
-        crate::run::run(&options).unwrap();
+        crate::run::run(&crate::run::sample_options(&out, params.clone())).unwrap();
         let manifest = deltavla_core::ShardManifest::load(&out).unwrap();
         let (mut rows, mut differing) = (0, 0);
         for shard in &manifest.shards {

@@ -85,24 +85,12 @@ mod tests {
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
     use super::*;
-    use crate::run::{run, EngineChoice, OnError, RunOptions};
+    use crate::run::run;
     use crate::stages::motion::MotionParams;
 
-    fn options(out: &std::path::Path, motion: MotionParams) -> RunOptions {
-        RunOptions {
-            source: None,
-            weights: None,
-            out: out.to_path_buf(),
-            jobs: 2,
-            engine: EngineChoice::Cpu,
-            device: Default::default(),
-            on_error: OnError::Fail,
-            episodes_per_shard: 20,
-            motion,
-            tracker: crate::stages::motion::TrackerChoice::Auto,
-            semantics: Default::default(),
-            progress: false,
-        }
+    fn options(out: &std::path::Path, motion: MotionParams) -> crate::run::RunOptions {
+        // The tracker is LK either way: no weights are given.
+        crate::run::sample_options(out, motion)
     }
 
     #[test]
