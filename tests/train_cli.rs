@@ -568,3 +568,48 @@ fn dead_code_reset_keeps_more_codes_in_use() {
         "codes used with reset {with} vs without {without}"
     );
 }
+
+/// Motion columns from a tracker with random test weights (the fixtures' reduced CoTracker3) make `train`
+/// warn, as depth and semantics columns do.
+#[test]
+fn motion_columns_from_random_test_tracker_weights_make_train_warn() {
+    let dir = fresh_dir("train-cotracker");
+    let weights = dir.join("weights");
+    std::fs::create_dir_all(&weights).unwrap();
+    common::add_tiny_cotracker_weights(&weights);
+    let shards_dir = dir.join("shards");
+    let made = run_prep(&[
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--engine",
+        "cpu",
+        "--motion-grid-step",
+        "16",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        shards_dir.to_str().unwrap(),
+    ]);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    let path = manifest_in(&dir.join("run"), &shards_dir, "");
+    let manifest_text = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("pwke_steps = 24", "pwke_steps = 2")
+        .replace("lwvq_steps = 24", "lwvq_steps = 2")
+        .replace("policy_steps = 24", "policy_steps = 2");
+    std::fs::write(&path, manifest_text).unwrap();
+    let out = train(&path, false);
+    let stderr = text(&out.stderr);
+    assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
+    for column in ["motion.mask", "motion.displacement", "motion.visible"] {
+        assert!(
+            stderr.contains(&format!(
+                "shard column '{column}' was made with RANDOM TEST WEIGHTS"
+            )),
+            "no warning for {column}:\n{stderr}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
