@@ -48,6 +48,27 @@ fn shards() -> &'static Path {
     })
 }
 
+/// Shards of the embedded sample in `dir/shards`, labelled with the models in `weights` (CPU engine).
+fn labelled_shards(dir: &Path, weights: &Path, extra: &[&str]) -> PathBuf {
+    let shards = dir.join("shards");
+    let mut args = vec![
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--engine",
+        "cpu",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        shards.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let made = run_prep(&args);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    shards
+}
+
 /// A small manifest for tests: every stage, 24 steps, checkpoints every 8.
 fn manifest_in(dir: &Path, shards: &Path, extra: &str) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
@@ -467,20 +488,7 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
     let weights = common::tiny_weights_dir("train-labels", 70);
     common::add_tiny_sam_weights(&weights, "vit");
     let dir = fresh_dir("train-labels");
-    let shards_dir = dir.join("shards");
-    let made = run_prep(&[
-        "run",
-        "--dataset",
-        "libero",
-        "--quiet",
-        "--engine",
-        "cpu",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--out",
-        shards_dir.to_str().unwrap(),
-    ]);
-    assert!(made.status.success(), "{}", text(&made.stderr));
+    let shards_dir = labelled_shards(&dir, &weights, &[]);
     let path = manifest_in(&dir.join("run"), &shards_dir, "");
     let manifest_text = std::fs::read_to_string(&path)
         .unwrap()
@@ -577,22 +585,7 @@ fn motion_columns_from_random_test_tracker_weights_make_train_warn() {
     let weights = dir.join("weights");
     std::fs::create_dir_all(&weights).unwrap();
     common::add_tiny_cotracker_weights(&weights);
-    let shards_dir = dir.join("shards");
-    let made = run_prep(&[
-        "run",
-        "--dataset",
-        "libero",
-        "--quiet",
-        "--engine",
-        "cpu",
-        "--motion-grid-step",
-        "16",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--out",
-        shards_dir.to_str().unwrap(),
-    ]);
-    assert!(made.status.success(), "{}", text(&made.stderr));
+    let shards_dir = labelled_shards(&dir, &weights, &["--motion-grid-step", "16"]);
     let path = manifest_in(&dir.join("run"), &shards_dir, "");
     let manifest_text = std::fs::read_to_string(&path)
         .unwrap()

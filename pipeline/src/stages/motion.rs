@@ -410,41 +410,27 @@ impl<T: PointTracker> Stage for MotionStage<T> {
                 "invalid motion parameters {p:?}"
             )));
         }
-        let (pairs, displacement, visible, mask) =
-            self.track_camera(context, episode, MAIN_CAMERA)?;
-        let q = p.queries().len();
-        let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
+        let main = self.track_camera(context, episode, MAIN_CAMERA)?;
         let mut output = StageOutput::default();
-        output.push_f32(MOTION_DISPLACEMENT, vec![episode.frames, q, 2], &flat);
-        output.push_u8(
-            MOTION_VISIBLE,
-            vec![episode.frames, q],
-            visible.iter().map(|&v| u8::from(v)).collect(),
-        );
-        output.push_u8(
-            MOTION_MASK,
-            vec![episode.frames, p.cells_side(), p.cells_side()],
-            mask,
+        main.push(
+            &mut output,
+            [MOTION_DISPLACEMENT, MOTION_VISIBLE, MOTION_MASK],
+            p.cells_side(),
         );
         output.push_u32(
             MOTION_TARGET_FRAME,
             vec![episode.frames],
-            &pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
+            &main.pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
         );
         if p.wrist {
-            let (_, displacement, visible, mask) =
-                self.track_camera(context, episode, WRIST_CAMERA)?;
-            let flat: Vec<f32> = displacement.iter().flat_map(|d| *d).collect();
-            output.push_f32(MOTION_WRIST_DISPLACEMENT, vec![episode.frames, q, 2], &flat);
-            output.push_u8(
-                MOTION_WRIST_VISIBLE,
-                vec![episode.frames, q],
-                visible.iter().map(|&v| u8::from(v)).collect(),
-            );
-            output.push_u8(
-                MOTION_WRIST_MASK,
-                vec![episode.frames, p.cells_side(), p.cells_side()],
-                mask,
+            self.track_camera(context, episode, WRIST_CAMERA)?.push(
+                &mut output,
+                [
+                    MOTION_WRIST_DISPLACEMENT,
+                    MOTION_WRIST_VISIBLE,
+                    MOTION_WRIST_MASK,
+                ],
+                p.cells_side(),
             );
         }
         Ok(output)
@@ -452,7 +438,28 @@ impl<T: PointTracker> Stage for MotionStage<T> {
 }
 
 /// One camera's tracks: the frame pairs, displacement and visibility per pair and query, and the mask.
-type CameraTracks = (Vec<(u32, u32)>, Vec<[f32; 2]>, Vec<bool>, Vec<u8>);
+struct CameraTracks {
+    pairs: Vec<(u32, u32)>,
+    displacement: Vec<[f32; 2]>,
+    visible: Vec<bool>,
+    mask: Vec<u8>,
+}
+
+impl CameraTracks {
+    /// Pushes the displacement, visibility and mask columns under `names`, in that order.
+    fn push(&self, output: &mut StageOutput, names: [&'static str; 3], cells: usize) {
+        let frames = self.pairs.len();
+        let q = self.visible.len() / frames.max(1);
+        let flat: Vec<f32> = self.displacement.iter().flat_map(|d| *d).collect();
+        output.push_f32(names[0], vec![frames, q, 2], &flat);
+        output.push_u8(
+            names[1],
+            vec![frames, q],
+            self.visible.iter().map(|&v| u8::from(v)).collect(),
+        );
+        output.push_u8(names[2], vec![frames, cells, cells], self.mask.clone());
+    }
+}
 
 impl<T: PointTracker> MotionStage<T> {
     /// Tracks the grid through `camera`'s frames from each t to its target.
@@ -512,7 +519,12 @@ impl<T: PointTracker> MotionStage<T> {
                 p.threshold_px,
             ));
         }
-        Ok((pairs, displacement, visible, mask))
+        Ok(CameraTracks {
+            pairs,
+            displacement,
+            visible,
+            mask,
+        })
     }
 }
 
