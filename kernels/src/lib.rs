@@ -4,6 +4,7 @@
 
 pub mod attention;
 mod chunking;
+pub mod correlation;
 mod cube_wgsl;
 mod device;
 mod error;

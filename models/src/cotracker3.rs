@@ -10,6 +10,8 @@
 //!
 //! Sampling is bilinear with align_corners=True and border padding, as the reference's `bilinear_sampler`
 //! (`grid_sample`); the first axis of a support patch is the x offset, the second the y offset.
+//! The per-iteration sampling and correlation is the kernel crate's correlation op (a WGSL kernel on wgpu
+//! that never holds the sampled patches, plain Burn on Flex).
 //!
 //! # Shapes
 //! - video `[B, T, 3, H, W]`, values 0..255 (H and W multiples of the stride); queries `[B, N, 3]`
@@ -20,6 +22,8 @@ use burn::tensor::activation::{gelu, sigmoid};
 use deltavla_core::taps::pytorch_linear;
 
 use crate::cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
+use deltavla_kernels::correlation::{correlation_volume, MAX_RADIUS};
+
 use crate::cotracker_sampling::{
     average_pool2, motion_encoding, normalise_channels, patch_points, sample_border, POSENC_DEGREES,
 };
@@ -234,6 +238,15 @@ impl Cotracker3 {
                 ),
             });
         }
+        if cfg.corr_radius > MAX_RADIUS {
+            return Err(WeightError::Unsupported {
+                path: checkpoint.path.clone(),
+                reason: format!(
+                    "CoTracker3 support radius {} exceeds the correlation kernel's {MAX_RADIUS}",
+                    cfg.corr_radius
+                ),
+            });
+        }
         let mut ws = WeightSource::new(checkpoint, device);
         let model = Cotracker3::load(&mut ws, cfg);
         ws.finish(|_| false)?;
@@ -407,17 +420,11 @@ impl Cotracker3 {
                     .clone()
                     .reshape([b * t, n, 2])
                     .div_scalar((1u32 << level) as f32);
-                let around = sample_border(maps.clone(), patch_points(centres, self.radius));
-                // [B·T, N·R², C] → [B·N, T·R², C], then against the query's patch: [B·N, T·R², R²].
-                let cdim = around.dims()[2];
-                let around = around
-                    .reshape([b, t, n, r2, cdim])
-                    .swap_dims(1, 2)
-                    .reshape([b * n, t * r2, cdim]);
-                let volume = around
-                    .matmul(support[level].clone())
-                    .reshape([b, n, t, r2 * r2])
-                    .swap_dims(1, 2);
+                let cdim = maps.dims()[1];
+                let patches = support[level].clone().reshape([b, n, cdim, r2]);
+                let volume = correlation_volume(maps.clone(), centres, patches, self.radius)
+                    .expect("CoTracker3's shapes fit the correlation op (radius checked at load)")
+                    .reshape([b, t, n, r2 * r2]);
                 let embedded = self
                     .corr_fc2
                     .forward(gelu(self.corr_fc1.forward(volume.clone())));

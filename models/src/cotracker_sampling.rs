@@ -3,6 +3,7 @@
 //! pooling, and the sin/cos encoding of motion.
 
 use burn::prelude::*;
+use deltavla_kernels::correlation::support_offsets;
 
 /// Frequencies of the motion encoding: `2^0 … 2^(POSENC_DEGREES − 1)`.
 pub(crate) const POSENC_DEGREES: usize = 10;
@@ -44,24 +45,11 @@ pub(crate) fn sample_border(maps: Tensor<4>, points: Tensor<3>) -> Tensor<3> {
     sampled.swap_dims(1, 2)
 }
 
-/// The `(2r+1)²` offsets of a support patch, `(a − r, b − r)` for a, b in 0..2r+1, as (x, y) pairs in
-/// row-major (a, b) order.
-fn patch_offsets(radius: usize) -> Vec<[f32; 2]> {
-    let side = 2 * radius + 1;
-    (0..side * side)
-        .map(|k| {
-            [
-                (k / side) as f32 - radius as f32,
-                (k % side) as f32 - radius as f32,
-            ]
-        })
-        .collect()
-}
-
-/// `[M, P, 2]` centres → `[M, P·(2r+1)², 2]` patch points around each centre.
+/// `[M, P, 2]` centres → `[M, P·(2r+1)², 2]` patch points around each centre, in the correlation op's
+/// offset order (x offset first).
 pub(crate) fn patch_points(centres: Tensor<3>, radius: usize) -> Tensor<3> {
     let [m, p, _] = centres.dims();
-    let offsets = patch_offsets(radius);
+    let offsets = support_offsets(radius);
     let r2 = offsets.len();
     let offsets = Tensor::<3>::from_data(
         TensorData::new(offsets.concat(), [1, r2, 2]),
