@@ -1,6 +1,7 @@
 //! CoTracker3's correlation volume: our WGSL kernel vs the plain-Burn formulation (gather the support
 //! points, weight the four taps, batched matmul) on the same wgpu device (the GPU where there is one,
-//! lavapipe otherwise), and the plain formulation on Flex (what the CPU backend runs). The workload is one
+//! lavapipe otherwise), and the host kernel vs the plain formulation on Flex (the CPU backend), on rayon's
+//! pool (`RAYON_NUM_THREADS`; the plain formulation is single-threaded). The workload is one
 //! refinement iteration of DreamVLA's motion labels at CoTracker3's full size: `clips` two-frame clips,
 //! 784 queries, 128 channels, radius 3, the four pyramid levels of a 384×512 frame at stride 4.
 //!
@@ -143,8 +144,8 @@ fn main() {
     println!(
         "\n## correlation volume, one refinement iteration (4 levels), N={POINTS}, C={CHANNELS}, r={RADIUS}, median of {runs}"
     );
-    println!("| clips | GMAC | kernel ms (wgpu) | plain Burn ms (wgpu) | speed-up | kernel MiB reserved | plain MiB reserved | plain Burn ms (Flex) | max |kernel − plain| |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("| clips | GMAC | kernel ms (wgpu) | plain Burn ms (wgpu) | speed-up | kernel MiB reserved | plain MiB reserved | max |kernel − plain| | host kernel ms (Flex) | plain Burn ms (Flex) | speed-up |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for clips in list("DELTAVLA_BENCH_CLIPS", &[1, 2]) {
         let on_gpu = inputs(&gpu, clips);
         let kernel = measure(&gpu, runs, correlation_volume, &on_gpu);
@@ -152,19 +153,22 @@ fn main() {
         let difference = max_difference(&kernel.output, &plain.output);
         drop((kernel.output, plain.output));
         let on_cpu = inputs(&cpu, clips);
+        let host = measure(&cpu, runs, correlation_volume, &on_cpu);
         let flex = measure(&cpu, runs, correlation_volume_plain, &on_cpu);
         let patch = (2 * RADIUS + 1).pow(2);
         let gmac = (clips * 2 * POINTS * CHANNELS * patch * patch * LEVELS.len()) as f64 / 1e9;
         let mib =
             |b: Option<u64>| b.map_or("n/a".into(), |b| format!("{:.1}", b as f64 / 1048576.0));
         println!(
-            "| {clips} | {gmac:.2} | {:.1} | {:.1} | {:.2}× | {} | {} | {:.1} | {difference:.2e} |",
+            "| {clips} | {gmac:.2} | {:.1} | {:.1} | {:.2}× | {} | {} | {difference:.2e} | {:.1} | {:.1} | {:.2}× |",
             kernel.seconds * 1e3,
             plain.seconds * 1e3,
             plain.seconds / kernel.seconds,
             mib(kernel.reserved),
             mib(plain.reserved),
+            host.seconds * 1e3,
             flex.seconds * 1e3,
+            flex.seconds / host.seconds,
         );
     }
 }

@@ -1,5 +1,5 @@
-//! CoTracker3's correlation volume (the Burn op: our WGSL kernel on wgpu, plain Burn ops on Flex) against
-//! the f64 CPU reference, at sizes no fixture covers: channel counts that leave a partial staging chunk,
+//! CoTracker3's correlation volume (the Burn op: our WGSL kernel on wgpu, the host kernel on Flex; and the
+//! plain-Burn formulation on both) against the f64 CPU reference, at sizes no fixture covers: channel counts that leave a partial staging chunk,
 //! every radius the kernel takes, several batch elements and frames, support points off every border and
 //! exactly on pixels, and more (frame, query) pairs than one grid row holds.
 
@@ -7,7 +7,9 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::burn_device_tests;
-use deltavla_kernels::correlation::{correlation_volume, CorrelationVolume, MAX_RADIUS};
+use deltavla_kernels::correlation::{
+    correlation_volume, correlation_volume_plain, CorrelationVolume, MAX_RADIUS,
+};
 use deltavla_kernels::testing::{assert_close, host_values, Tolerance};
 
 /// Deterministic values in [-1, 1) from a counter-based hash.
@@ -44,7 +46,10 @@ fn centres(spec: &CorrelationVolume, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-fn check(device: &Device, spec: CorrelationVolume, seed: u64) {
+type Op = fn(Tensor<4>, Tensor<3>, Tensor<4>, usize) -> deltavla_kernels::Result<Tensor<3>>;
+
+/// The volume from the op under test, and the reference's.
+fn volumes(device: &Device, spec: CorrelationVolume, seed: u64, op: Op) -> (Vec<f32>, Vec<f32>) {
     let map_len = spec.frames() * spec.channels * spec.height * spec.width;
     let support_len = spec.batch * spec.points * spec.channels * spec.patch();
     let (maps, support) = (values(map_len, seed), values(support_len, seed + 1));
@@ -69,20 +74,29 @@ fn check(device: &Device, spec: CorrelationVolume, seed: u64) {
         ),
         device,
     );
-    let volume = correlation_volume(maps_t, centres_t, support_t, spec.radius).unwrap();
+    let volume = op(maps_t, centres_t, support_t, spec.radius).unwrap();
     assert_eq!(
         volume.dims(),
         [spec.frames(), spec.points, spec.patch() * spec.patch()]
     );
+    (host_values(volume), expected)
+}
+
+fn check_with(device: &Device, spec: CorrelationVolume, seed: u64, op: Op, path: &str) {
+    let (actual, expected) = volumes(device, spec, seed, op);
     assert_close(
-        &format!("correlation volume {spec:?} on {device:?}"),
-        &host_values(volume),
+        &format!("correlation volume ({path}) {spec:?} on {device:?}"),
+        &actual,
         &expected,
         Tolerance {
             max_abs: 2e-5 * spec.channels as f64,
             max_rel: 1e-5,
         },
     );
+}
+
+fn check(device: &Device, spec: CorrelationVolume, seed: u64) {
+    check_with(device, spec, seed, correlation_volume, "kernel");
 }
 
 fn spec(
@@ -121,9 +135,44 @@ burn_device_tests! {
         check(&device, spec(3, 1, 2, 5, [1, 1], 2), 7);
     }
 
+    fn cotracker_correlation_parity_plain_burn_formulation(device) {
+        for radius in [1, 3] {
+            check_with(&device, spec(2, 2, 4, 37, [7, 10], radius), 40 + radius as u64, correlation_volume_plain, "plain Burn");
+        }
+    }
+
     fn cotracker_correlation_parity_many_pairs(device) {
         // 70,000 (frame, query) pairs: more workgroups than one grid row takes.
         check(&device, spec(2, 5, 7_000, 1, [2, 3], 1), 23);
+    }
+}
+
+#[test]
+fn cotracker_correlation_host_kernel_bytes_do_not_depend_on_threads() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            volumes(
+                &Device::flex(),
+                spec(2, 3, 50, 19, [9, 8], 3),
+                5,
+                correlation_volume,
+            )
+            .0
+        })
+    };
+    let one = run(1);
+    for threads in [2, 3, 5] {
+        assert!(
+            run(threads)
+                .iter()
+                .zip(&one)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{threads} threads changed the volume's bytes"
+        );
     }
 }
 

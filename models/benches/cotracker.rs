@@ -2,11 +2,12 @@
 //! clips, 784 grid queries at the first frame, through the predictor (384×512, 6 × 6 support grid,
 //! 6 iterations). Frames/s (one labelled frame per clip) on Burn's CPU backend, on the wgpu device with
 //! `-- --wgpu`, and — when PyTorch and the reference `cotracker` package are importable — the reference
-//! on the same input, single-threaded like the CPU backend, as a ratio.
+//! on the same input at the same thread count (`-- --threads N`, default 1: rayon's pool on our side,
+//! `torch.set_num_threads` on the reference's), as a ratio.
 //!
 //! Weights are seeded random values under the official keys (speed does not depend on them).
 //!
-//!     cargo bench --workspace --bench cotracker        (add `-- --clips N`, default 2; `-- --wgpu`)
+//!     cargo bench --workspace --bench cotracker        (add `-- --clips N`, default 2; `--threads N`; `--wgpu`)
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
@@ -74,7 +75,23 @@ fn time_on(device: &Device, clips: usize) -> f64 {
     let _ = run(); // warm-up
     let start = Instant::now();
     let _ = run();
-    clips as f64 / start.elapsed().as_secs_f64()
+    let total = start.elapsed().as_secs_f64();
+    // The feature encoder's share: both frames of every clip resized and encoded, nothing else.
+    let frames = Tensor::<4>::from_data(
+        TensorData::new(video(clips), [clips * 2, 3, SIDE, SIDE]),
+        device,
+    );
+    let resized = model.resize_for_model(frames);
+    device.sync().unwrap();
+    let start = Instant::now();
+    let encoded = model.encode(resized);
+    let _ = encoded.features.into_data();
+    let encoder = start.elapsed().as_secs_f64();
+    println!(
+        "  {device:?}: {total:.1} s for {clips} clips, of which the feature encoder {encoder:.1} s ({:.0} %)",
+        100.0 * encoder / total
+    );
+    clips as f64 / total
 }
 
 fn main() {
@@ -85,11 +102,22 @@ fn main() {
         .nth(1)
         .and_then(|v| v.parse().ok())
         .unwrap_or(2);
+    let threads: usize = args
+        .iter()
+        .skip_while(|a| *a != "--threads")
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    // Our CPU parallelism (the correlation's host kernel) runs on rayon's pool; PyTorch gets the same count.
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .unwrap();
     let ours = time_on(&Device::flex(), clips);
     println!(
-        "cotracker3 offline predictor, {clips} two-frame 224² clips × 784 points, 6 iterations at 384×512:"
+        "cotracker3 offline predictor, {clips} two-frame 224² clips × 784 points, 6 iterations at 384×512, {threads} thread(s):"
     );
-    match pytorch_reference_fps(clips) {
+    match pytorch_reference_fps(clips, threads) {
         Some(reference) => println!(
             "  burn-flex {ours:.4} frames/s, PyTorch reference {reference:.4} frames/s, ratio {:.2}x",
             ours / reference
@@ -110,14 +138,15 @@ fn main() {
     }
 }
 
-/// Frames/s of the reference predictor on the same workload, single-threaded, or `None` when torch or the
-/// `cotracker` package cannot be imported.
-fn pytorch_reference_fps(clips: usize) -> Option<f64> {
+/// Frames/s of the reference predictor on the same workload at `threads` threads, or `None` when torch or the
+/// `cotracker` package cannot be imported. The reference predictor takes one clip per call (a batch of two
+/// fails in its `coords.view(B * T, N, 2)`), so it runs the clips one after another.
+fn pytorch_reference_fps(clips: usize, threads: usize) -> Option<f64> {
     let script = format!(
         "import time, torch\n\
          from cotracker.models.core.cotracker.cotracker3_offline import CoTrackerThreeOffline\n\
          from cotracker.predictor import CoTrackerPredictor\n\
-         torch.set_num_threads(1)\n\
+         torch.set_num_threads({threads})\n\
          p = CoTrackerPredictor.__new__(CoTrackerPredictor)\n\
          torch.nn.Module.__init__(p)\n\
          p.v2 = False\n\
@@ -126,13 +155,13 @@ fn pytorch_reference_fps(clips: usize) -> Option<f64> {
          p.interp_shape = p.model.model_resolution\n\
          s = {SIDE}; n = s // {GRID_STEP}\n\
          x = torch.arange(s).float()\n\
-         video = ((x[None, :] * 255 / s + x[:, None]) % 256).expand({clips}, 2, 3, s, s).contiguous()\n\
+         video = ((x[None, :] * 255 / s + x[:, None]) % 256).expand(1, 2, 3, s, s).contiguous()\n\
          g = torch.arange(n).float() * {GRID_STEP} + {GRID_STEP} / 2\n\
-         q = torch.stack([torch.zeros(n * n), g.repeat(n), g.repeat_interleave(n)], -1)[None].repeat({clips}, 1, 1)\n\
+         q = torch.stack([torch.zeros(n * n), g.repeat(n), g.repeat_interleave(n)], -1)[None]\n\
          with torch.no_grad():\n\
          \x20   p(video, queries=q)\n\
          \x20   t = time.perf_counter()\n\
-         \x20   p(video, queries=q)\n\
+         \x20   for _ in range({clips}): p(video, queries=q)\n\
          \x20   print({clips} / (time.perf_counter() - t))\n"
     );
     let output = Command::new("python3")

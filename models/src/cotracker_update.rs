@@ -43,8 +43,10 @@ fn plain_layer_norm(x: Tensor<3>, eps: f64) -> Tensor<3> {
 
 /// `nn.GELU(approximate="tanh")`: `x/2 · (1 + tanh(√(2/π) · (x + 0.044715 x³)))`.
 fn gelu_tanh(x: Tensor<3>) -> Tensor<3> {
-    let inner = (x.clone() + x.clone().powi_scalar(3).mul_scalar(0.044715))
-        .mul_scalar((2.0 / std::f64::consts::PI).sqrt());
+    // x·x·x, not powi(3): the CPU backend computes integer powers above 2 with powf.
+    let cube = x.clone() * x.clone() * x.clone();
+    let inner =
+        (x.clone() + cube.mul_scalar(0.044715)).mul_scalar((2.0 / std::f64::consts::PI).sqrt());
     x.clone().mul_scalar(0.5) * (inner.tanh() + 1.0)
 }
 

@@ -31,7 +31,17 @@ impl Linear {
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let y = x.matmul(self.weight_t.val().unsqueeze());
+        // One [rows, in] × [in, out] product over all leading axes: a broadcast batched matmul would run
+        // one small product per leading index (784 products of 2 rows for CoTracker's time attention).
+        let dims = x.dims();
+        let [inputs, outputs] = self.weight_t.val().dims();
+        let rows = dims[..D - 1].iter().product::<usize>();
+        let mut out_dims = dims;
+        out_dims[D - 1] = outputs;
+        let y = x
+            .reshape([rows, inputs])
+            .matmul(self.weight_t.val())
+            .reshape(out_dims);
         match &self.bias {
             Some(b) => y + b.val().unsqueeze(),
             None => y,

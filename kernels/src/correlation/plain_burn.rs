@@ -1,15 +1,15 @@
-//! The correlation volume in plain Burn primitive ops, for backends without our kernel (Flex): the support
+//! The correlation volume in plain Burn primitive ops, on any backend (the baseline the kernels are measured
+//! against, and Flex's path for tensors that are not f32): the support
 //! points of every query gathered from the feature maps (four taps, `[M, C, N·(2r+1)²]` each), weighted,
 //! and multiplied with the queries' patches — the formulation the kernel avoids materialising.
 
 use burn::backend::{
-    get_or_init_device_settings, tensor::FloatTensor, tensor::IntTensor, Backend, Flex, Scalar,
-    Shape, TensorMetadata,
+    get_or_init_device_settings, tensor::FloatTensor, tensor::IntTensor, Backend, Scalar, Shape,
+    TensorMetadata,
 };
 use burn::tensor::{Slice, TensorData};
 
 use super::volume::support_offsets;
-use super::volume_op::CorrelationBackend;
 
 fn column<B: Backend>(points: FloatTensor<B>, axis: usize, m: usize, p: usize) -> FloatTensor<B> {
     let sliced = B::float_slice(
@@ -102,15 +102,4 @@ pub(crate) fn volume<B: Backend>(
     let dots = B::float_reshape(dots, Shape::new([b, n, t, r2 * r2]));
     let dots = B::float_permute(dots, &[0, 2, 1, 3]);
     B::float_reshape(dots, Shape::new([m, n, r2 * r2]))
-}
-
-impl CorrelationBackend for Flex {
-    fn correlation_volume(
-        maps: FloatTensor<Self>,
-        centres: FloatTensor<Self>,
-        support: FloatTensor<Self>,
-        radius: usize,
-    ) -> FloatTensor<Self> {
-        volume::<Self>(maps, centres, support, radius)
-    }
 }
