@@ -1,6 +1,6 @@
 //! Depth-Anything V2 against the reference PyTorch run (`../shared/fixtures`, or `$FIXTURES_DIR`): every
 //! tensor the manifest lists for the square and the non-square input, with weights from the `.safetensors`
-//! and from the `.pth` copy, within the manifest's tolerances. Also: the parameter tree of the official
+//! and from the `.pth` copy, within the manifest's tolerances, on Flex and on Burn's wgpu device. Also: the parameter tree of the official
 //! ViT-S/B/L configs equals the official checkpoints' key lists, and bad checkpoints are reported fully.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::prelude::*;
+use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Fixture, Manifest};
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2, WeightError};
@@ -17,6 +18,7 @@ use serde_json::Value;
 
 const FIXTURE: &str = "depth_anything_v2_tiny";
 
+/// The device of the tests that only load or inspect weights.
 fn device() -> Device {
     Device::flex()
 }
@@ -83,7 +85,7 @@ fn values<const D: usize>(t: &Tensor<D>) -> (Vec<usize>, Vec<f32>) {
 }
 
 /// Runs both inputs and compares every tensor the manifest lists for them.
-fn check_against_reference(weights_role: &str) {
+fn check_against_reference(weights_role: &str, device: &Device) {
     let manifest = Manifest::load();
     let fixture = manifest.fixture(FIXTURE);
     let cfg = tiny_config(&fixture);
@@ -92,8 +94,8 @@ fn check_against_reference(weights_role: &str) {
         .unwrap_or_else(|| panic!("{FIXTURE}: no files.{weights_role}"));
     let checkpoint =
         Checkpoint::open(&fixture.dir.join(weights_file)).expect("open fixture weights");
-    let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, &device())
-        .expect("load fixture weights");
+    let model =
+        DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, device).expect("load fixture weights");
     let io = fixture.tensors("io");
     let names: Vec<String> = fixture.json["tensors"]
         .as_object()
@@ -105,7 +107,7 @@ fn check_against_reference(weights_role: &str) {
     for case in ["square", "nonsquare"] {
         let input = io.f32(&format!("{case}_x"));
         let shape: [usize; 4] = input.shape.clone().try_into().expect("4-d input");
-        let x = Tensor::<4>::from_data(TensorData::new(input.data, shape), &device());
+        let x = Tensor::<4>::from_data(TensorData::new(input.data, shape), device);
         let trace = model.trace(x);
         let mut ours: BTreeMap<String, (Vec<usize>, Vec<f32>)> = BTreeMap::new();
         ours.insert("pos_embed".into(), values(&trace.pos_embed));
@@ -130,7 +132,7 @@ fn check_against_reference(weights_role: &str) {
             assert_eq!(shape, &expected.shape, "{name}: shape");
             assert_eq!(shape, &fixture.shape(name), "{name}: manifest shape");
             assert_close(
-                &format!("{weights_role}: {name}"),
+                &format!("{weights_role}: {name} on {device:?}"),
                 data,
                 &expected.data,
                 fixture.tolerance(name),
@@ -141,14 +143,14 @@ fn check_against_reference(weights_role: &str) {
     assert!(compared >= 2 * 12, "only {compared} tensors compared");
 }
 
-#[test]
-fn depth_anything_parity_safetensors_weights() {
-    check_against_reference("weights");
-}
+burn_device_tests! {
+    fn depth_anything_parity_safetensors_weights(device) {
+        check_against_reference("weights", &device);
+    }
 
-#[test]
-fn depth_anything_parity_pth_weights() {
-    check_against_reference("weights_pth");
+    fn depth_anything_parity_pth_weights(device) {
+        check_against_reference("weights_pth", &device);
+    }
 }
 
 #[test]

@@ -1,12 +1,13 @@
 //! SAM's image encoder against the reference PyTorch run (`sam_vit_tiny` in `../shared/fixtures`, or
 //! `$FIXTURES_DIR`): the windowed block, the global block and the neck's embedding within the manifest's
-//! tolerances; the ViT-B parameter tree equals the official checkpoint's image-encoder keys.
+//! tolerances, on Flex and on Burn's wgpu device (MobileSAM's TinyViT likewise); the ViT-B parameter tree equals the official checkpoint's image-encoder keys.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
 use std::collections::BTreeMap;
 
 use burn::prelude::*;
+use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Manifest};
 use deltavla_models::Checkpoint;
@@ -37,11 +38,13 @@ fn tiny_config(args: &Value) -> SamVitConfig {
     }
 }
 
-#[test]
-fn sam_vit_parity_blocks_and_embedding() {
+burn_device_tests! {
+    fn sam_vit_parity_blocks_and_embedding(device) { check_sam_vit(device) }
+}
+
+fn check_sam_vit(device: Device) {
     let fixture = Manifest::load().fixture(FIXTURE);
     let cfg = tiny_config(&fixture.config()["args"]);
-    let device = Device::flex();
     let weights = fixture.json["files"]["weights"].as_str().expect("weights");
     let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).expect("open");
     let model = SamVit::from_checkpoint(&checkpoint, &cfg, &device).expect("load");
@@ -73,7 +76,12 @@ fn sam_vit_parity_blocks_and_embedding() {
         let expected = io.f32(&name);
         assert_eq!(ours.dims().to_vec(), expected.shape, "{name}: shape");
         let data = ours.into_data().try_into_vec::<f32>().expect("f32");
-        assert_close(&name, &data, &expected.data, fixture.tolerance(&name));
+        assert_close(
+            &format!("{name} on {device:?}"),
+            &data,
+            &expected.data,
+            fixture.tolerance(&name),
+        );
         compared += 1;
     }
     assert_eq!(compared, 3);
@@ -204,11 +212,13 @@ mod tinyvit {
         }
     }
 
-    #[test]
-    fn tinyvit_parity_stages_and_embedding() {
+    burn_device_tests! {
+        fn tinyvit_parity_stages_and_embedding(device) { check_tinyvit(device) }
+    }
+
+    fn check_tinyvit(device: Device) {
         let fixture = Manifest::load().fixture(FIXTURE);
         let cfg = tiny_config(&fixture);
-        let device = Device::flex();
         let weights = fixture.json["files"]["weights"].as_str().expect("weights");
         let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).expect("open");
         let model = TinyVit::from_checkpoint(&checkpoint, &cfg, &device).expect("load");
@@ -250,7 +260,12 @@ mod tinyvit {
             };
             let expected = io.f32(&name);
             assert_eq!(dims, expected.shape, "{name}: shape");
-            assert_close(&name, &data, &expected.data, fixture.tolerance(&name));
+            assert_close(
+                &format!("{name} on {device:?}"),
+                &data,
+                &expected.data,
+                fixture.tolerance(&name),
+            );
             compared += 1;
         }
         assert_eq!(compared, 5);
