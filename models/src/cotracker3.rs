@@ -411,20 +411,28 @@ impl Cotracker3 {
             &device,
         )
         .reshape([1, 1, 1, 2]);
+        // The queries' patches in the correlation op's layout `[B, N, C, (2r+1)²]`, made once for all
+        // iterations (the stored ones are a transposed view).
+        let patches: Vec<Tensor<4>> = pyramid
+            .iter()
+            .zip(support)
+            .map(|(maps, s)| s.clone().reshape([b, n, maps.dims()[1], r2]))
+            .collect();
         let mut first = None;
         for iteration in 0..iters {
             let (mut corr_in, mut corr_out) = (Vec::new(), Vec::new());
             let mut embeddings = Vec::with_capacity(self.levels);
-            for (level, maps) in pyramid.iter().enumerate() {
+            for (level, (maps, patches)) in pyramid.iter().zip(&patches).enumerate() {
                 let centres = coords
                     .clone()
                     .reshape([b * t, n, 2])
                     .div_scalar((1u32 << level) as f32);
-                let cdim = maps.dims()[1];
-                let patches = support[level].clone().reshape([b, n, cdim, r2]);
-                let volume = correlation_volume(maps.clone(), centres, patches, self.radius)
-                    .expect("CoTracker3's shapes fit the correlation op (radius checked at load)")
-                    .reshape([b, t, n, r2 * r2]);
+                let volume =
+                    correlation_volume(maps.clone(), centres, patches.clone(), self.radius)
+                        .expect(
+                            "CoTracker3's shapes fit the correlation op (radius checked at load)",
+                        )
+                        .reshape([b, t, n, r2 * r2]);
                 let embedded = self
                     .corr_fc2
                     .forward(gelu(self.corr_fc1.forward(volume.clone())));

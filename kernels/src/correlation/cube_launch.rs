@@ -4,7 +4,7 @@
 use burn::backend::wgpu::CubeBackend;
 use burn::backend::{tensor::FloatTensor, TensorMetadata};
 
-use super::volume::MAX_RADIUS;
+use super::volume::{CorrelationVolume, MAX_RADIUS};
 use super::volume_op::CorrelationBackend;
 use crate::cube_wgsl::{bindable, empty_f32, grid_for_items, launch, upload, WgslKernel};
 
@@ -51,15 +51,11 @@ impl CorrelationBackend for CubeBackend {
             "correlation_volume: radius {radius} exceeds {MAX_RADIUS}"
         );
         let (maps, centres, support) = (bindable(maps), bindable(centres), bindable(support));
-        let (m, c, h, w) = (
-            maps.shape()[0],
-            maps.shape()[1],
-            maps.shape()[2],
-            maps.shape()[3],
-        );
-        let (b, n) = (support.shape()[0], support.shape()[1]);
-        let side = 2 * radius + 1;
-        let patch = side * side;
+        let dims4 = |shape: burn::tensor::Shape| [shape[0], shape[1], shape[2], shape[3]];
+        let spec =
+            CorrelationVolume::from_dims(dims4(maps.shape()), dims4(support.shape()), radius);
+        let (side, patch) = (spec.side(), spec.patch());
+        let (m, n) = (spec.frames(), spec.points);
         let pairs = m * n;
         let client = maps.client.clone();
         let (grid, row_items) = grid_for_items(pairs as u64 * u64::from(WORKGROUP), WORKGROUP);
@@ -67,10 +63,10 @@ impl CorrelationBackend for CubeBackend {
             &client,
             &[Params {
                 points: n as u32,
-                frames_per_batch: (m / b) as u32,
-                channels: c as u32,
-                height: h as u32,
-                width: w as u32,
+                frames_per_batch: spec.frames_per_batch as u32,
+                channels: spec.channels as u32,
+                height: spec.height as u32,
+                width: spec.width as u32,
                 pairs: pairs as u32,
                 grid_x: row_items / WORKGROUP,
                 pad: 0,

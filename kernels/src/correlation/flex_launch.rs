@@ -28,16 +28,9 @@ impl CorrelationBackend for Flex {
         let (Some(m), Some(c), Some(s)) = slices else {
             return plain_burn::volume::<Self>(maps, centres, support, radius);
         };
-        let (ms, ss) = (maps_c.shape(), support_c.shape());
-        let spec = CorrelationVolume {
-            batch: ss[0],
-            frames_per_batch: ms[0] / ss[0],
-            points: ss[1],
-            channels: ms[1],
-            height: ms[2],
-            width: ms[3],
-            radius,
-        };
+        let dims4 = |shape: burn::tensor::Shape| [shape[0], shape[1], shape[2], shape[3]];
+        let spec =
+            CorrelationVolume::from_dims(dims4(maps_c.shape()), dims4(support_c.shape()), radius);
         let out = host_kernel::volume(&spec, m, c, s);
         let shape = [spec.frames(), spec.points, spec.patch() * spec.patch()];
         Self::float_from_data(TensorData::new(out, shape), &maps_c.device())

@@ -93,18 +93,23 @@ pub(crate) fn volume(
     let radius = spec.radius as f32;
     let mut out = vec![0f32; spec.output_len()];
     out.par_chunks_mut(patch * patch).enumerate().for_each_init(
-        || (vec![0f32; patch * c], vec![0f32; patch * c]),
-        |(sampled, query), (pair, block)| {
+        || {
+            (
+                vec![0f32; patch * c],
+                vec![0f32; patch * c],
+                Vec::with_capacity(patch),
+            )
+        },
+        |(sampled, query, points), (pair, block)| {
             let (m, q) = (pair / n, pair % n);
             let batch = m / spec.frames_per_batch;
             let (cx, cy) = (centres[pair * 2], centres[pair * 2 + 1]);
-            let points: Vec<Taps> = (0..patch)
-                .map(|k| {
-                    let dx = (k / side) as f32 - radius;
-                    let dy = (k % side) as f32 - radius;
-                    taps(cx + dx, cy + dy, spec)
-                })
-                .collect();
+            points.clear();
+            points.extend((0..patch).map(|k| {
+                let dx = (k / side) as f32 - radius;
+                let dy = (k % side) as f32 - radius;
+                taps(cx + dx, cy + dy, spec)
+            }));
             // sampled[i][channel], query[j][channel]: contiguous rows for the dot products.
             let frame = &maps[m * c * plane..(m + 1) * c * plane];
             let own = &support[(batch * n + q) * c * patch..(batch * n + q + 1) * c * patch];

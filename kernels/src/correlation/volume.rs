@@ -58,6 +58,22 @@ impl CorrelationVolume {
         self.frames() * self.points * self.patch() * self.patch()
     }
 
+    /// The problem maps `[M, C, H, W]` and support `[B, N, C, (2r+1)²]` describe, unchecked (the backends'
+    /// launchers, after [`CorrelationVolume::from_shapes`] has accepted the shapes).
+    pub(crate) fn from_dims(maps: [usize; 4], support: [usize; 4], radius: usize) -> Self {
+        let [m, c, h, w] = maps;
+        let [b, n, _, _] = support;
+        CorrelationVolume {
+            batch: b,
+            frames_per_batch: m.checked_div(b).unwrap_or(0),
+            points: n,
+            channels: c,
+            height: h,
+            width: w,
+            radius,
+        }
+    }
+
     /// The problem these tensor shapes describe, or why they do not fit together.
     pub fn from_shapes(
         maps: [usize; 4],
@@ -67,15 +83,7 @@ impl CorrelationVolume {
     ) -> Result<Self> {
         let [m, c, h, w] = maps;
         let [b, n, cs, r2] = support;
-        let spec = CorrelationVolume {
-            batch: b,
-            frames_per_batch: m.checked_div(b).unwrap_or(0),
-            points: n,
-            channels: c,
-            height: h,
-            width: w,
-            radius,
-        };
+        let spec = Self::from_dims(maps, support, radius);
         let fail = |reason: String| Err(KernelError::invalid(KERNEL, reason));
         if radius > MAX_RADIUS {
             return fail(format!("support radius {radius} exceeds {MAX_RADIUS}"));

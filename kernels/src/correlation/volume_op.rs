@@ -45,18 +45,15 @@ pub fn correlation_volume(
     support: Tensor<4>,
     radius: usize,
 ) -> Result<Tensor<3>> {
-    let spec = CorrelationVolume::from_shapes(maps.dims(), centres.dims(), support.dims(), radius)?;
-    let out = <burn::backend::Dispatch as CorrelationBackend>::correlation_volume(
-        maps.into_dispatch(),
-        centres.into_dispatch(),
-        support.into_dispatch(),
-        radius,
-    );
-    Ok(Tensor::<3>::from_dispatch(out).reshape([
-        spec.frames(),
-        spec.points,
-        spec.patch() * spec.patch(),
-    ]))
+    CorrelationVolume::from_shapes(maps.dims(), centres.dims(), support.dims(), radius)?;
+    Ok(Tensor::from_dispatch(
+        <burn::backend::Dispatch as CorrelationBackend>::correlation_volume(
+            maps.into_dispatch(),
+            centres.into_dispatch(),
+            support.into_dispatch(),
+            radius,
+        ),
+    ))
 }
 
 /// The same volume through the plain-Burn formulation (the Flex path) on any device: the baseline the
