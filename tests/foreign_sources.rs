@@ -48,10 +48,6 @@ fn prep_on(source: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     run_prep(&args)
 }
 
-fn card(out: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(out.join("data-card.json")).unwrap()).unwrap()
-}
-
 /// Runs tests/python/check_shards.py on an output directory.
 fn check_with_pyarrow(python: &str, out: &Path) -> String {
     let check = Command::new(python)
@@ -115,7 +111,7 @@ fn good_foreign_datasets_become_valid_shards() {
         let out = dir.join(name);
         let result = prep_on(&data.join("good").join(name), &out, &[]);
         assert!(result.status.success(), "{name}: {}", text(&result.stderr));
-        let card = card(&out);
+        let card = common::read_card(&out);
         assert_eq!(card["episodes"], episodes, "{name}");
         assert_eq!(card["frames"], frames, "{name}");
         assert_eq!(card["synthetic"], false);
@@ -219,7 +215,7 @@ fn on_error_skip_quarantines_bad_episodes_and_records_them() {
             &["--on-error", "skip", "--episodes-per-shard", "1"],
         );
         assert!(result.status.success(), "{case}: {}", text(&result.stderr));
-        let card = card(&out);
+        let card = common::read_card(&out);
         assert_eq!(card["episodes"], good, "{case}");
         let quarantined = card["quarantined"].as_array().unwrap();
         assert_eq!(quarantined.len(), 1, "{case}");

@@ -193,13 +193,11 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
         .collect();
     assert!(distinct.len() > 32, "semantic features are nearly constant");
 
-    let card: Value =
-        serde_json::from_slice(&std::fs::read(a.join("data-card.json")).unwrap()).unwrap();
-    let stages = card["stages"].as_array().unwrap();
-    let depth_stage = stages.iter().find(|s| s["name"] == "depth").unwrap();
+    let card = common::read_card(&a);
+    let depth_stage = common::stage_record(&card, "depth");
     assert_eq!(depth_stage["status"], "ran", "{depth_stage}");
     assert_eq!(depth_stage["params"]["random_test_weights"], true);
-    let semantics_stage = stages.iter().find(|s| s["name"] == "semantics").unwrap();
+    let semantics_stage = common::stage_record(&card, "semantics");
     assert_eq!(semantics_stage["status"], "ran", "{semantics_stage}");
     assert_eq!(semantics_stage["params"]["pool"], 4);
     let markdown = std::fs::read_to_string(a.join("data-card.md")).unwrap();
@@ -227,15 +225,8 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
         d.to_str().unwrap(),
     ]);
     assert!(output.status.success(), "{}", common::text(&output.stderr));
-    let card: Value =
-        serde_json::from_slice(&std::fs::read(d.join("data-card.json")).unwrap()).unwrap();
-    let semantics_stage = card["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "semantics")
-        .unwrap()
-        .clone();
+    let card = common::read_card(&d);
+    let semantics_stage = common::stage_record(&card, "semantics");
     assert_eq!(semantics_stage["params"]["pool"], 2);
     assert_eq!(semantics_stage["params"]["storage"], "f32");
     assert_eq!(
@@ -263,15 +254,8 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
         c.to_str().unwrap(),
     ]);
     assert!(output.status.success());
-    let card: Value =
-        serde_json::from_slice(&std::fs::read(c.join("data-card.json")).unwrap()).unwrap();
-    let depth_stage = card["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "depth")
-        .unwrap()
-        .clone();
+    let card = common::read_card(&c);
+    let depth_stage = common::stage_record(&card, "depth");
     assert_eq!(depth_stage["status"], "skipped");
     assert!(
         depth_stage["reason"]
@@ -280,13 +264,7 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
             .contains("no Depth-Anything V2 weights"),
         "{depth_stage}"
     );
-    let semantics_stage = card["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "semantics")
-        .unwrap()
-        .clone();
+    let semantics_stage = common::stage_record(&card, "semantics");
     assert_eq!(semantics_stage["status"], "skipped");
     assert!(
         semantics_stage["reason"]

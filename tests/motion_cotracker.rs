@@ -33,10 +33,6 @@ fn prep_run(weights: Option<&Path>, out: &Path, extra: &[&str]) -> std::process:
     common::run_prep(&args)
 }
 
-fn read_card(out: &Path) -> Value {
-    serde_json::from_slice(&std::fs::read(out.join("data-card.json")).unwrap()).unwrap()
-}
-
 #[test]
 fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
     let root = common::fresh_dir("cotracker-motion");
@@ -62,14 +58,8 @@ fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
     let again = prep_run(Some(&weights), &a, &["--jobs", "2"]);
     assert!(common::text(&again.stdout).contains("up to date"));
 
-    let card = read_card(&a);
-    let motion = card["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "motion")
-        .unwrap()
-        .clone();
+    let card = common::read_card(&a);
+    let motion = common::stage_record(&card, "motion");
     assert!(
         motion["params"]["tracker"]
             .as_str()
@@ -102,7 +92,7 @@ fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
     let lk = root.join("lk");
     let output = prep_run(Some(&weights), &lk, &["--tracker", "lk"]);
     assert!(output.status.success(), "{}", common::text(&output.stderr));
-    let lk_card = read_card(&lk);
+    let lk_card = common::read_card(&lk);
     let provenance = &lk_card["columns"]["motion.mask"]["provenance"];
     assert!(provenance["producer"]
         .as_str()

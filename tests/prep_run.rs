@@ -165,9 +165,7 @@ fn reproducibility_embedded_sample_matches_committed_card() {
     let committed: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&committed_path).expect("committed card"))
             .unwrap();
-    let fresh: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("data-card.json")).unwrap())
-            .unwrap();
+    let fresh = common::read_card(&out);
     let mut changes = Vec::new();
     let (old, new) = (
         &committed["reproducibility"]["shards"],

@@ -31,25 +31,11 @@ fn train(manifest: &Path, resume: bool) -> Output {
 /// Tiny shards from the embedded sample, made once per test process.
 fn shards() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = fresh_dir("train-shards").join("shards");
-        let made = run_prep(&[
-            "run",
-            "--dataset",
-            "libero",
-            "--quiet",
-            "--engine",
-            "cpu",
-            "--out",
-            dir.to_str().unwrap(),
-        ]);
-        assert!(made.status.success(), "{}", text(&made.stderr));
-        dir
-    })
+    DIR.get_or_init(|| sample_shards(&fresh_dir("train-shards"), &[]))
 }
 
-/// Shards of the embedded sample in `dir/shards`, labelled with the models in `weights` (CPU engine).
-fn labelled_shards(dir: &Path, weights: &Path, extra: &[&str]) -> PathBuf {
+/// Shards of the embedded sample in `dir/shards` (CPU engine), with `extra` arguments to `prep run`.
+fn sample_shards(dir: &Path, extra: &[&str]) -> PathBuf {
     let shards = dir.join("shards");
     let mut args = vec![
         "run",
@@ -58,8 +44,6 @@ fn labelled_shards(dir: &Path, weights: &Path, extra: &[&str]) -> PathBuf {
         "--quiet",
         "--engine",
         "cpu",
-        "--weights",
-        weights.to_str().unwrap(),
         "--out",
         shards.to_str().unwrap(),
     ];
@@ -67,6 +51,13 @@ fn labelled_shards(dir: &Path, weights: &Path, extra: &[&str]) -> PathBuf {
     let made = run_prep(&args);
     assert!(made.status.success(), "{}", text(&made.stderr));
     shards
+}
+
+/// Shards of the embedded sample in `dir/shards`, labelled with the models in `weights` (CPU engine).
+fn labelled_shards(dir: &Path, weights: &Path, extra: &[&str]) -> PathBuf {
+    let mut args = vec!["--weights", weights.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    sample_shards(dir, &args)
 }
 
 /// A small manifest for tests: every stage, 24 steps, checkpoints every 8.

@@ -11,7 +11,8 @@
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
-use std::process::Command;
+mod common;
+
 use std::time::Instant;
 
 use burn::prelude::*;
@@ -94,20 +95,19 @@ fn time_on(device: &Device, clips: usize) -> f64 {
     clips as f64 / total
 }
 
+/// The number after `flag` on the command line, or `default`.
+fn number_after(args: &[String], flag: &str, default: usize) -> usize {
+    args.iter()
+        .skip_while(|a| *a != flag)
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let clips: usize = args
-        .iter()
-        .skip_while(|a| *a != "--clips")
-        .nth(1)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(2);
-    let threads: usize = args
-        .iter()
-        .skip_while(|a| *a != "--threads")
-        .nth(1)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1);
+    let clips = number_after(&args, "--clips", 2);
+    let threads = number_after(&args, "--threads", 1);
     // Our CPU parallelism (the correlation's host kernel) runs on rayon's pool; PyTorch gets the same count.
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -164,13 +164,5 @@ fn pytorch_reference_fps(clips: usize, threads: usize) -> Option<f64> {
          \x20   for _ in range({clips}): p(video, queries=q)\n\
          \x20   print({clips} / (time.perf_counter() - t))\n"
     );
-    let output = Command::new("python3")
-        .arg("-c")
-        .arg(script)
-        .output()
-        .ok()?;
-    if !output.status.success() {
-        return None;
-    }
-    String::from_utf8_lossy(&output.stdout).trim().parse().ok()
+    common::python_rate(&script)
 }

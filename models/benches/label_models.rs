@@ -8,7 +8,8 @@
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
-use std::process::Command;
+mod common;
+
 use std::time::Instant;
 
 use burn::prelude::*;
@@ -110,13 +111,5 @@ fn pytorch_reference_fps(construct: &str, h: usize, w: usize, frames: usize) -> 
          \x20   for _ in range({frames}): m(x)\n\
          \x20   print({frames} / (time.perf_counter() - t))\n"
     );
-    let output = Command::new("python3")
-        .arg("-c")
-        .arg(script)
-        .output()
-        .ok()?;
-    if !output.status.success() {
-        return None;
-    }
-    String::from_utf8_lossy(&output.stdout).trim().parse().ok()
+    common::python_rate(&script)
 }

@@ -15,7 +15,7 @@ use serde_json::Value;
 
 mod cotracker_common;
 
-use cotracker_common::{config, section, trace_tensor};
+use cotracker_common::{config, trace_tensor};
 
 const FIXTURE: &str = "cotracker3_offline_tiny";
 
@@ -76,7 +76,7 @@ fn cotracker_offline_parity_time_embedding_is_the_sincos_table() {
     assert_eq!(
         window,
         as_usize(
-            &section(fixture.config(), "CoTrackerThreeBase")["window_len"],
+            &fixture.config_section("CoTrackerThreeBase")["window_len"],
             "window_len"
         )
     );

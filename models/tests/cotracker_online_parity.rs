@@ -9,7 +9,7 @@
 mod cotracker_common;
 
 use burn::prelude::*;
-use cotracker_common::{config, section, trace_tensor};
+use cotracker_common::{config, trace_tensor};
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
 use deltavla_models::{Checkpoint, Cotracker3};
@@ -38,7 +38,7 @@ fn setup(device: &Device) -> (Fixture, Cotracker3, Tensor<5>, Tensor<3>) {
 fn check_sliding(device: &Device) {
     let (fixture, model, video, queries) = setup(device);
     let io = fixture.tensors("io");
-    let sliding = section(fixture.config(), "sliding");
+    let sliding = fixture.config_section("sliding");
     assert_eq!(video.dims()[1], as_usize(&sliding["T"], "T"));
     let trace = model.trace_windows(video, queries, as_usize(&sliding["iters"], "iters"));
     let names: Vec<String> = fixture.json["tensors"]
@@ -67,7 +67,7 @@ deltavla_kernels::burn_device_tests! {
 fn check_stream(device: &Device) {
     let (fixture, model, video, queries) = setup(device);
     let io = fixture.tensors("io");
-    let stream = section(fixture.config(), "stream");
+    let stream = fixture.config_section("stream");
     let iters = as_usize(&stream["iters"], "iters");
     let mut session = model.online();
     let mut last = None;

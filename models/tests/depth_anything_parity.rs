@@ -34,25 +34,17 @@ fn usizes(value: &Value, what: &str) -> Vec<usize> {
 
 /// The reduced config, read from the manifest's constructor arguments.
 fn tiny_config(fixture: &Fixture) -> DepthAnythingConfig {
-    let config = fixture.config();
-    let section = |prefix: &str| -> &Value {
-        config
-            .as_object()
-            .and_then(|o| {
-                o.iter()
-                    .find(|(k, _)| k.starts_with(prefix))
-                    .map(|(_, v)| v)
-            })
-            .unwrap_or_else(|| panic!("{FIXTURE}: config has no '{prefix} = ...' section"))
-    };
-    let vit = section("pretrained");
-    let head = section("depth_head");
+    let vit = fixture.config_section("pretrained");
+    let head = fixture.config_section("depth_head");
     let get = |v: &Value, k: &str| as_usize(&v[k], k);
     assert_eq!(vit["num_register_tokens"], 0, "registers are not supported");
     assert_eq!(head["use_bn"], false);
     assert_eq!(head["use_clstoken"], false);
     let out = usizes(&head["out_channels"], "out_channels");
-    let taps = usizes(&config["intermediate_layer_idx"], "intermediate_layer_idx");
+    let taps = usizes(
+        &fixture.config()["intermediate_layer_idx"],
+        "intermediate_layer_idx",
+    );
     DepthAnythingConfig {
         encoder_name: "tiny".into(),
         encoder: DinoV2Config {

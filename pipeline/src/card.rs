@@ -250,3 +250,19 @@ pub fn thumbnail(
         .map_err(|e| PipelineError::Other(format!("thumbnail: {e}")))?;
     Ok(out)
 }
+
+/// The card a run wrote to `out`, as JSON (unit-test helper).
+#[cfg(test)]
+pub(crate) fn read_card_json(out: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(out.join(CARD_JSON)).expect("read the card"))
+        .expect("the card is JSON")
+}
+
+/// The card's record of stage `name` (unit-test helper).
+#[cfg(test)]
+pub(crate) fn stage_record<'a>(card: &'a Value, name: &str) -> &'a Value {
+    card["stages"]
+        .as_array()
+        .and_then(|stages| stages.iter().find(|s| s["name"] == name))
+        .unwrap_or_else(|| panic!("the card has no stage {name}"))
+}

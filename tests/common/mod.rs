@@ -120,16 +120,8 @@ pub fn tiny_weights_dir(name: &str, input_size: usize) -> PathBuf {
 }
 
 fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
-    let config = tiny.config().as_object().expect("config");
-    let find = |prefix: &str| {
-        config
-            .iter()
-            .find(|(k, _)| k.starts_with(prefix))
-            .map(|(_, v)| v.clone())
-            .expect("config section")
-    };
-    let vit = find("pretrained");
-    let head = find("depth_head");
+    let vit = tiny.config_section("pretrained");
+    let head = tiny.config_section("depth_head");
     json!({
         "weights": weights,
         "embed_dim": vit["embed_dim"],
@@ -138,7 +130,7 @@ fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
         "native_grid": as_usize(&vit["img_size"], "img_size") / as_usize(&vit["patch_size"], "patch_size"),
         "features": head["features"],
         "out_channels": head["out_channels"],
-        "intermediate_layer_idx": config["intermediate_layer_idx"],
+        "intermediate_layer_idx": tiny.config()["intermediate_layer_idx"],
         "input_size": input_size,
         "random_test_weights": true,
     })
@@ -193,16 +185,8 @@ pub fn add_tiny_cotracker_weights(dir: &Path) -> String {
     let weights = fixture.json["files"]["weights"].as_str().expect("weights");
     let bytes = std::fs::read(fixture.dir.join(weights)).expect("read weights");
     std::fs::write(dir.join(weights), &bytes).expect("copy weights");
-    let config = fixture.config().as_object().expect("config");
-    let find = |prefix: &str| {
-        config
-            .iter()
-            .find(|(k, _)| k.starts_with(prefix))
-            .map(|(_, v)| v.clone())
-            .expect("config section")
-    };
-    let base = find("CoTrackerThreeBase");
-    let former = find("updateformer");
+    let base = fixture.config_section("CoTrackerThreeBase");
+    let former = fixture.config_section("updateformer");
     let description = json!({
         "weights": weights,
         "stride": base["stride"],
@@ -222,4 +206,18 @@ pub fn add_tiny_cotracker_weights(dir: &Path) -> String {
     )
     .expect("write description");
     deltavla_core::hashing::sha256_hex(&bytes)
+}
+
+/// The data card a run wrote to `out`, as JSON.
+pub fn read_card(out: &Path) -> Value {
+    let path = out.join(deltavla_pipeline::CARD_JSON);
+    serde_json::from_slice(&std::fs::read(&path).expect("read the card")).expect("the card is JSON")
+}
+
+/// The card's record of stage `name`.
+pub fn stage_record<'a>(card: &'a Value, name: &str) -> &'a Value {
+    card["stages"]
+        .as_array()
+        .and_then(|stages| stages.iter().find(|s| s["name"] == name))
+        .unwrap_or_else(|| panic!("the card has no stage {name}"))
 }

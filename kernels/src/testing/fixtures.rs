@@ -87,6 +87,16 @@ impl Fixture {
         &self.json["config"]
     }
 
+    /// The config object whose key starts with `prefix` (the reference fixtures key their constructor
+    /// arguments by the class or attribute they configure, e.g. `pretrained = DinoVisionTransformer`).
+    pub fn config_section(&self, prefix: &str) -> &Value {
+        self.config()
+            .as_object()
+            .and_then(|o| o.iter().find(|(k, _)| k.starts_with(prefix)))
+            .map(|(_, v)| v)
+            .unwrap_or_else(|| panic!("{}: config has no '{prefix}…' section", self.name))
+    }
+
     /// A required config value, as a `usize`.
     pub fn config_usize(&self, key: &str) -> usize {
         as_usize(&self.config()[key], &format!("{}.config.{key}", self.name))

@@ -7,21 +7,11 @@ use deltavla_models::{
 };
 use serde_json::Value;
 
-/// A config object of the manifest whose key starts with `prefix` (the keys name the reference classes).
-pub fn section<'a>(config: &'a Value, prefix: &str) -> &'a Value {
-    config
-        .as_object()
-        .and_then(|o| o.iter().find(|(k, _)| k.starts_with(prefix)))
-        .map(|(_, v)| v)
-        .unwrap_or_else(|| panic!("manifest config has no '{prefix}…' section"))
-}
-
 pub fn config(fixture: &Fixture, checkpoint: &Checkpoint) -> Cotracker3Config {
-    let config = fixture.config();
-    let base = section(config, "CoTrackerThreeBase");
-    let former = section(config, "updateformer");
-    let corr = section(config, "corr_mlp");
-    let fnet = section(config, "fnet");
+    let base = fixture.config_section("CoTrackerThreeBase");
+    let former = fixture.config_section("updateformer");
+    let corr = fixture.config_section("corr_mlp");
+    let fnet = fixture.config_section("fnet");
     let get = |v: &Value, k: &str| as_usize(&v[k], k);
     let resolution = base["model_resolution"].as_array().unwrap();
     assert_eq!(base["add_space_attn"], true);

@@ -626,15 +626,8 @@ mod tests {
                     .map(|s| s.episodes.len())
                     .sum::<usize>()
         );
-        let card: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(out.join(crate::card::CARD_JSON)).unwrap())
-                .unwrap();
-        let motion = card["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["name"] == "motion")
-            .unwrap();
+        let card = crate::card::read_card_json(&out);
+        let motion = crate::card::stage_record(&card, "motion");
         assert!(motion["params"]["target"]
             .as_str()
             .unwrap()
@@ -696,15 +689,8 @@ mod tests {
             "the wrist tracks equal the main camera's in {} of {rows} rows",
             rows - differing
         );
-        let card: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(out.join(crate::card::CARD_JSON)).unwrap())
-                .unwrap();
-        let motion = card["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["name"] == "motion")
-            .unwrap();
+        let card = crate::card::read_card_json(&out);
+        let motion = crate::card::stage_record(&card, "motion");
         assert_eq!(
             motion["params"]["cameras"],
             json!([MAIN_CAMERA, WRIST_CAMERA])

@@ -129,15 +129,8 @@ mod tests {
         assert_eq!(rows, first.frames);
 
         // The card records the stage, what it read, and the column's provenance.
-        let card: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(out.join(crate::card::CARD_JSON)).unwrap())
-                .unwrap();
-        let record = card["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["name"] == "motion_coverage")
-            .unwrap();
+        let card = crate::card::read_card_json(&out);
+        let record = crate::card::stage_record(&card, "motion_coverage");
         assert_eq!(record["status"], "ran");
         assert_eq!(record["inputs"], json!(["stage motion"]));
         assert_eq!(record["outputs"], json!([COVERAGE]));
