@@ -201,9 +201,15 @@ fn reproducibility_embedded_sample_matches_committed_card() {
         committed_path.display(),
         changes.join("\n")
     );
+    let without = |mut card: serde_json::Value| {
+        card.as_object_mut()
+            .and_then(|o| o.remove(deltavla_pipeline::THROUGHPUT_KEY));
+        card
+    };
     assert_eq!(
-        committed, fresh,
-        "card fields other than the hashes changed"
+        without(committed),
+        without(fresh),
+        "card fields other than the hashes (and this run's throughput) changed"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

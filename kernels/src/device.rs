@@ -112,6 +112,11 @@ impl std::fmt::Display for AdapterSummary {
 
 /// An opened wgpu device with the facts kernels need to size their work.
 pub struct GpuDevice {
+    /// The instance and adapter the device came from, kept so Burn can be handed the same setup.
+    instance: wgpu::Instance,
+    wgpu_adapter: wgpu::Adapter,
+    /// Burn's device on this same wgpu device and queue, registered on first use (see [`Self::burn_device`]).
+    burn: std::sync::Mutex<Option<burn::tensor::Device>>,
     pub device: wgpu::Device,
     /// Compiled kernels by name, so each WGSL module is compiled once per device.
     pub(crate) kernels: std::sync::Mutex<
@@ -179,17 +184,21 @@ fn preference(summary: &AdapterSummary) -> (u8, u8) {
     (kind, backend)
 }
 
-fn enumerate_backends(backends: wgpu::Backends) -> Vec<(AdapterSummary, wgpu::Adapter)> {
+type Candidates = Vec<(AdapterSummary, wgpu::Adapter)>;
+
+fn enumerate_backends(backends: wgpu::Backends) -> (wgpu::Instance, Candidates) {
     let instance = new_instance(backends);
-    pollster::block_on(instance.enumerate_adapters(backends))
+    let adapters = pollster::block_on(instance.enumerate_adapters(backends))
         .into_iter()
         .enumerate()
         .map(|(index, adapter)| (summarise(index, &adapter), adapter))
-        .collect()
+        .collect();
+    (instance, adapters)
 }
 
-/// The adapters of the first backend round that finds any, and a description of what was searched.
-fn enumerate(options: &DeviceOptions) -> (String, Vec<(AdapterSummary, wgpu::Adapter)>) {
+/// The adapters (and their instance) of the first backend round that finds any, and a description of what
+/// was searched.
+fn enumerate(options: &DeviceOptions) -> (String, Option<(wgpu::Instance, Candidates)>) {
     let rounds = backend_rounds(options);
     let searched = rounds
         .iter()
@@ -197,12 +206,12 @@ fn enumerate(options: &DeviceOptions) -> (String, Vec<(AdapterSummary, wgpu::Ada
         .collect::<Vec<_>>()
         .join(", then ");
     for backends in rounds {
-        let adapters = enumerate_backends(backends);
+        let (instance, adapters) = enumerate_backends(backends);
         if !adapters.is_empty() {
-            return (searched, adapters);
+            return (searched, Some((instance, adapters)));
         }
     }
-    (searched, Vec::new())
+    (searched, None)
 }
 
 /// Every adapter wgpu can see (all backends of this build, or those of the options / `WGPU_BACKEND`), numbered
@@ -213,6 +222,7 @@ pub fn list_adapters(options: &DeviceOptions) -> Vec<AdapterSummary> {
         .or_else(wgpu::Backends::from_env)
         .unwrap_or(wgpu::Backends::PRIMARY | wgpu::Backends::GL);
     enumerate_backends(backends)
+        .1
         .into_iter()
         .map(|(summary, _)| summary)
         .collect()
@@ -243,10 +253,10 @@ fn choose(
 impl GpuDevice {
     /// Opens the adapter the options ask for, with that adapter's full limits.
     pub fn open(options: &DeviceOptions) -> Result<GpuDevice> {
-        let (backends, candidates) = enumerate(options);
-        if candidates.is_empty() {
+        let (backends, found) = enumerate(options);
+        let Some((instance, candidates)) = found else {
             return Err(KernelError::NoAdapter { backends });
-        }
+        };
         let (summary, adapter) = choose(&options.selector, candidates).map_err(|available| {
             KernelError::NoMatchingAdapter {
                 selector: options.selector.to_string(),
@@ -258,13 +268,19 @@ impl GpuDevice {
             }
         })?;
         // Ask for the adapter's own limits: the defaults cap storage buffers far below what lavapipe and real
-        // GPUs allow. Optional features are taken where present; kernels check `features` before using them.
+        // GPUs allow. Every feature the adapter has is enabled (bar the experimental ones and mappable primary
+        // buffers), as Burn's runtime does when it opens a device itself: Burn reads the adapter's features
+        // to decide which types its kernels use, and it runs on this same device (`burn_device`). Our
+        // kernels check `features` (f16, subgroups) before using them.
         let limits = adapter.limits();
         let wanted = wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
         let features = adapter.features() & wanted;
+        let enabled = adapter.features()
+            - wgpu::Features::MAPPABLE_PRIMARY_BUFFERS
+            - wgpu::Features::all_experimental_mask();
         let descriptor = wgpu::DeviceDescriptor {
             label: Some("deltavla"),
-            required_features: features,
+            required_features: enabled,
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
@@ -278,6 +294,9 @@ impl GpuDevice {
                 }
             })?;
         Ok(GpuDevice {
+            instance,
+            wgpu_adapter: adapter,
+            burn: Default::default(),
             device,
             kernels: Default::default(),
             queue,
@@ -292,6 +311,37 @@ impl GpuDevice {
         self.limits
             .max_storage_buffer_binding_size
             .min(self.limits.max_buffer_size)
+    }
+
+    /// Burn's wgpu device on this adapter, sharing our wgpu device and queue (Burn 0.22 accepts an existing
+    /// setup), so label models run on the adapter `--device` chose and tensors can stay on it between our
+    /// kernels and the models. Registered with Burn once per `GpuDevice`; later calls return the same device.
+    pub fn burn_device(&self) -> Result<burn::tensor::Device> {
+        let mut slot = self
+            .burn
+            .lock()
+            .map_err(|_| KernelError::BurnDevice("the Burn device lock was poisoned".into()))?;
+        if let Some(device) = slot.as_ref() {
+            return Ok(device.clone());
+        }
+        let setup = burn::tensor::wgpu::WgpuSetup {
+            instance: self.instance.clone(),
+            adapter: self.wgpu_adapter.clone(),
+            device: self.device.clone(),
+            queue: self.queue.clone(),
+            backend: self.adapter.backend,
+        };
+        let device = burn::tensor::Device::wgpu_options()
+            .setup(setup)
+            .init()
+            .map_err(|e| KernelError::BurnDevice(format!("{}: {e}", self.adapter)))?;
+        *slot = Some(device.clone());
+        Ok(device)
+    }
+
+    /// Whether this is a software adapter (lavapipe/llvmpipe): correct, but far slower than Burn's CPU backend.
+    pub fn is_software(&self) -> bool {
+        self.adapter.device_type == wgpu::DeviceType::Cpu
     }
 
     /// One line for logs and test output: which adapter ran the work.

@@ -22,6 +22,9 @@ pub enum KernelError {
     #[error("could not open adapter '{adapter}': {reason}")]
     DeviceRequest { adapter: String, reason: String },
 
+    #[error("could not open Burn's wgpu backend on the adapter: {0}")]
+    BurnDevice(String),
+
     #[error("WGSL kernel '{kernel}' failed to compile or validate: {reason}")]
     ShaderCompile { kernel: String, reason: String },
 

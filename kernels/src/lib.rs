@@ -14,6 +14,7 @@ mod planar;
 pub mod preprocess;
 pub mod reduce;
 mod resample_f32;
+pub mod resample_op;
 /// The resampling tap tables the preprocessing kernels gather with (defined in `deltavla-core`).
 use deltavla_core::taps;
 /// Test helpers (fixtures, tolerances, the shared test device, per-engine test macros), for this crate's tests
@@ -27,6 +28,7 @@ pub use device::{list_adapters, AdapterSummary, DeviceOptions, DeviceSelector, G
 pub use error::{KernelError, Result};
 pub use frames::FrameBatch;
 pub use planar::PlanarBatch;
+pub use resample_f32::ChannelAffine;
 /// The wgpu crate the kernels are built on (for adapter types in callers).
 pub use wgpu;
 

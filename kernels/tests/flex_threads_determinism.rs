@@ -1,7 +1,8 @@
 //! Burn's CPU backend (Flex, built with its rayon and SIMD features) gives the same bytes at any thread
 //! count for the ops the label models are made of, at sizes above its parallel thresholds: matmuls (one
 //! matrix, batched, broadcast), convolutions, reductions along an axis and over everything, softmax,
-//! elementwise maths and gathers. Each op runs in rayon pools of 1, 2 and 3 threads.
+//! elementwise maths and gathers, and our preprocessing resample op. Each op runs in rayon pools of 1, 2
+//! and 3 threads.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
@@ -114,5 +115,17 @@ fn flex_reductions_softmax_and_elementwise_are_thread_count_independent() {
         let x = input([2048, 512], 19, d);
         let index: Tensor<2, Int> = x.clone().argmax(1);
         x.gather(1, index)
+    });
+}
+
+/// The preprocessing resample as a Burn op (its Flex path runs frames in parallel).
+#[test]
+fn flex_preprocessing_resample_is_thread_count_independent() {
+    let pixels = deltavla_kernels::testing::synthetic_frames(5, 61, 83, 7);
+    let batch = deltavla_kernels::FrameBatch::new("test", 5, 61, 83, &pixels).unwrap();
+    same_bytes_at_any_thread_count("Depth-Anything preprocessing", |d| {
+        deltavla_kernels::preprocess::DepthAnythingPreprocess::with_input_size(70)
+            .to_tensor(&batch, d)
+            .unwrap()
     });
 }

@@ -4,12 +4,12 @@
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
-use deltavla_kernels::engine_tests;
 use deltavla_kernels::preprocess::{
     CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
 };
 use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
-use deltavla_kernels::testing::{assert_close, Tolerance};
+use deltavla_kernels::testing::{assert_close, host_values, Tolerance};
+use deltavla_kernels::{burn_device_tests, engine_tests};
 use deltavla_kernels::{Engine, FrameBatch};
 use serde_json::Value;
 
@@ -86,6 +86,31 @@ fn check_depth(engine: Engine<'_>, wanted_case: &str) {
         &expected.data,
         fixture.tolerance(&tensor_name),
     );
+}
+
+/// The Depth-Anything preprocessing as the Burn op (`to_tensor`, the model's input computed on the model's
+/// device) on `device`, every fixture case, with the fixture's tolerances.
+fn check_depth_on_burn(device: &burn::tensor::Device) {
+    let fixture = Manifest::load().fixture("depth_anything_v2_preprocess");
+    let io = fixture.tensors("io");
+    let cases = case_names(&fixture);
+    assert!(!cases.is_empty(), "the fixture has no cases");
+    for (name, case) in cases {
+        let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
+        let config = depth_config(&fixture, as_usize(&case["input_size"], "input_size"));
+        let image = io.u8(&format!("{name}_image_rgb_u8"));
+        let tensor_name = format!("{name}_tensor");
+        let expected = io.f32(&tensor_name);
+        let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
+        let out = config.to_tensor(&batch, device).unwrap();
+        assert_eq!(out.dims().to_vec(), expected.shape, "{tensor_name}");
+        assert_close(
+            &format!("{tensor_name} as a Burn op on {device:?}"),
+            &host_values(out),
+            &expected.data,
+            fixture.tolerance(&tensor_name),
+        );
+    }
 }
 
 fn check_sam(engine: Engine<'_>, wanted_case: &str) {
@@ -252,4 +277,8 @@ engine_tests! {
     fn sam_preprocess_parity_up(engine) { check_sam(engine, "up") }
     fn cotracker_preprocess_parity_raw(engine) { check_cotracker(engine, ValueRange::Raw255) }
     fn cotracker_preprocess_parity_signed(engine) { check_cotracker(engine, ValueRange::SignedUnit) }
+}
+
+burn_device_tests! {
+    fn depth_anything_preprocess_op_parity(device) { check_depth_on_burn(&device) }
 }

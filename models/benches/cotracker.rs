@@ -95,19 +95,10 @@ fn time_on(device: &Device, clips: usize) -> f64 {
     clips as f64 / total
 }
 
-/// The number after `flag` on the command line, or `default`.
-fn number_after(args: &[String], flag: &str, default: usize) -> usize {
-    args.iter()
-        .skip_while(|a| *a != flag)
-        .nth(1)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
-
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let clips = number_after(&args, "--clips", 2);
-    let threads = number_after(&args, "--threads", 1);
+    let clips = common::number_after(&args, "--clips", 2);
+    let threads = common::number_after(&args, "--threads", 1);
     // Our CPU parallelism (the correlation's host kernel) runs on rayon's pool; PyTorch gets the same count.
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

@@ -1,10 +1,16 @@
-//! Label-model forward passes on the CPU backend (frames/s): Depth-Anything V2 ViT-S at 518×518 and 518×686,
-//! MobileSAM's TinyViT at 1024×1024; and — when PyTorch with the reference packages (`depth_anything_v2`,
-//! `mobile_sam`) is importable — the reference on the same input in the same invocation, as a ratio.
+//! Label-model forward passes (frames/s) at the official sizes: Depth-Anything V2 ViT-S at 518×518 and
+//! 518×686, MobileSAM's TinyViT and SAM ViT-B at 1024×1024. Each runs on Burn's CPU backend (Flex) at 1
+//! thread and at every core (rayon's pool, which Flex's parallel paths use), and on Burn's wgpu backend when
+//! the best adapter is a real GPU (or with `--wgpu`: lavapipe too), in batches. When PyTorch and the
+//! reference packages (`depth_anything_v2`, `mobile_sam`, `segment_anything`) are importable, the reference
+//! runs the same input in the same invocation at the same thread count (on CUDA for the GPU line, when torch
+//! sees one), and the ratio is printed (`… ratio N.NNx`; above 1 means we are faster). README, "Benchmarks",
+//! says how to set the reference up.
 //!
 //! Weights are seeded random values under the official keys (speed does not depend on them).
 //!
-//!     cargo bench --workspace --bench label_models        (add `-- --frames N`, default 2)
+//!     cargo bench --workspace --bench label_models
+//!         [-- --frames N (default 2)] [--only depth|tinyvit|sam-b] [--gpu-batch N (default 8)] [--wgpu]
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
@@ -13,103 +19,220 @@ mod common;
 use std::time::Instant;
 
 use burn::prelude::*;
+use deltavla_kernels::{DeviceOptions, DeviceSelector, GpuDevice};
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2};
-use deltavla_models::{TinyVit, TinyVitConfig};
+use deltavla_models::{SamVit, SamVitConfig, TinyVit, TinyVitConfig};
 
 fn random_checkpoint(keys: Vec<(String, Vec<usize>)>) -> Checkpoint {
-    Checkpoint::seeded_random(keys, 0x2545_f491_4f6c_dd1du64)
-}
-
-fn main() {
-    let frames: usize = std::env::args()
-        .skip_while(|a| a != "--frames")
-        .nth(1)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(2);
-    let device = Device::flex();
-    let cfg = DepthAnythingConfig::vits();
-    let keys = DepthAnythingV2::expected_keys(&cfg, &device);
-    let model = DepthAnythingV2::from_checkpoint(&random_checkpoint(keys), &cfg, &device)
-        .expect("random weights fit the config");
-    for (h, w) in [(518usize, 518usize), (518, 686)] {
-        let x = Tensor::<4>::zeros([1, 3, h, w], &device).add_scalar(0.1);
-        let _ = model.forward(x.clone()).into_data(); // warm-up
-        let start = Instant::now();
-        for _ in 0..frames {
-            let _ = model.forward(x.clone()).into_data();
-        }
-        let ours = frames as f64 / start.elapsed().as_secs_f64();
-        let reference = pytorch_reference_fps(
-            "from depth_anything_v2.dpt import DepthAnythingV2\n\
-             m = DepthAnythingV2(encoder='vits', features=64, out_channels=[48, 96, 192, 384]).eval()",
-            h,
-            w,
-            frames,
-        );
-        match reference {
-            Some(reference) => println!(
-                "depth-anything vits {h}x{w}: burn-flex {ours:.3} frames/s, PyTorch reference {reference:.3} frames/s, ratio {:.2}x",
-                ours / reference
-            ),
-            None => println!(
-                "depth-anything vits {h}x{w}: burn-flex {ours:.3} frames/s (PyTorch reference not available: skipped)"
-            ),
-        }
-    }
-
-    let cfg = TinyVitConfig::mobile_sam();
-    let mut checkpoint = random_checkpoint(TinyVit::expected_keys(&cfg, &device));
+    let mut checkpoint = Checkpoint::seeded_random(keys, 0x2545_f491_4f6c_dd1du64);
     for t in checkpoint
         .tensors
         .iter_mut()
         .filter(|(k, _)| k.ends_with("running_var"))
     {
-        // Variances must be positive.
+        // Batch-norm variances must be positive.
         t.1.values.iter_mut().for_each(|v| *v = 1.0 + v.abs());
     }
-    let model = TinyVit::from_checkpoint(&checkpoint, &cfg, &device)
-        .expect("random weights fit the config");
-    let x = Tensor::<4>::zeros([1, 3, 1024, 1024], &device).add_scalar(0.1);
-    let _ = model.forward(x.clone()).into_data();
+    checkpoint
+}
+
+/// A model under test: its forward pass on a `[B, 3, H, W]` input, read back to the host.
+type Forward = Box<dyn Fn(Tensor<4>) -> TensorData>;
+
+/// One benchmarked network at one input size, with the Python that builds the same reference network as `m`.
+struct Case {
+    name: &'static str,
+    key: &'static str,
+    height: usize,
+    width: usize,
+    build: fn(&Device) -> Forward,
+    reference: &'static str,
+}
+
+fn depth_anything(device: &Device) -> Forward {
+    let cfg = DepthAnythingConfig::vits();
+    let checkpoint = random_checkpoint(DepthAnythingV2::expected_keys(&cfg, device));
+    let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    Box::new(move |x| model.forward(x).into_data())
+}
+
+fn tiny_vit(device: &Device) -> Forward {
+    let cfg = TinyVitConfig::mobile_sam();
+    let checkpoint = random_checkpoint(TinyVit::expected_keys(&cfg, device));
+    let model = TinyVit::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    Box::new(move |x| model.forward(x).into_data())
+}
+
+fn sam_vit_b(device: &Device) -> Forward {
+    let cfg = SamVitConfig::vit_b();
+    let checkpoint = random_checkpoint(SamVit::expected_keys(&cfg, device));
+    let model = SamVit::from_checkpoint(&checkpoint, &cfg, device).unwrap();
+    Box::new(move |x| model.forward(x).into_data())
+}
+
+const DEPTH_REFERENCE: &str = "from depth_anything_v2.dpt import DepthAnythingV2\n\
+m = DepthAnythingV2(encoder='vits', features=64, out_channels=[48, 96, 192, 384]).eval()";
+const TINYVIT_REFERENCE: &str = "from mobile_sam.modeling.tiny_vit_sam import TinyViT\n\
+m = TinyViT(img_size=1024, in_chans=3, num_classes=1000, embed_dims=[64, 128, 160, 320], \
+depths=[2, 2, 6, 2], num_heads=[2, 4, 5, 10], window_sizes=[7, 7, 14, 7], mlp_ratio=4.0, \
+drop_rate=0.0, drop_path_rate=0.0, use_checkpoint=False, mbconv_expand_ratio=4.0, \
+local_conv_size=3, layer_lr_decay=0.8).eval()";
+const SAM_B_REFERENCE: &str = "from functools import partial\n\
+from segment_anything.modeling.image_encoder import ImageEncoderViT\n\
+m = ImageEncoderViT(depth=12, embed_dim=768, img_size=1024, mlp_ratio=4, \
+norm_layer=partial(torch.nn.LayerNorm, eps=1e-6), num_heads=12, patch_size=16, qkv_bias=True, \
+use_rel_pos=True, global_attn_indexes=[2, 5, 8, 11], window_size=14, out_chans=256).eval()";
+
+const CASES: &[Case] = &[
+    Case {
+        name: "depth-anything vits 518x518",
+        key: "depth",
+        height: 518,
+        width: 518,
+        build: depth_anything,
+        reference: DEPTH_REFERENCE,
+    },
+    Case {
+        name: "depth-anything vits 518x686",
+        key: "depth",
+        height: 518,
+        width: 686,
+        build: depth_anything,
+        reference: DEPTH_REFERENCE,
+    },
+    Case {
+        name: "mobilesam tinyvit 1024x1024",
+        key: "tinyvit",
+        height: 1024,
+        width: 1024,
+        build: tiny_vit,
+        reference: TINYVIT_REFERENCE,
+    },
+    Case {
+        name: "sam vit-b 1024x1024",
+        key: "sam-b",
+        height: 1024,
+        width: 1024,
+        build: sam_vit_b,
+        reference: SAM_B_REFERENCE,
+    },
+];
+
+/// Frames/s of `forward` over `passes` passes of a `batch`-frame input, after one warm-up pass.
+fn frames_per_second(
+    forward: &Forward,
+    device: &Device,
+    case: &Case,
+    batch: usize,
+    passes: usize,
+) -> f64 {
+    let x = Tensor::<4>::zeros([batch, 3, case.height, case.width], device).add_scalar(0.1);
+    let _ = forward(x.clone());
     let start = Instant::now();
-    for _ in 0..frames {
-        let _ = model.forward(x.clone()).into_data();
+    for _ in 0..passes {
+        let _ = forward(x.clone());
     }
-    let ours = frames as f64 / start.elapsed().as_secs_f64();
-    let reference = pytorch_reference_fps(
-        "from mobile_sam.modeling.tiny_vit_sam import TinyViT\n\
-         m = TinyViT(img_size=1024, in_chans=3, num_classes=1000, embed_dims=[64, 128, 160, 320], \
-         depths=[2, 2, 6, 2], num_heads=[2, 4, 5, 10], window_sizes=[7, 7, 14, 7], mlp_ratio=4.0, \
-         drop_rate=0.0, drop_path_rate=0.0, use_checkpoint=False, mbconv_expand_ratio=4.0, \
-         local_conv_size=3, layer_lr_decay=0.8).eval()",
-        1024,
-        1024,
-        frames,
-    );
-    match reference {
-        Some(reference) => println!(
-            "mobilesam tinyvit 1024x1024: burn-flex {ours:.3} frames/s, PyTorch reference {reference:.3} frames/s, ratio {:.2}x",
-            ours / reference
-        ),
-        None => println!(
-            "mobilesam tinyvit 1024x1024: burn-flex {ours:.3} frames/s (PyTorch reference not available: skipped)"
-        ),
+    (passes * batch) as f64 / start.elapsed().as_secs_f64()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let frames = common::number_after(&args, "--frames", 2).max(1);
+    let gpu_batch = common::number_after(&args, "--gpu-batch", 8).max(1);
+    let only = args.iter().skip_while(|a| *a != "--only").nth(1).cloned();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut thread_counts = vec![1];
+    if cores > 1 {
+        thread_counts.push(cores);
+    }
+    let gpu = gpu_device(args.iter().any(|a| a == "--wgpu"));
+    let flex = Device::flex();
+    for case in CASES
+        .iter()
+        .filter(|c| only.as_deref().is_none_or(|k| k == c.key))
+    {
+        let forward = (case.build)(&flex);
+        for &threads in &thread_counts {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let ours = pool.install(|| frames_per_second(&forward, &flex, case, 1, frames));
+            report(
+                &format!("{} burn-flex {threads} thread(s)", case.name),
+                ours,
+                reference_fps(case, 1, frames, threads, false),
+            );
+        }
+        drop(forward);
+        if let Some((gpu, device)) = &gpu {
+            let forward = (case.build)(device);
+            let ours = frames_per_second(&forward, device, case, gpu_batch, frames);
+            report(
+                &format!(
+                    "{} burn-wgpu batch {gpu_batch} on {}",
+                    case.name, gpu.adapter.name
+                ),
+                ours,
+                reference_fps(case, gpu_batch, frames, cores, true),
+            );
+        }
     }
 }
 
-/// Frames/s of a reference model built by `construct` (which binds `m`) on the same input, single-threaded
-/// like the CPU backend, or `None` if it cannot be imported.
-fn pytorch_reference_fps(construct: &str, h: usize, w: usize, frames: usize) -> Option<f64> {
+fn report(what: &str, ours: f64, reference: Option<f64>) {
+    match reference {
+        Some(reference) => println!(
+            "{what}: {ours:.3} frames/s, PyTorch reference {reference:.3} frames/s, ratio {:.2}x",
+            ours / reference
+        ),
+        None => println!("{what}: {ours:.3} frames/s (PyTorch reference not available: no ratio)"),
+    }
+}
+
+/// The wgpu adapter to time Burn's wgpu backend on: the best adapter when it is a real GPU, or any adapter
+/// (lavapipe included) when `force` is set; `None` otherwise.
+fn gpu_device(force: bool) -> Option<(GpuDevice, Device)> {
+    let options = DeviceOptions {
+        selector: if force {
+            DeviceSelector::Auto
+        } else {
+            DeviceSelector::Gpu
+        },
+        backends: None,
+    };
+    let gpu = GpuDevice::open(&options).ok()?;
+    let device = gpu.burn_device().ok()?;
+    Some((gpu, device))
+}
+
+/// Frames/s of the reference network of `case` on the same input (`batch` frames, `passes` passes after a
+/// warm-up) at `threads` threads — on CUDA when `cuda` is set and torch has it — or `None` if it cannot run.
+fn reference_fps(
+    case: &Case,
+    batch: usize,
+    passes: usize,
+    threads: usize,
+    cuda: bool,
+) -> Option<f64> {
+    let (h, w) = (case.height, case.width);
     let script = format!(
         "import time, torch\n\
-         torch.set_num_threads(1)\n\
+         torch.set_num_threads({threads})\n\
          {construct}\n\
-         x = torch.full((1, 3, {h}, {w}), 0.1)\n\
+         dev = 'cuda' if {cuda} and torch.cuda.is_available() else 'cpu'\n\
+         if {cuda} and dev == 'cpu': raise SystemExit(1)\n\
+         m = m.to(dev)\n\
+         x = torch.full(({batch}, 3, {h}, {w}), 0.1, device=dev)\n\
+         sync = torch.cuda.synchronize if dev == 'cuda' else (lambda: None)\n\
          with torch.no_grad():\n\
-         \x20   m(x)\n\
+         \x20   m(x); sync()\n\
          \x20   t = time.perf_counter()\n\
-         \x20   for _ in range({frames}): m(x)\n\
-         \x20   print({frames} / (time.perf_counter() - t))\n"
+         \x20   for _ in range({passes}): m(x)\n\
+         \x20   sync()\n\
+         \x20   print({passes} * {batch} / (time.perf_counter() - t))\n",
+        construct = case.reference,
+        cuda = if cuda { "True" } else { "False" },
     );
     common::python_rate(&script)
 }

@@ -1,6 +1,6 @@
 //! The data card of an output directory: `data-card.json` for machines, `data-card.md` for people, and a few
 //! thumbnails with the motion mask overlaid. Its content depends only on the inputs, parameters and engine,
-//! so two runs give the same bytes.
+//! so two runs give the same bytes — except the `throughput` section, which reports this run's timings.
 
 use std::path::Path;
 
@@ -85,7 +85,14 @@ pub struct CardInput<'a> {
     pub manifest: &'a ShardManifest,
     pub quarantined: Vec<Quarantined>,
     pub thumbnails: Vec<String>,
+    /// This run's per-stage timings (see `run/throughput.rs`): the one section that differs between runs.
+    pub throughput: Value,
 }
+
+/// The card's key and the Markdown heading of the throughput section, which describes one run, not the
+/// output; comparisons of two runs' cards leave it out.
+pub const THROUGHPUT_KEY: &str = "throughput";
+pub const THROUGHPUT_HEADING: &str = "## Throughput (this run)";
 
 pub fn card_json(input: &CardInput<'_>) -> Value {
     let reproducibility: serde_json::Map<String, Value> = input
@@ -117,6 +124,7 @@ pub fn card_json(input: &CardInput<'_>) -> Value {
         "shards": input.manifest.shards,
         "thumbnails": input.thumbnails,
         "reproducibility": {"schema_version": input.manifest.schema_version, "shards": reproducibility},
+        "throughput": input.throughput,
     })
 }
 
@@ -207,6 +215,25 @@ fn markdown(card: &Value) -> String {
     md.push_str("\n## Thumbnails (agentview, moving cells tinted red)\n\n");
     for thumbnail in card["thumbnails"].as_array().into_iter().flatten() {
         md.push_str(&format!("![]({})\n", s(thumbnail)));
+    }
+    // Last, so that a comparison of two runs' cards can cut it off at its heading.
+    let throughput = &card[THROUGHPUT_KEY];
+    md.push_str(&format!(
+        "\n{THROUGHPUT_HEADING}\n\n{} jobs, {} s wall time. Stage time is summed over episodes; cached frames were not recomputed.\n\n",
+        s(&throughput["jobs"]),
+        s(&throughput["wall_seconds"])
+    ));
+    md.push_str("| stage | device | frames computed | from cache | stage time (s) | frames/s |\n|---|---|---|---|---|---|\n");
+    for record in throughput["stages"].as_array().into_iter().flatten() {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            s(&record["stage"]),
+            s(&record["device"]),
+            s(&record["frames_computed"]),
+            s(&record["frames_cached"]),
+            s(&record["stage_seconds"]),
+            s(&record["frames_per_second"])
+        ));
     }
     md
 }

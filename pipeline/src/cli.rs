@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use deltavla_core::ShardManifest;
 use deltavla_kernels::{DeviceOptions, DeviceSelector, GpuDevice};
 
-use crate::run::{EngineChoice, OnError};
+use crate::run::{EngineChoice, ModelBackend, OnError};
 use crate::stages::motion::{MotionEnd, TrackerChoice};
 use crate::stages::semantics::Precision;
 
@@ -115,12 +115,17 @@ pub struct RunArgs {
     /// Output directory for shards and the data card.
     #[arg(long, default_value = "out/libero")]
     pub out: PathBuf,
-    /// Episodes processed in parallel (output bytes do not depend on it).
-    #[arg(long, default_value_t = 2)]
-    pub jobs: usize,
+    /// Threads: episodes processed in parallel, and the CPU backend's threads inside them (default: every
+    /// core). Output bytes do not depend on it.
+    #[arg(long)]
+    pub jobs: Option<usize>,
     /// Where the kernels run.
     #[arg(long, value_enum, default_value_t = EngineChoice::Wgpu)]
     pub engine: EngineChoice,
+    /// Where the label models run: Burn's wgpu backend on the engine's adapter, or Burn's CPU backend
+    /// (auto: wgpu on a real GPU, the CPU backend otherwise).
+    #[arg(long, value_enum, default_value_t = ModelBackend::Auto)]
+    pub model_backend: ModelBackend,
     /// What to do with an episode whose data is bad.
     #[arg(long, value_enum, default_value_t = OnError::Fail)]
     pub on_error: OnError,
@@ -158,6 +163,12 @@ pub struct RunArgs {
     /// Semantics: storage precision of the pooled features.
     #[arg(long, value_enum, default_value_t = Precision::F16)]
     pub semantics_precision: Precision,
+    /// Semantics: frames per forward pass of the SAM encoder.
+    #[arg(long, default_value_t = crate::stages::semantics::DEFAULT_SEMANTICS_BATCH)]
+    pub semantics_batch: usize,
+    /// Depth: frames per forward pass of Depth-Anything V2.
+    #[arg(long, default_value_t = crate::stages::depth::DEFAULT_DEPTH_BATCH)]
+    pub depth_batch: usize,
     #[command(flatten)]
     pub device: DeviceArgs,
 }
@@ -243,8 +254,11 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
         source: args.source.clone(),
         weights: args.weights.clone(),
         out: args.out.clone(),
-        jobs: args.jobs,
+        jobs: args.jobs.unwrap_or_else(|| {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        }),
         engine: args.engine,
+        model_backend: args.model_backend,
         device: args.device.options()?,
         on_error: args.on_error,
         episodes_per_shard: args.episodes_per_shard,
@@ -261,7 +275,9 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
         semantics: crate::stages::semantics::SemanticsParams {
             pool: args.semantics_pool,
             precision: args.semantics_precision,
+            batch: args.semantics_batch,
         },
+        depth_batch: args.depth_batch,
         progress,
     };
     let start = std::time::Instant::now();

@@ -22,14 +22,14 @@ mod sources;
 mod stages;
 mod validate;
 
-pub use card::{CARD_JSON, CARD_MARKDOWN};
+pub use card::{CARD_JSON, CARD_MARKDOWN, THROUGHPUT_HEADING, THROUGHPUT_KEY};
 pub use dag::{
     ColumnSpec, Element, Producer, Stage, StageContext, StageInput, StageOutput, Upstream,
 };
 pub use deltavla_models::COTRACKER_CONFIG_FILE;
 pub use episode::{CameraFrames, Episode, MAIN_CAMERA, WRIST_CAMERA};
 pub use error::{PipelineError, Result};
-pub use run::{run, EngineChoice, OnError, RunOptions, RunReport};
+pub use run::{run, EngineChoice, ModelBackend, OnError, RunOptions, RunReport};
 pub use sample::{write_embedded_sample, SampleSpec};
 pub use shards::{ShardInput, ShardLayout};
 pub use sources::{open as open_source, EpisodeRef, Source};

@@ -56,10 +56,30 @@ pub fn outputs(out: &Path) -> BTreeMap<String, Vec<u8>> {
     }
     for file in ["shards.json", "data-card.json", "data-card.md"] {
         if let Ok(bytes) = std::fs::read(out.join(file)) {
-            files.insert(file.to_string(), bytes);
+            files.insert(file.to_string(), without_throughput(file, bytes));
         }
     }
     files
+}
+
+/// A card file without its throughput section (this run's timings, the one part that differs between two
+/// runs of the same input); other files unchanged.
+pub fn without_throughput(file: &str, bytes: Vec<u8>) -> Vec<u8> {
+    use deltavla_pipeline::{THROUGHPUT_HEADING, THROUGHPUT_KEY};
+    if file.ends_with(".md") {
+        let text = String::from_utf8(bytes).expect("the card is UTF-8");
+        let at = text
+            .find(THROUGHPUT_HEADING)
+            .expect("the card has a throughput section");
+        return text.as_bytes()[..at].to_vec();
+    }
+    if file == deltavla_pipeline::CARD_JSON {
+        let mut card: Value = serde_json::from_slice(&bytes).expect("the card is JSON");
+        let removed = card.as_object_mut().and_then(|o| o.remove(THROUGHPUT_KEY));
+        assert!(removed.is_some(), "the card has no throughput section");
+        return serde_json::to_vec_pretty(&card).expect("JSON");
+    }
+    bytes
 }
 
 pub fn assert_same_outputs(a: &Path, b: &Path) {

@@ -6,8 +6,10 @@ use crate::error::{KernelError, Result};
 use crate::frames::FrameBatch;
 use crate::planar::PlanarBatch;
 use crate::resample_f32::{resample_to_planar, ChannelAffine};
+use crate::resample_op::{resample_to_planar_tensor, PlanarResample};
 use crate::taps::{opencv_cubic, AxisTaps};
 use crate::Engine;
+use burn::tensor::{Device, Tensor};
 
 pub const KERNEL: &str = "depth_anything_preprocess";
 pub const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
@@ -77,11 +79,8 @@ impl DepthAnythingPreprocess {
     }
 
     pub(crate) fn tables(&self, batch: &FrameBatch<'_>) -> Result<(AxisTaps<f32>, AxisTaps<f32>)> {
-        let (out_h, out_w) = self.output_size(batch.height, batch.width)?;
-        Ok((
-            opencv_cubic(batch.height, out_h),
-            opencv_cubic(batch.width, out_w),
-        ))
+        let spec = self.planar_resample(batch.height, batch.width)?;
+        Ok((spec.rows, spec.cols))
     }
 
     /// `(v / 255 − mean) / std` folded into one multiply-add per channel on the 0..255 resampled value.
@@ -104,6 +103,24 @@ impl DepthAnythingPreprocess {
             Engine::CpuReference => self.run_reference(batch),
             Engine::Wgpu(gpu) => self.run_gpu(gpu, batch, gpu.max_binding_bytes()),
         }
+    }
+
+    /// The resample this preprocessing applies to `height × width` frames, as the Burn op takes it.
+    pub fn planar_resample(&self, height: usize, width: usize) -> Result<PlanarResample> {
+        let (out_h, out_w) = self.output_size(height, width)?;
+        Ok(PlanarResample {
+            rows: opencv_cubic(height, out_h),
+            cols: opencv_cubic(width, out_w),
+            affine: self.affine(),
+        })
+    }
+
+    /// Preprocesses `batch` into a `[frames, 3, H', W']` tensor on `device` without a host round trip: on
+    /// Burn's wgpu backend the resample runs on that device (see [`crate::resample_op`]).
+    pub fn to_tensor(&self, batch: &FrameBatch<'_>, device: &Device) -> Result<Tensor<4>> {
+        let batch = &batch.validated(KERNEL)?;
+        let spec = self.planar_resample(batch.height, batch.width)?;
+        resample_to_planar_tensor(KERNEL, batch, &spec, device)
     }
 
     pub(crate) fn run_gpu(

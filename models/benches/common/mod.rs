@@ -1,4 +1,4 @@
-//! What the label-model benchmarks share: running a PyTorch reference script.
+//! What the label-model benchmarks share: running a PyTorch reference script, reading their flags.
 
 use std::process::Command;
 
@@ -14,4 +14,13 @@ pub fn python_rate(script: &str) -> Option<f64> {
         return None;
     }
     String::from_utf8_lossy(&output.stdout).trim().parse().ok()
+}
+
+/// The number after `flag` on the command line, or `default`.
+pub fn number_after(args: &[String], flag: &str, default: usize) -> usize {
+    args.iter()
+        .skip_while(|a| *a != flag)
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }

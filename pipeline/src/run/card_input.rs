@@ -22,6 +22,7 @@ pub(super) fn write_run_card(
     manifest: &ShardManifest,
     summary: Summary<'_>,
     quarantined: Vec<Quarantined>,
+    throughput: serde_json::Value,
 ) -> Result<()> {
     let columns = serde_json::to_value(layout.label_columns())
         .map_err(|e| PipelineError::Other(format!("label column metadata: {e}")))?;
@@ -44,6 +45,7 @@ pub(super) fn write_run_card(
         manifest,
         quarantined,
         thumbnails: summary.thumbnails,
+        throughput,
     });
     card::write_card(&options.out, &card)
 }

@@ -4,6 +4,7 @@
 
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
 
 use crate::dag::{self, episode_content_hash, Cache, Stage, StageContext, StageOutput, Upstream};
 use crate::episode::Episode;
@@ -12,6 +13,7 @@ use crate::sources::{EpisodeRef, Source};
 use crate::stages::StageSet;
 
 use super::progress::Progress;
+use super::throughput::{Throughput, INGEST};
 
 /// One episode with every stage's output.
 pub(super) struct Labelled {
@@ -39,6 +41,7 @@ pub(super) struct EpisodeTask<'a> {
     progress: &'a Progress,
     computed: AtomicUsize,
     cached: AtomicUsize,
+    pub(super) throughput: Throughput,
 }
 
 impl<'a> EpisodeTask<'a> {
@@ -56,6 +59,7 @@ impl<'a> EpisodeTask<'a> {
             progress,
             computed: AtomicUsize::new(0),
             cached: AtomicUsize::new(0),
+            throughput: Throughput::new(stages.stages.len()),
         }
     }
 
@@ -75,9 +79,12 @@ impl<'a> EpisodeTask<'a> {
         episode_ref: &EpisodeRef,
         index: u32,
     ) -> Result<Labelled> {
+        let started = Instant::now();
         let episode = source
             .load(episode_ref, index)
             .map_err(|e| name_episode(e, episode_ref))?;
+        self.throughput
+            .computed(INGEST, episode.frames, started.elapsed());
         self.progress.ingest.add(episode.frames);
         let content_hash = episode_content_hash(&episode);
         let mut keys: Vec<String> = Vec::with_capacity(self.stages.stages.len());
@@ -92,6 +99,7 @@ impl<'a> EpisodeTask<'a> {
                     .map(|&u| (self.stages.stages[u].name(), &outputs[u]))
                     .collect(),
             );
+            let started = Instant::now();
             let (output, computed) = dag::run_cached(
                 &self.cache,
                 stage.as_ref(),
@@ -102,8 +110,11 @@ impl<'a> EpisodeTask<'a> {
             )
             .map_err(|e| name_stage_error(e, stage.as_ref(), &episode))?;
             let counter = if computed {
+                self.throughput
+                    .computed(s + 1, episode.frames, started.elapsed());
                 &self.computed
             } else {
+                self.throughput.cached(s + 1, episode.frames);
                 &self.cached
             };
             counter.fetch_add(1, Ordering::Relaxed);

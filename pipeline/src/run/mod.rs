@@ -10,6 +10,7 @@ mod progress;
 mod shard_task;
 mod stage_set;
 mod statistics;
+mod throughput;
 
 use deltavla_kernels::{Engine, GpuDevice};
 use rayon::prelude::*;
@@ -24,7 +25,7 @@ use crate::sources::{self, EpisodeRef, Source};
 use episode_task::{EpisodeTask, Labelled};
 #[cfg(test)]
 pub(crate) use options::sample_options;
-pub use options::{EngineChoice, OnError, RunOptions, RunReport};
+pub use options::{EngineChoice, ModelBackend, OnError, RunOptions, RunReport};
 use progress::Progress;
 use shard_task::ShardTask;
 use statistics::Summary;
@@ -79,6 +80,10 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
         quarantined: quarantined.len(),
     };
     let (manifest, layout) = writer.finish()?;
+    let throughput = task
+        .throughput
+        .to_json(&stages, &engine.name(), options.jobs.max(1));
+    throughput::log(&throughput);
     card_input::write_run_card(
         options,
         &input,
@@ -88,6 +93,7 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
         &manifest,
         summary,
         quarantined,
+        throughput,
     )?;
     Ok(report)
 }

@@ -23,6 +23,18 @@ pub enum EngineChoice {
     Cpu,
 }
 
+/// Which Burn backend the label models run on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelBackend {
+    /// Burn's wgpu backend when the engine's adapter is a real GPU, else Burn's CPU backend (a software
+    /// adapter such as lavapipe is far slower than the CPU backend).
+    Auto,
+    /// Burn's CPU backend (Flex) on every core; bytes do not depend on the thread count.
+    Flex,
+    /// Burn's wgpu backend on the adapter `--device` chose (needs `--engine wgpu`), software adapters included.
+    Wgpu,
+}
+
 #[derive(Debug, Clone)]
 pub struct RunOptions {
     /// Dataset to read; `None`: the embedded synthetic sample, written under `out`.
@@ -33,12 +45,15 @@ pub struct RunOptions {
     /// Episodes processed in parallel (output bytes do not depend on it).
     pub jobs: usize,
     pub engine: EngineChoice,
+    pub model_backend: ModelBackend,
     pub device: deltavla_kernels::DeviceOptions,
     pub on_error: OnError,
     pub episodes_per_shard: usize,
     pub motion: MotionParams,
     pub tracker: TrackerChoice,
     pub semantics: SemanticsParams,
+    /// Frames per forward pass of the depth model.
+    pub depth_batch: usize,
     /// Draw progress bars on stderr (when it is a terminal).
     pub progress: bool,
 }
@@ -64,12 +79,14 @@ pub(crate) fn sample_options(out: &std::path::Path, motion: MotionParams) -> Run
         out: out.to_path_buf(),
         jobs: 2,
         engine: EngineChoice::Cpu,
+        model_backend: ModelBackend::Auto,
         device: Default::default(),
         on_error: OnError::Fail,
         episodes_per_shard: 20,
         motion,
         tracker: TrackerChoice::Lk,
         semantics: Default::default(),
+        depth_batch: crate::stages::depth::DEFAULT_DEPTH_BATCH,
         progress: false,
     }
 }

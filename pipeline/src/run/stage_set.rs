@@ -4,21 +4,24 @@
 use deltavla_kernels::GpuDevice;
 
 use crate::card::StageRecord;
-use crate::error::Result;
+use crate::error::{PipelineError, Result};
 use crate::orientation::CANONICAL_ORIENTATION;
 use crate::shards::ShardLayout;
 use crate::stages::{StageSet, StageSetup};
 
-use super::RunOptions;
+use super::{ModelBackend, RunOptions};
 
-/// Builds the stage set for `options`; the label models run on `gpu` when it is a real GPU.
+/// Builds the stage set for `options`; the label models run where `--model-backend` says (see
+/// [`model_device`]).
 pub(super) fn plan_stages(options: &RunOptions, gpu: Option<&GpuDevice>) -> Result<StageSet> {
-    let (model_device, model_device_name) = model_device(gpu);
+    let (model_device, model_device_name) = model_device(options.model_backend, gpu)?;
+    tracing::info!("label models on {model_device_name}");
     let set = StageSet::plan(&StageSetup {
         weights: options.weights.as_deref(),
         motion: &options.motion,
         tracker: options.tracker,
         semantics: options.semantics,
+        depth_batch: options.depth_batch,
         model_device: &model_device,
         model_device_name: &model_device_name,
     })?;
@@ -38,15 +41,29 @@ pub(super) fn plan_stages(options: &RunOptions, gpu: Option<&GpuDevice>) -> Resu
     Ok(set)
 }
 
-/// The Burn device the label models run on: the wgpu device when the engine is wgpu on a real GPU,
-/// otherwise Burn's CPU backend (lavapipe is for correctness checks, and far slower than the CPU backend).
-fn model_device(gpu: Option<&GpuDevice>) -> (burn::tensor::Device, String) {
-    match gpu {
-        Some(gpu) if gpu.adapter.device_type != deltavla_kernels::wgpu::DeviceType::Cpu => (
-            burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+/// The Burn device the label models run on, and its name as the stages record it. `wgpu` is Burn's wgpu
+/// backend on the engine's own wgpu device (the adapter `--device` chose, shared with our kernels); `auto`
+/// takes it only on a real GPU, since on a software adapter Burn's CPU backend is far faster.
+pub(super) fn model_device(
+    choice: ModelBackend,
+    gpu: Option<&GpuDevice>,
+) -> Result<(burn::tensor::Device, String)> {
+    let flex = || (burn::tensor::Device::flex(), "burn-flex (CPU)".to_string());
+    let wgpu = |gpu: &GpuDevice| -> Result<_> {
+        Ok((
+            gpu.burn_device()?,
             format!("burn-wgpu ({})", gpu.adapter.name),
-        ),
-        _ => (burn::tensor::Device::flex(), "burn-flex (CPU)".to_string()),
+        ))
+    };
+    match (choice, gpu) {
+        (ModelBackend::Flex, _) => Ok(flex()),
+        (ModelBackend::Auto, Some(gpu)) if !gpu.is_software() => wgpu(gpu),
+        (ModelBackend::Auto, _) => Ok(flex()),
+        (ModelBackend::Wgpu, Some(gpu)) => wgpu(gpu),
+        (ModelBackend::Wgpu, None) => Err(PipelineError::Other(
+            "--model-backend wgpu needs --engine wgpu: the models run on the adapter the engine opens (--device)"
+                .into(),
+        )),
     }
 }
 

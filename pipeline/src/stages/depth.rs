@@ -15,6 +15,7 @@ use std::sync::Mutex;
 
 use burn::prelude::*;
 use deltavla_kernels::preprocess::DepthAnythingPreprocess;
+use deltavla_kernels::resample_op::is_host_device;
 use deltavla_kernels::FrameBatch;
 use deltavla_models::bilinear_align_corners;
 use deltavla_models::{load_depth_anything, DepthAnythingV2, LocatedDepthModel};
@@ -28,10 +29,13 @@ use crate::dag::{
 };
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
-use crate::stages::model_label::{main_camera_frames, producer_of, run_in_batches};
+use crate::stages::model_label::{main_camera_frames, producer_of, read_back, run_in_batches};
 use crate::stages::{Planned, StageSetup};
 
 pub use deltavla_models::CUSTOM_CONFIG_FILE;
+
+/// Frames per forward pass unless `--depth-batch` says otherwise (see docs/decisions.md for the measurement).
+pub const DEFAULT_DEPTH_BATCH: usize = 4;
 
 pub struct DepthStage {
     model: Mutex<DepthAnythingV2>,
@@ -48,6 +52,7 @@ pub(crate) fn plan(setup: &StageSetup<'_>) -> Result<Planned> {
     let stage = match setup.weights {
         Some(dir) => {
             DepthStage::from_weights_dir(dir, setup.model_device.clone(), setup.model_device_name)?
+                .map(|stage| stage.with_batch(setup.depth_batch))
         }
         None => None,
     };
@@ -98,8 +103,20 @@ impl DepthStage {
             model: Mutex::new(located.model),
             device,
             input_size: located.input_size,
-            batch: 4,
+            batch: DEFAULT_DEPTH_BATCH,
         }
+    }
+
+    /// Frames per forward pass (at least 1).
+    pub fn with_batch(mut self, batch: usize) -> DepthStage {
+        self.batch = batch.max(1);
+        self
+    }
+
+    /// Whether the model input is computed on the model's own device (Burn's wgpu backend) rather than
+    /// by the engine and uploaded.
+    fn resident(&self) -> bool {
+        !is_host_device(&self.device)
     }
 
     pub fn random_test_weights(&self) -> bool {
@@ -112,9 +129,34 @@ impl DepthStage {
         engine: deltavla_kernels::Engine<'_>,
         batch: &FrameBatch<'_>,
     ) -> Result<Vec<f32>> {
-        let planes =
-            DepthAnythingPreprocess::with_input_size(self.input_size).run(engine, batch)?;
+        let preprocess = DepthAnythingPreprocess::with_input_size(self.input_size);
+        if self.resident() {
+            return self.infer_resident(&preprocess, batch);
+        }
+        let planes = preprocess.run(engine, batch)?;
         self.infer(&planes, batch.height, batch.width)
+    }
+
+    /// Frames → preprocessing → model → resize, all on the model's device; one read-back per batch.
+    fn infer_resident(
+        &self,
+        preprocess: &DepthAnythingPreprocess,
+        frames: &FrameBatch<'_>,
+    ) -> Result<Vec<f32>> {
+        let model = self
+            .model
+            .lock()
+            .map_err(|_| PipelineError::Other("depth model lock poisoned".into()))?;
+        let mut out = Vec::with_capacity(frames.frames * frames.height * frames.width);
+        for start in (0..frames.frames).step_by(self.batch) {
+            let part = frames.slice(start, (start + self.batch).min(frames.frames));
+            let depth = model.forward(preprocess.to_tensor(&part, &self.device)?);
+            let [n, h, w] = depth.dims();
+            let resized =
+                bilinear_align_corners(depth.reshape([n, 1, h, w]), frames.height, frames.width);
+            out.extend(read_back(resized)?);
+        }
+        Ok(out)
     }
 
     /// Depth of `[frames, 3, H', W']` preprocessed planes, resized to `height × width`.
@@ -170,6 +212,8 @@ impl Stage for DepthStage {
             "output": "relative inverse depth (ReLU of the DPT head), bilinear align_corners=True back to the frame size",
             "storage": "f16",
             "model_device": self.device_name,
+            "batch": self.batch,
+            "preprocessing_on": if self.resident() { "the model's device (Burn op)" } else { "the engine" },
             "random_test_weights": self.origin.random_test_weights,
         })
     }

@@ -24,6 +24,8 @@ pub struct StageSetup<'a> {
     pub motion: &'a motion::MotionParams,
     pub tracker: motion::TrackerChoice,
     pub semantics: semantics::SemanticsParams,
+    /// Frames per forward pass of the depth model.
+    pub depth_batch: usize,
     /// The Burn device the label models run on, and its name as recorded in their parameters.
     pub model_device: &'a burn::tensor::Device,
     pub model_device_name: &'a str,

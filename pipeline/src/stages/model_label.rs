@@ -49,11 +49,15 @@ pub fn run_in_batches(
             TensorData::new(chunk, [n, planes.channels, planes.height, planes.width]),
             device,
         );
-        let values = model(x)
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| PipelineError::Other(format!("model output readback: {e:?}")))?;
-        out.extend(values);
+        out.extend(read_back(model(x))?);
     }
     Ok(out)
+}
+
+/// A model output's values on the host; a failed read-back is an error.
+pub fn read_back<const D: usize>(tensor: Tensor<D>) -> Result<Vec<f32>> {
+    tensor
+        .into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| PipelineError::Other(format!("model output readback: {e:?}")))
 }

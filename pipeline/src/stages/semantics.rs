@@ -44,6 +44,8 @@ pub struct SemanticsParams {
     pub pool: usize,
     /// f16 (the default) or f32.
     pub precision: Precision,
+    /// Frames per forward pass of the encoder.
+    pub batch: usize,
 }
 
 impl Default for SemanticsParams {
@@ -51,9 +53,13 @@ impl Default for SemanticsParams {
         SemanticsParams {
             pool: 4,
             precision: Precision::F16,
+            batch: DEFAULT_SEMANTICS_BATCH,
         }
     }
 }
+
+/// Frames per forward pass unless `--semantics-batch` says otherwise (see docs/decisions.md).
+pub const DEFAULT_SEMANTICS_BATCH: usize = 2;
 
 pub struct SemanticsStage {
     encoder: Mutex<SamEncoder>,
@@ -139,7 +145,7 @@ impl SemanticsStage {
             img_size: located.img_size,
             pool,
             half_precision: params.precision == Precision::F16,
-            batch: 2,
+            batch: params.batch.max(1),
             shape: [channels, grid / pool, grid / pool],
         })
     }
@@ -199,6 +205,7 @@ impl Stage for SemanticsStage {
             "storage": if self.half_precision { "f16" } else { "f32" },
             "shape": self.shape,
             "model_device": self.device_name,
+            "batch": self.batch,
             "random_test_weights": self.origin.random_test_weights,
         })
     }
