@@ -146,25 +146,27 @@ fn main() {
         thread_counts.push(cores);
     }
     let gpu = gpu_device(args.iter().any(|a| a == "--wgpu"));
-    let flex = Device::flex();
     for case in CASES
         .iter()
         .filter(|c| only.as_deref().is_none_or(|k| k == c.key))
     {
-        let forward = (case.build)(&flex);
         for &threads in &thread_counts {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            let ours = pool.install(|| frames_per_second(&forward, &flex, case, 1, frames));
+            // Built inside the pool: Burn's modules are not `Sync`, so the model stays on this side.
+            let ours = pool.install(|| {
+                let flex = Device::flex();
+                let forward = (case.build)(&flex);
+                frames_per_second(&forward, &flex, case, 1, frames)
+            });
             report(
                 &format!("{} burn-flex {threads} thread(s)", case.name),
                 ours,
                 reference_fps(case, 1, frames, threads, false),
             );
         }
-        drop(forward);
         if let Some((gpu, device)) = &gpu {
             let forward = (case.build)(device);
             let ours = frames_per_second(&forward, device, case, gpu_batch, frames);
