@@ -93,6 +93,40 @@ fn metrics(dir: &Path) -> Vec<serde_json::Value> {
     all
 }
 
+/// Waits until `stage` has a checkpoint that is not its last (the run is in the middle of it); its step.
+fn wait_for_unfinished_checkpoint(
+    checkpoints: &Path,
+    stage: &str,
+    child: &mut std::process::Child,
+) -> u64 {
+    let dir = checkpoints.join(stage);
+    let started = std::time::Instant::now();
+    loop {
+        let state = std::fs::read_to_string(dir.join("latest.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|l| {
+                let step_dir = dir.join(l["directory"].as_str()?);
+                std::fs::read_to_string(step_dir.join("state.json")).ok()
+            })
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+        if let Some(state) = state {
+            if state["finished"] == false {
+                return state["step"].as_u64().unwrap();
+            }
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "train ended before {stage} wrote an unfinished checkpoint"
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "no {stage} checkpoint in 5 minutes"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 fn mean_loss(lines: &[serde_json::Value]) -> f64 {
     lines
         .iter()
@@ -166,22 +200,61 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
     assert!(train(&manifest, true).status.success());
     assert_eq!(metrics(&dir.join("a")), first);
 
-    // Killed mid-run, then resumed: the same metrics as the uninterrupted run.
-    for (k, delay_ms) in [150u64, 400, 700].into_iter().enumerate() {
-        let resumed_dir = dir.join(format!("killed-{k}"));
+    // Killed in the middle of each phase (after one of its checkpoints, before it finished), then
+    // resumed from that checkpoint: the same metrics as the uninterrupted run.
+    for stage in ["pwke", "lwvq", "policy"] {
+        let resumed_dir = dir.join(format!("killed-{stage}"));
         let killed = manifest_in(&resumed_dir, shards(), "");
         let mut child = train_command(&killed, false)
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_millis(delay_ms));
-        let _ = child.kill();
+        let step =
+            wait_for_unfinished_checkpoint(&resumed_dir.join("checkpoints"), stage, &mut child);
+        child.kill().unwrap();
         let _ = child.wait();
+        if stage == "pwke" {
+            // The position only means something under the shuffle window it was written with.
+            let changed = resumed_dir.join("other-window.toml");
+            let text_of = std::fs::read_to_string(&killed).unwrap();
+            std::fs::write(
+                &changed,
+                text_of.replace(
+                    "eval_episodes = 1\n",
+                    "eval_episodes = 1\nshuffle_episodes = 3\n",
+                ),
+            )
+            .unwrap();
+            let refused = train(&changed, true);
+            assert!(
+                !refused.status.success(),
+                "a changed shuffle window must not resume"
+            );
+            assert!(
+                text(&refused.stderr).contains("shuffle_episodes"),
+                "{}",
+                text(&refused.stderr)
+            );
+        }
         let resumed = train(&killed, true);
         assert!(resumed.status.success(), "{}", text(&resumed.stderr));
-        assert_eq!(metrics(&resumed_dir), first, "resumed after {delay_ms} ms");
+        let said = text(&resumed.stderr);
+        assert!(
+            said.contains(&format!("resuming stage {stage} at step {step}")),
+            "the run must resume {stage} from step {step}: {said}"
+        );
+        assert_eq!(
+            metrics(&resumed_dir),
+            first,
+            "resumed {stage} at step {step}"
+        );
     }
+    let split: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("a/logs/split.json")).unwrap())
+            .unwrap();
+    assert_eq!(split["held_out"].as_array().unwrap().len(), 1, "{split}");
+    assert_eq!(split["stratified_by"], "instruction");
     // An ablation switch changes what is trained.
     let ablated = manifest_in(
         &dir.join("no-depth"),
@@ -200,6 +273,75 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
         policy(&ablated_metrics),
         policy(&first),
         "depth_cues = false must change the policy's training"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The peak resident set `train` reports at its end.
+fn peak_mib(stdout: &str) -> f64 {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("train: peak memory "))
+        .unwrap_or_else(|| panic!("no peak memory line: {stdout}"));
+    line["train: peak memory ".len()..]
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn loader_memory_does_not_grow_with_the_dataset() {
+    // 4 episodes against 40 (ten copies of the sample's shard directory), the same manifest: frames at
+    // 128², two steps per phase, a shuffle window of 4 episodes. The old loader held every frame as f32
+    // (222 → 1,449 MiB for these two sets); the streaming one holds three windows.
+    let dir = fresh_dir("train-memory");
+    let copies: Vec<PathBuf> = (0..10)
+        .map(|i| {
+            // The manifest and the files it lists (paths relative to the directory).
+            let copy = dir.join(format!("shards-{i}"));
+            let manifest: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(shards().join("shards.json")).unwrap(),
+            )
+            .unwrap();
+            for shard in manifest["shards"].as_array().unwrap() {
+                let file = shard["file"].as_str().unwrap();
+                std::fs::create_dir_all(copy.join(file).parent().unwrap()).unwrap();
+                std::fs::copy(shards().join(file), copy.join(file)).unwrap();
+            }
+            std::fs::copy(shards().join("shards.json"), copy.join("shards.json")).unwrap();
+            copy
+        })
+        .collect();
+    let run = |name: &str, dirs: &[PathBuf]| -> (f64, String) {
+        let manifest = manifest_in(&dir.join(name), shards(), "");
+        let listed: Vec<String> = dirs
+            .iter()
+            .map(|d| format!("\"{}\"", d.display()))
+            .collect();
+        let text_of = std::fs::read_to_string(&manifest)
+            .unwrap()
+            .replace(
+                &format!("shards = [\"{}\"]", shards().display()),
+                &format!("shards = [{}]", listed.join(", ")),
+            )
+            .replace("image_size = 32", "image_size = 128\nshuffle_episodes = 4")
+            .replace("_steps = 24", "_steps = 2");
+        std::fs::write(&manifest, text_of).unwrap();
+        let out = train(&manifest, false);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let stdout = text(&out.stdout);
+        (peak_mib(&stdout), stdout)
+    };
+    let (small, small_out) = run("small", &[shards().to_path_buf()]);
+    let (large, large_out) = run("large", &copies);
+    assert!(small_out.contains("train: 4 episodes"), "{small_out}");
+    assert!(large_out.contains("train: 40 episodes"), "{large_out}");
+    eprintln!("peak resident set: {small:.1} MiB on 4 episodes, {large:.1} MiB on 40");
+    assert!(
+        large <= 1.3 * small,
+        "peak memory grew with the dataset: {small:.1} MiB on 4 episodes, {large:.1} MiB on 40"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -18,6 +18,21 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }
 
+/// SHA-256 of a file's content, read in blocks (a shard may not fit in memory), lower-case hexadecimal.
+pub fn sha256_file_hex(path: &std::path::Path) -> std::io::Result<String> {
+    use std::io::Read;
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    let mut block = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut block)?;
+        if n == 0 {
+            return Ok(hex(&hasher.finalize()));
+        }
+        hasher.update(&block[..n]);
+    }
+}
+
 /// A hasher that frames every field with its length, so `("ab", "c")` and `("a", "bc")` differ.
 #[derive(Default, Clone)]
 pub struct KeyHasher(Sha256);
@@ -64,5 +79,20 @@ mod tests {
             sha256_hex(b"abc"),
             "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
         );
+    }
+
+    #[test]
+    fn a_file_hashes_in_blocks_as_its_bytes_do() {
+        // Longer than one read block, and not a multiple of it.
+        let bytes: Vec<u8> = (0..(3usize << 20) + 17)
+            .map(|i| (i * 31 % 251) as u8)
+            .collect();
+        let dir = std::env::temp_dir().join(format!("deltavla-hash-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("blob");
+        std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(sha256_file_hex(&path).unwrap(), sha256_hex(&bytes));
+        assert!(sha256_file_hex(&dir.join("missing")).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::atomic::write_atomic;
-use crate::hashing::sha256_hex;
+use crate::hashing::{sha256_file_hex, sha256_hex};
 use crate::schema::MANIFEST_FILE;
 
 /// A manifest that cannot be read, parsed or written; names the file.
@@ -130,11 +130,28 @@ impl ShardManifest {
         Ok(bytes)
     }
 
+    /// Re-hashes the shard `entry` of output directory `out` without holding it in memory.
+    pub fn check(out: &Path, entry: &ShardEntry) -> Result<(), ShardProblem> {
+        let path = out.join(&entry.file);
+        let actual = sha256_file_hex(&path).map_err(|e| ShardProblem::Unreadable {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        if actual != entry.sha256 {
+            return Err(ShardProblem::HashMismatch {
+                path,
+                actual,
+                expected: entry.sha256.clone(),
+            });
+        }
+        Ok(())
+    }
+
     /// Re-hashes every shard; one problem per missing or changed file.
     pub fn verify(&self, out: &Path) -> Vec<ShardProblem> {
         self.shards
             .iter()
-            .filter_map(|shard| Self::read_verified(out, shard).err())
+            .filter_map(|shard| Self::check(out, shard).err())
             .collect()
     }
 }

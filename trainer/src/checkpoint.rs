@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::LoaderPosition;
 use crate::error::{Result, TrainError};
-use crate::loader::LoaderPosition;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointState {
@@ -17,6 +17,10 @@ pub struct CheckpointState {
     pub position: LoaderPosition,
     /// The stage ran all its steps.
     pub finished: bool,
+    /// Episodes per shuffle window when the checkpoint was written: the position means nothing under
+    /// another window (older checkpoints have none).
+    #[serde(default)]
+    pub shuffle_episodes: Option<usize>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]

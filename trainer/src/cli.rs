@@ -4,9 +4,8 @@ use std::path::PathBuf;
 
 use clap::Parser;
 
-use crate::loader::Dataset;
+use crate::data::DatasetIndex;
 use crate::manifest::Manifest;
-use crate::shards::load_shard_dirs;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -35,16 +34,15 @@ pub struct Cli {
 
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     let manifest = Manifest::load(&cli.manifest)?;
-    let (episodes, labels) = load_shard_dirs(&manifest.data.shards, manifest.data.image_size)?;
+    let index = DatasetIndex::open(&manifest.data.shards)?;
     let gap = match manifest.data.gap {
         Some(gap) => gap,
-        None => episodes.iter().find_map(|e| e.motion_gap).unwrap_or(3),
+        None => index.motion_gap().unwrap_or(3),
     };
-    let dataset = Dataset::new(episodes, gap, manifest.data.chunk);
+    let frames: usize = index.episodes.iter().map(|e| e.frames).sum();
     println!(
-        "train: {} episodes, {} samples (gap {gap}, chunk {}) from {} shard director{}",
-        dataset.episodes.len(),
-        dataset.samples.len(),
+        "train: {} episodes, {frames} frames (gap {gap}, chunk {}) from {} shard director{}",
+        index.episodes.len(),
         manifest.data.chunk,
         manifest.data.shards.len(),
         if manifest.data.shards.len() == 1 {
@@ -53,18 +51,23 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
             "ies"
         }
     );
-    let report = crate::train::train(
-        manifest,
-        dataset.episodes.as_ref().clone(),
-        labels,
-        gap,
-        cli.resume,
-    )?;
+    let report = crate::train::train(manifest, index, gap, cli.resume)?;
     for (stage, steps, first, last) in &report.stages {
         println!("train: stage {stage}: {steps} steps, loss {first:.5} -> {last:.5}");
     }
     if let Some(eval) = &report.eval {
         println!("train: eval: {eval}");
     }
+    if let Some(peak) = peak_resident_mib() {
+        println!("train: peak memory {peak:.1} MiB (resident set)");
+    }
     Ok(())
+}
+
+/// The process's peak resident set (Linux `VmHWM`), when the system reports it.
+fn peak_resident_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }

@@ -12,6 +12,14 @@ pub enum TrainError {
     #[error("{path}: {reason}")]
     Shards { path: PathBuf, reason: String },
 
+    /// A tensor could not be read back from the device (a failed read-back is never an empty default).
+    #[error("device read-back: {0}")]
+    Device(String),
+
+    /// The background loader failed or stopped (the reason names the file and episode where it can).
+    #[error("data loader: {0}")]
+    Loader(String),
+
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,

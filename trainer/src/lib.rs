@@ -1,25 +1,24 @@
 //! The `train` job: manifests, shard loader, the ΔVLA model and its three training stages.
 //!
-//! The contract, re-exported here: a [`Manifest`] describes an experiment; [`load_shard_dirs`] reads `prep`'s
+//! The contract, re-exported here: a [`Manifest`] describes an experiment; [`DatasetIndex`] indexes `prep`'s
 //! shards through the shared schema (`deltavla_core::schema`); [`train()`] runs the stages; [`cli`] is the
 //! `train` command. Everything else is internal.
 
 mod checkpoint;
 pub mod cli;
+pub mod data;
 mod error;
 mod grad_norm;
-mod loader;
+mod host;
 mod manifest;
 mod model;
 mod plot;
 /// Full reductions that stay exact on lavapipe (shared with the kernels crate's VQ losses).
 use deltavla_kernels::reduce;
-mod shards;
 mod tokenizer;
 mod train;
 
+pub use data::{DatasetIndex, LabelsPresent, LoaderPosition};
 pub use error::{Result, TrainError};
-pub use loader::{Dataset, LoaderPosition, Prefetcher};
 pub use manifest::Manifest;
-pub use shards::{load_shard_dirs, LabelsPresent, TrainEpisode};
 pub use train::{train, TrainReport};

@@ -34,9 +34,14 @@ pub struct DataConfig {
     /// K: the action chunk length the policy predicts (8 for LIBERO).
     #[serde(default = "default_chunk")]
     pub chunk: usize,
-    /// Episodes held out for evaluation: the last `eval_episodes` by episode index.
+    /// Episodes held out for evaluation, spread over the tasks (seeded by `train.seed`; the split is
+    /// written to `<log_dir>/split.json`).
     #[serde(default = "default_eval_episodes")]
     pub eval_episodes: usize,
+    /// Episodes per shuffle window: the loader holds at most three windows of frames (u8, at
+    /// `image_size`), whatever the dataset's size. Larger mixes more episodes into each batch.
+    #[serde(default = "default_shuffle_episodes")]
+    pub shuffle_episodes: usize,
     /// Image side the loader resizes frames to.
     #[serde(default = "default_image_size")]
     pub image_size: usize,
@@ -254,6 +259,9 @@ fn default_chunk() -> usize {
 fn default_eval_episodes() -> usize {
     1
 }
+fn default_shuffle_episodes() -> usize {
+    8
+}
 fn default_image_size() -> usize {
     64
 }
@@ -292,8 +300,10 @@ impl Manifest {
         if self.data.shards.is_empty() {
             return fail("data.shards lists no shard directories".into());
         }
-        if self.data.chunk == 0 || self.train.batch_size == 0 {
-            return fail("data.chunk and train.batch_size must be positive".into());
+        if self.data.chunk == 0 || self.train.batch_size == 0 || self.data.shuffle_episodes == 0 {
+            return fail(
+                "data.chunk, data.shuffle_episodes and train.batch_size must be positive".into(),
+            );
         }
         if !self.model.dim.is_multiple_of(self.model.heads.max(1)) {
             return fail(format!(

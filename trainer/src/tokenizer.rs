@@ -3,6 +3,11 @@
 //! versions; it loses word order only beyond `max_tokens` and merges hash collisions, which is acceptable for
 //! LIBERO's small instruction vocabulary (documented in the README).
 
+/// Size of the hashed word vocabulary (the instruction embedding's rows).
+pub const VOCAB: usize = 1024;
+/// Tokens per instruction (padded or truncated).
+pub const MAX_TOKENS: usize = 16;
+
 /// Token 0 is padding; words map to 1..vocab.
 pub fn tokenize(text: &str, vocab: usize, max_tokens: usize) -> Vec<u32> {
     let mut tokens: Vec<u32> = text

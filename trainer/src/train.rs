@@ -14,15 +14,19 @@ use deltavla_core::schema::column;
 use serde_json::json;
 
 use crate::checkpoint::{self, CheckpointState};
+use crate::data::{
+    read_episode, record_split, stratified_split, Batch, DatasetIndex, EpisodeEntry, EpisodeLoader,
+    LabelsPresent, LoaderPosition, Prefetcher, SampleStream, StreamShape, Wanted, DEPTH_CELLS,
+};
 use crate::error::{Result, TrainError};
 use crate::grad_norm::clip_global_norm;
-use crate::loader::{Batch, Dataset, LoaderPosition, Prefetcher, MAX_TOKENS};
+use crate::host::host_f32;
 use crate::manifest::{Backend, Manifest, Schedule, StageName, VariationKind};
 use crate::model::lwvq::{Lwvq, MODALITIES};
 use crate::model::policy::Policy;
 use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
 use crate::reduce::mean_all;
-use crate::shards::{LabelsPresent, TrainEpisode, DEPTH_CELLS};
+use crate::tokenizer::{tokenize, MAX_TOKENS, VOCAB};
 use deltavla_models::DinoV2;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -60,8 +64,11 @@ pub struct TrainReport {
 struct Context {
     manifest: Manifest,
     device: Device,
-    train: Arc<Dataset>,
-    eval: Option<Dataset>,
+    index: Arc<DatasetIndex>,
+    /// The training episodes (the stream's episode list) and the held-out ones.
+    train_episodes: Arc<Vec<EpisodeEntry>>,
+    eval_episodes: Vec<EpisodeEntry>,
+    train: Arc<SampleStream>,
     labels: LabelsPresent,
     action_dim: usize,
     mask_cells: usize,
@@ -95,12 +102,31 @@ fn tokens(batch: &Batch, device: &Device) -> Tensor<2, Int> {
     Tensor::from_data(TensorData::new(values, [batch.size, MAX_TOKENS]), device)
 }
 
-fn scalar(t: &Tensor<1>) -> f64 {
-    t.clone()
-        .try_into_vec_as::<f32>()
-        .ok()
-        .and_then(|v| v.first().copied())
-        .unwrap_or(f32::NAN) as f64
+fn scalar(t: &Tensor<1>) -> Result<f64> {
+    let values = host_f32(t.clone(), "a loss")?;
+    values
+        .first()
+        .map(|&v| f64::from(v))
+        .ok_or_else(|| TrainError::Device("a loss read back empty".into()))
+}
+
+/// The instruction tokens of each episode, in order.
+fn episode_tokens(episodes: &[EpisodeEntry]) -> Vec<Vec<u32>> {
+    episodes
+        .iter()
+        .map(|e| tokenize(&e.instruction, VOCAB, MAX_TOKENS))
+        .collect()
+}
+
+/// Reads episode `i` of `episodes` (the columns `wanted`, frames at `size`²).
+fn episode_loader(
+    index: &Arc<DatasetIndex>,
+    episodes: &Arc<Vec<EpisodeEntry>>,
+    size: usize,
+    wanted: Wanted,
+) -> EpisodeLoader {
+    let (index, episodes) = (Arc::clone(index), Arc::clone(episodes));
+    Arc::new(move |i| read_episode(&index, &episodes[i], size, wanted))
 }
 
 /// Learning rate at `step`: linear warm-up, then the schedule down to 10 % of the peak.
@@ -226,22 +252,42 @@ impl Context {
 /// stage is skipped); without it, existing checkpoints are an error, so no run is overwritten by accident.
 pub fn train(
     manifest: Manifest,
-    episodes: Vec<TrainEpisode>,
-    labels: LabelsPresent,
+    index: DatasetIndex,
     gap: usize,
     resume: bool,
 ) -> Result<TrainReport> {
-    let eval_count = manifest
-        .data
-        .eval_episodes
-        .min(episodes.len().saturating_sub(1));
-    let (train_episodes, eval_episodes) = episodes.split_at(episodes.len() - eval_count);
-    let action_dim = episodes.first().map(|e| e.action_dim).unwrap_or(7);
-    let mask_cells = episodes
-        .first()
-        .map(|e| e.mask_cells * e.mask_cells)
+    let split = stratified_split(
+        &index.episodes,
+        manifest.data.eval_episodes,
+        manifest.train.seed,
+    );
+    std::fs::create_dir_all(&manifest.output.log_dir)
+        .map_err(|e| TrainError::io(&manifest.output.log_dir, e))?;
+    record_split(
+        &manifest.output.log_dir.join("split.json"),
+        &index.episodes,
+        &split,
+        manifest.train.seed,
+    )?;
+    let train_episodes: Vec<EpisodeEntry> = split
+        .train
+        .iter()
+        .map(|&i| index.episodes[i].clone())
+        .collect();
+    let eval_episodes: Vec<EpisodeEntry> = split
+        .eval
+        .iter()
+        .map(|&i| index.episodes[i].clone())
+        .collect();
+    let action_dim = index.layout.action_dim;
+    let mask_cells = index.layout.mask_cells * index.layout.mask_cells;
+    let semantic_dim = index
+        .layout
+        .semantic_shape
+        .as_ref()
+        .and_then(|s| s.first().copied())
         .unwrap_or(0);
-    let semantic_dim = episodes.first().map(|e| e.semantic_dim).unwrap_or(0);
+    let labels = index.labels.clone();
     if !labels.motion {
         tracing::warn!("the shards have no motion labels; the PWKE motion decoder is disabled");
     }
@@ -261,6 +307,11 @@ pub fn train(
             "shard column '{column}' was made with RANDOM TEST WEIGHTS; it is not a label"
         );
     }
+    tracing::info!(
+        "held out {} episode(s) stratified by task (split in {})",
+        eval_episodes.len(),
+        manifest.output.log_dir.join("split.json").display()
+    );
     let device = device_for(manifest.train.backend).autodiff();
     let geometry_backbone = match &manifest.model.geometry_backbone {
         Some(path) => {
@@ -282,23 +333,33 @@ pub fn train(
         }
         None => None,
     };
+    let shape = StreamShape {
+        batch_size: manifest.train.batch_size,
+        seed: manifest.train.seed,
+        window: manifest.data.shuffle_episodes,
+        gap,
+        chunk: manifest.data.chunk,
+        action_dim,
+    };
+    let train = SampleStream::new(
+        train_episodes.iter().map(|e| e.frames).collect(),
+        episode_tokens(&train_episodes),
+        shape,
+    );
     let context = Context {
         device,
         geometry_backbone,
-        train: Arc::new(Dataset::new(
-            train_episodes.to_vec(),
-            gap,
-            manifest.data.chunk,
-        )),
-        eval: (!eval_episodes.is_empty())
-            .then(|| Dataset::new(eval_episodes.to_vec(), gap, manifest.data.chunk)),
+        index: Arc::new(index),
+        train_episodes: Arc::new(train_episodes),
+        eval_episodes,
+        train: Arc::new(train),
         labels,
         action_dim,
         mask_cells,
         semantic_dim,
         manifest,
     };
-    if context.train.samples.is_empty() {
+    if context.train.samples() == 0 {
         return Err(TrainError::shards(
             &context.manifest.data.shards[0],
             "no training samples (episodes shorter than the gap?)",
@@ -310,8 +371,6 @@ pub fn train(
         StageName::Lwvq => vec![Stage::Lwvq],
         StageName::Policy => vec![Stage::Policy],
     };
-    std::fs::create_dir_all(&context.manifest.output.log_dir)
-        .map_err(|e| TrainError::io(&context.manifest.output.log_dir, e))?;
     let mut report = TrainReport::default();
     for stage in stages {
         let (steps, first, last) = run_stage(&context, stage, resume)?;
@@ -413,17 +472,36 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
         optim = optim
             .load(dir.join("optimizer.bpk"))
             .map_err(|e| TrainError::shards(dir, format!("cannot load optimiser state: {e}")))?;
+        let window = context.manifest.data.shuffle_episodes;
+        if state.shuffle_episodes.is_some_and(|w| w != window) {
+            return Err(TrainError::shards(
+                dir,
+                format!(
+                    "the checkpoint was written with data.shuffle_episodes = {}, the manifest says {window}; a resumed run must keep the shuffle window",
+                    state.shuffle_episodes.unwrap_or(0)
+                ),
+            ));
+        }
         start = state.step;
         position = state.position;
         tracing::info!("resuming stage {} at step {start}", stage.name());
     }
     let mut metrics = keep_metrics(&metrics_path, start)?;
     let t = &context.manifest.train;
+    // Each phase reads only the columns it uses: PWKE its targets, the policy the actions.
+    let wanted = Wanted {
+        labels: stage == Stage::Pwke,
+        actions: stage == Stage::Policy,
+    };
     let mut prefetch = Prefetcher::start(
         Arc::clone(&context.train),
+        episode_loader(
+            &context.index,
+            &context.train_episodes,
+            context.manifest.data.image_size,
+            wanted,
+        ),
         position,
-        t.batch_size,
-        t.seed,
         t.loader_threads,
         4,
     );
@@ -432,13 +510,8 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
     let mut losses = read_losses(&metrics_path);
     for step in start..steps {
         let started = Instant::now();
-        let batch = prefetch
-            .next_batch()
-            .ok_or_else(|| TrainError::shards(&metrics_path, "the data loader stopped"))?;
-        let next_position = next(
-            batch.position,
-            context.train.batches_per_epoch(t.batch_size),
-        );
+        let batch = prefetch.next_batch()?;
+        let next_position = context.train.next(batch.position);
         let lr = learning_rate(
             context.peak_lr(stage),
             step,
@@ -459,7 +532,9 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let cells = context.mask_cells;
                 let mut parts: Vec<Tensor<1>> = Vec::new();
                 if context.labels.motion && cells > 0 {
-                    let mut target = batch.mask_t.clone().unwrap_or_default();
+                    let mut target = batch.mask_t.clone().ok_or_else(|| {
+                        TrainError::Loader("a PWKE batch came without its motion masks".into())
+                    })?;
                     corrupt(
                         &mut target,
                         context.manifest.ablation.prior_noise,
@@ -471,7 +546,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                         &device,
                     );
                     let l = mean_all((m.decode_motion(&knowledge) - target).powi_scalar(2));
-                    terms.insert("l_cur_motion".into(), json!(scalar(&l)));
+                    terms.insert("l_cur_motion".into(), json!(scalar(&l)?));
                     parts.push(l);
                 }
                 if let (true, Some(depth)) = (context.labels.depth, &batch.depth_t) {
@@ -481,7 +556,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                         &device,
                     );
                     let l = mean_all((m.decode_depth(&knowledge) - target).powi_scalar(2));
-                    terms.insert("l_cur_depth".into(), json!(scalar(&l)));
+                    terms.insert("l_cur_depth".into(), json!(scalar(&l)?));
                     parts.push(l);
                 }
                 if let (true, Some(semantics)) = (context.labels.semantics, &batch.semantics_t) {
@@ -491,7 +566,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                         &device,
                     );
                     let l = mean_all((m.decode_semantics(&knowledge) - target).powi_scalar(2));
-                    terms.insert("l_cur_semantics".into(), json!(scalar(&l)));
+                    terms.insert("l_cur_semantics".into(), json!(scalar(&l)?));
                     parts.push(l);
                 }
                 // No prior labels at all: keep the graph alive with a zero loss on the tokens.
@@ -499,7 +574,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                     .into_iter()
                     .reduce(|a, b| a + b)
                     .unwrap_or_else(|| mean_all(knowledge.region.clone()).mul_scalar(0.0));
-                terms.insert("loss".into(), json!(scalar(&loss)));
+                terms.insert("loss".into(), json!(scalar(&loss)?));
                 let mut grads = GradientsParams::from_grads(loss.backward(), &m);
                 grad_norm = clip_global_norm(&m, &mut grads, clip);
                 Trained::Pwke(optim.step(lr, m, grads))
@@ -513,7 +588,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let mut total: Option<Tensor<1>> = None;
                 let mut all_terms = Vec::with_capacity(MODALITIES.len());
                 for (i, name) in MODALITIES.iter().enumerate() {
-                    let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device));
+                    let vq = m.terms(i, &detached(&now, &device), &detached(&later, &device))?;
                     let commitment = vq.commitment.clone().mul_scalar(t.commitment_beta);
                     // Under EMA the codebook follows its assignments instead of the codebook loss.
                     let loss = if t.codebook_ema_decay.is_some() {
@@ -524,9 +599,9 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                     let usage = codebook_usage(&vq.indices, m.codebook_size());
                     terms.insert(
                         format!("{name}_reconstruction"),
-                        json!(scalar(&vq.reconstruction)),
+                        json!(scalar(&vq.reconstruction)?),
                     );
-                    terms.insert(format!("{name}_codebook"), json!(scalar(&vq.codebook)));
+                    terms.insert(format!("{name}_codebook"), json!(scalar(&vq.codebook)?));
                     terms.insert(format!("{name}_perplexity"), json!(usage.1));
                     terms.insert(format!("{name}_codes_used"), json!(usage.0));
                     total = Some(match total {
@@ -536,19 +611,19 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                     all_terms.push(vq);
                 }
                 let loss = total.ok_or_else(|| TrainError::shards(&root, "no modality"))?;
-                terms.insert("loss".into(), json!(scalar(&loss)));
+                terms.insert("loss".into(), json!(scalar(&loss)?));
                 let mut grads = GradientsParams::from_grads(loss.backward(), &m);
                 grad_norm = clip_global_norm(&m, &mut grads, clip);
                 let mut m = optim.step(lr, m, grads);
                 if let Some(decay) = t.codebook_ema_decay {
                     for (i, vq) in all_terms.iter().enumerate() {
-                        m = m.ema_update(i, vq, decay, t.codebook_ema_eps);
+                        m = m.ema_update(i, vq, decay, t.codebook_ema_eps)?;
                     }
                 }
                 let every = t.codebook_reset_every;
                 if every > 0 && (step + 1) % every == 0 {
                     for (i, vq) in all_terms.iter().enumerate() {
-                        let (next, reset) = m.reset_dead_codes(i, vq);
+                        let (next, reset) = m.reset_dead_codes(i, vq)?;
                         m = next;
                         terms.insert(format!("{}_codes_reset", MODALITIES[i]), json!(reset.len()));
                     }
@@ -570,7 +645,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                     &later,
                     context.manifest.ablation.variation,
                     context.manifest.model.variation_tokens,
-                );
+                )?;
                 let (actions, variation) = m.forward(&detached(&now, &device), tokens_t);
                 let chunk = context.manifest.data.chunk;
                 let target_actions = Tensor::<3>::from_data(
@@ -583,9 +658,9 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                 let l_act = mean_all((actions - target_actions).abs());
                 let l_var = mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2));
                 let loss = l_act.clone() + l_var.clone().mul_scalar(f64::from(t.lambda_var));
-                terms.insert("l_act".into(), json!(scalar(&l_act)));
-                terms.insert("l_var".into(), json!(scalar(&l_var)));
-                terms.insert("loss".into(), json!(scalar(&loss)));
+                terms.insert("l_act".into(), json!(scalar(&l_act)?));
+                terms.insert("l_var".into(), json!(scalar(&l_var)?));
+                terms.insert("loss".into(), json!(scalar(&loss)?));
                 let mut grads = GradientsParams::from_grads(loss.backward(), &m);
                 grad_norm = clip_global_norm(&m, &mut grads, clip);
                 Trained::Policy(optim.step(lr, m, grads))
@@ -627,6 +702,7 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
                     step: step + 1,
                     position: next_position,
                     finished: done,
+                    shuffle_episodes: Some(context.manifest.data.shuffle_episodes),
                 },
             )?;
         }
@@ -634,20 +710,6 @@ fn run_stage(context: &Context, stage: Stage, resume: bool) -> Result<(usize, f6
     let first = losses.first().copied().unwrap_or(f64::NAN);
     let last = losses.last().copied().unwrap_or(f64::NAN);
     Ok((steps, first, last))
-}
-
-fn next(position: LoaderPosition, per_epoch: u64) -> LoaderPosition {
-    if position.batch + 1 >= per_epoch {
-        LoaderPosition {
-            epoch: position.epoch + 1,
-            batch: 0,
-        }
-    } else {
-        LoaderPosition {
-            epoch: position.epoch,
-            batch: position.batch + 1,
-        }
-    }
 }
 
 /// The frozen PWKE's world knowledge at t and t+n (no gradient), with the cue ablations applied.
@@ -686,11 +748,11 @@ fn variation_targets(
     later: &WorldKnowledge,
     kind: VariationKind,
     tokens: usize,
-) -> Tensor<3> {
+) -> Result<Tensor<3>> {
     let order = [1usize, 2, 0];
     let parts: Vec<Tensor<3>> = match kind {
         VariationKind::Latent => {
-            let all = lwvq.targets(now, later);
+            let all = lwvq.targets(now, later)?;
             order.iter().map(|&m| all[m].clone()).collect()
         }
         VariationKind::Continuous => order
@@ -708,7 +770,7 @@ fn variation_targets(
                 .collect()
         }
     };
-    Tensor::cat(parts, 1)
+    Ok(Tensor::cat(parts, 1))
 }
 
 /// Codes used and perplexity (exp of the assignment entropy) of one batch's assignments.
@@ -727,13 +789,14 @@ pub(crate) fn read_losses(path: &Path) -> Vec<f64> {
         .collect()
 }
 
-/// Action L1 per dimension on the held-out episodes, inference latency (batch of 1) and actions/s.
+/// Action L1 per dimension on the held-out episodes, inference latency (batch of 1) and actions/s. The
+/// episodes are read one at a time, so evaluation memory is one episode's.
 fn evaluate(context: &Context) -> Result<serde_json::Value> {
-    let Some(eval) = &context.eval else {
+    if context.eval_episodes.is_empty() {
         return Ok(
             json!({"note": "no held-out episodes (data.eval_episodes = 0 or only one episode)"}),
         );
-    };
+    }
     let pwke = context.frozen(Stage::Pwke, context.new_pwke())?;
     let policy = context.frozen(Stage::Policy, context.new_policy())?;
     let device = context.device.clone().without_autodiff();
@@ -742,38 +805,55 @@ fn evaluate(context: &Context) -> Result<serde_json::Value> {
         context.manifest.data.chunk,
         context.action_dim,
     );
+    let episodes = Arc::new(context.eval_episodes.clone());
+    let tokens_of = episode_tokens(&episodes);
+    let read = episode_loader(
+        &context.index,
+        &episodes,
+        size,
+        Wanted {
+            labels: false,
+            actions: true,
+        },
+    );
     let mut error = vec![0f64; dim];
-    let mut count = 0usize;
-    let started = Instant::now();
-    for sample in &eval.samples {
-        let batch = eval.assemble(std::slice::from_ref(sample), LoaderPosition::default());
-        let knowledge = pwke
-            .forward(
-                images(&batch, false, size, &device),
-                tokens(&batch, &device),
-            )
-            .with_cues(&context.manifest.ablation);
-        let (actions, _) = policy.forward(&knowledge, tokens(&batch, &device));
-        let predicted: Vec<f32> = actions.try_into_vec_as::<f32>().unwrap_or_default();
-        for (k, (p, t)) in predicted.iter().zip(&batch.actions).enumerate() {
-            error[k % dim] += f64::from((p - t).abs());
+    let (mut count, mut samples) = (0usize, 0usize);
+    let mut seconds = 0f64;
+    for (e, entry) in episodes.iter().enumerate() {
+        let episode = read(e)?;
+        for t in 0..entry.frames.saturating_sub(context.train.shape().gap) {
+            let batch = context.train.assemble(
+                std::iter::once((&episode, tokens_of[e].as_slice(), t)),
+                LoaderPosition::default(),
+            );
+            let started = Instant::now();
+            let knowledge = pwke
+                .forward(
+                    images(&batch, false, size, &device),
+                    tokens(&batch, &device),
+                )
+                .with_cues(&context.manifest.ablation);
+            let (actions, _) = policy.forward(&knowledge, tokens(&batch, &device));
+            let predicted = host_f32(actions, "the evaluated actions")?;
+            seconds += started.elapsed().as_secs_f64();
+            for (k, (p, t)) in predicted.iter().zip(&batch.actions).enumerate() {
+                error[k % dim] += f64::from((p - t).abs());
+            }
+            count += chunk;
+            samples += 1;
         }
-        count += chunk;
     }
-    let seconds = started.elapsed().as_secs_f64();
-    let samples = eval.samples.len();
     let result = json!({
-        "episodes": eval.episodes.len(),
+        "episodes": episodes.len(),
         "samples": samples,
         "action_l1_per_dim": error.iter().map(|e| round6(e / count.max(1) as f64)).collect::<Vec<_>>(),
         "latency_ms_per_inference": 1e3 * seconds / samples.max(1) as f64,
         "actions_per_s": (samples * chunk) as f64 / seconds.max(1e-9),
     });
     let path = context.manifest.output.log_dir.join("eval.json");
-    std::fs::write(
-        &path,
-        serde_json::to_string_pretty(&result).unwrap_or_default(),
-    )
-    .map_err(|e| TrainError::io(&path, e))?;
+    let text = serde_json::to_string_pretty(&result)
+        .map_err(|e| TrainError::shards(&path, e.to_string()))?;
+    deltavla_core::atomic::write_atomic(&path, format!("{text}\n").as_bytes())
+        .map_err(|e| TrainError::io(&path, e))?;
     Ok(result)
 }

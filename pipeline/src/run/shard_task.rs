@@ -59,7 +59,7 @@ impl<'a> ShardTask<'a> {
             .previous
             .as_ref()
             .and_then(|m| m.shards.iter().find(|e| e.file == file && e.key == key))
-            .filter(|e| ShardManifest::read_verified(&self.out, e).is_ok())
+            .filter(|e| ShardManifest::check(&self.out, e).is_ok())
             .cloned();
         let entry = match unchanged {
             Some(entry) => {

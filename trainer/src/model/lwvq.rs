@@ -12,6 +12,8 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 
 use super::pwke::WorldKnowledge;
+use crate::error::{Result, TrainError};
+use crate::host::{host_f32, host_indices};
 use crate::manifest::{AblationConfig, ModelConfig};
 use crate::reduce::mean_all;
 use deltavla_kernels::vq::vector_quantize;
@@ -157,7 +159,7 @@ impl Lwvq {
     }
 
     /// Nearest code per row (squared L2, lowest index on ties) and the quantised rows.
-    fn quantize(&self, m: usize, z: Tensor<3>) -> Quantized {
+    fn quantize(&self, m: usize, z: Tensor<3>) -> Result<Quantized> {
         let [b, v, c] = z.dims();
         let codebook = self.codebooks[if self.shared { 0 } else { m }].val();
         let flat = z.clone().reshape([b * v, c]);
@@ -171,13 +173,7 @@ impl Lwvq {
                 .mul_scalar(2.0)
             + codebook.clone().powi_scalar(2).sum_dim(1).transpose();
         let indices_tensor = distances.detach().argmin(1).reshape([b * v]);
-        let indices: Vec<u32> = indices_tensor
-            .clone()
-            .try_into_vec_as::<i64>()
-            .unwrap_or_default()
-            .into_iter()
-            .map(|i| i as u32)
-            .collect();
+        let indices = host_indices(indices_tensor.clone(), "the VQ code indices")?;
         let q = codebook.select(0, indices_tensor).reshape([b, v, c]);
         let codebook_loss = mean_all((z.clone().detach() - q.clone()).powi_scalar(2));
         let commitment = mean_all((z.clone() - q.clone().detach()).powi_scalar(2));
@@ -187,53 +183,40 @@ impl Lwvq {
             .sum_dim(1)
             .reshape([b * v]);
         let straight_through = z.clone() + (q - z).detach();
-        Quantized {
+        Ok(Quantized {
             straight_through,
             indices,
             codebook_loss,
             commitment,
-            z: flat.detach().try_into_vec_as::<f32>().unwrap_or_default(),
-            squared_error: errors.try_into_vec_as::<f32>().unwrap_or_default(),
-        }
+            z: host_f32(flat.detach(), "the VQ encoder outputs")?,
+            squared_error: host_f32(errors, "the VQ errors")?,
+        })
     }
 
-    fn quantize_fused(flat: Tensor<2>, codebook: Tensor<2>, [b, v, c]: [usize; 3]) -> Quantized {
-        let vq = match vector_quantize(flat.clone(), codebook) {
-            Ok(vq) => vq,
-            // Shapes come from the model config (code_dim ≤ 128 is checked by the manifest).
-            Err(err) => panic!("fused VQ: {err}"),
-        };
-        Quantized {
+    fn quantize_fused(
+        flat: Tensor<2>,
+        codebook: Tensor<2>,
+        [b, v, c]: [usize; 3],
+    ) -> Result<Quantized> {
+        // Shapes come from the model config (code_dim ≤ 128 is checked by the manifest).
+        let vq = vector_quantize(flat.clone(), codebook)
+            .map_err(|e| TrainError::Device(format!("fused VQ: {e}")))?;
+        Ok(Quantized {
             straight_through: vq.straight_through.reshape([b, v, c]),
-            indices: vq
-                .indices
-                .try_into_vec_as::<i64>()
-                .unwrap_or_default()
-                .into_iter()
-                .map(|i| i as u32)
-                .collect(),
+            indices: host_indices(vq.indices, "the VQ code indices")?,
             codebook_loss: vq.codebook_loss,
             commitment: vq.commitment_loss,
-            z: flat.detach().try_into_vec_as::<f32>().unwrap_or_default(),
-            squared_error: vq
-                .squared_error
-                .try_into_vec_as::<f32>()
-                .unwrap_or_default(),
-        }
+            z: host_f32(flat.detach(), "the VQ encoder outputs")?,
+            squared_error: host_f32(vq.squared_error, "the VQ errors")?,
+        })
     }
 
     /// Codebook `book`'s EMA statistics on the host.
-    fn ema_state(&self, book: usize) -> deltavla_kernels::vq::EmaState {
-        deltavla_kernels::vq::EmaState {
-            cluster_size: self.ema_cluster_size[book]
-                .val()
-                .try_into_vec_as::<f32>()
-                .unwrap_or_default(),
-            embed_avg: self.ema_embed_sum[book]
-                .val()
-                .try_into_vec_as::<f32>()
-                .unwrap_or_default(),
-        }
+    fn ema_state(&self, book: usize) -> Result<deltavla_kernels::vq::EmaState> {
+        Ok(deltavla_kernels::vq::EmaState {
+            cluster_size: host_f32(self.ema_cluster_size[book].val(), "the EMA code sizes")?,
+            embed_avg: host_f32(self.ema_embed_sum[book].val(), "the EMA code sums")?,
+        })
     }
 
     /// Stores new host values of codebook `book` and its EMA statistics.
@@ -251,10 +234,10 @@ impl Lwvq {
 
     /// One EMA codebook step from modality `m`'s batch (`kernels::vq::ema_update`: decay, Laplace
     /// smoothing `eps`); the codebook then follows the running means of its assigned encoder outputs.
-    pub fn ema_update(mut self, m: usize, terms: &VqTerms, decay: f64, eps: f64) -> Lwvq {
+    pub fn ema_update(mut self, m: usize, terms: &VqTerms, decay: f64, eps: f64) -> Result<Lwvq> {
         let book = if self.shared { 0 } else { m };
         let [k, c] = self.codebooks[book].val().dims();
-        let mut state = self.ema_state(book);
+        let mut state = self.ema_state(book)?;
         let (_, _, codebook) = deltavla_kernels::vq::ema_update(
             &mut state,
             &terms.z,
@@ -264,20 +247,20 @@ impl Lwvq {
             eps as f32,
         );
         self.store_book(book, codebook, state, [k, c]);
-        self
+        Ok(self)
     }
 
     /// Replaces the codes of modality `m`'s codebook that no row of `terms` chose by its worst-quantised
     /// rows (deterministic; `kernels::vq::reset_dead_codes`). Returns the model and the codes reset.
-    pub fn reset_dead_codes(mut self, m: usize, terms: &VqTerms) -> (Lwvq, Vec<usize>) {
+    pub fn reset_dead_codes(mut self, m: usize, terms: &VqTerms) -> Result<(Lwvq, Vec<usize>)> {
         let book = if self.shared { 0 } else { m };
         let codebook = self.codebooks[book].val();
         let [k, c] = codebook.dims();
         let usage = deltavla_kernels::vq::codebook_usage(&terms.indices, k);
         if usage.used == k {
-            return (self, Vec::new());
+            return Ok((self, Vec::new()));
         }
-        let mut values = codebook.try_into_vec_as::<f32>().unwrap_or_default();
+        let mut values = host_f32(codebook, "the codebook")?;
         let reset = deltavla_kernels::vq::reset_dead_codes(
             &mut values,
             &usage.counts,
@@ -287,22 +270,22 @@ impl Lwvq {
             1,
         );
         if reset.is_empty() {
-            return (self, reset);
+            return Ok((self, reset));
         }
         // A reset code restarts its EMA statistics too (size 1, sum = its new value), so an EMA step does
         // not pull it back to where it died.
-        let mut state = self.ema_state(book);
+        let mut state = self.ema_state(book)?;
         for &code in &reset {
             state.cluster_size[code] = 1.0;
             state.embed_avg[code * c..(code + 1) * c]
                 .copy_from_slice(&values[code * c..(code + 1) * c]);
         }
         self.store_book(book, values, state, [k, c]);
-        (self, reset)
+        Ok((self, reset))
     }
 
     /// All losses of modality m for a batch.
-    pub fn terms(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> VqTerms {
+    pub fn terms(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> Result<VqTerms> {
         let z = self.encode(m, now, later);
         let Quantized {
             straight_through: quantized,
@@ -311,7 +294,7 @@ impl Lwvq {
             commitment,
             z,
             squared_error,
-        } = self.quantize(m, z);
+        } = self.quantize(m, z)?;
         let module = &self.modalities[m];
         let [b, v, c] = quantized.dims();
         let base = mean_tokens(Self::parts(now)[m]);
@@ -319,22 +302,22 @@ impl Lwvq {
             .decoder
             .forward(Tensor::cat(vec![base, quantized.reshape([b, v * c])], 1));
         let target = mean_tokens(Self::parts(later)[m]);
-        VqTerms {
+        Ok(VqTerms {
             reconstruction: mean_all((predicted - target).powi_scalar(2)),
             codebook,
             commitment,
             indices,
             z,
             squared_error,
-        }
+        })
     }
 
     /// The quantised variation targets for the policy (no gradient): `[B, V, C]` per modality.
-    pub fn targets(&self, now: &WorldKnowledge, later: &WorldKnowledge) -> Vec<Tensor<3>> {
+    pub fn targets(&self, now: &WorldKnowledge, later: &WorldKnowledge) -> Result<Vec<Tensor<3>>> {
         (0..MODALITIES.len())
             .map(|m| {
                 let z = self.encode(m, now, later);
-                self.quantize(m, z).straight_through.detach()
+                Ok(self.quantize(m, z)?.straight_through.detach())
             })
             .collect()
     }

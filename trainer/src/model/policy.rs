@@ -13,8 +13,8 @@ use burn::prelude::*;
 
 use super::block::{AttentionMask, ExpertBlock};
 use super::pwke::WorldKnowledge;
-use crate::loader::{MAX_TOKENS, VOCAB};
 use crate::manifest::{AblationConfig, ModelConfig, VariationKind};
+use crate::tokenizer::{MAX_TOKENS, VOCAB};
 
 #[derive(Module, Debug)]
 pub struct Policy {

@@ -15,8 +15,8 @@ use burn::prelude::*;
 use deltavla_models::DinoV2;
 
 use super::block::{AttentionMask, ExpertBlock};
-use crate::loader::VOCAB;
 use crate::manifest::{AblationConfig, ModelConfig};
+use crate::tokenizer::VOCAB;
 
 /// A frozen pretrained encoder that replaces the linear patch embedding: its last layer's patch tokens,
 /// projected to the model width.
