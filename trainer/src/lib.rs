@@ -6,12 +6,15 @@
 
 mod checkpoint;
 pub mod cli;
+mod context;
 pub mod data;
 mod error;
+mod evaluate;
 mod grad_norm;
 mod host;
 mod manifest;
 mod model;
+mod phase;
 mod plot;
 /// Full reductions that stay exact on lavapipe (shared with the kernels crate's VQ losses).
 use deltavla_kernels::reduce;

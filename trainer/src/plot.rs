@@ -36,7 +36,7 @@ pub fn plot_losses(log_dir: &Path) -> Result<()> {
             (f64::from(WIDTH) - 1.0, top + f64::from(PANEL) - 1.0),
             frame,
         );
-        let values: Vec<f64> = crate::train::read_losses(&log_dir.join(format!("{stage}.jsonl")))
+        let values: Vec<f64> = crate::phase::read_losses(&log_dir.join(format!("{stage}.jsonl")))
             .into_iter()
             .filter(|v| v.is_finite())
             .collect();

@@ -1,0 +1,196 @@
+//! What every phase shares: the run's manifest, device, shard index and training stream, the label layout,
+//! how each model is built, frozen checkpoints of earlier phases, and the batch → tensor conversions.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use burn::module::Module;
+use burn::prelude::*;
+
+use crate::checkpoint;
+use crate::data::{
+    read_episode, Batch, DatasetIndex, EpisodeEntry, EpisodeLoader, LabelsPresent, SampleStream,
+    Wanted, DEPTH_CELLS,
+};
+use crate::error::{Result, TrainError};
+use crate::manifest::{Backend, Manifest};
+use crate::model::lwvq::Lwvq;
+use crate::model::policy::Policy;
+use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
+use crate::phase::PhaseKind;
+use crate::tokenizer::{tokenize, MAX_TOKENS, VOCAB};
+use deltavla_models::DinoV2;
+
+pub(crate) struct Context {
+    pub(crate) manifest: Manifest,
+    pub(crate) device: Device,
+    pub(crate) index: Arc<DatasetIndex>,
+    /// The training episodes (the stream's episode list) and the held-out ones.
+    pub(crate) train_episodes: Arc<Vec<EpisodeEntry>>,
+    pub(crate) eval_episodes: Vec<EpisodeEntry>,
+    pub(crate) train: Arc<SampleStream>,
+    pub(crate) labels: LabelsPresent,
+    pub(crate) action_dim: usize,
+    pub(crate) mask_cells: usize,
+    /// Width of the semantic targets (the SAM features' channels), 0 without semantic labels.
+    pub(crate) semantic_dim: usize,
+    /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
+    pub(crate) geometry_backbone: Option<DinoV2>,
+}
+
+pub(crate) fn device_for(backend: Backend) -> Device {
+    match backend {
+        Backend::Cpu => Device::flex(),
+        Backend::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+    }
+}
+
+pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {
+    let data = if later {
+        &batch.images_tn
+    } else {
+        &batch.images_t
+    };
+    Tensor::from_data(
+        TensorData::new(data.clone(), [batch.size, 3, size, size]),
+        device,
+    )
+}
+
+pub(crate) fn tokens(batch: &Batch, device: &Device) -> Tensor<2, Int> {
+    let values: Vec<i64> = batch.tokens.iter().map(|&t| i64::from(t)).collect();
+    Tensor::from_data(TensorData::new(values, [batch.size, MAX_TOKENS]), device)
+}
+
+/// The instruction tokens of each episode, in order.
+pub(crate) fn episode_tokens(episodes: &[EpisodeEntry]) -> Vec<Vec<u32>> {
+    episodes
+        .iter()
+        .map(|e| tokenize(&e.instruction, VOCAB, MAX_TOKENS))
+        .collect()
+}
+
+/// Reads episode `i` of `episodes` (the columns `wanted`, frames at `size`²).
+pub(crate) fn episode_loader(
+    index: &Arc<DatasetIndex>,
+    episodes: &Arc<Vec<EpisodeEntry>>,
+    size: usize,
+    wanted: Wanted,
+) -> EpisodeLoader {
+    let (index, episodes) = (Arc::clone(index), Arc::clone(episodes));
+    Arc::new(move |i| read_episode(&index, &episodes[i], size, wanted))
+}
+
+impl Context {
+    pub(crate) fn steps(&self, stage: PhaseKind) -> usize {
+        let t = &self.manifest.train;
+        match stage {
+            PhaseKind::Pwke => t.pwke_steps,
+            PhaseKind::Lwvq => t.lwvq_steps,
+            PhaseKind::Policy => t.policy_steps,
+        }
+    }
+
+    pub(crate) fn peak_lr(&self, stage: PhaseKind) -> f64 {
+        match stage {
+            PhaseKind::Lwvq => self.manifest.optimizer.lwvq_lr,
+            _ => self.manifest.optimizer.lr,
+        }
+    }
+
+    pub(crate) fn new_pwke(&self) -> Pwke {
+        let m = &self.manifest;
+        Pwke::new(
+            &m.model,
+            &m.ablation,
+            m.data.image_size,
+            self.mask_cells,
+            DEPTH_CELLS * DEPTH_CELLS,
+            self.semantic_dim,
+            self.geometry_backbone
+                .as_ref()
+                .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),
+            &self.device,
+        )
+    }
+
+    pub(crate) fn new_lwvq(&self) -> Lwvq {
+        Lwvq::new(&self.manifest.model, &self.manifest.ablation, &self.device)
+    }
+
+    pub(crate) fn new_policy(&self) -> Policy {
+        let m = &self.manifest;
+        Policy::new(
+            &m.model,
+            &m.ablation,
+            m.data.chunk,
+            self.action_dim,
+            &self.device,
+        )
+    }
+
+    pub(crate) fn checkpoints(&self) -> PathBuf {
+        self.manifest.output.checkpoint_dir.clone()
+    }
+
+    /// Loads the finished checkpoint of an earlier stage (frozen), or fails naming what is missing.
+    pub(crate) fn frozen<M: Module>(&self, stage: PhaseKind, fresh: M) -> Result<M> {
+        match checkpoint::latest(&self.checkpoints(), stage.name())? {
+            Some((dir, state)) if state.finished => fresh
+                .try_load_file(dir.join("model.bpk"))
+                .map(|m| m.valid())
+                .map_err(|e| {
+                    TrainError::shards(
+                        dir,
+                        format!("cannot load the {} checkpoint: {e}", stage.name()),
+                    )
+                }),
+            _ => Err(TrainError::shards(
+                self.checkpoints().join(stage.name()),
+                format!(
+                    "stage {} needs the finished {} checkpoint; run that stage first",
+                    stage.name(),
+                    stage.name()
+                ),
+            )),
+        }
+    }
+
+    /// Reads training episode `i` (the columns `wanted`, frames at the manifest's size).
+    pub(crate) fn train_loader(&self, wanted: Wanted) -> EpisodeLoader {
+        episode_loader(
+            &self.index,
+            &self.train_episodes,
+            self.manifest.data.image_size,
+            wanted,
+        )
+    }
+}
+
+/// The frozen PWKE's world knowledge at t and t+n (no gradient), with the cue ablations applied.
+pub(crate) fn frozen_knowledge(
+    pwke: &Pwke,
+    batch: &Batch,
+    context: &Context,
+) -> (WorldKnowledge, WorldKnowledge) {
+    let (size, ablation) = (context.manifest.data.image_size, &context.manifest.ablation);
+    let plain = context.device.clone().without_autodiff();
+    let words = tokens(batch, &plain);
+    let now = pwke
+        .forward(images(batch, false, size, &plain), words.clone())
+        .with_cues(ablation);
+    let later = pwke
+        .forward(images(batch, true, size, &plain), words)
+        .with_cues(ablation);
+    (now, later)
+}
+
+/// Frozen-stage outputs re-enter the autodiff device as constants.
+pub(crate) fn detached(knowledge: &WorldKnowledge, device: &Device) -> WorldKnowledge {
+    let lift = |t: &Tensor<3>| Tensor::<3>::from_data(t.to_data(), device);
+    WorldKnowledge {
+        region: lift(&knowledge.region),
+        semantic: lift(&knowledge.semantic),
+        depth: lift(&knowledge.depth),
+    }
+}

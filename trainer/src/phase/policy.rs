@@ -1,0 +1,105 @@
+//! Phase 3, the policy: with PWKE and LWVQ frozen, the CV-Atten transformer predicts the action chunk and
+//! the variation tokens; L1 on the actions + λ_var · MSE to the variation targets (the frozen LWVQ's
+//! quantised variation, or the continuous / future alternatives of `ablation.variation`).
+
+use burn::prelude::*;
+use serde_json::{json, Map, Value};
+
+use super::{scalar, Phase, PhaseKind};
+use crate::context::{detached, frozen_knowledge, tokens, Context};
+use crate::data::{Batch, Wanted};
+use crate::error::Result;
+use crate::manifest::VariationKind;
+use crate::model::lwvq::Lwvq;
+use crate::model::policy::Policy;
+use crate::model::pwke::{Pwke, WorldKnowledge};
+use crate::reduce::mean_all;
+
+pub(crate) struct PolicyPhase {
+    pwke: Pwke,
+    lwvq: Lwvq,
+}
+
+/// The policy's variation targets `[B, 3·V, C']` in its order (semantic, depth, region).
+fn variation_targets(
+    lwvq: &Lwvq,
+    now: &WorldKnowledge,
+    later: &WorldKnowledge,
+    kind: VariationKind,
+    tokens: usize,
+) -> Result<Tensor<3>> {
+    let order = [1usize, 2, 0];
+    let parts: Vec<Tensor<3>> = match kind {
+        VariationKind::Latent => {
+            let all = lwvq.targets(now, later)?;
+            order.iter().map(|&m| all[m].clone()).collect()
+        }
+        VariationKind::Continuous => order
+            .iter()
+            .map(|&m| lwvq.encode(m, now, later).detach())
+            .collect(),
+        VariationKind::Future => {
+            let modality = [&later.region, &later.semantic, &later.depth];
+            order
+                .iter()
+                .map(|&m| {
+                    let [b, _, d] = modality[m].dims();
+                    modality[m].clone().mean_dim(1).expand([b, tokens, d])
+                })
+                .collect()
+        }
+    };
+    Ok(Tensor::cat(parts, 1))
+}
+
+impl Phase for PolicyPhase {
+    type Model = Policy;
+    const KIND: PhaseKind = PhaseKind::Policy;
+    const WANTED: Wanted = Wanted {
+        labels: false,
+        actions: true,
+    };
+
+    fn prepare(context: &Context) -> Result<Self> {
+        Ok(PolicyPhase {
+            pwke: context.frozen(PhaseKind::Pwke, context.new_pwke())?,
+            lwvq: context.frozen(PhaseKind::Lwvq, context.new_lwvq())?,
+        })
+    }
+
+    fn build(&self, context: &Context) -> Policy {
+        context.new_policy()
+    }
+
+    fn loss(
+        &mut self,
+        context: &Context,
+        model: &Policy,
+        batch: &Batch,
+        _step: usize,
+        terms: &mut Map<String, Value>,
+    ) -> Result<Tensor<1>> {
+        let (device, m) = (&context.device, &context.manifest);
+        let (now, later) = frozen_knowledge(&self.pwke, batch, context);
+        let targets = variation_targets(
+            &self.lwvq,
+            &now,
+            &later,
+            m.ablation.variation,
+            m.model.variation_tokens,
+        )?;
+        let (actions, variation) = model.forward(&detached(&now, device), tokens(batch, device));
+        let target_actions = Tensor::<3>::from_data(
+            TensorData::new(
+                batch.actions.clone(),
+                [batch.size, m.data.chunk, context.action_dim],
+            ),
+            device,
+        );
+        let l_act = mean_all((actions - target_actions).abs());
+        let l_var = mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2));
+        terms.insert("l_act".into(), json!(scalar(&l_act)?));
+        terms.insert("l_var".into(), json!(scalar(&l_var)?));
+        Ok(l_act + l_var.mul_scalar(f64::from(m.train.lambda_var)))
+    }
+}
