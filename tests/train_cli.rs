@@ -659,6 +659,31 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
         );
         assert!(late < early, "{term} should fall: {early} -> {late}");
     }
+    // L_cur is the weighted sum of its terms: with the depth term weighted 0 and semantics 0.5, the
+    // first step's loss is motion + semantics / 2 (same seed, same first batch).
+    let weighted = manifest_in(
+        &dir.join("weighted"),
+        &shards_dir,
+        "\n[train.l_cur_weights]\ndepth = 0.0\nsemantics = 0.5\n",
+    );
+    let text_of = std::fs::read_to_string(&weighted)
+        .unwrap()
+        .replace("_steps = 24", "_steps = 1");
+    std::fs::write(&weighted, text_of).unwrap();
+    let out = train(&weighted, false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let first = &metrics(&dir.join("weighted"))[0];
+    let term = |name: &str| first["terms"][name].as_f64().unwrap();
+    let expected = term("l_cur_motion") + 0.5 * term("l_cur_semantics");
+    assert!(
+        (term("loss") - expected).abs() <= 1e-5 * expected.abs().max(1.0),
+        "loss {} is not motion + semantics / 2 = {expected}: {first}",
+        term("loss")
+    );
+    assert_eq!(
+        term("l_cur_depth"),
+        lines[0]["terms"]["l_cur_depth"].as_f64().unwrap()
+    );
     let _ = std::fs::remove_dir_all(&weights);
 }
 

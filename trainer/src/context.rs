@@ -10,13 +10,13 @@ use burn::prelude::*;
 use crate::checkpoint;
 use crate::data::{
     read_episode, Batch, DatasetIndex, EpisodeEntry, EpisodeLoader, LabelsPresent, SampleStream,
-    Wanted, DEPTH_CELLS,
+    Wanted,
 };
 use crate::error::{Result, TrainError};
 use crate::manifest::{Backend, Manifest};
 use crate::model::lwvq::Lwvq;
 use crate::model::policy::Policy;
-use crate::model::pwke::{Backbone, Pwke, WorldKnowledge};
+use crate::model::pwke::{Backbone, LabelMaps, Pwke, WorldKnowledge};
 use crate::phase::PhaseKind;
 use crate::tokenizer::{tokenize, MAX_TOKENS, VOCAB};
 use deltavla_models::DinoV2;
@@ -31,9 +31,8 @@ pub(crate) struct Context {
     pub(crate) train: Arc<SampleStream>,
     pub(crate) labels: LabelsPresent,
     pub(crate) action_dim: usize,
-    pub(crate) mask_cells: usize,
-    /// Width of the semantic targets (the SAM features' channels), 0 without semantic labels.
-    pub(crate) semantic_dim: usize,
+    /// The label maps the PWKE decoders reconstruct.
+    pub(crate) maps: LabelMaps,
     /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
     pub(crate) geometry_backbone: Option<DinoV2>,
 }
@@ -104,9 +103,7 @@ impl Context {
             &m.model,
             &m.ablation,
             m.data.image_size,
-            self.mask_cells,
-            DEPTH_CELLS * DEPTH_CELLS,
-            self.semantic_dim,
+            self.maps,
             self.geometry_backbone
                 .as_ref()
                 .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),

@@ -63,6 +63,8 @@ pub struct ModelConfig {
     pub codebook_dim: usize,
     pub variation_tokens: usize,
     pub policy_depth: usize,
+    /// Transformer layers of each PWKE label decoder (Eq. 4's f_Dec; "lightweight").
+    pub decoder_layers: usize,
     /// A Depth-Anything V2 checkpoint (file, or a weights directory as `prep run --weights` takes) whose
     /// DINOv2 encoder, frozen, gives the geometry encoder its patch tokens instead of a linear patch
     /// embedding. `data.image_size` must then be a multiple of 14.
@@ -87,6 +89,7 @@ impl Default for ModelConfig {
             codebook_dim: 32,
             variation_tokens: 4,
             policy_depth: 2,
+            decoder_layers: 1,
             geometry_backbone: None,
             fused_kernels: true,
         }
@@ -135,6 +138,27 @@ pub struct TrainConfig {
     /// `codebook_ema_eps`). Unset: the codebook learns through the codebook loss.
     pub codebook_ema_decay: Option<f64>,
     pub codebook_ema_eps: f64,
+    /// Weights of L_cur's terms (the PWKE decoders' MSE per label map).
+    pub l_cur_weights: CurrentLossWeights,
+}
+
+/// `[train.l_cur_weights]`: the weight of each PWKE decoder's MSE in L_cur (the paper sums them).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CurrentLossWeights {
+    pub motion: f64,
+    pub depth: f64,
+    pub semantics: f64,
+}
+
+impl Default for CurrentLossWeights {
+    fn default() -> Self {
+        CurrentLossWeights {
+            motion: 1.0,
+            depth: 1.0,
+            semantics: 1.0,
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -153,6 +177,7 @@ impl Default for TrainConfig {
             commitment_beta: 0.25,
             codebook_ema_decay: None,
             codebook_ema_eps: 1e-5,
+            l_cur_weights: CurrentLossWeights::default(),
         }
     }
 }

@@ -8,9 +8,11 @@ use deltavla_core::schema::column;
 use crate::context::{device_for, episode_tokens, Context};
 use crate::data::{
     record_split, stratified_split, DatasetIndex, EpisodeEntry, SampleStream, StreamShape,
+    DEPTH_GRID,
 };
 use crate::error::{Result, TrainError};
 use crate::manifest::{Manifest, StageName};
+use crate::model::pwke::LabelMaps;
 use crate::phase::lwvq::LwvqPhase;
 use crate::phase::policy::PolicyPhase;
 use crate::phase::pwke::PwkePhase;
@@ -55,13 +57,13 @@ pub fn train(
         .map(|&i| index.episodes[i].clone())
         .collect();
     let action_dim = index.layout.action_dim;
-    let mask_cells = index.layout.mask_cells * index.layout.mask_cells;
-    let semantic_dim = index
-        .layout
-        .semantic_shape
-        .as_ref()
-        .and_then(|s| s.first().copied())
-        .unwrap_or(0);
+    let semantic_shape = index.layout.semantic_shape.clone().unwrap_or_default();
+    let maps = LabelMaps {
+        motion_cells: index.layout.mask_cells * index.layout.mask_cells,
+        depth_cells: DEPTH_GRID * DEPTH_GRID,
+        semantic_cells: semantic_shape.iter().skip(1).product::<usize>(),
+        semantic_channels: semantic_shape.first().copied().unwrap_or(0),
+    };
     let labels = index.labels.clone();
     if !labels.motion {
         tracing::warn!("the shards have no motion labels; the PWKE motion decoder is disabled");
@@ -130,8 +132,7 @@ pub fn train(
         train: Arc::new(train),
         labels,
         action_dim,
-        mask_cells,
-        semantic_dim,
+        maps,
         manifest,
     };
     if context.train.samples() == 0 {

@@ -4,11 +4,12 @@
 use arrow_array::{Array, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, UInt8Array};
 use deltavla_core::schema::{camera, column};
 
-use super::index::{read_row_group, typed, DatasetIndex, EpisodeEntry};
+use super::index::{read_row_group, typed, DatasetIndex, DepthRange, EpisodeEntry};
 use crate::error::{Result, TrainError};
 
-/// Side of the grid the depth labels are pooled to for the PWKE depth decoder.
-pub const DEPTH_CELLS: usize = 8;
+/// Side of the grid the depth labels are pooled to for the PWKE depth decoder (Eq. 4 asks for a map; 16 is
+/// the SAM features' grid too).
+pub const DEPTH_GRID: usize = 16;
 
 /// What a phase reads from an episode besides the main camera's frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -29,11 +30,12 @@ pub struct LoadedEpisode {
     pub actions: Vec<f32>,
     /// `frames × cells²`, 0/1.
     pub motion_mask: Option<Vec<u8>>,
-    /// `frames × DEPTH_CELLS²`: the relative inverse depth averaged over a `DEPTH_CELLS`² grid and divided by
-    /// the frame's largest cell (Depth-Anything's scale is arbitrary per frame).
+    /// `frames × DEPTH_GRID²`: the relative inverse depth averaged over a `DEPTH_GRID`² grid, scaled to
+    /// [0, 1] by the dataset's depth range (one scale for the whole set, not per frame).
     pub depth: Option<Vec<f32>>,
-    /// `frames × C`: the SAM features averaged over their grid.
-    pub semantics: Option<Vec<f32>>,
+    /// `frames × G² × C` (cell-major), the stored SAM feature map as f16 bits (a 16² × 256 map is 128 KiB
+    /// per frame this way, half its f32 size).
+    pub semantics: Option<Vec<u16>>,
 }
 
 /// Reads episode `entry` of `index`, with frames at `image_size`².
@@ -96,17 +98,21 @@ pub fn read_episode(
                 .ok_or_else(|| in_episode(format!("{} is not a u8 list", column::MOTION_MASK)))?;
             out.extend_from_slice(values.values());
         }
-        if let (Some(out), Some([h, w])) = (episode.depth.as_mut(), layout.depth_shape) {
+        if let (Some(out), Some([h, w]), Some(range)) = (
+            episode.depth.as_mut(),
+            layout.depth_shape,
+            index.depth_range,
+        ) {
             let values = list_f16(batch, column::DEPTH, path)?;
             for frame in values.chunks_exact(h * w) {
-                out.extend(depth_targets(frame, h, w));
+                out.extend(depth_targets(frame, h, w, range));
             }
         }
         if let (Some(out), Some(shape)) = (episode.semantics.as_mut(), &layout.semantic_shape) {
-            let per_frame: usize = shape.iter().product();
-            let values = list_f16(batch, column::SEMANTICS, path)?;
-            for frame in values.chunks_exact(per_frame.max(1)) {
-                out.extend(semantic_targets(frame, shape[0]));
+            let channels = shape[0].max(1);
+            let bits = list_f16_bits(batch, column::SEMANTICS, path)?;
+            for frame in bits.chunks_exact(shape.iter().product::<usize>().max(1)) {
+                out.extend(cell_major(frame, channels));
             }
         }
         episode.frames += batch.num_rows();
@@ -136,30 +142,61 @@ fn list_f32<'a>(
         .ok_or_else(|| TrainError::shards(path, format!("column '{name}' is not an f32 list")))
 }
 
+/// A float16 list column's values.
+fn list_f16_values<'a>(
+    batch: &'a arrow_array::RecordBatch,
+    name: &str,
+    path: &std::path::Path,
+) -> Result<&'a [half::f16]> {
+    let list = typed::<FixedSizeListArray>(batch, name, path)?;
+    list.values()
+        .as_any()
+        .downcast_ref::<Float16Array>()
+        .map(|v| v.values().as_ref())
+        .ok_or_else(|| TrainError::shards(path, format!("column '{name}' is not a float16 list")))
+}
+
 /// A float16 list column's values as f32, in row order.
 fn list_f16(
     batch: &arrow_array::RecordBatch,
     name: &str,
     path: &std::path::Path,
 ) -> Result<Vec<f32>> {
-    let list = typed::<FixedSizeListArray>(batch, name, path)?;
-    let values = list
-        .values()
-        .as_any()
-        .downcast_ref::<Float16Array>()
-        .ok_or_else(|| {
-            TrainError::shards(path, format!("column '{name}' is not a float16 list"))
-        })?;
-    Ok(values.values().iter().map(|v| v.to_f32()).collect())
+    Ok(list_f16_values(batch, name, path)?
+        .iter()
+        .map(|v| v.to_f32())
+        .collect())
 }
 
-/// `[H, W]` depth → `DEPTH_CELLS`² cell means, scaled so the largest is 1 (all-zero frames stay 0).
-fn depth_targets(values: &[f32], height: usize, width: usize) -> Vec<f32> {
-    let n = DEPTH_CELLS;
+/// A float16 list column's values as their bit patterns, in row order.
+fn list_f16_bits(
+    batch: &arrow_array::RecordBatch,
+    name: &str,
+    path: &std::path::Path,
+) -> Result<Vec<u16>> {
+    Ok(list_f16_values(batch, name, path)?
+        .iter()
+        .map(|v| v.to_bits())
+        .collect())
+}
+
+/// `[C, G, G]` channel-major values → `[G², C]` cell-major (each cell's features together, as the
+/// decoder's mask tokens produce them).
+fn cell_major(frame: &[u16], channels: usize) -> Vec<u16> {
+    let cells = frame.len() / channels;
+    (0..cells * channels)
+        .map(|i| frame[(i % channels) * cells + i / channels])
+        .collect()
+}
+
+/// `[H, W]` depth → `DEPTH_GRID`² cell means, mapped to [0, 1] by the dataset's range.
+fn depth_targets(values: &[f32], height: usize, width: usize, range: DepthRange) -> Vec<f32> {
+    let n = DEPTH_GRID;
     let span = |i: usize, size: usize| {
         let start = i * size / n;
         (start, ((i + 1) * size / n).max(start + 1).min(size))
     };
+    let scale = (range.max - range.min).max(f32::MIN_POSITIVE);
     let mut cells = vec![0f32; n * n];
     for cy in 0..n {
         let (y0, y1) = span(cy, height);
@@ -171,23 +208,11 @@ fn depth_targets(values: &[f32], height: usize, width: usize) -> Vec<f32> {
                     sum += f64::from(values[y * width + x]);
                 }
             }
-            cells[cy * n + cx] = (sum / ((y1 - y0) * (x1 - x0)).max(1) as f64) as f32;
+            let mean = (sum / ((y1 - y0) * (x1 - x0)).max(1) as f64) as f32;
+            cells[cy * n + cx] = (mean - range.min) / scale;
         }
     }
-    let max = cells.iter().cloned().fold(0f32, f32::max);
-    if max > 0.0 {
-        cells.iter_mut().for_each(|v| *v /= max);
-    }
     cells
-}
-
-/// `[C, G, G]` features → the `C` channel means.
-fn semantic_targets(values: &[f32], channels: usize) -> Vec<f32> {
-    let per_channel = (values.len() / channels.max(1)).max(1);
-    values
-        .chunks_exact(per_channel)
-        .map(|c| c.iter().sum::<f32>() / per_channel as f32)
-        .collect()
 }
 
 /// Bilinear resize of an RGB u8 image to `size × size`, planar, rounded back to u8 (frames stay a quarter
@@ -237,15 +262,22 @@ mod tests {
     }
 
     #[test]
-    fn depth_cells_are_means_scaled_to_the_largest() {
-        let (h, w) = (16, 16);
+    fn depth_cells_are_means_in_the_dataset_range() {
+        let (h, w) = (2 * DEPTH_GRID, 2 * DEPTH_GRID);
+        // Left half 1, right half 3, on a dataset whose depth runs from 1 to 5.
         let values: Vec<f32> = (0..h * w)
-            .map(|i| if i % w < 8 { 1.0 } else { 3.0 })
+            .map(|i| if i % w < w / 2 { 1.0 } else { 3.0 })
             .collect();
-        let cells = depth_targets(&values, h, w);
-        assert_eq!(cells.len(), DEPTH_CELLS * DEPTH_CELLS);
-        assert!((cells[0] - 1.0 / 3.0).abs() < 1e-6);
-        assert!((cells[DEPTH_CELLS - 1] - 1.0).abs() < 1e-6);
-        assert_eq!(semantic_targets(&[1.0, 3.0, 5.0, 7.0], 2), vec![2.0, 6.0]);
+        let cells = depth_targets(&values, h, w, DepthRange { min: 1.0, max: 5.0 });
+        assert_eq!(cells.len(), DEPTH_GRID * DEPTH_GRID);
+        assert_eq!(cells[0], 0.0);
+        assert_eq!(cells[DEPTH_GRID - 1], 0.5);
+    }
+
+    #[test]
+    fn semantic_maps_become_cell_major() {
+        // Two channels over four cells: [c0: 0 1 2 3, c1: 10 11 12 13].
+        let frame = [0u16, 1, 2, 3, 10, 11, 12, 13];
+        assert_eq!(cell_major(&frame, 2), vec![0, 10, 1, 11, 2, 12, 3, 13]);
     }
 }

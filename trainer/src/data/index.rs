@@ -54,6 +54,14 @@ pub struct ColumnLayout {
     pub semantic_shape: Option<Vec<usize>>,
 }
 
+/// The depth column's smallest and largest value over the whole shard set, from the Parquet footers'
+/// statistics (no value is read): the depth targets are normalised per dataset with it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthRange {
+    pub min: f32,
+    pub max: f32,
+}
+
 /// Every episode of the shard directories, in episode-index order (stable across directories).
 #[derive(Clone)]
 pub struct DatasetIndex {
@@ -63,6 +71,8 @@ pub struct DatasetIndex {
     pub episodes: Vec<EpisodeEntry>,
     pub labels: LabelsPresent,
     pub layout: ColumnLayout,
+    /// Set when the shards have depth labels.
+    pub depth_range: Option<DepthRange>,
 }
 
 impl DatasetIndex {
@@ -74,6 +84,7 @@ impl DatasetIndex {
         let mut episodes = Vec::new();
         let mut labels: Option<LabelsPresent> = None;
         let mut layout: Option<ColumnLayout> = None;
+        let mut depth_range: Option<DepthRange> = None;
         for dir in dirs {
             for entry in &verified_manifest(dir)?.shards {
                 let path = dir.join(&entry.file);
@@ -101,6 +112,16 @@ impl DatasetIndex {
                         present.random_test_columns.push(name);
                     }
                 }
+                if shard.labels.depth {
+                    let range = footer_depth_range(&shard.reader, &path)?;
+                    depth_range = Some(match depth_range {
+                        None => range,
+                        Some(r) => DepthRange {
+                            min: r.min.min(range.min),
+                            max: r.max.max(range.max),
+                        },
+                    });
+                }
                 files.push(path);
                 readers.push(shard.reader);
                 episodes.extend(shard.episodes);
@@ -118,6 +139,7 @@ impl DatasetIndex {
             files,
             readers,
             episodes,
+            depth_range: labels.depth.then_some(depth_range).flatten(),
             labels,
             layout,
         })
@@ -127,6 +149,39 @@ impl DatasetIndex {
     pub fn motion_gap(&self) -> Option<usize> {
         self.episodes.iter().find_map(|e| e.motion_gap)
     }
+}
+
+/// The depth column's range over every row group of one shard, from the footer's statistics.
+fn footer_depth_range(reader: &ArrowReaderMetadata, path: &Path) -> Result<DepthRange> {
+    let missing = || {
+        TrainError::shards(
+            path,
+            "the depth column has no min/max statistics in the Parquet footer; re-write the shards with `prep run`",
+        )
+    };
+    let leaf = reader
+        .parquet_schema()
+        .columns()
+        .iter()
+        .position(|c| c.path().parts().first().map(String::as_str) == Some(column::DEPTH))
+        .ok_or_else(missing)?;
+    let half = |bytes: Option<&[u8]>| -> Result<f32> {
+        let bytes: [u8; 2] = bytes.and_then(|b| b.try_into().ok()).ok_or_else(missing)?;
+        Ok(half::f16::from_le_bytes(bytes).to_f32())
+    };
+    let mut range = DepthRange {
+        min: f32::INFINITY,
+        max: f32::NEG_INFINITY,
+    };
+    for group in reader.metadata().row_groups() {
+        let stats = group.column(leaf).statistics().ok_or_else(missing)?;
+        range.min = range.min.min(half(stats.min_bytes_opt())?);
+        range.max = range.max.max(half(stats.max_bytes_opt())?);
+    }
+    if !(range.min.is_finite() && range.max.is_finite()) {
+        return Err(missing());
+    }
+    Ok(range)
 }
 
 /// The manifest of `dir`, after its schema version and every shard's SHA-256 are checked.

@@ -9,8 +9,8 @@ pub mod index;
 pub mod split;
 pub mod stream;
 
-pub use episode::{read_episode, LoadedEpisode, Wanted, DEPTH_CELLS};
-pub use index::{ColumnLayout, DatasetIndex, EpisodeEntry, LabelsPresent};
+pub use episode::{read_episode, LoadedEpisode, Wanted, DEPTH_GRID};
+pub use index::{ColumnLayout, DatasetIndex, DepthRange, EpisodeEntry, LabelsPresent};
 pub use split::{record_split, stratified_split, Split};
 pub use stream::{
     permutation, Batch, EpisodeLoader, LoaderPosition, Prefetcher, SampleRef, SampleStream,

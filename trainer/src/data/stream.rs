@@ -10,7 +10,7 @@ use std::collections::VecDeque;
 use std::sync::mpsc;
 use std::sync::Arc;
 
-use super::episode::{LoadedEpisode, DEPTH_CELLS};
+use super::episode::{LoadedEpisode, DEPTH_GRID};
 use crate::error::{Result, TrainError};
 
 /// Where the loader is: checkpoints store it so a resumed run sees the same batches.
@@ -40,7 +40,7 @@ pub struct Batch {
     /// `size × cells²`, when the shards have motion masks and the phase reads labels.
     pub mask_t: Option<Vec<f32>>,
     pub mask_tn: Option<Vec<f32>>,
-    /// `size × DEPTH_CELLS²` and `size × semantic_dim` at t, likewise.
+    /// `size × DEPTH_GRID²` and `size × G² × C` (cell-major) at t, likewise.
     pub depth_t: Option<Vec<f32>>,
     pub semantics_t: Option<Vec<f32>>,
     pub position: LoaderPosition,
@@ -267,7 +267,7 @@ impl SampleStream {
                     .extend(as_f32(tn));
             }
             if let Some(depth) = &ep.depth {
-                let n = DEPTH_CELLS * DEPTH_CELLS;
+                let n = DEPTH_GRID * DEPTH_GRID;
                 batch
                     .depth_t
                     .get_or_insert_with(Vec::new)
@@ -275,10 +275,11 @@ impl SampleStream {
             }
             if let Some(semantics) = &ep.semantics {
                 let n = semantics.len() / ep.frames.max(1);
-                batch
-                    .semantics_t
-                    .get_or_insert_with(Vec::new)
-                    .extend_from_slice(&semantics[t * n..(t + 1) * n]);
+                batch.semantics_t.get_or_insert_with(Vec::new).extend(
+                    semantics[t * n..(t + 1) * n]
+                        .iter()
+                        .map(|&bits| half::f16::from_bits(bits).to_f32()),
+                );
             }
             batch.size += 1;
         }

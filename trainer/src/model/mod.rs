@@ -3,6 +3,7 @@
 //! with CV-Atten. Sizes come from the manifest's `[model]` section.
 
 pub mod block;
+pub mod label_decoder;
 pub mod lwvq;
 pub mod policy;
 pub mod pwke;

@@ -1,8 +1,9 @@
 //! PWKE: per encoder (a semantic and a geometry ViT) the sequence [observation patches, region tokens, world
 //! tokens]; region tokens may not attend to world tokens (ablation: bidirectional); region tokens use an expert
 //! FFN modulated by FiLM from the instruction (ablation: off), the others a second expert. The final region
-//! and world tokens are the world knowledge; auxiliary decoders (training only) reconstruct the prior labels
-//! the shards have (L_cur, MSE); a decoder without labels is disabled.
+//! and world tokens are the world knowledge; auxiliary decoders (Eq. 4: a small transformer with one mask
+//! token per output cell, training only) reconstruct the prior label maps the shards have (L_cur, MSE); a
+//! decoder without labels is disabled.
 //!
 //! # Shapes
 //! - images `[B, 3, S, S]` in [0, 1], tokens `[B, L]` (0 = padding)
@@ -15,6 +16,7 @@ use burn::prelude::*;
 use deltavla_models::DinoV2;
 
 use super::block::{AttentionMask, ExpertBlock};
+use super::label_decoder::{DecoderShape, LabelDecoder};
 use crate::manifest::{AblationConfig, ModelConfig};
 use crate::tokenizer::VOCAB;
 
@@ -219,10 +221,20 @@ pub struct Pwke {
     geometry: PwkeEncoder,
     instruction: Embedding,
     film: Linear,
-    motion_decoder: Linear,
-    depth_decoder: Linear,
-    semantic_decoder: Linear,
+    motion_decoder: LabelDecoder,
+    depth_decoder: LabelDecoder,
+    semantic_decoder: LabelDecoder,
     use_film: bool,
+}
+
+/// The label maps the decoders reconstruct: cells per map, and values per cell for the semantic features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LabelMaps {
+    /// Motion-mask cells, as the shards have them (the tracker grid: one cell per 8 px).
+    pub motion_cells: usize,
+    pub depth_cells: usize,
+    pub semantic_cells: usize,
+    pub semantic_channels: usize,
 }
 
 /// Instruction embedding: the mean of the non-padding token embeddings `[B, D]`.
@@ -237,25 +249,40 @@ pub fn instruction_embedding(embedding: &Embedding, tokens: Tensor<2, Int>) -> T
 
 impl Pwke {
     // The model's sizes come from the manifest and the shards; a struct for them would only rename these.
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         model: &ModelConfig,
         ablation: &AblationConfig,
         image_size: usize,
-        mask_cells: usize,
-        depth_cells: usize,
-        semantic_dim: usize,
+        maps: LabelMaps,
         geometry_backbone: Option<Backbone>,
         device: &Device,
     ) -> Self {
+        let decoder = |tokens: usize, cells: usize, channels: usize| {
+            LabelDecoder::new(
+                DecoderShape {
+                    tokens,
+                    cells,
+                    channels,
+                    dim: model.dim,
+                    heads: model.heads,
+                    layers: model.decoder_layers,
+                    fused_kernels: model.fused_kernels,
+                },
+                device,
+            )
+        };
         Pwke {
             semantic: PwkeEncoder::new(model, ablation, image_size, None, device),
             geometry: PwkeEncoder::new(model, ablation, image_size, geometry_backbone, device),
             instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
             film: LinearConfig::new(model.dim, 2 * model.dim).init(device),
-            motion_decoder: LinearConfig::new(model.dim, mask_cells.max(1)).init(device),
-            depth_decoder: LinearConfig::new(model.dim, depth_cells.max(1)).init(device),
-            semantic_decoder: LinearConfig::new(model.dim, semantic_dim.max(1)).init(device),
+            motion_decoder: decoder(model.region_tokens, maps.motion_cells, 1),
+            depth_decoder: decoder(model.world_tokens, maps.depth_cells, 1),
+            semantic_decoder: decoder(
+                model.world_tokens,
+                maps.semantic_cells,
+                maps.semantic_channels,
+            ),
             use_film: ablation.film,
         }
     }
@@ -279,24 +306,25 @@ impl Pwke {
         }
     }
 
-    /// The motion-mask reconstruction `[B, cells²]` from the region tokens (training only).
+    /// The motion mask `[B, cells]` reconstructed from the region tokens (training only).
     pub fn decode_motion(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
-        self.motion_decoder.forward(pooled(&knowledge.region))
+        flat(self.motion_decoder.forward(knowledge.region.clone()))
     }
 
-    /// The pooled depth reconstruction `[B, DEPTH_CELLS²]` from the geometry world tokens (training only).
+    /// The depth map `[B, cells]` reconstructed from the geometry world tokens (training only).
     pub fn decode_depth(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
-        self.depth_decoder.forward(pooled(&knowledge.depth))
+        flat(self.depth_decoder.forward(knowledge.depth.clone()))
     }
 
-    /// The mean SAM feature reconstruction `[B, C]` from the semantic world tokens (training only).
+    /// The SAM feature map `[B, cells · C]` (cell-major) reconstructed from the semantic world tokens
+    /// (training only).
     pub fn decode_semantics(&self, knowledge: &WorldKnowledge) -> Tensor<2> {
-        self.semantic_decoder.forward(pooled(&knowledge.semantic))
+        flat(self.semantic_decoder.forward(knowledge.semantic.clone()))
     }
 }
 
-/// The mean over tokens, `[B, S, D]` → `[B, D]`.
-fn pooled(tokens: &Tensor<3>) -> Tensor<2> {
-    let [b, _, d] = tokens.dims();
-    tokens.clone().mean_dim(1).reshape([b, d])
+/// `[B, cells, C]` → `[B, cells · C]`.
+fn flat(map: Tensor<3>) -> Tensor<2> {
+    let [b, cells, c] = map.dims();
+    map.reshape([b, cells * c])
 }

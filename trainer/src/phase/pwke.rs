@@ -6,7 +6,7 @@ use serde_json::{json, Map, Value};
 
 use super::{scalar, Phase, PhaseKind};
 use crate::context::{images, tokens, Context};
-use crate::data::{Batch, Wanted, DEPTH_CELLS};
+use crate::data::{Batch, Wanted};
 use crate::error::{Result, TrainError};
 use crate::model::pwke::Pwke;
 use crate::reduce::mean_all;
@@ -63,8 +63,9 @@ impl Phase for PwkePhase {
         let size = context.manifest.data.image_size;
         let knowledge = model.forward(images(batch, false, size, device), tokens(batch, device));
         let mut parts: Vec<Tensor<1>> = Vec::new();
-        let cells = context.mask_cells;
-        if context.labels.motion && cells > 0 {
+        let maps = context.maps;
+        let weights = context.manifest.train.l_cur_weights;
+        if context.labels.motion && maps.motion_cells > 0 {
             let mut target = batch.mask_t.clone().ok_or_else(|| {
                 TrainError::Loader("a PWKE batch came without its motion masks".into())
             })?;
@@ -75,22 +76,23 @@ impl Phase for PwkePhase {
                 seed,
                 step,
             );
-            let target = matrix(target, batch.size, cells, device);
+            let target = matrix(target, batch.size, maps.motion_cells, device);
             let l = mean_all((model.decode_motion(&knowledge) - target).powi_scalar(2));
             terms.insert("l_cur_motion".into(), json!(scalar(&l)?));
-            parts.push(l);
+            parts.push(l.mul_scalar(weights.motion));
         }
         if let (true, Some(depth)) = (context.labels.depth, &batch.depth_t) {
-            let target = matrix(depth.clone(), batch.size, DEPTH_CELLS * DEPTH_CELLS, device);
+            let target = matrix(depth.clone(), batch.size, maps.depth_cells, device);
             let l = mean_all((model.decode_depth(&knowledge) - target).powi_scalar(2));
             terms.insert("l_cur_depth".into(), json!(scalar(&l)?));
-            parts.push(l);
+            parts.push(l.mul_scalar(weights.depth));
         }
         if let (true, Some(semantics)) = (context.labels.semantics, &batch.semantics_t) {
-            let target = matrix(semantics.clone(), batch.size, context.semantic_dim, device);
+            let width = maps.semantic_cells * maps.semantic_channels;
+            let target = matrix(semantics.clone(), batch.size, width, device);
             let l = mean_all((model.decode_semantics(&knowledge) - target).powi_scalar(2));
             terms.insert("l_cur_semantics".into(), json!(scalar(&l)?));
-            parts.push(l);
+            parts.push(l.mul_scalar(weights.semantics));
         }
         // No prior labels at all: keep the graph alive with a zero loss on the tokens.
         Ok(parts
