@@ -348,12 +348,65 @@ fn loader_memory_does_not_grow_with_the_dataset() {
 
 #[test]
 fn the_shipped_manifests_parse() {
-    for name in ["tiny.toml", "libero_spatial.toml"] {
+    for name in ["tiny.toml", "libero_spatial.toml", "paper.toml"] {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("manifests")
             .join(name);
         deltavla_trainer::Manifest::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
+}
+
+#[test]
+fn the_paper_preset_trains_on_the_embedded_sample() {
+    // manifests/paper.toml as shipped (its model, tokens, codebook, n = K = 8, 224² frames), with only the
+    // shards, the step counts, the batch, the backend and the output directories changed so that it runs
+    // in CI: one step per phase, batch 2, CPU.
+    let dir = fresh_dir("train-paper");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/paper.toml");
+    let mut text_of = std::fs::read_to_string(&shipped).unwrap();
+    for (from, to) in [
+        (
+            "shards = [\"../out/libero_spatial\"]".to_string(),
+            format!("shards = [\"{}\"]", shards().display()),
+        ),
+        ("pwke_steps = 60000".into(), "pwke_steps = 1".into()),
+        ("lwvq_steps = 30000".into(), "lwvq_steps = 1".into()),
+        ("policy_steps = 60000".into(), "policy_steps = 1".into()),
+        ("batch_size = 64".into(), "batch_size = 2".into()),
+        ("backend = \"wgpu\"".into(), "backend = \"cpu\"".into()),
+        (
+            "\"../runs/paper/checkpoints\"".into(),
+            format!("\"{}\"", dir.join("checkpoints").display()),
+        ),
+        (
+            "\"../runs/paper/logs\"".into(),
+            format!("\"{}\"", dir.join("logs").display()),
+        ),
+    ] {
+        assert!(text_of.contains(&from), "paper.toml no longer has {from}");
+        text_of = text_of.replace(&from, &to);
+    }
+    let manifest = dir.join("paper.toml");
+    std::fs::write(&manifest, text_of).unwrap();
+    let out = train(&manifest, false);
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
+    let lines = metrics(&dir);
+    assert_eq!(lines.len(), 3, "one step per phase");
+    // The paper's n is the chunk: no mismatch warning, and no dead-code reset or EMA terms.
+    assert!(
+        !text(&out.stderr).contains("data.gap"),
+        "{}",
+        text(&out.stderr)
+    );
+    assert!(lines
+        .iter()
+        .all(|l| !l["terms"].to_string().contains("codes_reset")));
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -35,10 +35,13 @@ pub struct Cli {
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     let manifest = Manifest::load(&cli.manifest)?;
     let index = DatasetIndex::open(&manifest.data.shards)?;
-    let gap = match manifest.data.gap {
-        Some(gap) => gap,
-        None => index.motion_gap().unwrap_or(3),
-    };
+    let chunk = manifest.data.chunk;
+    let gap = manifest.data.gap.unwrap_or(chunk);
+    if gap != chunk {
+        tracing::warn!(
+            "data.gap (LWVQ's window n) is {gap} but data.chunk (K) is {chunk}; the paper's n is the action-chunk length"
+        );
+    }
     let frames: usize = index.episodes.iter().map(|e| e.frames).sum();
     println!(
         "train: {} episodes, {frames} frames (gap {gap}, chunk {}) from {} shard director{}",

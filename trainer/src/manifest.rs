@@ -28,7 +28,9 @@ pub struct Manifest {
 pub struct DataConfig {
     /// Output directories of `prep run` (each holds shards.json); relative to the manifest's directory.
     pub shards: Vec<PathBuf>,
-    /// n: the sample pairs O_t with O_{t+n} and actions A_{t..t+n-1}. Default: the shards' motion gap.
+    /// n: the sample pairs O_t with O_{t+n} (LWVQ's window). Default: the action chunk K, as in the paper
+    /// ("a fixed temporal window n, corresponding to the action-chunk length"); another value is allowed
+    /// and warned about.
     #[serde(default)]
     pub gap: Option<usize>,
     /// K: the action chunk length the policy predicts (8 for LIBERO).
