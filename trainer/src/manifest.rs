@@ -65,6 +65,11 @@ pub struct ModelConfig {
     pub codebook_dim: usize,
     pub variation_tokens: usize,
     pub policy_depth: usize,
+    /// Which region tokens are T_r' (the world knowledge's region part, supervised by the motion decoder):
+    /// both encoders have region tokens; `mean` (default) averages the two sets, so both are kept and
+    /// supervised at the paper's count of 64; `geometry` keeps only the geometry encoder's (the semantic
+    /// encoder's are then computed and unused).
+    pub region_tokens_from: RegionTokens,
     /// Transformer layers of each PWKE label decoder (Eq. 4's f_Dec; "lightweight").
     pub decoder_layers: usize,
     /// A Depth-Anything V2 checkpoint (file, or a weights directory as `prep run --weights` takes) whose
@@ -91,11 +96,20 @@ impl Default for ModelConfig {
             codebook_dim: 32,
             variation_tokens: 4,
             policy_depth: 2,
+            region_tokens_from: RegionTokens::Mean,
             decoder_layers: 1,
             geometry_backbone: None,
             fused_kernels: true,
         }
     }
+}
+
+/// `model.region_tokens_from`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RegionTokens {
+    Mean,
+    Geometry,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

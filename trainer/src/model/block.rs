@@ -130,8 +130,9 @@ impl FeedForward {
     }
 }
 
-/// A block with one shared attention and `experts` feed-forward networks; `expert_of[token]` picks each
-/// token's FFN. An optional FiLM `(scale, shift)` `[B, D]` modulates expert 0's output.
+/// A block with one shared attention and `experts` feed-forward networks; `selectors` pick each token's
+/// FFN. An optional FiLM `(scale, shift)` `[B, 1, D]` modulates expert 0's normed input, as Eq. 3 writes
+/// it: FFN-R((1 + γ(I)) ⊙ x + β(I)).
 #[derive(Module, Debug)]
 pub struct ExpertBlock {
     norm1: LayerNorm,
@@ -164,12 +165,67 @@ impl ExpertBlock {
         let normed = self.norm2.forward(x.clone());
         let mut update = Tensor::zeros(x.dims(), &x.device());
         for (e, (expert, selector)) in self.experts.iter().zip(selectors).enumerate() {
-            let mut out = expert.forward(normed.clone());
-            if let (0, Some((scale, shift))) = (e, film.clone()) {
-                out = out * scale.add_scalar(1.0) + shift;
-            }
-            update = update + out * selector.clone();
+            let input = match (e, film.clone()) {
+                (0, Some((scale, shift))) => normed.clone() * scale.add_scalar(1.0) + shift,
+                _ => normed.clone(),
+            };
+            update = update + expert.forward(input) * selector.clone();
         }
         x + update
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn film_modulates_the_input_of_the_first_expert() {
+        let device = Device::flex();
+        device.seed(3);
+        let (b, s, d) = (2, 4, 8);
+        let block = ExpertBlock::new(d, 2, 2, &device);
+        let mask = AttentionMask::new(&[s], vec![true], d / 2, false).prepare(&device);
+        let x = Tensor::<3>::random([b, s, d], burn::tensor::Distribution::Default, &device);
+        // Tokens 0 and 1 use expert 0 (FFN-R), tokens 2 and 3 expert 1.
+        let pick = |first: bool| {
+            let v: Vec<f32> = (0..s)
+                .map(|i| f32::from(u8::from((i < 2) == first)))
+                .collect();
+            Tensor::<3>::from_data(TensorData::new(v, [1, s, 1]), &device)
+        };
+        // γ = −1, β = 0: (1 + γ) ⊙ x + β is 0, so every FFN-R token gets the same update FFN-R(0),
+        // whatever its value. (Modulating the output instead would make that update 0.)
+        let scale = Tensor::<3>::ones([b, 1, d], &device).neg();
+        let shift = Tensor::<3>::zeros([b, 1, d], &device);
+        let out = block.forward(
+            x.clone(),
+            &mask,
+            &[pick(true), pick(false)],
+            Some((scale, shift)),
+        );
+        let residual = x.clone() + block.attention.forward(block.norm1.forward(x), &mask);
+        let update = (out - residual).try_into_vec_as::<f32>().unwrap();
+        let token = |bi: usize, i: usize| update[(bi * s + i) * d..(bi * s + i + 1) * d].to_vec();
+        let zero_input = block.experts[0]
+            .forward(Tensor::<3>::zeros([1, 1, d], &device))
+            .try_into_vec_as::<f32>()
+            .unwrap();
+        for bi in 0..b {
+            for i in 0..2 {
+                let got = token(bi, i);
+                assert!(
+                    got.iter()
+                        .zip(&zero_input)
+                        .all(|(a, e)| (a - e).abs() < 1e-5),
+                    "{got:?} vs {zero_input:?}"
+                );
+            }
+            assert_ne!(
+                token(bi, 2),
+                token(bi, 3),
+                "FFN-W tokens keep their own updates"
+            );
+        }
     }
 }

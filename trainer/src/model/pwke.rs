@@ -17,7 +17,7 @@ use deltavla_models::DinoV2;
 
 use super::block::{AttentionMask, ExpertBlock};
 use super::label_decoder::{DecoderShape, LabelDecoder};
-use crate::manifest::{AblationConfig, ModelConfig};
+use crate::manifest::{AblationConfig, ModelConfig, RegionTokens};
 use crate::tokenizer::VOCAB;
 
 /// A frozen pretrained encoder that replaces the linear patch embedding: its last layer's patch tokens,
@@ -171,13 +171,14 @@ impl PwkeEncoder {
             Tensor::<3>::from_data(TensorData::new(values, [1, s, 1]), &device)
         };
         let region_range = n * n..n * n + self.region_count;
-        let region_selector = selector(region_range.clone());
-        let other_selector = region_selector.clone().neg().add_scalar(1.0);
+        // FFN-R (FiLM-modulated) serves the observation and region tokens, FFN-W the world tokens (Eq. 3).
+        let region_stream = selector(0..region_range.end);
+        let world_stream = region_stream.clone().neg().add_scalar(1.0);
         for block in &self.blocks {
             x = block.forward(
                 x,
                 &mask,
-                &[region_selector.clone(), other_selector.clone()],
+                &[region_stream.clone(), world_stream.clone()],
                 film.clone(),
             );
         }
@@ -225,6 +226,8 @@ pub struct Pwke {
     depth_decoder: LabelDecoder,
     semantic_decoder: LabelDecoder,
     use_film: bool,
+    #[module(skip)]
+    region_tokens: RegionTokens,
 }
 
 /// The label maps the decoders reconstruct: cells per map, and values per cell for the semantic features.
@@ -284,6 +287,7 @@ impl Pwke {
                 maps.semantic_channels,
             ),
             use_film: ablation.film,
+            region_tokens: model.region_tokens_from,
         }
     }
 
@@ -297,8 +301,12 @@ impl Pwke {
                 params.slice_dim(2, d..2 * d),
             )
         });
-        let (region, depth) = self.geometry.forward(images.clone(), film.clone());
-        let (_, semantic) = self.semantic.forward(images, film);
+        let (geometry_region, depth) = self.geometry.forward(images.clone(), film.clone());
+        let (semantic_region, semantic) = self.semantic.forward(images, film);
+        let region = match self.region_tokens {
+            RegionTokens::Mean => (geometry_region + semantic_region).mul_scalar(0.5),
+            RegionTokens::Geometry => geometry_region,
+        };
         WorldKnowledge {
             region,
             semantic,
@@ -327,4 +335,55 @@ impl Pwke {
 fn flat(map: Tensor<3>) -> Tensor<2> {
     let [b, cells, c] = map.dims();
     map.reshape([b, cells * c])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::manifest::RegionTokens;
+
+    /// Whether the motion loss reaches the semantic encoder's region tokens.
+    fn semantic_region_learns(from: RegionTokens) -> bool {
+        let device = Device::flex().autodiff();
+        device.seed(1);
+        let model = ModelConfig {
+            dim: 16,
+            depth: 1,
+            heads: 2,
+            patch: 8,
+            region_tokens: 4,
+            world_tokens: 2,
+            region_tokens_from: from,
+            fused_kernels: false,
+            ..ModelConfig::default()
+        };
+        let maps = LabelMaps {
+            motion_cells: 4,
+            depth_cells: 4,
+            semantic_cells: 1,
+            semantic_channels: 1,
+        };
+        let pwke = Pwke::new(&model, &AblationConfig::default(), 16, maps, None, &device);
+        let images =
+            Tensor::<4>::random([1, 3, 16, 16], burn::tensor::Distribution::Default, &device);
+        let tokens = Tensor::<2, Int>::from_data(TensorData::new(vec![3i64, 5], [1, 2]), &device);
+        let knowledge = pwke.forward(images, tokens);
+        let grads = pwke
+            .decode_motion(&knowledge)
+            .powi_scalar(2)
+            .mean()
+            .backward();
+        pwke.semantic
+            .region
+            .val()
+            .grad(&grads)
+            .and_then(|g| g.abs().sum().try_into_vec_as::<f32>().ok())
+            .is_some_and(|v| v[0] > 0.0)
+    }
+
+    #[test]
+    fn both_encoders_region_tokens_are_supervised_unless_switched_off() {
+        assert!(semantic_region_learns(RegionTokens::Mean));
+        assert!(!semantic_region_learns(RegionTokens::Geometry));
+    }
 }
