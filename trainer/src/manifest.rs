@@ -70,6 +70,8 @@ pub struct ModelConfig {
     /// supervised at the paper's count of 64; `geometry` keeps only the geometry encoder's (the semantic
     /// encoder's are then computed and unused).
     pub region_tokens_from: RegionTokens,
+    /// Transformer layers of LWVQ's sequence encoder and of its decoder (each).
+    pub lwvq_layers: usize,
     /// Transformer layers of each PWKE label decoder (Eq. 4's f_Dec; "lightweight").
     pub decoder_layers: usize,
     /// A Depth-Anything V2 checkpoint (file, or a weights directory as `prep run --weights` takes) whose
@@ -97,6 +99,7 @@ impl Default for ModelConfig {
             variation_tokens: 4,
             policy_depth: 2,
             region_tokens_from: RegionTokens::Mean,
+            lwvq_layers: 1,
             decoder_layers: 1,
             geometry_backbone: None,
             fused_kernels: true,

@@ -1,16 +1,22 @@
-//! LWVQ: per modality (region, semantic, depth) an encoder maps the world knowledge at t and t+n to
-//! `variation_tokens` latent vectors, quantised with that modality's codebook (size × dim from the manifest);
-//! a decoder reconstructs the (mean) world knowledge at t+n from W_t and the quantised variation. VQ-VAE
-//! objective: reconstruction + codebook + β · commitment, straight-through gradients. With
+//! LWVQ over token sequences: per modality (region, semantic, depth) an encoder reads the token sequences
+//! of W_t and W_{t+n} (each token plus a learned time embedding) together with `variation_tokens` latent
+//! queries, and the queries' outputs, projected to the codebook's width, are the continuous variation;
+//! it is quantised with that modality's codebook (size × dim from the manifest). A decoder reads W_t's
+//! tokens, the quantised variation (projected back to the model width) and one learned query per token of
+//! W_{t+n}, and reconstructs W_{t+n}'s token sequence. Both are small spatio-temporal transformers with
+//! full attention (`model.lwvq_layers` layers each) — our choice in place of the C-ViViT the paper uses,
+//! whose factorised space/time attention has nothing to factorise over two time steps. VQ-VAE objective:
+//! reconstruction (MSE over every token) + codebook + β · commitment, straight-through gradients. With
 //! `separated_variation = false` all modalities share one codebook.
 //!
 //! # Shapes
 //! - world knowledge per modality `[B, T, D]` at t and t+n; variation `[B, V, C]`
 
 use burn::module::Param;
-use burn::nn::{Linear, LinearConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
+use super::block::{AttentionMask, ExpertBlock};
 use super::pwke::WorldKnowledge;
 use crate::error::{Result, TrainError};
 use crate::host::{host_f32, host_indices};
@@ -20,12 +26,136 @@ use deltavla_kernels::vq::vector_quantize;
 
 pub const MODALITIES: [&str; 3] = ["region", "semantic", "depth"];
 
+/// A stack of full-attention blocks over one sequence layout, with a final norm.
+#[derive(Module, Debug)]
+struct SequenceTransformer {
+    blocks: Vec<ExpertBlock>,
+    norm: LayerNorm,
+    #[module(skip)]
+    mask: AttentionMask,
+}
+
+impl SequenceTransformer {
+    fn new(model: &ModelConfig, seq: usize, device: &Device) -> Self {
+        SequenceTransformer {
+            blocks: (0..model.lwvq_layers.max(1))
+                .map(|_| ExpertBlock::new(model.dim, model.heads, 1, device))
+                .collect(),
+            norm: LayerNormConfig::new(model.dim).init(device),
+            mask: AttentionMask::new(
+                &[seq],
+                vec![true],
+                model.dim / model.heads.max(1),
+                model.fused_kernels,
+            ),
+        }
+    }
+
+    fn forward(&self, mut x: Tensor<3>) -> Tensor<3> {
+        let device = x.device();
+        let mask = self.mask.prepare(&device);
+        let everyone = Tensor::<3>::ones([1, self.mask.seq(), 1], &device);
+        for block in &self.blocks {
+            x = block.forward(x, &mask, std::slice::from_ref(&everyone), None);
+        }
+        self.norm.forward(x)
+    }
+}
+
+fn learned(shape: [usize; 2], device: &Device) -> Param<Tensor<2>> {
+    Param::from_tensor(Tensor::random(
+        shape,
+        burn::tensor::Distribution::Normal(0.0, 0.02),
+        device,
+    ))
+}
+
+/// `[n, D]` parameters broadcast over the batch: `[B, n, D]`.
+fn batched(param: &Param<Tensor<2>>, b: usize) -> Tensor<3> {
+    let [n, d] = param.val().dims();
+    param.val().unsqueeze::<3>().expand([b, n, d])
+}
+
 #[derive(Module, Debug)]
 pub struct ModalityVq {
-    encoder: Linear,
-    decoder: Linear,
+    /// Time embeddings of the t and t+n frames `[2, D]`.
+    time: Param<Tensor<2>>,
+    /// The encoder's variation queries `[V, D]` and the decoder's per-token queries `[T, D]`.
+    latent_queries: Param<Tensor<2>>,
+    token_queries: Param<Tensor<2>>,
+    encoder: SequenceTransformer,
+    to_code: Linear,
+    from_code: Linear,
+    decoder: SequenceTransformer,
     tokens: usize,
     code_dim: usize,
+    knowledge_tokens: usize,
+}
+
+impl ModalityVq {
+    fn new(model: &ModelConfig, knowledge_tokens: usize, device: &Device) -> Self {
+        let (v, c, d, t) = (
+            model.variation_tokens,
+            model.codebook_dim,
+            model.dim,
+            knowledge_tokens,
+        );
+        ModalityVq {
+            time: learned([2, d], device),
+            latent_queries: learned([v, d], device),
+            token_queries: learned([t, d], device),
+            encoder: SequenceTransformer::new(model, 2 * t + v, device),
+            to_code: LinearConfig::new(d, c).init(device),
+            from_code: LinearConfig::new(c, d).init(device),
+            decoder: SequenceTransformer::new(model, t + v + t, device),
+            tokens: v,
+            code_dim: c,
+            knowledge_tokens: t,
+        }
+    }
+
+    /// The tokens of one frame with its time embedding.
+    fn timed(&self, tokens: &Tensor<3>, step: usize) -> Tensor<3> {
+        let [_, _, d] = tokens.dims();
+        let time = self
+            .time
+            .val()
+            .slice_dim(0, step..step + 1)
+            .reshape([1, 1, d]);
+        tokens.clone() + time
+    }
+
+    /// `[B, T, D]` at t and t+n → the continuous variation `[B, V, C]`.
+    fn encode(&self, now: &Tensor<3>, later: &Tensor<3>) -> Tensor<3> {
+        let [b, t, _] = now.dims();
+        let x = Tensor::cat(
+            vec![
+                self.timed(now, 0),
+                self.timed(later, 1),
+                batched(&self.latent_queries, b),
+            ],
+            1,
+        );
+        let out = self.encoder.forward(x);
+        self.to_code
+            .forward(out.slice_dim(1, 2 * t..2 * t + self.tokens))
+    }
+
+    /// W_t's tokens and the quantised variation `[B, V, C]` → W_{t+n}'s tokens `[B, T, D]`.
+    fn decode(&self, now: &Tensor<3>, variation: Tensor<3>) -> Tensor<3> {
+        let [b, t, _] = now.dims();
+        let x = Tensor::cat(
+            vec![
+                self.timed(now, 0),
+                self.from_code.forward(variation),
+                batched(&self.token_queries, b),
+            ],
+            1,
+        );
+        let out = self.decoder.forward(x);
+        let start = t + self.tokens;
+        out.slice_dim(1, start..start + self.knowledge_tokens)
+    }
 }
 
 /// Per modality: reconstruction, codebook and commitment losses, and the code indices `[B·V]`.
@@ -91,14 +221,9 @@ fn replace_at<const D: usize>(
     params.insert(i, replace_values(old, values, shape));
 }
 
-fn mean_tokens(x: &Tensor<3>) -> Tensor<2> {
-    let [b, _, d] = x.dims();
-    x.clone().mean_dim(1).reshape([b, d])
-}
-
 impl Lwvq {
     pub fn new(model: &ModelConfig, ablation: &AblationConfig, device: &Device) -> Self {
-        let (v, c, d) = (model.variation_tokens, model.codebook_dim, model.dim);
+        let c = model.codebook_dim;
         let books = if ablation.separated_variation {
             MODALITIES.len()
         } else {
@@ -115,13 +240,10 @@ impl Lwvq {
             .collect();
         let codebooks = initial.iter().cloned().map(Param::from_tensor).collect();
         Lwvq {
-            modalities: (0..MODALITIES.len())
-                .map(|_| ModalityVq {
-                    encoder: LinearConfig::new(2 * d, v * c).init(device),
-                    decoder: LinearConfig::new(d + v * c, d).init(device),
-                    tokens: v,
-                    code_dim: c,
-                })
+            // In MODALITIES order: region tokens, then the semantic and depth world tokens.
+            modalities: [model.region_tokens, model.world_tokens, model.world_tokens]
+                .into_iter()
+                .map(|tokens| ModalityVq::new(model, tokens, device))
                 .collect(),
             codebooks,
             // Cluster sizes start at one and sums at the codes themselves, so an unused code stays where
@@ -145,17 +267,7 @@ impl Lwvq {
 
     /// The continuous (pre-quantisation) variation of modality m: `[B, V, C]`.
     pub fn encode(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> Tensor<3> {
-        let module = &self.modalities[m];
-        let (a, b) = (
-            mean_tokens(Self::parts(now)[m]),
-            mean_tokens(Self::parts(later)[m]),
-        );
-        let [batch, _] = a.dims();
-        module.encoder.forward(Tensor::cat(vec![a, b], 1)).reshape([
-            batch,
-            module.tokens,
-            module.code_dim,
-        ])
+        self.modalities[m].encode(Self::parts(now)[m], Self::parts(later)[m])
     }
 
     /// Nearest code per row (squared L2, lowest index on ties) and the quantised rows.
@@ -295,13 +407,8 @@ impl Lwvq {
             z,
             squared_error,
         } = self.quantize(m, z)?;
-        let module = &self.modalities[m];
-        let [b, v, c] = quantized.dims();
-        let base = mean_tokens(Self::parts(now)[m]);
-        let predicted = module
-            .decoder
-            .forward(Tensor::cat(vec![base, quantized.reshape([b, v * c])], 1));
-        let target = mean_tokens(Self::parts(later)[m]);
+        let predicted = self.modalities[m].decode(Self::parts(now)[m], quantized);
+        let target = Self::parts(later)[m].clone();
         Ok(VqTerms {
             reconstruction: mean_all((predicted - target).powi_scalar(2)),
             codebook,
@@ -320,5 +427,65 @@ impl Lwvq {
                 Ok(self.quantize(m, z)?.straight_through.detach())
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn knowledge(model: &ModelConfig, seed: u64, device: &Device) -> WorldKnowledge {
+        device.seed(seed);
+        let tokens = |n: usize| {
+            Tensor::<3>::random(
+                [2, n, model.dim],
+                burn::tensor::Distribution::Default,
+                device,
+            )
+        };
+        WorldKnowledge {
+            region: tokens(model.region_tokens),
+            semantic: tokens(model.world_tokens),
+            depth: tokens(model.world_tokens),
+        }
+    }
+
+    #[test]
+    fn the_variation_comes_from_both_frames_and_the_decoder_rebuilds_every_token() {
+        let device = Device::flex();
+        let model = ModelConfig {
+            dim: 16,
+            heads: 2,
+            region_tokens: 5,
+            world_tokens: 3,
+            variation_tokens: 2,
+            codebook_dim: 4,
+            fused_kernels: false,
+            ..ModelConfig::default()
+        };
+        let lwvq = Lwvq::new(&model, &AblationConfig::default(), &device);
+        let (now, later, other) = (
+            knowledge(&model, 1, &device),
+            knowledge(&model, 2, &device),
+            knowledge(&model, 3, &device),
+        );
+        let z = lwvq.encode(0, &now, &later);
+        assert_eq!(z.dims(), [2, 2, 4]);
+        let changed = lwvq.encode(0, &now, &other);
+        let differs = (z - changed).abs().sum().try_into_vec_as::<f32>().unwrap()[0];
+        assert!(differs > 0.0, "the variation must depend on W_{{t+n}}");
+        let rebuilt = lwvq.modalities[0].decode(&now.region, lwvq.encode(0, &now, &later));
+        assert_eq!(
+            rebuilt.dims(),
+            [2, 5, 16],
+            "one output per token of W_{{t+n}}"
+        );
+        let terms = lwvq.terms(1, &now, &later).unwrap();
+        assert!(scalar_of(&terms.reconstruction).is_finite());
+        assert_eq!(terms.indices.len(), 2 * 2);
+    }
+
+    fn scalar_of(t: &Tensor<1>) -> f32 {
+        t.clone().try_into_vec_as::<f32>().unwrap()[0]
     }
 }
