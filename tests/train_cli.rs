@@ -356,6 +356,64 @@ fn the_shipped_manifests_parse() {
     }
 }
 
+/// A short run (4 steps per phase) of the test manifest with `edit` applied to its text; its metrics.
+fn short_run(dir: &Path, edit: impl Fn(String) -> String) -> Vec<serde_json::Value> {
+    let manifest = manifest_in(dir, shards(), "");
+    let text_of = std::fs::read_to_string(&manifest)
+        .unwrap()
+        .replace("_steps = 24", "_steps = 4");
+    std::fs::write(&manifest, edit(text_of)).unwrap();
+    let out = train(&manifest, false);
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
+    metrics(dir)
+}
+
+fn phase(lines: &[serde_json::Value], name: &str) -> Vec<serde_json::Value> {
+    lines
+        .iter()
+        .filter(|l| l["stage"] == name)
+        .cloned()
+        .collect()
+}
+
+#[test]
+fn table_v_switches_and_the_state_token_change_the_policy() {
+    let dir = fresh_dir("train-table-v");
+    let base = short_run(&dir.join("base"), |t| t);
+    assert!(phase(&base, "policy")[0]["terms"].get("l_var").is_some());
+    // w/o CV-Atten: full attention in the policy; PWKE and LWVQ are untouched.
+    let full = short_run(&dir.join("full-attention"), |t| {
+        format!("{t}\n[ablation]\ncv_atten = false\n")
+    });
+    assert_eq!(phase(&full, "pwke"), phase(&base, "pwke"));
+    assert_ne!(phase(&full, "policy"), phase(&base, "policy"));
+    // w/o LWVQ: no LWVQ phase, no variation tokens, no L_var.
+    let no_lwvq = short_run(&dir.join("no-lwvq"), |t| {
+        format!("{t}\n[ablation]\nlwvq = false\n")
+    });
+    assert!(phase(&no_lwvq, "lwvq").is_empty());
+    let policy = phase(&no_lwvq, "policy");
+    assert_eq!(policy.len(), 4);
+    assert!(
+        policy.iter().all(|l| l["terms"].get("l_var").is_none()),
+        "{policy:?}"
+    );
+    // The proprioceptive state as one more policy token.
+    let with_state = short_run(&dir.join("state"), |t| {
+        t.replace(
+            "policy_depth = 1",
+            "policy_depth = 1\nproprioception = true",
+        )
+    });
+    assert_ne!(phase(&with_state, "policy"), phase(&base, "policy"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn the_paper_preset_trains_on_the_embedded_sample() {
     // manifests/paper.toml as shipped (its model, tokens, codebook, n = K = 8, 224² frames), with only the

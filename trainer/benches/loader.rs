@@ -207,6 +207,7 @@ fn main() {
     for threads in [1, 2] {
         let (index, list) = (Arc::clone(&index), Arc::clone(&episodes_list));
         let wanted = Wanted {
+            state: false,
             labels: true,
             actions: true,
         };

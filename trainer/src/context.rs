@@ -56,6 +56,18 @@ pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -
     )
 }
 
+/// The batch's proprioceptive state `[B, state_dim]`, when the policy uses it and the batch has it.
+pub(crate) fn state(batch: &Batch, context: &Context, device: &Device) -> Option<Tensor<2>> {
+    if !context.manifest.model.proprioception || batch.state.is_empty() {
+        return None;
+    }
+    let width = batch.state.len() / batch.size.max(1);
+    Some(Tensor::from_data(
+        TensorData::new(batch.state.clone(), [batch.size, width]),
+        device,
+    ))
+}
+
 pub(crate) fn tokens(batch: &Batch, device: &Device) -> Tensor<2, Int> {
     let values: Vec<i64> = batch.tokens.iter().map(|&t| i64::from(t)).collect();
     Tensor::from_data(TensorData::new(values, [batch.size, MAX_TOKENS]), device)
@@ -122,6 +134,7 @@ impl Context {
             &m.ablation,
             m.data.chunk,
             self.action_dim,
+            self.index.layout.state_dim,
             &self.device,
         )
     }

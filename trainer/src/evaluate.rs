@@ -7,7 +7,7 @@ use std::time::Instant;
 use deltavla_core::round6;
 use serde_json::json;
 
-use crate::context::{episode_loader, episode_tokens, images, tokens, Context};
+use crate::context::{episode_loader, episode_tokens, images, state, tokens, Context};
 use crate::data::{LoaderPosition, Wanted};
 use crate::error::{Result, TrainError};
 use crate::host::host_f32;
@@ -38,6 +38,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
         Wanted {
             labels: false,
             actions: true,
+            state: context.manifest.model.proprioception,
         },
     );
     let mut error = vec![0f64; dim];
@@ -57,7 +58,11 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
                     tokens(&batch, &device),
                 )
                 .with_cues(&context.manifest.ablation);
-            let (actions, _) = policy.forward(&knowledge, tokens(&batch, &device));
+            let (actions, _) = policy.forward(
+                &knowledge,
+                tokens(&batch, &device),
+                state(&batch, context, &device),
+            );
             let predicted = host_f32(actions, "the evaluated actions")?;
             seconds += started.elapsed().as_secs_f64();
             for (k, (p, t)) in predicted.iter().zip(&batch.actions).enumerate() {

@@ -70,6 +70,9 @@ pub struct ModelConfig {
     /// supervised at the paper's count of 64; `geometry` keeps only the geometry encoder's (the semantic
     /// encoder's are then computed and unused).
     pub region_tokens_from: RegionTokens,
+    /// Give the policy the proprioceptive state (`observation.state` at t) as one more token
+    /// (OpenVLA-OFT's LIBERO recipe uses it; the paper does not say).
+    pub proprioception: bool,
     /// Transformer layers of LWVQ's sequence encoder and of its decoder (each).
     pub lwvq_layers: usize,
     /// Transformer layers of each PWKE label decoder (Eq. 4's f_Dec; "lightweight").
@@ -99,6 +102,7 @@ impl Default for ModelConfig {
             variation_tokens: 4,
             policy_depth: 2,
             region_tokens_from: RegionTokens::Mean,
+            proprioception: false,
             lwvq_layers: 1,
             decoder_layers: 1,
             geometry_backbone: None,
@@ -262,6 +266,10 @@ pub struct AblationConfig {
     pub variation: VariationKind,
     /// Fraction (0..0.5) of prior-label cells corrupted with noise during PWKE training.
     pub prior_noise: f32,
+    /// Table V "w/o CV-Atten": `false` gives the policy full attention (whatever the codebook sharing).
+    pub cv_atten: bool,
+    /// Table V "w/o LWVQ": `false` drops the variation tokens, L_var and the LWVQ phase.
+    pub lwvq: bool,
 }
 
 impl Default for AblationConfig {
@@ -274,6 +282,8 @@ impl Default for AblationConfig {
             separated_variation: true,
             variation: VariationKind::Latent,
             prior_noise: 0.0,
+            cv_atten: true,
+            lwvq: true,
         }
     }
 }

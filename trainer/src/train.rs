@@ -142,6 +142,10 @@ pub fn train(
         ));
     }
     let stages = match context.manifest.train.stage {
+        // Without LWVQ (Table V) there is no variation to learn, so its phase is skipped.
+        StageName::All if !context.manifest.ablation.lwvq => {
+            vec![PhaseKind::Pwke, PhaseKind::Policy]
+        }
         StageName::All => vec![PhaseKind::Pwke, PhaseKind::Lwvq, PhaseKind::Policy],
         StageName::Pwke => vec![PhaseKind::Pwke],
         StageName::Lwvq => vec![PhaseKind::Lwvq],

@@ -17,6 +17,8 @@ pub struct Wanted {
     /// Motion masks, depth and semantics (the PWKE targets), where the shards have them.
     pub labels: bool,
     pub actions: bool,
+    /// The proprioceptive state (`observation.state`).
+    pub state: bool,
 }
 
 /// An episode in memory, as the batch assembler uses it.
@@ -28,6 +30,8 @@ pub struct LoadedEpisode {
     pub images: Vec<u8>,
     /// `frames × action_dim` (empty unless wanted).
     pub actions: Vec<f32>,
+    /// `frames × state_dim` (empty unless wanted).
+    pub state: Vec<f32>,
     /// `frames × cells²`, 0/1.
     pub motion_mask: Option<Vec<u8>>,
     /// `frames × DEPTH_GRID²`: the relative inverse depth averaged over a `DEPTH_GRID`² grid, scaled to
@@ -51,6 +55,9 @@ pub fn read_episode(
     if wanted.actions {
         names.push(column::ACTION);
     }
+    if wanted.state {
+        names.push(column::STATE);
+    }
     if wanted.labels {
         names.extend([column::MOTION_MASK, column::DEPTH, column::SEMANTICS]);
     }
@@ -67,6 +74,7 @@ pub fn read_episode(
         image_size,
         images: Vec::with_capacity(entry.frames * 3 * image_size * image_size),
         actions: Vec::new(),
+        state: Vec::new(),
         motion_mask: (wanted.labels && index.labels.motion).then(Vec::new),
         depth: (wanted.labels && index.labels.depth).then(Vec::new),
         semantics: (wanted.labels && index.labels.semantics).then(Vec::new),
@@ -88,6 +96,10 @@ pub fn read_episode(
         if wanted.actions {
             let values = list_f32(batch, column::ACTION, path)?;
             episode.actions.extend_from_slice(values);
+        }
+        if wanted.state {
+            let values = list_f32(batch, column::STATE, path)?;
+            episode.state.extend_from_slice(values);
         }
         if let Some(out) = episode.motion_mask.as_mut() {
             let list = typed::<FixedSizeListArray>(batch, column::MOTION_MASK, path)?;
@@ -125,6 +137,9 @@ pub fn read_episode(
     }
     if wanted.actions && episode.actions.len() != entry.frames * layout.action_dim {
         return Err(in_episode("the action column is short".into()));
+    }
+    if wanted.state && episode.state.len() != entry.frames * layout.state_dim {
+        return Err(in_episode(format!("the {} column is short", column::STATE)));
     }
     Ok(episode)
 }

@@ -46,6 +46,8 @@ pub struct LabelsPresent {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ColumnLayout {
     pub action_dim: usize,
+    /// Width of `observation.state` (0 when the shards have none).
+    pub state_dim: usize,
     /// Side of the motion mask grid (0 without motion labels).
     pub mask_cells: usize,
     /// `[H, W]` of the depth column.
@@ -290,6 +292,7 @@ fn index_shard(path: &Path, file: usize) -> Result<ShardIndex> {
     };
     let action_dim = list_length(&schema, column::ACTION, path)?
         .ok_or_else(|| TrainError::shards(path, format!("no '{}' column", column::ACTION)))?;
+    let state_dim = list_length(&schema, column::STATE, path)?.unwrap_or(0);
     let mask_cells = list_length(&schema, column::MOTION_MASK, path)?
         .map(|n| (n as f64).sqrt().round() as usize)
         .unwrap_or(0);
@@ -372,6 +375,7 @@ fn index_shard(path: &Path, file: usize) -> Result<ShardIndex> {
         labels,
         layout: ColumnLayout {
             action_dim,
+            state_dim,
             mask_cells,
             depth_shape,
             semantic_shape,

@@ -37,6 +37,8 @@ pub struct Batch {
     pub tokens: Vec<u32>,
     /// `size × chunk × action_dim` (empty when the phase does not read actions).
     pub actions: Vec<f32>,
+    /// `size × state_dim` at t (empty when the phase does not read the state).
+    pub state: Vec<f32>,
     /// `size × cells²`, when the shards have motion masks and the phase reads labels.
     pub mask_t: Option<Vec<f32>>,
     pub mask_tn: Option<Vec<f32>>,
@@ -225,6 +227,7 @@ impl SampleStream {
             images_tn: Vec::new(),
             tokens: Vec::new(),
             actions: Vec::new(),
+            state: Vec::new(),
             mask_t: None,
             mask_tn: None,
             depth_t: None,
@@ -252,6 +255,10 @@ impl SampleStream {
                         .actions
                         .extend_from_slice(&ep.actions[f * dim..(f + 1) * dim]);
                 }
+            }
+            if !ep.state.is_empty() {
+                let n = ep.state.len() / ep.frames.max(1);
+                batch.state.extend_from_slice(&ep.state[t * n..(t + 1) * n]);
             }
             if let Some(mask) = &ep.motion_mask {
                 let cells = mask.len() / ep.frames.max(1);
@@ -464,6 +471,7 @@ mod tests {
                 .flat_map(|t| vec![((e * 16 + t) % 256) as u8; 3 * size * size])
                 .collect(),
             actions: (0..frames * 2).map(|i| (e * 1000 + i) as f32).collect(),
+            state: Vec::new(),
             motion_mask: None,
             depth: None,
             semantics: None,

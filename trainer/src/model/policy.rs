@@ -19,8 +19,12 @@ use crate::tokenizer::{MAX_TOKENS, VOCAB};
 #[derive(Module, Debug)]
 pub struct Policy {
     instruction: Embedding,
-    variation: Param<Tensor<2>>,
+    /// The proprioceptive state → one token (`model.proprioception`).
+    state: Option<Linear>,
+    variation: Option<Param<Tensor<2>>>,
     actions: Param<Tensor<2>>,
+    /// Learned positions of the whole sequence `[S, D]`.
+    position: Param<Tensor<2>>,
     blocks: Vec<ExpertBlock>,
     norm: LayerNorm,
     action_head: Linear,
@@ -28,48 +32,103 @@ pub struct Policy {
     #[module(skip)]
     mask: AttentionMask,
     sizes: Vec<usize>,
+    #[module(skip)]
+    groups: Vec<Group>,
 }
 
-/// Group sizes in sequence order: region, semantic, depth world tokens, instruction, variation
-/// (semantic, depth, region), action.
-fn layout(model: &ModelConfig, chunk: usize) -> Vec<usize> {
-    let v = model.variation_tokens;
-    vec![
-        model.region_tokens,
-        model.world_tokens,
-        model.world_tokens,
-        MAX_TOKENS,
-        v,
-        v,
-        v,
-        chunk,
-    ]
+/// The policy's token groups.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Group {
+    Region,
+    Semantic,
+    Depth,
+    Instruction,
+    State,
+    /// The variation tokens of the semantic, depth and region priors.
+    VarSemantic,
+    VarDepth,
+    VarRegion,
+    Action,
 }
 
-/// The CV-Atten permission matrix over those groups (`separated = false`: the three variation groups form
-/// one group that sees every world-prior group).
-/// CV-Atten's group-permission matrix, `[8 × 8]`: `allowed[gq · 8 + gk]`.
-pub fn cv_atten(separated: bool) -> Vec<bool> {
-    // Group indices: 0 region, 1 semantic, 2 depth, 3 instruction, 4 var-semantic, 5 var-depth, 6 var-region, 7 action.
-    let allowed_groups = |gq: usize, gk: usize| -> bool {
-        match gq {
-            0..=3 => gk <= 3,
-            4..=6 => {
-                let own_prior = match gq {
-                    4 => 1,
-                    5 => 2,
-                    _ => 0,
-                };
-                if separated {
-                    gk == gq || gk == 3 || gk == own_prior
-                } else {
-                    gk <= 3 || (4..=6).contains(&gk)
-                }
-            }
-            _ => true,
+impl Group {
+    fn is_prior(self) -> bool {
+        matches!(
+            self,
+            Group::Region | Group::Semantic | Group::Depth | Group::Instruction | Group::State
+        )
+    }
+
+    fn is_variation(self) -> bool {
+        matches!(
+            self,
+            Group::VarSemantic | Group::VarDepth | Group::VarRegion
+        )
+    }
+
+    /// The world-prior group a variation group models.
+    fn prior_of(self) -> Option<Group> {
+        match self {
+            Group::VarSemantic => Some(Group::Semantic),
+            Group::VarDepth => Some(Group::Depth),
+            Group::VarRegion => Some(Group::Region),
+            _ => None,
+        }
+    }
+}
+
+/// The groups in sequence order: world knowledge (region, semantic, depth), instruction, the state when
+/// used, the variation groups (semantic, depth, region) unless LWVQ is ablated, the action tokens.
+pub fn groups(proprioception: bool, variation: bool) -> Vec<Group> {
+    let mut groups = vec![
+        Group::Region,
+        Group::Semantic,
+        Group::Depth,
+        Group::Instruction,
+    ];
+    if proprioception {
+        groups.push(Group::State);
+    }
+    if variation {
+        groups.extend([Group::VarSemantic, Group::VarDepth, Group::VarRegion]);
+    }
+    groups.push(Group::Action);
+    groups
+}
+
+fn group_size(group: Group, model: &ModelConfig, chunk: usize) -> usize {
+    match group {
+        Group::Region => model.region_tokens,
+        Group::Semantic | Group::Depth => model.world_tokens,
+        Group::Instruction => MAX_TOKENS,
+        Group::State => 1,
+        Group::VarSemantic | Group::VarDepth | Group::VarRegion => model.variation_tokens,
+        Group::Action => chunk,
+    }
+}
+
+/// CV-Atten's group-permission matrix, `allowed[gq · G + gk]`: priors (world knowledge, instruction,
+/// state) see only priors; a variation group sees itself, the instruction and its own prior
+/// (`separated = false`: the variation groups form one group that sees every prior); action tokens see
+/// everything. `cv_atten = false` (Table V): every token sees every token.
+pub fn permissions(groups: &[Group], separated: bool, cv_atten: bool) -> Vec<bool> {
+    let allowed = |q: Group, k: Group| -> bool {
+        if !cv_atten || q == Group::Action {
+            return true;
+        }
+        if q.is_prior() {
+            return k.is_prior();
+        }
+        if separated {
+            k == q || k == Group::Instruction || Some(k) == q.prior_of()
+        } else {
+            k.is_prior() || k.is_variation()
         }
     };
-    (0..64).map(|k| allowed_groups(k / 8, k % 8)).collect()
+    groups
+        .iter()
+        .flat_map(|&q| groups.iter().map(move |&k| allowed(q, k)))
+        .collect()
 }
 
 impl Policy {
@@ -78,22 +137,30 @@ impl Policy {
         ablation: &AblationConfig,
         chunk: usize,
         action_dim: usize,
+        state_dim: usize,
         device: &Device,
     ) -> Self {
-        let sizes = layout(model, chunk);
+        let groups = groups(model.proprioception, ablation.lwvq);
+        let sizes: Vec<usize> = groups
+            .iter()
+            .map(|&g| group_size(g, model, chunk))
+            .collect();
         let variation_dim = match ablation.variation {
             VariationKind::Future => model.dim,
             _ => model.codebook_dim,
         };
         let normal = burn::tensor::Distribution::Normal(0.0, 0.02);
+        let param = |shape: [usize; 2]| Param::from_tensor(Tensor::random(shape, normal, device));
         Policy {
             instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
-            variation: Param::from_tensor(Tensor::random(
-                [3 * model.variation_tokens, model.dim],
-                normal,
-                device,
-            )),
-            actions: Param::from_tensor(Tensor::random([chunk, model.dim], normal, device)),
+            state: model
+                .proprioception
+                .then(|| LinearConfig::new(state_dim.max(1), model.dim).init(device)),
+            variation: ablation
+                .lwvq
+                .then(|| param([3 * model.variation_tokens, model.dim])),
+            actions: param([chunk, model.dim]),
+            position: param([sizes.iter().sum(), model.dim]),
             blocks: (0..model.policy_depth)
                 .map(|_| ExpertBlock::new(model.dim, model.heads, 1, device))
                 .collect(),
@@ -102,44 +169,50 @@ impl Policy {
             variation_head: LinearConfig::new(model.dim, variation_dim).init(device),
             mask: AttentionMask::new(
                 &sizes,
-                cv_atten(ablation.separated_variation),
+                permissions(&groups, ablation.separated_variation, ablation.cv_atten),
                 model.dim / model.heads,
                 model.fused_kernels,
             ),
             sizes,
+            groups,
         }
     }
 
-    /// Predicted action chunk `[B, K, A]` and variation `[B, 3·V, C']` (order: semantic, depth, region).
+    /// Start and end of a group in the sequence.
+    fn span(&self, group: Group) -> Option<std::ops::Range<usize>> {
+        let i = self.groups.iter().position(|&g| g == group)?;
+        let start: usize = self.sizes[..i].iter().sum();
+        Some(start..start + self.sizes[i])
+    }
+
+    /// Predicted action chunk `[B, K, A]` and variation `[B, 3·V, C']` (order: semantic, depth, region;
+    /// `None` with LWVQ ablated). `state` is `[B, state_dim]`, used with `model.proprioception`.
     pub fn forward(
         &self,
         knowledge: &WorldKnowledge,
         tokens: Tensor<2, Int>,
-    ) -> (Tensor<3>, Tensor<3>) {
+        state: Option<Tensor<2>>,
+    ) -> (Tensor<3>, Option<Tensor<3>>) {
         let [b, _, d] = knowledge.region.dims();
         let device = knowledge.region.device();
-        let instruction = self.instruction.forward(tokens);
-        let variation =
-            self.variation
-                .val()
-                .unsqueeze::<3>()
-                .expand([b, self.variation.val().dims()[0], d]);
-        let actions =
-            self.actions
-                .val()
-                .unsqueeze::<3>()
-                .expand([b, self.actions.val().dims()[0], d]);
-        let mut x = Tensor::cat(
-            vec![
-                knowledge.region.clone(),
-                knowledge.semantic.clone(),
-                knowledge.depth.clone(),
-                instruction,
-                variation,
-                actions,
-            ],
-            1,
-        );
+        let batched = |p: &Param<Tensor<2>>| {
+            let n = p.val().dims()[0];
+            p.val().unsqueeze::<3>().expand([b, n, d])
+        };
+        let mut parts = vec![
+            knowledge.region.clone(),
+            knowledge.semantic.clone(),
+            knowledge.depth.clone(),
+            self.instruction.forward(tokens),
+        ];
+        if let (Some(project), Some(state)) = (&self.state, state) {
+            parts.push(project.forward(state).unsqueeze_dim::<3>(1));
+        }
+        if let Some(variation) = &self.variation {
+            parts.push(batched(variation));
+        }
+        parts.push(batched(&self.actions));
+        let mut x = Tensor::cat(parts, 1) + self.position.val().unsqueeze::<3>();
         let s: usize = self.sizes.iter().sum();
         let mask = self.mask.prepare(&device);
         let all = Tensor::<3>::ones([1, s, 1], &device);
@@ -147,12 +220,17 @@ impl Policy {
             x = block.forward(x, &mask, std::slice::from_ref(&all), None);
         }
         let x = self.norm.forward(x);
-        let variation_start: usize = self.sizes[..4].iter().sum();
-        let action_start: usize = self.sizes[..7].iter().sum();
-        let variation = self
-            .variation_head
-            .forward(x.clone().slice_dim(1, variation_start..action_start));
-        let actions = self.action_head.forward(x.slice_dim(1, action_start..s));
+        let variation = match (self.span(Group::VarSemantic), self.span(Group::VarRegion)) {
+            (Some(first), Some(last)) => Some(
+                self.variation_head
+                    .forward(x.clone().slice_dim(1, first.start..last.end)),
+            ),
+            _ => None,
+        };
+        let actions = self.span(Group::Action).map_or_else(
+            || unreachable!("the layout always ends with the action tokens"),
+            |span| self.action_head.forward(x.slice_dim(1, span)),
+        );
         (actions, variation)
     }
 }
@@ -161,9 +239,15 @@ impl Policy {
 mod tests {
     use super::*;
 
+    /// The paper's layout's permissions (eight groups, no state).
+    fn cv_atten(separated: bool) -> Vec<bool> {
+        permissions(&groups(false, true), separated, true)
+    }
+
     #[test]
     fn cv_atten_follows_the_paper() {
         let mask = AttentionMask::new(&[1, 1, 1, 1, 1, 1, 1, 1], cv_atten(true), 8, true);
+        assert_eq!(groups(false, true).len(), 8);
         let can = |q: usize, k: usize| mask.allows(q, k);
         assert!(
             can(0, 3) && !can(0, 4) && !can(3, 7),
@@ -178,5 +262,25 @@ mod tests {
             "region variation sees region tokens"
         );
         assert!((0..8).all(|k| can(7, k)), "actions see everything");
+    }
+
+    #[test]
+    fn ablations_change_the_layout_and_the_mask() {
+        // No CV-Atten: every token sees every token.
+        assert!(permissions(&groups(false, true), true, false)
+            .iter()
+            .all(|&a| a));
+        // No LWVQ: no variation groups. With the state: one more prior group, seen by the priors.
+        assert_eq!(groups(false, false).len(), 5);
+        let with_state = groups(true, true);
+        let state = with_state.iter().position(|&g| g == Group::State).unwrap();
+        let allowed = permissions(&with_state, true, true);
+        let g = with_state.len();
+        let region = 0;
+        assert!(allowed[region * g + state] && allowed[state * g + region]);
+        assert!(
+            !allowed[state * g + state + 1],
+            "the state does not see variation tokens"
+        );
     }
 }

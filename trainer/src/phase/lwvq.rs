@@ -22,10 +22,13 @@ pub(crate) struct LwvqPhase {
 impl Phase for LwvqPhase {
     type Model = Lwvq;
     const KIND: PhaseKind = PhaseKind::Lwvq;
-    const WANTED: Wanted = Wanted {
-        labels: false,
-        actions: false,
-    };
+    fn wanted(_context: &Context) -> Wanted {
+        Wanted {
+            labels: false,
+            actions: false,
+            state: false,
+        }
+    }
 
     fn prepare(context: &Context) -> Result<Self> {
         Ok(LwvqPhase {

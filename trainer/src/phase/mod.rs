@@ -57,7 +57,7 @@ pub(crate) trait Phase: Sized {
     type Model: Module;
     const KIND: PhaseKind;
     /// The columns its batches need besides the main camera's frames.
-    const WANTED: Wanted;
+    fn wanted(context: &Context) -> Wanted;
 
     /// Loads what the phase needs from earlier phases (frozen).
     fn prepare(context: &Context) -> Result<Self>;
@@ -208,7 +208,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
     let mut metrics = keep_metrics(&metrics_path, start)?;
     let mut prefetch = Prefetcher::start(
         Arc::clone(&context.train),
-        context.train_loader(P::WANTED),
+        context.train_loader(P::wanted(context)),
         position,
         context.manifest.train.loader_threads,
         4,

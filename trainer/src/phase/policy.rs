@@ -6,7 +6,7 @@ use burn::prelude::*;
 use serde_json::{json, Map, Value};
 
 use super::{scalar, Phase, PhaseKind};
-use crate::context::{detached, frozen_knowledge, tokens, Context};
+use crate::context::{detached, frozen_knowledge, state, tokens, Context};
 use crate::data::{Batch, Wanted};
 use crate::error::Result;
 use crate::manifest::VariationKind;
@@ -17,7 +17,8 @@ use crate::reduce::mean_all;
 
 pub(crate) struct PolicyPhase {
     pwke: Pwke,
-    lwvq: Lwvq,
+    /// None with LWVQ ablated (no variation tokens, no L_var).
+    lwvq: Option<Lwvq>,
 }
 
 /// The policy's variation targets `[B, 3·V, C']` in its order (semantic, depth, region).
@@ -55,15 +56,22 @@ fn variation_targets(
 impl Phase for PolicyPhase {
     type Model = Policy;
     const KIND: PhaseKind = PhaseKind::Policy;
-    const WANTED: Wanted = Wanted {
-        labels: false,
-        actions: true,
-    };
+    fn wanted(context: &Context) -> Wanted {
+        Wanted {
+            labels: false,
+            actions: true,
+            state: context.manifest.model.proprioception,
+        }
+    }
 
     fn prepare(context: &Context) -> Result<Self> {
         Ok(PolicyPhase {
             pwke: context.frozen(PhaseKind::Pwke, context.new_pwke())?,
-            lwvq: context.frozen(PhaseKind::Lwvq, context.new_lwvq())?,
+            lwvq: if context.manifest.ablation.lwvq {
+                Some(context.frozen(PhaseKind::Lwvq, context.new_lwvq())?)
+            } else {
+                None
+            },
         })
     }
 
@@ -81,14 +89,11 @@ impl Phase for PolicyPhase {
     ) -> Result<Tensor<1>> {
         let (device, m) = (&context.device, &context.manifest);
         let (now, later) = frozen_knowledge(&self.pwke, batch, context);
-        let targets = variation_targets(
-            &self.lwvq,
-            &now,
-            &later,
-            m.ablation.variation,
-            m.model.variation_tokens,
-        )?;
-        let (actions, variation) = model.forward(&detached(&now, device), tokens(batch, device));
+        let (actions, variation) = model.forward(
+            &detached(&now, device),
+            tokens(batch, device),
+            state(batch, context, device),
+        );
         let target_actions = Tensor::<3>::from_data(
             TensorData::new(
                 batch.actions.clone(),
@@ -97,8 +102,18 @@ impl Phase for PolicyPhase {
             device,
         );
         let l_act = mean_all((actions - target_actions).abs());
-        let l_var = mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2));
         terms.insert("l_act".into(), json!(scalar(&l_act)?));
+        let (Some(lwvq), Some(variation)) = (&self.lwvq, variation) else {
+            return Ok(l_act);
+        };
+        let targets = variation_targets(
+            lwvq,
+            &now,
+            &later,
+            m.ablation.variation,
+            m.model.variation_tokens,
+        )?;
+        let l_var = mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2));
         terms.insert("l_var".into(), json!(scalar(&l_var)?));
         Ok(l_act + l_var.mul_scalar(f64::from(m.train.lambda_var)))
     }

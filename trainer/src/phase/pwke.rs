@@ -38,10 +38,13 @@ fn matrix(values: Vec<f32>, rows: usize, width: usize, device: &Device) -> Tenso
 impl Phase for PwkePhase {
     type Model = Pwke;
     const KIND: PhaseKind = PhaseKind::Pwke;
-    const WANTED: Wanted = Wanted {
-        labels: true,
-        actions: false,
-    };
+    fn wanted(_context: &Context) -> Wanted {
+        Wanted {
+            labels: true,
+            actions: false,
+            state: false,
+        }
+    }
 
     fn prepare(_context: &Context) -> Result<Self> {
         Ok(PwkePhase)
