@@ -274,6 +274,16 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
         policy(&first),
         "depth_cues = false must change the policy's training"
     );
+    // Table VI removes the depth cue rather than zeroing it: LWVQ has no depth terms at all.
+    let lwvq = |m: &[serde_json::Value]| -> Vec<serde_json::Value> {
+        m.iter().filter(|l| l["stage"] == "lwvq").cloned().collect()
+    };
+    assert!(lwvq(&first)[0]["terms"]
+        .get("depth_reconstruction")
+        .is_some());
+    assert!(lwvq(&ablated_metrics)
+        .iter()
+        .all(|l| l["terms"].get("depth_reconstruction").is_none()));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -795,6 +805,24 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
         term("l_cur_depth"),
         lines[0]["terms"]["l_cur_depth"].as_f64().unwrap()
     );
+    // Table VIII: label noise reaches the depth and semantic targets too (same seed, same batch).
+    let noisy = manifest_in(
+        &dir.join("noisy"),
+        &shards_dir,
+        "\n[ablation]\nprior_noise = 0.3\n",
+    );
+    let text_of = std::fs::read_to_string(&noisy)
+        .unwrap()
+        .replace("_steps = 24", "_steps = 1");
+    std::fs::write(&noisy, text_of).unwrap();
+    assert!(train(&noisy, false).status.success());
+    let noisy_first = &metrics(&dir.join("noisy"))[0];
+    for name in ["l_cur_motion", "l_cur_depth", "l_cur_semantics"] {
+        assert_ne!(
+            noisy_first["terms"][name], lines[0]["terms"][name],
+            "{name} must see the label noise"
+        );
+    }
     let _ = std::fs::remove_dir_all(&weights);
 }
 

@@ -183,15 +183,11 @@ pub(crate) fn frozen_knowledge(
     batch: &Batch,
     context: &Context,
 ) -> (WorldKnowledge, WorldKnowledge) {
-    let (size, ablation) = (context.manifest.data.image_size, &context.manifest.ablation);
+    let size = context.manifest.data.image_size;
     let plain = context.device.clone().without_autodiff();
     let words = tokens(batch, &plain);
-    let now = pwke
-        .forward(images(batch, false, size, &plain), words.clone())
-        .with_cues(ablation);
-    let later = pwke
-        .forward(images(batch, true, size, &plain), words)
-        .with_cues(ablation);
+    let now = pwke.forward(images(batch, false, size, &plain), words.clone());
+    let later = pwke.forward(images(batch, true, size, &plain), words);
     (now, later)
 }
 

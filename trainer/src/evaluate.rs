@@ -52,12 +52,10 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
                 LoaderPosition::default(),
             );
             let started = Instant::now();
-            let knowledge = pwke
-                .forward(
-                    images(&batch, false, size, &device),
-                    tokens(&batch, &device),
-                )
-                .with_cues(&context.manifest.ablation);
+            let knowledge = pwke.forward(
+                images(&batch, false, size, &device),
+                tokens(&batch, &device),
+            );
             let (actions, _) = policy.forward(
                 &knowledge,
                 tokens(&batch, &device),

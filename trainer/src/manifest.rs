@@ -264,7 +264,8 @@ pub struct AblationConfig {
     /// Separate variation tokens and codebooks per modality (false = shared).
     pub separated_variation: bool,
     pub variation: VariationKind,
-    /// Fraction (0..0.5) of prior-label cells corrupted with noise during PWKE training.
+    /// Table VIII: the fraction (0..0.5) of prior-label cells corrupted during PWKE training — motion-mask
+    /// cells flipped, depth and semantic cells given another cell's values (same sample).
     pub prior_noise: f32,
     /// Table V "w/o CV-Atten": `false` gives the policy full attention (whatever the codebook sharing).
     pub cv_atten: bool,

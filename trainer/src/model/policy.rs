@@ -77,20 +77,51 @@ impl Group {
     }
 }
 
-/// The groups in sequence order: world knowledge (region, semantic, depth), instruction, the state when
-/// used, the variation groups (semantic, depth, region) unless LWVQ is ablated, the action tokens.
-pub fn groups(proprioception: bool, variation: bool) -> Vec<Group> {
-    let mut groups = vec![
-        Group::Region,
-        Group::Semantic,
-        Group::Depth,
-        Group::Instruction,
-    ];
-    if proprioception {
-        groups.push(Group::State);
+/// Which optional token groups the policy has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Inputs {
+    pub state: bool,
+    /// Variation tokens (off: Table V "w/o LWVQ").
+    pub variation: bool,
+    /// The semantic and depth cues (off: Table VI removes their world tokens and variation groups).
+    pub semantic: bool,
+    pub depth: bool,
+}
+
+impl Inputs {
+    pub fn new(model: &ModelConfig, ablation: &AblationConfig) -> Inputs {
+        Inputs {
+            state: model.proprioception,
+            variation: ablation.lwvq,
+            semantic: ablation.semantic_cues,
+            depth: ablation.depth_cues,
+        }
     }
-    if variation {
-        groups.extend([Group::VarSemantic, Group::VarDepth, Group::VarRegion]);
+
+    /// Everything the paper's policy has (no state).
+    #[cfg(test)]
+    pub fn paper() -> Inputs {
+        Inputs {
+            state: false,
+            variation: true,
+            semantic: true,
+            depth: true,
+        }
+    }
+}
+
+/// The groups in sequence order: world knowledge (region, semantic, depth), instruction, the state when
+/// used, the variation groups (semantic, depth, region), the action tokens; absent inputs drop out.
+pub fn groups(inputs: Inputs) -> Vec<Group> {
+    let mut groups = vec![Group::Region];
+    groups.extend(inputs.semantic.then_some(Group::Semantic));
+    groups.extend(inputs.depth.then_some(Group::Depth));
+    groups.push(Group::Instruction);
+    groups.extend(inputs.state.then_some(Group::State));
+    if inputs.variation {
+        groups.extend(inputs.semantic.then_some(Group::VarSemantic));
+        groups.extend(inputs.depth.then_some(Group::VarDepth));
+        groups.push(Group::VarRegion);
     }
     groups.push(Group::Action);
     groups
@@ -140,7 +171,8 @@ impl Policy {
         state_dim: usize,
         device: &Device,
     ) -> Self {
-        let groups = groups(model.proprioception, ablation.lwvq);
+        let inputs = Inputs::new(model, ablation);
+        let groups = groups(inputs);
         let sizes: Vec<usize> = groups
             .iter()
             .map(|&g| group_size(g, model, chunk))
@@ -156,9 +188,10 @@ impl Policy {
             state: model
                 .proprioception
                 .then(|| LinearConfig::new(state_dim.max(1), model.dim).init(device)),
-            variation: ablation
-                .lwvq
-                .then(|| param([3 * model.variation_tokens, model.dim])),
+            variation: ablation.lwvq.then(|| {
+                let kinds = 1 + usize::from(inputs.semantic) + usize::from(inputs.depth);
+                param([kinds * model.variation_tokens, model.dim])
+            }),
             actions: param([chunk, model.dim]),
             position: param([sizes.iter().sum(), model.dim]),
             blocks: (0..model.policy_depth)
@@ -185,8 +218,8 @@ impl Policy {
         Some(start..start + self.sizes[i])
     }
 
-    /// Predicted action chunk `[B, K, A]` and variation `[B, 3·V, C']` (order: semantic, depth, region;
-    /// `None` with LWVQ ablated). `state` is `[B, state_dim]`, used with `model.proprioception`.
+    /// Predicted action chunk `[B, K, A]` and variation `[B, G·V, C']` over the variation groups present
+    /// (order: semantic, depth, region; `None` with LWVQ ablated). `state` is `[B, state_dim]`, used with `model.proprioception`.
     pub fn forward(
         &self,
         knowledge: &WorldKnowledge,
@@ -199,12 +232,14 @@ impl Policy {
             let n = p.val().dims()[0];
             p.val().unsqueeze::<3>().expand([b, n, d])
         };
-        let mut parts = vec![
-            knowledge.region.clone(),
-            knowledge.semantic.clone(),
-            knowledge.depth.clone(),
-            self.instruction.forward(tokens),
-        ];
+        let mut parts = vec![knowledge.region.clone()];
+        if self.groups.contains(&Group::Semantic) {
+            parts.push(knowledge.semantic.clone());
+        }
+        if self.groups.contains(&Group::Depth) {
+            parts.push(knowledge.depth.clone());
+        }
+        parts.push(self.instruction.forward(tokens));
         if let (Some(project), Some(state)) = (&self.state, state) {
             parts.push(project.forward(state).unsqueeze_dim::<3>(1));
         }
@@ -220,7 +255,10 @@ impl Policy {
             x = block.forward(x, &mask, std::slice::from_ref(&all), None);
         }
         let x = self.norm.forward(x);
-        let variation = match (self.span(Group::VarSemantic), self.span(Group::VarRegion)) {
+        let first_variation = [Group::VarSemantic, Group::VarDepth, Group::VarRegion]
+            .into_iter()
+            .find_map(|g| self.span(g));
+        let variation = match (first_variation, self.span(Group::VarRegion)) {
             (Some(first), Some(last)) => Some(
                 self.variation_head
                     .forward(x.clone().slice_dim(1, first.start..last.end)),
@@ -241,13 +279,13 @@ mod tests {
 
     /// The paper's layout's permissions (eight groups, no state).
     fn cv_atten(separated: bool) -> Vec<bool> {
-        permissions(&groups(false, true), separated, true)
+        permissions(&groups(Inputs::paper()), separated, true)
     }
 
     #[test]
     fn cv_atten_follows_the_paper() {
         let mask = AttentionMask::new(&[1, 1, 1, 1, 1, 1, 1, 1], cv_atten(true), 8, true);
-        assert_eq!(groups(false, true).len(), 8);
+        assert_eq!(groups(Inputs::paper()).len(), 8);
         let can = |q: usize, k: usize| mask.allows(q, k);
         assert!(
             can(0, 3) && !can(0, 4) && !can(3, 7),
@@ -267,12 +305,26 @@ mod tests {
     #[test]
     fn ablations_change_the_layout_and_the_mask() {
         // No CV-Atten: every token sees every token.
-        assert!(permissions(&groups(false, true), true, false)
+        assert!(permissions(&groups(Inputs::paper()), true, false)
             .iter()
             .all(|&a| a));
         // No LWVQ: no variation groups. With the state: one more prior group, seen by the priors.
-        assert_eq!(groups(false, false).len(), 5);
-        let with_state = groups(true, true);
+        let no_lwvq = Inputs {
+            variation: false,
+            ..Inputs::paper()
+        };
+        assert_eq!(groups(no_lwvq).len(), 5);
+        // No depth cue: its world tokens and its variation group are gone, not zeroed.
+        let no_depth = groups(Inputs {
+            depth: false,
+            ..Inputs::paper()
+        });
+        assert!(!no_depth.contains(&Group::Depth) && !no_depth.contains(&Group::VarDepth));
+        assert_eq!(no_depth.len(), 6);
+        let with_state = groups(Inputs {
+            state: true,
+            ..Inputs::paper()
+        });
         let state = with_state.iter().position(|&g| g == Group::State).unwrap();
         let allowed = permissions(&with_state, true, true);
         let g = with_state.len();

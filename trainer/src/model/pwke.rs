@@ -197,25 +197,6 @@ pub struct WorldKnowledge {
     pub depth: Tensor<3>,
 }
 
-impl WorldKnowledge {
-    /// The cue ablations: a switched-off modality contributes no world knowledge downstream (LWVQ, policy).
-    pub fn with_cues(self, ablation: &AblationConfig) -> WorldKnowledge {
-        WorldKnowledge {
-            semantic: if ablation.semantic_cues {
-                self.semantic
-            } else {
-                self.semantic.zeros_like()
-            },
-            depth: if ablation.depth_cues {
-                self.depth
-            } else {
-                self.depth.zeros_like()
-            },
-            region: self.region,
-        }
-    }
-}
-
 #[derive(Module, Debug)]
 pub struct Pwke {
     semantic: PwkeEncoder,

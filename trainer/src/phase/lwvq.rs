@@ -10,13 +10,24 @@ use super::{scalar, Phase, PhaseKind};
 use crate::context::{detached, frozen_knowledge, Context};
 use crate::data::{Batch, Wanted};
 use crate::error::{Result, TrainError};
+use crate::manifest::AblationConfig;
 use crate::model::lwvq::{Lwvq, VqTerms, MODALITIES};
 use crate::model::pwke::Pwke;
 
 pub(crate) struct LwvqPhase {
     pwke: Pwke,
-    /// The last batch's VQ terms per modality, for the after-step updates.
-    last: Vec<VqTerms>,
+    /// The last batch's VQ terms per modality present, for the after-step updates.
+    last: Vec<(usize, VqTerms)>,
+}
+
+/// Whether modality `m` (MODALITIES order) takes part: Table VI's cue switches remove the semantic or
+/// depth world knowledge from LWVQ and the policy.
+pub(crate) fn modality_present(m: usize, ablation: &AblationConfig) -> bool {
+    match MODALITIES[m] {
+        "semantic" => ablation.semantic_cues,
+        "depth" => ablation.depth_cues,
+        _ => true,
+    }
 }
 
 impl Phase for LwvqPhase {
@@ -55,6 +66,9 @@ impl Phase for LwvqPhase {
         let mut total: Option<Tensor<1>> = None;
         self.last.clear();
         for (i, name) in MODALITIES.iter().enumerate() {
+            if !modality_present(i, &context.manifest.ablation) {
+                continue;
+            }
             let vq = model.terms(i, &now, &later)?;
             let commitment = vq.commitment.clone().mul_scalar(t.commitment_beta);
             // Under EMA the codebook follows its assignments instead of the codebook loss.
@@ -78,7 +92,7 @@ impl Phase for LwvqPhase {
                 Some(sum) => sum + loss,
                 None => loss,
             });
-            self.last.push(vq);
+            self.last.push((i, vq));
         }
         total.ok_or_else(|| TrainError::Loader("LWVQ has no modality".into()))
     }
@@ -92,16 +106,19 @@ impl Phase for LwvqPhase {
     ) -> Result<Lwvq> {
         let t = &context.manifest.train;
         if let Some(decay) = t.codebook_ema_decay {
-            for (i, vq) in self.last.iter().enumerate() {
-                model = model.ema_update(i, vq, decay, t.codebook_ema_eps)?;
+            for (i, vq) in &self.last {
+                model = model.ema_update(*i, vq, decay, t.codebook_ema_eps)?;
             }
         }
         let every = t.codebook_reset_every;
         if every > 0 && (step + 1).is_multiple_of(every) {
-            for (i, vq) in self.last.iter().enumerate() {
-                let (next, reset) = model.reset_dead_codes(i, vq)?;
+            for (i, vq) in &self.last {
+                let (next, reset) = model.reset_dead_codes(*i, vq)?;
                 model = next;
-                terms.insert(format!("{}_codes_reset", MODALITIES[i]), json!(reset.len()));
+                terms.insert(
+                    format!("{}_codes_reset", MODALITIES[*i]),
+                    json!(reset.len()),
+                );
             }
         }
         Ok(model)

@@ -9,10 +9,11 @@ use super::{scalar, Phase, PhaseKind};
 use crate::context::{detached, frozen_knowledge, state, tokens, Context};
 use crate::data::{Batch, Wanted};
 use crate::error::Result;
-use crate::manifest::VariationKind;
+use crate::manifest::{AblationConfig, VariationKind};
 use crate::model::lwvq::Lwvq;
 use crate::model::policy::Policy;
 use crate::model::pwke::{Pwke, WorldKnowledge};
+use crate::phase::lwvq::modality_present;
 use crate::reduce::mean_all;
 
 pub(crate) struct PolicyPhase {
@@ -21,15 +22,20 @@ pub(crate) struct PolicyPhase {
     lwvq: Option<Lwvq>,
 }
 
-/// The policy's variation targets `[B, 3·V, C']` in its order (semantic, depth, region).
+/// The policy's variation targets `[B, G·V, C']` in its order (semantic, depth, region), for the
+/// modalities whose cues are on.
 fn variation_targets(
     lwvq: &Lwvq,
     now: &WorldKnowledge,
     later: &WorldKnowledge,
-    kind: VariationKind,
+    ablation: &AblationConfig,
     tokens: usize,
 ) -> Result<Tensor<3>> {
-    let order = [1usize, 2, 0];
+    let kind = ablation.variation;
+    let order: Vec<usize> = [1usize, 2, 0]
+        .into_iter()
+        .filter(|&m| modality_present(m, ablation))
+        .collect();
     let parts: Vec<Tensor<3>> = match kind {
         VariationKind::Latent => {
             let all = lwvq.targets(now, later)?;
@@ -106,13 +112,7 @@ impl Phase for PolicyPhase {
         let (Some(lwvq), Some(variation)) = (&self.lwvq, variation) else {
             return Ok(l_act);
         };
-        let targets = variation_targets(
-            lwvq,
-            &now,
-            &later,
-            m.ablation.variation,
-            m.model.variation_tokens,
-        )?;
+        let targets = variation_targets(lwvq, &now, &later, &m.ablation, m.model.variation_tokens)?;
         let l_var = mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2));
         terms.insert("l_var".into(), json!(scalar(&l_var)?));
         Ok(l_act + l_var.mul_scalar(f64::from(m.train.lambda_var)))
