@@ -198,7 +198,7 @@ fn main() {
             batch_size,
             seed: 0,
             window: 8,
-            gap: 3,
+            gap: 8,
             chunk: 8,
             action_dim: 7,
         },
@@ -225,7 +225,7 @@ fn main() {
             prefetch.next_batch().unwrap();
         }
         let rate = (batches * batch_size) as f64 / start.elapsed().as_secs_f64();
-        println!("loader, {threads} reader thread(s): {rate:>8.0} samples/s ({batch_size}-sample batches, frames t and t+3 at {SIZE}², actions and motion masks; shuffle window 8 episodes)");
+        println!("loader, {threads} reader thread(s): {rate:>8.0} samples/s ({batch_size}-sample batches, frames t and t+8 at {SIZE}², actions and motion masks; shuffle window 8 episodes)");
         rates.push(rate);
     }
     println!("2 threads / 1 thread: {:.2}x", rates[1] / rates[0]);
@@ -255,7 +255,7 @@ fn step_consumption(shards: &Path, batch_size: usize, loader_rate: f64) {
     .unwrap();
     let manifest = deltavla_trainer::Manifest::load(&manifest).unwrap();
     let index = DatasetIndex::open(&manifest.data.shards).unwrap();
-    deltavla_trainer::train(manifest, index, 3, false).unwrap();
+    deltavla_trainer::train(manifest, index, 8, false).unwrap();
     for phase in ["pwke", "lwvq", "policy"] {
         let text =
             std::fs::read_to_string(run.join("logs").join(format!("{phase}.jsonl"))).unwrap();
@@ -274,6 +274,19 @@ fn step_consumption(shards: &Path, batch_size: usize, loader_rate: f64) {
         println!(
             "{phase} step (default model, {SIZE}², batch {batch_size}, CPU): {step:>8.1} samples/s; loader (2 threads) / step: {:.1}x",
             loader_rate / step
+        );
+    }
+    if let Some(peak) = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .map(str::to_string)
+        })
+    {
+        println!(
+            "peak resident set of this process (both loader runs and the three phases over the whole set): {}",
+            peak.trim_start_matches("VmHWM:").trim()
         );
     }
     std::fs::remove_dir_all(&run).unwrap();
