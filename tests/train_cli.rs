@@ -392,7 +392,7 @@ fn phase(lines: &[serde_json::Value], name: &str) -> Vec<serde_json::Value> {
 }
 
 #[test]
-fn table_v_switches_and_the_state_token_change_the_policy() {
+fn table_v_switches_and_the_state_and_wrist_inputs_change_the_policy() {
     let dir = fresh_dir("train-table-v");
     let base = short_run(&dir.join("base"), |t| t);
     assert!(phase(&base, "policy")[0]["terms"].get("l_var").is_some());
@@ -421,6 +421,11 @@ fn table_v_switches_and_the_state_token_change_the_policy() {
         )
     });
     assert_ne!(phase(&with_state, "policy"), phase(&base, "policy"));
+    // The wrist camera as patch tokens.
+    let with_wrist = short_run(&dir.join("wrist"), |t| {
+        t.replace("policy_depth = 1", "policy_depth = 1\nwrist_camera = true")
+    });
+    assert_ne!(phase(&with_wrist, "policy"), phase(&base, "policy"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

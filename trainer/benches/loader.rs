@@ -208,6 +208,7 @@ fn main() {
         let (index, list) = (Arc::clone(&index), Arc::clone(&episodes_list));
         let wanted = Wanted {
             state: false,
+            wrist: false,
             labels: true,
             actions: true,
         };

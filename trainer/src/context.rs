@@ -15,7 +15,7 @@ use crate::data::{
 use crate::error::{Result, TrainError};
 use crate::manifest::{Backend, Manifest};
 use crate::model::lwvq::Lwvq;
-use crate::model::policy::Policy;
+use crate::model::policy::{Extras, Policy};
 use crate::model::pwke::{Backbone, LabelMaps, Pwke, WorldKnowledge};
 use crate::phase::PhaseKind;
 use crate::tokenizer::{tokenize, MAX_TOKENS, VOCAB};
@@ -56,16 +56,25 @@ pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -
     )
 }
 
-/// The batch's proprioceptive state `[B, state_dim]`, when the policy uses it and the batch has it.
-pub(crate) fn state(batch: &Batch, context: &Context, device: &Device) -> Option<Tensor<2>> {
-    if !context.manifest.model.proprioception || batch.state.is_empty() {
-        return None;
-    }
+/// The policy's optional inputs of a batch (state, wrist frames), those the manifest switches on.
+pub(crate) fn extras(batch: &Batch, context: &Context, device: &Device) -> Extras {
+    let model = &context.manifest.model;
+    let size = context.manifest.data.image_size;
     let width = batch.state.len() / batch.size.max(1);
-    Some(Tensor::from_data(
-        TensorData::new(batch.state.clone(), [batch.size, width]),
-        device,
-    ))
+    Extras {
+        state: (model.proprioception && width > 0).then(|| {
+            Tensor::from_data(
+                TensorData::new(batch.state.clone(), [batch.size, width]),
+                device,
+            )
+        }),
+        wrist: (model.wrist_camera && !batch.wrist_t.is_empty()).then(|| {
+            Tensor::from_data(
+                TensorData::new(batch.wrist_t.clone(), [batch.size, 3, size, size]),
+                device,
+            )
+        }),
+    }
 }
 
 pub(crate) fn tokens(batch: &Batch, device: &Device) -> Tensor<2, Int> {
@@ -135,6 +144,7 @@ impl Context {
             m.data.chunk,
             self.action_dim,
             self.index.layout.state_dim,
+            m.data.image_size,
             &self.device,
         )
     }

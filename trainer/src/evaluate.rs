@@ -7,7 +7,7 @@ use std::time::Instant;
 use deltavla_core::round6;
 use serde_json::json;
 
-use crate::context::{episode_loader, episode_tokens, images, state, tokens, Context};
+use crate::context::{episode_loader, episode_tokens, extras, images, tokens, Context};
 use crate::data::{LoaderPosition, Wanted};
 use crate::error::{Result, TrainError};
 use crate::host::host_f32;
@@ -39,6 +39,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
             labels: false,
             actions: true,
             state: context.manifest.model.proprioception,
+            wrist: context.manifest.model.wrist_camera,
         },
     );
     let mut error = vec![0f64; dim];
@@ -59,7 +60,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
             let (actions, _) = policy.forward(
                 &knowledge,
                 tokens(&batch, &device),
-                state(&batch, context, &device),
+                extras(&batch, context, &device),
             );
             let predicted = host_f32(actions, "the evaluated actions")?;
             seconds += started.elapsed().as_secs_f64();

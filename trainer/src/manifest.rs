@@ -73,6 +73,9 @@ pub struct ModelConfig {
     /// Give the policy the proprioceptive state (`observation.state` at t) as one more token
     /// (OpenVLA-OFT's LIBERO recipe uses it; the paper does not say).
     pub proprioception: bool,
+    /// Give the policy the wrist camera's frame at t as patch tokens (`observation.images.wrist`;
+    /// OpenVLA-OFT's LIBERO recipe uses it; the paper does not say).
+    pub wrist_camera: bool,
     /// Transformer layers of LWVQ's sequence encoder and of its decoder (each).
     pub lwvq_layers: usize,
     /// Transformer layers of each PWKE label decoder (Eq. 4's f_Dec; "lightweight").
@@ -103,6 +106,7 @@ impl Default for ModelConfig {
             policy_depth: 2,
             region_tokens_from: RegionTokens::Mean,
             proprioception: false,
+            wrist_camera: false,
             lwvq_layers: 1,
             decoder_layers: 1,
             geometry_backbone: None,

@@ -19,6 +19,8 @@ pub struct Wanted {
     pub actions: bool,
     /// The proprioceptive state (`observation.state`).
     pub state: bool,
+    /// The wrist camera's frames.
+    pub wrist: bool,
 }
 
 /// An episode in memory, as the batch assembler uses it.
@@ -32,6 +34,8 @@ pub struct LoadedEpisode {
     pub actions: Vec<f32>,
     /// `frames × state_dim` (empty unless wanted).
     pub state: Vec<f32>,
+    /// The wrist camera's frames like `images` (empty unless wanted).
+    pub wrist_images: Vec<u8>,
     /// `frames × cells²`, 0/1.
     pub motion_mask: Option<Vec<u8>>,
     /// `frames × DEPTH_GRID²`: the relative inverse depth averaged over a `DEPTH_GRID`² grid, scaled to
@@ -51,7 +55,11 @@ pub fn read_episode(
 ) -> Result<LoadedEpisode> {
     let path = &index.files[entry.file];
     let image_column = column::image(camera::MAIN);
+    let wrist_column = column::image(camera::WRIST);
     let mut names = vec![image_column.as_str()];
+    if wanted.wrist {
+        names.push(wrist_column.as_str());
+    }
     if wanted.actions {
         names.push(column::ACTION);
     }
@@ -75,23 +83,40 @@ pub fn read_episode(
         images: Vec::with_capacity(entry.frames * 3 * image_size * image_size),
         actions: Vec::new(),
         state: Vec::new(),
+        wrist_images: Vec::new(),
         motion_mask: (wanted.labels && index.labels.motion).then(Vec::new),
         depth: (wanted.labels && index.labels.depth).then(Vec::new),
         semantics: (wanted.labels && index.labels.semantics).then(Vec::new),
     };
     for batch in &batches {
-        let images = typed::<BinaryArray>(batch, &image_column, path)?;
-        for row in 0..batch.num_rows() {
-            let decoded = image::load_from_memory(images.value(row))
-                .map_err(|e| in_episode(format!("frame {}: bad PNG: {e}", episode.frames + row)))?
-                .to_rgb8();
-            resize_planar_u8(
-                decoded.as_raw(),
-                decoded.height() as usize,
-                decoded.width() as usize,
-                image_size,
-                &mut episode.images,
-            );
+        let cameras = [(&image_column, true), (&wrist_column, wanted.wrist)];
+        for (name, read) in cameras {
+            if !read {
+                continue;
+            }
+            let frames = typed::<BinaryArray>(batch, name, path)?;
+            let out = if *name == image_column {
+                &mut episode.images
+            } else {
+                &mut episode.wrist_images
+            };
+            for row in 0..batch.num_rows() {
+                let decoded = image::load_from_memory(frames.value(row))
+                    .map_err(|e| {
+                        in_episode(format!(
+                            "{name} frame {}: bad PNG: {e}",
+                            episode.frames + row
+                        ))
+                    })?
+                    .to_rgb8();
+                resize_planar_u8(
+                    decoded.as_raw(),
+                    decoded.height() as usize,
+                    decoded.width() as usize,
+                    image_size,
+                    out,
+                );
+            }
         }
         if wanted.actions {
             let values = list_f32(batch, column::ACTION, path)?;

@@ -39,6 +39,8 @@ pub struct Batch {
     pub actions: Vec<f32>,
     /// `size × state_dim` at t (empty when the phase does not read the state).
     pub state: Vec<f32>,
+    /// `size × 3 × S × S`, the wrist camera at t (empty unless read).
+    pub wrist_t: Vec<f32>,
     /// `size × cells²`, when the shards have motion masks and the phase reads labels.
     pub mask_t: Option<Vec<f32>>,
     pub mask_tn: Option<Vec<f32>>,
@@ -228,6 +230,7 @@ impl SampleStream {
             tokens: Vec::new(),
             actions: Vec::new(),
             state: Vec::new(),
+            wrist_t: Vec::new(),
             mask_t: None,
             mask_tn: None,
             depth_t: None,
@@ -255,6 +258,12 @@ impl SampleStream {
                         .actions
                         .extend_from_slice(&ep.actions[f * dim..(f + 1) * dim]);
                 }
+            }
+            if !ep.wrist_images.is_empty() {
+                scale(
+                    &ep.wrist_images[t * plane..(t + 1) * plane],
+                    &mut batch.wrist_t,
+                );
             }
             if !ep.state.is_empty() {
                 let n = ep.state.len() / ep.frames.max(1);
@@ -472,6 +481,7 @@ mod tests {
                 .collect(),
             actions: (0..frames * 2).map(|i| (e * 1000 + i) as f32).collect(),
             state: Vec::new(),
+            wrist_images: Vec::new(),
             motion_mask: None,
             depth: None,
             semantics: None,

@@ -21,6 +21,10 @@ pub struct Policy {
     instruction: Embedding,
     /// The proprioceptive state → one token (`model.proprioception`).
     state: Option<Linear>,
+    /// The wrist camera's patches → tokens (`model.wrist_camera`).
+    wrist: Option<Linear>,
+    #[module(skip)]
+    patch: usize,
     variation: Option<Param<Tensor<2>>>,
     actions: Param<Tensor<2>>,
     /// Learned positions of the whole sequence `[S, D]`.
@@ -44,6 +48,7 @@ pub enum Group {
     Depth,
     Instruction,
     State,
+    Wrist,
     /// The variation tokens of the semantic, depth and region priors.
     VarSemantic,
     VarDepth,
@@ -55,7 +60,12 @@ impl Group {
     fn is_prior(self) -> bool {
         matches!(
             self,
-            Group::Region | Group::Semantic | Group::Depth | Group::Instruction | Group::State
+            Group::Region
+                | Group::Semantic
+                | Group::Depth
+                | Group::Instruction
+                | Group::State
+                | Group::Wrist
         )
     }
 
@@ -77,10 +87,20 @@ impl Group {
     }
 }
 
+/// The policy's inputs besides world knowledge and instruction, each used when its switch is on.
+#[derive(Debug, Clone, Default)]
+pub struct Extras {
+    /// `[B, state_dim]`.
+    pub state: Option<Tensor<2>>,
+    /// The wrist camera's frames `[B, 3, S, S]` in [0, 1].
+    pub wrist: Option<Tensor<4>>,
+}
+
 /// Which optional token groups the policy has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Inputs {
     pub state: bool,
+    pub wrist: bool,
     /// Variation tokens (off: Table V "w/o LWVQ").
     pub variation: bool,
     /// The semantic and depth cues (off: Table VI removes their world tokens and variation groups).
@@ -92,6 +112,7 @@ impl Inputs {
     pub fn new(model: &ModelConfig, ablation: &AblationConfig) -> Inputs {
         Inputs {
             state: model.proprioception,
+            wrist: model.wrist_camera,
             variation: ablation.lwvq,
             semantic: ablation.semantic_cues,
             depth: ablation.depth_cues,
@@ -103,6 +124,7 @@ impl Inputs {
     pub fn paper() -> Inputs {
         Inputs {
             state: false,
+            wrist: false,
             variation: true,
             semantic: true,
             depth: true,
@@ -118,6 +140,7 @@ pub fn groups(inputs: Inputs) -> Vec<Group> {
     groups.extend(inputs.depth.then_some(Group::Depth));
     groups.push(Group::Instruction);
     groups.extend(inputs.state.then_some(Group::State));
+    groups.extend(inputs.wrist.then_some(Group::Wrist));
     if inputs.variation {
         groups.extend(inputs.semantic.then_some(Group::VarSemantic));
         groups.extend(inputs.depth.then_some(Group::VarDepth));
@@ -127,8 +150,9 @@ pub fn groups(inputs: Inputs) -> Vec<Group> {
     groups
 }
 
-fn group_size(group: Group, model: &ModelConfig, chunk: usize) -> usize {
+fn group_size(group: Group, model: &ModelConfig, chunk: usize, image_size: usize) -> usize {
     match group {
+        Group::Wrist => (image_size / model.patch.max(1)).pow(2),
         Group::Region => model.region_tokens,
         Group::Semantic | Group::Depth => model.world_tokens,
         Group::Instruction => MAX_TOKENS,
@@ -169,13 +193,14 @@ impl Policy {
         chunk: usize,
         action_dim: usize,
         state_dim: usize,
+        image_size: usize,
         device: &Device,
     ) -> Self {
         let inputs = Inputs::new(model, ablation);
         let groups = groups(inputs);
         let sizes: Vec<usize> = groups
             .iter()
-            .map(|&g| group_size(g, model, chunk))
+            .map(|&g| group_size(g, model, chunk, image_size))
             .collect();
         let variation_dim = match ablation.variation {
             VariationKind::Future => model.dim,
@@ -188,6 +213,10 @@ impl Policy {
             state: model
                 .proprioception
                 .then(|| LinearConfig::new(state_dim.max(1), model.dim).init(device)),
+            wrist: model
+                .wrist_camera
+                .then(|| LinearConfig::new(3 * model.patch * model.patch, model.dim).init(device)),
+            patch: model.patch,
             variation: ablation.lwvq.then(|| {
                 let kinds = 1 + usize::from(inputs.semantic) + usize::from(inputs.depth);
                 param([kinds * model.variation_tokens, model.dim])
@@ -224,7 +253,7 @@ impl Policy {
         &self,
         knowledge: &WorldKnowledge,
         tokens: Tensor<2, Int>,
-        state: Option<Tensor<2>>,
+        extras: Extras,
     ) -> (Tensor<3>, Option<Tensor<3>>) {
         let [b, _, d] = knowledge.region.dims();
         let device = knowledge.region.device();
@@ -240,8 +269,17 @@ impl Policy {
             parts.push(knowledge.depth.clone());
         }
         parts.push(self.instruction.forward(tokens));
-        if let (Some(project), Some(state)) = (&self.state, state) {
+        if let (Some(project), Some(state)) = (&self.state, extras.state) {
             parts.push(project.forward(state).unsqueeze_dim::<3>(1));
+        }
+        if let (Some(embed), Some(images)) = (&self.wrist, extras.wrist) {
+            let [_, _, size, _] = images.dims();
+            let (p, n) = (self.patch, size / self.patch);
+            let patches = images
+                .reshape([b, 3, n, p, n, p])
+                .permute([0, 2, 4, 1, 3, 5])
+                .reshape([b, n * n, 3 * p * p]);
+            parts.push(embed.forward(patches));
         }
         if let Some(variation) = &self.variation {
             parts.push(batched(variation));

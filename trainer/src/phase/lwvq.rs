@@ -38,6 +38,7 @@ impl Phase for LwvqPhase {
             labels: false,
             actions: false,
             state: false,
+            wrist: false,
         }
     }
 

@@ -6,7 +6,7 @@ use burn::prelude::*;
 use serde_json::{json, Map, Value};
 
 use super::{scalar, Phase, PhaseKind};
-use crate::context::{detached, frozen_knowledge, state, tokens, Context};
+use crate::context::{detached, extras, frozen_knowledge, tokens, Context};
 use crate::data::{Batch, Wanted};
 use crate::error::Result;
 use crate::manifest::{AblationConfig, VariationKind};
@@ -67,6 +67,7 @@ impl Phase for PolicyPhase {
             labels: false,
             actions: true,
             state: context.manifest.model.proprioception,
+            wrist: context.manifest.model.wrist_camera,
         }
     }
 
@@ -98,7 +99,7 @@ impl Phase for PolicyPhase {
         let (actions, variation) = model.forward(
             &detached(&now, device),
             tokens(batch, device),
-            state(batch, context, device),
+            extras(batch, context, device),
         );
         let target_actions = Tensor::<3>::from_data(
             TensorData::new(

@@ -80,6 +80,7 @@ impl Phase for PwkePhase {
             labels: true,
             actions: false,
             state: false,
+            wrist: false,
         }
     }
 
