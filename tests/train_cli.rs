@@ -392,7 +392,7 @@ fn phase(lines: &[serde_json::Value], name: &str) -> Vec<serde_json::Value> {
 }
 
 #[test]
-fn table_v_switches_and_the_state_and_wrist_inputs_change_the_policy() {
+fn ablation_switches_and_the_state_and_wrist_inputs_change_training() {
     let dir = fresh_dir("train-table-v");
     let base = short_run(&dir.join("base"), |t| t);
     assert!(phase(&base, "policy")[0]["terms"].get("l_var").is_some());
@@ -413,6 +413,18 @@ fn table_v_switches_and_the_state_and_wrist_inputs_change_the_policy() {
         policy.iter().all(|l| l["terms"].get("l_var").is_none()),
         "{policy:?}"
     );
+    // Table IX, shared variation: one LWVQ unit over every modality, one variation group in the policy.
+    let shared = short_run(&dir.join("shared"), |t| {
+        format!("{t}\n[ablation]\nseparated_variation = false\n")
+    });
+    let lwvq = phase(&shared, "lwvq");
+    assert!(
+        lwvq[0]["terms"].get("shared_reconstruction").is_some(),
+        "{:?}",
+        lwvq[0]
+    );
+    assert!(lwvq[0]["terms"].get("depth_reconstruction").is_none());
+    assert!(phase(&shared, "policy")[0]["terms"].get("l_var").is_some());
     // The proprioceptive state as one more policy token.
     let with_state = short_run(&dir.join("state"), |t| {
         t.replace(

@@ -189,6 +189,9 @@ pub struct Lwvq {
     ema_cluster_size: Vec<Param<Tensor<1>>>,
     ema_embed_sum: Vec<Param<Tensor<2>>>,
     shared: bool,
+    /// The modalities that take part (Table VI removes a cue), in MODALITIES order.
+    #[module(skip)]
+    present: Vec<usize>,
     /// The fused nearest-code op (`deltavla_kernels::vq`) instead of the plain Burn distance matrix.
     fused: bool,
 }
@@ -239,12 +242,28 @@ impl Lwvq {
             })
             .collect();
         let codebooks = initial.iter().cloned().map(Param::from_tensor).collect();
-        Lwvq {
-            // In MODALITIES order: region tokens, then the semantic and depth world tokens.
-            modalities: [model.region_tokens, model.world_tokens, model.world_tokens]
+        let present: Vec<usize> = (0..MODALITIES.len())
+            .filter(|&m| match MODALITIES[m] {
+                "semantic" => ablation.semantic_cues,
+                "depth" => ablation.depth_cues,
+                _ => true,
+            })
+            .collect();
+        // In MODALITIES order: region tokens, then the semantic and depth world tokens.
+        let tokens = [model.region_tokens, model.world_tokens, model.world_tokens];
+        let modalities = if ablation.separated_variation {
+            tokens
                 .into_iter()
-                .map(|tokens| ModalityVq::new(model, tokens, device))
-                .collect(),
+                .map(|t| ModalityVq::new(model, t, device))
+                .collect()
+        } else {
+            // Shared (Table IX): one encoder over every present modality's tokens, one set of V latents.
+            let joint = present.iter().map(|&m| tokens[m]).sum();
+            vec![ModalityVq::new(model, joint, device)]
+        };
+        Lwvq {
+            modalities,
+            present,
             codebooks,
             // Cluster sizes start at one and sums at the codes themselves, so an unused code stays where
             // it is under EMA (sum / size) instead of blowing up as its size decays towards zero.
@@ -261,13 +280,37 @@ impl Lwvq {
         self.codebooks[0].val().dims()[0]
     }
 
+    /// What LWVQ quantises, as (index for `terms` / `encode`, name in the metrics): each present
+    /// modality, or one "shared" unit over all of them.
+    pub fn units(&self) -> Vec<(usize, &'static str)> {
+        if self.shared {
+            vec![(0, "shared")]
+        } else {
+            self.present.iter().map(|&m| (m, MODALITIES[m])).collect()
+        }
+    }
+
+    pub fn is_shared(&self) -> bool {
+        self.shared
+    }
+
+    /// The token sequence unit `m` reads: its modality's tokens, or (shared) all present modalities'.
+    pub fn sequence(&self, m: usize, knowledge: &WorldKnowledge) -> Tensor<3> {
+        if self.shared {
+            let parts = Self::parts(knowledge);
+            Tensor::cat(self.present.iter().map(|&p| parts[p].clone()).collect(), 1)
+        } else {
+            Self::parts(knowledge)[m].clone()
+        }
+    }
+
     fn parts(knowledge: &WorldKnowledge) -> [&Tensor<3>; 3] {
         [&knowledge.region, &knowledge.semantic, &knowledge.depth]
     }
 
     /// The continuous (pre-quantisation) variation of modality m: `[B, V, C]`.
     pub fn encode(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> Tensor<3> {
-        self.modalities[m].encode(Self::parts(now)[m], Self::parts(later)[m])
+        self.modalities[m].encode(&self.sequence(m, now), &self.sequence(m, later))
     }
 
     /// Nearest code per row (squared L2, lowest index on ties) and the quantised rows.
@@ -407,8 +450,8 @@ impl Lwvq {
             z,
             squared_error,
         } = self.quantize(m, z)?;
-        let predicted = self.modalities[m].decode(Self::parts(now)[m], quantized);
-        let target = Self::parts(later)[m].clone();
+        let predicted = self.modalities[m].decode(&self.sequence(m, now), quantized);
+        let target = self.sequence(m, later);
         Ok(VqTerms {
             reconstruction: mean_all((predicted - target).powi_scalar(2)),
             codebook,
@@ -419,10 +462,12 @@ impl Lwvq {
         })
     }
 
-    /// The quantised variation targets for the policy (no gradient): `[B, V, C]` per modality.
+    /// The quantised variation targets for the policy (no gradient): `[B, V, C]` per unit (see
+    /// [`Lwvq::units`]).
     pub fn targets(&self, now: &WorldKnowledge, later: &WorldKnowledge) -> Result<Vec<Tensor<3>>> {
-        (0..MODALITIES.len())
-            .map(|m| {
+        self.units()
+            .into_iter()
+            .map(|(m, _)| {
                 let z = self.encode(m, now, later);
                 Ok(self.quantize(m, z)?.straight_through.detach())
             })

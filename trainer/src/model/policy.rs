@@ -53,6 +53,8 @@ pub enum Group {
     VarSemantic,
     VarDepth,
     VarRegion,
+    /// One variation group for every modality (`ablation.separated_variation = false`, Table IX).
+    VarShared,
     Action,
 }
 
@@ -72,7 +74,7 @@ impl Group {
     fn is_variation(self) -> bool {
         matches!(
             self,
-            Group::VarSemantic | Group::VarDepth | Group::VarRegion
+            Group::VarSemantic | Group::VarDepth | Group::VarRegion | Group::VarShared
         )
     }
 
@@ -103,6 +105,8 @@ pub struct Inputs {
     pub wrist: bool,
     /// Variation tokens (off: Table V "w/o LWVQ").
     pub variation: bool,
+    /// One shared variation group instead of one per modality (Table IX).
+    pub shared_variation: bool,
     /// The semantic and depth cues (off: Table VI removes their world tokens and variation groups).
     pub semantic: bool,
     pub depth: bool,
@@ -114,6 +118,7 @@ impl Inputs {
             state: model.proprioception,
             wrist: model.wrist_camera,
             variation: ablation.lwvq,
+            shared_variation: !ablation.separated_variation,
             semantic: ablation.semantic_cues,
             depth: ablation.depth_cues,
         }
@@ -126,6 +131,7 @@ impl Inputs {
             state: false,
             wrist: false,
             variation: true,
+            shared_variation: false,
             semantic: true,
             depth: true,
         }
@@ -141,7 +147,9 @@ pub fn groups(inputs: Inputs) -> Vec<Group> {
     groups.push(Group::Instruction);
     groups.extend(inputs.state.then_some(Group::State));
     groups.extend(inputs.wrist.then_some(Group::Wrist));
-    if inputs.variation {
+    if inputs.variation && inputs.shared_variation {
+        groups.push(Group::VarShared);
+    } else if inputs.variation {
         groups.extend(inputs.semantic.then_some(Group::VarSemantic));
         groups.extend(inputs.depth.then_some(Group::VarDepth));
         groups.push(Group::VarRegion);
@@ -157,7 +165,9 @@ fn group_size(group: Group, model: &ModelConfig, chunk: usize, image_size: usize
         Group::Semantic | Group::Depth => model.world_tokens,
         Group::Instruction => MAX_TOKENS,
         Group::State => 1,
-        Group::VarSemantic | Group::VarDepth | Group::VarRegion => model.variation_tokens,
+        Group::VarSemantic | Group::VarDepth | Group::VarRegion | Group::VarShared => {
+            model.variation_tokens
+        }
         Group::Action => chunk,
     }
 }
@@ -218,7 +228,11 @@ impl Policy {
                 .then(|| LinearConfig::new(3 * model.patch * model.patch, model.dim).init(device)),
             patch: model.patch,
             variation: ablation.lwvq.then(|| {
-                let kinds = 1 + usize::from(inputs.semantic) + usize::from(inputs.depth);
+                let kinds = if inputs.shared_variation {
+                    1
+                } else {
+                    1 + usize::from(inputs.semantic) + usize::from(inputs.depth)
+                };
                 param([kinds * model.variation_tokens, model.dim])
             }),
             actions: param([chunk, model.dim]),
@@ -293,10 +307,18 @@ impl Policy {
             x = block.forward(x, &mask, std::slice::from_ref(&all), None);
         }
         let x = self.norm.forward(x);
-        let first_variation = [Group::VarSemantic, Group::VarDepth, Group::VarRegion]
+        let variation_groups = [
+            Group::VarSemantic,
+            Group::VarDepth,
+            Group::VarRegion,
+            Group::VarShared,
+        ];
+        let first_variation = variation_groups.into_iter().find_map(|g| self.span(g));
+        let last_variation = variation_groups
             .into_iter()
+            .rev()
             .find_map(|g| self.span(g));
-        let variation = match (first_variation, self.span(Group::VarRegion)) {
+        let variation = match (first_variation, last_variation) {
             (Some(first), Some(last)) => Some(
                 self.variation_head
                     .forward(x.clone().slice_dim(1, first.start..last.end)),
@@ -359,6 +381,18 @@ mod tests {
         });
         assert!(!no_depth.contains(&Group::Depth) && !no_depth.contains(&Group::VarDepth));
         assert_eq!(no_depth.len(), 6);
+        // Shared variation (Table IX): one variation group, which sees every prior.
+        let shared = groups(Inputs {
+            shared_variation: true,
+            ..Inputs::paper()
+        });
+        assert_eq!(shared.iter().filter(|g| g.is_variation()).count(), 1);
+        let allowed = permissions(&shared, false, true);
+        let (g, v) = (
+            shared.len(),
+            shared.iter().position(|&g| g == Group::VarShared).unwrap(),
+        );
+        assert!((0..4).all(|k| allowed[v * g + k]));
         let with_state = groups(Inputs {
             state: true,
             ..Inputs::paper()

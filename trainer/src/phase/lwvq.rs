@@ -16,8 +16,8 @@ use crate::model::pwke::Pwke;
 
 pub(crate) struct LwvqPhase {
     pwke: Pwke,
-    /// The last batch's VQ terms per modality present, for the after-step updates.
-    last: Vec<(usize, VqTerms)>,
+    /// The last batch's VQ terms per unit (index, name), for the after-step updates.
+    last: Vec<(usize, &'static str, VqTerms)>,
 }
 
 /// Whether modality `m` (MODALITIES order) takes part: Table VI's cue switches remove the semantic or
@@ -66,10 +66,7 @@ impl Phase for LwvqPhase {
         let (now, later) = (detached(&now, device), detached(&later, device));
         let mut total: Option<Tensor<1>> = None;
         self.last.clear();
-        for (i, name) in MODALITIES.iter().enumerate() {
-            if !modality_present(i, &context.manifest.ablation) {
-                continue;
-            }
+        for (i, name) in model.units() {
             let vq = model.terms(i, &now, &later)?;
             let commitment = vq.commitment.clone().mul_scalar(t.commitment_beta);
             // Under EMA the codebook follows its assignments instead of the codebook loss.
@@ -93,7 +90,7 @@ impl Phase for LwvqPhase {
                 Some(sum) => sum + loss,
                 None => loss,
             });
-            self.last.push((i, vq));
+            self.last.push((i, name, vq));
         }
         total.ok_or_else(|| TrainError::Loader("LWVQ has no modality".into()))
     }
@@ -107,19 +104,16 @@ impl Phase for LwvqPhase {
     ) -> Result<Lwvq> {
         let t = &context.manifest.train;
         if let Some(decay) = t.codebook_ema_decay {
-            for (i, vq) in &self.last {
+            for (i, _, vq) in &self.last {
                 model = model.ema_update(*i, vq, decay, t.codebook_ema_eps)?;
             }
         }
         let every = t.codebook_reset_every;
         if every > 0 && (step + 1).is_multiple_of(every) {
-            for (i, vq) in &self.last {
+            for (i, name, vq) in &self.last {
                 let (next, reset) = model.reset_dead_codes(*i, vq)?;
                 model = next;
-                terms.insert(
-                    format!("{}_codes_reset", MODALITIES[*i]),
-                    json!(reset.len()),
-                );
+                terms.insert(format!("{name}_codes_reset"), json!(reset.len()));
             }
         }
         Ok(model)

@@ -32,29 +32,42 @@ fn variation_targets(
     tokens: usize,
 ) -> Result<Tensor<3>> {
     let kind = ablation.variation;
-    let order: Vec<usize> = [1usize, 2, 0]
-        .into_iter()
-        .filter(|&m| modality_present(m, ablation))
-        .collect();
+    // Shared (Table IX): one unit over all present modalities; separated: the present modalities in
+    // the policy's order (semantic, depth, region).
+    let order: Vec<usize> = if lwvq.is_shared() {
+        vec![0]
+    } else {
+        [1usize, 2, 0]
+            .into_iter()
+            .filter(|&m| modality_present(m, ablation))
+            .collect()
+    };
     let parts: Vec<Tensor<3>> = match kind {
         VariationKind::Latent => {
+            let units = lwvq.units();
             let all = lwvq.targets(now, later)?;
-            order.iter().map(|&m| all[m].clone()).collect()
+            order
+                .iter()
+                .filter_map(|&m| {
+                    units
+                        .iter()
+                        .position(|(u, _)| *u == m)
+                        .map(|i| all[i].clone())
+                })
+                .collect()
         }
         VariationKind::Continuous => order
             .iter()
             .map(|&m| lwvq.encode(m, now, later).detach())
             .collect(),
-        VariationKind::Future => {
-            let modality = [&later.region, &later.semantic, &later.depth];
-            order
-                .iter()
-                .map(|&m| {
-                    let [b, _, d] = modality[m].dims();
-                    modality[m].clone().mean_dim(1).expand([b, tokens, d])
-                })
-                .collect()
-        }
+        VariationKind::Future => order
+            .iter()
+            .map(|&m| {
+                let future = lwvq.sequence(m, later);
+                let [b, _, d] = future.dims();
+                future.mean_dim(1).expand([b, tokens, d])
+            })
+            .collect(),
     };
     Ok(Tensor::cat(parts, 1))
 }
