@@ -275,3 +275,153 @@ fn embedded_sample_shards_open_in_pyarrow_with_the_documented_schema() {
     let summary = check_with_pyarrow(python, &out);
     assert!(summary.starts_with("ok: 1 shards, 96 rows"), "{summary}");
 }
+
+/// LeRobot video datasets written by PyAV (AV1 and H.264, v2.1 and v3.0) and what PyAV decodes from them,
+/// once per test process.
+fn video_datasets() -> Option<&'static Path> {
+    static DIR: OnceLock<Option<PathBuf>> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let python = python_with(&["av", "pyarrow", "numpy"])?;
+        let dir = fresh_dir("foreign-video");
+        let made = Command::new(python)
+            .arg(scripts().join("make_lerobot_video.py"))
+            .arg(&dir)
+            .output()
+            .expect("python runs");
+        assert!(
+            made.status.success(),
+            "make_lerobot_video.py failed: {}",
+            text(&made.stderr)
+        );
+        Some(dir)
+    })
+    .as_deref()
+}
+
+#[test]
+fn lerobot_video_frames_are_the_frames_pyav_decodes() {
+    use deltavla_pipeline::{open_source, MAIN_CAMERA, WRIST_CAMERA};
+    let Some(data) = video_datasets() else { return };
+    for (dataset, features) in [
+        (
+            "v21",
+            vec![
+                (MAIN_CAMERA, "observation.images.image"),
+                (WRIST_CAMERA, "observation.images.wrist_image"),
+            ],
+        ),
+        ("v30", vec![(MAIN_CAMERA, "observation.images.image")]),
+    ] {
+        let source = open_source(&data.join("good").join(dataset)).unwrap();
+        let description = source.describe();
+        assert!(
+            description.contains("av1") && description.contains("OpenCV"),
+            "{description}"
+        );
+        let refs = source.episodes().unwrap();
+        assert!(refs.len() >= 2, "{dataset}");
+        for (e, episode_ref) in refs.iter().enumerate() {
+            let episode = source.load(episode_ref, e as u32).unwrap();
+            for (camera, feature) in &features {
+                let expected = std::fs::read(
+                    data.join("reference")
+                        .join(dataset)
+                        .join(feature)
+                        .join(format!("episode_{e}.rgb")),
+                )
+                .unwrap();
+                let frames = episode
+                    .cameras
+                    .iter()
+                    .find(|c| c.name == *camera)
+                    .unwrap_or_else(|| panic!("{dataset}: no {camera} camera"));
+                assert_eq!(
+                    frames.pixels.len(),
+                    episode.frames * frames.height * frames.width * 3,
+                    "{dataset} episode {e} {feature}: one frame per row"
+                );
+                let differing = frames
+                    .pixels
+                    .iter()
+                    .zip(&expected)
+                    .filter(|(a, b)| a != b)
+                    .count();
+                assert!(
+                    frames.pixels.len() == expected.len() && differing == 0,
+                    "{dataset} episode {e} {feature}: {} bytes vs PyAV's {}, {differing} differ",
+                    frames.pixels.len(),
+                    expected.len()
+                );
+            }
+        }
+    }
+    // Both layouts label end to end; the card names the format and the decoder.
+    let dir = fresh_dir("foreign-video-prep");
+    for dataset in ["v21", "v30"] {
+        let out = dir.join(dataset);
+        let result = prep_on(&data.join("good").join(dataset), &out, &[]);
+        assert!(
+            result.status.success(),
+            "{dataset}: {}",
+            text(&result.stderr)
+        );
+        let card = common::read_card(&out);
+        let described = card["source"]["description"].as_str().unwrap();
+        assert!(
+            described.contains("LeRobot") && described.contains("video decoded by OpenCV"),
+            "{described}"
+        );
+    }
+}
+
+#[test]
+fn bad_videos_fail_clearly_naming_file_and_episode() {
+    let Some(data) = video_datasets() else { return };
+    let dir = fresh_dir("foreign-video-bad");
+    for (case, names, says) in [
+        (
+            "truncated_mp4",
+            "observation.images.image/episode_000001.mp4",
+            "cannot open the video (missing, truncated",
+        ),
+        (
+            "truncated_frames",
+            "observation.images.image/episode_000001.mp4",
+            "before the frame of row",
+        ),
+        (
+            "short_video",
+            "episode_000001.mp4",
+            "the video ends after its frame at 0.800000 s, before the frame of row 9",
+        ),
+        (
+            "missing_video",
+            "observation.images.wrist_image/episode_000000.mp4",
+            "cannot open the video",
+        ),
+    ] {
+        let result = prep_on(&data.join("bad").join(case), &dir.join(case), &[]);
+        let stderr = text(&result.stderr);
+        assert!(!result.status.success(), "{case} must fail");
+        assert!(
+            stderr.contains(names) && stderr.contains(says) && stderr.contains("(episode "),
+            "{case}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{case}: {stderr}");
+        // --on-error skip: the bad episode is quarantined, the other one labelled.
+        let out = dir.join(format!("{case}-skip"));
+        let skipped = prep_on(
+            &data.join("bad").join(case),
+            &out,
+            &["--on-error", "skip", "--episodes-per-shard", "1"],
+        );
+        assert!(
+            skipped.status.success(),
+            "{case}: {}",
+            text(&skipped.stderr)
+        );
+        let card = common::read_card(&out);
+        assert_eq!(card["episodes"], 1, "{case}");
+        assert_eq!(card["quarantined"].as_array().unwrap().len(), 1, "{case}");
+    }
+}

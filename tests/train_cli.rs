@@ -78,6 +78,12 @@ fn manifest_in(dir: &Path, shards: &Path, extra: &str) -> PathBuf {
     path
 }
 
+/// Rewrites the manifest at `path` with `edit` applied to its text.
+fn edit_manifest(path: &Path, edit: impl FnOnce(String) -> String) {
+    let text_of = std::fs::read_to_string(path).unwrap();
+    std::fs::write(path, edit(text_of)).unwrap();
+}
+
 /// The metric lines of every stage without the timing field (the only one allowed to differ).
 fn metrics(dir: &Path) -> Vec<serde_json::Value> {
     let mut all = Vec::new();
@@ -217,15 +223,13 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
         if stage == "pwke" {
             // The position only means something under the shuffle window it was written with.
             let changed = resumed_dir.join("other-window.toml");
-            let text_of = std::fs::read_to_string(&killed).unwrap();
-            std::fs::write(
-                &changed,
-                text_of.replace(
+            std::fs::copy(&killed, &changed).unwrap();
+            edit_manifest(&changed, |t| {
+                t.replace(
                     "eval_episodes = 1\n",
                     "eval_episodes = 1\nshuffle_episodes = 3\n",
-                ),
-            )
-            .unwrap();
+                )
+            });
             let refused = train(&changed, true);
             assert!(
                 !refused.status.success(),
@@ -330,15 +334,14 @@ fn loader_memory_does_not_grow_with_the_dataset() {
             .iter()
             .map(|d| format!("\"{}\"", d.display()))
             .collect();
-        let text_of = std::fs::read_to_string(&manifest)
-            .unwrap()
-            .replace(
+        edit_manifest(&manifest, |t| {
+            t.replace(
                 &format!("shards = [\"{}\"]", shards().display()),
                 &format!("shards = [{}]", listed.join(", ")),
             )
             .replace("image_size = 32", "image_size = 128\nshuffle_episodes = 4")
-            .replace("_steps = 24", "_steps = 2");
-        std::fs::write(&manifest, text_of).unwrap();
+            .replace("_steps = 24", "_steps = 2")
+        });
         let out = train(&manifest, false);
         assert!(out.status.success(), "{}", text(&out.stderr));
         let stdout = text(&out.stdout);
@@ -369,10 +372,7 @@ fn the_shipped_manifests_parse() {
 /// A short run (4 steps per phase) of the test manifest with `edit` applied to its text; its metrics.
 fn short_run(dir: &Path, edit: impl Fn(String) -> String) -> Vec<serde_json::Value> {
     let manifest = manifest_in(dir, shards(), "");
-    let text_of = std::fs::read_to_string(&manifest)
-        .unwrap()
-        .replace("_steps = 24", "_steps = 4");
-    std::fs::write(&manifest, edit(text_of)).unwrap();
+    edit_manifest(&manifest, |t| edit(t.replace("_steps = 24", "_steps = 4")));
     let out = train(&manifest, false);
     assert!(
         out.status.success(),
@@ -438,6 +438,61 @@ fn ablation_switches_and_the_state_and_wrist_inputs_change_training() {
         t.replace("policy_depth = 1", "policy_depth = 1\nwrist_camera = true")
     });
     assert_ne!(phase(&with_wrist, "policy"), phase(&base, "policy"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_other_paper_switches_change_training() {
+    let dir = fresh_dir("train-tables-vi-x");
+    let pwke_only = |t: String| t.replace("seed = 3\n", "seed = 3\nstage = \"pwke\"\n");
+    let base_pwke = phase(&short_run(&dir.join("base-pwke"), pwke_only), "pwke");
+    // PWKE's switches: Table VII's masked vs bidirectional attention and its region-token count, Table VI's
+    // FiLM.
+    for (name, edit) in [
+        ("bidirectional", "[ablation]\nmasked_attention = false\n"),
+        ("no-film", "[ablation]\nfilm = false\n"),
+        ("region-16", "[model]\nregion_tokens = 16\n"),
+    ] {
+        let lines = short_run(&dir.join(name), |t| {
+            let t = pwke_only(t);
+            match edit.strip_prefix("[model]\n") {
+                Some(line) => t.replace("region_tokens = 8\n", line),
+                None => format!("{t}\n{edit}"),
+            }
+        });
+        assert_ne!(phase(&lines, "pwke"), base_pwke, "{name} must change PWKE");
+    }
+    // The policy's: Table VI's semantic cue (its tokens removed), Table IX's continuous and future
+    // variation, Table X's variation-token count.
+    let base = short_run(&dir.join("base"), |t| t);
+    for (name, edit) in [
+        ("no-semantics", "[ablation]\nsemantic_cues = false\n"),
+        ("continuous", "[ablation]\nvariation = \"continuous\"\n"),
+        ("future", "[ablation]\nvariation = \"future\"\n"),
+        ("variation-2", "[model]\nvariation_tokens = 2\n"),
+    ] {
+        let lines = short_run(&dir.join(name), |t| match edit.strip_prefix("[model]\n") {
+            Some(line) => t.replace("policy_depth = 1\n", &format!("policy_depth = 1\n{line}")),
+            None => format!("{t}\n{edit}"),
+        });
+        let policy = phase(&lines, "policy");
+        assert_ne!(
+            policy,
+            phase(&base, "policy"),
+            "{name} must change the policy"
+        );
+        let terms = &policy[0]["terms"];
+        assert!(terms.get("l_var").is_some(), "{name}: {terms}");
+        if name == "future" {
+            // "Future" regresses the label maps at t+n (these shards have motion masks only).
+            assert!(terms.get("l_var_motion").is_some(), "{terms}");
+            assert!(terms.get("l_var_depth").is_none(), "{terms}");
+        }
+        if name == "no-semantics" {
+            let lwvq = phase(&lines, "lwvq");
+            assert!(lwvq[0]["terms"].get("semantic_reconstruction").is_none());
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -576,20 +631,22 @@ fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encode
     let dir = fresh_dir("train-backbone");
     let with_backbone = |sub: &str, image_size: usize, backbone: bool| {
         let path = manifest_in(&dir.join(sub), shards(), "");
-        let mut text = std::fs::read_to_string(&path).unwrap();
-        text = text
-            .replace("image_size = 32", &format!("image_size = {image_size}"))
-            .replace("patch = 8", "patch = 7")
-            .replace("pwke_steps = 24", "pwke_steps = 6")
-            .replace("lwvq_steps = 24", "lwvq_steps = 6")
-            .replace("policy_steps = 24", "policy_steps = 6");
-        if backbone {
-            text = text.replace(
-                "[model]\n",
-                &format!("[model]\ngeometry_backbone = \"{}\"\n", weights.display()),
-            );
-        }
-        std::fs::write(&path, text).unwrap();
+        edit_manifest(&path, |text| {
+            let text = text
+                .replace("image_size = 32", &format!("image_size = {image_size}"))
+                .replace("patch = 8", "patch = 7")
+                .replace("pwke_steps = 24", "pwke_steps = 6")
+                .replace("lwvq_steps = 24", "lwvq_steps = 6")
+                .replace("policy_steps = 24", "policy_steps = 6");
+            if backbone {
+                text.replace(
+                    "[model]\n",
+                    &format!("[model]\ngeometry_backbone = \"{}\"\n", weights.display()),
+                )
+            } else {
+                text
+            }
+        });
         path
     };
     let out = train(&with_backbone("dino", 28, true), false);
@@ -630,17 +687,16 @@ fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encode
 fn train_on_wgpu(name: &str, model_extra: &str) -> (PathBuf, Vec<serde_json::Value>) {
     let dir = fresh_dir(name);
     let path = manifest_in(&dir, shards(), "");
-    let text_in = std::fs::read_to_string(&path)
-        .unwrap()
-        .replace(
+    edit_manifest(&path, |t| {
+        t.replace(
             "policy_depth = 1\n",
             &format!("policy_depth = 1\n{model_extra}"),
         )
         .replace("seed = 3\n", "seed = 3\nbackend = \"wgpu\"\n")
         .replace("pwke_steps = 24", "pwke_steps = 3")
         .replace("lwvq_steps = 24", "lwvq_steps = 3")
-        .replace("policy_steps = 24", "policy_steps = 3");
-    std::fs::write(&path, text_in).unwrap();
+        .replace("policy_steps = 24", "policy_steps = 3")
+    });
     let out = train_command(&path, false)
         .env("BURN_DEVICE", "wgpu")
         .output()
@@ -711,14 +767,13 @@ fn fused_kernels_on_wgpu_match_the_plain_burn_path() {
 fn ema_codebook_updates_pull_codes_towards_their_assignments() {
     let dir = fresh_dir("train-ema");
     let path = manifest_in(&dir, shards(), "");
-    let text_in = std::fs::read_to_string(&path)
-        .unwrap()
-        .replace(
+    edit_manifest(&path, |t| {
+        t.replace(
             "seed = 3\n",
             "seed = 3\ncodebook_ema_decay = 0.8\ncodebook_reset_every = 0\n",
         )
-        .replace("policy_steps = 24", "policy_steps = 1");
-    std::fs::write(&path, &text_in).unwrap();
+        .replace("policy_steps = 24", "policy_steps = 1")
+    });
     let out = train(&path, false);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let lines: Vec<_> = metrics(&dir)
@@ -737,11 +792,9 @@ fn ema_codebook_updates_pull_codes_towards_their_assignments() {
         "codebook error {first} → {last}"
     );
 
-    std::fs::write(
-        &path,
-        text_in.replace("codebook_ema_decay = 0.8", "codebook_ema_decay = 1.5"),
-    )
-    .unwrap();
+    edit_manifest(&path, |t| {
+        t.replace("codebook_ema_decay = 0.8", "codebook_ema_decay = 1.5")
+    });
     let out = train(&path, false);
     assert!(!out.status.success());
     assert!(
@@ -761,11 +814,10 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
     let dir = fresh_dir("train-labels");
     let shards_dir = labelled_shards(&dir, &weights, &[]);
     let path = manifest_in(&dir.join("run"), &shards_dir, "");
-    let manifest_text = std::fs::read_to_string(&path)
-        .unwrap()
-        .replace("lwvq_steps = 24", "lwvq_steps = 2")
-        .replace("policy_steps = 24", "policy_steps = 2");
-    std::fs::write(&path, manifest_text).unwrap();
+    edit_manifest(&path, |t| {
+        t.replace("lwvq_steps = 24", "lwvq_steps = 2")
+            .replace("policy_steps = 24", "policy_steps = 2")
+    });
     let out = train(&path, false);
     let stderr = text(&out.stderr);
     assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
@@ -804,10 +856,7 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
         &shards_dir,
         "\n[train.l_cur_weights]\ndepth = 0.0\nsemantics = 0.5\n",
     );
-    let text_of = std::fs::read_to_string(&weighted)
-        .unwrap()
-        .replace("_steps = 24", "_steps = 1");
-    std::fs::write(&weighted, text_of).unwrap();
+    edit_manifest(&weighted, |t| t.replace("_steps = 24", "_steps = 1"));
     let out = train(&weighted, false);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let first = &metrics(&dir.join("weighted"))[0];
@@ -828,10 +877,7 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
         &shards_dir,
         "\n[ablation]\nprior_noise = 0.3\n",
     );
-    let text_of = std::fs::read_to_string(&noisy)
-        .unwrap()
-        .replace("_steps = 24", "_steps = 1");
-    std::fs::write(&noisy, text_of).unwrap();
+    edit_manifest(&noisy, |t| t.replace("_steps = 24", "_steps = 1"));
     assert!(train(&noisy, false).status.success());
     let noisy_first = &metrics(&dir.join("noisy"))[0];
     for name in ["l_cur_motion", "l_cur_depth", "l_cur_semantics"] {
@@ -839,6 +885,23 @@ fn depth_and_semantic_columns_train_their_pwke_decoders() {
             noisy_first["terms"][name], lines[0]["terms"][name],
             "{name} must see the label noise"
         );
+    }
+    // Table IX "future": the policy's variation tokens regress every label map at t+n.
+    let future = manifest_in(
+        &dir.join("future"),
+        &shards_dir,
+        "\n[ablation]\nvariation = \"future\"\n",
+    );
+    edit_manifest(&future, |t| t.replace("_steps = 24", "_steps = 1"));
+    let out = train(&future, false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let policy = metrics(&dir.join("future"))
+        .into_iter()
+        .find(|l| l["stage"] == "policy")
+        .unwrap();
+    for term in ["l_var_motion", "l_var_depth", "l_var_semantics"] {
+        let value = policy["terms"][term].as_f64().unwrap_or(f64::NAN);
+        assert!(value.is_finite() && value > 0.0, "{term}: {policy}");
     }
     let _ = std::fs::remove_dir_all(&weights);
 }
@@ -850,14 +913,13 @@ fn dead_code_reset_keeps_more_codes_in_use() {
     let dir = fresh_dir("train-reset");
     let codes_used = |sub: &str, every: usize| -> f64 {
         let path = manifest_in(&dir.join(sub), shards(), "");
-        let text_in = std::fs::read_to_string(&path)
-            .unwrap()
-            .replace(
+        edit_manifest(&path, |t| {
+            t.replace(
                 "seed = 3\n",
                 &format!("seed = 3\ncodebook_reset_every = {every}\n"),
             )
-            .replace("policy_steps = 24", "policy_steps = 1");
-        std::fs::write(&path, text_in).unwrap();
+            .replace("policy_steps = 24", "policy_steps = 1")
+        });
         let out = train(&path, false);
         assert!(out.status.success(), "{}", text(&out.stderr));
         let lines: Vec<_> = metrics(&dir.join(sub))
@@ -901,12 +963,11 @@ fn motion_columns_from_random_test_tracker_weights_make_train_warn() {
     common::add_tiny_cotracker_weights(&weights);
     let shards_dir = labelled_shards(&dir, &weights, &["--motion-grid-step", "16"]);
     let path = manifest_in(&dir.join("run"), &shards_dir, "");
-    let manifest_text = std::fs::read_to_string(&path)
-        .unwrap()
-        .replace("pwke_steps = 24", "pwke_steps = 2")
-        .replace("lwvq_steps = 24", "lwvq_steps = 2")
-        .replace("policy_steps = 24", "policy_steps = 2");
-    std::fs::write(&path, manifest_text).unwrap();
+    edit_manifest(&path, |t| {
+        t.replace("pwke_steps = 24", "pwke_steps = 2")
+            .replace("lwvq_steps = 24", "lwvq_steps = 2")
+            .replace("policy_steps = 24", "policy_steps = 2")
+    });
     let out = train(&path, false);
     let stderr = text(&out.stderr);
     assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
@@ -918,5 +979,111 @@ fn motion_columns_from_random_test_tracker_weights_make_train_warn() {
             "no warning for {column}:\n{stderr}"
         );
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The ids Hugging Face's Python `tokenizers` gives each line of `texts` with `tokenizer` (trained first as
+/// a small BPE tokenizer with `train_bpe`).
+fn reference_ids(python: &str, texts: &Path, tokenizer: &Path, train_bpe: bool) -> Vec<Vec<u32>> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/tokenizers_reference.py");
+    let mut command = Command::new(python);
+    command.arg(&script).arg(texts).arg(tokenizer);
+    if train_bpe {
+        command.arg("--train-bpe");
+    }
+    let out = command.output().unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn instructions_are_tokenized_whole_by_the_shipped_or_a_given_tokenizer() {
+    use deltavla_trainer::tokenizer::InstructionTokenizer;
+    let Some(python) = common::python_with(&["tokenizers"]) else {
+        return;
+    };
+    let dir = fresh_dir("train-tokenizer");
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("trainer/assets");
+    // The shipped file is what its script builds (the vocabulary is listed, so the bytes are stable).
+    let rebuilt = dir.join("rebuilt");
+    std::fs::create_dir_all(&rebuilt).unwrap();
+    for file in ["build_tokenizer.py", "libero_instructions.txt"] {
+        std::fs::copy(assets.join(file), rebuilt.join(file)).unwrap();
+    }
+    let built = Command::new(python)
+        .arg("build_tokenizer.py")
+        .current_dir(&rebuilt)
+        .output()
+        .unwrap();
+    assert!(built.status.success(), "{}", text(&built.stderr));
+    assert_eq!(
+        std::fs::read(rebuilt.join("libero_tokenizer.json")).unwrap(),
+        std::fs::read(assets.join("libero_tokenizer.json")).unwrap(),
+        "trainer/assets/libero_tokenizer.json is not what build_tokenizer.py makes"
+    );
+    // Our encoding is the reference library's, for LIBERO's instructions and for text outside them, with
+    // the shipped tokenizer and with another model (BPE) written by the reference library.
+    let texts = dir.join("texts.txt");
+    let mut lines = std::fs::read_to_string(assets.join("libero_instructions.txt")).unwrap();
+    lines.push_str("Put the zebra-striped MUG in the dishwasher, twice!\nopen the 3rd drawer\n");
+    std::fs::write(&texts, &lines).unwrap();
+    let bpe = dir.join("bpe");
+    std::fs::create_dir_all(&bpe).unwrap();
+    for (file, train_bpe) in [
+        (assets.join("libero_tokenizer.json"), false),
+        (bpe.join("tokenizer.json"), true),
+    ] {
+        let expected = reference_ids(python, &texts, &file, train_bpe);
+        let ours = InstructionTokenizer::load(Some(&file), 64).unwrap();
+        for (line, ids) in lines.lines().zip(&expected) {
+            let rows = ours.encode(line).unwrap();
+            let got: Vec<u32> = rows.iter().map(|r| r - 1).collect();
+            assert_eq!(&got, ids, "{}: {line:?}", file.display());
+        }
+    }
+    // Training with the BPE tokenizer by directory: the run keeps a copy of it.
+    let pretrained = manifest_in(&dir.join("bpe-run"), shards(), "");
+    edit_manifest(&pretrained, |t| {
+        t.replace(
+            "[model]\n",
+            &format!("[model]\ntokenizer = \"{}\"\n", bpe.display()),
+        )
+        .replace("_steps = 24", "_steps = 1")
+        .replace("seed = 3\n", "seed = 3\nstage = \"pwke\"\n")
+    });
+    let out = train(&pretrained, false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert_eq!(
+        std::fs::read(dir.join("bpe-run/logs/tokenizer.json")).unwrap(),
+        std::fs::read(bpe.join("tokenizer.json")).unwrap()
+    );
+    // The next phase under another tokenizer (the shipped one) would map ids to the wrong rows: refused.
+    edit_manifest(&pretrained, |t| {
+        t.replace(&format!("tokenizer = \"{}\"\n", bpe.display()), "")
+            .replace("stage = \"pwke\"", "stage = \"lwvq\"")
+    });
+    let refused = train(&pretrained, true);
+    assert!(!refused.status.success());
+    assert!(
+        text(&refused.stderr).contains("another tokenizer"),
+        "{}",
+        text(&refused.stderr)
+    );
+    // Too few tokens for an instruction: an error naming the episode, before any training.
+    let short = manifest_in(&dir.join("short"), shards(), "");
+    edit_manifest(&short, |t| {
+        t.replace("[model]\n", "[model]\ninstruction_tokens = 3\n")
+    });
+    let out = train(&short, false);
+    let stderr = text(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("episode ") && stderr.contains("more than model.instruction_tokens = 3"),
+        "{stderr}"
+    );
+    assert!(
+        !dir.join("short/checkpoints").exists(),
+        "nothing was trained"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

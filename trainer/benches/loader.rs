@@ -211,6 +211,7 @@ fn main() {
             wrist: false,
             labels: true,
             actions: true,
+            future_labels: false,
         };
         let loader = Arc::new(move |i: usize| read_episode(&index, &list[i], SIZE, wanted));
         let mut prefetch = Prefetcher::start(

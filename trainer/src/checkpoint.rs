@@ -21,6 +21,10 @@ pub struct CheckpointState {
     /// another window (older checkpoints have none).
     #[serde(default)]
     pub shuffle_episodes: Option<usize>,
+    /// SHA-256 of the tokenizer.json the model's instruction embedding was trained with (older
+    /// checkpoints have none).
+    #[serde(default)]
+    pub tokenizer_sha256: Option<String>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]

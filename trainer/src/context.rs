@@ -13,12 +13,12 @@ use crate::data::{
     Wanted,
 };
 use crate::error::{Result, TrainError};
-use crate::manifest::{Backend, Manifest};
+use crate::manifest::{Backend, Manifest, VariationKind};
 use crate::model::lwvq::Lwvq;
-use crate::model::policy::{Extras, Policy};
+use crate::model::policy::{Extras, FutureMaps, Policy, PolicyShape};
 use crate::model::pwke::{Backbone, LabelMaps, Pwke, WorldKnowledge};
 use crate::phase::PhaseKind;
-use crate::tokenizer::{tokenize, MAX_TOKENS, VOCAB};
+use crate::tokenizer::InstructionTokenizer;
 use deltavla_models::DinoV2;
 
 pub(crate) struct Context {
@@ -35,6 +35,7 @@ pub(crate) struct Context {
     pub(crate) maps: LabelMaps,
     /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
     pub(crate) geometry_backbone: Option<DinoV2>,
+    pub(crate) tokenizer: Arc<InstructionTokenizer>,
 }
 
 pub(crate) fn device_for(backend: Backend) -> Device {
@@ -77,16 +78,40 @@ pub(crate) fn extras(batch: &Batch, context: &Context, device: &Device) -> Extra
     }
 }
 
+/// The batch's instruction embedding rows `[B, instruction_tokens]` (0 = padding).
 pub(crate) fn tokens(batch: &Batch, device: &Device) -> Tensor<2, Int> {
     let values: Vec<i64> = batch.tokens.iter().map(|&t| i64::from(t)).collect();
-    Tensor::from_data(TensorData::new(values, [batch.size, MAX_TOKENS]), device)
+    let width = batch.tokens.len() / batch.size.max(1);
+    Tensor::from_data(TensorData::new(values, [batch.size, width]), device)
 }
 
-/// The instruction tokens of each episode, in order.
-pub(crate) fn episode_tokens(episodes: &[EpisodeEntry]) -> Vec<Vec<u32>> {
+/// Each sample's number of real instruction tokens.
+pub(crate) fn instruction_lengths(batch: &Batch) -> Vec<usize> {
+    let width = batch.tokens.len() / batch.size.max(1);
+    batch
+        .tokens
+        .chunks(width.max(1))
+        .map(crate::tokenizer::real_tokens)
+        .collect()
+}
+
+/// The padded instruction tokens of each episode, in order; an instruction the tokenizer cannot take
+/// whole is an error naming its episode and shard file.
+pub(crate) fn episode_tokens(
+    index: &DatasetIndex,
+    episodes: &[EpisodeEntry],
+    tokenizer: &InstructionTokenizer,
+) -> Result<Vec<Vec<u32>>> {
     episodes
         .iter()
-        .map(|e| tokenize(&e.instruction, VOCAB, MAX_TOKENS))
+        .map(|e| {
+            tokenizer.encode_padded(&e.instruction).map_err(|reason| {
+                TrainError::shards(
+                    &index.files[e.file],
+                    format!("episode {} ({}): {reason}", e.index, e.key),
+                )
+            })
+        })
         .collect()
 }
 
@@ -124,6 +149,7 @@ impl Context {
             &m.model,
             &m.ablation,
             m.data.image_size,
+            self.tokenizer.embedding_rows(),
             self.maps,
             self.geometry_backbone
                 .as_ref()
@@ -138,13 +164,25 @@ impl Context {
 
     pub(crate) fn new_policy(&self) -> Policy {
         let m = &self.manifest;
+        let (maps, labels) = (self.maps, &self.labels);
+        let future = (m.ablation.variation == VariationKind::Future).then(|| FutureMaps {
+            motion: (labels.motion && maps.motion_cells > 0).then_some(maps.motion_cells),
+            depth: labels.depth.then_some(maps.depth_cells),
+            semantics: labels
+                .semantics
+                .then_some((maps.semantic_cells, maps.semantic_channels)),
+        });
         Policy::new(
             &m.model,
             &m.ablation,
-            m.data.chunk,
-            self.action_dim,
-            self.index.layout.state_dim,
-            m.data.image_size,
+            PolicyShape {
+                chunk: m.data.chunk,
+                action_dim: self.action_dim,
+                state_dim: self.index.layout.state_dim,
+                image_size: m.data.image_size,
+                vocab_rows: self.tokenizer.embedding_rows(),
+                future,
+            },
             &self.device,
         )
     }
@@ -156,15 +194,18 @@ impl Context {
     /// Loads the finished checkpoint of an earlier stage (frozen), or fails naming what is missing.
     pub(crate) fn frozen<M: Module>(&self, stage: PhaseKind, fresh: M) -> Result<M> {
         match checkpoint::latest(&self.checkpoints(), stage.name())? {
-            Some((dir, state)) if state.finished => fresh
-                .try_load_file(dir.join("model.bpk"))
-                .map(|m| m.valid())
-                .map_err(|e| {
-                    TrainError::shards(
-                        dir,
-                        format!("cannot load the {} checkpoint: {e}", stage.name()),
-                    )
-                }),
+            Some((dir, state)) if state.finished => {
+                self.same_tokenizer(&dir, &state)?;
+                fresh
+                    .try_load_file(dir.join("model.bpk"))
+                    .map(|m| m.valid())
+                    .map_err(|e| {
+                        TrainError::shards(
+                            dir,
+                            format!("cannot load the {} checkpoint: {e}", stage.name()),
+                        )
+                    })
+            }
             _ => Err(TrainError::shards(
                 self.checkpoints().join(stage.name()),
                 format!(
@@ -173,6 +214,26 @@ impl Context {
                     stage.name()
                 ),
             )),
+        }
+    }
+
+    /// A checkpoint trained with another tokenizer maps token ids to other embedding rows: refused.
+    pub(crate) fn same_tokenizer(
+        &self,
+        dir: &std::path::Path,
+        state: &checkpoint::CheckpointState,
+    ) -> Result<()> {
+        match &state.tokenizer_sha256 {
+            Some(written) if written != self.tokenizer.sha256() => Err(TrainError::shards(
+                dir,
+                format!(
+                    "the checkpoint was trained with another tokenizer (sha256 {}…), the manifest's is {} (sha256 {}…); use the same model.tokenizer",
+                    &written[..written.len().min(12)],
+                    self.tokenizer.name(),
+                    &self.tokenizer.sha256()[..12]
+                ),
+            )),
+            _ => Ok(()),
         }
     }
 

@@ -7,7 +7,9 @@ use std::time::Instant;
 use deltavla_core::round6;
 use serde_json::json;
 
-use crate::context::{episode_loader, episode_tokens, extras, images, tokens, Context};
+use crate::context::{
+    episode_loader, episode_tokens, extras, images, instruction_lengths, tokens, Context,
+};
 use crate::data::{LoaderPosition, Wanted};
 use crate::error::{Result, TrainError};
 use crate::host::host_f32;
@@ -30,7 +32,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
         context.action_dim,
     );
     let episodes = Arc::new(context.eval_episodes.clone());
-    let tokens_of = episode_tokens(&episodes);
+    let tokens_of = episode_tokens(&context.index, &episodes, &context.tokenizer)?;
     let read = episode_loader(
         &context.index,
         &episodes,
@@ -40,6 +42,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
             actions: true,
             state: context.manifest.model.proprioception,
             wrist: context.manifest.model.wrist_camera,
+            future_labels: false,
         },
     );
     let mut error = vec![0f64; dim];
@@ -60,6 +63,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
             let (actions, _) = policy.forward(
                 &knowledge,
                 tokens(&batch, &device),
+                &instruction_lengths(&batch),
                 extras(&batch, context, &device),
             );
             let predicted = host_f32(actions, "the evaluated actions")?;

@@ -18,7 +18,7 @@ mod phase;
 mod plot;
 /// Full reductions that stay exact on lavapipe (shared with the kernels crate's VQ losses).
 use deltavla_kernels::reduce;
-mod tokenizer;
+pub mod tokenizer;
 mod train;
 
 pub use data::{DatasetIndex, LabelsPresent, LoaderPosition};

@@ -88,6 +88,12 @@ pub struct ModelConfig {
     /// plain Burn on the CPU). `false`: the plain Burn formulation (dense attention bias, distance matrix +
     /// argmin), kept as the baseline the fused path is tested and benchmarked against.
     pub fused_kernels: bool,
+    /// The instruction tokenizer: a Hugging Face `tokenizer.json` (or a directory holding one, as a
+    /// pretrained model ships it). Unset: the shipped LIBERO WordPiece tokenizer.
+    pub tokenizer: Option<PathBuf>,
+    /// Tokens per instruction, padding included. A longer instruction is an error naming its episode,
+    /// never cut (LIBERO's longest has 19 tokens with the shipped tokenizer).
+    pub instruction_tokens: usize,
 }
 
 impl Default for ModelConfig {
@@ -111,6 +117,8 @@ impl Default for ModelConfig {
             decoder_layers: 1,
             geometry_backbone: None,
             fused_kernels: true,
+            tokenizer: None,
+            instruction_tokens: 32,
         }
     }
 }
@@ -345,6 +353,7 @@ impl Manifest {
         manifest.output.checkpoint_dir = resolve(&manifest.output.checkpoint_dir);
         manifest.output.log_dir = resolve(&manifest.output.log_dir);
         manifest.model.geometry_backbone = manifest.model.geometry_backbone.as_ref().map(resolve);
+        manifest.model.tokenizer = manifest.model.tokenizer.as_ref().map(resolve);
         manifest.check(path)?;
         Ok(manifest)
     }
@@ -359,9 +368,13 @@ impl Manifest {
         if self.data.shards.is_empty() {
             return fail("data.shards lists no shard directories".into());
         }
-        if self.data.chunk == 0 || self.train.batch_size == 0 || self.data.shuffle_episodes == 0 {
+        if self.data.chunk == 0
+            || self.train.batch_size == 0
+            || self.data.shuffle_episodes == 0
+            || self.model.instruction_tokens == 0
+        {
             return fail(
-                "data.chunk, data.shuffle_episodes and train.batch_size must be positive".into(),
+                "data.chunk, data.shuffle_episodes, train.batch_size and model.instruction_tokens must be positive".into(),
             );
         }
         if !self.model.dim.is_multiple_of(self.model.heads.max(1)) {

@@ -17,6 +17,7 @@ use crate::phase::lwvq::LwvqPhase;
 use crate::phase::policy::PolicyPhase;
 use crate::phase::pwke::PwkePhase;
 use crate::phase::{run_phase, PhaseKind};
+use crate::tokenizer::InstructionTokenizer;
 
 /// What a run did, for the command's summary.
 #[derive(Debug, Clone, Default)]
@@ -40,6 +41,23 @@ pub fn train(
     );
     std::fs::create_dir_all(&manifest.output.log_dir)
         .map_err(|e| TrainError::io(&manifest.output.log_dir, e))?;
+    let tokenizer = InstructionTokenizer::load(
+        manifest.model.tokenizer.as_deref(),
+        manifest.model.instruction_tokens,
+    )?;
+    // Every instruction is tokenized before any training: one that does not fit fails now, by name.
+    episode_tokens(&index, &index.episodes, &tokenizer)?;
+    tracing::info!(
+        "instructions: {} ({} rows, sha256 {}), {} tokens each",
+        tokenizer.name(),
+        tokenizer.embedding_rows(),
+        &tokenizer.sha256()[..12],
+        tokenizer.max_tokens()
+    );
+    // The run keeps the tokenizer it was trained with (a served policy must use the same one).
+    let kept = manifest.output.log_dir.join("tokenizer.json");
+    deltavla_core::atomic::write_atomic(&kept, tokenizer.json())
+        .map_err(|e| TrainError::io(&kept, e))?;
     record_split(
         &manifest.output.log_dir.join("split.json"),
         &index.episodes,
@@ -120,7 +138,7 @@ pub fn train(
     };
     let train = SampleStream::new(
         train_episodes.iter().map(|e| e.frames).collect(),
-        episode_tokens(&train_episodes),
+        episode_tokens(&index, &train_episodes, &tokenizer)?,
         shape,
     );
     let context = Context {
@@ -134,6 +152,7 @@ pub fn train(
         action_dim,
         maps,
         manifest,
+        tokenizer: Arc::new(tokenizer),
     };
     if context.train.samples() == 0 {
         return Err(TrainError::shards(

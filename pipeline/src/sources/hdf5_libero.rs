@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{EpisodeRef, Source};
+use super::{EpisodeRef, Locator, Source};
 use crate::episode::{CameraFrames, Episode, MAIN_CAMERA, WRIST_CAMERA};
 use crate::error::{PipelineError, Result};
 use crate::orientation::{rotate_180, rotate_180_plane};
@@ -165,7 +165,7 @@ impl Source for LiberoHdf5 {
             refs.extend(demos.into_iter().map(|demo| EpisodeRef {
                 key: format!("{name}#{demo}"),
                 path: path.clone(),
-                locator: demo,
+                locator: Locator::Hdf5Demo(demo),
             }));
         }
         Ok(refs)
@@ -178,7 +178,10 @@ impl Source for LiberoHdf5 {
             .map_err(|e| bad(path, None, format!("not a readable HDF5 file: {e}")))?;
         let data = file.group("data").map_err(h5(path, None))?;
         let instruction = instruction(path, &data)?;
-        let demo = data.group(&episode.locator).map_err(h5(path, Some(key)))?;
+        let Locator::Hdf5Demo(demo) = &episode.locator else {
+            return Err(bad(path, Some(key), "not an HDF5 demo locator"));
+        };
+        let demo = data.group(demo).map_err(h5(path, Some(key)))?;
         let obs = demo
             .group("obs")
             .map_err(|e| bad(path, Some(key), format!("no obs group: {e}")))?;

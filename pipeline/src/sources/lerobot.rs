@@ -2,19 +2,19 @@
 //! offsets in `meta/episodes/`). What the files declare (features, shapes, fps, paths) is read from
 //! `meta/info.json`; only the mapping of feature names to roles has defaults, overridable in `LeRobotNames`.
 
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use arrow_array::{
-    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array,
-    LargeBinaryArray, ListArray, RecordBatch, StructArray,
-};
-use arrow_schema::DataType;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use arrow_array::{ArrayRef, Int64Array};
 use serde_json::Value;
 
-use super::{EpisodeRef, Source};
-use crate::episode::{CameraFrames, Episode, MAIN_CAMERA, WRIST_CAMERA};
+use super::columns::{
+    arrow_select_concat, binary_values, column, float_values, int_values, read_parquet,
+    vector_values, walk_parquet,
+};
+use super::image_frames::decode_frames;
+use super::video::{decoder_name, VideoDecoders, DEFAULT_TOLERANCE_S};
+use super::{EpisodeRef, Locator, Source, VideoSpan};
+use crate::episode::{Episode, MAIN_CAMERA, WRIST_CAMERA};
 use crate::error::{PipelineError, Result};
 
 /// Which features play which role. Defaults cover `physical-intelligence/libero` (v2) and LeRobot v3 names.
@@ -62,6 +62,9 @@ pub struct LeRobot {
     fps: f32,
     /// (feature, canonical name) of the cameras found, in canonical-name order.
     cameras: Vec<(String, String)>,
+    /// The camera features stored as video (`"dtype": "video"`), decoded from `video_path`'s MP4 files.
+    video_features: Vec<String>,
+    videos: VideoDecoders,
     state: String,
     actions: String,
     true_motion: Option<String>,
@@ -171,6 +174,7 @@ impl LeRobot {
             .ok_or_else(|| missing("features"))?;
 
         let mut cameras: Vec<(String, String)> = Vec::new();
+        let mut video_features: Vec<String> = Vec::new();
         for (feature, canonical) in &names.cameras {
             if let Some(spec) = features.get(feature) {
                 if cameras.iter().any(|(_, c)| c == canonical) {
@@ -179,13 +183,21 @@ impl LeRobot {
                 match spec["dtype"].as_str() {
                     Some("image") => cameras.push((feature.clone(), canonical.clone())),
                     Some("video") => {
+                        info["video_path"]
+                            .as_str()
+                            .ok_or_else(|| missing("video_path"))?;
+                        cameras.push((feature.clone(), canonical.clone()));
+                        video_features.push(feature.clone());
+                    }
+                    other => {
                         return Err(bad(
                             &info_path,
                             None,
-                            format!("feature '{feature}' is stored as video; MP4 decoding is not supported yet"),
+                            format!(
+                                "feature '{feature}' has dtype {other:?}, expected image or video"
+                            ),
                         ))
                     }
-                    other => return Err(bad(&info_path, None, format!("feature '{feature}' has dtype {other:?}, expected image"))),
                 }
             }
         }
@@ -249,6 +261,8 @@ impl LeRobot {
             layout,
             fps,
             cameras,
+            video_features,
+            videos: VideoDecoders::default(),
             state,
             actions,
             true_motion,
@@ -265,6 +279,23 @@ impl LeRobot {
             ("file_index", file_or_episode),
         ];
         format_template(template, &values)
+            .map(|p| self.root.join(p))
+            .map_err(|e| bad(&self.root.join("meta/info.json"), None, e))
+    }
+
+    /// `video_path` for `feature` (v2: chunk and episode; v3: chunk and file).
+    fn video_path(&self, feature: &str, chunk: u64, file_or_episode: u64) -> Result<PathBuf> {
+        let template = self.info["video_path"]
+            .as_str()
+            .unwrap_or_default()
+            .replace("{video_key}", feature);
+        let values = [
+            ("episode_chunk", chunk),
+            ("episode_index", file_or_episode),
+            ("chunk_index", chunk),
+            ("file_index", file_or_episode),
+        ];
+        format_template(&template, &values)
             .map(|p| self.root.join(p))
             .map_err(|e| bad(&self.root.join("meta/info.json"), None, e))
     }
@@ -318,213 +349,25 @@ fn read_tasks_parquet(path: &Path) -> Result<Vec<(i64, String)>> {
     Ok(tasks)
 }
 
-/// Reads a whole Parquet file (all row groups), optionally only some rows.
-fn read_parquet(path: &Path, rows: Option<(usize, usize)>) -> Result<Vec<RecordBatch>> {
-    let file = File::open(path).map_err(|e| PipelineError::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
-    let reader = builder
-        .with_batch_size(4096)
-        .build()
-        .map_err(|e| bad(path, None, e.to_string()))?;
-    let mut batches = Vec::new();
-    let mut seen = 0usize;
-    for batch in reader {
-        let batch = batch.map_err(|e| bad(path, None, format!("corrupt Parquet data: {e}")))?;
-        let n = batch.num_rows();
-        match rows {
-            None => batches.push(batch),
-            Some((from, to)) => {
-                let start = from.max(seen);
-                let end = to.min(seen + n);
-                if start < end {
-                    batches.push(batch.slice(start - seen, end - start));
-                }
-            }
-        }
-        seen += n;
-    }
-    Ok(batches)
-}
-
-fn column(batch: &RecordBatch, name: &str, path: &Path, episode: Option<&str>) -> Result<ArrayRef> {
-    batch.column_by_name(name).cloned().ok_or_else(|| {
-        bad(
-            path,
-            episode,
-            format!("column '{name}' declared in info.json is missing"),
-        )
-    })
-}
-
-fn binary_values(array: &ArrayRef, path: &Path, episode: &str, name: &str) -> Result<Vec<Vec<u8>>> {
-    let bytes = match array.data_type() {
-        DataType::Struct(_) => {
-            let s = array
-                .as_any()
-                .downcast_ref::<StructArray>()
-                .ok_or_else(|| bad(path, Some(episode), format!("{name}: bad struct")))?;
-            s.column_by_name("bytes").cloned().ok_or_else(|| {
-                bad(
-                    path,
-                    Some(episode),
-                    format!("{name}: image struct has no 'bytes' field"),
-                )
-            })?
-        }
-        _ => array.clone(),
-    };
-    let rows = bytes.len();
-    let get = |row: usize| -> Result<Vec<u8>> {
-        if bytes.is_null(row) {
-            return Err(bad(
-                path,
-                Some(episode),
-                format!("{name}: frame {row} has no image bytes"),
-            ));
-        }
-        if let Some(b) = bytes.as_any().downcast_ref::<BinaryArray>() {
-            Ok(b.value(row).to_vec())
-        } else if let Some(b) = bytes.as_any().downcast_ref::<LargeBinaryArray>() {
-            Ok(b.value(row).to_vec())
-        } else {
-            Err(bad(
-                path,
-                Some(episode),
-                format!("{name}: image bytes have type {:?}", bytes.data_type()),
-            ))
-        }
-    };
-    (0..rows).map(get).collect()
-}
-
-/// A vector column (fixed-size or variable list of f32/f64) as rows of f32.
-fn vector_values(
-    array: &ArrayRef,
-    path: &Path,
-    episode: &str,
-    name: &str,
-) -> Result<(Vec<f32>, usize)> {
-    let (values, offsets): (ArrayRef, Vec<usize>) =
-        if let Some(list) = array.as_any().downcast_ref::<FixedSizeListArray>() {
-            let dim = list.value_length() as usize;
-            (
-                list.values().clone(),
-                (0..=list.len()).map(|i| i * dim).collect(),
-            )
-        } else if let Some(list) = array.as_any().downcast_ref::<ListArray>() {
-            (
-                list.values().clone(),
-                list.value_offsets().iter().map(|&o| o as usize).collect(),
-            )
-        } else {
-            return Err(bad(
-                path,
-                Some(episode),
-                format!(
-                    "{name}: expected a list column, found {:?}",
-                    array.data_type()
-                ),
-            ));
-        };
-    let flat: Vec<f32> = if let Some(v) = values.as_any().downcast_ref::<Float32Array>() {
-        v.values().to_vec()
-    } else if let Some(v) = values.as_any().downcast_ref::<Float64Array>() {
-        v.values().iter().map(|&x| x as f32).collect()
-    } else {
-        return Err(bad(
-            path,
-            Some(episode),
-            format!(
-                "{name}: expected float values, found {:?}",
-                values.data_type()
-            ),
-        ));
-    };
-    let rows = offsets.len() - 1;
-    let dim = if rows == 0 {
-        0
-    } else {
-        offsets[1] - offsets[0]
-    };
-    let mut out = Vec::with_capacity(rows * dim);
-    for row in 0..rows {
-        let (a, b) = (offsets[row], offsets[row + 1]);
-        if b - a != dim {
-            return Err(bad(
-                path,
-                Some(episode),
-                format!("{name}: row {row} has {} values, row 0 has {dim}", b - a),
-            ));
-        }
-        out.extend_from_slice(&flat[a..b]);
-    }
-    Ok((out, dim))
-}
-
-fn int_values(array: &ArrayRef, path: &Path, episode: &str, name: &str) -> Result<Vec<i64>> {
-    array
-        .as_any()
-        .downcast_ref::<Int64Array>()
-        .map(|a| a.values().to_vec())
-        .ok_or_else(|| {
-            bad(
-                path,
-                Some(episode),
-                format!("{name}: expected int64, found {:?}", array.data_type()),
-            )
-        })
-}
-
-/// Decodes PNG/JPEG frames to one RGB buffer; every frame must have the same size.
-pub(crate) fn decode_frames(
-    encoded: &[Vec<u8>],
-    path: &Path,
-    episode: &str,
-    camera: &str,
-) -> Result<CameraFrames> {
-    let mut pixels = Vec::new();
-    let mut size: Option<(usize, usize)> = None;
-    for (t, bytes) in encoded.iter().enumerate() {
-        let image = image::load_from_memory(bytes)
-            .map_err(|e| {
-                bad(
-                    path,
-                    Some(episode),
-                    format!("{camera} frame {t}: cannot decode image: {e}"),
-                )
-            })?
-            .to_rgb8();
-        let this = (image.height() as usize, image.width() as usize);
-        match size {
-            None => size = Some(this),
-            Some(first) if first != this => {
-                return Err(bad(
-                    path,
-                    Some(episode),
-                    format!(
-                        "{camera} frame {t} is {}×{}, frame 0 is {}×{}",
-                        this.0, this.1, first.0, first.1
-                    ),
-                ))
-            }
-            _ => {}
-        }
-        pixels.extend_from_slice(image.as_raw());
-    }
-    let (height, width) = size.unwrap_or((0, 0));
-    Ok(CameraFrames {
-        name: camera.to_string(),
-        height,
-        width,
-        pixels,
-    })
-}
-
 impl Source for LeRobot {
     fn describe(&self) -> String {
+        let storage = if self.video_features.is_empty() {
+            "images in Parquet".to_string()
+        } else {
+            let mut codecs: Vec<&str> = self
+                .video_features
+                .iter()
+                .map(|f| {
+                    self.info["features"][f]["info"]["video.codec"]
+                        .as_str()
+                        .unwrap_or("unknown codec")
+                })
+                .collect();
+            codecs.dedup();
+            format!("{} video decoded by {}", codecs.join(" + "), decoder_name())
+        };
         format!(
-            "LeRobot {} dataset at {}",
+            "LeRobot {} dataset at {} ({storage})",
             self.version,
             self.root.display()
         )
@@ -555,7 +398,7 @@ impl Source for LeRobot {
                                 .display()
                                 .to_string(),
                             path: file,
-                            locator: e.to_string(),
+                            locator: Locator::LeRobotEpisode(e as i64),
                         })
                     })
                     .collect()
@@ -577,6 +420,30 @@ impl Source for LeRobot {
                             get("dataset_from_index")?,
                             get("dataset_to_index")?,
                         );
+                        let mut videos: Vec<Vec<VideoSpan>> = vec![Vec::new(); episodes.len()];
+                        for feature in &self.video_features {
+                            let key = |field: &str| format!("videos/{feature}/{field}");
+                            let (chunks, files) =
+                                (get(&key("chunk_index"))?, get(&key("file_index"))?);
+                            let name = key("from_timestamp");
+                            let starts = float_values(
+                                &column(&batch, &name, &file, None)?,
+                                &file,
+                                "meta",
+                                &name,
+                            )?;
+                            for row in 0..episodes.len() {
+                                videos[row].push(VideoSpan {
+                                    feature: feature.clone(),
+                                    path: self.video_path(
+                                        feature,
+                                        chunks[row] as u64,
+                                        files[row] as u64,
+                                    )?,
+                                    from_timestamp: starts[row],
+                                });
+                            }
+                        }
                         for row in 0..episodes.len() {
                             let data = self.data_path(chunk[row] as u64, file_index[row] as u64)?;
                             refs.push((
@@ -588,7 +455,12 @@ impl Source for LeRobot {
                                         episodes[row]
                                     ),
                                     path: data,
-                                    locator: format!("{}:{}:{}", episodes[row], from[row], to[row]),
+                                    locator: Locator::LeRobotRows {
+                                        episode: episodes[row],
+                                        from: from[row],
+                                        to: to[row],
+                                        videos: std::mem::take(&mut videos[row]),
+                                    },
                                 },
                             ));
                         }
@@ -603,18 +475,20 @@ impl Source for LeRobot {
     fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode> {
         let path = &episode.path;
         let key = episode.key.as_str();
-        let (wanted, range) = match self.layout {
-            Layout::PerEpisodeFiles => (episode.locator.parse::<i64>().ok(), None),
-            Layout::SharedFiles => {
-                let parts: Vec<i64> = episode
-                    .locator
-                    .split(':')
-                    .filter_map(|p| p.parse().ok())
-                    .collect();
-                (
-                    parts.first().copied(),
-                    parts.get(1).zip(parts.get(2)).map(|(&a, &b)| (a, b)),
-                )
+        let (wanted, range, spans) = match &episode.locator {
+            Locator::LeRobotEpisode(e) => (*e, None, None),
+            Locator::LeRobotRows {
+                episode,
+                from,
+                to,
+                videos,
+            } => (*episode, Some((*from, *to)), Some(videos.as_slice())),
+            other => {
+                return Err(bad(
+                    path,
+                    Some(key),
+                    format!("not a LeRobot episode locator: {other:?}"),
+                ))
             }
         };
         let all = read_parquet(path, None)?;
@@ -627,7 +501,7 @@ impl Source for LeRobot {
             "episode_index",
         )?;
         let rows: Vec<usize> = (0..batch.num_rows())
-            .filter(|&r| Some(episode_column[r]) == wanted)
+            .filter(|&r| episode_column[r] == wanted)
             .collect();
         if rows.is_empty() {
             return Err(bad(path, Some(key), "no rows for this episode"));
@@ -652,17 +526,50 @@ impl Source for LeRobot {
                 "the episode's rows are not contiguous in the data file",
             ));
         }
-        let take = |array: ArrayRef| -> ArrayRef { array.slice(rows[0], rows.len()) };
+        // The episode's rows of a column.
+        let rows_of = |name: &str| -> Result<ArrayRef> {
+            Ok(column(&batch, name, path, Some(key))?.slice(rows[0], rows.len()))
+        };
         let frames = rows.len();
         let mut cameras = Vec::new();
         for (feature, canonical) in &self.cameras {
-            let encoded = binary_values(
-                &take(column(&batch, feature, path, Some(key))?),
-                path,
-                key,
-                feature,
-            )?;
-            let frames = decode_frames(&encoded, path, key, canonical)?;
+            let frames = if self.video_features.contains(feature) {
+                let timestamps = float_values(&rows_of("timestamp")?, path, key, "timestamp")?;
+                // v2: one file per episode, its own time line; v3: the episode's span of a shared file.
+                let (video, offset, shared) = match spans {
+                    None => {
+                        let chunks_size = self.info["chunks_size"].as_u64().unwrap_or(1000).max(1);
+                        let e = wanted as u64;
+                        (self.video_path(feature, e / chunks_size, e)?, 0.0, false)
+                    }
+                    Some(spans) => {
+                        let span =
+                            spans
+                                .iter()
+                                .find(|s| &s.feature == feature)
+                                .ok_or_else(|| {
+                                    bad(
+                                        path,
+                                        Some(key),
+                                        format!("meta/episodes has no video span for {feature}"),
+                                    )
+                                })?;
+                        (span.path.clone(), span.from_timestamp, true)
+                    }
+                };
+                let queries: Vec<f64> = timestamps.iter().map(|t| offset + t).collect();
+                self.videos.frames_at(
+                    &video,
+                    key,
+                    canonical,
+                    &queries,
+                    DEFAULT_TOLERANCE_S,
+                    shared,
+                )?
+            } else {
+                let encoded = binary_values(&rows_of(feature)?, path, key, feature)?;
+                decode_frames(&encoded, path, key, canonical)?
+            };
             let declared: Vec<usize> = self.info["features"][feature]["shape"]
                 .as_array()
                 .map(|dims| {
@@ -684,32 +591,13 @@ impl Source for LeRobot {
             }
             cameras.push(frames);
         }
-        let (state, state_dim) = vector_values(
-            &take(column(&batch, &self.state, path, Some(key))?),
-            path,
-            key,
-            &self.state,
-        )?;
-        let (actions, action_dim) = vector_values(
-            &take(column(&batch, &self.actions, path, Some(key))?),
-            path,
-            key,
-            &self.actions,
-        )?;
-        let task_index = int_values(
-            &take(column(&batch, "task_index", path, Some(key))?),
-            path,
-            key,
-            "task_index",
-        )?;
+        let (state, state_dim) = vector_values(&rows_of(&self.state)?, path, key, &self.state)?;
+        let (actions, action_dim) =
+            vector_values(&rows_of(&self.actions)?, path, key, &self.actions)?;
+        let task_index = int_values(&rows_of("task_index")?, path, key, "task_index")?;
         let true_motion = match &self.true_motion {
             Some(feature) => {
-                let encoded = binary_values(
-                    &take(column(&batch, feature, path, Some(key))?),
-                    path,
-                    key,
-                    feature,
-                )?;
+                let encoded = binary_values(&rows_of(feature)?, path, key, feature)?;
                 let mut mask = Vec::new();
                 for (t, png) in encoded.iter().enumerate() {
                     let image = image::load_from_memory(png)
@@ -747,30 +635,6 @@ impl Source for LeRobot {
         crate::validate::validate_episode(&episode)?;
         Ok(episode)
     }
-}
-
-fn arrow_select_concat(batches: &[RecordBatch], path: &Path) -> Result<RecordBatch> {
-    match batches {
-        [] => Err(bad(path, None, "the Parquet file has no rows")),
-        [one] => Ok(one.clone()),
-        many => arrow_select::concat::concat_batches(&many[0].schema(), many)
-            .map_err(|e| bad(path, None, e.to_string())),
-    }
-}
-
-fn walk_parquet(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    let entries = std::fs::read_dir(dir).map_err(|e| PipelineError::io(dir, e))?;
-    for entry in entries {
-        let entry = entry.map_err(|e| PipelineError::io(dir, e))?;
-        let path = entry.path();
-        if path.is_dir() {
-            out.extend(walk_parquet(&path)?);
-        } else if path.extension().is_some_and(|e| e == "parquet") {
-            out.push(path);
-        }
-    }
-    Ok(out)
 }
 
 #[cfg(test)]

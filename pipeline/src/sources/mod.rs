@@ -1,7 +1,10 @@
 //! Dataset sources behind one trait. A source lists its episodes in a stable order and loads one at a time.
 
+mod columns;
 pub mod hdf5_libero;
+mod image_frames;
 pub mod lerobot;
+pub mod video;
 
 use std::path::{Path, PathBuf};
 
@@ -9,13 +12,39 @@ use crate::episode::Episode;
 use crate::error::{PipelineError, Result};
 
 /// Where one episode lives inside a source.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRef {
     /// Stable identity (relative file, plus the demo name for HDF5), used in errors and the card.
     pub key: String,
     pub path: PathBuf,
-    /// The source's own locator (episode index in LeRobot, demo group name in HDF5).
-    pub locator: String,
+    /// Where the source finds the episode inside `path`.
+    pub locator: Locator,
+}
+
+/// A source's own address of an episode.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Locator {
+    /// LeRobot v2.x: the episode index (its own data file and videos).
+    LeRobotEpisode(i64),
+    /// LeRobot v3.x: the episode's rows in a shared data file (global `index` range from `from` to `to`,
+    /// exclusive) and its span of each shared video file.
+    LeRobotRows {
+        episode: i64,
+        from: i64,
+        to: i64,
+        videos: Vec<VideoSpan>,
+    },
+    /// LIBERO HDF5: the demo group under `data/`.
+    Hdf5Demo(String),
+}
+
+/// Where a camera's frames of one episode are in a video file holding many episodes (LeRobot v3).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoSpan {
+    pub feature: String,
+    pub path: PathBuf,
+    /// The episode's first frame's time in the file (seconds); row timestamps count from it.
+    pub from_timestamp: f64,
 }
 
 pub trait Source: Send + Sync {

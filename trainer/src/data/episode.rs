@@ -21,6 +21,9 @@ pub struct Wanted {
     pub state: bool,
     /// The wrist camera's frames.
     pub wrist: bool,
+    /// Depth and semantic labels at t+n too (the policy's targets under Table IX's "future"), not only
+    /// at t (motion masks always come at both).
+    pub future_labels: bool,
 }
 
 /// An episode in memory, as the batch assembler uses it.
@@ -44,6 +47,8 @@ pub struct LoadedEpisode {
     /// `frames × G² × C` (cell-major), the stored SAM feature map as f16 bits (a 16² × 256 map is 128 KiB
     /// per frame this way, half its f32 size).
     pub semantics: Option<Vec<u16>>,
+    /// Batches take the depth and semantic labels at t+n too ([`Wanted::future_labels`]).
+    pub future_labels: bool,
 }
 
 /// Reads episode `entry` of `index`, with frames at `image_size`².
@@ -87,6 +92,7 @@ pub fn read_episode(
         motion_mask: (wanted.labels && index.labels.motion).then(Vec::new),
         depth: (wanted.labels && index.labels.depth).then(Vec::new),
         semantics: (wanted.labels && index.labels.semantics).then(Vec::new),
+        future_labels: wanted.future_labels,
     };
     for batch in &batches {
         let cameras = [(&image_column, true), (&wrist_column, wanted.wrist)];

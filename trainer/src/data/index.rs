@@ -1,6 +1,6 @@
-//! The shard set's index: where every episode lives (file, row group), its length, instruction and motion
-//! gap, and the label layout every shard must share. It reads only the small columns (episode index, key,
-//! instruction, motion target frame), after checking each shard against its manifest entry, so opening a
+//! The shard set's index: where every episode lives (file, row group), its length and instruction, and the
+//! label layout every shard must share. It reads only the small columns (episode index, key,
+//! instruction), after checking each shard against its manifest entry, so opening a
 //! LIBERO suite costs megabytes, not the frames.
 
 use std::fs::File;
@@ -28,8 +28,6 @@ pub struct EpisodeEntry {
     pub file: usize,
     /// The episode's row group (`prep` writes one per episode).
     pub row_group: usize,
-    /// The motion gap the episode was labelled with (from `motion.target_frame_index`).
-    pub motion_gap: Option<usize>,
 }
 
 /// Which label columns a shard set has; absent ones disable their PWKE decoder heads.
@@ -145,11 +143,6 @@ impl DatasetIndex {
             labels,
             layout,
         })
-    }
-
-    /// The motion gap of the first episode that records one.
-    pub fn motion_gap(&self) -> Option<usize> {
-        self.episodes.iter().find_map(|e| e.motion_gap)
     }
 }
 
@@ -318,15 +311,11 @@ fn index_shard(path: &Path, file: usize) -> Result<ShardIndex> {
                 column::EPISODE_INDEX,
                 column::EPISODE_KEY,
                 column::INSTRUCTION,
-                column::MOTION_TARGET_FRAME,
             ],
         )? {
             let index = typed::<UInt32Array>(&batch, column::EPISODE_INDEX, path)?;
             let keys = typed::<StringArray>(&batch, column::EPISODE_KEY, path)?;
             let instructions = typed::<StringArray>(&batch, column::INSTRUCTION, path)?;
-            let targets = batch
-                .column_by_name(column::MOTION_TARGET_FRAME)
-                .and_then(|c| c.as_any().downcast_ref::<UInt32Array>());
             for row in 0..batch.num_rows() {
                 let entry = episode.get_or_insert_with(|| EpisodeEntry {
                     index: index.value(row),
@@ -335,7 +324,6 @@ fn index_shard(path: &Path, file: usize) -> Result<ShardIndex> {
                     frames: 0,
                     file,
                     row_group: group,
-                    motion_gap: None,
                 });
                 if entry.index != index.value(row) {
                     return Err(TrainError::shards(
@@ -346,12 +334,6 @@ fn index_shard(path: &Path, file: usize) -> Result<ShardIndex> {
                             index.value(row)
                         ),
                     ));
-                }
-                if let (Some(targets), None) = (targets, entry.motion_gap) {
-                    let gap = (targets.value(row) as usize).saturating_sub(entry.frames);
-                    if gap > 0 {
-                        entry.motion_gap = Some(gap);
-                    }
                 }
                 entry.frames += 1;
             }

@@ -95,7 +95,6 @@ mod tests {
                 frames: 10,
                 file: 0,
                 row_group: i,
-                motion_gap: None,
             })
             .collect()
     }

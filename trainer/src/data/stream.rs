@@ -44,9 +44,11 @@ pub struct Batch {
     /// `size × cells²`, when the shards have motion masks and the phase reads labels.
     pub mask_t: Option<Vec<f32>>,
     pub mask_tn: Option<Vec<f32>>,
-    /// `size × DEPTH_GRID²` and `size × G² × C` (cell-major) at t, likewise.
+    /// `size × DEPTH_GRID²` and `size × G² × C` (cell-major) at t and t+n, likewise.
     pub depth_t: Option<Vec<f32>>,
+    pub depth_tn: Option<Vec<f32>>,
     pub semantics_t: Option<Vec<f32>>,
+    pub semantics_tn: Option<Vec<f32>>,
     pub position: LoaderPosition,
 }
 
@@ -234,7 +236,9 @@ impl SampleStream {
             mask_t: None,
             mask_tn: None,
             depth_t: None,
+            depth_tn: None,
             semantics_t: None,
+            semantics_tn: None,
             position,
         };
         let (gap, chunk, dim) = (self.shape.gap, self.shape.chunk, self.shape.action_dim);
@@ -284,18 +288,22 @@ impl SampleStream {
             }
             if let Some(depth) = &ep.depth {
                 let n = DEPTH_GRID * DEPTH_GRID;
-                batch
-                    .depth_t
-                    .get_or_insert_with(Vec::new)
-                    .extend_from_slice(&depth[t * n..(t + 1) * n]);
+                let later = ep.future_labels.then_some((tn, &mut batch.depth_tn));
+                for (f, out) in std::iter::once((t, &mut batch.depth_t)).chain(later) {
+                    out.get_or_insert_with(Vec::new)
+                        .extend_from_slice(&depth[f * n..(f + 1) * n]);
+                }
             }
             if let Some(semantics) = &ep.semantics {
                 let n = semantics.len() / ep.frames.max(1);
-                batch.semantics_t.get_or_insert_with(Vec::new).extend(
-                    semantics[t * n..(t + 1) * n]
-                        .iter()
-                        .map(|&bits| half::f16::from_bits(bits).to_f32()),
-                );
+                let later = ep.future_labels.then_some((tn, &mut batch.semantics_tn));
+                for (f, out) in std::iter::once((t, &mut batch.semantics_t)).chain(later) {
+                    out.get_or_insert_with(Vec::new).extend(
+                        semantics[f * n..(f + 1) * n]
+                            .iter()
+                            .map(|&bits| half::f16::from_bits(bits).to_f32()),
+                    );
+                }
             }
             batch.size += 1;
         }
@@ -485,6 +493,7 @@ mod tests {
             motion_mask: None,
             depth: None,
             semantics: None,
+            future_labels: false,
         }
     }
 

@@ -36,6 +36,27 @@ pub struct DecoderShape {
     pub fused_kernels: bool,
 }
 
+impl DecoderShape {
+    /// A decoder of `tokens` knowledge tokens into `cells` × `channels`, at the model's width, heads and
+    /// `model.decoder_layers`.
+    pub fn for_model(
+        model: &crate::manifest::ModelConfig,
+        tokens: usize,
+        cells: usize,
+        channels: usize,
+    ) -> DecoderShape {
+        DecoderShape {
+            tokens,
+            cells,
+            channels,
+            dim: model.dim,
+            heads: model.heads,
+            layers: model.decoder_layers,
+            fused_kernels: model.fused_kernels,
+        }
+    }
+}
+
 impl LabelDecoder {
     pub fn new(shape: DecoderShape, device: &Device) -> Self {
         let cells = shape.cells.max(1);

@@ -224,6 +224,16 @@ fn replace_at<const D: usize>(
     params.insert(i, replace_values(old, values, shape));
 }
 
+/// Whether modality `m` (MODALITIES order) takes part: Table VI's cue switches remove the semantic or
+/// depth world knowledge from LWVQ and the policy.
+pub fn modality_present(m: usize, ablation: &AblationConfig) -> bool {
+    match MODALITIES[m] {
+        "semantic" => ablation.semantic_cues,
+        "depth" => ablation.depth_cues,
+        _ => true,
+    }
+}
+
 impl Lwvq {
     pub fn new(model: &ModelConfig, ablation: &AblationConfig, device: &Device) -> Self {
         let c = model.codebook_dim;
@@ -243,18 +253,15 @@ impl Lwvq {
             .collect();
         let codebooks = initial.iter().cloned().map(Param::from_tensor).collect();
         let present: Vec<usize> = (0..MODALITIES.len())
-            .filter(|&m| match MODALITIES[m] {
-                "semantic" => ablation.semantic_cues,
-                "depth" => ablation.depth_cues,
-                _ => true,
-            })
+            .filter(|&m| modality_present(m, ablation))
             .collect();
         // In MODALITIES order: region tokens, then the semantic and depth world tokens.
         let tokens = [model.region_tokens, model.world_tokens, model.world_tokens];
+        // Separated: one unit per present modality (a removed cue gets no modules at all).
         let modalities = if ablation.separated_variation {
-            tokens
-                .into_iter()
-                .map(|t| ModalityVq::new(model, t, device))
+            present
+                .iter()
+                .map(|&m| ModalityVq::new(model, tokens[m], device))
                 .collect()
         } else {
             // Shared (Table IX): one encoder over every present modality's tokens, one set of V latents.
@@ -294,6 +301,20 @@ impl Lwvq {
         self.shared
     }
 
+    /// The encoder/decoder of unit `m` (a modality index, or 0 when shared).
+    fn unit(&self, m: usize) -> &ModalityVq {
+        let position = if self.shared {
+            Some(0)
+        } else {
+            self.present.iter().position(|&p| p == m)
+        };
+        match position.and_then(|i| self.modalities.get(i)) {
+            Some(unit) => unit,
+            // Units come from `units()`, which lists only the present modalities.
+            None => unreachable!("LWVQ has no unit for modality {m} (its cue is removed)"),
+        }
+    }
+
     /// The token sequence unit `m` reads: its modality's tokens, or (shared) all present modalities'.
     pub fn sequence(&self, m: usize, knowledge: &WorldKnowledge) -> Tensor<3> {
         if self.shared {
@@ -310,7 +331,8 @@ impl Lwvq {
 
     /// The continuous (pre-quantisation) variation of modality m: `[B, V, C]`.
     pub fn encode(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> Tensor<3> {
-        self.modalities[m].encode(&self.sequence(m, now), &self.sequence(m, later))
+        self.unit(m)
+            .encode(&self.sequence(m, now), &self.sequence(m, later))
     }
 
     /// Nearest code per row (squared L2, lowest index on ties) and the quantised rows.
@@ -450,7 +472,7 @@ impl Lwvq {
             z,
             squared_error,
         } = self.quantize(m, z)?;
-        let predicted = self.modalities[m].decode(&self.sequence(m, now), quantized);
+        let predicted = self.unit(m).decode(&self.sequence(m, now), quantized);
         let target = self.sequence(m, later);
         Ok(VqTerms {
             reconstruction: mean_all((predicted - target).powi_scalar(2)),

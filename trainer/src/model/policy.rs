@@ -1,7 +1,10 @@
 //! The policy: one transformer over [world knowledge W_t (region, semantic, depth), instruction, variation
 //! tokens (V per modality), action tokens (K)] with the CV-Atten mask — world and instruction tokens see only
 //! each other, each variation group sees itself, the instruction and its own world-prior group, action
-//! tokens see everything — and parallel decoding of the K actions. Loss: L1 on the action chunk +
+//! tokens see everything — and parallel decoding of the K actions. Instruction padding is a group of its
+//! own that only sees itself and that no other token sees: the policy keeps one mask layout per
+//! instruction length and runs the samples of each length together, so padding is masked exactly with
+//! the group-mask attention op (which takes one layout per call). Loss: L1 on the action chunk +
 //! λ_var · MSE of the variation tokens to the frozen LWVQ targets.
 //!
 //! # Shapes
@@ -12,9 +15,9 @@ use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, L
 use burn::prelude::*;
 
 use super::block::{AttentionMask, ExpertBlock};
+use super::label_decoder::{DecoderShape, LabelDecoder};
 use super::pwke::WorldKnowledge;
 use crate::manifest::{AblationConfig, ModelConfig, VariationKind};
-use crate::tokenizer::{MAX_TOKENS, VOCAB};
 
 #[derive(Module, Debug)]
 pub struct Policy {
@@ -33,8 +36,14 @@ pub struct Policy {
     norm: LayerNorm,
     action_head: Linear,
     variation_head: Linear,
+    /// Table IX "future": decoders from the variation tokens to the label maps at t+n.
+    future_motion: Option<LabelDecoder>,
+    future_depth: Option<LabelDecoder>,
+    future_semantics: Option<LabelDecoder>,
+    /// The mask of the layout whose instruction has `l` real tokens is `masks[l - 1]`.
     #[module(skip)]
-    mask: AttentionMask,
+    masks: Vec<AttentionMask>,
+    /// Group sizes with the instruction group whole (padding included), for positions and spans.
     sizes: Vec<usize>,
     #[module(skip)]
     groups: Vec<Group>,
@@ -47,6 +56,8 @@ pub enum Group {
     Semantic,
     Depth,
     Instruction,
+    /// The instruction's padding: sees only itself, seen by nothing else.
+    Padding,
     State,
     Wrist,
     /// The variation tokens of the semantic, depth and region priors.
@@ -96,6 +107,37 @@ pub struct Extras {
     pub state: Option<Tensor<2>>,
     /// The wrist camera's frames `[B, 3, S, S]` in [0, 1].
     pub wrist: Option<Tensor<4>>,
+}
+
+/// What the policy is built for besides the manifest: the data's sizes and the tokenizer's rows.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyShape {
+    /// K, the action chunk.
+    pub chunk: usize,
+    pub action_dim: usize,
+    pub state_dim: usize,
+    pub image_size: usize,
+    /// Rows of the instruction embedding (the tokenizer's vocabulary + padding).
+    pub vocab_rows: usize,
+    /// The label maps at t+n that Table IX's "future" regresses (`None` for the other variations).
+    pub future: Option<FutureMaps>,
+}
+
+/// The label maps Table IX's "future" decodes the variation tokens to: cells (and channels) per map, `None`
+/// for a label the shards lack or whose cue is removed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FutureMaps {
+    pub motion: Option<usize>,
+    pub depth: Option<usize>,
+    pub semantics: Option<(usize, usize)>,
+}
+
+/// The decoded label maps at t+n, each `[B, cells · channels]` (semantics cell-major).
+#[derive(Debug, Clone)]
+pub struct FutureLabels {
+    pub motion: Option<Tensor<2>>,
+    pub depth: Option<Tensor<2>>,
+    pub semantics: Option<Tensor<2>>,
 }
 
 /// Which optional token groups the policy has.
@@ -163,7 +205,8 @@ fn group_size(group: Group, model: &ModelConfig, chunk: usize, image_size: usize
         Group::Wrist => (image_size / model.patch.max(1)).pow(2),
         Group::Region => model.region_tokens,
         Group::Semantic | Group::Depth => model.world_tokens,
-        Group::Instruction => MAX_TOKENS,
+        Group::Instruction => model.instruction_tokens,
+        Group::Padding => 0,
         Group::State => 1,
         Group::VarSemantic | Group::VarDepth | Group::VarRegion | Group::VarShared => {
             model.variation_tokens
@@ -178,6 +221,9 @@ fn group_size(group: Group, model: &ModelConfig, chunk: usize, image_size: usize
 /// everything. `cv_atten = false` (Table V): every token sees every token.
 pub fn permissions(groups: &[Group], separated: bool, cv_atten: bool) -> Vec<bool> {
     let allowed = |q: Group, k: Group| -> bool {
+        if q == Group::Padding || k == Group::Padding {
+            return q == k;
+        }
         if !cv_atten || q == Group::Action {
             return true;
         }
@@ -196,30 +242,115 @@ pub fn permissions(groups: &[Group], separated: bool, cv_atten: bool) -> Vec<boo
         .collect()
 }
 
+/// `groups` / `sizes` with the instruction group cut to its `real` tokens and a padding group after it
+/// (when there is padding).
+fn with_padding(groups: &[Group], sizes: &[usize], real: usize) -> (Vec<Group>, Vec<usize>) {
+    let (mut layout_groups, mut layout_sizes) = (Vec::new(), Vec::new());
+    for (&group, &size) in groups.iter().zip(sizes) {
+        if group == Group::Instruction {
+            layout_groups.push(Group::Instruction);
+            layout_sizes.push(real);
+            if size > real {
+                layout_groups.push(Group::Padding);
+                layout_sizes.push(size - real);
+            }
+        } else {
+            layout_groups.push(group);
+            layout_sizes.push(size);
+        }
+    }
+    (layout_groups, layout_sizes)
+}
+
 impl Policy {
+    /// The transformer blocks over `x` `[B, S, D]`, each sample under the layout of its instruction length:
+    /// the samples of one length run together, and the outputs come back in batch order.
+    fn blocks_by_length(&self, x: Tensor<3>, lengths: &[usize]) -> Tensor<3> {
+        let device = x.device();
+        let s: usize = self.sizes.iter().sum();
+        let all = Tensor::<3>::ones([1, s, 1], &device);
+        let run = |mut x: Tensor<3>, real: usize| {
+            let mask = self.masks[real.clamp(1, self.masks.len()) - 1].prepare(&device);
+            for block in &self.blocks {
+                x = block.forward(x, &mask, std::slice::from_ref(&all), None);
+            }
+            x
+        };
+        let mut by_length: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+        for (sample, &real) in lengths.iter().enumerate() {
+            by_length.entry(real).or_default().push(sample);
+        }
+        if by_length.len() == 1 {
+            let real = by_length.keys().next().copied().unwrap_or(1);
+            return run(x, real);
+        }
+        let as_index = |samples: &[usize]| {
+            let values: Vec<i64> = samples.iter().map(|&i| i as i64).collect();
+            Tensor::<1, Int>::from_data(TensorData::new(values, [samples.len()]), &device)
+        };
+        let mut order = Vec::with_capacity(lengths.len());
+        let mut outputs = Vec::with_capacity(by_length.len());
+        for (real, samples) in &by_length {
+            outputs.push(run(x.clone().select(0, as_index(samples)), *real));
+            order.extend_from_slice(samples);
+        }
+        // `order[j]` is the sample in row j of the concatenation; put each back at its place.
+        let mut back = vec![0usize; order.len()];
+        for (row, &sample) in order.iter().enumerate() {
+            back[sample] = row;
+        }
+        Tensor::cat(outputs, 0).select(0, as_index(&back))
+    }
+
     pub fn new(
         model: &ModelConfig,
         ablation: &AblationConfig,
-        chunk: usize,
-        action_dim: usize,
-        state_dim: usize,
-        image_size: usize,
+        shape: PolicyShape,
         device: &Device,
     ) -> Self {
+        let PolicyShape {
+            chunk,
+            action_dim,
+            state_dim,
+            image_size,
+            vocab_rows,
+            future,
+        } = shape;
         let inputs = Inputs::new(model, ablation);
         let groups = groups(inputs);
         let sizes: Vec<usize> = groups
             .iter()
             .map(|&g| group_size(g, model, chunk, image_size))
             .collect();
+        let head_dim = model.dim / model.heads;
+        let masks = (1..=model.instruction_tokens)
+            .map(|real| {
+                let (layout_groups, layout_sizes) = with_padding(&groups, &sizes, real);
+                AttentionMask::new(
+                    &layout_sizes,
+                    permissions(
+                        &layout_groups,
+                        ablation.separated_variation,
+                        ablation.cv_atten,
+                    ),
+                    head_dim,
+                    model.fused_kernels,
+                )
+            })
+            .collect();
         let variation_dim = match ablation.variation {
             VariationKind::Future => model.dim,
             _ => model.codebook_dim,
         };
+        let future = future.filter(|_| ablation.lwvq);
+        let decoder = |cells: usize, channels: usize| {
+            let shape = DecoderShape::for_model(model, model.variation_tokens, cells, channels);
+            LabelDecoder::new(shape, device)
+        };
         let normal = burn::tensor::Distribution::Normal(0.0, 0.02);
         let param = |shape: [usize; 2]| Param::from_tensor(Tensor::random(shape, normal, device));
         Policy {
-            instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
+            instruction: EmbeddingConfig::new(vocab_rows, model.dim).init(device),
             state: model
                 .proprioception
                 .then(|| LinearConfig::new(state_dim.max(1), model.dim).init(device)),
@@ -243,12 +374,16 @@ impl Policy {
             norm: LayerNormConfig::new(model.dim).init(device),
             action_head: LinearConfig::new(model.dim, action_dim).init(device),
             variation_head: LinearConfig::new(model.dim, variation_dim).init(device),
-            mask: AttentionMask::new(
-                &sizes,
-                permissions(&groups, ablation.separated_variation, ablation.cv_atten),
-                model.dim / model.heads,
-                model.fused_kernels,
-            ),
+            future_motion: future.and_then(|f| f.motion).map(|cells| decoder(cells, 1)),
+            future_depth: future
+                .and_then(|f| f.depth)
+                .filter(|_| inputs.depth)
+                .map(|cells| decoder(cells, 1)),
+            future_semantics: future
+                .and_then(|f| f.semantics)
+                .filter(|_| inputs.semantic)
+                .map(|(cells, channels)| decoder(cells, channels)),
+            masks,
             sizes,
             groups,
         }
@@ -261,16 +396,46 @@ impl Policy {
         Some(start..start + self.sizes[i])
     }
 
+    /// Table IX "future": the label maps at t+n decoded from `variation` (the second output of `forward`),
+    /// each from its modality's variation tokens (region → motion mask), or all from the shared group.
+    pub fn future_labels(&self, variation: &Tensor<3>) -> FutureLabels {
+        let first = [
+            Group::VarSemantic,
+            Group::VarDepth,
+            Group::VarRegion,
+            Group::VarShared,
+        ]
+        .into_iter()
+        .find_map(|g| self.span(g))
+        .map_or(0, |span| span.start);
+        let decode = |decoder: &Option<LabelDecoder>, group: Group| {
+            let decoder = decoder.as_ref()?;
+            let span = self.span(group).or_else(|| self.span(Group::VarShared))?;
+            let tokens = variation
+                .clone()
+                .slice_dim(1, span.start - first..span.end - first);
+            let maps = decoder.forward(tokens);
+            let [b, cells, channels] = maps.dims();
+            Some(maps.reshape([b, cells * channels]))
+        };
+        FutureLabels {
+            motion: decode(&self.future_motion, Group::VarRegion),
+            depth: decode(&self.future_depth, Group::VarDepth),
+            semantics: decode(&self.future_semantics, Group::VarSemantic),
+        }
+    }
+
     /// Predicted action chunk `[B, K, A]` and variation `[B, G·V, C']` over the variation groups present
-    /// (order: semantic, depth, region; `None` with LWVQ ablated). `state` is `[B, state_dim]`, used with `model.proprioception`.
+    /// (order: semantic, depth, region; `None` with LWVQ ablated). `lengths[b]` is sample b's number of
+    /// real instruction tokens (the rest of its row of `tokens` is padding).
     pub fn forward(
         &self,
         knowledge: &WorldKnowledge,
         tokens: Tensor<2, Int>,
+        lengths: &[usize],
         extras: Extras,
     ) -> (Tensor<3>, Option<Tensor<3>>) {
         let [b, _, d] = knowledge.region.dims();
-        let device = knowledge.region.device();
         let batched = |p: &Param<Tensor<2>>| {
             let n = p.val().dims()[0];
             p.val().unsqueeze::<3>().expand([b, n, d])
@@ -299,14 +464,8 @@ impl Policy {
             parts.push(batched(variation));
         }
         parts.push(batched(&self.actions));
-        let mut x = Tensor::cat(parts, 1) + self.position.val().unsqueeze::<3>();
-        let s: usize = self.sizes.iter().sum();
-        let mask = self.mask.prepare(&device);
-        let all = Tensor::<3>::ones([1, s, 1], &device);
-        for block in &self.blocks {
-            x = block.forward(x, &mask, std::slice::from_ref(&all), None);
-        }
-        let x = self.norm.forward(x);
+        let x = Tensor::cat(parts, 1) + self.position.val().unsqueeze::<3>();
+        let x = self.norm.forward(self.blocks_by_length(x, lengths));
         let variation_groups = [
             Group::VarSemantic,
             Group::VarDepth,
@@ -340,6 +499,82 @@ mod tests {
     /// The paper's layout's permissions (eight groups, no state).
     fn cv_atten(separated: bool) -> Vec<bool> {
         permissions(&groups(Inputs::paper()), separated, true)
+    }
+
+    /// Sample outputs `[B, K·A]` of a small policy (state-free) on `tokens` with `lengths`.
+    fn actions_of(
+        policy: &Policy,
+        knowledge: &WorldKnowledge,
+        tokens: &[i64],
+        lengths: &[usize],
+    ) -> Vec<f32> {
+        let device = knowledge.region.device();
+        let b = lengths.len();
+        let tokens = Tensor::<2, Int>::from_data(
+            TensorData::new(tokens.to_vec(), [b, tokens.len() / b]),
+            &device,
+        );
+        let (actions, _) = policy.forward(knowledge, tokens, lengths, Extras::default());
+        actions.try_into_vec_as::<f32>().unwrap()
+    }
+
+    #[test]
+    fn instruction_padding_is_invisible_to_every_other_token() {
+        for fused in [true, false] {
+            let device = Device::flex();
+            device.seed(11);
+            let model = ModelConfig {
+                dim: 16,
+                heads: 2,
+                region_tokens: 3,
+                world_tokens: 2,
+                variation_tokens: 2,
+                policy_depth: 2,
+                instruction_tokens: 4,
+                fused_kernels: fused,
+                ..ModelConfig::default()
+            };
+            let shape = PolicyShape {
+                chunk: 2,
+                action_dim: 3,
+                state_dim: 0,
+                image_size: 16,
+                vocab_rows: 12,
+                future: None,
+            };
+            let policy = Policy::new(&model, &AblationConfig::default(), shape, &device);
+            let random = |n: usize| {
+                Tensor::<3>::random([2, n, 16], burn::tensor::Distribution::Default, &device)
+            };
+            let knowledge = WorldKnowledge {
+                region: random(3),
+                semantic: random(2),
+                depth: random(2),
+            };
+            // Sample 0 has two real tokens, sample 1 three.
+            let padded = actions_of(&policy, &knowledge, &[3, 4, 0, 0, 5, 6, 7, 0], &[2, 3]);
+            // Whatever sits in the padding, the outputs are the same bits.
+            let other_padding =
+                actions_of(&policy, &knowledge, &[3, 4, 9, 11, 5, 6, 7, 2], &[2, 3]);
+            assert_eq!(padded, other_padding, "fused = {fused}");
+            // A sample's output does not depend on its batch-mates' instruction lengths.
+            let first = |k: &Tensor<3>| k.clone().slice_dim(0, 0..1);
+            let alone = WorldKnowledge {
+                region: first(&knowledge.region),
+                semantic: first(&knowledge.semantic),
+                depth: first(&knowledge.depth),
+            };
+            let single = actions_of(&policy, &alone, &[3, 4, 0, 0], &[2]);
+            for (a, b) in single.iter().zip(&padded[..single.len()]) {
+                assert!(
+                    (a - b).abs() < 1e-5,
+                    "fused = {fused}: {single:?} vs {padded:?}"
+                );
+            }
+            // Seen as real tokens, the same padding values do change the outputs.
+            let unmasked = actions_of(&policy, &knowledge, &[3, 4, 9, 11, 5, 6, 7, 2], &[4, 4]);
+            assert_ne!(unmasked, padded, "fused = {fused}");
+        }
     }
 
     #[test]

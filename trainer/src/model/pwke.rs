@@ -18,7 +18,6 @@ use deltavla_models::DinoV2;
 use super::block::{AttentionMask, ExpertBlock};
 use super::label_decoder::{DecoderShape, LabelDecoder};
 use crate::manifest::{AblationConfig, ModelConfig, RegionTokens};
-use crate::tokenizer::VOCAB;
 
 /// A frozen pretrained encoder that replaces the linear patch embedding: its last layer's patch tokens,
 /// projected to the model width.
@@ -237,28 +236,21 @@ impl Pwke {
         model: &ModelConfig,
         ablation: &AblationConfig,
         image_size: usize,
+        vocab_rows: usize,
         maps: LabelMaps,
         geometry_backbone: Option<Backbone>,
         device: &Device,
     ) -> Self {
         let decoder = |tokens: usize, cells: usize, channels: usize| {
             LabelDecoder::new(
-                DecoderShape {
-                    tokens,
-                    cells,
-                    channels,
-                    dim: model.dim,
-                    heads: model.heads,
-                    layers: model.decoder_layers,
-                    fused_kernels: model.fused_kernels,
-                },
+                DecoderShape::for_model(model, tokens, cells, channels),
                 device,
             )
         };
         Pwke {
             semantic: PwkeEncoder::new(model, ablation, image_size, None, device),
             geometry: PwkeEncoder::new(model, ablation, image_size, geometry_backbone, device),
-            instruction: EmbeddingConfig::new(VOCAB, model.dim).init(device),
+            instruction: EmbeddingConfig::new(vocab_rows, model.dim).init(device),
             film: LinearConfig::new(model.dim, 2 * model.dim).init(device),
             motion_decoder: decoder(model.region_tokens, maps.motion_cells, 1),
             depth_decoder: decoder(model.world_tokens, maps.depth_cells, 1),
@@ -344,7 +336,15 @@ mod tests {
             semantic_cells: 1,
             semantic_channels: 1,
         };
-        let pwke = Pwke::new(&model, &AblationConfig::default(), 16, maps, None, &device);
+        let pwke = Pwke::new(
+            &model,
+            &AblationConfig::default(),
+            16,
+            64,
+            maps,
+            None,
+            &device,
+        );
         let images =
             Tensor::<4>::random([1, 3, 16, 16], burn::tensor::Distribution::Default, &device);
         let tokens = Tensor::<2, Int>::from_data(TensorData::new(vec![3i64, 5], [1, 2]), &device);

@@ -10,24 +10,13 @@ use super::{scalar, Phase, PhaseKind};
 use crate::context::{detached, frozen_knowledge, Context};
 use crate::data::{Batch, Wanted};
 use crate::error::{Result, TrainError};
-use crate::manifest::AblationConfig;
-use crate::model::lwvq::{Lwvq, VqTerms, MODALITIES};
+use crate::model::lwvq::{Lwvq, VqTerms};
 use crate::model::pwke::Pwke;
 
 pub(crate) struct LwvqPhase {
     pwke: Pwke,
     /// The last batch's VQ terms per unit (index, name), for the after-step updates.
     last: Vec<(usize, &'static str, VqTerms)>,
-}
-
-/// Whether modality `m` (MODALITIES order) takes part: Table VI's cue switches remove the semantic or
-/// depth world knowledge from LWVQ and the policy.
-pub(crate) fn modality_present(m: usize, ablation: &AblationConfig) -> bool {
-    match MODALITIES[m] {
-        "semantic" => ablation.semantic_cues,
-        "depth" => ablation.depth_cues,
-        _ => true,
-    }
 }
 
 impl Phase for LwvqPhase {
@@ -39,6 +28,7 @@ impl Phase for LwvqPhase {
             actions: false,
             state: false,
             wrist: false,
+            future_labels: false,
         }
     }
 

@@ -201,6 +201,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
                 ),
             ));
         }
+        context.same_tokenizer(dir, state)?;
         start = state.step;
         position = state.position;
         tracing::info!("resuming stage {} at step {start}", kind.name());
@@ -266,6 +267,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
                     position: context.train.next(batch.position),
                     finished: done,
                     shuffle_episodes: Some(context.manifest.data.shuffle_episodes),
+                    tokenizer_sha256: Some(context.tokenizer.sha256().to_string()),
                 },
             )?;
         }

@@ -81,6 +81,7 @@ impl Phase for PwkePhase {
             actions: false,
             state: false,
             wrist: false,
+            future_labels: false,
         }
     }
 
