@@ -371,7 +371,16 @@ fn lerobot_video_frames_are_the_frames_pyav_decodes() {
             described.contains("LeRobot") && described.contains("video decoded by OpenCV"),
             "{described}"
         );
+        assert_eq!(card["source"]["format"], "lerobot");
     }
+    // The format can be named; naming the wrong one fails clearly, naming the path.
+    let source = data.join("good/v21");
+    let named = prep_on(&source, &dir.join("named"), &["--format", "lerobot"]);
+    assert!(named.status.success(), "{}", text(&named.stderr));
+    let wrong = prep_on(&source, &dir.join("wrong"), &["--format", "libero-hdf5"]);
+    let stderr = text(&wrong.stderr);
+    assert!(!wrong.status.success());
+    assert!(stderr.contains(source.to_str().unwrap()), "{stderr}");
 }
 
 #[test]

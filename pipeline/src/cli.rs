@@ -101,6 +101,21 @@ pub enum Dataset {
     Libero,
 }
 
+impl Dataset {
+    /// The name the data card records.
+    pub fn name(self) -> &'static str {
+        match self {
+            Dataset::Libero => "libero",
+        }
+    }
+}
+
+/// `--format`'s values: auto and every name in the source registry.
+fn format_names() -> clap::builder::PossibleValuesParser {
+    let names = std::iter::once("auto").chain(crate::sources::FORMATS.iter().map(|f| f.name));
+    clap::builder::PossibleValuesParser::new(names)
+}
+
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// Which dataset family the source is.
@@ -109,6 +124,10 @@ pub struct RunArgs {
     /// Dataset directory; without it the embedded synthetic sample is used.
     #[arg(long)]
     pub source: Option<PathBuf>,
+    /// The source's format: auto (recognised from the path), lerobot (v2.x / v3.x, images or MP4 video)
+    /// or libero-hdf5.
+    #[arg(long, default_value = "auto", value_parser = format_names())]
+    pub format: String,
     /// Directory holding label-model weights under their official file names.
     #[arg(long)]
     pub weights: Option<PathBuf>,
@@ -252,6 +271,8 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
     }
     let options = crate::run::RunOptions {
         source: args.source.clone(),
+        format: Some(args.format.clone()),
+        dataset: args.dataset.name().to_string(),
         weights: args.weights.clone(),
         out: args.out.clone(),
         jobs: args.jobs.unwrap_or_else(|| {

@@ -27,7 +27,8 @@ pub(super) fn write_run_card(
     let columns = serde_json::to_value(layout.label_columns())
         .map_err(|e| PipelineError::Other(format!("label column metadata: {e}")))?;
     let card = card::card_json(&CardInput {
-        dataset: "libero",
+        dataset: &options.dataset,
+        source_format: input.formats.join(" + "),
         synthetic: input.synthetic,
         source_description: if input.synthetic {
             "embedded synthetic LIBERO-like sample (deltavla), read back through the LeRobot v2 and LIBERO HDF5 readers".into()

@@ -107,20 +107,33 @@ struct Input {
     /// (source, episode) in listing order; the position is the episode's index in the shards.
     refs: Vec<(usize, EpisodeRef)>,
     description: String,
+    /// The format of each source (`sources::FORMATS` names), in order.
+    formats: Vec<&'static str>,
     /// The embedded sample (no `--source`).
     synthetic: bool,
 }
 
 impl Input {
     fn open(options: &RunOptions) -> Result<Input> {
-        let (sources, synthetic): (Vec<Box<dyn Source>>, bool) = match &options.source {
-            Some(path) => (vec![sources::open(path)?], false),
+        let (opened, synthetic) = match &options.source {
+            Some(path) => (
+                vec![sources::open_as(path, options.format.as_deref())?],
+                false,
+            ),
             None => {
                 let dir = options.out.join("embedded-sample");
                 let (lerobot, hdf5) = write_embedded_sample(&dir, &SampleSpec::default())?;
-                (vec![sources::open(&lerobot)?, sources::open(&hdf5)?], true)
+                (
+                    vec![
+                        sources::open_as(&lerobot, None)?,
+                        sources::open_as(&hdf5, None)?,
+                    ],
+                    true,
+                )
             }
         };
+        let formats: Vec<&'static str> = opened.iter().map(|(f, _)| *f).collect();
+        let sources: Vec<Box<dyn Source>> = opened.into_iter().map(|(_, s)| s).collect();
         let mut refs = Vec::new();
         for (s, source) in sources.iter().enumerate() {
             refs.extend(source.episodes()?.into_iter().map(|r| (s, r)));
@@ -137,6 +150,7 @@ impl Input {
             sources,
             refs,
             description,
+            formats,
             synthetic,
         })
     }

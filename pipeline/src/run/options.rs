@@ -39,6 +39,10 @@ pub enum ModelBackend {
 pub struct RunOptions {
     /// Dataset to read; `None`: the embedded synthetic sample, written under `out`.
     pub source: Option<PathBuf>,
+    /// The source's format (a name in `sources::FORMATS`); `None`: recognised from the path.
+    pub format: Option<String>,
+    /// The dataset family the card names (`--dataset`).
+    pub dataset: String,
     /// Directory holding label-model weights under their official file names.
     pub weights: Option<PathBuf>,
     pub out: PathBuf,
@@ -75,6 +79,8 @@ pub struct RunReport {
 pub(crate) fn sample_options(out: &std::path::Path, motion: MotionParams) -> RunOptions {
     RunOptions {
         source: None,
+        format: None,
+        dataset: "libero".into(),
         weights: None,
         out: out.to_path_buf(),
         jobs: 2,

@@ -56,22 +56,74 @@ pub trait Source: Send + Sync {
     fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode>;
 }
 
-/// Opens `path` as whatever source it is: a LeRobot dataset (has `meta/info.json`), an HDF5 file, or a
-/// directory of LIBERO HDF5 files.
+/// A dataset format `prep` reads: how it is recognised and opened. `prep run --format NAME` picks one;
+/// `auto` (the default) takes the first whose probe accepts the path.
+pub struct Format {
+    pub name: &'static str,
+    pub summary: &'static str,
+    /// Whether `path` looks like this format (file names only; reading is `open`'s job).
+    pub probe: fn(&Path) -> bool,
+    pub open: fn(&Path) -> Result<Box<dyn Source>>,
+}
+
+fn is_hdf5(path: &Path) -> bool {
+    path.extension().is_some_and(|e| e == "hdf5" || e == "h5")
+}
+
+/// Every format, in probing order.
+pub const FORMATS: &[Format] = &[
+    Format {
+        name: "lerobot",
+        summary: "a LeRobot dataset, v2.x or v3.x (meta/info.json; cameras as images or MP4 video)",
+        probe: |path| path.join("meta").join("info.json").is_file(),
+        open: |path| Ok(Box::new(lerobot::LeRobot::open(path)?)),
+    },
+    Format {
+        name: "libero-hdf5",
+        summary: "LIBERO's original HDF5 files (one .hdf5 file, or a directory of them)",
+        probe: |path| {
+            (path.is_file() && is_hdf5(path))
+                || std::fs::read_dir(path)
+                    .map(|entries| entries.flatten().any(|e| is_hdf5(&e.path())))
+                    .unwrap_or(false)
+        },
+        open: |path| Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?)),
+    },
+];
+
+/// Opens `path` in the format named `format` (`None` or `"auto"`: the first format whose probe accepts
+/// it); returns the format's name with the source.
+pub fn open_as(path: &Path, format: Option<&str>) -> Result<(&'static str, Box<dyn Source>)> {
+    let names = || {
+        FORMATS
+            .iter()
+            .map(|f| f.name)
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let chosen = match format.filter(|f| *f != "auto") {
+        Some(name) => FORMATS.iter().find(|f| f.name == name).ok_or_else(|| {
+            PipelineError::input(
+                path,
+                None,
+                format!("unknown --format '{name}' (known: auto, {})", names()),
+            )
+        })?,
+        None => FORMATS.iter().find(|f| (f.probe)(path)).ok_or_else(|| {
+            PipelineError::input(
+                path,
+                None,
+                format!(
+                    "not a dataset of any known format ({}); expected a LeRobot directory (with meta/info.json), a LIBERO .hdf5 file or a directory of them",
+                    names()
+                ),
+            )
+        })?,
+    };
+    Ok((chosen.name, (chosen.open)(path)?))
+}
+
+/// Opens `path` as whatever source it is (`open_as` with format auto).
 pub fn open(path: &Path) -> Result<Box<dyn Source>> {
-    if path.join("meta").join("info.json").is_file() {
-        return Ok(Box::new(lerobot::LeRobot::open(path)?));
-    }
-    let is_hdf5 = |p: &Path| p.extension().is_some_and(|e| e == "hdf5" || e == "h5");
-    if path.is_file() && is_hdf5(path) {
-        return Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?));
-    }
-    if path.is_dir() {
-        return Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?));
-    }
-    Err(PipelineError::input(
-        path,
-        None,
-        "not a dataset: expected a LeRobot directory (with meta/info.json), a LIBERO .hdf5 file or a directory of them",
-    ))
+    open_as(path, None).map(|(_, source)| source)
 }
