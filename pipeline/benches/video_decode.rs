@@ -58,7 +58,7 @@ fn main() {
     let (frames, size, repeat) = (
         flag("--frames", 300),
         flag("--size", 256),
-        flag("--repeat", 3),
+        flag("--repeat", 10),
     );
     let dir = std::env::temp_dir().join(format!("deltavla-video-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -4,6 +4,9 @@ mod columns;
 pub mod hdf5_libero;
 mod image_frames;
 pub mod lerobot;
+pub mod rlds;
+mod tf_example;
+mod tfrecord;
 pub mod video;
 
 use std::path::{Path, PathBuf};
@@ -36,6 +39,8 @@ pub enum Locator {
     },
     /// LIBERO HDF5: the demo group under `data/`.
     Hdf5Demo(String),
+    /// RLDS: record `record` of a TFRecord file, its header at byte `offset`.
+    TfRecord { record: usize, offset: u64 },
 }
 
 /// Where a camera's frames of one episode are in a video file holding many episodes (LeRobot v3).
@@ -88,6 +93,16 @@ pub const FORMATS: &[Format] = &[
                     .unwrap_or(false)
         },
         open: |path| Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?)),
+    },
+    Format {
+        name: "rlds",
+        summary: "an RLDS / TFDS dataset: a directory of .tfrecord files, one episode per record (OpenVLA's modified_libero_rlds)",
+        probe: |path| {
+            std::fs::read_dir(path)
+                .map(|entries| entries.flatten().any(|e| rlds::is_tfrecord(&e.path())))
+                .unwrap_or(false)
+        },
+        open: |path| Ok(Box::new(rlds::Rlds::open(path)?)),
     },
 ];
 

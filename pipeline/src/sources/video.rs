@@ -61,6 +61,8 @@ struct Cursor {
     stamp: u64,
     /// Seconds per frame, from the stream's frame rate.
     period: f64,
+    /// The decoded frame (BGR), reused so each frame costs no allocation.
+    frame: Mat,
 }
 
 impl Cursor {
@@ -91,6 +93,7 @@ impl Cursor {
             ended: false,
             stamp: 0,
             period: if fps > 0.0 { 1.0 / fps } else { 0.0 },
+            frame: Mat::default(),
         })
     }
 
@@ -118,12 +121,12 @@ impl Cursor {
         Ok(true)
     }
 
-    /// The frame last grabbed as RGB rows, and its (height, width).
-    fn retrieve(&mut self, episode: &str) -> Result<(Vec<u8>, usize, usize)> {
-        let mut frame = Mat::default();
+    /// Appends the frame last grabbed to `out` as RGB rows; its (height, width).
+    fn retrieve_into(&mut self, out: &mut Vec<u8>, episode: &str) -> Result<(usize, usize)> {
+        let frame = &mut self.frame;
         let ok = self
             .capture
-            .retrieve(&mut frame, 0)
+            .retrieve(frame, 0)
             .map_err(|e| bad(&self.path, episode, format!("cannot decode the video: {e}")))?;
         if !ok || frame.typ() != CV_8UC3 || !frame.is_continuous() {
             return Err(bad(
@@ -136,11 +139,14 @@ impl Cursor {
         let bgr = frame
             .data_bytes()
             .map_err(|e| bad(&self.path, episode, format!("cannot read the frame: {e}")))?;
-        let mut rgb = Vec::with_capacity(bgr.len());
-        for pixel in bgr.chunks_exact(3) {
-            rgb.extend_from_slice(&[pixel[2], pixel[1], pixel[0]]);
+        let start = out.len();
+        out.resize(start + bgr.len(), 0);
+        for (rgb, bgr) in out[start..].chunks_exact_mut(3).zip(bgr.chunks_exact(3)) {
+            rgb[0] = bgr[2];
+            rgb[1] = bgr[1];
+            rgb[2] = bgr[0];
         }
-        Ok((rgb, height, width))
+        Ok((height, width))
     }
 
     /// Asks the decoder to continue from a keyframe at or before `seconds`.
@@ -318,10 +324,13 @@ fn read_frames(
                 ),
             )));
         }
-        let (rgb, height, width) = match cursor.retrieve(episode) {
-            Ok(frame) => frame,
+        let (height, width) = match cursor.retrieve_into(&mut pixels, episode) {
+            Ok(size) => size,
             Err(e) => return Ok(Err(e)),
         };
+        if row == 0 {
+            pixels.reserve(timestamps.len().saturating_sub(1) * height * width * 3);
+        }
         cursor.used = true;
         match size {
             None => size = Some((height, width)),
@@ -337,7 +346,6 @@ fn read_frames(
             }
             _ => {}
         }
-        pixels.extend_from_slice(&rgb);
     }
     let (height, width) = size.unwrap_or((0, 0));
     Ok(Ok(CameraFrames {
