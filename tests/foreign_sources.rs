@@ -360,6 +360,22 @@ fn lerobot_video_frames_are_the_frames_pyav_decodes() {
             }
         }
     }
+    // Out of order, as parallel workers ask: the last episode first (a fresh decoder seeks 4.9 s in), then
+    // the first, then the last again from the first's decoder (more than 4 s ahead: it seeks). The
+    // frames are the same.
+    let v30 = open_source(&data.join("good/v30")).unwrap();
+    let refs = v30.episodes().unwrap();
+    for e in [2usize, 0, 2, 1] {
+        let episode = v30.load(&refs[e], e as u32).unwrap();
+        let expected = std::fs::read(data.join(format!(
+            "reference/v30/observation.images.image/episode_{e}.rgb"
+        )))
+        .unwrap();
+        assert!(
+            episode.camera(MAIN_CAMERA).unwrap().pixels == expected,
+            "v30 episode {e}, read out of order"
+        );
+    }
     // Both layouts label end to end; the card names the format and the decoder.
     let dir = fresh_dir("foreign-video-prep");
     for dataset in ["v21", "v30"] {

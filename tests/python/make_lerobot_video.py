@@ -5,7 +5,8 @@ inputs.
 usage: python3 make_lerobot_video.py OUT_DIR
 
 OUT_DIR/good/v21      LeRobot v2.1: one MP4 per episode and camera (main camera AV1, wrist camera H.264)
-OUT_DIR/good/v30      LeRobot v3.0: three episodes in one data file and one MP4 per camera (AV1)
+OUT_DIR/good/v30      LeRobot v3.0: three episodes in one data file and one MP4 per camera (AV1); the
+                      third starts 4.9 s in, far enough for the reader to seek to it
 OUT_DIR/reference/<dataset>/<feature>/episode_<e>.rgb
                       PyAV's `to_ndarray(format="rgb24")` of that episode's frames, raw bytes, frames × H × W × 3
 OUT_DIR/bad/...       truncated_mp4 (no index), truncated_frames (index first, frames cut), short_video (more
@@ -139,7 +140,7 @@ def write_v21(root, out, name, lengths=(12, 9), extra_rows=0, faststart=False):
             f.write(json.dumps({"episode_index": e, "tasks": [TASKS[e % 2]], "length": t}) + "\n")
 
 
-def write_v30(root, out, name, lengths=(8, 11, 6)):
+def write_v30(root, out, name, lengths=(8, 41, 6)):
     codecs = {MAIN: "av1"}
     tables, index = [], 0
     for e, t in enumerate(lengths):

@@ -238,13 +238,18 @@ impl VideoDecoders {
             ));
         }
         let mut cursor = self.take(path, first, tolerance, episode)?;
-        if cursor.last.is_some_and(|t| first - t > SEEK_AHEAD_S) {
+        // Far ahead of the decoder (or of the start of a fresh one): seek rather than decode the gap.
+        if first - cursor.last.unwrap_or(0.0) > SEEK_AHEAD_S {
             cursor.seek_before(first - 1.0, episode)?;
         }
         let frames = match read_frames(&mut cursor, episode, camera, timestamps, tolerance) {
             Ok(frames) => frames?,
             // A seek that landed past the first frame: decode from the start instead.
             Err(Overshot) => {
+                tracing::debug!(
+                    "{}: a seek landed past {first:.6} s; decoding from the start",
+                    path.display()
+                );
                 let mut fresh = Cursor::open(path, episode)?;
                 let frames = match read_frames(&mut fresh, episode, camera, timestamps, tolerance) {
                     Ok(frames) => frames?,
