@@ -327,6 +327,10 @@ fn lerobot_video_frames_are_the_frames_pyav_decodes() {
         assert!(refs.len() >= 2, "{dataset}");
         for (e, episode_ref) in refs.iter().enumerate() {
             let episode = source.load(episode_ref, e as u32).unwrap();
+            // The writer's state is episode + step in every component: the rows are this episode's.
+            let first_state: Vec<f32> = episode.state.iter().step_by(8).copied().collect();
+            let written: Vec<f32> = (0..episode.frames).map(|k| (e + k) as f32).collect();
+            assert_eq!(first_state, written, "{dataset} episode {e}: its own rows");
             for (camera, feature) in &features {
                 let expected = std::fs::read(
                     data.join("reference")

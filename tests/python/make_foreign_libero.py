@@ -78,6 +78,7 @@ def write_lerobot_v2(root, episodes=2, t=6, size=32, compression="snappy", decla
 
 
 def write_lerobot_v3(root, t=5, size=24):
+    """Two episodes in one data file, in row groups of 3 rows, so an episode spans row groups."""
     os.makedirs(f"{root}/meta/episodes/chunk-000", exist_ok=True)
     os.makedirs(f"{root}/data/chunk-000", exist_ok=True)
     images = np.concatenate([frames(7, t, size), frames(8, t, size)])
@@ -91,7 +92,7 @@ def write_lerobot_v3(root, t=5, size=24):
         "episode_index": pa.array([k // t for k in range(n)], type=pa.int64()),
         "index": pa.array(range(n), type=pa.int64()),
         "task_index": pa.array([0] * n, type=pa.int64()),
-    }), f"{root}/data/chunk-000/file-000.parquet", compression="zstd")
+    }), f"{root}/data/chunk-000/file-000.parquet", compression="zstd", row_group_size=3)
     pq.write_table(pa.table({
         "episode_index": pa.array([0, 1], type=pa.int64()),
         "data/chunk_index": pa.array([0, 0], type=pa.int64()),

@@ -147,7 +147,8 @@ def write_v30(root, out, name, lengths=(8, 41, 6)):
         tables.append(pa.table(rows(e, t, index, e % 2)))
         index += t
     os.makedirs(f"{root}/data/chunk-000", exist_ok=True)
-    pq.write_table(pa.concat_tables(tables), f"{root}/data/chunk-000/file-000.parquet")
+    # Row groups of 5 rows: an episode's rows span several, as in a large v3 file.
+    pq.write_table(pa.concat_tables(tables), f"{root}/data/chunk-000/file-000.parquet", row_group_size=5)
     # All episodes of a camera in one file, one after the other, as LeRobot v3 concatenates them.
     video = f"{root}/videos/{MAIN}/chunk-000/file-000.mp4"
     encode(video, [img for e, t in enumerate(lengths) for img in scene(e, t)], "libsvtav1")

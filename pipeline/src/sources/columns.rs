@@ -236,3 +236,65 @@ pub(crate) fn float_values(
         ),
     ))
 }
+
+/// One column of a Parquet file, read alone (the other columns are not decoded).
+pub(crate) fn read_one_column(path: &Path, name: &str) -> Result<Vec<RecordBatch>> {
+    let file = File::open(path).map_err(|e| PipelineError::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
+    let leaves: Vec<usize> = builder
+        .parquet_schema()
+        .columns()
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.path().parts().first().map(String::as_str) == Some(name))
+        .map(|(i, _)| i)
+        .collect();
+    if leaves.is_empty() {
+        return Err(bad(path, None, format!("column '{name}' is missing")));
+    }
+    let mask = parquet::arrow::ProjectionMask::leaves(builder.parquet_schema(), leaves);
+    let reader = builder
+        .with_projection(mask)
+        .with_batch_size(4096)
+        .build()
+        .map_err(|e| bad(path, None, e.to_string()))?;
+    reader
+        .map(|b| b.map_err(|e| bad(path, None, format!("corrupt Parquet data: {e}"))))
+        .collect()
+}
+
+/// Rows `first .. first + count` of a Parquet file with every column, decoding only the row groups that
+/// hold them.
+pub(crate) fn read_row_range(path: &Path, first: usize, count: usize) -> Result<RecordBatch> {
+    let file = File::open(path).map_err(|e| PipelineError::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
+    let (mut groups, mut group_start, mut skipped) = (Vec::new(), 0usize, None);
+    for (g, meta) in builder.metadata().row_groups().iter().enumerate() {
+        let rows = usize::try_from(meta.num_rows()).unwrap_or(0);
+        if group_start + rows > first && group_start < first + count {
+            skipped.get_or_insert(group_start);
+            groups.push(g);
+        }
+        group_start += rows;
+    }
+    let offset = first - skipped.unwrap_or(first);
+    let reader = builder
+        .with_row_groups(groups)
+        .with_batch_size(4096)
+        .build()
+        .map_err(|e| bad(path, None, e.to_string()))?;
+    let batches: Vec<RecordBatch> = reader
+        .map(|b| b.map_err(|e| bad(path, None, format!("corrupt Parquet data: {e}"))))
+        .collect::<Result<_>>()?;
+    let batch = arrow_select_concat(&batches, path)?;
+    if offset + count > batch.num_rows() {
+        return Err(bad(
+            path,
+            None,
+            format!("rows {first}..{} are past the file's end", first + count),
+        ));
+    }
+    Ok(batch.slice(offset, count))
+}

@@ -4,11 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
-use arrow_array::{ArrayRef, Int64Array};
+use arrow_array::Int64Array;
 use serde_json::Value;
 
 use super::columns::{
-    arrow_select_concat, binary_values, column, float_values, int_values, read_parquet,
+    binary_values, column, float_values, int_values, read_one_column, read_parquet, read_row_range,
     vector_values, walk_parquet,
 };
 use super::image_frames::decode_frames;
@@ -491,16 +491,18 @@ impl Source for LeRobot {
                 ))
             }
         };
-        let all = read_parquet(path, None)?;
-        let batch = arrow_select_concat(&all, path)?;
-        // v3 row ranges are global `index` values; select rows of this episode by episode_index.
-        let episode_column = int_values(
-            &column(&batch, "episode_index", path, Some(key))?,
-            path,
-            key,
-            "episode_index",
-        )?;
-        let rows: Vec<usize> = (0..batch.num_rows())
+        // Find the episode's rows from the episode_index column alone, then decode only the row groups
+        // that hold them (a v3 file holds many episodes).
+        let mut episode_column = Vec::new();
+        for batch in read_one_column(path, "episode_index")? {
+            episode_column.extend(int_values(
+                &column(&batch, "episode_index", path, Some(key))?,
+                path,
+                key,
+                "episode_index",
+            )?);
+        }
+        let rows: Vec<usize> = (0..episode_column.len())
             .filter(|&r| episode_column[r] == wanted)
             .collect();
         if rows.is_empty() {
@@ -526,10 +528,9 @@ impl Source for LeRobot {
                 "the episode's rows are not contiguous in the data file",
             ));
         }
+        let batch = read_row_range(path, rows[0], rows.len())?;
         // The episode's rows of a column.
-        let rows_of = |name: &str| -> Result<ArrayRef> {
-            Ok(column(&batch, name, path, Some(key))?.slice(rows[0], rows.len()))
-        };
+        let rows_of = |name: &str| column(&batch, name, path, Some(key));
         let frames = rows.len();
         let mut cameras = Vec::new();
         for (feature, canonical) in &self.cameras {
