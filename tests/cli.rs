@@ -38,6 +38,40 @@ fn prep_help_explains_each_command() {
 }
 
 #[test]
+fn the_dataset_name_goes_into_the_card_and_a_bad_one_is_refused() {
+    let out_dir = std::env::temp_dir().join(format!("deltavla-cli-dataset-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out_dir);
+    let out = out_dir.to_str().unwrap();
+    let args = [
+        "run",
+        "--dataset",
+        "my_robot-2",
+        "--engine",
+        "cpu",
+        "--quiet",
+        "--out",
+        out,
+    ];
+    let made = run(env!("CARGO_BIN_EXE_prep"), &args);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("data-card.json")).unwrap())
+            .unwrap();
+    assert_eq!(card["dataset"], "my_robot-2");
+    let refused = run(
+        env!("CARGO_BIN_EXE_prep"),
+        &["run", "--dataset", "My Robot", "--out", out],
+    );
+    assert!(!refused.status.success());
+    assert!(
+        text(&refused.stderr).contains("is not a dataset name"),
+        "{}",
+        text(&refused.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&out_dir);
+}
+
+#[test]
 fn train_help_explains_the_manifest() {
     let out = run(env!("CARGO_BIN_EXE_train"), &["--help"]);
     assert!(out.status.success());

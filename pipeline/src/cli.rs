@@ -95,18 +95,18 @@ pub enum MotionCamera {
     Wrist,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Dataset {
-    /// LIBERO (LeRobot-format or the original HDF5 files; the embedded sample without --source).
-    Libero,
-}
-
-impl Dataset {
-    /// The name the data card records.
-    pub fn name(self) -> &'static str {
-        match self {
-            Dataset::Libero => "libero",
-        }
+/// `--dataset`: a name for the card — lower-case letters, digits, `_` and `-`.
+fn dataset_name(value: &str) -> Result<String, String> {
+    let ok = !value.is_empty()
+        && value
+            .chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-');
+    if ok {
+        Ok(value.to_string())
+    } else {
+        Err(format!(
+            "'{value}' is not a dataset name: use lower-case letters, digits, '_' and '-' (e.g. libero, libero_spatial, my_robot)"
+        ))
     }
 }
 
@@ -118,9 +118,10 @@ fn format_names() -> clap::builder::PossibleValuesParser {
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// Which dataset family the source is.
-    #[arg(long, value_enum)]
-    pub dataset: Dataset,
+    /// The dataset's name, recorded in the data card (e.g. libero, libero_spatial, my_robot). How the
+    /// source is read is `--format`'s business.
+    #[arg(long, value_parser = dataset_name)]
+    pub dataset: String,
     /// Dataset directory; without it the embedded synthetic sample is used.
     #[arg(long)]
     pub source: Option<PathBuf>,
@@ -272,7 +273,7 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
     let options = crate::run::RunOptions {
         source: args.source.clone(),
         format: Some(args.format.clone()),
-        dataset: args.dataset.name().to_string(),
+        dataset: args.dataset.clone(),
         weights: args.weights.clone(),
         out: args.out.clone(),
         jobs: args.jobs.unwrap_or_else(|| {
