@@ -61,6 +61,33 @@ fn prep_on(source: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     run_prep(&args)
 }
 
+/// `prep run` on a bad source fails without a panic and its stderr passes `says`; with `--on-error skip`
+/// (one episode per shard) it succeeds. The card of the skipping run.
+fn fails_then_quarantines(
+    source: &Path,
+    out: &Path,
+    case: &str,
+    says: impl Fn(&str) -> bool,
+) -> serde_json::Value {
+    let result = prep_on(source, &out.join("fail"), &[]);
+    let stderr = text(&result.stderr);
+    assert!(!result.status.success(), "{case} must fail");
+    assert!(says(&stderr), "{case}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{case}: {stderr}");
+    let skip = out.join("skip");
+    let skipped = prep_on(
+        source,
+        &skip,
+        &["--on-error", "skip", "--episodes-per-shard", "1"],
+    );
+    assert!(
+        skipped.status.success(),
+        "{case}: {}",
+        text(&skipped.stderr)
+    );
+    common::read_card(&skip)
+}
+
 /// Runs tests/python/check_shards.py on an output directory.
 fn check_with_pyarrow(python: &str, out: &Path) -> String {
     let check = Command::new(python)
@@ -434,27 +461,11 @@ fn bad_videos_fail_clearly_naming_file_and_episode() {
             "cannot open the video",
         ),
     ] {
-        let result = prep_on(&data.join("bad").join(case), &dir.join(case), &[]);
-        let stderr = text(&result.stderr);
-        assert!(!result.status.success(), "{case} must fail");
-        assert!(
-            stderr.contains(names) && stderr.contains(says) && stderr.contains("(episode "),
-            "{case}: {stderr}"
-        );
-        assert!(!stderr.contains("panicked"), "{case}: {stderr}");
         // --on-error skip: the bad episode is quarantined, the other one labelled.
-        let out = dir.join(format!("{case}-skip"));
-        let skipped = prep_on(
-            &data.join("bad").join(case),
-            &out,
-            &["--on-error", "skip", "--episodes-per-shard", "1"],
-        );
-        assert!(
-            skipped.status.success(),
-            "{case}: {}",
-            text(&skipped.stderr)
-        );
-        let card = common::read_card(&out);
+        let card =
+            fails_then_quarantines(&data.join("bad").join(case), &dir.join(case), case, |e| {
+                e.contains(names) && e.contains(says) && e.contains("(episode ")
+            });
         assert_eq!(card["episodes"], 1, "{case}");
         assert_eq!(card["quarantined"].as_array().unwrap().len(), 1, "{case}");
     }
@@ -562,31 +573,99 @@ fn bad_rlds_records_fail_naming_file_and_episode() {
         ("truncated", "the file ends inside the record (truncated)"),
         ("missing_action", "no steps/action feature"),
     ] {
-        let result = prep_on(&data.join("bad").join(case), &dir.join(case), &[]);
-        let stderr = text(&result.stderr);
-        assert!(!result.status.success(), "{case} must fail");
-        assert!(
-            stderr.contains("tfrecord-00000-of-00002 (episode libero_spatial_no_noops-train.tfrecord-00000-of-00002#1)")
-                && stderr.contains(says),
-            "{case}: {stderr}"
-        );
-        assert!(!stderr.contains("panicked"), "{case}: {stderr}");
-        let out = dir.join(format!("{case}-skip"));
-        let skipped = prep_on(
-            &data.join("bad").join(case),
-            &out,
-            &["--on-error", "skip", "--episodes-per-shard", "1"],
-        );
-        assert!(
-            skipped.status.success(),
-            "{case}: {}",
-            text(&skipped.stderr)
-        );
-        let card = common::read_card(&out);
+        let named = "tfrecord-00000-of-00002 (episode libero_spatial_no_noops-train.tfrecord-00000-of-00002#1)";
+        let card =
+            fails_then_quarantines(&data.join("bad").join(case), &dir.join(case), case, |e| {
+                e.contains(named) && e.contains(says)
+            });
         assert_eq!(card["episodes"], 1, "{case}");
         assert_eq!(
             card["quarantined"][0]["key"],
             "libero_spatial_no_noops-train.tfrecord-00000-of-00002#1"
         );
+    }
+}
+
+/// ROS 2 MCAP recordings written by the `mcap` / `mcap-ros2-support` writers, once per test process.
+fn mcap_datasets() -> Option<&'static Path> {
+    static DIR: OnceLock<Option<PathBuf>> = OnceLock::new();
+    DIR.get_or_init(|| generate("make_mcap.py", &["mcap_ros2", "numpy"], "foreign-mcap"))
+        .as_deref()
+}
+
+#[test]
+fn mcap_recordings_are_aligned_episodes_of_what_was_recorded() {
+    use deltavla_pipeline::{open_source_as, MAIN_CAMERA, WRIST_CAMERA};
+    let Some(data) = mcap_datasets() else { return };
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("expected.json")).unwrap())
+            .unwrap();
+    let (format, source) = open_source_as(&data.join("good/robot"), None).unwrap();
+    assert_eq!(format, "mcap-ros2");
+    let refs = source.episodes().unwrap();
+    assert_eq!(refs.len(), 2, "one episode per recording");
+    let floats = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    for (n, (r, want)) in refs.iter().zip(expected.as_array().unwrap()).enumerate() {
+        let episode = source.load(r, n as u32).unwrap();
+        assert_eq!(
+            episode.frames as u64,
+            want["frames"].as_u64().unwrap(),
+            "{}",
+            r.key
+        );
+        assert_eq!(episode.instruction, want["instruction"].as_str().unwrap());
+        assert_eq!(episode.fps, 10.0);
+        // The 30 Hz state stream is sampled at the 10 fps frame times (nearest message).
+        assert_eq!(episode.state, floats(&want["state"]), "{}: state", r.key);
+        assert_eq!(
+            episode.actions,
+            floats(&want["action"]),
+            "{}: actions",
+            r.key
+        );
+        for (camera, name) in [(MAIN_CAMERA, "agentview"), (WRIST_CAMERA, "wrist")] {
+            let reference = std::fs::read(data.join(format!("reference/{n}_{name}.rgb"))).unwrap();
+            assert_eq!(
+                episode.camera(camera).unwrap().pixels,
+                reference,
+                "{} {camera}: raw rgb8 and PNG frames as recorded",
+                r.key
+            );
+        }
+    }
+    let out = fresh_dir("foreign-mcap-prep");
+    let result = prep_on(&data.join("good/robot"), &out, &[]);
+    assert!(result.status.success(), "{}", text(&result.stderr));
+    let card = common::read_card(&out);
+    assert_eq!(card["source"]["format"], "mcap-ros2");
+    assert_eq!(card["episodes"], 2);
+}
+
+#[test]
+fn bad_mcap_recordings_fail_naming_file_and_episode() {
+    let Some(data) = mcap_datasets() else { return };
+    let dir = fresh_dir("foreign-mcap-bad");
+    // Damaged chunk bytes are caught by the MCAP reader (framing, decompression) or, where the writer
+    // left the chunk CRC out, by the payload's own checks (here the PNG's CRC): either way a clear error.
+    for (case, says) in [
+        (
+            "corrupt_chunk",
+            &["corrupt MCAP data", "cannot decode image"][..],
+        ),
+        ("missing_topic", &["no messages on topic /action"][..]),
+    ] {
+        let card =
+            fails_then_quarantines(&data.join("bad").join(case), &dir.join(case), case, |e| {
+                e.contains("episode_001.mcap (episode episode_001.mcap)")
+                    && says.iter().any(|s| e.contains(s))
+            });
+        assert_eq!(card["episodes"], 1, "{case}");
+        assert_eq!(card["quarantined"][0]["key"], "episode_001.mcap");
     }
 }

@@ -126,7 +126,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub source: Option<PathBuf>,
     /// The source's format: auto (recognised from the path), lerobot (v2.x / v3.x, images or MP4 video),
-    /// libero-hdf5, or rlds (TFRecord files, one episode per record).
+    /// libero-hdf5, mcap-ros2 (ROS 2 recordings + topics.toml) or rlds (TFRecord files, one episode per
+    /// record).
     #[arg(long, default_value = "auto", value_parser = format_names())]
     pub format: String,
     /// Directory holding label-model weights under their official file names.

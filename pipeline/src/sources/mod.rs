@@ -4,7 +4,9 @@ mod columns;
 pub mod hdf5_libero;
 mod image_frames;
 pub mod lerobot;
+pub mod mcap_ros2;
 pub mod rlds;
+mod ros2_cdr;
 mod tf_example;
 mod tfrecord;
 pub mod video;
@@ -39,6 +41,8 @@ pub enum Locator {
     },
     /// LIBERO HDF5: the demo group under `data/`.
     Hdf5Demo(String),
+    /// MCAP: the whole recording is the episode.
+    McapFile,
     /// RLDS: record `record` of a TFRecord file, its header at byte `offset`.
     TfRecord { record: usize, offset: u64 },
 }
@@ -71,6 +75,25 @@ pub struct Format {
     pub open: fn(&Path) -> Result<Box<dyn Source>>,
 }
 
+/// The files directly in `root` that `wanted` accepts, sorted by name; none is an error saying what
+/// was looked for.
+pub(crate) fn files_in(root: &Path, wanted: fn(&Path) -> bool, what: &str) -> Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(root)
+        .map_err(|e| PipelineError::io(root, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && wanted(p))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(PipelineError::input(
+            root,
+            None,
+            format!("no {what} files found"),
+        ));
+    }
+    Ok(files)
+}
+
 fn is_hdf5(path: &Path) -> bool {
     path.extension().is_some_and(|e| e == "hdf5" || e == "h5")
 }
@@ -93,6 +116,16 @@ pub const FORMATS: &[Format] = &[
                     .unwrap_or(false)
         },
         open: |path| Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?)),
+    },
+    Format {
+        name: "mcap-ros2",
+        summary: "a directory of ROS 2 MCAP recordings (one .mcap file per episode) with a topics.toml mapping topics to roles",
+        probe: |path| {
+            std::fs::read_dir(path)
+                .map(|entries| entries.flatten().any(|e| mcap_ros2::is_mcap(&e.path())))
+                .unwrap_or(false)
+        },
+        open: |path| Ok(Box::new(mcap_ros2::McapRos2::open(path)?)),
     },
     Format {
         name: "rlds",

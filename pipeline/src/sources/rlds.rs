@@ -45,15 +45,7 @@ pub fn is_tfrecord(path: &Path) -> bool {
 
 impl Rlds {
     pub fn open(root: &Path) -> Result<Self> {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(root)
-            .map_err(|e| PipelineError::io(root, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file() && is_tfrecord(p))
-            .collect();
-        files.sort();
-        if files.is_empty() {
-            return Err(bad(root, None, "no .tfrecord files found"));
-        }
+        let files = super::files_in(root, is_tfrecord, ".tfrecord")?;
         Ok(Rlds {
             root: root.to_path_buf(),
             files,
