@@ -94,6 +94,13 @@ pub(crate) fn files_in(root: &Path, wanted: fn(&Path) -> bool, what: &str) -> Re
     Ok(files)
 }
 
+/// Whether the directory `path` holds a file `wanted` accepts (false for anything unreadable: a probe).
+fn holds_any(path: &Path, wanted: fn(&Path) -> bool) -> bool {
+    std::fs::read_dir(path)
+        .map(|entries| entries.flatten().any(|e| wanted(&e.path())))
+        .unwrap_or(false)
+}
+
 fn is_hdf5(path: &Path) -> bool {
     path.extension().is_some_and(|e| e == "hdf5" || e == "h5")
 }
@@ -111,9 +118,7 @@ pub const FORMATS: &[Format] = &[
         summary: "LIBERO's original HDF5 files (one .hdf5 file, or a directory of them)",
         probe: |path| {
             (path.is_file() && is_hdf5(path))
-                || std::fs::read_dir(path)
-                    .map(|entries| entries.flatten().any(|e| is_hdf5(&e.path())))
-                    .unwrap_or(false)
+                || holds_any(path, is_hdf5)
         },
         open: |path| Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?)),
     },
@@ -121,9 +126,7 @@ pub const FORMATS: &[Format] = &[
         name: "mcap-ros2",
         summary: "a directory of ROS 2 MCAP recordings (one .mcap file per episode) with a topics.toml mapping topics to roles",
         probe: |path| {
-            std::fs::read_dir(path)
-                .map(|entries| entries.flatten().any(|e| mcap_ros2::is_mcap(&e.path())))
-                .unwrap_or(false)
+            holds_any(path, mcap_ros2::is_mcap)
         },
         open: |path| Ok(Box::new(mcap_ros2::McapRos2::open(path)?)),
     },
@@ -131,9 +134,7 @@ pub const FORMATS: &[Format] = &[
         name: "rlds",
         summary: "an RLDS / TFDS dataset: a directory of .tfrecord files, one episode per record (OpenVLA's modified_libero_rlds)",
         probe: |path| {
-            std::fs::read_dir(path)
-                .map(|entries| entries.flatten().any(|e| rlds::is_tfrecord(&e.path())))
-                .unwrap_or(false)
+            holds_any(path, rlds::is_tfrecord)
         },
         open: |path| Ok(Box::new(rlds::Rlds::open(path)?)),
     },
