@@ -12,7 +12,7 @@ use deltavla_kernels::tracking::LucasKanade;
 use deltavla_kernels::{DeviceOptions, Engine, GpuDevice};
 use deltavla_pipeline::{
     open_source, write_embedded_sample, Episode, MotionParams, MotionStage, SampleSpec, ShardInput,
-    ShardLayout, Source, Stage, StageContext, Upstream,
+    ShardLayout, Stage, StageContext, Upstream,
 };
 
 fn main() {
@@ -23,7 +23,7 @@ fn main() {
         ..SampleSpec::default()
     };
     let (lerobot, hdf5) = write_embedded_sample(&dir, &spec).expect("sample");
-    let sources: Vec<Box<dyn Source>> = vec![
+    let sources = [
         open_source(&lerobot).expect("lerobot"),
         open_source(&hdf5).expect("hdf5"),
     ];

@@ -13,14 +13,9 @@ use std::time::Instant;
 
 use deltavla_pipeline::{video_decoder_name, VideoDecoders, VIDEO_TOLERANCE_S};
 
-fn flag(name: &str, default: usize) -> usize {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
+#[path = "support/flags.rs"]
+mod flags;
+use flags::flag;
 
 /// Writes the test video with PyAV, or says why it cannot.
 const WRITE: &str = r#"

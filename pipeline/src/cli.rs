@@ -35,7 +35,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the preprocessing job: ingest, GPU preprocessing, labels, Parquet shards and a data card.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// List the GPU adapters wgpu can see and say which one `--device` would pick.
     Devices(DeviceArgs),
     /// Re-hash an output directory's shards against its shard manifest and report mismatches.
@@ -126,10 +126,23 @@ pub struct RunArgs {
     #[arg(long)]
     pub source: Option<PathBuf>,
     /// The source's format: auto (recognised from the path), lerobot (v2.x / v3.x, images or MP4 video),
-    /// libero-hdf5, mcap-ros2 (ROS 2 recordings + topics.toml) or rlds (TFRecord files, one episode per
-    /// record).
+    /// libero-hdf5, mcap (ROS 2 / Foxglove recordings) or rlds (TFRecord files, one episode per record).
     #[arg(long, default_value = "auto", value_parser = format_names())]
     pub format: String,
+    /// Which stream plays a role, overriding the format's default (repeatable): ROLE=NAME with ROLE one of
+    /// main_camera, wrist_camera, state, action, instruction, episode_marker (MCAP). Vectors may join
+    /// streams with '+', e.g. state=ee_states+gripper_states.
+    #[arg(long = "role", value_name = "ROLE=NAME", value_parser = crate::sources::roles::parse_choice)]
+    pub roles: Vec<(crate::sources::Role, String)>,
+    /// Every episode's language instruction (instead of reading one from the source).
+    #[arg(long)]
+    pub instruction: Option<String>,
+    /// The frame rate: for sources that record none (RLDS, 20 by default) or are sampled at one (MCAP).
+    #[arg(long)]
+    pub fps: Option<f32>,
+    /// The cameras were mounted upside-down: turn every frame 180° on ingest.
+    #[arg(long)]
+    pub rotate_180: bool,
     /// Directory holding label-model weights under their official file names.
     #[arg(long)]
     pub weights: Option<PathBuf>,
@@ -274,6 +287,12 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
     let options = crate::run::RunOptions {
         source: args.source.clone(),
         format: Some(args.format.clone()),
+        roles: crate::sources::RoleChoices {
+            names: args.roles.clone(),
+            instruction: args.instruction.clone(),
+            fps: args.fps,
+            rotate_180: args.rotate_180,
+        },
         dataset: args.dataset.clone(),
         weights: args.weights.clone(),
         out: args.out.clone(),
@@ -303,6 +322,14 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
         depth_batch: args.depth_batch,
         progress,
     };
+    // Everything inside an episode (the CPU backend, the CPU references) runs on rayon's global pool:
+    // --jobs threads, like the episodes themselves. Set once per process, before any parallel work.
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(options.jobs.max(1))
+        .build_global()
+    {
+        tracing::debug!("rayon's global pool was already built: {e}");
+    }
     let start = std::time::Instant::now();
     let report = crate::run::run(&options)?;
     let seconds = start.elapsed().as_secs_f64();

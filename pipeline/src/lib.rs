@@ -32,12 +32,13 @@ pub use error::{PipelineError, Result};
 pub use run::{run, EngineChoice, ModelBackend, OnError, RunOptions, RunReport};
 pub use sample::{write_embedded_sample, SampleSpec};
 pub use shards::{ShardInput, ShardLayout};
+pub use sources::roles::parse_choice as parse_role_choice;
 pub use sources::video::{
     decoder_name as video_decoder_name, VideoDecoders, DEFAULT_TOLERANCE_S as VIDEO_TOLERANCE_S,
 };
 pub use sources::{
-    open as open_source, open_as as open_source_as, EpisodeRef, Format, Locator, Source, VideoSpan,
-    FORMATS,
+    open as open_source, open_as as open_source_as, EpisodeRef, Format, Locator, Opened, Role,
+    RoleChoices, Roles, Source, VideoSpan, FORMATS,
 };
 pub use stages::cotracker::CotrackerTracker;
 pub use stages::depth::{DepthStage, CUSTOM_CONFIG_FILE};

@@ -35,8 +35,28 @@ pub(super) fn write_run_card(
         } else {
             input.description.clone()
         },
+        source_roles: input
+            .sources
+            .iter()
+            .map(|source| {
+                let mut roles = serde_json::json!(source.roles().to_map());
+                if let Some(text) = &options.roles.instruction {
+                    roles["instruction_text"] = text.as_str().into();
+                }
+                if let Some(fps) = options.roles.fps {
+                    roles["fps"] = fps.into();
+                }
+                roles
+            })
+            .collect(),
         source_content_sha256: summary.source_content_sha256(),
-        orientation: CANONICAL_ORIENTATION,
+        orientation: if options.roles.rotate_180 {
+            format!(
+                "{CANONICAL_ORIENTATION}; --rotate-180: every frame was also turned 180° on ingest"
+            )
+        } else {
+            CANONICAL_ORIENTATION.to_string()
+        },
         engine: engine.name(),
         episodes: summary.episodes,
         frames: summary.frames,

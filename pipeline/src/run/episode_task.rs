@@ -9,7 +9,7 @@ use std::time::Instant;
 use crate::dag::{self, episode_content_hash, Cache, Stage, StageContext, StageOutput, Upstream};
 use crate::episode::Episode;
 use crate::error::{PipelineError, Result};
-use crate::sources::{EpisodeRef, Source};
+use crate::sources::{EpisodeRef, Opened};
 use crate::stages::StageSet;
 
 use super::progress::Progress;
@@ -75,7 +75,7 @@ impl<'a> EpisodeTask<'a> {
 
     pub(super) fn run(
         &self,
-        source: &dyn Source,
+        source: &Opened,
         episode_ref: &EpisodeRef,
         index: u32,
     ) -> Result<Labelled> {

@@ -6,6 +6,7 @@
 mod card_input;
 mod episode_task;
 mod options;
+mod parallel;
 mod progress;
 mod shard_task;
 mod stage_set;
@@ -13,14 +14,13 @@ mod statistics;
 mod throughput;
 
 use deltavla_kernels::{Engine, GpuDevice};
-use rayon::prelude::*;
 
 use crate::card::Quarantined;
 use crate::dag::StageContext;
 use crate::error::{PipelineError, Result};
 use crate::plan::{shard_count, shard_file, shard_of};
 use crate::sample::{write_embedded_sample, SampleSpec};
-use crate::sources::{self, EpisodeRef, Source};
+use crate::sources::{self, EpisodeRef, Opened};
 
 use episode_task::{EpisodeTask, Labelled};
 #[cfg(test)]
@@ -47,19 +47,12 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
     let names: Vec<&str> = stages.stages.iter().map(|s| s.name()).collect();
     let progress = Progress::new(options.progress, input.refs.len(), &names, shards);
     let task = EpisodeTask::new(out, &stages, StageContext { engine }, &progress);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(options.jobs.max(1))
-        .build()
-        .map_err(|e| PipelineError::Other(format!("thread pool: {e}")))?;
     let mut writer = ShardTask::new(out, &stages, engine);
     let mut summary = Summary::new(out, &options.motion);
     let mut quarantined = Vec::new();
     for (shard, members) in assignment.iter().enumerate() {
-        let results: Vec<_> = pool.install(|| {
-            members
-                .par_iter()
-                .map(|&(index, s, r)| (r, task.run(input.sources[s].as_ref(), r, index)))
-                .collect()
+        let results = parallel::map_in_order(options.jobs, members, |&(index, s, r)| {
+            (r, task.run(&input.sources[s], r, index))
         });
         let good = sort_out(results, options.on_error, &mut quarantined)
             .inspect_err(|_| progress.clear())?;
@@ -103,7 +96,7 @@ type Member<'a> = (u32, usize, &'a EpisodeRef);
 
 /// The run's sources and their episodes, in a stable order.
 struct Input {
-    sources: Vec<Box<dyn Source>>,
+    sources: Vec<Opened>,
     /// (source, episode) in listing order; the position is the episode's index in the shards.
     refs: Vec<(usize, EpisodeRef)>,
     description: String,
@@ -117,23 +110,21 @@ impl Input {
     fn open(options: &RunOptions) -> Result<Input> {
         let (opened, synthetic) = match &options.source {
             Some(path) => (
-                vec![sources::open_as(path, options.format.as_deref())?],
+                vec![sources::open_as(
+                    path,
+                    options.format.as_deref(),
+                    &options.roles,
+                )?],
                 false,
             ),
             None => {
                 let dir = options.out.join("embedded-sample");
                 let (lerobot, hdf5) = write_embedded_sample(&dir, &SampleSpec::default())?;
-                (
-                    vec![
-                        sources::open_as(&lerobot, None)?,
-                        sources::open_as(&hdf5, None)?,
-                    ],
-                    true,
-                )
+                (vec![sources::open(&lerobot)?, sources::open(&hdf5)?], true)
             }
         };
-        let formats: Vec<&'static str> = opened.iter().map(|(f, _)| *f).collect();
-        let sources: Vec<Box<dyn Source>> = opened.into_iter().map(|(_, s)| s).collect();
+        let formats: Vec<&'static str> = opened.iter().map(|s| s.format).collect();
+        let sources = opened;
         let mut refs = Vec::new();
         for (s, source) in sources.iter().enumerate() {
             refs.extend(source.episodes()?.into_iter().map(|r| (s, r)));

@@ -41,6 +41,8 @@ pub struct RunOptions {
     pub source: Option<PathBuf>,
     /// The source's format (a name in `sources::FORMATS`); `None`: recognised from the path.
     pub format: Option<String>,
+    /// `--role`, `--instruction`, `--fps`, `--rotate-180`: how the source's streams become an episode.
+    pub roles: crate::sources::RoleChoices,
     /// The dataset family the card names (`--dataset`).
     pub dataset: String,
     /// Directory holding label-model weights under their official file names.
@@ -80,6 +82,7 @@ pub(crate) fn sample_options(out: &std::path::Path, motion: MotionParams) -> Run
     RunOptions {
         source: None,
         format: None,
+        roles: Default::default(),
         dataset: "libero".into(),
         weights: None,
         out: out.to_path_buf(),

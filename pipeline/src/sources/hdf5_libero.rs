@@ -1,17 +1,23 @@
 //! The original LIBERO HDF5 files: `data/demo_<i>/{actions, obs/{agentview_rgb, eye_in_hand_rgb, ee_states,
 //! gripper_states, ...}}` with the instruction in the JSON attribute `problem_info` of `data`. Frames are
-//! stored upside-down and are rotated to the canonical orientation here. Demos are ordered numerically
-//! (demo_10 after demo_9), files by name.
+//! stored upside-down (the driver turns them upright). Demos are ordered numerically (demo_10 after
+//! demo_9), files by name. Streams are named as the datasets are: `actions` (the demo's), and the `obs/`
+//! datasets by their own names (`agentview_rgb`, `ee_states`, …); state defaults to
+//! `ee_states+gripper_states`, as LeRobot's LIBERO copy defines it.
 
 use std::path::{Path, PathBuf};
 
-use super::{EpisodeRef, Locator, Source};
-use crate::episode::{CameraFrames, Episode, MAIN_CAMERA, WRIST_CAMERA};
+use super::{Defaults, EpisodeRef, Loaded, Locator, Offered, Request, Role, Source, Vector};
+use crate::episode::CameraFrames;
 use crate::error::{PipelineError, Result};
-use crate::orientation::{rotate_180, rotate_180_plane};
 
 /// LIBERO records at 20 Hz; the HDF5 files do not say so themselves.
 pub const LIBERO_FPS: f32 = 20.0;
+
+/// The demo's action dataset (the other vector streams live under `obs/`).
+const ACTIONS: &str = "actions";
+/// The instruction: `language_instruction` in the JSON attribute `problem_info` of `data`.
+const PROBLEM_INFO: &str = "problem_info";
 
 pub struct LiberoHdf5 {
     root: PathBuf,
@@ -30,6 +36,22 @@ fn h5<'a>(path: &'a Path, episode: Option<&str>) -> impl Fn(hdf5::Error) -> Pipe
 /// `demo_12` → 12; other names sort after all demos.
 fn demo_number(name: &str) -> Option<u64> {
     name.strip_prefix("demo_").and_then(|n| n.parse().ok())
+}
+
+/// The file's `data` group (it keeps the file open).
+fn open_data(path: &Path) -> Result<hdf5::Group> {
+    let file = hdf5::File::open(path)
+        .map_err(|e| bad(path, None, format!("not a readable HDF5 file: {e}")))?;
+    file.group("data")
+        .map_err(|e| bad(path, None, format!("no 'data' group: {e}")))
+}
+
+/// The `demo_<i>` groups under `data/`, in numeric order.
+fn demo_names(path: &Path, data: &hdf5::Group) -> Result<Vec<String>> {
+    let mut demos = data.member_names().map_err(h5(path, None))?;
+    demos.retain(|n| demo_number(n).is_some());
+    demos.sort_by_key(|n| demo_number(n));
+    Ok(demos)
 }
 
 impl LiberoHdf5 {
@@ -103,8 +125,7 @@ fn read_u8_frames(
             format!("obs/{name} has shape {shape:?}, expected [T, H, W, 3]"),
         ));
     }
-    let mut pixels: Vec<u8> = ds.read_raw().map_err(h5(path, Some(key)))?;
-    rotate_180(&mut pixels, shape[1], shape[2]);
+    let pixels: Vec<u8> = ds.read_raw().map_err(h5(path, Some(key)))?;
     Ok(CameraFrames {
         name: camera.to_string(),
         height: shape[1],
@@ -147,17 +168,55 @@ impl Source for LiberoHdf5 {
         )
     }
 
-    fn episodes(&self) -> Result<Vec<EpisodeRef>> {
+    fn offered(&self) -> Result<Offered> {
+        // The first demo of the first file stands for all; a later demo lacking a stream fails its load.
+        let path = &self.files[0];
+        let data = open_data(path)?;
+        let first = demo_names(path, &data)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| bad(path, None, "no demo_<i> groups under data/"))?;
+        let demo = data.group(&first).map_err(h5(path, Some(&first)))?;
+        let mut offered = Offered {
+            texts: vec![PROBLEM_INFO.to_string()],
+            ..Default::default()
+        };
+        if demo.link_exists(ACTIONS) {
+            offered.vectors.push(ACTIONS.to_string());
+        }
+        if let Ok(obs) = demo.group("obs") {
+            for name in obs.member_names().map_err(h5(path, Some(&first)))? {
+                match obs.dataset(&name).map(|d| d.shape().len()) {
+                    Ok(4) => offered.cameras.push(name),
+                    Ok(2) => offered.vectors.push(name),
+                    _ => {}
+                }
+            }
+        }
+        offered.cameras.sort();
+        offered.vectors.sort();
+        Ok(offered)
+    }
+
+    fn defaults(&self) -> Defaults {
+        vec![
+            (Role::MainCamera, vec!["agentview_rgb".into()]),
+            (Role::WristCamera, vec!["eye_in_hand_rgb".into()]),
+            (Role::State, vec!["ee_states+gripper_states".into()]),
+            (Role::Action, vec![ACTIONS.into()]),
+            (Role::Instruction, vec![PROBLEM_INFO.into()]),
+        ]
+    }
+
+    fn stored_upside_down(&self) -> bool {
+        true
+    }
+
+    fn episodes(&self, _request: &Request) -> Result<Vec<EpisodeRef>> {
         let mut refs = Vec::new();
         for path in &self.files {
-            let file = hdf5::File::open(path)
-                .map_err(|e| bad(path, None, format!("not a readable HDF5 file: {e}")))?;
-            let data = file
-                .group("data")
-                .map_err(|e| bad(path, None, format!("no 'data' group: {e}")))?;
-            let mut demos = data.member_names().map_err(h5(path, None))?;
-            demos.retain(|n| demo_number(n).is_some());
-            demos.sort_by_key(|n| demo_number(n));
+            let data = open_data(path)?;
+            let demos = demo_names(path, &data)?;
             let name = path
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
@@ -171,13 +230,14 @@ impl Source for LiberoHdf5 {
         Ok(refs)
     }
 
-    fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode> {
+    fn load(&self, episode: &EpisodeRef, request: &Request) -> Result<Loaded> {
         let path = &episode.path;
         let key = episode.key.as_str();
-        let file = hdf5::File::open(path)
-            .map_err(|e| bad(path, None, format!("not a readable HDF5 file: {e}")))?;
-        let data = file.group("data").map_err(h5(path, None))?;
-        let instruction = instruction(path, &data)?;
+        let data = open_data(path)?;
+        let instruction = match &request.roles.instruction {
+            Some(_) => Some(instruction(path, &data)?),
+            None => None,
+        };
         let Locator::Hdf5Demo(demo) = &episode.locator else {
             return Err(bad(path, Some(key), "not an HDF5 demo locator"));
         };
@@ -185,71 +245,37 @@ impl Source for LiberoHdf5 {
         let obs = demo
             .group("obs")
             .map_err(|e| bad(path, Some(key), format!("no obs group: {e}")))?;
-        let mut cameras = vec![read_u8_frames(
-            path,
-            key,
-            &obs,
-            "agentview_rgb",
-            MAIN_CAMERA,
-        )?];
-        if obs.link_exists("eye_in_hand_rgb") {
-            cameras.push(read_u8_frames(
-                path,
-                key,
-                &obs,
-                "eye_in_hand_rgb",
-                WRIST_CAMERA,
-            )?);
+        let mut cameras = Vec::new();
+        for (role, name) in request.cameras() {
+            cameras.push(read_u8_frames(path, key, &obs, name, role)?);
         }
-        cameras.sort_by(|a, b| a.name.cmp(&b.name));
-        let (actions, frames, action_dim) = read_matrix(path, key, &demo, "actions")?;
-        // State as LeRobot's LIBERO copy defines it: end-effector pose (6) + gripper (2).
-        let (ee, ee_rows, ee_dim) = read_matrix(path, key, &obs, "ee_states")?;
-        let (grip, grip_rows, grip_dim) = read_matrix(path, key, &obs, "gripper_states")?;
-        if ee_rows != frames || grip_rows != frames {
-            return Err(bad(
-                path,
-                Some(key),
-                format!(
-                    "actions have {frames} rows, ee_states {ee_rows}, gripper_states {grip_rows}"
-                ),
-            ));
-        }
-        let state_dim = ee_dim + grip_dim;
-        let mut state = Vec::with_capacity(frames * state_dim);
-        for t in 0..frames {
-            state.extend_from_slice(&ee[t * ee_dim..(t + 1) * ee_dim]);
-            state.extend_from_slice(&grip[t * grip_dim..(t + 1) * grip_dim]);
+        let mut vectors = Vec::new();
+        for name in request.vector_names() {
+            let group = if name == ACTIONS { &demo } else { &obs };
+            let (values, _, dim) = read_matrix(path, key, group, name)?;
+            vectors.push(Vector {
+                name: name.to_string(),
+                values,
+                dim,
+            });
         }
         let true_motion = if obs.link_exists("true_motion") {
             let ds = obs.dataset("true_motion").map_err(h5(path, Some(key)))?;
-            let shape = ds.shape();
-            let mut mask: Vec<u8> = ds.read_raw().map_err(h5(path, Some(key)))?;
-            if shape.len() != 3 {
+            if ds.shape().len() != 3 {
                 return Err(bad(path, Some(key), "obs/true_motion must be [T, H, W]"));
             }
-            rotate_180_plane(&mut mask, shape[1], shape[2]);
-            Some(mask)
+            Some(ds.read_raw().map_err(h5(path, Some(key)))?)
         } else {
             None
         };
-        let episode = Episode {
-            index,
-            key: key.to_string(),
-            source_path: path.clone(),
+        Ok(Loaded {
+            fps: LIBERO_FPS,
             task_index: 0,
             instruction,
-            fps: LIBERO_FPS,
-            frames,
             cameras,
-            actions,
-            action_dim,
-            state,
-            state_dim,
+            vectors,
             true_motion,
-        };
-        crate::validate::validate_episode(&episode)?;
-        Ok(episode)
+        })
     }
 }
 

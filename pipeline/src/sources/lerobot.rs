@@ -1,6 +1,6 @@
 //! LeRobot-format datasets as published (v2.x: one Parquet file per episode; v3.x: many episodes per file with
 //! offsets in `meta/episodes/`). What the files declare (features, shapes, fps, paths) is read from
-//! `meta/info.json`; only the mapping of feature names to roles has defaults, overridable in `LeRobotNames`.
+//! `meta/info.json`; which feature plays which role has defaults (`Source::defaults`), overridden by `--role`.
 
 use std::path::{Path, PathBuf};
 
@@ -13,38 +13,37 @@ use super::columns::{
 };
 use super::image_frames::decode_frames;
 use super::video::{decoder_name, VideoDecoders, DEFAULT_TOLERANCE_S};
-use super::{EpisodeRef, Locator, Source, VideoSpan};
-use crate::episode::{Episode, MAIN_CAMERA, WRIST_CAMERA};
+use super::{
+    Defaults, EpisodeRef, Loaded, Locator, Offered, Request, Role, Source, Vector, VideoSpan,
+};
 use crate::error::{PipelineError, Result};
 
-/// Which features play which role. Defaults cover `physical-intelligence/libero` (v2) and LeRobot v3 names.
-#[derive(Debug, Clone)]
-pub struct LeRobotNames {
-    /// (feature name, canonical camera name); the first present feature of each canonical name is used.
-    pub cameras: Vec<(String, String)>,
-    pub state: Vec<String>,
-    pub actions: Vec<String>,
-    pub true_motion: String,
-}
-
-impl Default for LeRobotNames {
-    fn default() -> Self {
-        let camera = |feature: &str, name: &str| (feature.to_string(), name.to_string());
-        LeRobotNames {
-            cameras: vec![
-                camera("image", MAIN_CAMERA),
-                camera("observation.images.image", MAIN_CAMERA),
-                camera("observation.images.agentview", MAIN_CAMERA),
-                camera("wrist_image", WRIST_CAMERA),
-                camera("observation.images.wrist_image", WRIST_CAMERA),
-                camera("observation.images.eye_in_hand", WRIST_CAMERA),
-            ],
-            state: vec!["state".into(), "observation.state".into()],
-            actions: vec!["actions".into(), "action".into()],
-            true_motion: "observation.true_motion".into(),
-        }
-    }
-}
+/// The feature every role takes by default, first present wins: `physical-intelligence/libero` (v2) and
+/// LeRobot v3 names.
+const DEFAULT_CAMERAS: [(Role, &[&str]); 2] = [
+    (
+        Role::MainCamera,
+        &[
+            "image",
+            "observation.images.image",
+            "observation.images.agentview",
+        ],
+    ),
+    (
+        Role::WristCamera,
+        &[
+            "wrist_image",
+            "observation.images.wrist_image",
+            "observation.images.eye_in_hand",
+        ],
+    ),
+];
+const DEFAULT_STATE: &[&str] = &["state", "observation.state"];
+const DEFAULT_ACTION: &[&str] = &["actions", "action"];
+/// The instruction is the episode's task text, from `meta/tasks`.
+const TASK_TEXT: &str = "task";
+/// The embedded sample's ground truth, read when present.
+const TRUE_MOTION: &str = "observation.true_motion";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Layout {
@@ -60,13 +59,13 @@ pub struct LeRobot {
     version: String,
     layout: Layout,
     fps: f32,
-    /// (feature, canonical name) of the cameras found, in canonical-name order.
-    cameras: Vec<(String, String)>,
     /// The camera features stored as video (`"dtype": "video"`), decoded from `video_path`'s MP4 files.
     video_features: Vec<String>,
+    /// The camera features stored as encoded images in the data files (`"dtype": "image"`).
+    image_features: Vec<String>,
+    /// Features of one number per frame or a vector of them (state, action, …).
+    vector_features: Vec<String>,
     videos: VideoDecoders,
-    state: String,
-    actions: String,
     true_motion: Option<String>,
     tasks: Vec<(i64, String)>,
 }
@@ -129,10 +128,6 @@ pub fn format_template(
 
 impl LeRobot {
     pub fn open(root: &Path) -> Result<Self> {
-        Self::open_with(root, &LeRobotNames::default())
-    }
-
-    pub fn open_with(root: &Path, names: &LeRobotNames) -> Result<Self> {
         let info_path = root.join("meta/info.json");
         let info = read_json(&info_path)?;
         let missing = |field: &str| {
@@ -173,68 +168,31 @@ impl LeRobot {
             .as_object()
             .ok_or_else(|| missing("features"))?;
 
-        let mut cameras: Vec<(String, String)> = Vec::new();
-        let mut video_features: Vec<String> = Vec::new();
-        for (feature, canonical) in &names.cameras {
-            if let Some(spec) = features.get(feature) {
-                if cameras.iter().any(|(_, c)| c == canonical) {
-                    continue;
+        let (mut video_features, mut image_features, mut vector_features) =
+            (Vec::new(), Vec::new(), Vec::new());
+        for (feature, spec) in features {
+            match spec["dtype"].as_str() {
+                Some("video") => {
+                    info["video_path"]
+                        .as_str()
+                        .ok_or_else(|| missing("video_path"))?;
+                    video_features.push(feature.clone());
                 }
-                match spec["dtype"].as_str() {
-                    Some("image") => cameras.push((feature.clone(), canonical.clone())),
-                    Some("video") => {
-                        info["video_path"]
-                            .as_str()
-                            .ok_or_else(|| missing("video_path"))?;
-                        cameras.push((feature.clone(), canonical.clone()));
-                        video_features.push(feature.clone());
-                    }
-                    other => {
-                        return Err(bad(
-                            &info_path,
-                            None,
-                            format!(
-                                "feature '{feature}' has dtype {other:?}, expected image or video"
-                            ),
-                        ))
-                    }
-                }
+                Some("image") if feature != TRUE_MOTION => image_features.push(feature.clone()),
+                Some("float32" | "float64") => vector_features.push(feature.clone()),
+                _ => {}
             }
         }
-        if !cameras.iter().any(|(_, c)| c == MAIN_CAMERA) {
-            return Err(bad(
-                &info_path,
-                None,
-                format!(
-                    "no main camera feature: expected one of {:?}",
-                    names
-                        .cameras
-                        .iter()
-                        .filter(|(_, c)| c == MAIN_CAMERA)
-                        .map(|(f, _)| f)
-                        .collect::<Vec<_>>()
-                ),
-            ));
+        for list in [
+            &mut video_features,
+            &mut image_features,
+            &mut vector_features,
+        ] {
+            list.sort();
         }
-        cameras.sort_by(|a, b| a.1.cmp(&b.1));
-        let pick = |candidates: &[String], role: &str| -> Result<String> {
-            candidates
-                .iter()
-                .find(|c| features.contains_key(c.as_str()))
-                .cloned()
-                .ok_or_else(|| {
-                    bad(
-                        &info_path,
-                        None,
-                        format!("no {role} feature: expected one of {candidates:?}"),
-                    )
-                })
-        };
-        let state = pick(&names.state, "state")?;
-        let actions = pick(&names.actions, "action")?;
         let true_motion = features
-            .contains_key(&names.true_motion)
-            .then(|| names.true_motion.clone());
+            .contains_key(TRUE_MOTION)
+            .then(|| TRUE_MOTION.to_string());
 
         let tasks_jsonl = root.join("meta/tasks.jsonl");
         let tasks = if tasks_jsonl.is_file() {
@@ -260,11 +218,10 @@ impl LeRobot {
             version,
             layout,
             fps,
-            cameras,
             video_features,
+            image_features,
+            vector_features,
             videos: VideoDecoders::default(),
-            state,
-            actions,
             true_motion,
             tasks,
         })
@@ -373,7 +330,37 @@ impl Source for LeRobot {
         )
     }
 
-    fn episodes(&self) -> Result<Vec<EpisodeRef>> {
+    fn offered(&self) -> Result<Offered> {
+        let mut cameras = self.video_features.clone();
+        cameras.extend(self.image_features.iter().cloned());
+        cameras.sort();
+        Ok(Offered {
+            cameras,
+            vectors: self.vector_features.clone(),
+            texts: vec![TASK_TEXT.to_string()],
+            markers: Vec::new(),
+        })
+    }
+
+    fn defaults(&self) -> Defaults {
+        let names = |list: &[&str]| list.iter().map(|n| n.to_string()).collect();
+        let mut defaults: Defaults = DEFAULT_CAMERAS
+            .iter()
+            .map(|(role, list)| (*role, names(list)))
+            .collect();
+        defaults.push((Role::State, names(DEFAULT_STATE)));
+        defaults.push((Role::Action, names(DEFAULT_ACTION)));
+        defaults.push((Role::Instruction, names(&[TASK_TEXT])));
+        defaults
+    }
+
+    fn episodes(&self, request: &Request) -> Result<Vec<EpisodeRef>> {
+        let requested_videos: Vec<&str> = request
+            .cameras()
+            .into_iter()
+            .map(|(_, feature)| feature)
+            .filter(|f| self.video_features.iter().any(|v| v == f))
+            .collect();
         let chunks_size = self.info["chunks_size"].as_u64().unwrap_or(1000).max(1);
         match self.layout {
             Layout::PerEpisodeFiles => {
@@ -421,7 +408,7 @@ impl Source for LeRobot {
                             get("dataset_to_index")?,
                         );
                         let mut videos: Vec<Vec<VideoSpan>> = vec![Vec::new(); episodes.len()];
-                        for feature in &self.video_features {
+                        for &feature in &requested_videos {
                             let key = |field: &str| format!("videos/{feature}/{field}");
                             let (chunks, files) =
                                 (get(&key("chunk_index"))?, get(&key("file_index"))?);
@@ -434,7 +421,7 @@ impl Source for LeRobot {
                             )?;
                             for row in 0..episodes.len() {
                                 videos[row].push(VideoSpan {
-                                    feature: feature.clone(),
+                                    feature: feature.to_string(),
                                     path: self.video_path(
                                         feature,
                                         chunks[row] as u64,
@@ -472,7 +459,7 @@ impl Source for LeRobot {
         }
     }
 
-    fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode> {
+    fn load(&self, episode: &EpisodeRef, request: &Request) -> Result<Loaded> {
         let path = &episode.path;
         let key = episode.key.as_str();
         let (wanted, range, spans) = match &episode.locator {
@@ -531,10 +518,9 @@ impl Source for LeRobot {
         let batch = read_row_range(path, rows[0], rows.len())?;
         // The episode's rows of a column.
         let rows_of = |name: &str| column(&batch, name, path, Some(key));
-        let frames = rows.len();
         let mut cameras = Vec::new();
-        for (feature, canonical) in &self.cameras {
-            let frames = if self.video_features.contains(feature) {
+        for (canonical, feature) in request.cameras() {
+            let frames = if self.video_features.iter().any(|v| v == feature) {
                 let timestamps = float_values(&rows_of("timestamp")?, path, key, "timestamp")?;
                 // v2: one file per episode, its own time line; v3: the episode's span of a shared file.
                 let (video, offset, shared) = match spans {
@@ -545,16 +531,13 @@ impl Source for LeRobot {
                     }
                     Some(spans) => {
                         let span =
-                            spans
-                                .iter()
-                                .find(|s| &s.feature == feature)
-                                .ok_or_else(|| {
-                                    bad(
-                                        path,
-                                        Some(key),
-                                        format!("meta/episodes has no video span for {feature}"),
-                                    )
-                                })?;
+                            spans.iter().find(|s| s.feature == feature).ok_or_else(|| {
+                                bad(
+                                    path,
+                                    Some(key),
+                                    format!("meta/episodes has no video span for {feature}"),
+                                )
+                            })?;
                         (span.path.clone(), span.from_timestamp, true)
                     }
                 };
@@ -592,9 +575,15 @@ impl Source for LeRobot {
             }
             cameras.push(frames);
         }
-        let (state, state_dim) = vector_values(&rows_of(&self.state)?, path, key, &self.state)?;
-        let (actions, action_dim) =
-            vector_values(&rows_of(&self.actions)?, path, key, &self.actions)?;
+        let mut vectors = Vec::new();
+        for name in request.vector_names() {
+            let (values, dim) = vector_values(&rows_of(name)?, path, key, name)?;
+            vectors.push(Vector {
+                name: name.to_string(),
+                values,
+                dim,
+            });
+        }
         let task_index = int_values(&rows_of("task_index")?, path, key, "task_index")?;
         let true_motion = match &self.true_motion {
             Some(feature) => {
@@ -618,23 +607,18 @@ impl Source for LeRobot {
                 "task_index changes within the episode",
             ));
         }
-        let episode = Episode {
-            index,
-            key: key.to_string(),
-            source_path: path.clone(),
-            task_index: first_task as u32,
-            instruction: self.instruction(first_task, path, key)?,
-            fps: self.fps,
-            frames,
-            cameras,
-            actions,
-            action_dim,
-            state,
-            state_dim,
-            true_motion,
+        let instruction = match &request.roles.instruction {
+            Some(_) => Some(self.instruction(first_task, path, key)?),
+            None => None,
         };
-        crate::validate::validate_episode(&episode)?;
-        Ok(episode)
+        Ok(Loaded {
+            fps: self.fps,
+            task_index: first_task as u32,
+            instruction,
+            cameras,
+            vectors,
+            true_motion,
+        })
     }
 }
 

@@ -1,11 +1,15 @@
 //! Dataset sources behind one trait. A source lists its episodes in a stable order and loads one at a time.
 
 mod columns;
+mod foxglove;
 pub mod hdf5_libero;
 mod image_frames;
 pub mod lerobot;
-pub mod mcap_ros2;
+pub mod mcap_recording;
+mod opened;
+mod protobuf_wire;
 pub mod rlds;
+pub mod roles;
 mod ros2_cdr;
 mod tf_example;
 mod tfrecord;
@@ -13,8 +17,11 @@ pub mod video;
 
 use std::path::{Path, PathBuf};
 
-use crate::episode::Episode;
+use crate::episode::CameraFrames;
 use crate::error::{PipelineError, Result};
+
+pub use opened::{open, open_as, Opened};
+pub use roles::{Defaults, Offered, Role, RoleChoices, Roles};
 
 /// Where one episode lives inside a source.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,8 +48,8 @@ pub enum Locator {
     },
     /// LIBERO HDF5: the demo group under `data/`.
     Hdf5Demo(String),
-    /// MCAP: the whole recording is the episode.
-    McapFile,
+    /// MCAP: the messages logged from `from_ns` up to `to_ns` (exclusive; `None`: the recording's end).
+    McapSpan { from_ns: u64, to_ns: Option<u64> },
     /// RLDS: record `record` of a TFRecord file, its header at byte `offset`.
     TfRecord { record: usize, offset: u64 },
 }
@@ -56,13 +63,81 @@ pub struct VideoSpan {
     pub from_timestamp: f64,
 }
 
+/// What the driver asks of a source: the streams chosen for each role, and the user's frame rate.
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub roles: Roles,
+    /// `--fps`, for sources that record no rate or resample to one.
+    pub fps: Option<f32>,
+}
+
+impl Request {
+    /// The vector streams the state and action roles name, each once, in role order.
+    pub fn vector_names(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = Vec::new();
+        for name in self.roles.state.iter().chain(&self.roles.action) {
+            if !names.contains(&name.as_str()) {
+                names.push(name);
+            }
+        }
+        names
+    }
+
+    /// (role camera name, the source's stream) for the cameras to read, in role-name order.
+    pub fn cameras(&self) -> Vec<(&'static str, &str)> {
+        let mut cameras = vec![(crate::episode::MAIN_CAMERA, self.roles.main_camera.as_str())];
+        if let Some(wrist) = &self.roles.wrist_camera {
+            cameras.push((crate::episode::WRIST_CAMERA, wrist.as_str()));
+        }
+        cameras.sort();
+        cameras
+    }
+}
+
+/// One vector stream of an episode: `frames × dim` values, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Vector {
+    pub name: String,
+    pub values: Vec<f32>,
+    pub dim: usize,
+}
+
+/// What a source reads for one episode; the driver joins the vectors into state and action, turns the
+/// frames upright, applies `--instruction` and validates the result.
+#[derive(Debug, Clone)]
+pub struct Loaded {
+    pub fps: f32,
+    pub task_index: u32,
+    /// The instruction stream's text (`None` when the request names none).
+    pub instruction: Option<String>,
+    /// The requested cameras, named by role (`MAIN_CAMERA`, `WRIST_CAMERA`), as stored.
+    pub cameras: Vec<CameraFrames>,
+    /// Every stream `Request::vector_names` lists.
+    pub vectors: Vec<Vector>,
+    /// Synthetic sources only: which main-camera pixels really move, `frames × height × width`, as stored.
+    pub true_motion: Option<Vec<u8>>,
+}
+
 pub trait Source: Send + Sync {
     /// One line for logs and the data card, e.g. "LeRobot v2.0 dataset at DIR".
     fn describe(&self) -> String;
+    /// The streams the source holds, for the roles to choose from.
+    fn offered(&self) -> Result<Offered>;
+    /// The format's default stream per role (what its usual datasets call them).
+    fn defaults(&self) -> Defaults;
+    /// The instruction of every episode, when the source's own configuration gives one (MCAP's
+    /// `instruction_text`); `--instruction` overrides it.
+    fn fixed_instruction(&self) -> Option<String> {
+        None
+    }
+    /// Whether the format stores frames upside-down (LIBERO's HDF5 files do); the driver turns them.
+    fn stored_upside_down(&self) -> bool {
+        false
+    }
     /// Every episode, in the source's stable order.
-    fn episodes(&self) -> Result<Vec<EpisodeRef>>;
-    /// Loads one episode; `index` becomes its `episode_index` in the shards.
-    fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode>;
+    fn episodes(&self, request: &Request) -> Result<Vec<EpisodeRef>>;
+    /// Reads one episode's requested streams.
+    fn load(&self, episode: &EpisodeRef, request: &Request) -> Result<Loaded>;
 }
 
 /// A dataset format `prep` reads: how it is recognised and opened. `prep run --format NAME` picks one;
@@ -123,12 +198,10 @@ pub const FORMATS: &[Format] = &[
         open: |path| Ok(Box::new(hdf5_libero::LiberoHdf5::open(path)?)),
     },
     Format {
-        name: "mcap-ros2",
-        summary: "a directory of ROS 2 MCAP recordings (one .mcap file per episode) with a topics.toml mapping topics to roles",
-        probe: |path| {
-            holds_any(path, mcap_ros2::is_mcap)
-        },
-        open: |path| Ok(Box::new(mcap_ros2::McapRos2::open(path)?)),
+        name: "mcap",
+        summary: "a directory of MCAP recordings (ROS 2 CDR or Foxglove protobuf messages; one episode per file or per marker message), topics mapped to roles by topics.toml or --role",
+        probe: |path| holds_any(path, mcap_recording::is_mcap),
+        open: |path| Ok(Box::new(mcap_recording::McapRecordings::open(path)?)),
     },
     Format {
         name: "rlds",
@@ -139,40 +212,3 @@ pub const FORMATS: &[Format] = &[
         open: |path| Ok(Box::new(rlds::Rlds::open(path)?)),
     },
 ];
-
-/// Opens `path` in the format named `format` (`None` or `"auto"`: the first format whose probe accepts
-/// it); returns the format's name with the source.
-pub fn open_as(path: &Path, format: Option<&str>) -> Result<(&'static str, Box<dyn Source>)> {
-    let names = || {
-        FORMATS
-            .iter()
-            .map(|f| f.name)
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
-    let chosen = match format.filter(|f| *f != "auto") {
-        Some(name) => FORMATS.iter().find(|f| f.name == name).ok_or_else(|| {
-            PipelineError::input(
-                path,
-                None,
-                format!("unknown --format '{name}' (known: auto, {})", names()),
-            )
-        })?,
-        None => FORMATS.iter().find(|f| (f.probe)(path)).ok_or_else(|| {
-            PipelineError::input(
-                path,
-                None,
-                format!(
-                    "not a dataset of any known format ({}); expected a LeRobot directory (with meta/info.json), a LIBERO .hdf5 file or a directory of them",
-                    names()
-                ),
-            )
-        })?,
-    };
-    Ok((chosen.name, (chosen.open)(path)?))
-}
-
-/// Opens `path` as whatever source it is (`open_as` with format auto).
-pub fn open(path: &Path) -> Result<Box<dyn Source>> {
-    open_as(path, None).map(|(_, source)| source)
-}

@@ -4,16 +4,16 @@
 //! JPEG or PNG per step), `steps/observation/state`, `steps/action` (flattened, steps × dim),
 //! `steps/language_instruction` (per step), `steps/is_first` / `steps/is_last`.
 //!
-//! RLDS records no frame rate; episodes get [`RLDS_FPS`] (LIBERO's 20 Hz control rate) and no task index
-//! (0, as for HDF5). Frames are stored upright, so nothing is rotated.
+//! RLDS records no frame rate; episodes get [`RLDS_FPS`] (LIBERO's 20 Hz control rate) unless `--fps`
+//! says otherwise, and no task index (0, as for HDF5). Frames are stored upright. Streams are the
+//! `steps/…` features by their full names; the first record says which there are.
 
 use std::path::{Path, PathBuf};
 
 use super::image_frames::decode_frames;
 use super::tf_example::{self, Values};
 use super::tfrecord;
-use super::{EpisodeRef, Locator, Source};
-use crate::episode::{Episode, MAIN_CAMERA, WRIST_CAMERA};
+use super::{Defaults, EpisodeRef, Loaded, Locator, Offered, Request, Role, Source, Vector};
 use crate::error::{PipelineError, Result};
 
 /// The frame rate given to RLDS episodes (LIBERO's control rate; RLDS itself records none).
@@ -112,13 +112,54 @@ fn rows(
 impl Source for Rlds {
     fn describe(&self) -> String {
         format!(
-            "RLDS (TFRecord) dataset at {}, {} file(s)",
+            "RLDS (TFRecord) dataset at {}, {} file(s) (TFRecord framing and tf.train.Example decoded by deltavla, JPEG/PNG by the image crate)",
             self.root.display(),
             self.files.len()
         )
     }
 
-    fn episodes(&self) -> Result<Vec<EpisodeRef>> {
+    fn offered(&self) -> Result<Offered> {
+        let path = &self.files[0];
+        let first = tfrecord::index(path)?
+            .first()
+            .copied()
+            .ok_or_else(|| bad(path, None, "the file holds no records"))?;
+        let data = tfrecord::read(path, first, 0)?;
+        let example = tf_example::decode(&data).map_err(|e| {
+            bad(
+                path,
+                None,
+                format!("record 0 is not a tf.train.Example: {e}"),
+            )
+        })?;
+        let mut offered = Offered::default();
+        for (name, values) in &example {
+            let Some(step) = name.strip_prefix("steps/") else {
+                continue;
+            };
+            match values {
+                Values::Bytes(_) if step.starts_with("observation/") => {
+                    offered.cameras.push(name.clone())
+                }
+                Values::Bytes(_) => offered.texts.push(name.clone()),
+                Values::Floats(_) => offered.vectors.push(name.clone()),
+                Values::Ints(_) => {}
+            }
+        }
+        Ok(offered)
+    }
+
+    fn defaults(&self) -> Defaults {
+        vec![
+            (Role::MainCamera, vec![MAIN_IMAGE.into()]),
+            (Role::WristCamera, vec![WRIST_IMAGE.into()]),
+            (Role::State, vec![STATE.into()]),
+            (Role::Action, vec![ACTION.into()]),
+            (Role::Instruction, vec![INSTRUCTION.into()]),
+        ]
+    }
+
+    fn episodes(&self, _request: &Request) -> Result<Vec<EpisodeRef>> {
         let mut refs = Vec::new();
         for path in &self.files {
             let name = path
@@ -136,7 +177,7 @@ impl Source for Rlds {
         Ok(refs)
     }
 
-    fn load(&self, episode: &EpisodeRef, index: u32) -> Result<Episode> {
+    fn load(&self, episode: &EpisodeRef, request: &Request) -> Result<Loaded> {
         let (path, key) = (&episode.path, episode.key.as_str());
         let Locator::TfRecord { record, offset } = episode.locator else {
             return Err(bad(path, Some(key), "not a TFRecord locator"));
@@ -145,29 +186,32 @@ impl Source for Rlds {
         let data = tfrecord::read(path, offset, record)?;
         let example = tf_example::decode(&data)
             .map_err(|e| bad(path, Some(key), format!("not a tf.train.Example: {e}")))?;
-        let main = bytes(&example, MAIN_IMAGE, path, key)?;
-        let steps = main.len();
+        let main = &request.roles.main_camera;
+        let steps = bytes(&example, main, path, key)?.len();
         if steps == 0 {
             return Err(bad(path, Some(key), "the episode has no steps"));
         }
-        let mut cameras = vec![decode_frames(main, path, key, MAIN_CAMERA)?];
-        if example.contains_key(WRIST_IMAGE) {
-            let wrist = bytes(&example, WRIST_IMAGE, path, key)?;
-            if wrist.len() != steps {
+        let mut cameras = Vec::new();
+        for (role, name) in request.cameras() {
+            let encoded = bytes(&example, name, path, key)?;
+            if encoded.len() != steps {
                 return Err(bad(
                     path,
                     Some(key),
-                    format!(
-                        "{WRIST_IMAGE} has {} steps, {MAIN_IMAGE} {steps}",
-                        wrist.len()
-                    ),
+                    format!("{name} has {} steps, {main} {steps}", encoded.len()),
                 ));
             }
-            cameras.push(decode_frames(wrist, path, key, WRIST_CAMERA)?);
+            cameras.push(decode_frames(encoded, path, key, role)?);
         }
-        cameras.sort_by(|a, b| a.name.cmp(&b.name));
-        let (state, state_dim) = rows(&example, STATE, steps, path, key)?;
-        let (actions, action_dim) = rows(&example, ACTION, steps, path, key)?;
+        let mut vectors = Vec::new();
+        for name in request.vector_names() {
+            let (values, dim) = rows(&example, name, steps, path, key)?;
+            vectors.push(Vector {
+                name: name.to_string(),
+                values,
+                dim,
+            });
+        }
         for flag in [IS_FIRST, IS_LAST] {
             if let Some(Values::Ints(values)) = example.get(flag) {
                 let expected = |i: usize| {
@@ -186,34 +230,31 @@ impl Source for Rlds {
                 }
             }
         }
-        let texts = bytes(&example, INSTRUCTION, path, key)?;
-        let instruction = texts
-            .first()
-            .map(|t| String::from_utf8_lossy(t).into_owned())
-            .unwrap_or_default();
-        if texts.iter().any(|t| t.as_slice() != instruction.as_bytes()) {
-            return Err(bad(
-                path,
-                Some(key),
-                "the language instruction changes within the episode",
-            ));
-        }
-        let episode = Episode {
-            index,
-            key: key.to_string(),
-            source_path: path.clone(),
+        let instruction = match &request.roles.instruction {
+            Some(name) => {
+                let texts = bytes(&example, name, path, key)?;
+                let first = texts
+                    .first()
+                    .map(|t| String::from_utf8_lossy(t).into_owned())
+                    .unwrap_or_default();
+                if texts.iter().any(|t| t.as_slice() != first.as_bytes()) {
+                    return Err(bad(
+                        path,
+                        Some(key),
+                        "the language instruction changes within the episode",
+                    ));
+                }
+                Some(first)
+            }
+            None => None,
+        };
+        Ok(Loaded {
+            fps: RLDS_FPS,
             task_index: 0,
             instruction,
-            fps: RLDS_FPS,
-            frames: steps,
             cameras,
-            actions,
-            action_dim,
-            state,
-            state_dim,
+            vectors,
             true_motion: None,
-        };
-        crate::validate::validate_episode(&episode)?;
-        Ok(episode)
+        })
     }
 }

@@ -100,7 +100,7 @@ impl<'a> Cdr<'a> {
     }
 }
 
-/// `sensor_msgs/msg/Image` as RGB rows (encodings rgb8, bgr8, mono8), and its (height, width).
+/// `sensor_msgs/msg/Image` as RGB rows (the encodings `raw_to_rgb` reads), and its (height, width).
 pub fn image(data: &[u8]) -> Decoded<(Vec<u8>, usize, usize)> {
     let mut cdr = Cdr::new(data)?;
     cdr.header()?;
@@ -109,32 +109,7 @@ pub fn image(data: &[u8]) -> Decoded<(Vec<u8>, usize, usize)> {
     let _big_endian = cdr.u8()?;
     let step = cdr.u32()? as usize;
     let pixels = cdr.bytes()?;
-    let channels = match encoding.as_str() {
-        "rgb8" | "bgr8" => 3,
-        "mono8" => 1,
-        other => {
-            return Err(format!(
-                "image encoding '{other}' is not read (rgb8, bgr8, mono8 are)"
-            ))
-        }
-    };
-    if step < width * channels || pixels.len() < step * height {
-        return Err(format!(
-            "a {height}×{width} {encoding} image with step {step} needs {} bytes, has {}",
-            step * height,
-            pixels.len()
-        ));
-    }
-    let mut rgb = Vec::with_capacity(height * width * 3);
-    for row in pixels.chunks(step).take(height) {
-        for px in row[..width * channels].chunks_exact(channels) {
-            match encoding.as_str() {
-                "rgb8" => rgb.extend_from_slice(px),
-                "bgr8" => rgb.extend_from_slice(&[px[2], px[1], px[0]]),
-                _ => rgb.extend_from_slice(&[px[0], px[0], px[0]]),
-            }
-        }
-    }
+    let rgb = super::image_frames::raw_to_rgb(&encoding, pixels, height, width, step)?;
     Ok((rgb, height, width))
 }
 

@@ -1,0 +1,181 @@
+//! LIBERO as LeRobot v2/v3 (written by pyarrow) and as the original HDF5 files (h5py).
+
+use super::*;
+
+#[test]
+fn good_foreign_datasets_become_valid_shards() {
+    let Some(data) = datasets() else { return };
+    let python = python_with(&["pyarrow"]).unwrap();
+    let dir = fresh_dir("foreign-good");
+    for (name, episodes, frames) in [
+        ("lerobot_v2", 2, 12),
+        ("lerobot_v3", 2, 10),
+        ("hdf5", 11, 44),
+    ] {
+        let out = dir.join(name);
+        let result = prep_on(&data.join("good").join(name), &out, &[]);
+        assert!(result.status.success(), "{name}: {}", text(&result.stderr));
+        let card = common::read_card(&out);
+        assert_eq!(card["episodes"], episodes, "{name}");
+        assert_eq!(card["frames"], frames, "{name}");
+        assert_eq!(card["synthetic"], false);
+        check_with_pyarrow(python, &out);
+    }
+    assert_hdf5_frames_are_upright(&dir.join("hdf5"));
+    // demo_10 sorts after demo_9.
+    let out = dir.join("hdf5");
+    let check = Command::new(python)
+        .arg("-c")
+        .arg(format!(
+            "import pyarrow.parquet as pq, glob, io\n\
+             t = pq.read_table(sorted(glob.glob('{}/shards/*.parquet')))\n\
+             keys = t.column('episode_key').to_pylist()\n\
+             order = [k for i, k in enumerate(keys) if i == 0 or keys[i-1] != k]\n\
+             print('|'.join(order))",
+            out.display()
+        ))
+        .output()
+        .unwrap();
+    let order = text(&check.stdout);
+    let demos: Vec<&str> = order
+        .trim()
+        .split('|')
+        .map(|k| k.rsplit('#').next().unwrap())
+        .collect();
+    let expected: Vec<String> = (0..11).map(|d| format!("demo_{d}")).collect();
+    assert_eq!(demos, expected, "{}", text(&check.stderr));
+}
+
+#[test]
+fn bad_inputs_fail_clearly_naming_file_and_episode() {
+    let Some(data) = datasets() else { return };
+    let dir = fresh_dir("foreign-bad");
+    let cases = [
+        (
+            "truncated_parquet",
+            "episode_000001.parquet",
+            "Corrupt footer",
+        ),
+        ("missing_fps", "info.json", "'fps'"),
+        (
+            "wrong_image_size",
+            "episode_000000.parquet",
+            "info.json declares 64×64",
+        ),
+        (
+            "corrupt_png",
+            "(episode data/chunk-000/episode_000000.parquet)",
+            "frame 2: cannot decode image",
+        ),
+        (
+            "nan_actions",
+            "(episode task_demo.hdf5#demo_1)",
+            "actions of frame 2 contains NaN",
+        ),
+        (
+            "empty_instruction",
+            "task_demo.hdf5",
+            "empty language instruction",
+        ),
+        (
+            "frame_count_mismatch",
+            "(episode task_demo.hdf5#demo_0)",
+            "ee_states has 2 rows",
+        ),
+        (
+            "truncated_hdf5",
+            "task_demo.hdf5",
+            "not a readable HDF5 file",
+        ),
+    ];
+    for (case, names, says) in cases {
+        let result = prep_on(&data.join("bad").join(case), &dir.join(case), &[]);
+        let stderr = text(&result.stderr);
+        assert!(!result.status.success(), "{case} must fail");
+        assert!(
+            stderr.contains(names) && stderr.contains(says),
+            "{case}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{case}: {stderr}");
+    }
+}
+
+#[test]
+fn on_error_skip_quarantines_bad_episodes_and_records_them() {
+    let Some(data) = datasets() else { return };
+    let dir = fresh_dir("foreign-skip");
+    for (case, good, bad_key) in [
+        ("nan_actions", 2, "task_demo.hdf5#demo_1"),
+        (
+            "truncated_parquet",
+            1,
+            "data/chunk-000/episode_000001.parquet",
+        ),
+    ] {
+        let out = dir.join(case);
+        let result = prep_on(
+            &data.join("bad").join(case),
+            &out,
+            &["--on-error", "skip", "--episodes-per-shard", "1"],
+        );
+        assert!(result.status.success(), "{case}: {}", text(&result.stderr));
+        let card = common::read_card(&out);
+        assert_eq!(card["episodes"], good, "{case}");
+        let quarantined = card["quarantined"].as_array().unwrap();
+        assert_eq!(quarantined.len(), 1, "{case}");
+        assert_eq!(quarantined[0]["key"], bad_key);
+        let markdown = std::fs::read_to_string(out.join("data-card.md")).unwrap();
+        assert!(
+            markdown.contains(bad_key),
+            "{case}: the card lists the quarantined episode"
+        );
+    }
+}
+
+#[test]
+fn a_failing_run_loses_nothing_already_written() {
+    let Some(data) = datasets() else { return };
+    let dir = fresh_dir("foreign-keep");
+    let source = dir.join("source");
+    let copy = Command::new("cp")
+        .arg("-r")
+        .arg(data.join("good/lerobot_v2"))
+        .arg(&source)
+        .status()
+        .unwrap();
+    assert!(copy.success());
+    let out = dir.join("out");
+    assert!(prep_on(&source, &out, &["--episodes-per-shard", "1"])
+        .status
+        .success());
+    let before = outputs(&out);
+    // The source goes bad; the next run fails, and what the first run wrote is intact.
+    let victim = source.join("data/chunk-000/episode_000001.parquet");
+    std::fs::write(&victim, b"PAR1 not really").unwrap();
+    let result = prep_on(&source, &out, &["--episodes-per-shard", "1"]);
+    assert!(!result.status.success());
+    assert_eq!(outputs(&out), before);
+    assert!(run_prep(&["verify", out.to_str().unwrap()])
+        .status
+        .success());
+}
+
+#[test]
+fn embedded_sample_shards_open_in_pyarrow_with_the_documented_schema() {
+    let Some(python) = python_with(&["pyarrow"]) else {
+        return;
+    };
+    let dir = fresh_dir("pyarrow-embedded");
+    let out = dir.join("out");
+    let result = run_prep(&[
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(result.status.success(), "{}", text(&result.stderr));
+    let summary = check_with_pyarrow(python, &out);
+    assert!(summary.starts_with("ok: 1 shards, 96 rows"), "{summary}");
+}
