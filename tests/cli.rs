@@ -2,6 +2,8 @@
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
+mod common;
+
 use std::process::{Command, Output};
 
 fn run(binary: &str, args: &[&str]) -> Output {
@@ -117,4 +119,42 @@ fn train_on_a_missing_manifest_fails_clearly() {
     );
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("does-not-exist.toml"));
+}
+
+#[test]
+fn every_printing_subcommand_stops_quietly_when_its_reader_goes() {
+    use common::{assert_quiet_on_closed_stdout, fresh_dir};
+    let prep = || {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_prep"));
+        command.env_remove("DELTAVLA_DEVICE");
+        command
+    };
+    let out = fresh_dir("closed-stdout");
+    let out_arg = out.to_str().unwrap();
+    let mut run = prep();
+    run.args([
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--engine",
+        "cpu",
+        "--out",
+        out_arg,
+    ]);
+    assert_quiet_on_closed_stdout(run, "prep run");
+    assert!(out.join("shards.json").is_file(), "the run itself finished");
+    for args in [
+        &["inspect", out_arg][..],
+        &["verify", out_arg],
+        &["devices"],
+        &["--help"],
+    ] {
+        let mut command = prep();
+        command.args(args);
+        assert_quiet_on_closed_stdout(command, &format!("prep {}", args.join(" ")));
+    }
+    let mut help = Command::new(env!("CARGO_BIN_EXE_train"));
+    help.arg("--help");
+    assert_quiet_on_closed_stdout(help, "train --help");
 }

@@ -122,12 +122,71 @@ fn assert_no_partial_shards(out: &Path) {
     }
 }
 
+/// Files directly in `dir` whose names end with `suffix` (0 when it does not exist).
+fn count_files(dir: &Path, suffix: &str) -> usize {
+    std::fs::read_dir(dir).map_or(0, |entries| {
+        entries
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().ends_with(suffix))
+            .count()
+    })
+}
+
+/// The numbers `prep run` reports: (shards written, shards unchanged, stage runs computed, cached).
+fn reported_counts(stdout: &str) -> (usize, usize, usize, usize) {
+    let number_before = |what: &str| -> usize {
+        let end = stdout
+            .find(what)
+            .unwrap_or_else(|| panic!("no '{what}' in: {stdout}"));
+        stdout[..end]
+            .trim_end()
+            .rsplit(|c: char| !c.is_ascii_digit())
+            .next()
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no count before '{what}' in: {stdout}"))
+    };
+    (
+        number_before(" shards written"),
+        number_before(" unchanged"),
+        number_before(" stage runs computed"),
+        number_before(" cached"),
+    )
+}
+
 #[test]
 fn killed_runs_resume_to_the_same_bytes() {
+    // One episode at a time, small shards: the run's progress is visible on disk, episode by episode (a
+    // cache entry when its labels are computed, a shard when its episodes are done).
+    let settings = [
+        "--engine",
+        "cpu",
+        "--jobs",
+        "1",
+        "--episodes-per-shard",
+        "1",
+    ];
     let dir = fresh_dir("kill");
     let reference = dir.join("reference");
-    run_ok(&reference, &[]);
-    for (k, delay_ms) in [50u64, 300, 700, 1200, 1800, 2600].into_iter().enumerate() {
+    run_ok(&reference, &settings);
+    let cache = |out: &Path| count_files(&out.join(".cache/motion"), ".safetensors");
+    let shards = |out: &Path| count_files(&out.join("shards"), ".parquet");
+    let total_shards = shards(&reference);
+    // Where to kill: once this many episodes' labels are cached (0: the sample is written), plus a delay
+    // that lands inside the next episode's work or its shard's write.
+    let points: [(usize, u64); 10] = [
+        (0, 0),
+        (1, 0),
+        (1, 150),
+        (1, 300),
+        (2, 0),
+        (2, 300),
+        (3, 0),
+        (3, 150),
+        (3, 300),
+        (3, 450),
+    ];
+    for (k, (cached, delay_ms)) in points.into_iter().enumerate() {
+        let point = format!("{cached} episodes cached + {delay_ms} ms");
         let out = dir.join(format!("killed-{k}"));
         let mut child = prep()
             .args([
@@ -138,15 +197,47 @@ fn killed_runs_resume_to_the_same_bytes() {
                 "--out",
                 out.to_str().unwrap(),
             ])
+            .args(settings)
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap();
+        let started = std::time::Instant::now();
+        while !(out.join("embedded-sample/SAMPLE_COMPLETE").is_file() && cache(&out) >= cached) {
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "{point}: the run ended before the kill point"
+            );
+            assert!(
+                started.elapsed() < Duration::from_secs(120),
+                "{point}: never reached"
+            );
+            std::thread::sleep(Duration::from_millis(2));
+        }
         std::thread::sleep(Duration::from_millis(delay_ms));
-        let _ = child.kill(); // SIGKILL
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "{point}: the run ended before it was killed"
+        );
+        child.kill().unwrap(); // SIGKILL
         let _ = child.wait();
         assert_no_partial_shards(&out);
-        run_ok(&out, &[]);
+        let (kept_cache, kept_shards) = (cache(&out), shards(&out));
+        assert!(kept_cache >= cached, "{point}");
+        // The rerun resumes: what was cached is not recomputed, finished shards are not rewritten.
+        let (shards_written, unchanged, computed, from_cache) =
+            reported_counts(&run_ok(&out, &settings));
+        assert_eq!(
+            from_cache, kept_cache,
+            "{point}: every cached stage run is reused"
+        );
+        assert_eq!(computed + from_cache, 4, "{point}");
+        // A shard finished before the kill but not yet in shards.json is written again, with the same bytes.
+        assert!(
+            unchanged <= kept_shards,
+            "{point}: {unchanged} shards unchanged, {kept_shards} on disk"
+        );
+        assert_eq!(shards_written + unchanged, total_shards, "{point}");
         assert_same_outputs(&reference, &out);
     }
     let _ = std::fs::remove_dir_all(&dir);

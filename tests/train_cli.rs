@@ -99,38 +99,56 @@ fn metrics(dir: &Path) -> Vec<serde_json::Value> {
     all
 }
 
-/// Waits until `stage` has a checkpoint that is not its last (the run is in the middle of it); its step.
-fn wait_for_unfinished_checkpoint(
-    checkpoints: &Path,
-    stage: &str,
-    child: &mut std::process::Child,
-) -> u64 {
+/// The latest checkpoint of `stage`: (its step, whether the stage finished there, its directory).
+fn latest_checkpoint(checkpoints: &Path, stage: &str) -> Option<(u64, bool, PathBuf)> {
     let dir = checkpoints.join(stage);
-    let started = std::time::Instant::now();
-    loop {
-        let state = std::fs::read_to_string(dir.join("latest.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|l| {
-                let step_dir = dir.join(l["directory"].as_str()?);
-                std::fs::read_to_string(step_dir.join("state.json")).ok()
-            })
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-        if let Some(state) = state {
-            if state["finished"] == false {
-                return state["step"].as_u64().unwrap();
-            }
-        }
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "train ended before {stage} wrote an unfinished checkpoint"
-        );
-        assert!(
-            started.elapsed() < Duration::from_secs(300),
-            "no {stage} checkpoint in 5 minutes"
-        );
-        std::thread::sleep(Duration::from_millis(5));
+    let latest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("latest.json")).ok()?).ok()?;
+    let step_dir = dir.join(latest["directory"].as_str()?);
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(step_dir.join("state.json")).ok()?).ok()?;
+    Some((state["step"].as_u64()?, state["finished"] == true, step_dir))
+}
+
+/// A Burn record with every parameter's id blanked: Burn draws a random 64-bit id for each parameter
+/// when a module is built (it names the parameter, it is not trained state), so two runs' records differ
+/// there and only there. The id is the 9 bytes (a MessagePack u64) after each `param_id` key.
+fn without_param_ids(mut record: Vec<u8>) -> Vec<u8> {
+    let key = b"param_id";
+    let mut at = 0;
+    while let Some(found) = record[at..].windows(key.len()).position(|w| w == key) {
+        let start = at + found + key.len();
+        let end = (start + 9).min(record.len());
+        record[start..end].fill(0);
+        at = end;
     }
+    record
+}
+
+/// The bytes of every stage's final model checkpoint, by stage. (The optimiser's record is a map keyed
+/// by those random ids, serialised in hash order, so its bytes differ between any two runs; identical
+/// metrics after a resume show its state came back.)
+fn final_checkpoints(run: &Path) -> Vec<(String, Vec<u8>)> {
+    ["pwke", "lwvq", "policy"]
+        .iter()
+        .map(|stage| {
+            let (_, finished, dir) = latest_checkpoint(&run.join("checkpoints"), stage).unwrap();
+            assert!(finished, "{stage} finished");
+            let read = |f: &str| without_param_ids(std::fs::read(dir.join(f)).unwrap());
+            (stage.to_string(), read("model.bpk"))
+        })
+        .collect()
+}
+
+/// `logs/eval.json` without its timing fields (the only ones allowed to differ).
+fn eval_without_timing(run: &Path) -> serde_json::Value {
+    let mut eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("logs/eval.json")).unwrap())
+            .unwrap();
+    for timing in ["actions_per_s", "latency_ms_per_inference"] {
+        eval.as_object_mut().unwrap().remove(timing);
+    }
+    eval
 }
 
 fn mean_loss(lines: &[serde_json::Value]) -> f64 {
@@ -206,54 +224,6 @@ fn all_three_stages_train_reproducibly_and_losses_fall() {
     assert!(train(&manifest, true).status.success());
     assert_eq!(metrics(&dir.join("a")), first);
 
-    // Killed in the middle of each phase (after one of its checkpoints, before it finished), then
-    // resumed from that checkpoint: the same metrics as the uninterrupted run.
-    for stage in ["pwke", "lwvq", "policy"] {
-        let resumed_dir = dir.join(format!("killed-{stage}"));
-        let killed = manifest_in(&resumed_dir, shards(), "");
-        let mut child = train_command(&killed, false)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        let step =
-            wait_for_unfinished_checkpoint(&resumed_dir.join("checkpoints"), stage, &mut child);
-        child.kill().unwrap();
-        let _ = child.wait();
-        if stage == "pwke" {
-            // The position only means something under the shuffle window it was written with.
-            let changed = resumed_dir.join("other-window.toml");
-            std::fs::copy(&killed, &changed).unwrap();
-            edit_manifest(&changed, |t| {
-                t.replace(
-                    "eval_episodes = 1\n",
-                    "eval_episodes = 1\nshuffle_episodes = 3\n",
-                )
-            });
-            let refused = train(&changed, true);
-            assert!(
-                !refused.status.success(),
-                "a changed shuffle window must not resume"
-            );
-            assert!(
-                text(&refused.stderr).contains("shuffle_episodes"),
-                "{}",
-                text(&refused.stderr)
-            );
-        }
-        let resumed = train(&killed, true);
-        assert!(resumed.status.success(), "{}", text(&resumed.stderr));
-        let said = text(&resumed.stderr);
-        assert!(
-            said.contains(&format!("resuming stage {stage} at step {step}")),
-            "the run must resume {stage} from step {step}: {said}"
-        );
-        assert_eq!(
-            metrics(&resumed_dir),
-            first,
-            "resumed {stage} at step {step}"
-        );
-    }
     let split: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("a/logs/split.json")).unwrap())
             .unwrap();
@@ -1085,5 +1055,134 @@ fn instructions_are_tokenized_whole_by_the_shipped_or_a_given_tokenizer() {
         !dir.join("short/checkpoints").exists(),
         "nothing was trained"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_training_run_stops_quietly_when_its_reader_goes() {
+    let dir = fresh_dir("train-closed-stdout");
+    let manifest = manifest_in(&dir, shards(), "");
+    edit_manifest(&manifest, |m| m.replace("_steps = 24", "_steps = 2"));
+    common::assert_quiet_on_closed_stdout(train_command(&manifest, false), "train --manifest");
+    assert!(
+        dir.join("logs").join("eval.json").is_file(),
+        "the run itself went on to the end"
+    );
+}
+
+#[test]
+fn killed_training_resumes_to_the_same_checkpoints_metrics_and_eval() {
+    let dir = fresh_dir("train-kill");
+    let reference = dir.join("reference");
+    assert!(train(&manifest_in(&reference, shards(), ""), false)
+        .status
+        .success());
+    let (metrics_ref, checkpoints_ref, eval_ref) = (
+        metrics(&reference),
+        final_checkpoints(&reference),
+        eval_without_timing(&reference),
+    );
+    // Ten kill points over the three phases: once a phase has a checkpoint at `step` or later but has not
+    // finished, plus a delay that lands between two checkpoints.
+    let points: [(&str, u64, u64); 10] = [
+        ("pwke", 8, 0),
+        ("pwke", 8, 60),
+        ("pwke", 16, 0),
+        ("lwvq", 8, 0),
+        ("lwvq", 8, 60),
+        ("lwvq", 16, 0),
+        ("policy", 8, 0),
+        ("policy", 8, 60),
+        ("policy", 16, 0),
+        ("policy", 16, 60),
+    ];
+    for (k, (stage, step, delay_ms)) in points.into_iter().enumerate() {
+        let run = dir.join(format!("killed-{k}"));
+        let manifest = manifest_in(&run, shards(), "");
+        let mut child = train_command(&manifest, false)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let point = format!("{stage} after step {step} (+{delay_ms} ms)");
+        let started = std::time::Instant::now();
+        while !latest_checkpoint(&run.join("checkpoints"), stage)
+            .is_some_and(|(s, finished, _)| s >= step && !finished)
+        {
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "{point}: train ended before the kill point"
+            );
+            assert!(
+                started.elapsed() < Duration::from_secs(300),
+                "{point}: never reached"
+            );
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "{point}: train ended before it was killed"
+        );
+        child.kill().unwrap(); // SIGKILL
+        let _ = child.wait();
+        let (kept, finished, _) = latest_checkpoint(&run.join("checkpoints"), stage).unwrap();
+        assert!(
+            !finished && kept >= step,
+            "{point}: killed inside the phase"
+        );
+        if k == 0 {
+            // The position only means something under the shuffle window it was written with.
+            let changed = run.join("other-window.toml");
+            std::fs::copy(&manifest, &changed).unwrap();
+            edit_manifest(&changed, |t| {
+                t.replace(
+                    "eval_episodes = 1\n",
+                    "eval_episodes = 1\nshuffle_episodes = 3\n",
+                )
+            });
+            let refused = train(&changed, true);
+            assert!(
+                !refused.status.success(),
+                "a changed shuffle window must not resume"
+            );
+            assert!(
+                text(&refused.stderr).contains("shuffle_episodes"),
+                "{}",
+                text(&refused.stderr)
+            );
+        }
+        let resumed = train(&manifest, true);
+        let said = text(&resumed.stderr);
+        assert!(resumed.status.success(), "{point}: {said}");
+        assert!(
+            said.contains(&format!("resuming stage {stage} at step {kept}")),
+            "{point}: the run must resume {stage} from step {kept}: {said}"
+        );
+        assert_eq!(metrics(&run), metrics_ref, "{point}: metrics");
+        assert!(
+            final_checkpoints(&run) == checkpoints_ref,
+            "{point}: final checkpoints differ"
+        );
+        assert_eq!(eval_without_timing(&run), eval_ref, "{point}: eval.json");
+        let _ = std::fs::remove_dir_all(&run);
+    }
+    // --resume with nothing to resume is an error, not a silent fresh start; --resume-or-start starts.
+    let fresh = dir.join("fresh");
+    let manifest = manifest_in(&fresh, shards(), "");
+    edit_manifest(&manifest, |m| m.replace("_steps = 24", "_steps = 2"));
+    let refused = train(&manifest, true);
+    assert!(
+        !refused.status.success() && text(&refused.stderr).contains("--resume-or-start"),
+        "{}",
+        text(&refused.stderr)
+    );
+    assert!(!fresh.join("checkpoints").exists(), "nothing was trained");
+    let started = train_command(&manifest, false)
+        .arg("--resume-or-start")
+        .output()
+        .unwrap();
+    assert!(started.status.success(), "{}", text(&started.stderr));
+    assert!(fresh.join("logs/eval.json").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }

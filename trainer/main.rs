@@ -10,6 +10,10 @@ fn main() -> std::process::ExitCode {
     );
     match deltavla_trainer::cli::main_with(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader of our stdout went away (`… | head`): it has what it wanted.
+        Err(err) if err.chain().any(deltavla_core::output::is_broken_pipe) => {
+            std::process::ExitCode::SUCCESS
+        }
         Err(err) => {
             eprintln!("train: error: {err:#}");
             std::process::ExitCode::FAILURE

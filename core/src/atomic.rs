@@ -34,9 +34,54 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
+/// Removes the temporaries that killed writers left in `dir` (`.NAME.PID.tmp` of a process that no
+/// longer runs; on systems without `/proc` every other process's). Returns how many were removed. A
+/// missing directory has none.
+pub fn sweep_stale_temporaries(dir: &Path) -> std::io::Result<usize> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok(0);
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name
+            .strip_prefix('.')
+            .and_then(|n| n.strip_suffix(".tmp"))
+            .and_then(|n| n.rsplit('.').next())
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        let alive = pid == std::process::id()
+            || (Path::new("/proc/self").exists() && Path::new(&format!("/proc/{pid}")).exists());
+        if !alive && entry.file_type().is_ok_and(|t| t.is_file()) {
+            std::fs::remove_file(entry.path())?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stale_temporaries_of_dead_writers_are_swept_and_live_ones_kept() {
+        let dir = std::env::temp_dir().join(format!("deltavla-sweep-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // No process has pid 4294967295 (above Linux's pid_max); ours is running.
+        let dead = dir.join(".a.png.4294967295.tmp");
+        let ours = dir.join(format!(".b.png.{}.tmp", std::process::id()));
+        let other = dir.join("c.png");
+        for path in [&dead, &ours, &other] {
+            std::fs::write(path, b"x").unwrap();
+        }
+        assert_eq!(sweep_stale_temporaries(&dir).unwrap(), 1);
+        assert!(!dead.exists() && ours.exists() && other.exists());
+        assert_eq!(sweep_stale_temporaries(&dir.join("missing")).unwrap(), 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn writes_replace_and_leave_no_temporaries() {

@@ -9,6 +9,7 @@ pub mod f16;
 pub mod hashing;
 pub mod logging;
 pub mod manifest;
+pub mod output;
 pub mod provenance;
 pub mod schema;
 pub mod taps;

@@ -240,7 +240,7 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
                 },
         } => {
             let result = crate::infer_track::infer_track(&weights, &frames, grid_step, &out)?;
-            println!(
+            deltavla_core::outln!(
                 "prep infer track: {} points over {} frames of {}×{} with {}; {} visible at the end, mean displacement {:.2} px → {}",
                 result.points,
                 frames.len(),
@@ -250,7 +250,7 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
                 result.visible_at_end,
                 result.mean_displacement,
                 out.display()
-            );
+            )?;
             Ok(())
         }
         Command::Infer {
@@ -268,13 +268,13 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
                 .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
                     (lo.min(v), hi.max(v))
                 });
-            println!(
+            deltavla_core::outln!(
                 "prep infer depth: {}×{} from {}; relative inverse depth {lo:.4} … {hi:.4} → {}",
                 result.width,
                 result.height,
                 result.producer,
                 out.display()
-            );
+            )?;
             Ok(())
         }
     }
@@ -333,7 +333,7 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
     let start = std::time::Instant::now();
     let report = crate::run::run(&options)?;
     let seconds = start.elapsed().as_secs_f64();
-    println!(
+    deltavla_core::outln!(
         "prep: {} episodes, {} frames → {} ({} shards written, {} unchanged; {} stage runs computed, {} cached; {} quarantined) in {seconds:.1} s",
         report.episodes,
         report.frames,
@@ -343,14 +343,14 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
         report.stage_runs_computed,
         report.stage_runs_cached,
         report.quarantined
-    );
+    )?;
     if report.shards_written == 0 && report.stage_runs_computed == 0 {
-        println!("prep: up to date: nothing was recomputed or rewritten");
+        deltavla_core::outln!("prep: up to date: nothing was recomputed or rewritten")?;
     }
-    println!(
+    deltavla_core::outln!(
         "prep: data card: {}",
         args.out.join(crate::card::CARD_MARKDOWN).display()
-    );
+    )?;
     Ok(())
 }
 
@@ -358,15 +358,15 @@ fn verify(dir: &std::path::Path) -> anyhow::Result<()> {
     let manifest = ShardManifest::load(dir)?;
     let problems = manifest.verify(dir);
     if problems.is_empty() {
-        println!(
+        deltavla_core::outln!(
             "prep verify: {} shards match {}",
             manifest.shards.len(),
             ShardManifest::path(dir).display()
-        );
+        )?;
         Ok(())
     } else {
         for problem in &problems {
-            println!("MISMATCH {problem}");
+            deltavla_core::outln!("MISMATCH {problem}")?;
         }
         anyhow::bail!(
             "{} of {} shards do not match the manifest",
@@ -380,9 +380,9 @@ fn devices(args: &DeviceArgs) -> anyhow::Result<()> {
     let options = args.options()?;
     let adapters = deltavla_kernels::list_adapters(&options);
     for adapter in &adapters {
-        println!("{adapter}");
+        deltavla_core::outln!("{adapter}")?;
     }
     let chosen = GpuDevice::open(&options)?;
-    println!("selected: {}", chosen.describe());
+    deltavla_core::outln!("selected: {}", chosen.describe())?;
     Ok(())
 }

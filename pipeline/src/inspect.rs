@@ -25,9 +25,9 @@ pub fn inspect(dir: &Path) -> anyhow::Result<()> {
         reader.metadata().file_metadata().key_value_metadata(),
     )
     .map_err(|e| PipelineError::input(&path, None, e.to_string()))?;
-    println!("schema (shard schema v{}):", manifest.schema_version);
+    deltavla_core::outln!("schema (shard schema v{}):", manifest.schema_version)?;
     for field in arrow_schema.fields() {
-        println!("  {:<32} {}", field.name(), field.data_type());
+        deltavla_core::outln!("  {:<32} {}", field.name(), field.data_type())?;
     }
     if let Some(text) = arrow_schema.metadata().get(metadata::LABEL_COLUMNS) {
         let columns = parse_label_columns(text).map_err(|e| {
@@ -37,26 +37,29 @@ pub fn inspect(dir: &Path) -> anyhow::Result<()> {
                 format!("unreadable {}: {e}", metadata::LABEL_COLUMNS),
             )
         })?;
-        println!("label provenance:");
+        deltavla_core::outln!("label provenance:")?;
         for (name, column) in &columns {
             let p = &column.provenance;
-            println!(
+            deltavla_core::outln!(
                 "  {name}: {} (stage {} v{}, licence {})",
-                p.producer, p.stage, p.stage_version, p.licence
-            );
+                p.producer,
+                p.stage,
+                p.stage_version,
+                p.licence
+            )?;
         }
     }
     let rows: usize = manifest.shards.iter().map(|s| s.rows).sum();
     let episodes: usize = manifest.shards.iter().map(|s| s.episodes.len()).sum();
-    println!(
+    deltavla_core::outln!(
         "{} shards, {episodes} episodes, {rows} frames",
         manifest.shards.len()
-    );
+    )?;
     if let Ok(text) = std::fs::read_to_string(dir.join(CARD_JSON)) {
         if let Ok(card) = serde_json::from_str::<serde_json::Value>(&text) {
-            println!("statistics: {}", card["statistics"]);
+            deltavla_core::outln!("statistics: {}", card["statistics"])?;
             if card["synthetic"] == serde_json::Value::Bool(true) {
-                println!("note: SYNTHETIC data (embedded sample)");
+                deltavla_core::outln!("note: SYNTHETIC data (embedded sample)")?;
             }
         }
     }

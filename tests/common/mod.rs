@@ -241,3 +241,26 @@ pub fn stage_record<'a>(card: &'a Value, name: &str) -> &'a Value {
         .and_then(|stages| stages.iter().find(|s| s["name"] == name))
         .unwrap_or_else(|| panic!("the card has no stage {name}"))
 }
+
+/// A stdout whose reader has already gone: every write to it fails with a broken pipe, as in
+/// `prep inspect DIR | head` once `head` has its lines.
+pub fn closed_stdout() -> std::process::Stdio {
+    let (reader, writer) = std::io::pipe().expect("a pipe");
+    drop(reader);
+    writer.into()
+}
+
+/// Runs `command` with a closed stdout and asserts it stopped quietly: success, no panic, no backtrace.
+pub fn assert_quiet_on_closed_stdout(mut command: Command, what: &str) {
+    let out = command
+        .stdout(closed_stdout())
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("the binary runs");
+    let stderr = text(&out.stderr);
+    assert!(
+        out.status.success() && !stderr.contains("panicked") && !stderr.contains("Broken pipe"),
+        "{what} with its stdout closed: {:?}\n{stderr}",
+        out.status
+    );
+}

@@ -87,9 +87,43 @@ fn bad_inputs_fail_clearly_naming_file_and_episode() {
             "task_demo.hdf5",
             "not a readable HDF5 file",
         ),
+        (
+            "inf_state",
+            "(episode task_demo.hdf5#demo_1)",
+            "state of frame 3 contains inf",
+        ),
+        (
+            "inf_actions",
+            "(episode data/chunk-000/episode_000001.parquet)",
+            "actions of frame 4 contains -inf",
+        ),
+        (
+            "missing_codebase_version",
+            "info.json",
+            "'codebase_version'",
+        ),
+        ("missing_data_path", "info.json", "'data_path'"),
+        ("missing_features", "info.json", "'features'"),
+        (
+            "v3_row_count",
+            "(episode data/chunk-000/file-000.parquet#episode_1)",
+            "meta/episodes says 7 frames, the data file has 5",
+        ),
+        (
+            "v3_truncated",
+            "file-000.parquet",
+            "not a readable Parquet file",
+        ),
     ];
+    // Each bad run goes to a directory holding a good run's output, which must come through untouched.
+    let good = dir.join("good");
+    let made = prep_on(&data.join("good/lerobot_v2"), &good, &["--engine", "cpu"]);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    let good_outputs = outputs(&good);
     for (case, names, says) in cases {
-        let result = prep_on(&data.join("bad").join(case), &dir.join(case), &[]);
+        let out = dir.join(case);
+        copy_dir(&good, &out);
+        let result = prep_on(&data.join("bad").join(case), &out, &["--engine", "cpu"]);
         let stderr = text(&result.stderr);
         assert!(!result.status.success(), "{case} must fail");
         assert!(
@@ -97,6 +131,10 @@ fn bad_inputs_fail_clearly_naming_file_and_episode() {
             "{case}: {stderr}"
         );
         assert!(!stderr.contains("panicked"), "{case}: {stderr}");
+        assert!(
+            outputs(&out) == good_outputs,
+            "{case}: the earlier run's output changed"
+        );
     }
 }
 
@@ -106,6 +144,13 @@ fn on_error_skip_quarantines_bad_episodes_and_records_them() {
     let dir = fresh_dir("foreign-skip");
     for (case, good, bad_key) in [
         ("nan_actions", 2, "task_demo.hdf5#demo_1"),
+        ("inf_state", 1, "task_demo.hdf5#demo_1"),
+        ("inf_actions", 1, "data/chunk-000/episode_000001.parquet"),
+        (
+            "v3_row_count",
+            1,
+            "data/chunk-000/file-000.parquet#episode_1",
+        ),
         (
             "truncated_parquet",
             1,

@@ -94,6 +94,19 @@ fn fails_then_quarantines(
     common::read_card(&skip)
 }
 
+/// Copies the directory tree `from` to `to` (a fresh copy of an earlier run's output).
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap().flatten() {
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
 /// Runs tests/python/check_shards.py on an output directory.
 fn check_with_pyarrow(python: &str, out: &Path) -> String {
     let check = Command::new(python)

@@ -178,6 +178,45 @@ def main(out):
             obs["ee_states"] = np.zeros((2, 6))
 
     write_hdf5(f"{out}/bad/frame_count_mismatch/task_demo.hdf5", demos=2, tweak=short_state)
+    def inf_state(d, demo, obs):
+        if d == 1:
+            state = obs["gripper_states"][()]
+            state[3, 1] = math.inf
+            del obs["gripper_states"]
+            obs["gripper_states"] = state
+
+    write_hdf5(f"{out}/bad/inf_state/task_demo.hdf5", demos=2, tweak=inf_state)
+
+    # LeRobot v2 with -inf in the second episode's actions (rewritten by pyarrow).
+    write_lerobot_v2(f"{out}/bad/inf_actions")
+    path = f"{out}/bad/inf_actions/data/chunk-000/episode_000001.parquet"
+    table = pq.read_table(path)
+    actions = table.column("actions").to_pylist()
+    actions[4][0] = -math.inf
+    table = table.set_column(table.schema.get_field_index("actions"), "actions",
+                             pa.array(actions, type=table.schema.field("actions").type))
+    pq.write_table(table, path)
+
+    # info.json without each of the other fields the reader needs.
+    for field in ["codebase_version", "data_path", "features"]:
+        write_lerobot_v2(f"{out}/bad/missing_{field}")
+        info = json.load(open(f"{out}/bad/missing_{field}/meta/info.json"))
+        del info[field]
+        json.dump(info, open(f"{out}/bad/missing_{field}/meta/info.json", "w"))
+
+    # LeRobot v3: meta/episodes claims more rows than the data file holds for episode 1; and a data file
+    # cut in half.
+    write_lerobot_v3(f"{out}/bad/v3_row_count")
+    episodes = f"{out}/bad/v3_row_count/meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(episodes)
+    table = table.set_column(table.schema.get_field_index("dataset_to_index"), "dataset_to_index",
+                             pa.array([5, 12], type=pa.int64()))
+    pq.write_table(table, episodes)
+    write_lerobot_v3(f"{out}/bad/v3_truncated")
+    victim = f"{out}/bad/v3_truncated/data/chunk-000/file-000.parquet"
+    data = open(victim, "rb").read()
+    open(victim, "wb").write(data[: len(data) * 2 // 3])
+
     os.makedirs(f"{out}/bad/truncated_hdf5", exist_ok=True)
     write_hdf5(f"{out}/bad/truncated_hdf5/task_demo.hdf5", demos=2)
     data = open(f"{out}/bad/truncated_hdf5/task_demo.hdf5", "rb").read()

@@ -21,9 +21,13 @@ pub struct Cli {
     /// Experiment manifest (TOML), e.g. manifests/tiny.toml.
     #[arg(long)]
     pub manifest: PathBuf,
-    /// Continue from the latest checkpoint in the manifest's checkpoint directory.
-    #[arg(long)]
+    /// Continue from the latest checkpoint in the manifest's checkpoint directory (an error when there
+    /// is none: a typo in the directory must not silently start over).
+    #[arg(long, conflicts_with = "resume_or_start")]
     pub resume: bool,
+    /// Continue from the latest checkpoint when there is one, else start from the beginning.
+    #[arg(long)]
+    pub resume_or_start: bool,
     /// Say more (-v: debug notes, -vv: everything).
     #[arg(short, long, action = clap::ArgAction::Count)]
     pub verbose: u8,
@@ -32,6 +36,8 @@ pub struct Cli {
     pub quiet: bool,
 }
 
+/// Runs `train`. Its stdout lines are notes about a job whose product is files: a closed stdout does not
+/// stop the training (unlike `prep inspect`, whose product is its output).
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     let manifest = Manifest::load(&cli.manifest)?;
     let index = DatasetIndex::open(&manifest.data.shards)?;
@@ -43,7 +49,7 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
         );
     }
     let frames: usize = index.episodes.iter().map(|e| e.frames).sum();
-    println!(
+    let _ = deltavla_core::outln!(
         "train: {} episodes, {frames} frames (gap {gap}, chunk {}) from {} shard director{}",
         index.episodes.len(),
         manifest.data.chunk,
@@ -54,15 +60,20 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
             "ies"
         }
     );
-    let report = crate::train::train(manifest, index, gap, cli.resume)?;
+    if cli.resume {
+        crate::train::require_checkpoint(&manifest)?;
+    }
+    let report = crate::train::train(manifest, index, gap, cli.resume || cli.resume_or_start)?;
     for (stage, steps, first, last) in &report.stages {
-        println!("train: stage {stage}: {steps} steps, loss {first:.5} -> {last:.5}");
+        let _ = deltavla_core::outln!(
+            "train: stage {stage}: {steps} steps, loss {first:.5} -> {last:.5}"
+        );
     }
     if let Some(eval) = &report.eval {
-        println!("train: eval: {eval}");
+        let _ = deltavla_core::outln!("train: eval: {eval}");
     }
     if let Some(peak) = peak_resident_mib() {
-        println!("train: peak memory {peak:.1} MiB (resident set)");
+        let _ = deltavla_core::outln!("train: peak memory {peak:.1} MiB (resident set)");
     }
     Ok(())
 }

@@ -26,6 +26,20 @@ pub struct TrainReport {
     pub eval: Option<serde_json::Value>,
 }
 
+/// Fails unless some stage of the manifest has a checkpoint to resume from (`train --resume`).
+pub fn require_checkpoint(manifest: &Manifest) -> Result<()> {
+    let root = &manifest.output.checkpoint_dir;
+    for kind in [PhaseKind::Pwke, PhaseKind::Lwvq, PhaseKind::Policy] {
+        if crate::checkpoint::latest(root, kind.name())?.is_some() {
+            return Ok(());
+        }
+    }
+    Err(TrainError::shards(
+        root,
+        "--resume: no checkpoint here to resume from (pass --resume-or-start to start from the beginning when there is none)",
+    ))
+}
+
 /// Runs the manifest's stages. With `resume`, each stage continues from its latest checkpoint (a finished
 /// stage is skipped); without it, existing checkpoints are an error, so no run is overwritten by accident.
 pub fn train(

@@ -34,6 +34,17 @@ use statistics::Summary;
 pub fn run(options: &RunOptions) -> Result<RunReport> {
     let out = &options.out;
     std::fs::create_dir_all(out).map_err(|e| PipelineError::io(out, e))?;
+    // A run killed mid-write left temporaries beside the files it was writing; nothing reads them.
+    for dir in [out.clone(), out.join("shards"), out.join("thumbnails")] {
+        let swept = deltavla_core::atomic::sweep_stale_temporaries(&dir)
+            .map_err(|e| PipelineError::io(&dir, e))?;
+        if swept > 0 {
+            tracing::info!(
+                "removed {swept} temporary file(s) a killed run left in {}",
+                dir.display()
+            );
+        }
+    }
     let gpu = match options.engine {
         EngineChoice::Wgpu => Some(GpuDevice::open(&options.device)?),
         EngineChoice::Cpu => None,
