@@ -34,10 +34,10 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use super::image_frames::decode_frames;
-use super::{foxglove, ros2_cdr};
 use super::{Defaults, EpisodeRef, Loaded, Locator, Offered, Request, Role, Source, Vector};
 use crate::episode::CameraFrames;
 use crate::error::{PipelineError, Result};
+use deltavla_formats::{foxglove, ros2_cdr};
 
 /// The topic map file in a directory of recordings.
 pub const TOPICS_FILE: &str = "topics.toml";

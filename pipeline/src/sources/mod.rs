@@ -1,17 +1,13 @@
 //! Dataset sources behind one trait. A source lists its episodes in a stable order and loads one at a time.
 
 mod columns;
-mod foxglove;
 pub mod hdf5_libero;
 mod image_frames;
 pub mod lerobot;
 pub mod mcap_recording;
 mod opened;
-mod protobuf_wire;
 pub mod rlds;
 pub mod roles;
-mod ros2_cdr;
-mod tf_example;
 mod tfrecord;
 pub mod video;
 

@@ -11,10 +11,10 @@
 use std::path::{Path, PathBuf};
 
 use super::image_frames::decode_frames;
-use super::tf_example::{self, Values};
 use super::tfrecord;
 use super::{Defaults, EpisodeRef, Loaded, Locator, Offered, Request, Role, Source, Vector};
 use crate::error::{PipelineError, Result};
+use deltavla_formats::tf_example::{self, Values};
 
 /// The frame rate given to RLDS episodes (LIBERO's control rate; RLDS itself records none).
 pub const RLDS_FPS: f32 = 20.0;

@@ -1,21 +1,21 @@
 //! The protobuf wire format, read by hand for the few fixed schemas the sources decode (`tf.train.Example`,
 //! Foxglove's image and joint messages): varints, length-delimited fields, fixed 32/64-bit fields.
 
-pub(crate) struct Reader<'a> {
+pub struct Reader<'a> {
     bytes: &'a [u8],
     at: usize,
 }
 
 impl<'a> Reader<'a> {
-    pub(crate) fn new(bytes: &'a [u8]) -> Self {
+    pub fn new(bytes: &'a [u8]) -> Self {
         Reader { bytes, at: 0 }
     }
 
-    pub(crate) fn done(&self) -> bool {
+    pub fn done(&self) -> bool {
         self.at >= self.bytes.len()
     }
 
-    pub(crate) fn varint(&mut self) -> Result<u64, String> {
+    pub fn varint(&mut self) -> Result<u64, String> {
         let mut value = 0u64;
         for shift in (0..64).step_by(7) {
             let byte = *self
@@ -31,7 +31,7 @@ impl<'a> Reader<'a> {
         Err("a varint longer than 10 bytes".into())
     }
 
-    pub(crate) fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+    pub fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
         let end = self
             .at
             .checked_add(n)
@@ -43,18 +43,18 @@ impl<'a> Reader<'a> {
     }
 
     /// The next (field number, wire type).
-    pub(crate) fn key(&mut self) -> Result<(u64, u8), String> {
+    pub fn key(&mut self) -> Result<(u64, u8), String> {
         let key = self.varint()?;
         Ok((key >> 3, (key & 7) as u8))
     }
 
-    pub(crate) fn length_delimited(&mut self) -> Result<&'a [u8], String> {
+    pub fn length_delimited(&mut self) -> Result<&'a [u8], String> {
         let n = usize::try_from(self.varint()?).map_err(|_| "a length beyond memory")?;
         self.take(n)
     }
 
     /// Skips a field of `wire` type that this decoder does not use.
-    pub(crate) fn skip(&mut self, wire: u8) -> Result<(), String> {
+    pub fn skip(&mut self, wire: u8) -> Result<(), String> {
         match wire {
             0 => self.varint().map(|_| ()),
             1 => self.take(8).map(|_| ()),
@@ -66,7 +66,7 @@ impl<'a> Reader<'a> {
 }
 
 /// The fields numbered `field` of a message, each length-delimited.
-pub(crate) fn each_message(
+pub fn each_message(
     bytes: &[u8],
     field: u64,
     mut visit: impl FnMut(&[u8]) -> Result<(), String>,

@@ -109,7 +109,7 @@ pub fn image(data: &[u8]) -> Decoded<(Vec<u8>, usize, usize)> {
     let _big_endian = cdr.u8()?;
     let step = cdr.u32()? as usize;
     let pixels = cdr.bytes()?;
-    let rgb = super::image_frames::raw_to_rgb(&encoding, pixels, height, width, step)?;
+    let rgb = crate::pixels::raw_to_rgb(&encoding, pixels, height, width, step)?;
     Ok((rgb, height, width))
 }
 

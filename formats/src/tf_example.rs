@@ -7,7 +7,7 @@
 
 use std::collections::BTreeMap;
 
-use super::protobuf_wire::{each_message, Reader};
+use crate::protobuf_wire::{each_message, Reader};
 
 /// One feature's values.
 #[derive(Debug, Clone, PartialEq)]

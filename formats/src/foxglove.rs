@@ -7,7 +7,7 @@
 //! - `foxglove.JointStates`: timestamp 1, joints 2 (repeated `foxglove.JointState`: name 1, position 2
 //!   (double), velocity 3, acceleration 4, effort 5).
 
-use super::protobuf_wire::Reader;
+use crate::protobuf_wire::Reader;
 
 type Decoded<T> = Result<T, String>;
 
@@ -37,7 +37,7 @@ pub fn raw_image(data: &[u8]) -> Decoded<(Vec<u8>, usize, usize)> {
         }
     }
     let (h, w) = (height as usize, width as usize);
-    let rgb = super::image_frames::raw_to_rgb(&encoding, pixels, h, w, step as usize)?;
+    let rgb = crate::pixels::raw_to_rgb(&encoding, pixels, h, w, step as usize)?;
     Ok((rgb, h, w))
 }
 
