@@ -79,6 +79,10 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     use arrow_array::{Array, FixedSizeListArray};
     let weights = tiny_weights_dir("e2e", 70);
     common::add_tiny_sam_weights(&weights, "vit");
+    // The reduced encoder's output grid, and pools that divide it (read from the fixture manifest).
+    let (channels, grid) = common::tiny_sam_features("vit");
+    let (pool, finer_pool) = common::pools_dividing(grid);
+    let (pool_arg, finer_arg) = (pool.to_string(), finer_pool.to_string());
     let root = common::fresh_dir("depth-e2e");
     let run = |out: &Path, jobs: &str| {
         let output = common::run_prep(&[
@@ -88,6 +92,8 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
             "--engine",
             "cpu",
             "--quiet",
+            "--semantics-pool",
+            &pool_arg,
             "--jobs",
             jobs,
             "--weights",
@@ -171,8 +177,11 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
 
     let semantics_meta = &columns["semantics"];
     assert_eq!(semantics_meta["element"], "f16", "{semantics_meta}");
-    // The reduced encoder: 16 channels on an 8×8 grid, pooled 4×4.
-    assert_eq!(semantics_meta["shape_per_frame"], json!([16, 2, 2]));
+    let side = grid / pool;
+    assert_eq!(
+        semantics_meta["shape_per_frame"],
+        json!([channels, side, side])
+    );
     assert_eq!(
         semantics_meta["provenance"]["licence"],
         "random test weights, not a label"
@@ -182,7 +191,7 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
         .as_any()
         .downcast_ref::<FixedSizeListArray>()
         .unwrap();
-    assert_eq!(list.value_length(), 64);
+    assert_eq!(list.value_length() as usize, channels * side * side);
     let values = list
         .values()
         .as_any()
@@ -191,7 +200,10 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     let distinct: std::collections::BTreeSet<u16> = (0..values.len())
         .map(|i| values.value(i).to_bits())
         .collect();
-    assert!(distinct.len() > 32, "semantic features are nearly constant");
+    assert!(
+        distinct.len() > values.len() / 8,
+        "semantic features are nearly constant"
+    );
 
     let card = common::read_card(&a);
     let depth_stage = common::stage_record(&card, "depth");
@@ -199,14 +211,14 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     assert_eq!(depth_stage["params"]["random_test_weights"], true);
     let semantics_stage = common::stage_record(&card, "semantics");
     assert_eq!(semantics_stage["status"], "ran", "{semantics_stage}");
-    assert_eq!(semantics_stage["params"]["pool"], 4);
+    assert_eq!(semantics_stage["params"]["pool"], pool);
     let markdown = std::fs::read_to_string(a.join("data-card.md")).unwrap();
     assert!(
         markdown.contains("random test weights, not a label"),
         "card does not say so"
     );
 
-    // Pooling and precision are parameters: pool 2, f32 → [16, 4, 4] f32, recorded in the card.
+    // Pooling and precision are parameters: a finer pool and f32, recorded in the card.
     let d = root.join("d");
     let output = common::run_prep(&[
         "run",
@@ -216,7 +228,7 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
         "cpu",
         "--quiet",
         "--semantics-pool",
-        "2",
+        &finer_arg,
         "--semantics-precision",
         "f32",
         "--weights",
@@ -227,11 +239,11 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     assert!(output.status.success(), "{}", common::text(&output.stderr));
     let card = common::read_card(&d);
     let semantics_stage = common::stage_record(&card, "semantics");
-    assert_eq!(semantics_stage["params"]["pool"], 2);
+    assert_eq!(semantics_stage["params"]["pool"], finer_pool);
     assert_eq!(semantics_stage["params"]["storage"], "f32");
     assert_eq!(
         card["columns"]["semantics"]["shape_per_frame"],
-        json!([16, 4, 4]),
+        json!([channels, grid / finer_pool, grid / finer_pool]),
         "{}",
         card["columns"]
     );
@@ -337,7 +349,12 @@ fn semantics_stage_runs_tinyvit_on_both_engines() {
     use deltavla_pipeline::SemanticsStage;
     let dir = common::fresh_dir("semantics-tinyvit");
     common::add_tiny_sam_weights(&dir, "tinyvit");
-    let params = deltavla_pipeline::SemanticsParams::default();
+    let (channels, grid) = common::tiny_sam_features("tinyvit");
+    let pool = common::pools_dividing(grid).0;
+    let params = deltavla_pipeline::SemanticsParams {
+        pool,
+        ..Default::default()
+    };
     let stage = SemanticsStage::from_weights_dir(
         &dir,
         burn::tensor::Device::flex(),
@@ -353,7 +370,7 @@ fn semantics_stage_runs_tinyvit_on_both_engines() {
     let gpu = stage
         .features_of(Engine::Wgpu(shared_gpu()), &batch)
         .unwrap();
-    assert_eq!(cpu.len(), 2 * 16 * 2 * 2);
+    assert_eq!(cpu.len(), 2 * channels * (grid / pool) * (grid / pool));
     assert_close(
         "tinyvit features, wgpu vs cpu preprocessing",
         &gpu,

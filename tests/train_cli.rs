@@ -703,7 +703,7 @@ fn training_runs_on_the_wgpu_backend() {
 
 /// The fused kernels on wgpu (our WGSL attention and VQ ops, the hand-written attention backward) against
 /// the plain-Burn formulation (`model.fused_kernels = false`: dense bias, autodiff-derived backward) on the
-/// same device: every logged loss of a short run on the tiny shards agrees within 1e-3 (relative), and so
+/// same device: every logged loss of a short run on the tiny shards agrees within 5e-6 (relative), and so
 /// do the gradient norms — the two paths differ only by f32 rounding.
 #[test]
 fn fused_kernels_on_wgpu_match_the_plain_burn_path() {
@@ -711,23 +711,49 @@ fn fused_kernels_on_wgpu_match_the_plain_burn_path() {
     let (_, plain) = train_on_wgpu("train-plain-burn", "fused_kernels = false\n");
     assert_eq!(fused.len(), 9);
     assert_eq!(fused.len(), plain.len());
-    let close = |a: f64, b: f64| (a - b).abs() <= 1e-3 * b.abs().max(1e-3);
+    // Relative difference, with a floor so that terms near zero compare absolutely.
+    let relative = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-3);
+    let mut worst = (0.0f64, String::new());
     for (f, p) in fused.iter().zip(&plain) {
         let terms = p["terms"].as_object().unwrap();
         assert!(!terms.is_empty());
-        for (name, expected) in terms {
-            let (a, b) = (
-                f["terms"][name].as_f64().unwrap_or(f64::NAN),
-                expected.as_f64().unwrap_or(f64::NAN),
-            );
-            assert!(close(a, b), "{name}: fused {a} vs plain {b}\n{f}\n{p}");
-        }
-        let (a, b) = (
+        let mut pairs: Vec<(String, f64, f64)> = terms
+            .iter()
+            .map(|(name, expected)| {
+                (
+                    name.clone(),
+                    f["terms"][name].as_f64().unwrap_or(f64::NAN),
+                    expected.as_f64().unwrap_or(f64::NAN),
+                )
+            })
+            .collect();
+        pairs.push((
+            "grad_norm".into(),
             f["grad_norm"].as_f64().unwrap_or(f64::NAN),
             p["grad_norm"].as_f64().unwrap_or(f64::NAN),
-        );
-        assert!(close(a, b), "grad_norm: fused {a} vs plain {b}");
+        ));
+        for (name, a, b) in pairs {
+            let d = relative(a, b);
+            assert!(d.is_finite(), "{name}: fused {a} vs plain {b}");
+            if d > worst.0 {
+                worst = (
+                    d,
+                    format!("{name} at step {}: fused {a} vs plain {b}", p["step"]),
+                );
+            }
+        }
     }
+    eprintln!(
+        "fused vs plain: largest relative difference {:.2e} ({})",
+        worst.0, worst.1
+    );
+    // Measured on lavapipe: 4.8e-7 at most (f32 rounding of the two op orders); 10x margin.
+    assert!(
+        worst.0 <= 5e-6,
+        "fused and plain differ by {:.2e}: {}",
+        worst.0,
+        worst.1
+    );
 }
 
 /// `train.codebook_ema_decay`: the codebook follows the running means of its assignments (no codebook

@@ -3,6 +3,8 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    // Panics inside guarded calls into other parsers are reported as errors, not printed.
+    deltavla_core::foreign::install_panic_hook();
     let cli = deltavla_trainer::cli::Cli::parse();
     deltavla_core::logging::init(
         "train",

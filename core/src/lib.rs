@@ -6,6 +6,7 @@
 
 pub mod atomic;
 pub mod f16;
+pub mod foreign;
 pub mod hashing;
 pub mod logging;
 pub mod manifest;

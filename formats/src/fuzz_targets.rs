@@ -5,7 +5,7 @@
 
 use std::io::Cursor;
 
-use crate::{foxglove, pixels, ros2_cdr, tf_example, tfrecord};
+use crate::{foxglove, mcap_records, pixels, ros2_cdr, tf_example, tfrecord};
 
 /// A target's body: it must return for every input.
 pub type Target = fn(&[u8]);
@@ -68,30 +68,26 @@ pub fn raw_pixels(data: &[u8]) {
     let _ = pixels::raw_to_rgb(encoding, pixels, height, width, step);
 }
 
-/// An MCAP file as the reader takes it: its summary and every indexed chunk, then front to back, every
-/// message decoded as each type the reader knows.
+/// An MCAP file as the reader takes it (`mcap_records`): its summary and every indexed chunk, then the
+/// whole file front to back; every message decoded as each type the reader knows.
 pub fn mcap_file(data: &[u8]) {
-    let decode = |message: &[u8]| {
+    let decode = |_: &mcap::Channel<'_>, _: u64, message: &[u8]| {
         ros2_message(message);
         foxglove_message(message);
     };
     if let Ok(Some(summary)) = mcap::Summary::read(data) {
         for index in &summary.chunk_indexes {
-            if let Ok(messages) = summary.stream_chunk(data, index) {
-                for message in messages.flatten() {
-                    decode(&message.data);
-                }
+            if let Ok((offset, length)) = mcap_records::chunk_range(index, data.len() as u64) {
+                let record = &data[offset as usize..offset as usize + length];
+                let _ = mcap_records::chunk_messages(
+                    record,
+                    |id| summary.channels.get(&id).cloned(),
+                    decode,
+                );
             }
         }
     }
-    if let Ok(messages) = mcap::MessageStream::new(data) {
-        for message in messages {
-            match message {
-                Ok(message) => decode(&message.data),
-                Err(_) => break,
-            }
-        }
-    }
+    let _ = mcap_records::walk(data, decode);
 }
 
 /// A PNG or JPEG camera frame, decoded to RGB as the sources do.
@@ -102,7 +98,13 @@ pub fn image_frame(data: &[u8]) {
 }
 
 /// A Parquet file (a LeRobot data or metadata file): every row group of every column read as Arrow.
+/// The parquet crate panics on some corrupt files; prep catches those (`deltavla_core::foreign`), so
+/// this target does too, and looks for everything else.
 pub fn parquet_file(data: &[u8]) {
+    let _ = std::panic::catch_unwind(|| parquet_unguarded(data));
+}
+
+fn parquet_unguarded(data: &[u8]) {
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let Ok(builder) = ParquetRecordBatchReaderBuilder::try_new(bytes::Bytes::copy_from_slice(data))
     else {

@@ -7,6 +7,7 @@
 
 pub mod foxglove;
 pub mod fuzz_targets;
+pub mod mcap_records;
 pub mod pixels;
 pub mod protobuf_wire;
 pub mod ros2_cdr;

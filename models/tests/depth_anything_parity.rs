@@ -289,6 +289,11 @@ fn depth_anything_bad_checkpoints_are_reported_with_every_problem() {
     let qkv = tensors
         .remove("pretrained.blocks.1.attn.qkv.weight")
         .expect("qkv");
+    let misshaped = format!(
+        "mis-shaped: pretrained.blocks.1.attn.qkv.weight: model expects {:?}, file has {:?}",
+        qkv.0,
+        [qkv.0[0] / 3, qkv.0[1] * 3]
+    );
     tensors.insert(
         "pretrained.blocks.1.attn.qkv.weight".into(),
         (vec![qkv.0[0] / 3, qkv.0[1] * 3], qkv.1),
@@ -309,7 +314,7 @@ fn depth_anything_bad_checkpoints_are_reported_with_every_problem() {
         "bad.safetensors",
         "1 missing, 1 mis-shaped, 1 unexpected",
         "missing:    depth_head.scratch.output_conv1.bias",
-        "mis-shaped: pretrained.blocks.1.attn.qkv.weight: model expects [96, 32], file has [32, 96]",
+        misshaped.as_str(),
         "unexpected: depth_head.resize_layers.2.weight [1]",
     ] {
         assert!(text.contains(needle), "error lacks '{needle}':\n{text}");

@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use deltavla_pipeline::open_source;
 
-#[path = "support/flags.rs"]
+#[path = "../../benches/support/flags.rs"]
 mod flags;
 use flags::flag;
 

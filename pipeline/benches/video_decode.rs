@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use deltavla_pipeline::{video_decoder_name, VideoDecoders, VIDEO_TOLERANCE_S};
 
-#[path = "support/flags.rs"]
+#[path = "../../benches/support/flags.rs"]
 mod flags;
 use flags::flag;
 

@@ -198,6 +198,44 @@ pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
     .expect("write description");
 }
 
+/// The reduced SAM encoder's output (`kind` "vit" or "tinyvit"), from the fixture manifest: (channels,
+/// grid side), the grid being `img_size / 16`.
+pub fn tiny_sam_features(kind: &str) -> (usize, usize) {
+    let manifest = Manifest::load();
+    let fixture = manifest.fixture(if kind == "vit" {
+        "sam_vit_tiny"
+    } else {
+        "mobilesam_tinyvit_tiny"
+    });
+    let args = &fixture.config()["args"];
+    let grid = as_usize(&args["img_size"], "img_size") / 16;
+    let channels = if kind == "vit" {
+        as_usize(&args["out_chans"], "out_chans")
+    } else {
+        fixture.config()["neck"]
+            .as_str()
+            .and_then(|n| n.split("Conv2d(").nth(1))
+            .and_then(|r| r.split(',').nth(1))
+            .and_then(|n| n.trim().parse().ok())
+            .expect("neck width")
+    };
+    (channels, grid)
+}
+
+/// Two different pooling factors that divide `grid`: the largest divisor up to 4 (the default pool), and
+/// the next smaller divisor (or the grid itself when there is none).
+pub fn pools_dividing(grid: usize) -> (usize, usize) {
+    let divisors: Vec<usize> = (1..=grid).filter(|d| grid.is_multiple_of(*d)).collect();
+    let coarse = *divisors.iter().rev().find(|&&d| d <= 4).expect("1 divides");
+    let fine = divisors
+        .iter()
+        .rev()
+        .find(|&&d| d < coarse)
+        .copied()
+        .unwrap_or(grid);
+    (coarse, fine)
+}
+
 /// Adds the fixtures' reduced CoTracker3 (`cotracker3_offline_tiny`, random test weights) and its
 /// `cotracker3.json` description to `dir`; returns the weights' SHA-256.
 pub fn add_tiny_cotracker_weights(dir: &Path) -> String {

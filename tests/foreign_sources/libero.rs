@@ -20,6 +20,21 @@ fn good_foreign_datasets_become_valid_shards() {
         assert_eq!(card["frames"], frames, "{name}");
         assert_eq!(card["synthetic"], false);
         check_with_pyarrow(python, &out);
+        // Every action, state, timestamp and main-camera pixel as the writer wrote it.
+        let python = python_with(&["pyarrow", "h5py", "PIL"]).unwrap();
+        let compared = Command::new(python)
+            .arg(scripts().join("compare_with_source.py"))
+            .arg(&out)
+            .arg(data.join("good").join(name))
+            .arg(name)
+            .output()
+            .unwrap();
+        assert!(
+            compared.status.success(),
+            "{name}: shards differ from the source:\n{}{}",
+            text(&compared.stdout),
+            text(&compared.stderr)
+        );
     }
     assert_hdf5_frames_are_upright(&dir.join("hdf5"));
     // demo_10 sorts after demo_9.
@@ -223,4 +238,25 @@ fn embedded_sample_shards_open_in_pyarrow_with_the_documented_schema() {
     assert!(result.status.success(), "{}", text(&result.stderr));
     let summary = check_with_pyarrow(python, &out);
     assert!(summary.starts_with("ok: 1 shards, 96 rows"), "{summary}");
+}
+
+#[test]
+fn a_data_file_that_makes_the_parquet_crate_panic_is_a_clean_error() {
+    let Some(data) = datasets() else { return };
+    // An input the parquet fuzz target found: the parquet crate panics on it ("Decoder for dict should
+    // have been set"). As an episode's data file it must be that episode's error, quarantinable.
+    let crash = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fuzz/regressions/parquet/decoder-for-dict-panic");
+    let dir = fresh_dir("foreign-parquet-panic");
+    let source = dir.join("source");
+    copy_dir(&data.join("good/lerobot_v2"), &source);
+    std::fs::copy(&crash, source.join("data/chunk-000/episode_000001.parquet")).unwrap();
+    let card = fails_then_quarantines(&source, &dir.join("out"), "parquet panic", |e| {
+        e.contains("episode_000001.parquet") && e.contains("corrupt Parquet data")
+    });
+    assert_eq!(card["episodes"], 1);
+    assert_eq!(
+        card["quarantined"][0]["key"],
+        "data/chunk-000/episode_000001.parquet"
+    );
 }

@@ -26,14 +26,9 @@ use parquet::file::properties::WriterProperties;
 const SIZE: usize = 128;
 const CELLS: usize = 14;
 
-fn flag(name: &str, default: usize) -> usize {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
+#[path = "../../benches/support/flags.rs"]
+mod flags;
+use flags::flag;
 
 /// A smooth synthetic frame (PNG compresses it as it would a rendered scene, not as noise).
 fn frame_png(episode: usize, t: usize) -> Vec<u8> {

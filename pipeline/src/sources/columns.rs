@@ -18,7 +18,23 @@ fn bad(path: &Path, episode: Option<&str>, reason: impl Into<String>) -> Pipelin
 }
 
 /// Reads a whole Parquet file (all row groups), optionally only some rows.
+/// The parquet crate panics on some corrupt files (found by fuzzing, e.g. "Decoder for dict should have
+/// been set"): such a panic is this file's bad-input error, not a crash.
+fn guard<T>(path: &Path, read: impl FnOnce() -> Result<T>) -> Result<T> {
+    deltavla_core::foreign::guarded(read).unwrap_or_else(|panic| {
+        Err(bad(
+            path,
+            None,
+            format!("corrupt Parquet data (the Parquet reader failed: {panic})"),
+        ))
+    })
+}
+
 pub(crate) fn read_parquet(path: &Path, rows: Option<(usize, usize)>) -> Result<Vec<RecordBatch>> {
+    guard(path, || read_parquet_unguarded(path, rows))
+}
+
+fn read_parquet_unguarded(path: &Path, rows: Option<(usize, usize)>) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| PipelineError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
@@ -239,6 +255,10 @@ pub(crate) fn float_values(
 
 /// One column of a Parquet file, read alone (the other columns are not decoded).
 pub(crate) fn read_one_column(path: &Path, name: &str) -> Result<Vec<RecordBatch>> {
+    guard(path, || read_one_column_unguarded(path, name))
+}
+
+fn read_one_column_unguarded(path: &Path, name: &str) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| PipelineError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
@@ -267,6 +287,10 @@ pub(crate) fn read_one_column(path: &Path, name: &str) -> Result<Vec<RecordBatch
 /// Rows `first .. first + count` of a Parquet file with every column, decoding only the row groups that
 /// hold them.
 pub(crate) fn read_row_range(path: &Path, first: usize, count: usize) -> Result<RecordBatch> {
+    guard(path, || read_row_range_unguarded(path, first, count))
+}
+
+fn read_row_range_unguarded(path: &Path, first: usize, count: usize) -> Result<RecordBatch> {
     let file = File::open(path).map_err(|e| PipelineError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;

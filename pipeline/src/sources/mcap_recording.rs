@@ -37,7 +37,7 @@ use super::image_frames::decode_frames;
 use super::{Defaults, EpisodeRef, Loaded, Locator, Offered, Request, Role, Source, Vector};
 use crate::episode::CameraFrames;
 use crate::error::{PipelineError, Result};
-use deltavla_formats::{foxglove, ros2_cdr};
+use deltavla_formats::{foxglove, mcap_records, ros2_cdr};
 
 /// The topic map file in a directory of recordings.
 pub const TOPICS_FILE: &str = "topics.toml";
@@ -146,14 +146,6 @@ fn read_file(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| PipelineError::io(path, e))
 }
 
-fn corrupt<'a>(
-    path: &'a Path,
-    key: Option<&str>,
-) -> impl Fn(mcap::McapError) -> PipelineError + 'a {
-    let key = key.map(str::to_string);
-    move |e| bad(path, key.as_deref(), format!("corrupt MCAP data: {e}"))
-}
-
 /// The file's summary section (channels, chunk index), read from the end of the file without reading
 /// the rest; `None` when the file has none.
 fn summary(path: &Path) -> Result<Option<mcap::Summary>> {
@@ -205,6 +197,7 @@ fn messages_in(
     to: Option<u64>,
 ) -> Result<(Streams, BTreeSet<String>)> {
     let inside = |t: u64| t >= from && to.is_none_or(|end| t < end);
+    let fail = |reason: String| bad(path, key, reason);
     let mut streams = Streams::new();
     let mut seen = BTreeSet::new();
     let mut keep = |channel: &mcap::Channel<'_>, log_time: u64, data: &[u8]| {
@@ -235,6 +228,10 @@ fn messages_in(
                 .map(|c| c.id)
                 .collect();
             let mut file = std::fs::File::open(path).map_err(|e| PipelineError::io(path, e))?;
+            let size = file
+                .metadata()
+                .map_err(|e| PipelineError::io(path, e))?
+                .len();
             let mut record = Vec::new();
             for index in &summary.chunk_indexes {
                 let overlaps = index.message_end_time >= from
@@ -247,95 +244,29 @@ fn messages_in(
                 if !(overlaps && holds) {
                     continue;
                 }
-                read_chunk(&mut file, index, &mut record, path, key)?;
-                let Ok(mcap::records::Record::Chunk { header, data }) =
-                    mcap::parse_record(mcap::records::op::CHUNK, &record[9..])
-                else {
-                    return Err(no_chunk_at(path, key, index));
-                };
-                for inner in
-                    mcap::read::ChunkReader::new(header, &data).map_err(corrupt(path, key))?
-                {
-                    if let mcap::records::Record::Message { header, data } =
-                        inner.map_err(corrupt(path, key))?
-                    {
-                        let channel =
-                            summary.channels.get(&header.channel_id).ok_or_else(|| {
-                                bad(
-                                    path,
-                                    key,
-                                    format!(
-                                        "a message on channel {} that the summary does not list",
-                                        header.channel_id
-                                    ),
-                                )
-                            })?;
-                        keep(channel, header.log_time, &data);
-                    }
-                }
+                let (offset, length) = mcap_records::chunk_range(index, size).map_err(fail)?;
+                record.resize(length, 0);
+                file.seek(std::io::SeekFrom::Start(offset))
+                    .and_then(|_| file.read_exact(&mut record))
+                    .map_err(|e| PipelineError::io(path, e))?;
+                mcap_records::chunk_messages(
+                    &record,
+                    |id| summary.channels.get(&id).cloned(),
+                    &mut keep,
+                )
+                .map_err(fail)?;
             }
             seen.extend(summary.channels.values().map(|c| c.topic.clone()));
         }
         _ => {
             let bytes = read_file(path)?;
-            for message in mcap::MessageStream::new(&bytes).map_err(corrupt(path, key))? {
-                let message = message.map_err(corrupt(path, key))?;
-                keep(&message.channel, message.log_time, &message.data);
-            }
+            mcap_records::walk(&bytes, &mut keep).map_err(fail)?;
         }
     }
     for stream in streams.values_mut() {
         stream.sort_by_key(|m| m.log_time);
     }
     Ok((streams, seen))
-}
-
-fn no_chunk_at(path: &Path, key: Option<&str>, index: &mcap::records::ChunkIndex) -> PipelineError {
-    bad(
-        path,
-        key,
-        format!(
-            "the chunk index points at byte {} where there is no chunk",
-            index.chunk_start_offset
-        ),
-    )
-}
-
-/// Reads the chunk record `index` points at into `record` (opcode, length, body).
-fn read_chunk(
-    file: &mut std::fs::File,
-    index: &mcap::records::ChunkIndex,
-    record: &mut Vec<u8>,
-    path: &Path,
-    key: Option<&str>,
-) -> Result<()> {
-    let length = usize::try_from(index.chunk_length)
-        .ok()
-        .filter(|&n| n > 9)
-        .ok_or_else(|| {
-            bad(
-                path,
-                key,
-                format!("a chunk index entry of {} bytes", index.chunk_length),
-            )
-        })?;
-    record.resize(length, 0);
-    file.seek(std::io::SeekFrom::Start(index.chunk_start_offset))
-        .and_then(|_| file.read_exact(record))
-        .map_err(|e| {
-            bad(
-                path,
-                key,
-                format!(
-                    "the chunk at byte {} cannot be read (truncated file?): {e}",
-                    index.chunk_start_offset
-                ),
-            )
-        })?;
-    if record[0] != mcap::records::op::CHUNK {
-        return Err(no_chunk_at(path, key, index));
-    }
-    Ok(())
 }
 
 /// The message of `stream` whose log time is nearest `at` (`stream` is non-empty and sorted; a tie goes
@@ -473,11 +404,11 @@ impl Source for McapRecordings {
             None => {
                 let bytes = read_file(path)?;
                 let mut channels = BTreeMap::new();
-                for message in mcap::MessageStream::new(&bytes).map_err(corrupt(path, None))? {
-                    let message = message.map_err(corrupt(path, None))?;
-                    let (topic, kind) = kind_of(&message.channel);
+                mcap_records::walk(&bytes, |channel, _, _| {
+                    let (topic, kind) = kind_of(channel);
                     channels.insert(topic, kind);
-                }
+                })
+                .map_err(|e| bad(path, None, e))?;
                 channels
             }
         };
