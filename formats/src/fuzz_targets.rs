@@ -70,7 +70,13 @@ pub fn raw_pixels(data: &[u8]) {
 
 /// An MCAP file as the reader takes it (`mcap_records`): its summary and every indexed chunk, then the
 /// whole file front to back; every message decoded as each type the reader knows.
+/// The mcap crate panics on some corrupt records; prep catches those (`deltavla_core::foreign`), so this
+/// target does too.
 pub fn mcap_file(data: &[u8]) {
+    let _ = std::panic::catch_unwind(|| mcap_unguarded(data));
+}
+
+fn mcap_unguarded(data: &[u8]) {
     let decode = |_: &mcap::Channel<'_>, _: u64, message: &[u8]| {
         ros2_message(message);
         foxglove_message(message);

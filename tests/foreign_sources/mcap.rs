@@ -208,3 +208,28 @@ fn bad_mcap_recordings_fail_naming_file_and_episode() {
         assert_eq!(card["quarantined"][0]["key"], "episode_001.mcap");
     }
 }
+
+#[test]
+fn a_recording_that_makes_the_mcap_crate_panic_or_overallocate_is_a_clean_error() {
+    let Some(data) = mcap_datasets() else { return };
+    // Inputs the mcap fuzz target found: one makes the mcap crate panic (an attachment record shorter
+    // than its own fields), one declares a 14 PB record inside a chunk. As an episode's recording each
+    // must be that episode's error, quarantinable.
+    for crash in ["attachment-short-body-panic", "chunk-declares-14pb"] {
+        let dir = fresh_dir(&format!("foreign-mcap-{crash}"));
+        let source = dir.join("source");
+        copy_dir(&data.join("good/robot"), &source);
+        std::fs::copy(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("fuzz/regressions/mcap")
+                .join(crash),
+            source.join("episode_001.mcap"),
+        )
+        .unwrap();
+        let card = fails_then_quarantines(&source, &dir.join("out"), crash, |e| {
+            e.contains("episode_001.mcap") && e.contains("MCAP")
+        });
+        assert_eq!(card["episodes"], 1, "{crash}");
+        assert_eq!(card["quarantined"][0]["key"], "episode_001.mcap", "{crash}");
+    }
+}

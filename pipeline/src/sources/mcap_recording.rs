@@ -196,6 +196,30 @@ fn messages_in(
     from: u64,
     to: Option<u64>,
 ) -> Result<(Streams, BTreeSet<String>)> {
+    guard(path, key, || {
+        messages_in_unguarded(path, key, topics, from, to)
+    })
+}
+
+/// The mcap crate panics on some corrupt records (found by fuzzing: an attachment shorter than its own
+/// fields): such a panic is this file's bad-input error, not a crash.
+fn guard<T>(path: &Path, key: Option<&str>, read: impl FnOnce() -> Result<T>) -> Result<T> {
+    deltavla_core::foreign::guarded(read).unwrap_or_else(|panic| {
+        Err(bad(
+            path,
+            key,
+            format!("corrupt MCAP data (the MCAP reader failed: {panic})"),
+        ))
+    })
+}
+
+fn messages_in_unguarded(
+    path: &Path,
+    key: Option<&str>,
+    topics: &BTreeSet<&str>,
+    from: u64,
+    to: Option<u64>,
+) -> Result<(Streams, BTreeSet<String>)> {
     let inside = |t: u64| t >= from && to.is_none_or(|end| t < end);
     let fail = |reason: String| bad(path, key, reason);
     let mut streams = Streams::new();
@@ -387,6 +411,24 @@ fn file_name(path: &Path) -> String {
         .unwrap_or_default()
 }
 
+/// Every topic of the file and how its messages decode: from the summary, or from a front-to-back read
+/// when there is none.
+fn channels_of(path: &Path) -> Result<BTreeMap<String, Option<Message>>> {
+    Ok(match summary(path)? {
+        Some(summary) => summary.channels.values().map(|c| kind_of(c)).collect(),
+        None => {
+            let bytes = read_file(path)?;
+            let mut channels = BTreeMap::new();
+            mcap_records::walk(&bytes, |channel, _, _| {
+                let (topic, kind) = kind_of(channel);
+                channels.insert(topic, kind);
+            })
+            .map_err(|e| bad(path, None, e))?;
+            channels
+        }
+    })
+}
+
 impl Source for McapRecordings {
     fn describe(&self) -> String {
         format!(
@@ -399,19 +441,7 @@ impl Source for McapRecordings {
     fn offered(&self) -> Result<Offered> {
         // The first recording's channels stand for all; a later one lacking a topic fails its load.
         let path = &self.files[0];
-        let channels: BTreeMap<String, Option<Message>> = match summary(path)? {
-            Some(summary) => summary.channels.values().map(|c| kind_of(c)).collect(),
-            None => {
-                let bytes = read_file(path)?;
-                let mut channels = BTreeMap::new();
-                mcap_records::walk(&bytes, |channel, _, _| {
-                    let (topic, kind) = kind_of(channel);
-                    channels.insert(topic, kind);
-                })
-                .map_err(|e| bad(path, None, e))?;
-                channels
-            }
-        };
+        let channels = guard(path, None, || channels_of(path))?;
         let mut offered = Offered::default();
         for (topic, kind) in channels {
             match kind {
