@@ -19,8 +19,6 @@ pub struct Opened {
     instruction: Option<String>,
     /// Frames are turned 180° on ingest (the format stores them so, or `--rotate-180`, not both).
     rotate: bool,
-    /// `--rotate-180` was given.
-    pub rotated_by_user: bool,
 }
 
 /// Opens `path` in the format named `format` (`None` or `"auto"`: the first format whose probe accepts
@@ -72,7 +70,6 @@ pub fn open_as(path: &Path, format: Option<&str>, choices: &RoleChoices) -> Resu
     Ok(Opened {
         format: chosen.name,
         rotate: source.stored_upside_down() != choices.rotate_180,
-        rotated_by_user: choices.rotate_180,
         source,
         request: Request {
             roles,

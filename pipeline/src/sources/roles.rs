@@ -218,7 +218,10 @@ pub fn resolve(
         pick(role)?.ok_or_else(|| format!("no {role} stream"))
     };
     // The parts every episode needs first, then the instruction, which --instruction may give instead.
-    let main_camera = one(Some(required(Role::MainCamera)?)).unwrap_or_default();
+    let main_camera = required(Role::MainCamera)?
+        .into_iter()
+        .next()
+        .unwrap_or_default();
     let (state, action) = (required(Role::State)?, required(Role::Action)?);
     let instruction = if choices.instruction.is_some() {
         None
