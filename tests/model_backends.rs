@@ -125,7 +125,7 @@ fn assert_columns_close(
 
 #[test]
 fn label_columns_agree_across_engines_and_model_backends() {
-    let weights = common::tiny_weights_dir("backends", 70);
+    let weights = common::tiny_weights_dir("backends", None);
     common::add_tiny_sam_weights(&weights, "vit");
     let root = common::fresh_dir("model-backends");
     let (cpu, wgpu_flex, wgpu_wgpu) = (root.join("cpu"), root.join("wgpu-flex"), root.join("wgpu"));

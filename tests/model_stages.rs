@@ -11,64 +11,75 @@ mod common;
 
 use std::path::Path;
 
-use common::tiny_weights_dir;
-use deltavla_kernels::testing::fixtures::{as_usize, Manifest};
+use common::{depth_weights_dir, tiny_weights_dir};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Manifest};
 use deltavla_kernels::testing::{assert_close, shared_gpu};
 use deltavla_kernels::{Engine, FrameBatch};
 use deltavla_pipeline::DepthStage;
 use serde_json::{json, Value};
 
-fn check(engine: Engine<'_>, case: &str) {
-    let manifest = Manifest::load();
-    let fixture = manifest.fixture("depth_anything_v2_preprocess");
+/// The depth stage on every picture of the preprocessing fixture, with the weights that fixture names,
+/// against the reference `infer_image` at the picture's size.
+const INFER_IMAGE: Consumer = Consumer {
+    fixture: "depth_anything_v2_preprocess",
+    files: &["io", "weights"],
+    tensors: &["*_image_rgb_u8", "*_depth_original_res"],
+};
+/// The pictures of that fixture (the first one becomes an input file).
+const A_PICTURE: Consumer = Consumer {
+    fixture: "depth_anything_v2_preprocess",
+    files: &["io"],
+    tensors: &["*_image_rgb_u8"],
+};
+
+fn check(engine: Engine<'_>) {
+    let fixture = Manifest::load().fixture(&INFER_IMAGE);
     let cases = fixture.config()["cases"].as_array().expect("cases");
-    let spec = cases.iter().find(|c| c["name"] == case).expect("case");
-    let input_size = as_usize(&spec["input_size"], "input_size");
+    assert!(!cases.is_empty(), "the fixture lists no case");
     let engine_label = if matches!(engine, Engine::CpuReference) {
         "cpu"
     } else {
         "wgpu"
     };
-    let dir = tiny_weights_dir(&format!("{case}-{engine_label}"), input_size);
-    let stage = DepthStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)")
-        .expect("load")
-        .expect("weights found");
-    assert!(stage.random_test_weights());
     let io = fixture.tensors("io");
-    let image = io.u8(&format!("{case}_image_rgb_u8"));
-    let (h, w) = (image.shape[0], image.shape[1]);
-    let batch = FrameBatch::new("depth parity", 1, h, w, &image.data).expect("batch");
-    let depth = stage.depth_of(engine, &batch).expect("depth");
-    let name = format!("{case}_depth_original_res");
-    let expected = io.f32(&name);
-    assert_eq!(expected.shape, vec![h, w]);
-    assert_close(
-        &format!("{} {name}", engine.name()),
-        &depth,
-        &expected.data,
-        fixture.tolerance(&name),
-    );
-    let _ = std::fs::remove_dir_all(Path::new(&dir));
+    for spec in cases {
+        let case = spec["name"].as_str().expect("case name");
+        let input_size = as_usize(&spec["input_size"], "input_size");
+        let dir = depth_weights_dir(
+            &format!("{case}-{engine_label}"),
+            &fixture.file("weights"),
+            Some(input_size),
+        );
+        let stage =
+            DepthStage::from_weights_dir(&dir, burn::tensor::Device::flex(), "burn-flex (CPU)")
+                .expect("load")
+                .expect("weights found");
+        assert!(stage.random_test_weights());
+        let image = io.u8(&format!("{case}_image_rgb_u8"));
+        let (h, w) = (image.shape[0], image.shape[1]);
+        let batch = FrameBatch::new("depth parity", 1, h, w, &image.data).expect("batch");
+        let depth = stage.depth_of(engine, &batch).expect("depth");
+        let name = format!("{case}_depth_original_res");
+        let expected = io.f32(&name);
+        assert_eq!(expected.shape, vec![h, w]);
+        assert_close(
+            &format!("{} {name}", engine.name()),
+            &depth,
+            &expected.data,
+            fixture.tolerance(&name),
+        );
+        let _ = std::fs::remove_dir_all(Path::new(&dir));
+    }
 }
 
 #[test]
-fn depth_stage_parity_infer_image_up_cpu_reference() {
-    check(Engine::CpuReference, "up");
+fn depth_stage_parity_infer_image_cpu_reference() {
+    check(Engine::CpuReference);
 }
 
 #[test]
-fn depth_stage_parity_infer_image_down_cpu_reference() {
-    check(Engine::CpuReference, "down");
-}
-
-#[test]
-fn depth_stage_parity_infer_image_up_wgpu() {
-    check(Engine::Wgpu(shared_gpu()), "up");
-}
-
-#[test]
-fn depth_stage_parity_infer_image_down_wgpu() {
-    check(Engine::Wgpu(shared_gpu()), "down");
+fn depth_stage_parity_infer_image_wgpu() {
+    check(Engine::Wgpu(shared_gpu()));
 }
 
 /// `prep run --weights DIR` with the reduced model: a depth column of f16 frames at the camera's size,
@@ -77,7 +88,7 @@ fn depth_stage_parity_infer_image_down_wgpu() {
 #[test]
 fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     use arrow_array::{Array, FixedSizeListArray};
-    let weights = tiny_weights_dir("e2e", 70);
+    let weights = tiny_weights_dir("e2e", None);
     common::add_tiny_sam_weights(&weights, "vit");
     // The reduced encoder's output grid, and pools that divide it (read from the fixture manifest).
     let (channels, grid) = common::tiny_sam_features("vit");
@@ -204,6 +215,10 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
         distinct.len() > values.len() / 8,
         "semantic features are nearly constant"
     );
+    let stored: Vec<f32> = (0..values.len())
+        .map(|i| values.value(i).to_f32())
+        .collect();
+    assert_semantics_match_the_reference(&batch, &weights, pool, &stored);
 
     let card = common::read_card(&a);
     let depth_stage = common::stage_record(&card, "depth");
@@ -289,14 +304,93 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     let _ = std::fs::remove_dir_all(&weights);
 }
 
+/// The semantics column end to end against an independent computation: the shard's own frames, the SAM
+/// preprocessing's CPU reference (itself checked against Pillow in `preprocess_reference.rs`), the encoder
+/// loaded from the same weights directory on Flex, and `pool`×`pool` average pooling written here in f64.
+/// The stored values are f16, so they may differ by half an f16 step (2⁻¹¹ relative) plus the f32 pooling's
+/// rounding.
+fn assert_semantics_match_the_reference(
+    batch: &arrow_array::RecordBatch,
+    weights: &Path,
+    pool: usize,
+    stored: &[f32],
+) {
+    use arrow_array::{Array, BinaryArray};
+    use burn::tensor::{Tensor, TensorData};
+    use deltavla_kernels::preprocess::SamPreprocess;
+
+    let column = deltavla_core::schema::column::image(deltavla_core::schema::camera::MAIN);
+    let images = batch.column_by_name(&column).expect("main camera column");
+    let bytes = images
+        .as_any()
+        .downcast_ref::<BinaryArray>()
+        .expect("PNG bytes");
+    let device = burn::tensor::Device::flex();
+    let located = deltavla_models::load_sam_encoder(weights, &device)
+        .expect("load")
+        .expect("weights found");
+    let mut expected = Vec::with_capacity(stored.len());
+    for row in 0..bytes.len() {
+        let frame = image::load_from_memory(bytes.value(row))
+            .expect("png")
+            .to_rgb8();
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let frames =
+            FrameBatch::new("semantics reference", 1, h, w, frame.as_raw()).expect("batch");
+        let prepared = SamPreprocess::with_target_length(located.img_size)
+            .run(Engine::CpuReference, &frames)
+            .expect("preprocess");
+        let planes = &prepared.tensor;
+        let input = Tensor::<4>::from_data(
+            TensorData::new(
+                planes.data.clone(),
+                [1, planes.channels, planes.height, planes.width],
+            ),
+            &device,
+        );
+        let features = located.encoder.forward(input);
+        let [_, channels, grid, _] = features.dims();
+        let values: Vec<f32> = features.into_data().try_into_vec::<f32>().expect("f32");
+        let side = grid / pool;
+        for c in 0..channels {
+            for py in 0..side {
+                for px in 0..side {
+                    let mut sum = 0f64;
+                    for y in py * pool..(py + 1) * pool {
+                        for x in px * pool..(px + 1) * pool {
+                            sum += f64::from(values[(c * grid + y) * grid + x]);
+                        }
+                    }
+                    expected.push(sum / (pool * pool) as f64);
+                }
+            }
+        }
+    }
+    assert_eq!(stored.len(), expected.len(), "semantics values per shard");
+    let worst = stored
+        .iter()
+        .zip(&expected)
+        .map(|(&s, &e)| (f64::from(s) - e).abs() / (1e-4 + e.abs() * 2f64.powi(-11)))
+        .fold(0f64, f64::max);
+    assert!(
+        worst <= 1.0,
+        "semantics column differs from the reference by {worst:.2}× the f16 tolerance"
+    );
+}
+
 /// `prep infer depth` writes a colour-mapped PNG of the image's size; a corrupt official checkpoint is
 /// refused with an error naming it.
 #[test]
 fn prep_infer_depth_writes_a_png_and_rejects_a_corrupt_checkpoint() {
-    let weights = tiny_weights_dir("infer", 70);
+    let weights = tiny_weights_dir("infer", None);
     let root = common::fresh_dir("depth-infer");
-    let fixture = Manifest::load().fixture("depth_anything_v2_preprocess");
-    let image = fixture.tensors("io").u8("up_image_rgb_u8");
+    let fixture = Manifest::load().fixture(&A_PICTURE);
+    let io = fixture.tensors("io");
+    let pictures: Vec<_> = (fixture.tensor_names().iter())
+        .filter(|n| n.ends_with("_image_rgb_u8"))
+        .map(|n| io.u8(n))
+        .collect();
+    let image = pictures.first().expect("a picture");
     let (h, w) = (image.shape[0] as u32, image.shape[1] as u32);
     let input = root.join("in.png");
     image::save_buffer(&input, &image.data, w, h, image::ExtendedColorType::Rgb8).unwrap();

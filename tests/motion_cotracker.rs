@@ -117,13 +117,18 @@ fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
 /// refused naming the file.
 #[test]
 fn prep_infer_track_draws_tracks_and_rejects_mismatched_frames() {
-    use deltavla_kernels::testing::fixtures::Manifest;
+    use deltavla_kernels::testing::fixtures::{Consumer, Manifest};
+    const CLIP: Consumer = Consumer {
+        fixture: "cotracker3_offline_tiny",
+        files: &["io"],
+        tensors: &["predictor_video_u8"],
+    };
     let root = common::fresh_dir("infer-track");
     let weights = root.join("weights");
     std::fs::create_dir_all(&weights).unwrap();
     common::add_tiny_cotracker_weights(&weights);
     let video = Manifest::load()
-        .fixture("cotracker3_offline_tiny")
+        .fixture(&CLIP)
         .tensors("io")
         .u8("predictor_video_u8");
     let [_, t, c, h, w]: [usize; 5] = video.shape.clone().try_into().unwrap();

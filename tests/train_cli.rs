@@ -597,7 +597,7 @@ fn manifests_and_shards_are_checked_before_training() {
 /// an image size that is not a multiple of 14 is refused before training.
 #[test]
 fn a_dinov2_backbone_from_a_depth_anything_checkpoint_drives_the_geometry_encoder() {
-    let weights = common::tiny_weights_dir("train-backbone", 70);
+    let weights = common::tiny_weights_dir("train-backbone", None);
     let dir = fresh_dir("train-backbone");
     let with_backbone = |sub: &str, image_size: usize, backbone: bool| {
         let path = manifest_in(&dir.join(sub), shards(), "");
@@ -805,7 +805,7 @@ fn ema_codebook_updates_pull_codes_towards_their_assignments() {
 /// that the columns are not labels.
 #[test]
 fn depth_and_semantic_columns_train_their_pwke_decoders() {
-    let weights = common::tiny_weights_dir("train-labels", 70);
+    let weights = common::tiny_weights_dir("train-labels", None);
     common::add_tiny_sam_weights(&weights, "vit");
     let dir = fresh_dir("train-labels");
     let shards_dir = labelled_shards(&dir, &weights, &[]);

@@ -12,9 +12,62 @@ use deltavla_kernels::attention::{
     AttentionLayout, AttentionShape, GroupMask, MaskedAttention,
 };
 use deltavla_kernels::burn_device_tests;
-use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest};
 use deltavla_kernels::testing::{assert_close, host_values};
 use deltavla_kernels::KernelError;
+
+/// What a case reads: the inputs, its mask in all three forms, and the expected outputs (the Autodiff path
+/// produces no log-sum-exp, so it reads none).
+const PWKE: Consumer = Consumer {
+    fixture: "masked_attention",
+    files: &["io"],
+    tensors: &["q", "k", "v", "dout", "pwke_*"],
+};
+const PWKE_WITHOUT_LSE: Consumer = Consumer {
+    fixture: "masked_attention",
+    files: &["io"],
+    tensors: &[
+        "q",
+        "k",
+        "v",
+        "dout",
+        "pwke_group_ids",
+        "pwke_allowed",
+        "pwke_mask",
+        "pwke_out",
+        "pwke_d*",
+    ],
+};
+const CV: Consumer = Consumer {
+    fixture: "masked_attention",
+    files: &["io"],
+    tensors: &["q", "k", "v", "dout", "cv_*"],
+};
+const CV_WITHOUT_LSE: Consumer = Consumer {
+    fixture: "masked_attention",
+    files: &["io"],
+    tensors: &[
+        "q",
+        "k",
+        "v",
+        "dout",
+        "cv_group_ids",
+        "cv_allowed",
+        "cv_mask",
+        "cv_out",
+        "cv_d*",
+    ],
+};
+
+fn consumer(mask_name: &str, with_lse: bool) -> &'static Consumer {
+    match (mask_name, with_lse) {
+        ("pwke", true) => &PWKE,
+        ("pwke", false) => &PWKE_WITHOUT_LSE,
+        ("cv", true) => &CV,
+        ("cv", false) => &CV_WITHOUT_LSE,
+        _ => panic!("no mask '{mask_name}' in this test"),
+    }
+}
 
 struct Case {
     fixture: Fixture,
@@ -24,8 +77,8 @@ struct Case {
 }
 
 impl Case {
-    fn load(mask_name: &'static str) -> Case {
-        let fixture = Manifest::load().fixture("masked_attention");
+    fn load(mask_name: &'static str, with_lse: bool) -> Case {
+        let fixture = Manifest::load().fixture(consumer(mask_name, with_lse));
         let config = fixture.config();
         let layout = &config["masks"][mask_name];
         let sizes: Vec<usize> = layout["group_sizes"]
@@ -46,6 +99,7 @@ impl Case {
                     .collect::<Vec<_>>()
             })
             .collect();
+        let allowed_table = allowed.clone();
         let mask = GroupMask::from_sizes(&sizes, allowed).expect("fixture mask");
         let dims = [
             fixture.config_usize("B"),
@@ -53,14 +107,35 @@ impl Case {
             fixture.config_usize("S"),
             fixture.config_usize("D"),
         ];
-        // The group layout must reproduce the fixture's dense mask exactly.
+        // The group layout must reproduce the fixture's dense mask, its per-token group ids and its
+        // group-pair table exactly.
         let s = dims[2];
-        let dense = fixture.tensors("io").bool(&format!("{mask_name}_mask"));
+        let io = fixture.tensors("io");
+        let dense = io.bool(&format!("{mask_name}_mask"));
         for i in 0..s {
             for j in 0..s {
                 assert_eq!(mask.allows(i, j), dense.data[i * s + j], "mask[{i}][{j}]");
             }
         }
+        let group_ids = io.i64(&format!("{mask_name}_group_ids")).data;
+        let mut expected_ids = Vec::new();
+        for (group, size) in sizes.iter().enumerate() {
+            expected_ids.extend(std::iter::repeat_n(group as i64, *size));
+        }
+        assert_eq!(
+            group_ids, expected_ids,
+            "{mask_name}_group_ids vs config.group_sizes"
+        );
+        let table = io.bool(&format!("{mask_name}_allowed"));
+        assert_eq!(
+            table.shape,
+            vec![sizes.len(), sizes.len()],
+            "{mask_name}_allowed shape"
+        );
+        assert_eq!(
+            table.data, allowed_table,
+            "{mask_name}_allowed vs config.allowed"
+        );
         Case {
             fixture,
             mask_name,
@@ -94,7 +169,7 @@ impl Case {
 
 /// The building blocks: forward (out, lse) and backward (dq, dk, dv) from the saved lse.
 fn blocks(device: Device, mask_name: &'static str) {
-    let case = Case::load(mask_name);
+    let case = Case::load(mask_name, true);
     let layout = case.layout();
     let on = format!("{device:?}");
     let (q, k, v, dout) = (
@@ -115,7 +190,7 @@ fn blocks(device: Device, mask_name: &'static str) {
 
 /// Through Autodiff: `sum(out · dout)`'s gradients come from the hand-written backward.
 fn autodiff(device: Device, mask_name: &'static str) {
-    let case = Case::load(mask_name);
+    let case = Case::load(mask_name, false);
     let layout = case.layout();
     let device = device.autodiff();
     let on = format!("{device:?} (autodiff)");
@@ -135,7 +210,7 @@ fn autodiff(device: Device, mask_name: &'static str) {
 }
 
 fn reference(mask_name: &'static str) {
-    let case = Case::load(mask_name);
+    let case = Case::load(mask_name, true);
     let [b, h, s, d] = case.dims;
     let attention = MaskedAttention::new(case.mask.clone(), d);
     let shape = AttentionShape {

@@ -7,14 +7,33 @@
 use deltavla_kernels::preprocess::{
     CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
 };
-use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest};
 use deltavla_kernels::testing::{assert_close, host_values, Tolerance};
 use deltavla_kernels::{burn_device_tests, engine_tests};
 use deltavla_kernels::{Engine, FrameBatch};
 use serde_json::Value;
 
+const DEPTH: Consumer = Consumer {
+    fixture: "depth_anything_v2_preprocess",
+    files: &["io"],
+    tensors: &["*_image_rgb_u8", "*_tensor"],
+};
+
+const SAM: Consumer = Consumer {
+    fixture: "sam_preprocess",
+    files: &["io"],
+    tensors: &["*_image_rgb_u8", "*_resized_u8", "*_tensor"],
+};
+
+const COTRACKER: Consumer = Consumer {
+    fixture: "cotracker_resize",
+    files: &["io"],
+    tensors: &["video_u8", "resized", "queries", "queries_scaled"],
+};
+
+/// The fixture's cases (`config.cases`), each with its name; a fixture without any fails.
 fn case_names(fixture: &Fixture) -> Vec<(String, Value)> {
-    fixture.config()["cases"]
+    let cases: Vec<(String, Value)> = fixture.config()["cases"]
         .as_array()
         .unwrap_or_else(|| panic!("{}: config.cases missing", fixture.name))
         .iter()
@@ -24,7 +43,9 @@ fn case_names(fixture: &Fixture) -> Vec<(String, Value)> {
                 case.clone(),
             )
         })
-        .collect()
+        .collect();
+    assert!(!cases.is_empty(), "{}: config.cases is empty", fixture.name);
+    cases
 }
 
 /// Reads `key=[a, b, c]` or `key=n` out of the manifest's textual transform description.
@@ -59,43 +80,40 @@ fn depth_config(fixture: &Fixture, input_size: usize) -> DepthAnythingPreprocess
     }
 }
 
-fn check_depth(engine: Engine<'_>, wanted_case: &str) {
-    let fixture = Manifest::load().fixture("depth_anything_v2_preprocess");
+/// Every case of the Depth-Anything preprocessing fixture on `engine`.
+fn check_depth(engine: Engine<'_>) {
+    let fixture = Manifest::load().fixture(&DEPTH);
     let io = fixture.tensors("io");
-    let (name, case) = case_names(&fixture)
-        .into_iter()
-        .find(|(name, _)| name == wanted_case)
-        .unwrap_or_else(|| panic!("no case '{wanted_case}'"));
-    let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
-    let config = depth_config(&fixture, as_usize(&case["input_size"], "input_size"));
-    let image = io.u8(&format!("{name}_image_rgb_u8"));
-    assert_eq!(image.shape, vec![h, w, 3]);
-    let tensor_name = format!("{name}_tensor");
-    let expected = io.f32(&tensor_name);
-    assert_eq!(expected.shape, fixture.shape(&tensor_name));
+    for (name, case) in case_names(&fixture) {
+        let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
+        let config = depth_config(&fixture, as_usize(&case["input_size"], "input_size"));
+        let image = io.u8(&format!("{name}_image_rgb_u8"));
+        assert_eq!(image.shape, vec![h, w, 3]);
+        let tensor_name = format!("{name}_tensor");
+        let expected = io.f32(&tensor_name);
+        assert_eq!(expected.shape, fixture.shape(&tensor_name));
 
-    let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
-    let out = config.run(engine, &batch).unwrap();
-    assert_eq!(
-        vec![out.frames, out.channels, out.height, out.width],
-        expected.shape
-    );
-    assert_close(
-        &format!("{tensor_name} on {}", engine.name()),
-        &out.data,
-        &expected.data,
-        fixture.tolerance(&tensor_name),
-    );
+        let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
+        let out = config.run(engine, &batch).unwrap();
+        assert_eq!(
+            vec![out.frames, out.channels, out.height, out.width],
+            expected.shape
+        );
+        assert_close(
+            &format!("{tensor_name} on {}", engine.name()),
+            &out.data,
+            &expected.data,
+            fixture.tolerance(&tensor_name),
+        );
+    }
 }
 
 /// The Depth-Anything preprocessing as the Burn op (`to_tensor`, the model's input computed on the model's
 /// device) on `device`, every fixture case, with the fixture's tolerances.
 fn check_depth_on_burn(device: &burn::tensor::Device) {
-    let fixture = Manifest::load().fixture("depth_anything_v2_preprocess");
+    let fixture = Manifest::load().fixture(&DEPTH);
     let io = fixture.tensors("io");
-    let cases = case_names(&fixture);
-    assert!(!cases.is_empty(), "the fixture has no cases");
-    for (name, case) in cases {
+    for (name, case) in case_names(&fixture) {
         let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
         let config = depth_config(&fixture, as_usize(&case["input_size"], "input_size"));
         let image = io.u8(&format!("{name}_image_rgb_u8"));
@@ -113,8 +131,9 @@ fn check_depth_on_burn(device: &burn::tensor::Device) {
     }
 }
 
-fn check_sam(engine: Engine<'_>, wanted_case: &str) {
-    let fixture = Manifest::load().fixture("sam_preprocess");
+/// Every case of the SAM preprocessing fixture on `engine`: the resized uint8 picture and the tensor.
+fn check_sam(engine: Engine<'_>) {
+    let fixture = Manifest::load().fixture(&SAM);
     let io = fixture.tensors("io");
     let config = fixture.config();
     let triple = |key: &str| -> [f32; 3] {
@@ -131,39 +150,37 @@ fn check_sam(engine: Engine<'_>, wanted_case: &str) {
         pixel_mean: triple("pixel_mean"),
         pixel_std: triple("pixel_std"),
     };
-    let (name, case) = case_names(&fixture)
-        .into_iter()
-        .find(|(name, _)| name == wanted_case)
-        .unwrap_or_else(|| panic!("no case '{wanted_case}'"));
-    let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
-    let image = io.u8(&format!("{name}_image_rgb_u8"));
-    let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
-    let out = sam.run(engine, &batch).unwrap();
+    for (name, case) in case_names(&fixture) {
+        let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
+        let image = io.u8(&format!("{name}_image_rgb_u8"));
+        let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
+        let out = sam.run(engine, &batch).unwrap();
 
-    let resized_name = format!("{name}_resized_u8");
-    let resized = io.u8(&resized_name);
-    assert_eq!(
-        vec![out.resized_height, out.resized_width, 3],
-        fixture.shape(&resized_name)
-    );
-    assert_close(
-        &format!("{resized_name} on {}", engine.name()),
-        &out.resized,
-        &resized.data,
-        fixture.tolerance(&resized_name),
-    );
-    let tensor_name = format!("{name}_tensor");
-    let tensor = io.f32(&tensor_name);
-    assert_eq!(
-        vec![1, out.tensor.channels, out.tensor.height, out.tensor.width],
-        fixture.shape(&tensor_name)
-    );
-    assert_close(
-        &format!("{tensor_name} on {}", engine.name()),
-        &out.tensor.data,
-        &tensor.data,
-        fixture.tolerance(&tensor_name),
-    );
+        let resized_name = format!("{name}_resized_u8");
+        let resized = io.u8(&resized_name);
+        assert_eq!(
+            vec![out.resized_height, out.resized_width, 3],
+            fixture.shape(&resized_name)
+        );
+        assert_close(
+            &format!("{resized_name} on {}", engine.name()),
+            &out.resized,
+            &resized.data,
+            fixture.tolerance(&resized_name),
+        );
+        let tensor_name = format!("{name}_tensor");
+        let tensor = io.f32(&tensor_name);
+        assert_eq!(
+            vec![1, out.tensor.channels, out.tensor.height, out.tensor.width],
+            fixture.shape(&tensor_name)
+        );
+        assert_close(
+            &format!("{tensor_name} on {}", engine.name()),
+            &out.tensor.data,
+            &tensor.data,
+            fixture.tolerance(&tensor_name),
+        );
+    }
 }
 
 /// The fixture's video is [B, T, 3, H, W]; kernels take HWC frames.
@@ -182,7 +199,7 @@ fn chw_to_hwc(chw: &[u8], frames: usize, h: usize, w: usize) -> Vec<u8> {
 }
 
 fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
-    let fixture = Manifest::load().fixture("cotracker_resize");
+    let fixture = Manifest::load().fixture(&COTRACKER);
     let io = fixture.tensors("io");
     let config = fixture.config();
     let pair = |key: &str| {
@@ -252,29 +269,9 @@ fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
     );
 }
 
-/// Every case the manifest lists has a test below: a new case in the manifest fails here until it gets one.
-#[test]
-fn preprocess_parity_covers_every_manifest_case() {
-    let manifest = Manifest::load();
-    let mut depth: Vec<String> = case_names(&manifest.fixture("depth_anything_v2_preprocess"))
-        .into_iter()
-        .map(|(name, _)| name)
-        .collect();
-    let mut sam: Vec<String> = case_names(&manifest.fixture("sam_preprocess"))
-        .into_iter()
-        .map(|(name, _)| name)
-        .collect();
-    depth.sort();
-    sam.sort();
-    assert_eq!(depth, vec!["down", "up"]);
-    assert_eq!(sam, vec!["down", "up"]);
-}
-
 engine_tests! {
-    fn depth_anything_preprocess_parity_up(engine) { check_depth(engine, "up") }
-    fn depth_anything_preprocess_parity_down(engine) { check_depth(engine, "down") }
-    fn sam_preprocess_parity_down(engine) { check_sam(engine, "down") }
-    fn sam_preprocess_parity_up(engine) { check_sam(engine, "up") }
+    fn depth_anything_preprocess_parity(engine) { check_depth(engine) }
+    fn sam_preprocess_parity(engine) { check_sam(engine) }
     fn cotracker_preprocess_parity_raw(engine) { check_cotracker(engine, ValueRange::Raw255) }
     fn cotracker_preprocess_parity_signed(engine) { check_cotracker(engine, ValueRange::SignedUnit) }
 }

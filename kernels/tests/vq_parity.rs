@@ -7,15 +7,41 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::burn_device_tests;
-use deltavla_kernels::testing::fixtures::Manifest;
+use deltavla_kernels::testing::fixtures::{Consumer, Manifest};
 use deltavla_kernels::testing::{assert_close, host_values};
 use deltavla_kernels::vq::{
     codebook_usage, ema_update, nearest_codes, vector_quantize, vq_gradients, vq_losses, EmaState,
     VqNearest,
 };
 
+/// The Burn op and the straight-through quantiser: assignments, losses and gradients.
+const ON_BURN: Consumer = Consumer {
+    fixture: "vq_nearest_code",
+    files: &["io"],
+    tensors: &[
+        "z",
+        "codebook",
+        "distances",
+        "indices",
+        "quantized",
+        "codebook_loss",
+        "commitment_loss",
+        "loss_vq",
+        "g",
+        "grad_z_*",
+        "grad_codebook_*",
+    ],
+};
+
+/// The host pieces read every tensor: the f64 reference, losses, gradients and the EMA step.
+const ON_HOST: Consumer = Consumer {
+    fixture: "vq_nearest_code",
+    files: &["io"],
+    tensors: &["*"],
+};
+
 fn check_burn(device: Device) {
-    let fixture = Manifest::load().fixture("vq_nearest_code");
+    let fixture = Manifest::load().fixture(&ON_BURN);
     let io = fixture.tensors("io");
     let (n, d, k) = (
         fixture.config_usize("N"),
@@ -115,7 +141,7 @@ burn_device_tests! {
 
 #[test]
 fn vq_parity_cpu_reference_and_host_training_pieces() {
-    let fixture = Manifest::load().fixture("vq_nearest_code");
+    let fixture = Manifest::load().fixture(&ON_HOST);
     let io = fixture.tensors("io");
     let (n, d, k) = (
         fixture.config_usize("N"),

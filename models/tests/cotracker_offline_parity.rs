@@ -9,15 +9,43 @@
 
 use burn::prelude::*;
 use deltavla_kernels::testing::assert_close;
-use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{
+    as_usize, checkpoint_listing, Consumer, Fixture, Manifest,
+};
 use deltavla_models::{Checkpoint, Cotracker3, Cotracker3Config};
-use serde_json::Value;
 
 mod cotracker_common;
 
 use cotracker_common::{config, trace_tensor};
 
-const FIXTURE: &str = "cotracker3_offline_tiny";
+/// The model run; the predictor run; the checks on the weights alone.
+const MODEL: Consumer = Consumer {
+    fixture: "cotracker3_offline_tiny",
+    files: &["weights", "io"],
+    tensors: &[
+        "video_u8",
+        "queries",
+        "fnet_frame0",
+        "time_emb_used",
+        "corr_mlp_in_iter0",
+        "corr_mlp_out_iter0",
+        "updateformer_in_iter0",
+        "updateformer_out_iter0",
+        "coords",
+        "vis",
+        "conf",
+    ],
+};
+const PREDICTOR: Consumer = Consumer {
+    fixture: "cotracker3_offline_tiny",
+    files: &["weights", "io"],
+    tensors: &["grid_points", "predictor_*"],
+};
+const WEIGHTS: Consumer = Consumer {
+    fixture: "cotracker3_offline_tiny",
+    files: &["weights"],
+    tensors: &[],
+};
 
 /// The tensors the model test compares; `check_predictor` compares the predictor's.
 const COMPARED: [&str; 9] = [
@@ -33,7 +61,7 @@ const COMPARED: [&str; 9] = [
 ];
 
 fn check_offline(device: &Device) {
-    let (fixture, _, model) = offline_model(device);
+    let (fixture, _, model) = offline_model(&MODEL, device);
     let io = fixture.tensors("io");
 
     let video = io.u8("video_u8");
@@ -68,9 +96,8 @@ deltavla_kernels::burn_device_tests! {
 /// `pos / 10000^(2i/D)` for the first half of the channels, cosines for the second (computed in f64 here).
 #[test]
 fn cotracker_offline_parity_time_embedding_is_the_sincos_table() {
-    let fixture = Manifest::load().fixture(FIXTURE);
-    let weights = fixture.json["files"]["weights"].as_str().unwrap();
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
+    let fixture = Manifest::load().fixture(&WEIGHTS);
+    let checkpoint = Checkpoint::open(&fixture.file("weights")).unwrap();
     let stored = &checkpoint.tensors["time_emb"];
     let [_, window, dim]: [usize; 3] = stored.shape.clone().try_into().unwrap();
     assert_eq!(
@@ -113,21 +140,8 @@ fn cotracker_offline_and_online_key_trees_match_the_official_checkpoints() {
             );
             continue;
         };
-        let file = entry["file"].as_str().unwrap();
-        let name = std::path::Path::new(file).file_name().unwrap();
-        let path = deltavla_kernels::testing::fixtures::checkpoint_keys_dir().join(name);
-        let text = std::fs::read_to_string(&path)
-            .unwrap_or_else(|e| panic!("{}: expected by the manifest ({e})", path.display()));
-        let json: Value = serde_json::from_str(&text).unwrap();
-        let theirs: std::collections::BTreeMap<String, Vec<usize>> = json["keys"]
-            .as_object()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| {
-                let shape = v["shape"].as_array().unwrap();
-                (k.clone(), shape.iter().map(|d| as_usize(d, k)).collect())
-            })
-            .collect();
+        let listing = checkpoint_listing(model);
+        let (json, theirs) = (listing.json, listing.keys);
         let ours: std::collections::BTreeMap<String, Vec<usize>> =
             Cotracker3::expected_keys(&cfg, &device)
                 .into_iter()
@@ -161,10 +175,9 @@ fn cotracker_offline_and_online_key_trees_match_the_official_checkpoints() {
     eprintln!("[deltavla tests] CoTracker3 key trees checked: {checked}");
 }
 
-fn offline_model(device: &Device) -> (Fixture, Cotracker3Config, Cotracker3) {
-    let fixture = Manifest::load().fixture(FIXTURE);
-    let weights = fixture.json["files"]["weights"].as_str().unwrap();
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
+fn offline_model(consumer: &Consumer, device: &Device) -> (Fixture, Cotracker3Config, Cotracker3) {
+    let fixture = Manifest::load().fixture(consumer);
+    let checkpoint = Checkpoint::open(&fixture.file("weights")).unwrap();
     let cfg = config(&fixture, &checkpoint);
     let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
     (fixture, cfg, model)
@@ -173,7 +186,7 @@ fn offline_model(device: &Device) -> (Fixture, Cotracker3Config, Cotracker3) {
 /// The predictor end to end: resize, query scaling, support grid, the model, query correction, rescaling
 /// and the 0.9 visibility threshold; and the grid helper against the reference's `get_points_on_a_grid`.
 fn check_predictor(device: &Device) {
-    let (fixture, cfg, model) = offline_model(device);
+    let (fixture, cfg, model) = offline_model(&PREDICTOR, device);
     let io = fixture.tensors("io");
     let grid = io.f32("grid_points");
     let size = as_usize(&fixture.config()["run"]["grid_size"], "grid_size");

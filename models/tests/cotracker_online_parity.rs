@@ -11,17 +11,27 @@ mod cotracker_common;
 use burn::prelude::*;
 use cotracker_common::{config, trace_tensor};
 use deltavla_kernels::testing::assert_close;
-use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest};
 use deltavla_models::{Checkpoint, Cotracker3};
 
-const FIXTURE: &str = "cotracker3_online_tiny";
 const PREFIX: &str = "sliding_";
 
+/// The sliding-window run (and the support grid of its queries); the streaming run.
+const SLIDING: Consumer = Consumer {
+    fixture: "cotracker3_online_tiny",
+    files: &["weights", "io"],
+    tensors: &["video_u8", "queries", "grid_points", "sliding_*"],
+};
+const STREAM: Consumer = Consumer {
+    fixture: "cotracker3_online_tiny",
+    files: &["weights", "io"],
+    tensors: &["video_u8", "queries", "stream_*"],
+};
+
 /// The fixture, the model from its weights, and its video and queries as tensors on `device`.
-fn setup(device: &Device) -> (Fixture, Cotracker3, Tensor<5>, Tensor<3>) {
-    let fixture = Manifest::load().fixture(FIXTURE);
-    let weights = fixture.json["files"]["weights"].as_str().unwrap();
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).unwrap();
+fn setup(consumer: &Consumer, device: &Device) -> (Fixture, Cotracker3, Tensor<5>, Tensor<3>) {
+    let fixture = Manifest::load().fixture(consumer);
+    let checkpoint = Checkpoint::open(&fixture.file("weights")).unwrap();
     let cfg = config(&fixture, &checkpoint);
     let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
     let io = fixture.tensors("io");
@@ -36,19 +46,30 @@ fn setup(device: &Device) -> (Fixture, Cotracker3, Tensor<5>, Tensor<3>) {
 }
 
 fn check_sliding(device: &Device) {
-    let (fixture, model, video, queries) = setup(device);
+    let (fixture, model, video, queries) = setup(&SLIDING, device);
     let io = fixture.tensors("io");
+    // The support grid: `n²` points over the model resolution, `n` read from the tensor's shape.
+    let grid = io.f32("grid_points");
+    let size = (1..=grid.shape[1])
+        .find(|n| n * n == grid.shape[1])
+        .expect("a square grid");
+    let resolution = &fixture.config_section("CoTrackerThreeBase")["model_resolution"];
+    let (h, w) = (as_usize(&resolution[0], "h"), as_usize(&resolution[1], "w"));
+    let ours: Vec<f32> = deltavla_models::points_on_a_grid(size, h, w).concat();
+    assert_close(
+        "grid_points",
+        &ours,
+        &grid.data,
+        fixture.tolerance("grid_points"),
+    );
     let sliding = fixture.config_section("sliding");
     assert_eq!(video.dims()[1], as_usize(&sliding["T"], "T"));
     let trace = model.trace_windows(video, queries, as_usize(&sliding["iters"], "iters"));
-    let names: Vec<String> = fixture.json["tensors"]
-        .as_object()
-        .unwrap()
-        .keys()
+    let names: Vec<String> = (fixture.tensor_names().iter())
         .filter(|k| k.starts_with(PREFIX))
         .cloned()
         .collect();
-    assert!(names.len() >= 9, "{names:?}");
+    assert!(!names.is_empty(), "the manifest lists no {PREFIX}* tensor");
     for name in &names {
         let expected = io.f32(name);
         let (shape, ours) = trace_tensor(&trace, &name[PREFIX.len()..]);
@@ -65,7 +86,7 @@ deltavla_kernels::burn_device_tests! {
 
 /// The streaming schedule of the manifest (`stream.chunks`), one session; the outputs of the last call.
 fn check_stream(device: &Device) {
-    let (fixture, model, video, queries) = setup(device);
+    let (fixture, model, video, queries) = setup(&STREAM, device);
     let io = fixture.tensors("io");
     let stream = fixture.config_section("stream");
     let iters = as_usize(&stream["iters"], "iters");

@@ -11,12 +11,46 @@ use std::path::Path;
 use burn::prelude::*;
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::assert_close;
-use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{
+    as_usize, checkpoint_listing, Consumer, Fixture, Manifest,
+};
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2, WeightError};
 use deltavla_models::{DinoV2Config, DptHeadConfig};
 use serde_json::Value;
 
-const FIXTURE: &str = "depth_anything_v2_tiny";
+/// A parity run reads one of the two weight files and every tensor of the fixture.
+const PARITY_SAFETENSORS: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &["weights", "io"],
+    tensors: &["*"],
+};
+const PARITY_PTH: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &["weights_pth", "io"],
+    tensors: &["*"],
+};
+const BOTH_WEIGHT_FILES: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &["weights", "weights_pth"],
+    tensors: &[],
+};
+const WEIGHTS: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &["weights"],
+    tensors: &[],
+};
+/// The reduced model's config alone.
+const CONFIG: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &[],
+    tensors: &[],
+};
+/// The preprocessing fixture's model run: its tensors through the weights it names.
+const AT_MODEL_RESOLUTION: Consumer = Consumer {
+    fixture: "depth_anything_v2_preprocess",
+    files: &["weights", "io"],
+    tensors: &["*_tensor", "*_depth_model_res"],
+};
 
 /// The device of the tests that only load or inspect weights.
 fn device() -> Device {
@@ -76,27 +110,32 @@ fn values<const D: usize>(t: &Tensor<D>) -> (Vec<usize>, Vec<f32>) {
     )
 }
 
-/// Runs both inputs and compares every tensor the manifest lists for them.
+/// Runs every input the manifest lists (`<case>_x`) and compares every tensor it lists for that case.
 fn check_against_reference(weights_role: &str, device: &Device) {
     let manifest = Manifest::load();
-    let fixture = manifest.fixture(FIXTURE);
+    let fixture = manifest.fixture(if weights_role == "weights" {
+        &PARITY_SAFETENSORS
+    } else {
+        &PARITY_PTH
+    });
     let cfg = tiny_config(&fixture);
-    let weights_file = fixture.json["files"][weights_role]
-        .as_str()
-        .unwrap_or_else(|| panic!("{FIXTURE}: no files.{weights_role}"));
-    let checkpoint =
-        Checkpoint::open(&fixture.dir.join(weights_file)).expect("open fixture weights");
+    let checkpoint = Checkpoint::open(&fixture.file(weights_role)).expect("open fixture weights");
     let model =
         DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, device).expect("load fixture weights");
     let io = fixture.tensors("io");
-    let names: Vec<String> = fixture.json["tensors"]
-        .as_object()
-        .expect("tensors")
-        .keys()
-        .cloned()
+    let names = fixture.tensor_names().to_vec();
+    let is_input = |name: &str| fixture.tensor_meta(name)["role"] == "input";
+    let cases: Vec<String> = (names.iter())
+        .filter(|n| is_input(n))
+        .map(|n| {
+            n.strip_suffix("_x")
+                .unwrap_or_else(|| panic!("{n}: inputs are named <case>_x"))
+                .to_string()
+        })
         .collect();
+    assert!(!cases.is_empty(), "the manifest lists no input");
     let mut compared = 0;
-    for case in ["square", "nonsquare"] {
+    for case in &cases {
         let input = io.f32(&format!("{case}_x"));
         let shape: [usize; 4] = input.shape.clone().try_into().expect("4-d input");
         let x = Tensor::<4>::from_data(TensorData::new(input.data, shape), device);
@@ -113,7 +152,7 @@ fn check_against_reference(weights_role: &str, device: &Device) {
         ours.insert("depth".into(), values(&trace.depth));
         let prefix = format!("{case}_");
         for name in names.iter().filter(|n| n.starts_with(&prefix)) {
-            if fixture.tensor_meta(name)["role"] == "input" {
+            if is_input(name) {
                 continue;
             }
             let short = &name[prefix.len()..];
@@ -132,7 +171,11 @@ fn check_against_reference(weights_role: &str, device: &Device) {
             compared += 1;
         }
     }
-    assert!(compared >= 2 * 12, "only {compared} tensors compared");
+    let outputs = names.iter().filter(|n| !is_input(n)).count();
+    assert_eq!(
+        compared, outputs,
+        "every output the manifest lists is compared"
+    );
 }
 
 burn_device_tests! {
@@ -145,13 +188,50 @@ burn_device_tests! {
     }
 }
 
+/// `DepthAnythingV2.forward` on each preprocessed picture of `depth_anything_v2_preprocess` (non-native,
+/// non-square sizes), with the weights that fixture names.
+fn check_at_model_resolution(device: &Device) {
+    let manifest = Manifest::load();
+    let cfg = tiny_config(&manifest.fixture(&CONFIG));
+    let fixture = manifest.fixture(&AT_MODEL_RESOLUTION);
+    let checkpoint = Checkpoint::open(&fixture.file("weights")).expect("open weights");
+    let model = DepthAnythingV2::from_checkpoint(&checkpoint, &cfg, device).expect("load");
+    let io = fixture.tensors("io");
+    let cases: Vec<String> = (fixture.tensor_names().iter())
+        .filter_map(|n| n.strip_suffix("_depth_model_res"))
+        .map(str::to_string)
+        .collect();
+    assert!(!cases.is_empty(), "the fixture lists no model run");
+    for case in cases {
+        let input = io.f32(&format!("{case}_tensor"));
+        let shape: [usize; 4] = input.shape.clone().try_into().expect("4-d input");
+        let depth = model.forward(Tensor::<4>::from_data(
+            TensorData::new(input.data, shape),
+            device,
+        ));
+        let name = format!("{case}_depth_model_res");
+        let expected = io.f32(&name);
+        let (dims, data) = values(&depth);
+        assert_eq!(dims, expected.shape, "{name}: shape");
+        assert_close(
+            &format!("{name} on {device:?}"),
+            &data,
+            &expected.data,
+            fixture.tolerance(&name),
+        );
+    }
+}
+
+burn_device_tests! {
+    fn depth_anything_parity_at_model_resolution(device) {
+        check_at_model_resolution(&device);
+    }
+}
+
 #[test]
 fn depth_anything_parity_both_weight_files_hold_the_same_tensors() {
-    let fixture = Manifest::load().fixture(FIXTURE);
-    let open = |role: &str| {
-        let file = fixture.json["files"][role].as_str().expect("file");
-        Checkpoint::open(&fixture.dir.join(file)).expect("open")
-    };
+    let fixture = Manifest::load().fixture(&BOTH_WEIGHT_FILES);
+    let open = |role: &str| Checkpoint::open(&fixture.file(role)).expect("open");
     let (st, pth) = (open("weights"), open("weights_pth"));
     assert_eq!(
         st.tensors.len(),
@@ -170,17 +250,7 @@ fn depth_anything_parity_both_weight_files_hold_the_same_tensors() {
 type KeyTree = BTreeMap<String, Vec<usize>>;
 
 fn official_keys(model: &str) -> KeyTree {
-    let path = fixtures_dir()
-        .join("checkpoint_keys")
-        .join(format!("{model}.json"));
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let json: Value = serde_json::from_str(&text).expect("json");
-    json["keys"]
-        .as_object()
-        .expect("keys")
-        .iter()
-        .map(|(k, v)| (k.clone(), usizes(&v["shape"], k)))
-        .collect()
+    checkpoint_listing(model).keys
 }
 
 fn diff(ours: &KeyTree, theirs: &KeyTree) -> String {
@@ -225,22 +295,21 @@ fn depth_anything_key_tree_matches_official_vits_vitb_vitl() {
     }
 }
 
-fn manifest_param_count(_manifest: &Manifest, name: &str) -> usize {
-    let path = fixtures_dir().join("manifest.json");
-    let json: Value =
-        serde_json::from_str(&std::fs::read_to_string(path).expect("manifest")).expect("json");
-    as_usize(&json["checkpoint_keys"][name]["num_parameters"], name)
+/// The parameter count the manifest states for an official checkpoint.
+fn manifest_param_count(manifest: &Manifest, name: &str) -> usize {
+    let entry = (manifest.checkpoint_keys(name))
+        .unwrap_or_else(|| panic!("the manifest lists no checkpoint_keys.{name}"));
+    as_usize(&entry["num_parameters"], name)
 }
 
 #[test]
 fn depth_anything_key_tree_of_the_tiny_config_matches_the_fixture_file() {
-    let fixture = Manifest::load().fixture(FIXTURE);
+    let fixture = Manifest::load().fixture(&WEIGHTS);
     let cfg = tiny_config(&fixture);
     let ours: KeyTree = DepthAnythingV2::expected_keys(&cfg, &device())
         .into_iter()
         .collect();
-    let file = fixture.json["files"]["weights"].as_str().expect("weights");
-    let checkpoint = Checkpoint::open(&fixture.dir.join(file)).expect("open");
+    let checkpoint = Checkpoint::open(&fixture.file("weights")).expect("open");
     let theirs: KeyTree = checkpoint
         .tensors
         .iter()
@@ -276,28 +345,27 @@ fn write_safetensors(path: &Path, tensors: &BTreeMap<String, (Vec<usize>, Vec<f3
 
 #[test]
 fn depth_anything_bad_checkpoints_are_reported_with_every_problem() {
-    let fixture = Manifest::load().fixture(FIXTURE);
+    let fixture = Manifest::load().fixture(&WEIGHTS);
     let cfg = tiny_config(&fixture);
-    let file = fixture.json["files"]["weights"].as_str().expect("weights");
-    let good = Checkpoint::open(&fixture.dir.join(file)).expect("open");
+    let good = Checkpoint::open(&fixture.file("weights")).expect("open");
     let mut tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)> = good
         .tensors
         .iter()
         .map(|(k, t)| (k.clone(), (t.shape.clone(), t.values.clone())))
         .collect();
     tensors.remove("depth_head.scratch.output_conv1.bias");
-    let qkv = tensors
-        .remove("pretrained.blocks.1.attn.qkv.weight")
-        .expect("qkv");
+    // Any block's qkv projection will do (the fixture's depth decides how many there are).
+    let qkv_key = (tensors.keys())
+        .find(|k| k.starts_with("pretrained.blocks.") && k.ends_with(".attn.qkv.weight"))
+        .expect("a qkv weight")
+        .clone();
+    let qkv = tensors.remove(&qkv_key).expect("qkv");
     let misshaped = format!(
-        "mis-shaped: pretrained.blocks.1.attn.qkv.weight: model expects {:?}, file has {:?}",
+        "mis-shaped: {qkv_key}: model expects {:?}, file has {:?}",
         qkv.0,
         [qkv.0[0] / 3, qkv.0[1] * 3]
     );
-    tensors.insert(
-        "pretrained.blocks.1.attn.qkv.weight".into(),
-        (vec![qkv.0[0] / 3, qkv.0[1] * 3], qkv.1),
-    );
+    tensors.insert(qkv_key, (vec![qkv.0[0] / 3, qkv.0[1] * 3], qkv.1));
     tensors.insert(
         "depth_head.resize_layers.2.weight".into(),
         (vec![1], vec![0.0]),

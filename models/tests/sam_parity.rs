@@ -9,12 +9,22 @@ use std::collections::BTreeMap;
 use burn::prelude::*;
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::assert_close;
-use deltavla_kernels::testing::fixtures::{as_usize, fixtures_dir, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, checkpoint_listing, Consumer, Manifest};
 use deltavla_models::Checkpoint;
 use deltavla_models::{SamVit, SamVitConfig};
 use serde_json::Value;
 
-const FIXTURE: &str = "sam_vit_tiny";
+/// The parity run reads the weights and every tensor; the key-handling test only the weights.
+const SAM_VIT: Consumer = Consumer {
+    fixture: "sam_vit_tiny",
+    files: &["weights", "io"],
+    tensors: &["*"],
+};
+const SAM_VIT_WEIGHTS: Consumer = Consumer {
+    fixture: "sam_vit_tiny",
+    files: &["weights"],
+    tensors: &[],
+};
 
 fn tiny_config(args: &Value) -> SamVitConfig {
     let get = |k: &str| as_usize(&args[k], k);
@@ -43,21 +53,15 @@ burn_device_tests! {
 }
 
 fn check_sam_vit(device: Device) {
-    let fixture = Manifest::load().fixture(FIXTURE);
+    let fixture = Manifest::load().fixture(&SAM_VIT);
     let cfg = tiny_config(&fixture.config()["args"]);
-    let weights = fixture.json["files"]["weights"].as_str().expect("weights");
-    let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).expect("open");
+    let checkpoint = Checkpoint::open(&fixture.file("weights")).expect("open");
     let model = SamVit::from_checkpoint(&checkpoint, &cfg, &device).expect("load");
     let io = fixture.tensors("io");
     let x = io.f32("x");
     let shape: [usize; 4] = x.shape.clone().try_into().expect("4-d");
     let trace = model.trace(Tensor::from_data(TensorData::new(x.data, shape), &device));
-    let names: Vec<String> = fixture.json["tensors"]
-        .as_object()
-        .expect("tensors")
-        .keys()
-        .cloned()
-        .collect();
+    let names = fixture.tensor_names().to_vec();
     let mut compared = 0;
     for name in names {
         if fixture.tensor_meta(&name)["role"] == "input" {
@@ -84,33 +88,23 @@ fn check_sam_vit(device: Device) {
         );
         compared += 1;
     }
-    assert_eq!(compared, 3);
+    assert!(
+        compared > 0,
+        "the manifest lists no output of {}",
+        fixture.name
+    );
 }
 
 type KeyTree = BTreeMap<String, Vec<usize>>;
 
-/// An official checkpoint's key list (`checkpoint_keys/<file>`): the parsed JSON and its keys and shapes,
-/// minus the keys `ignored` says the port leaves out on purpose.
-fn official_key_tree(file: &str, ignored: impl Fn(&str) -> bool) -> (Value, KeyTree) {
-    let path = fixtures_dir().join("checkpoint_keys").join(file);
-    let json: Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
-    let tree = json["keys"]
-        .as_object()
-        .expect("keys")
-        .iter()
+/// An official checkpoint's key listing (see `checkpoint_listing`): the parsed JSON and its keys and
+/// shapes, minus the keys `ignored` says the port leaves out on purpose.
+fn official_key_tree(model: &str, ignored: impl Fn(&str) -> bool) -> (Value, KeyTree) {
+    let listing = checkpoint_listing(model);
+    let tree = (listing.keys.into_iter())
         .filter(|(k, _)| !ignored(k))
-        .map(|(k, v)| {
-            let shape = v["shape"]
-                .as_array()
-                .expect("shape")
-                .iter()
-                .map(|d| as_usize(d, k))
-                .collect();
-            (k.clone(), shape)
-        })
         .collect();
-    (json, tree)
+    (listing.json, tree)
 }
 
 /// Panics with both differences unless the port's tree equals the checkpoint's.
@@ -131,7 +125,7 @@ fn assert_same_tree(ours: &KeyTree, theirs: &KeyTree) {
 
 #[test]
 fn sam_vit_key_tree_matches_official_vit_b() {
-    let (json, theirs) = official_key_tree("sam_vit_b_image_encoder.json", |_| false);
+    let (json, theirs) = official_key_tree("sam_vit_b_image_encoder", |_| false);
     let ours: KeyTree = SamVit::expected_keys(&SamVitConfig::vit_b(), &Device::flex())
         .into_iter()
         .collect();
@@ -142,10 +136,9 @@ fn sam_vit_key_tree_matches_official_vit_b() {
 
 #[test]
 fn sam_vit_checkpoint_prompt_and_mask_keys_are_ignored_but_others_are_not() {
-    let fixture = Manifest::load().fixture(FIXTURE);
+    let fixture = Manifest::load().fixture(&SAM_VIT_WEIGHTS);
     let cfg = tiny_config(&fixture.config()["args"]);
-    let weights = fixture.json["files"]["weights"].as_str().expect("weights");
-    let mut checkpoint = Checkpoint::open(&fixture.dir.join(weights)).expect("open");
+    let mut checkpoint = Checkpoint::open(&fixture.file("weights")).expect("open");
     let extra = checkpoint
         .tensors
         .values()
@@ -175,7 +168,11 @@ mod tinyvit {
     use super::*;
     use deltavla_models::{tiny_vit_key_is_ignored as is_ignored, TinyVit, TinyVitConfig};
 
-    const FIXTURE: &str = "mobilesam_tinyvit_tiny";
+    const TINYVIT: Consumer = Consumer {
+        fixture: "mobilesam_tinyvit_tiny",
+        files: &["weights", "io"],
+        tensors: &["*"],
+    };
 
     fn four(args: &Value, k: &str) -> [usize; 4] {
         let v: Vec<usize> = args[k]
@@ -217,21 +214,15 @@ mod tinyvit {
     }
 
     fn check_tinyvit(device: Device) {
-        let fixture = Manifest::load().fixture(FIXTURE);
+        let fixture = Manifest::load().fixture(&TINYVIT);
         let cfg = tiny_config(&fixture);
-        let weights = fixture.json["files"]["weights"].as_str().expect("weights");
-        let checkpoint = Checkpoint::open(&fixture.dir.join(weights)).expect("open");
+        let checkpoint = Checkpoint::open(&fixture.file("weights")).expect("open");
         let model = TinyVit::from_checkpoint(&checkpoint, &cfg, &device).expect("load");
         let io = fixture.tensors("io");
         let x = io.f32("x");
         let shape: [usize; 4] = x.shape.clone().try_into().expect("4-d");
         let trace = model.trace(Tensor::from_data(TensorData::new(x.data, shape), &device));
-        let names: Vec<String> = fixture.json["tensors"]
-            .as_object()
-            .expect("tensors")
-            .keys()
-            .cloned()
-            .collect();
+        let names = fixture.tensor_names().to_vec();
         let mut compared = 0;
         for name in names {
             if fixture.tensor_meta(&name)["role"] == "input" {
@@ -268,12 +259,16 @@ mod tinyvit {
             );
             compared += 1;
         }
-        assert_eq!(compared, 5);
+        assert!(
+            compared > 0,
+            "the manifest lists no output of {}",
+            fixture.name
+        );
     }
 
     #[test]
     fn tinyvit_key_tree_matches_official_mobile_sam() {
-        let (json, theirs) = official_key_tree("mobile_sam_image_encoder.json", is_ignored);
+        let (json, theirs) = official_key_tree("mobile_sam_image_encoder", is_ignored);
         let ours: BTreeMap<String, Vec<usize>> =
             TinyVit::expected_keys(&TinyVitConfig::mobile_sam(), &Device::flex())
                 .into_iter()

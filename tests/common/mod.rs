@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use deltavla_kernels::testing::fixtures::{as_usize, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest};
 use deltavla_pipeline::CUSTOM_CONFIG_FILE;
 use serde_json::{json, Value};
 
@@ -120,20 +120,74 @@ pub fn python_with(modules: &[&str]) -> Option<&'static str> {
     None
 }
 
-/// A weights directory holding the fixture's reduced model and its description.
-pub fn tiny_weights_dir(name: &str, input_size: usize) -> PathBuf {
-    let manifest = Manifest::load();
-    let tiny = manifest.fixture("depth_anything_v2_tiny");
+/// The reduced Depth-Anything model's `.pth` weights, copied into the pipeline's weights directories.
+const DEPTH_PTH: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &["weights_pth"],
+    tensors: &[],
+};
+/// Only the reduced models' configs (the manifest's metadata), no file.
+const DEPTH_CONFIG: Consumer = Consumer {
+    fixture: "depth_anything_v2_tiny",
+    files: &[],
+    tensors: &[],
+};
+const SAM_VIT_WEIGHTS: Consumer = Consumer {
+    fixture: "sam_vit_tiny",
+    files: &["weights"],
+    tensors: &[],
+};
+const TINYVIT_WEIGHTS: Consumer = Consumer {
+    fixture: "mobilesam_tinyvit_tiny",
+    files: &["weights"],
+    tensors: &[],
+};
+const SAM_VIT_CONFIG: Consumer = Consumer {
+    fixture: "sam_vit_tiny",
+    files: &[],
+    tensors: &[],
+};
+const TINYVIT_CONFIG: Consumer = Consumer {
+    fixture: "mobilesam_tinyvit_tiny",
+    files: &[],
+    tensors: &[],
+};
+const COTRACKER_WEIGHTS: Consumer = Consumer {
+    fixture: "cotracker3_offline_tiny",
+    files: &["weights"],
+    tensors: &[],
+};
+
+/// The reduced Depth-Anything model's native input side (its `img_size`), from the manifest.
+pub fn tiny_depth_input_size() -> usize {
+    let tiny = Manifest::load().fixture(&DEPTH_CONFIG);
+    as_usize(&tiny.config_section("pretrained")["img_size"], "img_size")
+}
+
+/// A weights directory holding the fixture's reduced model (its `.pth` copy) and its description, for
+/// inputs of `input_size` (None: the model's native size).
+pub fn tiny_weights_dir(name: &str, input_size: Option<usize>) -> PathBuf {
+    let tiny = Manifest::load().fixture(&DEPTH_PTH);
+    depth_weights_dir(name, &tiny.file("weights_pth"), input_size)
+}
+
+/// A weights directory holding `weights` (a checkpoint of the reduced Depth-Anything model) and the
+/// description of that model from the manifest.
+pub fn depth_weights_dir(name: &str, weights: &Path, input_size: Option<usize>) -> PathBuf {
+    let tiny = Manifest::load().fixture(&DEPTH_CONFIG);
     let dir = std::env::temp_dir().join(format!("deltavla-depth-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("tmp");
-    let weights = tiny.json["files"]["weights_pth"]
-        .as_str()
-        .expect("weights_pth");
-    std::fs::copy(tiny.dir.join(weights), dir.join(weights)).expect("copy weights");
+    let file_name = weights
+        .file_name()
+        .expect("a weights file")
+        .to_str()
+        .expect("utf-8");
+    std::fs::copy(weights, dir.join(file_name)).expect("copy weights");
+    let input_size = input_size.unwrap_or_else(tiny_depth_input_size);
     std::fs::write(
         dir.join(CUSTOM_CONFIG_FILE),
-        description(&tiny, weights, input_size).to_string(),
+        description(&tiny, file_name, input_size).to_string(),
     )
     .expect("write description");
     dir
@@ -159,15 +213,14 @@ fn description(tiny: &Fixture, weights: &str, input_size: usize) -> Value {
 /// Adds the fixtures' reduced SAM encoder (`vit`: `sam_vit_tiny`, `tinyvit`: `mobilesam_tinyvit_tiny`; random
 /// test weights) and its `sam_encoder.json` description to `dir`.
 pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
-    let manifest = Manifest::load();
-    let name = if kind == "vit" {
-        "sam_vit_tiny"
+    let fixture = Manifest::load().fixture(if kind == "vit" {
+        &SAM_VIT_WEIGHTS
     } else {
-        "mobilesam_tinyvit_tiny"
-    };
-    let fixture = manifest.fixture(name);
-    let weights = fixture.json["files"]["weights"].as_str().expect("weights");
-    std::fs::copy(fixture.dir.join(weights), dir.join(weights)).expect("copy weights");
+        &TINYVIT_WEIGHTS
+    });
+    let path = fixture.file("weights");
+    let weights = path.file_name().expect("file").to_str().expect("utf-8");
+    std::fs::copy(&path, dir.join(weights)).expect("copy weights");
     let args = &fixture.config()["args"];
     let description = if kind == "vit" {
         json!({
@@ -201,11 +254,10 @@ pub fn add_tiny_sam_weights(dir: &Path, kind: &str) {
 /// The reduced SAM encoder's output (`kind` "vit" or "tinyvit"), from the fixture manifest: (channels,
 /// grid side), the grid being `img_size / 16`.
 pub fn tiny_sam_features(kind: &str) -> (usize, usize) {
-    let manifest = Manifest::load();
-    let fixture = manifest.fixture(if kind == "vit" {
-        "sam_vit_tiny"
+    let fixture = Manifest::load().fixture(if kind == "vit" {
+        &SAM_VIT_CONFIG
     } else {
-        "mobilesam_tinyvit_tiny"
+        &TINYVIT_CONFIG
     });
     let args = &fixture.config()["args"];
     let grid = as_usize(&args["img_size"], "img_size") / 16;
@@ -239,9 +291,10 @@ pub fn pools_dividing(grid: usize) -> (usize, usize) {
 /// Adds the fixtures' reduced CoTracker3 (`cotracker3_offline_tiny`, random test weights) and its
 /// `cotracker3.json` description to `dir`; returns the weights' SHA-256.
 pub fn add_tiny_cotracker_weights(dir: &Path) -> String {
-    let fixture = Manifest::load().fixture("cotracker3_offline_tiny");
-    let weights = fixture.json["files"]["weights"].as_str().expect("weights");
-    let bytes = std::fs::read(fixture.dir.join(weights)).expect("read weights");
+    let fixture = Manifest::load().fixture(&COTRACKER_WEIGHTS);
+    let path = fixture.file("weights");
+    let weights = path.file_name().expect("file").to_str().expect("utf-8");
+    let bytes = std::fs::read(&path).expect("read weights");
     std::fs::write(dir.join(weights), &bytes).expect("copy weights");
     let base = fixture.config_section("CoTrackerThreeBase");
     let former = fixture.config_section("updateformer");

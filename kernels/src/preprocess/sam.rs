@@ -18,6 +18,16 @@ const RESAMPLE_SOURCE: &str = include_str!("../wgsl/pil_resample_u8.wgsl");
 const NORMALIZE_SOURCE: &str = include_str!("../wgsl/normalize_pad.wgsl");
 const WORKGROUP: u32 = 64;
 
+/// Whether Pillow runs the vertical pass first. Pillow 13 (the version `.ci/run` pins and the fixtures were
+/// made with) does so when the height shrinks by more than twice as many pixels as the width, to make the
+/// horizontal pass cheaper. Each pass rounds to uint8, so the order changes results by ±1; found by the
+/// random-size comparison with Pillow itself (`tests/preprocess_reference.rs`).
+pub fn pil_vertical_first(in_h: usize, in_w: usize, out_h: usize, out_w: usize) -> bool {
+    let shrink_h = in_h as i64 - out_h as i64;
+    let shrink_w = in_w as i64 - out_w as i64;
+    shrink_h > 0 && shrink_h > 2 * shrink_w
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct SamPreprocess {
     /// Longest side after resizing and the side of the square canvas (1024 for SAM and MobileSAM).
@@ -58,7 +68,8 @@ struct ResampleParams {
     out_h: u32,
     out_w: u32,
     taps: u32,
-    pad: u32,
+    /// 1: the input is the packed frames (4 bytes per word); 0: one value per word.
+    packed_input: u32,
 }
 
 #[repr(C)]
@@ -155,10 +166,18 @@ impl SamPreprocess {
         let row_index = gpu.storage_from("rows.index", &rows.index);
         let row_weight = gpu.storage_from("rows.weight", &rows.weight);
 
+        let (in_h, in_w) = (batch.height, batch.width);
+        let vertical_first = pil_vertical_first(in_h, in_w, out_h, out_w);
+        // The intermediate picture: [out_h, in_w] after a vertical pass, [in_h, out_w] after a horizontal one.
+        let (mid_h, mid_w) = if vertical_first {
+            (out_h, in_w)
+        } else {
+            (in_h, out_w)
+        };
         let word = 4u64;
         let per_frame = [
             batch.frame_bytes() as u64,
-            (batch.height * out_w * 3) as u64 * word,
+            (mid_h * mid_w * 3) as u64 * word,
             (out_h * out_w * 3) as u64 * word,
             (3 * canvas * canvas) as u64 * word,
         ];
@@ -169,38 +188,45 @@ impl SamPreprocess {
             let part = batch.slice(start, end);
             let n = part.frames;
             let pixels = gpu.storage_from("frames", part.pixels);
-            let mid = gpu.storage_output("horizontal", per_frame[1] * n as u64);
+            let mid = gpu.storage_output("intermediate", per_frame[1] * n as u64);
             let small = gpu.storage_output("resized", per_frame[2] * n as u64);
             let planes = gpu.storage_output("planes", per_frame[3] * n as u64);
 
-            let h_items = (n * batch.height * out_w) as u64;
+            // The horizontal pass maps [rows, in_w] to [rows, out_w]; the vertical pass [in_h, cols] to
+            // [out_h, cols]. The first pass reads the packed frames, the second the one-value-per-word middle.
+            let (h_rows, v_cols) = if vertical_first {
+                (out_h, in_w)
+            } else {
+                (in_h, out_w)
+            };
+            let h_items = (n * h_rows * out_w) as u64;
             let h_grid = DispatchGrid::for_items(gpu, KERNEL, h_items, WORKGROUP)?;
             let h_params = gpu.uniform_from(
                 "horizontal.params",
                 &ResampleParams {
                     items: h_items as u32,
                     row_items: h_grid.row_items,
-                    in_h: batch.height as u32,
-                    in_w: batch.width as u32,
-                    out_h: batch.height as u32,
+                    in_h: h_rows as u32,
+                    in_w: in_w as u32,
+                    out_h: h_rows as u32,
                     out_w: out_w as u32,
                     taps: cols.taps as u32,
-                    pad: 0,
+                    packed_input: u32::from(!vertical_first),
                 },
             );
-            let v_items = (n * out_h * out_w) as u64;
+            let v_items = (n * out_h * v_cols) as u64;
             let v_grid = DispatchGrid::for_items(gpu, KERNEL, v_items, WORKGROUP)?;
             let v_params = gpu.uniform_from(
                 "vertical.params",
                 &ResampleParams {
                     items: v_items as u32,
                     row_items: v_grid.row_items,
-                    in_h: batch.height as u32,
-                    in_w: out_w as u32,
+                    in_h: in_h as u32,
+                    in_w: v_cols as u32,
                     out_h: out_h as u32,
-                    out_w: out_w as u32,
+                    out_w: v_cols as u32,
                     taps: rows.taps as u32,
-                    pad: 0,
+                    packed_input: u32::from(vertical_first),
                 },
             );
             let n_items = (n * canvas * canvas) as u64;
@@ -224,16 +250,29 @@ impl SamPreprocess {
                 },
             );
             let mut commands = CommandBatch::new(gpu, KERNEL);
-            commands.record(
-                &horizontal,
-                &[&h_params, &pixels, &col_index, &col_weight, &mid],
-                h_grid,
-            )?;
-            commands.record(
-                &vertical,
-                &[&v_params, &mid, &row_index, &row_weight, &small],
-                v_grid,
-            )?;
+            if vertical_first {
+                commands.record(
+                    &vertical,
+                    &[&v_params, &pixels, &row_index, &row_weight, &mid],
+                    v_grid,
+                )?;
+                commands.record(
+                    &horizontal,
+                    &[&h_params, &mid, &col_index, &col_weight, &small],
+                    h_grid,
+                )?;
+            } else {
+                commands.record(
+                    &horizontal,
+                    &[&h_params, &pixels, &col_index, &col_weight, &mid],
+                    h_grid,
+                )?;
+                commands.record(
+                    &vertical,
+                    &[&v_params, &mid, &row_index, &row_weight, &small],
+                    v_grid,
+                )?;
+            }
             commands.record(&normalize, &[&n_params, &small, &planes], n_grid)?;
             commands.submit()?;
 

@@ -1,7 +1,9 @@
 //! Reader for the golden fixtures in `../shared/fixtures` (or `$FIXTURES_DIR`): `manifest.json` describes every
 //! fixture (config, tensors, tolerances); `*.safetensors` files hold the tensors.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use serde_json::Value;
 
@@ -62,17 +64,164 @@ impl Manifest {
         self.root["checkpoint_keys"].get(model)
     }
 
-    pub fn fixture(&self, name: &str) -> Fixture {
+    /// The fixture `consumer` declares it reads. Reading anything the declaration does not name panics, and
+    /// when the last handle on the fixture is dropped, every declared file must have been opened and every
+    /// manifest tensor a declared pattern matches must have been read (see [`Consumer`]).
+    pub fn fixture(&self, consumer: &Consumer) -> Fixture {
+        let name = consumer.fixture;
         let json = self.root["fixtures"]
             .get(name)
             .unwrap_or_else(|| panic!("manifest.json has no fixture '{name}'"))
             .clone();
+        let listed: Vec<String> = json["tensors"]
+            .as_object()
+            .map(|t| t.keys().cloned().collect())
+            .unwrap_or_default();
+        for role in consumer.files {
+            assert!(
+                json["files"].get(role).is_some(),
+                "{name}: the test declares it reads files.{role}, which the manifest does not list"
+            );
+        }
+        for pattern in consumer.tensors {
+            assert!(
+                listed.iter().any(|t| glob_matches(pattern, t)),
+                "{name}: the test declares it reads tensors '{pattern}', which match no tensor of the manifest"
+            );
+        }
         Fixture {
             name: name.to_string(),
             dir: self.dir.clone(),
             json,
+            reads: Arc::new(Reads {
+                consumer: *consumer,
+                listed,
+                seen: Mutex::new(Seen::default()),
+            }),
         }
     }
+}
+
+/// What one test reads from one fixture: files by their `files` role, tensors by name, where `*` matches any
+/// run of characters (`"*_x"`, `"layer*_out"`). Tests open fixtures only through a declaration, so
+/// `fixture_consumers` (in this crate's tests) can check, from the sources, that the declarations together
+/// cover every fixture, file and tensor of the manifest, and the reader checks at run time that each test
+/// reads exactly what it declares.
+#[derive(Debug, Clone, Copy)]
+pub struct Consumer {
+    pub fixture: &'static str,
+    pub files: &'static [&'static str],
+    pub tensors: &'static [&'static str],
+}
+
+/// `*` matches any run of characters (including none); every other character matches itself.
+pub fn glob_matches(pattern: &str, name: &str) -> bool {
+    match pattern.split_once('*') {
+        None => pattern == name,
+        Some((head, rest)) => {
+            let Some(tail) = name.strip_prefix(head) else {
+                return false;
+            };
+            (0..=tail.len())
+                .filter(|&i| tail.is_char_boundary(i))
+                .any(|i| glob_matches(rest, &tail[i..]))
+        }
+    }
+}
+
+#[derive(Default)]
+struct Seen {
+    files: BTreeSet<String>,
+    tensors: BTreeSet<String>,
+}
+
+/// The reads of one opened fixture, shared by the fixture and the tensor files opened from it.
+struct Reads {
+    consumer: Consumer,
+    listed: Vec<String>,
+    seen: Mutex<Seen>,
+}
+
+impl Reads {
+    fn file(&self, role: &str) {
+        assert!(
+            self.consumer.files.contains(&role),
+            "{}: the test opens files.{role} but its Consumer declaration does not list it",
+            self.consumer.fixture
+        );
+        self.lock().files.insert(role.to_string());
+    }
+
+    fn tensor(&self, name: &str) {
+        assert!(
+            self.consumer.tensors.iter().any(|p| glob_matches(p, name)),
+            "{}: the test reads tensor '{name}' but its Consumer declaration matches no such name",
+            self.consumer.fixture
+        );
+        self.lock().tensors.insert(name.to_string());
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Seen> {
+        self.seen
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+}
+
+impl Drop for Reads {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            return;
+        }
+        let seen = self.lock();
+        let unopened: Vec<&str> = (self.consumer.files.iter())
+            .filter(|role| !seen.files.contains(**role))
+            .copied()
+            .collect();
+        let unread: Vec<&String> = (self.listed.iter())
+            .filter(|t| self.consumer.tensors.iter().any(|p| glob_matches(p, t)))
+            .filter(|t| !seen.tensors.contains(*t))
+            .collect();
+        assert!(
+            unopened.is_empty() && unread.is_empty(),
+            "{}: the test declared reads it never made: files {unopened:?}, tensors {unread:?}",
+            self.consumer.fixture
+        );
+    }
+}
+
+/// An official checkpoint's key listing, `<model>.json` in [`checkpoint_keys_dir`]: the parsed file and its
+/// keys with their shapes.
+pub struct KeyListing {
+    pub json: Value,
+    pub keys: BTreeMap<String, Vec<usize>>,
+}
+
+/// Reads the key listing of `model` (a name under the manifest's `checkpoint_keys`).
+pub fn checkpoint_listing(model: &str) -> KeyListing {
+    let path = checkpoint_keys_dir().join(format!("{model}.json"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|err| {
+        panic!(
+            "cannot read {} ({err}); set CHECKPOINT_KEYS_DIR",
+            path.display()
+        )
+    });
+    let json: Value = serde_json::from_str(&text)
+        .unwrap_or_else(|err| panic!("{}: not valid JSON: {err}", path.display()));
+    let keys = json["keys"]
+        .as_object()
+        .unwrap_or_else(|| panic!("{}: no 'keys' object", path.display()))
+        .iter()
+        .map(|(key, entry)| {
+            let shape = (entry["shape"].as_array())
+                .unwrap_or_else(|| panic!("{}: {key} has no shape", path.display()))
+                .iter()
+                .map(|d| as_usize(d, key))
+                .collect();
+            (key.clone(), shape)
+        })
+        .collect();
+    KeyListing { json, keys }
 }
 
 /// One entry of `manifest.json`'s `fixtures`.
@@ -80,6 +229,7 @@ pub struct Fixture {
     pub name: String,
     pub dir: PathBuf,
     pub json: Value,
+    reads: Arc<Reads>,
 }
 
 impl Fixture {
@@ -143,12 +293,25 @@ impl Fixture {
             .collect()
     }
 
-    /// Opens the safetensors file the manifest names under `files.<role>` (e.g. "io", "weights").
-    pub fn tensors(&self, role: &str) -> TensorFile {
+    /// The path of the file the manifest names under `files.<role>` (e.g. "weights", "weights_pth").
+    pub fn file(&self, role: &str) -> PathBuf {
+        self.reads.file(role);
         let file = self.json["files"][role]
             .as_str()
             .unwrap_or_else(|| panic!("{}: manifest names no '{role}' file", self.name));
-        TensorFile::open(&self.dir.join(file))
+        self.dir.join(file)
+    }
+
+    /// Opens the safetensors file the manifest names under `files.<role>` (e.g. "io").
+    pub fn tensors(&self, role: &str) -> TensorFile {
+        let mut file = TensorFile::open(&self.file(role));
+        file.reads = Some(self.reads.clone());
+        file
+    }
+
+    /// The names of the tensors the manifest lists for this fixture.
+    pub fn tensor_names(&self) -> &[String] {
+        &self.reads.listed
     }
 }
 
@@ -163,6 +326,7 @@ pub fn as_usize(value: &Value, what: &str) -> usize {
 pub struct TensorFile {
     path: PathBuf,
     bytes: Vec<u8>,
+    reads: Option<Arc<Reads>>,
 }
 
 /// One tensor, converted to a plain vector.
@@ -179,10 +343,14 @@ impl TensorFile {
         TensorFile {
             path: path.to_path_buf(),
             bytes,
+            reads: None,
         }
     }
 
     fn view(&self, name: &str) -> (safetensors::Dtype, Vec<usize>, Vec<u8>) {
+        if let Some(reads) = &self.reads {
+            reads.tensor(name);
+        }
         let file = safetensors::SafeTensors::deserialize(&self.bytes)
             .unwrap_or_else(|err| panic!("{}: not a safetensors file: {err}", self.path.display()));
         let view = file

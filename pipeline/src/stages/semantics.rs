@@ -190,8 +190,10 @@ impl Stage for SemanticsStage {
         "semantics"
     }
 
+    /// 2: the resize runs Pillow's passes in Pillow's order (vertical first when the height shrinks much
+    /// more than the width), so tall downscaled frames can differ by ±1 from version 1's.
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     fn params(&self) -> serde_json::Value {
