@@ -68,6 +68,12 @@ def main():
                     keep(target, message.data)
         except Exception:  # the damaged recordings end early; what was read is kept
             pass
+    # LeRobot metadata as the generator writes it: info.json whole, jsonl files line by line.
+    for path in files(os.path.join(work, "make_foreign_libero.py"), ".json"):
+        keep("lerobot_meta", open(path, "rb").read())
+    for path in files(os.path.join(work, "make_foreign_libero.py"), ".jsonl"):
+        for line in open(path, "rb").read().splitlines()[:3]:
+            keep("lerobot_meta", line)
     for path in files(os.path.join(work, "make_foreign_libero.py"), ".parquet"):
         keep("parquet", open(path, "rb").read())
         try:

@@ -21,6 +21,7 @@ pub const TARGETS: &[(&str, Target)] = &[
     ("image_frame", image_frame),
     ("parquet", parquet_file),
     ("pytorch_checkpoint", pytorch_checkpoint),
+    ("lerobot_meta", lerobot_meta),
 ];
 
 /// A TFRecord file: its index, then every record read back and decoded as a `tf.train.Example`.
@@ -121,6 +122,33 @@ fn parquet_unguarded(data: &[u8]) {
             if batch.is_err() {
                 break;
             }
+        }
+    }
+}
+
+/// A LeRobot metadata file (`info.json`, or one line of `episodes.jsonl` / `tasks.jsonl`): parsed as JSON
+/// the way prep reads it (`serde_json::Value`), then every string in it formatted as a path template, as
+/// prep formats `data_path` and `video_path` (with `{video_key}` replaced first).
+pub fn lerobot_meta(data: &[u8]) {
+    let Ok(value) = serde_json::from_slice::<serde_json::Value>(data) else {
+        return;
+    };
+    let values = [
+        ("episode_chunk", 3),
+        ("episode_index", 1234),
+        ("chunk_index", 3),
+        ("file_index", 1234),
+    ];
+    let mut pending = vec![&value];
+    while let Some(next) = pending.pop() {
+        match next {
+            serde_json::Value::String(text) => {
+                let template = text.replace("{video_key}", "observation.images.main");
+                let _ = crate::lerobot_meta::format_template(&template, &values);
+            }
+            serde_json::Value::Array(items) => pending.extend(items),
+            serde_json::Value::Object(fields) => pending.extend(fields.values()),
+            _ => {}
         }
     }
 }

@@ -91,40 +91,7 @@ fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
 }
 
 /// Formats a LeRobot path template such as `data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet`.
-pub fn format_template(
-    template: &str,
-    values: &[(&str, u64)],
-) -> std::result::Result<String, String> {
-    let mut out = String::new();
-    let mut rest = template;
-    while let Some(open) = rest.find('{') {
-        out.push_str(&rest[..open]);
-        let close = rest[open..]
-            .find('}')
-            .ok_or_else(|| format!("unclosed '{{' in '{template}'"))?
-            + open;
-        let field = &rest[open + 1..close];
-        let (name, spec) = field.split_once(':').unwrap_or((field, ""));
-        let value = values
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, v)| *v)
-            .ok_or_else(|| format!("unknown field '{name}' in '{template}'"))?;
-        let width: usize = spec
-            .trim_end_matches('d')
-            .trim_start_matches('0')
-            .parse()
-            .unwrap_or(0);
-        if spec.starts_with('0') {
-            out.push_str(&format!("{value:0width$}"));
-        } else {
-            out.push_str(&format!("{value:width$}"));
-        }
-        rest = &rest[close + 1..];
-    }
-    out.push_str(rest);
-    Ok(out)
-}
+pub use deltavla_formats::lerobot_meta::format_template;
 
 impl LeRobot {
     pub fn open(root: &Path) -> Result<Self> {
