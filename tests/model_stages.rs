@@ -134,12 +134,7 @@ fn prep_run_with_model_weights_writes_marked_depth_and_semantics_columns() {
     let (stdout, _) = run(&a, "2");
     assert!(stdout.contains("up to date"), "{stdout}");
 
-    let shard = std::fs::read_dir(a.join("shards"))
-        .unwrap()
-        .flatten()
-        .next()
-        .unwrap()
-        .path();
+    let shard = common::first_shard(&a);
     let file = std::fs::File::open(&shard).unwrap();
     let builder =
         parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap();

@@ -70,12 +70,7 @@ fn a_changed_parameter_recomputes_and_a_tampered_shard_is_reported() {
     run_ok(&out, &[]);
     let changed = run_ok(&out, &["--motion-threshold", "2.0"]);
     assert!(changed.contains("4 stage runs computed"), "{changed}");
-    let shard = std::fs::read_dir(out.join("shards"))
-        .unwrap()
-        .flatten()
-        .next()
-        .unwrap()
-        .path();
+    let shard = common::first_shard(&out);
     let mut bytes = std::fs::read(&shard).unwrap();
     let middle = bytes.len() / 2;
     bytes[middle] ^= 0xff;

@@ -10,6 +10,7 @@ mod common;
 
 use std::path::Path;
 use std::process::Command;
+use std::sync::OnceLock;
 
 use deltavla_kernels::preprocess::{
     CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
@@ -89,8 +90,27 @@ fn cases() -> Vec<Case> {
     cases
 }
 
-/// Runs the Python reference over every case; returns its sizes (`sizes.json`).
-fn run_reference(python: &str, dir: &Path, cases: &[Case]) -> Value {
+/// The random cases and what the real libraries made of each: output bytes and size.
+struct Reference {
+    cases: Vec<Case>,
+    outputs: Vec<(Vec<u8>, (usize, usize))>,
+}
+
+/// The Python reference, run once for both engines' tests; `None` when Python or a module is missing
+/// outside CI (`python_with` fails the test under CI=true).
+fn reference() -> Option<&'static Reference> {
+    static REFERENCE: OnceLock<Option<Reference>> = OnceLock::new();
+    REFERENCE
+        .get_or_init(|| {
+            let python = common::python_with(&["cv2", "PIL", "numpy"])?;
+            Some(run_reference(python, cases()))
+        })
+        .as_ref()
+}
+
+/// Runs `tests/python/resize_reference.py` over every case and reads back its outputs and sizes.
+fn run_reference(python: &str, cases: Vec<Case>) -> Reference {
+    let dir = common::fresh_dir("resize-reference");
     let listed: Vec<Value> = cases
         .iter()
         .map(|c| {
@@ -101,13 +121,32 @@ fn run_reference(python: &str, dir: &Path, cases: &[Case]) -> Value {
         .collect();
     std::fs::write(dir.join("cases.json"), Value::Array(listed).to_string()).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/resize_reference.py");
-    let output = Command::new(python).arg(&script).arg(dir).output().unwrap();
+    let output = Command::new(python)
+        .arg(&script)
+        .arg(&dir)
+        .output()
+        .unwrap();
     assert!(
         output.status.success(),
         "resize_reference.py failed:\n{}",
         common::text(&output.stderr)
     );
-    serde_json::from_slice(&std::fs::read(dir.join("sizes.json")).unwrap()).unwrap()
+    let sizes: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("sizes.json")).unwrap()).unwrap();
+    let outputs = cases
+        .iter()
+        .map(|case| {
+            let bytes = std::fs::read(dir.join(format!("{}.out", case.name))).unwrap();
+            let size = &sizes[&case.name];
+            let size = (
+                size[0].as_u64().unwrap() as usize,
+                size[1].as_u64().unwrap() as usize,
+            );
+            (bytes, size)
+        })
+        .collect();
+    let _ = std::fs::remove_dir_all(&dir);
+    Reference { cases, outputs }
 }
 
 fn f32s(bytes: &[u8]) -> Vec<f32> {
@@ -156,22 +195,11 @@ const COTRACKER_TOLERANCE: Tolerance = Tolerance {
 };
 
 fn check(engine: Engine<'_>) {
-    let Some(python) = common::python_with(&["cv2", "PIL", "numpy"]) else {
+    let Some(reference) = reference() else {
         return;
     };
-    let dir = common::fresh_dir(&format!(
-        "resize-reference-{}",
-        engine.name().replace(' ', "-")
-    ));
-    let cases = cases();
-    let sizes = run_reference(python, &dir, &cases);
-    for case in &cases {
-        let expected_bytes = std::fs::read(dir.join(format!("{}.out", case.name))).unwrap();
-        let size = &sizes[&case.name];
-        let theirs = (
-            size[0].as_u64().unwrap() as usize,
-            size[1].as_u64().unwrap() as usize,
-        );
+    for (case, (expected_bytes, theirs)) in reference.cases.iter().zip(&reference.outputs) {
+        let (expected_bytes, theirs) = (expected_bytes.as_slice(), *theirs);
         let what = format!(
             "{} ({}×{}, {} frame(s), target {}) on {}",
             case.name,
@@ -188,7 +216,7 @@ fn check(engine: Engine<'_>) {
                     .run(engine, &batch)
                     .unwrap();
                 assert_eq!((out.height, out.width), theirs, "{what}: size");
-                assert_close(&what, &out.data, &f32s(&expected_bytes), DEPTH_TOLERANCE);
+                assert_close(&what, &out.data, &f32s(expected_bytes), DEPTH_TOLERANCE);
             }
             "sam" => {
                 let out = SamPreprocess::with_target_length(case.target)
@@ -199,7 +227,7 @@ fn check(engine: Engine<'_>) {
                     theirs,
                     "{what}: size"
                 );
-                assert_same_pixels(&what, &out.resized, &expected_bytes, out.resized_width);
+                assert_same_pixels(&what, &out.resized, expected_bytes, out.resized_width);
             }
             _ => {
                 let cotracker = CotrackerPreprocess {
@@ -209,16 +237,10 @@ fn check(engine: Engine<'_>) {
                 };
                 let out = cotracker.run(engine, &batch).unwrap();
                 assert_eq!((out.height, out.width), theirs, "{what}: size");
-                assert_close(
-                    &what,
-                    &out.data,
-                    &f32s(&expected_bytes),
-                    COTRACKER_TOLERANCE,
-                );
+                assert_close(&what, &out.data, &f32s(expected_bytes), COTRACKER_TOLERANCE);
             }
         }
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -572,12 +572,7 @@ fn manifests_and_shards_are_checked_before_training() {
     );
     std::fs::write(&manifest_path, &original).unwrap();
 
-    let shard = std::fs::read_dir(shards_copy.join("shards"))
-        .unwrap()
-        .flatten()
-        .next()
-        .unwrap()
-        .path();
+    let shard = common::first_shard(&shards_copy);
     let mut bytes = std::fs::read(&shard).unwrap();
     let last = bytes.len() - 100;
     bytes[last] ^= 1;

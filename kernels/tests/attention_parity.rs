@@ -12,7 +12,7 @@ use deltavla_kernels::attention::{
     AttentionLayout, AttentionShape, GroupMask, MaskedAttention,
 };
 use deltavla_kernels::burn_device_tests;
-use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest, TensorFile};
 use deltavla_kernels::testing::{assert_close, host_values};
 use deltavla_kernels::KernelError;
 
@@ -71,6 +71,7 @@ fn consumer(mask_name: &str, with_lse: bool) -> &'static Consumer {
 
 struct Case {
     fixture: Fixture,
+    io: TensorFile,
     mask_name: &'static str,
     mask: GroupMask,
     dims: [usize; 4],
@@ -138,6 +139,7 @@ impl Case {
         );
         Case {
             fixture,
+            io,
             mask_name,
             mask,
             dims,
@@ -145,7 +147,7 @@ impl Case {
     }
 
     fn input(&self, name: &str) -> Vec<f32> {
-        self.fixture.tensors("io").f32(name).data
+        self.io.f32(name).data
     }
 
     fn check(&self, what: &str, on: &str, actual: &[f32]) {
@@ -153,7 +155,7 @@ impl Case {
         assert_close(
             &format!("{name} on {on}"),
             actual,
-            &self.fixture.tensors("io").f32(&name).data,
+            &self.io.f32(&name).data,
             self.fixture.tolerance(&name),
         );
     }

@@ -142,15 +142,19 @@ fn object_keys(value: &Value) -> Vec<String> {
 
 #[test]
 fn every_fixture_file_and_tensor_of_the_manifest_has_a_consumer() {
-    let mut sources = Vec::new();
-    rust_sources(&repo_root(), &mut sources);
+    let mut paths = Vec::new();
+    rust_sources(&repo_root(), &mut paths);
+    // This file's examples and lists are not declarations or consumers.
+    let sources: Vec<(PathBuf, String)> = (paths.into_iter())
+        .filter(|path| !path.ends_with("kernels/tests/fixture_consumers.rs"))
+        .map(|path| {
+            let text = std::fs::read_to_string(&path).unwrap();
+            (path, text)
+        })
+        .collect();
     let mut declarations = Vec::new();
-    for source in &sources {
-        if source.ends_with("kernels/tests/fixture_consumers.rs") {
-            continue; // this file's examples are not declarations
-        }
-        let text = std::fs::read_to_string(source).unwrap();
-        declarations.extend(declarations_in(source, &text));
+    for (path, text) in &sources {
+        declarations.extend(declarations_in(path, text));
     }
     assert!(
         declarations.len() >= 10,
@@ -216,9 +220,8 @@ fn every_fixture_file_and_tensor_of_the_manifest_has_a_consumer() {
     }
 
     // Key listings are consumed by tests that call `checkpoint_listing` with the listing's name.
-    let listing_sources: Vec<String> = (sources.iter())
-        .filter(|s| !s.ends_with("kernels/tests/fixture_consumers.rs"))
-        .map(|s| std::fs::read_to_string(s).unwrap())
+    let listing_sources: Vec<&String> = (sources.iter())
+        .map(|(_, text)| text)
         .filter(|text| {
             text.contains("checkpoint_listing(") && !text.contains("pub fn checkpoint_listing(")
         })

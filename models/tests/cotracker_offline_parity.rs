@@ -16,9 +16,10 @@ use deltavla_models::{Checkpoint, Cotracker3, Cotracker3Config};
 
 mod cotracker_common;
 
-use cotracker_common::{config, trace_tensor};
+use cotracker_common::{assert_grid_points, config, queries_tensor, trace_tensor, video_tensor};
 
-/// The model run; the predictor run; the checks on the weights alone.
+/// The model run (the inputs, then the intermediates and outputs it compares); the predictor run
+/// (`check_predictor`); the checks on the weights alone.
 const MODEL: Consumer = Consumer {
     fixture: "cotracker3_offline_tiny",
     files: &["weights", "io"],
@@ -47,38 +48,20 @@ const WEIGHTS: Consumer = Consumer {
     tensors: &[],
 };
 
-/// The tensors the model test compares; `check_predictor` compares the predictor's.
-const COMPARED: [&str; 9] = [
-    "fnet_frame0",
-    "time_emb_used",
-    "corr_mlp_in_iter0",
-    "corr_mlp_out_iter0",
-    "updateformer_in_iter0",
-    "updateformer_out_iter0",
-    "coords",
-    "vis",
-    "conf",
-];
-
 fn check_offline(device: &Device) {
     let (fixture, _, model) = offline_model(&MODEL, device);
     let io = fixture.tensors("io");
 
-    let video = io.u8("video_u8");
-    let video_shape: [usize; 5] = video.shape.clone().try_into().unwrap();
-    let video_values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
-    let video = Tensor::<5>::from_data(TensorData::new(video_values, video_shape), device);
-    let queries = io.f32("queries");
-    let query_shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
-    let queries = Tensor::<3>::from_data(TensorData::new(queries.data, query_shape), device);
+    let video = video_tensor(&io, "video_u8", device);
+    let queries = queries_tensor(&io, "queries", device);
     let iters = as_usize(&fixture.config()["run"]["iters"], "iters");
     let trace = model.trace(video, queries, iters);
 
-    for name in COMPARED {
-        assert!(
-            fixture.json["tensors"].get(name).is_some(),
-            "{name}: not in the manifest"
-        );
+    // Every tensor MODEL declares except the inputs (`tensor_meta` panics on a name the manifest lacks).
+    for &name in MODEL.tensors {
+        if fixture.tensor_meta(name)["role"] == "input" {
+            continue;
+        }
         let expected = io.f32(name);
         let (shape, ours) = trace_tensor(&trace, name);
         assert_eq!(shape, expected.shape, "{name}: shape");
@@ -188,23 +171,13 @@ fn offline_model(consumer: &Consumer, device: &Device) -> (Fixture, Cotracker3Co
 fn check_predictor(device: &Device) {
     let (fixture, cfg, model) = offline_model(&PREDICTOR, device);
     let io = fixture.tensors("io");
-    let grid = io.f32("grid_points");
     let size = as_usize(&fixture.config()["run"]["grid_size"], "grid_size");
-    let [h, w] = cfg.model_resolution;
-    let ours: Vec<f32> = deltavla_models::points_on_a_grid(size, h, w).concat();
-    assert_close(
-        "grid_points",
-        &ours,
-        &grid.data,
-        fixture.tolerance("grid_points"),
-    );
+    assert_grid_points(&fixture, &io, size, cfg.model_resolution);
 
-    let video = io.u8("predictor_video_u8");
-    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
-    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
-    let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
+    let video = video_tensor(&io, "predictor_video_u8", device);
+    let batch = video.dims()[0];
     let queries = io.f32("predictor_queries");
-    let prediction = model.predict(video, &queries.data, shape[0]).unwrap();
+    let prediction = model.predict(video, &queries.data, batch).unwrap();
     for (name, ours) in [
         ("predictor_tracks", &prediction.tracks),
         ("predictor_model_vis_raw", &prediction.raw_visibility),

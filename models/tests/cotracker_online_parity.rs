@@ -9,7 +9,7 @@
 mod cotracker_common;
 
 use burn::prelude::*;
-use cotracker_common::{config, trace_tensor};
+use cotracker_common::{assert_grid_points, config, queries_tensor, trace_tensor, video_tensor};
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest};
 use deltavla_models::{Checkpoint, Cotracker3};
@@ -28,40 +28,48 @@ const STREAM: Consumer = Consumer {
     tensors: &["video_u8", "queries", "stream_*"],
 };
 
-/// The fixture, the model from its weights, and its video and queries as tensors on `device`.
-fn setup(consumer: &Consumer, device: &Device) -> (Fixture, Cotracker3, Tensor<5>, Tensor<3>) {
+/// What a run needs: the fixture, its model resolution, the model from its weights, and its video and
+/// queries as tensors on `device`.
+struct Setup {
+    fixture: Fixture,
+    resolution: [usize; 2],
+    model: Cotracker3,
+    video: Tensor<5>,
+    queries: Tensor<3>,
+}
+
+fn setup(consumer: &Consumer, device: &Device) -> Setup {
     let fixture = Manifest::load().fixture(consumer);
     let checkpoint = Checkpoint::open(&fixture.file("weights")).unwrap();
     let cfg = config(&fixture, &checkpoint);
     let model = Cotracker3::from_checkpoint(&checkpoint, &cfg, device).unwrap();
     let io = fixture.tensors("io");
-    let video = io.u8("video_u8");
-    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
-    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
-    let video = Tensor::<5>::from_data(TensorData::new(values, shape), device);
-    let queries = io.f32("queries");
-    let query_shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
-    let queries = Tensor::<3>::from_data(TensorData::new(queries.data, query_shape), device);
-    (fixture, model, video, queries)
+    let video = video_tensor(&io, "video_u8", device);
+    let queries = queries_tensor(&io, "queries", device);
+    Setup {
+        resolution: cfg.model_resolution,
+        fixture,
+        model,
+        video,
+        queries,
+    }
 }
 
 fn check_sliding(device: &Device) {
-    let (fixture, model, video, queries) = setup(&SLIDING, device);
+    let Setup {
+        fixture,
+        resolution,
+        model,
+        video,
+        queries,
+    } = setup(&SLIDING, device);
     let io = fixture.tensors("io");
     // The support grid: `n²` points over the model resolution, `n` read from the tensor's shape.
-    let grid = io.f32("grid_points");
-    let size = (1..=grid.shape[1])
-        .find(|n| n * n == grid.shape[1])
+    let points = fixture.shape("grid_points")[1];
+    let size = (1..=points)
+        .find(|n| n * n == points)
         .expect("a square grid");
-    let resolution = &fixture.config_section("CoTrackerThreeBase")["model_resolution"];
-    let (h, w) = (as_usize(&resolution[0], "h"), as_usize(&resolution[1], "w"));
-    let ours: Vec<f32> = deltavla_models::points_on_a_grid(size, h, w).concat();
-    assert_close(
-        "grid_points",
-        &ours,
-        &grid.data,
-        fixture.tolerance("grid_points"),
-    );
+    assert_grid_points(&fixture, &io, size, resolution);
     let sliding = fixture.config_section("sliding");
     assert_eq!(video.dims()[1], as_usize(&sliding["T"], "T"));
     let trace = model.trace_windows(video, queries, as_usize(&sliding["iters"], "iters"));
@@ -86,7 +94,13 @@ deltavla_kernels::burn_device_tests! {
 
 /// The streaming schedule of the manifest (`stream.chunks`), one session; the outputs of the last call.
 fn check_stream(device: &Device) {
-    let (fixture, model, video, queries) = setup(&STREAM, device);
+    let Setup {
+        fixture,
+        model,
+        video,
+        queries,
+        ..
+    } = setup(&STREAM, device);
     let io = fixture.tensors("io");
     let stream = fixture.config_section("stream");
     let iters = as_usize(&stream["iters"], "iters");

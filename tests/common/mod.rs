@@ -158,12 +158,6 @@ const COTRACKER_WEIGHTS: Consumer = Consumer {
     tensors: &[],
 };
 
-/// The reduced Depth-Anything model's native input side (its `img_size`), from the manifest.
-pub fn tiny_depth_input_size() -> usize {
-    let tiny = Manifest::load().fixture(&DEPTH_CONFIG);
-    as_usize(&tiny.config_section("pretrained")["img_size"], "img_size")
-}
-
 /// A weights directory holding the fixture's reduced model (its `.pth` copy) and its description, for
 /// inputs of `input_size` (None: the model's native size).
 pub fn tiny_weights_dir(name: &str, input_size: Option<usize>) -> PathBuf {
@@ -184,7 +178,9 @@ pub fn depth_weights_dir(name: &str, weights: &Path, input_size: Option<usize>) 
         .to_str()
         .expect("utf-8");
     std::fs::copy(weights, dir.join(file_name)).expect("copy weights");
-    let input_size = input_size.unwrap_or_else(tiny_depth_input_size);
+    // The model's native input side (its `img_size`) unless the caller asks for another.
+    let input_size = input_size
+        .unwrap_or_else(|| as_usize(&tiny.config_section("pretrained")["img_size"], "img_size"));
     std::fs::write(
         dir.join(CUSTOM_CONFIG_FILE),
         description(&tiny, file_name, input_size).to_string(),
@@ -317,6 +313,16 @@ pub fn add_tiny_cotracker_weights(dir: &Path) -> String {
     )
     .expect("write description");
     deltavla_core::hashing::sha256_hex(&bytes)
+}
+
+/// The first shard file (by name) a run wrote to `out/shards`.
+pub fn first_shard(out: &Path) -> PathBuf {
+    let mut shards: Vec<PathBuf> = std::fs::read_dir(out.join("shards"))
+        .unwrap_or_else(|e| panic!("{}: {e}", out.join("shards").display()))
+        .map(|entry| entry.expect("a directory entry").path())
+        .collect();
+    shards.sort();
+    shards.into_iter().next().expect("a shard")
 }
 
 /// The data card a run wrote to `out`, as JSON.

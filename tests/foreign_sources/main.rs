@@ -127,12 +127,7 @@ fn check_with_pyarrow(python: &str, out: &Path) -> String {
 /// make_foreign_libero.py marks the stored top-left pixel of every HDF5 frame (blue = 200); LIBERO stores
 /// frames upside-down, so in the shards that pixel must be the bottom-right one.
 fn assert_hdf5_frames_are_upright(out: &Path) {
-    let shard = std::fs::read_dir(out.join("shards"))
-        .unwrap()
-        .flatten()
-        .next()
-        .unwrap()
-        .path();
+    let shard = common::first_shard(out);
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
         std::fs::File::open(shard).unwrap(),
     )

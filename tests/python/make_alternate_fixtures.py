@@ -54,7 +54,7 @@ def write_safetensors(path, tensors):
 
 
 def describe(array, meaning, tolerance=None, role="output"):
-    entry = {"shape": list(array.shape), "dtype": str(np.asarray(array).dtype).replace("bool", "bool"), "role": role, "meaning": meaning}
+    entry = {"shape": list(array.shape), "dtype": str(np.asarray(array).dtype), "role": role, "meaning": meaning}
     if tolerance is not None:
         entry["tolerance"] = {"max_abs": tolerance, "max_rel": 1e-4}
     return entry
@@ -230,26 +230,18 @@ def cotracker_resize(fixture, rng):
     return tensors
 
 
-def rename_cases(fixture, src, dst, renames):
+def rename_cases(fixture, src, renames):
+    def rename(name):
+        for old, new in renames.items():
+            if name.startswith(old + "_"):
+                return new + name[len(old):]
+        return name
+
     tensors = read_safetensors(src / fixture["files"]["io"])
-    renamed = {}
-    for name, array in tensors.items():
-        for old, new in renames.items():
-            if name.startswith(old + "_"):
-                name = new + name[len(old):]
-                break
-        renamed[name] = array
-    metas = {}
-    for name, meta in fixture["tensors"].items():
-        for old, new in renames.items():
-            if name.startswith(old + "_"):
-                name = new + name[len(old):]
-                break
-        metas[name] = meta
-    fixture["tensors"] = metas
+    fixture["tensors"] = {rename(name): meta for name, meta in fixture["tensors"].items()}
     for case in fixture["config"].get("cases", []):
         case["name"] = renames.get(case["name"], case["name"])
-    return renamed
+    return {rename(name): array for name, array in tensors.items()}
 
 
 def main(src, dst):
@@ -267,8 +259,8 @@ def main(src, dst):
         "vq_nearest_code": vq_nearest_code(fixtures["vq_nearest_code"], rng),
         "sam_preprocess": sam_preprocess(fixtures["sam_preprocess"], rng),
         "cotracker_resize": cotracker_resize(fixtures["cotracker_resize"], rng),
-        "depth_anything_v2_tiny": rename_cases(fixtures["depth_anything_v2_tiny"], src, dst, {"square": "native", "nonsquare": "wide"}),
-        "depth_anything_v2_preprocess": rename_cases(fixtures["depth_anything_v2_preprocess"], src, dst, {"up": "grow", "down": "shrink"}),
+        "depth_anything_v2_tiny": rename_cases(fixtures["depth_anything_v2_tiny"], src, {"square": "native", "nonsquare": "wide"}),
+        "depth_anything_v2_preprocess": rename_cases(fixtures["depth_anything_v2_preprocess"], src, {"up": "grow", "down": "shrink"}),
     }
     for name, tensors in generated.items():
         file = fixtures[name]["files"]["io"]

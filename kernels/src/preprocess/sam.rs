@@ -192,29 +192,26 @@ impl SamPreprocess {
             let small = gpu.storage_output("resized", per_frame[2] * n as u64);
             let planes = gpu.storage_output("planes", per_frame[3] * n as u64);
 
-            // The horizontal pass maps [rows, in_w] to [rows, out_w]; the vertical pass [in_h, cols] to
-            // [out_h, cols]. The first pass reads the packed frames, the second the one-value-per-word middle.
-            let (h_rows, v_cols) = if vertical_first {
-                (out_h, in_w)
-            } else {
-                (in_h, out_w)
-            };
-            let h_items = (n * h_rows * out_w) as u64;
+            // The horizontal pass maps [rows, in_w] to [rows, out_w] and the vertical pass [in_h, cols] to
+            // [out_h, cols]: in either order the horizontal pass has the intermediate's rows (mid_h) and the
+            // vertical pass its columns (mid_w).
+            // The first pass reads the packed frames, the second the one-value-per-word intermediate.
+            let h_items = (n * mid_h * out_w) as u64;
             let h_grid = DispatchGrid::for_items(gpu, KERNEL, h_items, WORKGROUP)?;
             let h_params = gpu.uniform_from(
                 "horizontal.params",
                 &ResampleParams {
                     items: h_items as u32,
                     row_items: h_grid.row_items,
-                    in_h: h_rows as u32,
+                    in_h: mid_h as u32,
                     in_w: in_w as u32,
-                    out_h: h_rows as u32,
+                    out_h: mid_h as u32,
                     out_w: out_w as u32,
                     taps: cols.taps as u32,
                     packed_input: u32::from(!vertical_first),
                 },
             );
-            let v_items = (n * out_h * v_cols) as u64;
+            let v_items = (n * out_h * mid_w) as u64;
             let v_grid = DispatchGrid::for_items(gpu, KERNEL, v_items, WORKGROUP)?;
             let v_params = gpu.uniform_from(
                 "vertical.params",
@@ -222,9 +219,9 @@ impl SamPreprocess {
                     items: v_items as u32,
                     row_items: v_grid.row_items,
                     in_h: in_h as u32,
-                    in_w: v_cols as u32,
+                    in_w: mid_w as u32,
                     out_h: out_h as u32,
-                    out_w: v_cols as u32,
+                    out_w: mid_w as u32,
                     taps: rows.taps as u32,
                     packed_input: u32::from(vertical_first),
                 },
@@ -250,28 +247,28 @@ impl SamPreprocess {
                 },
             );
             let mut commands = CommandBatch::new(gpu, KERNEL);
-            if vertical_first {
-                commands.record(
-                    &vertical,
-                    &[&v_params, &pixels, &row_index, &row_weight, &mid],
-                    v_grid,
-                )?;
-                commands.record(
-                    &horizontal,
-                    &[&h_params, &mid, &col_index, &col_weight, &small],
-                    h_grid,
-                )?;
+            let (h_input, h_output, v_input, v_output) = if vertical_first {
+                (&mid, &small, &pixels, &mid)
             } else {
-                commands.record(
-                    &horizontal,
-                    &[&h_params, &pixels, &col_index, &col_weight, &mid],
-                    h_grid,
-                )?;
-                commands.record(
-                    &vertical,
-                    &[&v_params, &mid, &row_index, &row_weight, &small],
-                    v_grid,
-                )?;
+                (&pixels, &mid, &mid, &small)
+            };
+            let h_pass = (
+                &horizontal,
+                [&h_params, h_input, &col_index, &col_weight, h_output],
+                h_grid,
+            );
+            let v_pass = (
+                &vertical,
+                [&v_params, v_input, &row_index, &row_weight, v_output],
+                v_grid,
+            );
+            let passes = if vertical_first {
+                [v_pass, h_pass]
+            } else {
+                [h_pass, v_pass]
+            };
+            for (kernel, buffers, grid) in passes {
+                commands.record(kernel, &buffers, grid)?;
             }
             commands.record(&normalize, &[&n_params, &small, &planes], n_grid)?;
             commands.submit()?;

@@ -16,6 +16,55 @@ fn pil_accumulate(taps: &AxisTaps<i32>, output: usize, sample: impl Fn(usize) ->
     (acc >> PIL_PRECISION_BITS).clamp(0, 255) as u8
 }
 
+/// One RGB picture, HWC.
+struct Picture {
+    height: usize,
+    width: usize,
+    values: Vec<u8>,
+}
+
+impl Picture {
+    fn at(&self, y: usize, x: usize, c: usize) -> u8 {
+        self.values[(y * self.width + x) * 3 + c]
+    }
+
+    /// Pillow's horizontal pass: every row resampled to `cols.output_len` columns.
+    fn horizontal(&self, cols: &AxisTaps<i32>) -> Picture {
+        let width = cols.output_len;
+        let mut values = Vec::with_capacity(self.height * width * 3);
+        for y in 0..self.height {
+            for ox in 0..width {
+                for c in 0..3 {
+                    values.push(pil_accumulate(cols, ox, |x| self.at(y, x, c)));
+                }
+            }
+        }
+        Picture {
+            height: self.height,
+            width,
+            values,
+        }
+    }
+
+    /// Pillow's vertical pass: every column resampled to `rows.output_len` rows.
+    fn vertical(&self, rows: &AxisTaps<i32>) -> Picture {
+        let height = rows.output_len;
+        let mut values = Vec::with_capacity(height * self.width * 3);
+        for oy in 0..height {
+            for x in 0..self.width {
+                for c in 0..3 {
+                    values.push(pil_accumulate(rows, oy, |y| self.at(y, x, c)));
+                }
+            }
+        }
+        Picture {
+            height,
+            width: self.width,
+            values,
+        }
+    }
+}
+
 impl SamPreprocess {
     pub(crate) fn run_reference(&self, batch: &FrameBatch<'_>) -> Result<SamPreprocessed> {
         let (rows, cols) = self.tables(batch)?;
@@ -25,47 +74,26 @@ impl SamPreprocess {
         let mut resized = vec![0u8; batch.frames * out_h * out_w * 3];
         let mut tensor = PlanarBatch::zeros(batch.frames, 3, canvas, canvas);
         for frame in 0..batch.frames {
-            let frame_out =
-                &mut resized[frame * out_h * out_w * 3..(frame + 1) * out_h * out_w * 3];
-            if vertical_first {
-                // [out_h, in_w] after the vertical pass, then the horizontal pass.
-                let mut mid = vec![0u8; out_h * in_w * 3];
-                for oy in 0..out_h {
-                    for x in 0..in_w {
-                        for c in 0..3 {
-                            mid[(oy * in_w + x) * 3 + c] =
-                                pil_accumulate(&rows, oy, |y| batch.at(frame, y, x, c));
-                        }
-                    }
-                }
-                for oy in 0..out_h {
-                    for ox in 0..out_w {
-                        for c in 0..3 {
-                            frame_out[(oy * out_w + ox) * 3 + c] =
-                                pil_accumulate(&cols, ox, |x| mid[(oy * in_w + x) * 3 + c]);
-                        }
-                    }
-                }
-            } else {
-                // [in_h, out_w] after the horizontal pass, then the vertical pass.
-                let mut mid = vec![0u8; in_h * out_w * 3];
-                for y in 0..in_h {
-                    for ox in 0..out_w {
-                        for c in 0..3 {
-                            mid[(y * out_w + ox) * 3 + c] =
-                                pil_accumulate(&cols, ox, |x| batch.at(frame, y, x, c));
-                        }
-                    }
-                }
-                for oy in 0..out_h {
-                    for ox in 0..out_w {
-                        for c in 0..3 {
-                            frame_out[(oy * out_w + ox) * 3 + c] =
-                                pil_accumulate(&rows, oy, |y| mid[(y * out_w + ox) * 3 + c]);
-                        }
-                    }
+            let mut values = Vec::with_capacity(in_h * in_w * 3);
+            for y in 0..in_h {
+                for x in 0..in_w {
+                    values.extend((0..3).map(|c| batch.at(frame, y, x, c)));
                 }
             }
+            let picture = Picture {
+                height: in_h,
+                width: in_w,
+                values,
+            };
+            // Each pass rounds to u8, so the order is Pillow's.
+            let small = if vertical_first {
+                picture.vertical(&rows).horizontal(&cols)
+            } else {
+                picture.horizontal(&cols).vertical(&rows)
+            };
+            let frame_out =
+                &mut resized[frame * out_h * out_w * 3..(frame + 1) * out_h * out_w * 3];
+            frame_out.copy_from_slice(&small.values);
             for oy in 0..out_h {
                 for ox in 0..out_w {
                     for c in 0..3 {

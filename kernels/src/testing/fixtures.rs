@@ -114,6 +114,15 @@ pub struct Consumer {
     pub tensors: &'static [&'static str],
 }
 
+impl Consumer {
+    /// Whether one of the declared tensor patterns matches `name`.
+    pub fn declares_tensor(&self, name: &str) -> bool {
+        self.tensors
+            .iter()
+            .any(|pattern| glob_matches(pattern, name))
+    }
+}
+
 /// `*` matches any run of characters (including none); every other character matches itself.
 pub fn glob_matches(pattern: &str, name: &str) -> bool {
     match pattern.split_once('*') {
@@ -154,7 +163,7 @@ impl Reads {
 
     fn tensor(&self, name: &str) {
         assert!(
-            self.consumer.tensors.iter().any(|p| glob_matches(p, name)),
+            self.consumer.declares_tensor(name),
             "{}: the test reads tensor '{name}' but its Consumer declaration matches no such name",
             self.consumer.fixture
         );
@@ -179,7 +188,7 @@ impl Drop for Reads {
             .copied()
             .collect();
         let unread: Vec<&String> = (self.listed.iter())
-            .filter(|t| self.consumer.tensors.iter().any(|p| glob_matches(p, t)))
+            .filter(|t| self.consumer.declares_tensor(t))
             .filter(|t| !seen.tensors.contains(*t))
             .collect();
         assert!(

@@ -1,7 +1,8 @@
 //! What the CoTracker3 parity tests share: the model's sizes from a fixture's manifest config.
 
 use burn::prelude::*;
-use deltavla_kernels::testing::fixtures::{as_usize, Fixture};
+use deltavla_kernels::testing::assert_close;
+use deltavla_kernels::testing::fixtures::{as_usize, Fixture, TensorFile};
 use deltavla_models::{
     Checkpoint, Cotracker3Config, CotrackerEncoderConfig, TrackTrace, UpdateFormerConfig,
 };
@@ -44,6 +45,34 @@ pub fn config(fixture: &Fixture, checkpoint: &Checkpoint) -> Cotracker3Config {
     };
     assert_eq!(cfg.patch().pow(4), get(corr, "in_features"));
     cfg
+}
+
+/// A uint8 video `[B, T, 3, H, W]` of the fixture, as f32 0..255 on `device`.
+pub fn video_tensor(io: &TensorFile, name: &str, device: &Device) -> Tensor<5> {
+    let video = io.u8(name);
+    let shape: [usize; 5] = video.shape.clone().try_into().unwrap();
+    let values: Vec<f32> = video.data.iter().map(|&v| f32::from(v)).collect();
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Queries `[B, N, 3]` (t, x, y) of the fixture on `device`.
+pub fn queries_tensor(io: &TensorFile, name: &str, device: &Device) -> Tensor<3> {
+    let queries = io.f32(name);
+    let shape: [usize; 3] = queries.shape.clone().try_into().unwrap();
+    Tensor::from_data(TensorData::new(queries.data, shape), device)
+}
+
+/// The fixture's `grid_points` against `points_on_a_grid(size, …)` over the model resolution.
+pub fn assert_grid_points(fixture: &Fixture, io: &TensorFile, size: usize, resolution: [usize; 2]) {
+    let grid = io.f32("grid_points");
+    let ours: Vec<f32> =
+        deltavla_models::points_on_a_grid(size, resolution[0], resolution[1]).concat();
+    assert_close(
+        "grid_points",
+        &ours,
+        &grid.data,
+        fixture.tolerance("grid_points"),
+    );
 }
 
 /// The trace's tensor under a fixture name (without a mode prefix such as `sliding_`): its shape and values.
