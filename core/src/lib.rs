@@ -10,6 +10,7 @@ pub mod foreign;
 pub mod hashing;
 pub mod logging;
 pub mod manifest;
+pub mod orientation;
 pub mod output;
 pub mod provenance;
 pub mod schema;

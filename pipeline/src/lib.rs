@@ -13,7 +13,8 @@ mod error;
 mod infer;
 mod infer_track;
 mod inspect;
-mod orientation;
+/// Shared with `train serve`, which turns simulator frames the way raw LIBERO HDF5 frames are turned here.
+use deltavla_core::orientation;
 mod plan;
 mod run;
 mod sample;

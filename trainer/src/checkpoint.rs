@@ -36,6 +36,65 @@ pub fn stage_dir(root: &Path, stage: &str) -> PathBuf {
     root.join(stage)
 }
 
+/// The directory of the checkpoint written at `step`.
+pub fn step_dir(root: &Path, stage: &str, step: usize) -> PathBuf {
+    stage_dir(root, stage).join(format!("step-{step:08}"))
+}
+
+/// The copy of the checkpoint with the best closed-loop success rate.
+pub fn best_dir(root: &Path, stage: &str) -> PathBuf {
+    stage_dir(root, stage).join("best")
+}
+
+/// The checkpoints a stage has on disk, for error messages: `step-00000060 (latest), best (step 40)`.
+pub fn available(root: &Path, stage: &str) -> String {
+    let mut names: Vec<String> = std::fs::read_dir(stage_dir(root, stage))
+        .map(|entries| {
+            entries
+                .flatten()
+                .filter(|e| e.path().join("state.json").is_file())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    if names.is_empty() {
+        "no checkpoints".into()
+    } else {
+        names.join(", ")
+    }
+}
+
+/// Copies the checkpoint at `dir` to the stage's `best` directory (replacing the previous best: the new
+/// copy is complete before the old one is removed).
+pub fn keep_best(root: &Path, stage: &str, dir: &Path, record: &serde_json::Value) -> Result<()> {
+    let best = best_dir(root, stage);
+    let staging = stage_dir(root, stage).join(".best.partial");
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(|e| TrainError::io(&staging, e))?;
+    }
+    std::fs::create_dir_all(&staging).map_err(|e| TrainError::io(&staging, e))?;
+    for name in ["model.bpk", "state.json"] {
+        std::fs::copy(dir.join(name), staging.join(name))
+            .map_err(|e| TrainError::io(dir.join(name), e))?;
+    }
+    let text = serde_json::to_string_pretty(record)
+        .map_err(|e| TrainError::shards(&staging, e.to_string()))?;
+    write_atomic(&staging.join("best.json"), format!("{text}\n").as_bytes())?;
+    let previous = stage_dir(root, stage).join(".best.previous");
+    if best.exists() {
+        if previous.exists() {
+            std::fs::remove_dir_all(&previous).map_err(|e| TrainError::io(&previous, e))?;
+        }
+        std::fs::rename(&best, &previous).map_err(|e| TrainError::io(&best, e))?;
+    }
+    std::fs::rename(&staging, &best).map_err(|e| TrainError::io(&best, e))?;
+    if previous.exists() {
+        std::fs::remove_dir_all(&previous).map_err(|e| TrainError::io(&previous, e))?;
+    }
+    Ok(())
+}
+
 /// The newest complete checkpoint of a stage: its directory and state.
 pub fn latest(root: &Path, stage: &str) -> Result<Option<(PathBuf, CheckpointState)>> {
     let pointer = stage_dir(root, stage).join("latest.json");
@@ -59,7 +118,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Creates the directory for a new checkpoint; the caller writes the model and optimiser into it, then
 /// calls `commit`.
 pub fn begin(root: &Path, stage: &str, step: usize) -> Result<PathBuf> {
-    let dir = stage_dir(root, stage).join(format!("step-{step:08}"));
+    let dir = step_dir(root, stage, step);
     if dir.exists() {
         std::fs::remove_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
     }

@@ -2,10 +2,13 @@
 
 use std::path::PathBuf;
 
-use clap::Parser;
+use std::sync::{Arc, Mutex};
+
+use clap::{Parser, Subcommand};
 
 use crate::data::DatasetIndex;
-use crate::manifest::Manifest;
+use crate::manifest::{Backend, Manifest};
+use crate::serve::{server, CheckpointChoice, FrameOrientation, Policy};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -15,12 +18,18 @@ use crate::manifest::Manifest;
     long_about = "Train the ΔVLA policy on shards written by `prep`.\n\n\
                   One TOML manifest per experiment names the shard directories, model sizes, the stage to run \
                   (pwke, lwvq, policy, or all three in order), optimiser, steps, seed, backend (cpu or wgpu), \
-                  and checkpoint/log directories. See manifests/ for examples."
+                  and checkpoint/log directories. See manifests/ for examples.\n\n\
+                  `train serve --run DIR` serves a trained run to simulator clients (openpi's websocket \
+                  policy protocol); eval/libero_eval.py drives the LIBERO simulator against it.",
+    subcommand_negates_reqs = true,
+    args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
     /// Experiment manifest (TOML), e.g. manifests/tiny.toml.
-    #[arg(long)]
-    pub manifest: PathBuf,
+    #[arg(long, required = true)]
+    pub manifest: Option<PathBuf>,
     /// Continue from the latest checkpoint in the manifest's checkpoint directory (an error when there
     /// is none: a typo in the directory must not silently start over).
     #[arg(long, conflicts_with = "resume_or_start")]
@@ -29,17 +38,68 @@ pub struct Cli {
     #[arg(long)]
     pub resume_or_start: bool,
     /// Say more (-v: debug notes, -vv: everything).
-    #[arg(short, long, action = clap::ArgAction::Count)]
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     pub verbose: u8,
     /// Say only warnings and errors.
-    #[arg(short, long)]
+    #[arg(short, long, global = true)]
     pub quiet: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve a trained run's policy over openpi's websocket protocol (msgpack observations
+    /// `observation/image`, `observation/wrist_image`, `observation/state`, `prompt`; replies `actions`).
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// The run: its log directory (holding run.json), or a directory with exactly one such child.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Which policy checkpoint: a step number, `latest`, or `best` (closed-loop evaluation's pick).
+    #[arg(long, default_value = "latest")]
+    pub checkpoint: CheckpointChoice,
+    /// Port to listen on (0: any free port; the chosen one is printed).
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Address to listen on. Loopback by default: the protocol has no authentication.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    /// Orientation of incoming frames: `libero-sim` (as the simulator renders them, upside down; turned
+    /// like raw LIBERO HDF5 frames) or `upright` (already turned, as openpi's LIBERO example sends them).
+    #[arg(long, value_enum, default_value = "libero-sim")]
+    pub frames: FrameOrientation,
+    /// Model backend (default: the manifest's train.backend).
+    #[arg(long, value_enum)]
+    pub backend: Option<Backend>,
+}
+
+/// `train serve`: load the run, print where it listens, serve until killed.
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let policy = Policy::load(&args.run, args.checkpoint, args.frames, args.backend)?;
+    let (dir, step) = policy.checkpoint();
+    tracing::info!("serving {} (policy step {step})", dir.display());
+    tracing::info!("preprocessing: {}", server::preprocessing(&policy));
+    let handle = server::start(
+        Arc::new(Mutex::new(policy)),
+        &format!("{}:{}", args.host, args.port),
+    )?;
+    deltavla_core::outln!("train serve: listening on ws://{}", handle.address())?;
+    handle.wait();
+    Ok(())
 }
 
 /// Runs `train`. Its stdout lines are notes about a job whose product is files: a closed stdout does not
 /// stop the training (unlike `prep inspect`, whose product is its output).
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
-    let manifest = Manifest::load(&cli.manifest)?;
+    let path = match cli.command {
+        Some(Command::Serve(args)) => return serve(args),
+        None => cli
+            .manifest
+            .ok_or_else(|| anyhow::anyhow!("--manifest is required"))?,
+    };
+    let manifest = Manifest::load(&path)?;
     let index = DatasetIndex::open(&manifest.data.shards)?;
     let chunk = manifest.data.chunk;
     let gap = manifest.data.gap.unwrap_or(chunk);

@@ -21,16 +21,16 @@ use crate::phase::PhaseKind;
 use crate::tokenizer::InstructionTokenizer;
 use deltavla_models::DinoV2;
 
-pub(crate) struct Context {
+/// What building, loading and running the models needs, and nothing about the data stream: training holds
+/// one inside its [`Context`], `train serve` builds one from a run's record (`run_record.rs`), so both
+/// construct the same modules the same way.
+#[derive(Clone)]
+pub(crate) struct ModelSpec {
     pub(crate) manifest: Manifest,
     pub(crate) device: Device,
-    pub(crate) index: Arc<DatasetIndex>,
-    /// The training episodes (the stream's episode list) and the held-out ones.
-    pub(crate) train_episodes: Arc<Vec<EpisodeEntry>>,
-    pub(crate) eval_episodes: Vec<EpisodeEntry>,
-    pub(crate) train: Arc<SampleStream>,
     pub(crate) labels: LabelsPresent,
     pub(crate) action_dim: usize,
+    pub(crate) state_dim: usize,
     /// The label maps the PWKE decoders reconstruct.
     pub(crate) maps: LabelMaps,
     /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
@@ -38,11 +38,54 @@ pub(crate) struct Context {
     pub(crate) tokenizer: Arc<InstructionTokenizer>,
 }
 
+/// A training run: the model specification plus the shard index and the training stream. It derefs to its
+/// [`ModelSpec`] so the phases read `context.manifest`, `context.device`, … wherever those live.
+pub(crate) struct Context {
+    pub(crate) spec: ModelSpec,
+    pub(crate) index: Arc<DatasetIndex>,
+    /// The training episodes (the stream's episode list) and the held-out ones.
+    pub(crate) train_episodes: Arc<Vec<EpisodeEntry>>,
+    pub(crate) eval_episodes: Vec<EpisodeEntry>,
+    pub(crate) train: Arc<SampleStream>,
+}
+
+impl std::ops::Deref for Context {
+    type Target = ModelSpec;
+    fn deref(&self) -> &ModelSpec {
+        &self.spec
+    }
+}
+
 pub(crate) fn device_for(backend: Backend) -> Device {
     match backend {
         Backend::Cpu => Device::flex(),
         Backend::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
     }
+}
+
+/// The frozen DINOv2 encoder of `model.geometry_backbone` (a Depth-Anything V2 checkpoint), when set.
+pub(crate) fn load_geometry_backbone(
+    manifest: &Manifest,
+    device: &Device,
+) -> Result<Option<DinoV2>> {
+    let Some(path) = &manifest.model.geometry_backbone else {
+        return Ok(None);
+    };
+    let located = deltavla_models::load_depth_anything(path, device)
+        .map_err(|e| TrainError::shards(path, e.to_string()))?
+        .ok_or_else(|| TrainError::shards(path, "holds no Depth-Anything V2 weights"))?;
+    tracing::info!(
+        "geometry encoder on the frozen DINOv2 of {} ({}, {} blocks, width {}; licence {})",
+        located.file_name,
+        located.config.encoder_name,
+        located.config.encoder.depth,
+        located.config.encoder.dim,
+        located.licence
+    );
+    if located.random_test_weights {
+        tracing::warn!("the geometry backbone has RANDOM TEST WEIGHTS");
+    }
+    Ok(Some(located.model.encoder().clone()))
 }
 
 pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {
@@ -58,7 +101,7 @@ pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -
 }
 
 /// The policy's optional inputs of a batch (state, wrist frames), those the manifest switches on.
-pub(crate) fn extras(batch: &Batch, context: &Context, device: &Device) -> Extras {
+pub(crate) fn extras(batch: &Batch, context: &ModelSpec, device: &Device) -> Extras {
     let model = &context.manifest.model;
     let size = context.manifest.data.image_size;
     let width = batch.state.len() / batch.size.max(1);
@@ -127,6 +170,26 @@ pub(crate) fn episode_loader(
 }
 
 impl Context {
+    /// Reads training episode `i` (the columns `wanted`, frames at the manifest's size).
+    pub(crate) fn train_loader(&self, wanted: Wanted) -> EpisodeLoader {
+        episode_loader(
+            &self.index,
+            &self.train_episodes,
+            self.manifest.data.image_size,
+            wanted,
+        )
+    }
+}
+
+impl ModelSpec {
+    /// The same specification on the device without autodiff (serving a model while it trains).
+    pub(crate) fn for_inference(&self) -> ModelSpec {
+        ModelSpec {
+            device: self.device.clone().without_autodiff(),
+            ..self.clone()
+        }
+    }
+
     pub(crate) fn steps(&self, stage: PhaseKind) -> usize {
         let t = &self.manifest.train;
         match stage {
@@ -178,7 +241,7 @@ impl Context {
             PolicyShape {
                 chunk: m.data.chunk,
                 action_dim: self.action_dim,
-                state_dim: self.index.layout.state_dim,
+                state_dim: self.state_dim,
                 image_size: m.data.image_size,
                 vocab_rows: self.tokenizer.embedding_rows(),
                 future,
@@ -235,16 +298,6 @@ impl Context {
             )),
             _ => Ok(()),
         }
-    }
-
-    /// Reads training episode `i` (the columns `wanted`, frames at the manifest's size).
-    pub(crate) fn train_loader(&self, wanted: Wanted) -> EpisodeLoader {
-        episode_loader(
-            &self.index,
-            &self.train_episodes,
-            self.manifest.data.image_size,
-            wanted,
-        )
     }
 }
 

@@ -20,6 +20,11 @@ pub enum TrainError {
     #[error("data loader: {0}")]
     Loader(String),
 
+    /// A served observation the policy cannot take (`train serve` answers it with an error reply and
+    /// keeps serving).
+    #[error("bad request: {0}")]
+    Request(String),
+
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,

@@ -6,6 +6,7 @@
 
 mod checkpoint;
 pub mod cli;
+mod closed_loop;
 mod context;
 pub mod data;
 mod error;
@@ -16,6 +17,8 @@ mod manifest;
 mod model;
 mod phase;
 mod plot;
+pub mod run_record;
+pub mod serve;
 /// Full reductions that stay exact on lavapipe (shared with the kernels crate's VQ losses).
 use deltavla_kernels::reduce;
 pub mod tokenizer;
@@ -23,5 +26,6 @@ mod train;
 
 pub use data::{DatasetIndex, LabelsPresent, LoaderPosition};
 pub use error::{Result, TrainError};
-pub use manifest::Manifest;
+pub use manifest::{Backend, EvalConfig, Manifest};
+pub use serve::{ActionChunk, CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
 pub use train::{train, TrainReport};

@@ -21,6 +21,8 @@ pub struct Manifest {
     pub ablation: AblationConfig,
     #[serde(default)]
     pub output: OutputConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -140,7 +142,7 @@ pub enum StageName {
     All,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
     /// Burn's pure-Rust CPU backend.
@@ -320,6 +322,46 @@ impl Default for OutputConfig {
     }
 }
 
+/// Closed-loop evaluation in the LIBERO simulator during training: every `closed_loop_every` policy steps
+/// the model is served on loopback and `script` (eval/libero_eval.py) drives the simulator against it;
+/// the checkpoint with the highest success rate is kept as `<checkpoint_dir>/policy/best`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Policy steps between closed-loop evaluations (a multiple of `output.checkpoint_every`, so each one
+    /// has a checkpoint to keep). Unset: none during training.
+    pub closed_loop_every: Option<usize>,
+    /// The Python interpreter with the simulator installed (eval/install.sh's venv); a bare name is looked
+    /// up on PATH.
+    pub python: PathBuf,
+    /// The evaluation client, relative to the manifest's directory.
+    pub script: Option<PathBuf>,
+    pub suites: Vec<String>,
+    /// Task ids within each suite; unset: every task.
+    pub tasks: Option<Vec<usize>>,
+    /// Trials per task (the paper: 50).
+    pub trials: usize,
+    /// Simulator steps per trial; unset: the suite's standard budget.
+    pub max_steps: Option<usize>,
+    /// More arguments for the script, passed as given.
+    pub args: Vec<String>,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            closed_loop_every: None,
+            python: PathBuf::from("python3"),
+            script: None,
+            suites: vec!["libero_spatial".into()],
+            tasks: None,
+            trials: 50,
+            max_steps: None,
+            args: Vec::new(),
+        }
+    }
+}
+
 fn default_chunk() -> usize {
     8
 }
@@ -354,6 +396,10 @@ impl Manifest {
         manifest.output.log_dir = resolve(&manifest.output.log_dir);
         manifest.model.geometry_backbone = manifest.model.geometry_backbone.as_ref().map(resolve);
         manifest.model.tokenizer = manifest.model.tokenizer.as_ref().map(resolve);
+        manifest.eval.script = manifest.eval.script.as_ref().map(resolve);
+        if manifest.eval.python.components().count() > 1 {
+            manifest.eval.python = resolve(&manifest.eval.python);
+        }
         manifest.check(path)?;
         Ok(manifest)
     }
@@ -417,6 +463,23 @@ impl Manifest {
                     "train.codebook_ema_decay must be in (0, 1) and train.codebook_ema_eps positive, got {decay} and {}",
                     self.train.codebook_ema_eps
                 ));
+            }
+        }
+        if let Some(every) = self.eval.closed_loop_every {
+            let checkpoints = self.output.checkpoint_every.max(1);
+            if every == 0 || !every.is_multiple_of(checkpoints) {
+                return fail(format!(
+                    "eval.closed_loop_every ({every}) must be a positive multiple of output.checkpoint_every ({checkpoints}): each evaluated step needs its checkpoint"
+                ));
+            }
+            if self.eval.script.is_none() {
+                return fail(
+                    "eval.closed_loop_every needs eval.script (the path of eval/libero_eval.py)"
+                        .into(),
+                );
+            }
+            if self.eval.trials == 0 || self.eval.suites.is_empty() {
+                return fail("eval.trials and eval.suites must not be empty".into());
             }
         }
         if !(0.0..=0.5).contains(&self.ablation.prior_noise) {

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use deltavla_core::schema::column;
 
-use crate::context::{device_for, episode_tokens, Context};
+use crate::context::{device_for, episode_tokens, load_geometry_backbone, Context, ModelSpec};
 use crate::data::{
     record_split, stratified_split, DatasetIndex, EpisodeEntry, SampleStream, StreamShape,
     DEPTH_GRID,
@@ -96,6 +96,8 @@ pub fn train(
         semantic_cells: semantic_shape.iter().skip(1).product::<usize>(),
         semantic_channels: semantic_shape.first().copied().unwrap_or(0),
     };
+    // What `train serve` needs to rebuild these models without the shards.
+    crate::run_record::RunRecord::new(&manifest, &index, maps, tokenizer.sha256())?.write()?;
     let labels = index.labels.clone();
     if !labels.motion {
         tracing::warn!("the shards have no motion labels; the PWKE motion decoder is disabled");
@@ -122,26 +124,7 @@ pub fn train(
         manifest.output.log_dir.join("split.json").display()
     );
     let device = device_for(manifest.train.backend).autodiff();
-    let geometry_backbone = match &manifest.model.geometry_backbone {
-        Some(path) => {
-            let located = deltavla_models::load_depth_anything(path, &device)
-                .map_err(|e| TrainError::shards(path, e.to_string()))?
-                .ok_or_else(|| TrainError::shards(path, "holds no Depth-Anything V2 weights"))?;
-            tracing::info!(
-                "geometry encoder on the frozen DINOv2 of {} ({}, {} blocks, width {}; licence {})",
-                located.file_name,
-                located.config.encoder_name,
-                located.config.encoder.depth,
-                located.config.encoder.dim,
-                located.licence
-            );
-            if located.random_test_weights {
-                tracing::warn!("the geometry backbone has RANDOM TEST WEIGHTS");
-            }
-            Some(located.model.encoder().clone())
-        }
-        None => None,
-    };
+    let geometry_backbone = load_geometry_backbone(&manifest, &device)?;
     let shape = StreamShape {
         batch_size: manifest.train.batch_size,
         seed: manifest.train.seed,
@@ -156,17 +139,20 @@ pub fn train(
         shape,
     );
     let context = Context {
-        device,
-        geometry_backbone,
+        spec: ModelSpec {
+            device,
+            geometry_backbone,
+            labels,
+            action_dim,
+            state_dim: index.layout.state_dim,
+            maps,
+            manifest,
+            tokenizer: Arc::new(tokenizer),
+        },
         index: Arc::new(index),
         train_episodes: Arc::new(train_episodes),
         eval_episodes,
         train: Arc::new(train),
-        labels,
-        action_dim,
-        maps,
-        manifest,
-        tokenizer: Arc::new(tokenizer),
     };
     if context.train.samples() == 0 {
         return Err(TrainError::shards(

@@ -175,6 +175,34 @@ pub fn read_episode(
     Ok(episode)
 }
 
+/// `[height, width]` of the first frame of `camera` in `entry` (the size the dataset's frames were stored at;
+/// a served policy reports it so a simulator client can render at the same size).
+pub fn frame_size(index: &DatasetIndex, entry: &EpisodeEntry, camera: &str) -> Result<[usize; 2]> {
+    let path = &index.files[entry.file];
+    let name = column::image(camera);
+    let batches = read_row_group(&index.readers[entry.file], path, entry.row_group, &[&name])?;
+    let frames = batches
+        .iter()
+        .find(|b| b.num_rows() > 0)
+        .ok_or_else(|| {
+            TrainError::shards(
+                path,
+                format!("episode {} ({}) has no frames", entry.index, entry.key),
+            )
+        })
+        .and_then(|b| typed::<BinaryArray>(b, &name, path))?;
+    let decoded = image::load_from_memory(frames.value(0)).map_err(|e| {
+        TrainError::shards(
+            path,
+            format!(
+                "episode {} ({}): {name} frame 0: bad PNG: {e}",
+                entry.index, entry.key
+            ),
+        )
+    })?;
+    Ok([decoded.height() as usize, decoded.width() as usize])
+}
+
 fn list_f32<'a>(
     batch: &'a arrow_array::RecordBatch,
     name: &str,
@@ -263,7 +291,13 @@ fn depth_targets(values: &[f32], height: usize, width: usize, range: DepthRange)
 
 /// Bilinear resize of an RGB u8 image to `size × size`, planar, rounded back to u8 (frames stay a quarter
 /// of their f32 size in memory; the batch assembler scales them to [0, 1]).
-fn resize_planar_u8(rgb: &[u8], height: usize, width: usize, size: usize, out: &mut Vec<u8>) {
+pub(crate) fn resize_planar_u8(
+    rgb: &[u8],
+    height: usize,
+    width: usize,
+    size: usize,
+    out: &mut Vec<u8>,
+) {
     let start = out.len();
     out.resize(start + 3 * size * size, 0);
     let source = |dst: usize, src: usize| {

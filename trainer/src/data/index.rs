@@ -31,7 +31,7 @@ pub struct EpisodeEntry {
 }
 
 /// Which label columns a shard set has; absent ones disable their PWKE decoder heads.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct LabelsPresent {
     pub motion: bool,
     pub depth: bool,

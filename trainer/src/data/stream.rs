@@ -242,9 +242,7 @@ impl SampleStream {
             position,
         };
         let (gap, chunk, dim) = (self.shape.gap, self.shape.chunk, self.shape.action_dim);
-        let scale = |frame: &[u8], out: &mut Vec<f32>| {
-            out.extend(frame.iter().map(|&v| f32::from(v) / 255.0));
-        };
+        let scale = scale_frame;
         for (ep, tokens, t) in samples {
             let plane = 3 * ep.image_size * ep.image_size;
             let tn = t + gap;
@@ -471,6 +469,12 @@ fn assemble_batches(
         }
         position = next;
     }
+}
+
+/// A planar u8 frame as the models take it: values in [0, 1]. The batch assembler and `train serve` both
+/// call this, so a served observation reaches the model exactly as a training frame did.
+pub(crate) fn scale_frame(frame: &[u8], out: &mut Vec<f32>) {
+    out.extend(frame.iter().map(|&v| f32::from(v) / 255.0));
 }
 
 #[cfg(test)]

@@ -211,7 +211,7 @@ pub struct Pwke {
 }
 
 /// The label maps the decoders reconstruct: cells per map, and values per cell for the semantic features.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct LabelMaps {
     /// Motion-mask cells, as the shards have them (the tracker grid: one cell per 8 px).
     pub motion_cells: usize,

@@ -82,6 +82,17 @@ pub(crate) trait Phase: Sized {
     ) -> Result<Self::Model> {
         Ok(model)
     }
+    /// Called once the checkpoint of `step` is committed at `dir` (the policy's closed-loop evaluation);
+    /// nothing by default.
+    fn after_checkpoint(
+        &mut self,
+        _context: &Context,
+        _model: &Self::Model,
+        _step: usize,
+        _dir: &Path,
+    ) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// A loss on the host, for the metrics.
@@ -270,6 +281,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
                     tokenizer_sha256: Some(context.tokenizer.sha256().to_string()),
                 },
             )?;
+            phase.after_checkpoint(context, &model, step + 1, &dir)?;
         }
     }
     let first = losses.first().copied().unwrap_or(f64::NAN);

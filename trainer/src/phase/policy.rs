@@ -146,6 +146,22 @@ impl Phase for PolicyPhase {
         context.new_policy()
     }
 
+    fn after_checkpoint(
+        &mut self,
+        context: &Context,
+        model: &Policy,
+        step: usize,
+        dir: &std::path::Path,
+    ) -> Result<()> {
+        match context.manifest.eval.closed_loop_every {
+            Some(every) if step.is_multiple_of(every) => {
+                crate::closed_loop::evaluate_step(context, &self.pwke, &model.valid(), step, dir)
+                    .map(|_| ())
+            }
+            _ => Ok(()),
+        }
+    }
+
     fn loss(
         &mut self,
         context: &Context,

@@ -1,5 +1,6 @@
 //! One canonical image orientation for every source: upright, as LeRobot's and RLDS's LIBERO copies store
-//! frames. The original LIBERO HDF5 files store them upside-down (rotated 180°); readers convert on ingest.
+//! frames. The original LIBERO HDF5 files (and the LIBERO simulator's renders) are upside-down (rotated 180°):
+//! `prep` turns them on ingest and `train serve` turns simulator observations with the same functions.
 
 /// The orientation every shard uses, as recorded in the data card.
 pub const CANONICAL_ORIENTATION: &str =
