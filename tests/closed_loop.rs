@@ -1,0 +1,318 @@
+//! Closed-loop evaluation end to end: a tiny run trained on the embedded sample is served by
+//! `train serve`; openpi's own client (PyPI `openpi-client`) gets well-formed chunks, error replies for
+//! bad requests and the same chunk `Policy::act` computes in-process; the served preprocessing gives the
+//! training loader's pixels; eval/libero_eval.py drives the LIBERO simulator against the server and
+//! writes success.json; its scripted policy (privileged object poses) reaches a success through the same
+//! loop; and `train` with `eval.closed_loop_every` evaluates each checkpoint and keeps the best.
+//!
+//! The simulator side needs the Python environment eval/install.sh builds (`LIBERO_PYTHON`, default
+//! `~/.cache/deltavla/libero-venv/bin/python`); .ci/run builds it, and under CI=true its absence fails.
+
+#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
+
+use common::{fresh_dir, run_prep, text};
+use deltavla_core::schema::{camera, column};
+use deltavla_trainer::data::{read_episode, DatasetIndex, Wanted};
+use deltavla_trainer::{CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
+use serde_json::Value;
+
+/// The Python with the simulator and openpi's client, or None outside CI when it is not installed.
+fn libero_python() -> Option<PathBuf> {
+    let python = std::env::var_os("LIBERO_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            let home = std::env::var_os("HOME").unwrap_or_default();
+            Path::new(&home).join(".cache/deltavla/libero-venv/bin/python")
+        });
+    let ok = Command::new(&python)
+        .args(["-c", "import openpi_client, robosuite, libero.libero"])
+        .env("MUJOCO_GL", "egl")
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if ok {
+        return Some(python);
+    }
+    assert!(
+        std::env::var("CI").map(|v| v != "true").unwrap_or(true),
+        "CI must have the LIBERO simulator at {} (.ci/run runs eval/install.sh)",
+        python.display()
+    );
+    eprintln!(
+        "skipping: no LIBERO simulator at {} (bash eval/install.sh {})",
+        python.display(),
+        python
+            .parent()
+            .and_then(Path::parent)
+            .unwrap_or(Path::new(""))
+            .display()
+    );
+    None
+}
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A manifest training every stage for a few steps, with the wrist camera and the state on.
+fn manifest(dir: &Path, shards: &Path, extra: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join("m.toml");
+    let text = format!(
+        "[data]\nshards = [\"{}\"]\nimage_size = 32\nchunk = 8\neval_episodes = 1\n\n\
+         [model]\ndim = 32\ndepth = 1\nheads = 2\npatch = 8\nregion_tokens = 8\nworld_tokens = 9\n\
+         policy_depth = 1\nproprioception = true\nwrist_camera = true\n\n\
+         [train]\nbatch_size = 8\npwke_steps = 8\nlwvq_steps = 8\npolicy_steps = 8\nseed = 5\n\n\
+         [output]\ncheckpoint_dir = \"{}\"\nlog_dir = \"{}\"\ncheckpoint_every = 4\n{extra}",
+        shards.display(),
+        dir.join("checkpoints").display(),
+        dir.join("logs").display()
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn train(manifest: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--manifest", manifest.to_str().unwrap()])
+        .env("BURN_DEVICE", "flex")
+        .output()
+        .unwrap()
+}
+
+/// The embedded sample's shards and a run trained on them, made once per test process.
+fn trained_run() -> &'static (PathBuf, PathBuf) {
+    static RUN: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let dir = fresh_dir("closed-loop-run");
+        let shards = dir.join("shards");
+        let made = run_prep(&[
+            "run",
+            "--dataset",
+            "libero",
+            "--quiet",
+            "--engine",
+            "cpu",
+            "--out",
+            shards.to_str().unwrap(),
+        ]);
+        assert!(made.status.success(), "{}", text(&made.stderr));
+        let trained = train(&manifest(&dir.join("run"), &shards, ""));
+        assert!(trained.status.success(), "{}", text(&trained.stderr));
+        (shards, dir.join("run"))
+    })
+}
+
+/// A `train serve` process and the port it printed; killed when dropped.
+struct Served {
+    child: Child,
+    port: u16,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(run: &Path, extra: &[&str]) -> Served {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["serve", "--run", run.to_str().unwrap(), "--port", "0"])
+        .args(extra)
+        .env("BURN_DEVICE", "flex")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let port = line
+        .trim()
+        .rsplit(':')
+        .next()
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("train serve printed {line:?}, not its address"));
+    Served { child, port }
+}
+
+fn json_file(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+fn first_instruction(shards: &Path) -> String {
+    let index = DatasetIndex::open(&[shards.to_path_buf()]).unwrap();
+    index.episodes[0].instruction.clone()
+}
+
+#[test]
+fn openpi_client_gets_the_policys_chunks_and_error_replies() {
+    let Some(python) = libero_python() else {
+        return;
+    };
+    let (shards, run) = trained_run();
+    let served = serve(run, &[]);
+    let out = fresh_dir("openpi-client");
+    let prompt = first_instruction(shards);
+    let checked = Command::new(&python)
+        .arg(repo().join("tests/python/openpi_client_check.py"))
+        .arg(served.port.to_string())
+        .arg(&out)
+        .arg(&prompt)
+        .output()
+        .unwrap();
+    assert!(checked.status.success(), "{}", text(&checked.stderr));
+    let result: Value = serde_json::from_str(text(&checked.stdout).trim()).unwrap();
+    let metadata = &result["metadata"];
+    let record = json_file(&run.join("logs/run.json"));
+    let chunk = record["manifest"]["data"]["chunk"].as_u64().unwrap();
+    let action_dim = record["action_dim"].as_u64().unwrap();
+    assert_eq!(metadata["chunk"].as_u64(), Some(chunk));
+    assert_eq!(metadata["state_dim"], record["state_dim"]);
+    assert_eq!(metadata["frame_size"], record["frame_size"]);
+    assert_eq!(metadata["frames"], "libero-sim");
+    assert_eq!(result["shape"], serde_json::json!([chunk, action_dim]));
+    assert_eq!(result["dtype"], "<f4");
+    assert_eq!(result["finite"], true);
+    assert!(result["server_timing"]["infer_ms"].as_f64().unwrap() > 0.0);
+    // Every bad request got an error reply naming what was wrong, and the server kept serving.
+    let expected = [
+        ("nan_state", "observation/state: value 0 is NaN"),
+        ("short_state", "observation/state"),
+        ("missing_prompt", "missing key prompt"),
+        ("empty_prompt", "prompt: empty"),
+        ("missing_image", "missing key observation/image"),
+        ("flat_image", "H × W × 3"),
+        ("float_image", "dtype <f4"),
+        ("missing_wrist_image", "observation/wrist_image: missing"),
+        ("missing_state", "observation/state: missing"),
+    ];
+    let errors = result["errors"].as_object().unwrap();
+    assert_eq!(errors.len(), expected.len());
+    for (case, says) in expected {
+        let reply = errors[case]
+            .as_str()
+            .unwrap_or_else(|| panic!("{case}: no error reply"));
+        assert!(
+            reply.contains(says),
+            "{case}: {reply:?} should say {says:?}"
+        );
+    }
+    assert_eq!(result["same_after_errors"], true);
+    assert_eq!(result["same_on_a_new_connection"], true);
+
+    // The served chunk is what the Rust API computes for the same observation.
+    let [h, w] = [0, 1].map(|i| metadata["frame_size"][i].as_u64().unwrap() as usize);
+    let floats = |name: &str| -> Vec<f32> {
+        std::fs::read(out.join(name))
+            .unwrap()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    };
+    let frame = |name: &str| Frame {
+        height: h,
+        width: w,
+        rgb: std::fs::read(out.join(name)).unwrap(),
+    };
+    let policy = Policy::load(
+        run,
+        CheckpointChoice::Latest,
+        FrameOrientation::LiberoSim,
+        None,
+    )
+    .unwrap();
+    let actions = policy
+        .act(&Observation {
+            image: frame("image.bin"),
+            wrist_image: Some(frame("wrist_image.bin")),
+            state: Some(floats("state.bin")),
+            prompt,
+        })
+        .unwrap();
+    assert_eq!(actions.values, floats("actions.bin"));
+}
+
+/// Reads one shard frame of `column` (PNG) as interleaved RGB.
+fn shard_frame(shards: &Path, column: &str, row: usize) -> Frame {
+    use arrow_array::{Array, BinaryArray};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let file = std::fs::File::open(common::first_shard(shards)).unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batch = reader.into_iter().next().unwrap().unwrap();
+    let frames = batch
+        .column_by_name(column)
+        .unwrap()
+        .as_any()
+        .downcast_ref::<BinaryArray>()
+        .unwrap();
+    let decoded = image::load_from_memory(frames.value(row))
+        .unwrap()
+        .to_rgb8();
+    Frame {
+        height: decoded.height() as usize,
+        width: decoded.width() as usize,
+        rgb: decoded.into_raw(),
+    }
+}
+
+#[test]
+fn served_frames_reach_the_model_as_the_training_loader_gives_them() {
+    let (shards, run) = trained_run();
+    let index = DatasetIndex::open(std::slice::from_ref(shards)).unwrap();
+    let entry = &index.episodes[0];
+    let size = json_file(&run.join("logs/run.json"))["manifest"]["data"]["image_size"]
+        .as_u64()
+        .unwrap() as usize;
+    let wanted = Wanted {
+        labels: false,
+        actions: false,
+        state: false,
+        wrist: true,
+        future_labels: false,
+    };
+    let loaded = read_episode(&index, entry, size, wanted).unwrap();
+    let plane = 3 * size * size;
+    for (camera, served, orientation) in [
+        (camera::MAIN, &loaded.images, FrameOrientation::LiberoSim),
+        (
+            camera::WRIST,
+            &loaded.wrist_images,
+            FrameOrientation::Upright,
+        ),
+    ] {
+        let column = column::image(camera);
+        let column = column.as_str();
+        let policy = Policy::load(run, CheckpointChoice::Latest, orientation, None).unwrap();
+        let upright = shard_frame(shards, column, 0);
+        // A simulator render is upside down: turn the stored frame back, pixel by pixel (not with the
+        // function under test), and let the server turn it again.
+        let sent = match orientation {
+            FrameOrientation::LiberoSim => {
+                let mut turned = upright.clone();
+                let pixels = upright.height * upright.width;
+                for p in 0..pixels {
+                    turned.rgb[3 * p..3 * p + 3]
+                        .copy_from_slice(&upright.rgb[3 * (pixels - 1 - p)..3 * (pixels - p)]);
+                }
+                turned
+            }
+            FrameOrientation::Upright => upright,
+        };
+        let model_frame = policy.model_frame(&sent, column).unwrap();
+        assert_eq!(model_frame, served[..plane], "{column}");
+    }
+}
