@@ -316,3 +316,181 @@ fn served_frames_reach_the_model_as_the_training_loader_gives_them() {
         assert_eq!(model_frame, served[..plane], "{column}");
     }
 }
+
+/// Runs eval/libero_eval.py with `args`; returns its success.json.
+fn libero_eval(python: &Path, out: &Path, args: &[&str]) -> Value {
+    let ran = Command::new(python)
+        .arg(repo().join("eval/libero_eval.py"))
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        ran.status.success(),
+        "libero_eval.py {args:?}: {}\n{}",
+        text(&ran.stdout),
+        text(&ran.stderr)
+    );
+    json_file(&out.join("success.json"))
+}
+
+#[test]
+fn libero_eval_drives_the_simulator_against_the_served_policy() {
+    let Some(python) = libero_python() else {
+        return;
+    };
+    let (_, run) = trained_run();
+    let served = serve(run, &[]);
+    let out = fresh_dir("libero-eval-smoke");
+    let (budget, replan) = (10, 5);
+    let port = served.port.to_string();
+    let success = libero_eval(
+        &python,
+        &out,
+        &[
+            "--port",
+            &port,
+            "--suites",
+            "libero_spatial",
+            "--tasks",
+            "0",
+            "--trials",
+            "1",
+            "--max-steps",
+            &budget.to_string(),
+            "--replan-steps",
+            &replan.to_string(),
+            "--video",
+            "gif",
+        ],
+    );
+    let record = json_file(&run.join("logs/run.json"));
+    let suite = &success["suites"]["libero_spatial"];
+    assert_eq!(suite["trials"], 1);
+    let trial = &suite["tasks"][0]["trials"][0];
+    assert!(trial.get("error").is_none(), "{trial}");
+    let steps = trial["steps"].as_u64().unwrap();
+    // A policy that has not solved the task has used the whole budget.
+    if trial["success"] == false {
+        assert_eq!(steps, budget);
+    }
+    assert!(steps <= budget);
+    assert_eq!(success["errors"], 0);
+    // The simulator rendered at the stored frames' size, read from the server's metadata.
+    assert_eq!(success["config"]["resolution"], record["frame_size"][0]);
+    assert_eq!(
+        success["server_metadata"]["chunk"],
+        record["manifest"]["data"]["chunk"]
+    );
+    let latency = &success["latency"];
+    assert_eq!(
+        latency["requests"].as_u64().unwrap(),
+        steps.div_ceil(replan)
+    );
+    assert_eq!(latency["chunk_length"], record["manifest"]["data"]["chunk"]);
+    assert!(latency["actions_per_s"].as_f64().unwrap() > 0.0);
+    let gif = out.join("videos/libero_spatial_0_0.gif");
+    assert!(
+        std::fs::metadata(&gif)
+            .map(|m| m.len() > 0)
+            .unwrap_or(false),
+        "{}",
+        gif.display()
+    );
+}
+
+#[test]
+fn the_scripted_policy_reaches_a_success_through_the_client() {
+    let Some(python) = libero_python() else {
+        return;
+    };
+    let out = fresh_dir("libero-eval-scripted");
+    let success = libero_eval(
+        &python,
+        &out,
+        &[
+            "--policy",
+            "scripted",
+            "--suites",
+            "libero_object",
+            "--tasks",
+            "6",
+            "--trials",
+            "1",
+        ],
+    );
+    let trial = &success["suites"]["libero_object"]["tasks"][0]["trials"][0];
+    assert_eq!(trial["success"], true, "{trial}");
+    assert!(
+        trial["steps"].as_u64().unwrap()
+            < success["config"]["max_steps"]["libero_object"]
+                .as_u64()
+                .unwrap()
+    );
+    assert_eq!(success["success_rate"], 1.0);
+}
+
+#[test]
+fn train_evaluates_checkpoints_in_the_simulator_and_keeps_the_best() {
+    let Some(python) = libero_python() else {
+        return;
+    };
+    let (shards, _) = trained_run();
+    let dir = fresh_dir("closed-loop-train");
+    let every = 4;
+    let eval = format!(
+        "\n[eval]\nclosed_loop_every = {every}\npython = \"{}\"\nscript = \"{}\"\nsuites = [\"libero_spatial\"]\ntasks = [0]\ntrials = 1\nmax_steps = 5\n",
+        python.display(),
+        repo().join("eval/libero_eval.py").display()
+    );
+    let trained = train(&manifest(&dir, shards, &eval));
+    assert!(trained.status.success(), "{}", text(&trained.stderr));
+    let lines: Vec<Value> = std::fs::read_to_string(dir.join("logs/closed_loop.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let record = json_file(&dir.join("logs/run.json"));
+    let steps = record["manifest"]["train"]["policy_steps"]
+        .as_u64()
+        .unwrap();
+    let evaluated: Vec<u64> = lines.iter().map(|l| l["step"].as_u64().unwrap()).collect();
+    assert_eq!(
+        evaluated,
+        (1..=steps / every).map(|i| i * every).collect::<Vec<_>>()
+    );
+    for line in &lines {
+        let success = json_file(Path::new(line["success_json"].as_str().unwrap()));
+        assert_eq!(success["success_rate"], line["success_rate"]);
+    }
+    // The best is the first step with the highest rate (ties keep the earlier one).
+    let best_rate = lines
+        .iter()
+        .map(|l| l["success_rate"].as_f64().unwrap())
+        .fold(f64::MIN, f64::max);
+    let best_step = lines
+        .iter()
+        .find(|l| l["success_rate"].as_f64().unwrap() == best_rate)
+        .unwrap()["step"]
+        .as_u64()
+        .unwrap();
+    let kept = json_file(&dir.join("checkpoints/policy/best/best.json"));
+    assert_eq!(kept["step"].as_u64(), Some(best_step));
+    let policy = Policy::load(
+        &dir,
+        CheckpointChoice::Best,
+        FrameOrientation::LiberoSim,
+        None,
+    )
+    .unwrap();
+    assert_eq!(policy.checkpoint().1 as u64, best_step);
+    let missing = Policy::load(
+        &dir,
+        CheckpointChoice::Step(3),
+        FrameOrientation::LiberoSim,
+        None,
+    );
+    let message = missing.err().unwrap().to_string();
+    assert!(message.contains("this run has: best, step-"), "{message}");
+}
