@@ -1,7 +1,8 @@
 //! The `train` job: manifests, shard loader, the ΔVLA model and its three training stages.
 //!
 //! The contract, re-exported here: a [`Manifest`] describes an experiment; [`DatasetIndex`] indexes `prep`'s
-//! shards through the shared schema (`deltavla_core::schema`); [`train()`] runs the stages; [`cli`] is the
+//! shards through the shared schema (`deltavla_core::schema`); [`train()`] runs the stages; [`Policy`]
+//! loads a trained run and acts on an [`Observation`] (what `train serve` serves, [`serve`]); [`cli`] is the
 //! `train` command. Everything else is internal.
 
 mod checkpoint;
