@@ -494,3 +494,36 @@ fn train_evaluates_checkpoints_in_the_simulator_and_keeps_the_best() {
     let message = missing.err().unwrap().to_string();
     assert!(message.contains("this run has: best, step-"), "{message}");
 }
+
+#[test]
+fn train_serve_refuses_what_it_cannot_serve_by_name() {
+    let (_, run) = trained_run();
+    let serve_with = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_train"))
+            .arg("serve")
+            .args(args)
+            .env("BURN_DEVICE", "flex")
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "train serve {args:?} succeeded");
+        text(&out.stderr)
+    };
+    let nowhere = fresh_dir("serve-nowhere");
+    let said = serve_with(&["--run", nowhere.to_str().unwrap()]);
+    assert!(
+        said.contains("no run.json here") && said.contains(nowhere.to_str().unwrap()),
+        "{said}"
+    );
+    let said = serve_with(&["--run", run.to_str().unwrap(), "--checkpoint", "3"]);
+    assert!(
+        said.contains("step-00000003") && said.contains("this run has:"),
+        "{said}"
+    );
+    let said = serve_with(&["--run", run.to_str().unwrap(), "--checkpoint", "newest"]);
+    assert!(said.contains("a step number, `latest` or `best`"), "{said}");
+    // A port in use is an error naming the address, not a silent second server.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port().to_string();
+    let said = serve_with(&["--run", run.to_str().unwrap(), "--port", &port]);
+    assert!(said.contains(&format!("127.0.0.1:{port}")), "{said}");
+}

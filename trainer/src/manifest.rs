@@ -491,3 +491,41 @@ impl Manifest {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(eval: &str) -> std::result::Result<Manifest, String> {
+        let dir =
+            std::env::temp_dir().join(format!("deltavla-manifest-eval-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.toml");
+        let text =
+            format!("[data]\nshards = [\"s\"]\n[output]\ncheckpoint_every = 10\n[eval]\n{eval}");
+        std::fs::write(&path, text).unwrap();
+        Manifest::load(&path).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn closed_loop_evaluation_needs_a_script_and_a_checkpointed_step() {
+        let ok = load("closed_loop_every = 20\nscript = \"eval.py\"\npython = \"venv/bin/python\"")
+            .unwrap();
+        // Paths are the manifest's: the script and a python path resolve against its directory, a bare
+        // interpreter name is left for PATH.
+        let base =
+            std::env::temp_dir().join(format!("deltavla-manifest-eval-{}", std::process::id()));
+        assert_eq!(ok.eval.script, Some(base.join("eval.py")));
+        assert_eq!(ok.eval.python, base.join("venv/bin/python"));
+        assert_eq!(load("").unwrap().eval.python, PathBuf::from("python3"));
+        let off_grid = load("closed_loop_every = 15\nscript = \"eval.py\"").unwrap_err();
+        assert!(
+            off_grid.contains("multiple of output.checkpoint_every (10)"),
+            "{off_grid}"
+        );
+        let no_script = load("closed_loop_every = 20").unwrap_err();
+        assert!(no_script.contains("needs eval.script"), "{no_script}");
+        let typo = load("closed_loop_evry = 20").unwrap_err();
+        assert!(typo.contains("unknown field"), "{typo}");
+    }
+}

@@ -155,3 +155,37 @@ impl RunRecord {
         Ok((log_dir, record))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("deltavla-run-record-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_run_is_found_in_its_log_dir_or_its_one_child_and_otherwise_named() {
+        let dir = scratch("locate");
+        let none = RunRecord::locate(&dir).unwrap_err().to_string();
+        assert!(none.contains("no run.json here"), "{none}");
+        for run in ["a", "b"] {
+            std::fs::create_dir_all(dir.join(run)).unwrap();
+            std::fs::write(dir.join(run).join(RUN_RECORD), "{\"version\": 1}").unwrap();
+        }
+        let several = RunRecord::locate(&dir).unwrap_err().to_string();
+        assert!(several.contains("several runs here"), "{several}");
+        // One child: found, and an incomplete record is an error naming the file, never a default.
+        std::fs::remove_dir_all(dir.join("b")).unwrap();
+        let corrupt = RunRecord::locate(&dir).unwrap_err().to_string();
+        assert!(
+            corrupt.contains("a/run.json") && corrupt.contains("corrupt run record"),
+            "{corrupt}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -332,3 +332,17 @@ fn policy_checkpoint(
         CheckpointChoice::Step(step) => read(checkpoint::step_dir(root, stage, step)),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checkpoint_choices_parse_and_a_bad_one_says_what_is_taken() {
+        assert_eq!("latest".parse(), Ok(CheckpointChoice::Latest));
+        assert_eq!("best".parse(), Ok(CheckpointChoice::Best));
+        assert_eq!("40".parse(), Ok(CheckpointChoice::Step(40)));
+        let bad = "newest".parse::<CheckpointChoice>().unwrap_err();
+        assert!(bad.contains("a step number, `latest` or `best`"), "{bad}");
+    }
+}
