@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::atomic::write_atomic;
@@ -16,14 +16,14 @@ use deltavla_core::ShardManifest;
 pub const CARD_JSON: &str = "data-card.json";
 pub const CARD_MARKDOWN: &str = "data-card.md";
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Quarantined {
     pub key: String,
     pub path: String,
     pub error: String,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageRecord {
     pub name: String,
     pub status: String,
@@ -35,7 +35,7 @@ pub struct StageRecord {
 }
 
 /// Running totals for the per-column statistics.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct MotionStatistics {
     pub frames: usize,
     pub cells: usize,
@@ -49,6 +49,20 @@ pub struct MotionStatistics {
 }
 
 impl MotionStatistics {
+    /// Adds another shard's totals (the one float, the displacement sum, is added shard by shard in shard
+    /// order, so the total depends on the shards, not on who computed them).
+    pub fn add(&mut self, other: &MotionStatistics) {
+        self.frames += other.frames;
+        self.cells += other.cells;
+        self.cells_moving += other.cells_moving;
+        self.points += other.points;
+        self.points_visible += other.points_visible;
+        self.displacement_sum += other.displacement_sum;
+        self.true_intersection += other.true_intersection;
+        self.true_union += other.true_union;
+        self.episodes_with_truth += other.episodes_with_truth;
+    }
+
     fn ratio(a: usize, b: usize) -> Option<f64> {
         (b > 0).then(|| round6(a as f64 / b as f64))
     }
@@ -80,6 +94,8 @@ pub struct CardInput<'a> {
     /// command line gave them).
     pub source_roles: Value,
     pub source_content_sha256: String,
+    /// The sealed plan the output was computed from (`prep plan`), if any.
+    pub plan: Option<Value>,
     pub orientation: String,
     pub engine: String,
     pub episodes: usize,
@@ -111,7 +127,7 @@ pub fn card_json(input: &CardInput<'_>) -> Value {
             )
         })
         .collect();
-    json!({
+    let mut card = json!({
         "card_version": 1,
         "dataset": input.dataset,
         "synthetic": input.synthetic,
@@ -130,7 +146,12 @@ pub fn card_json(input: &CardInput<'_>) -> Value {
         "thumbnails": input.thumbnails,
         "reproducibility": {"schema_version": input.manifest.schema_version, "shards": reproducibility},
         "throughput": input.throughput,
-    })
+    });
+    // Only planned outputs name a plan, so a plain run's card is unchanged.
+    if let (Some(plan), Some(map)) = (&input.plan, card.as_object_mut()) {
+        map.insert("plan".into(), plan.clone());
+    }
+    card
 }
 
 fn markdown(card: &Value) -> String {
@@ -174,7 +195,16 @@ fn markdown(card: &Value) -> String {
         "- Image orientation: {}\n",
         s(&card["orientation"])
     ));
-    md.push_str(&format!("- Computed on: {}\n\n", s(&card["engine"])));
+    md.push_str(&format!("- Computed on: {}\n", s(&card["engine"])));
+    if card["plan"].is_object() {
+        md.push_str(&format!(
+            "- Plan: `{}` ({} shards, {} episodes; `prep plan`, merged by `prep merge`)\n",
+            s(&card["plan"]["sha256"]),
+            s(&card["plan"]["shards"]),
+            s(&card["plan"]["episodes"])
+        ));
+    }
+    md.push('\n');
     md.push_str(
         "## Stages\n\n| stage | status | version | parameters / reason |\n|---|---|---|---|\n",
     );
@@ -236,6 +266,22 @@ fn markdown(card: &Value) -> String {
     }
     // Last, so that a comparison of two runs' cards can cut it off at its heading.
     let throughput = &card[THROUGHPUT_KEY];
+    if let Some(slices) = throughput["slices"].as_array() {
+        md.push_str(&format!(
+            "\n{THROUGHPUT_HEADING}\n\nA planned run on {} worker(s); each shard's worker, host and device:\n\n| shard | worker | host | device |\n|---|---|---|---|\n",
+            s(&throughput["workers"])
+        ));
+        for slice in slices {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} |\n",
+                s(&slice["shard"]),
+                s(&slice["worker"]),
+                s(&slice["host"]),
+                s(&slice["device"])
+            ));
+        }
+        return md;
+    }
     md.push_str(&format!(
         "\n{THROUGHPUT_HEADING}\n\n{} jobs, {} s wall time. Stage time is summed over episodes; cached frames were not recomputed.\n\n",
         s(&throughput["jobs"]),

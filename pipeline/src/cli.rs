@@ -35,7 +35,27 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the preprocessing job: ingest, GPU preprocessing, labels, Parquet shards and a data card.
+    /// With --plan: compute a sealed plan's shards (--worker i/N: one slice; else all, then merge).
     Run(Box<RunArgs>),
+    /// Scan the sources once and seal the work into OUT/plan.json (the same options as `prep run`):
+    /// every episode with its content hash, the stages with their weights, shards balanced by frames.
+    Plan(Box<RunArgs>),
+    /// Which shards of a plan are done, which workers are running (or stale), what is missing; the
+    /// exit status is 0 only when every shard is done.
+    Status {
+        /// The plan (OUT/plan.json).
+        #[arg(long)]
+        plan: PathBuf,
+        /// A worker whose heartbeat is older than this many seconds is reported stale.
+        #[arg(long, default_value_t = 900)]
+        stale_after: u64,
+    },
+    /// Check every shard's completion record and bytes, then write shards.json and the data card.
+    Merge {
+        /// The plan (OUT/plan.json).
+        #[arg(long)]
+        plan: PathBuf,
+    },
     /// List the GPU adapters wgpu can see and say which one `--device` would pick.
     Devices(DeviceArgs),
     /// Re-hash an output directory's shards against its shard manifest and report mismatches.
@@ -120,8 +140,24 @@ fn format_names() -> clap::builder::PossibleValuesParser {
 pub struct RunArgs {
     /// The dataset's name, recorded in the data card (e.g. libero, libero_spatial, my_robot). How the
     /// source is read is `--format`'s business.
-    #[arg(long, value_parser = dataset_name)]
-    pub dataset: String,
+    #[arg(long, value_parser = dataset_name, required_unless_present = "plan")]
+    pub dataset: Option<String>,
+    /// A sealed plan (OUT/plan.json from `prep plan`): its options, episodes and shards are used, and the
+    /// output goes to the plan's directory. Only --worker, --workers, --jobs and --device may be given.
+    #[arg(long, conflicts_with_all = ["dataset", "source", "format", "roles", "instruction", "fps",
+        "rotate_180", "weights", "out", "engine", "model_backend", "on_error", "episodes_per_shard",
+        "tracker", "motion_resolution", "motion_grid_step", "motion_gap", "motion_threshold",
+        "motion_end", "motion_cameras", "motion_pool", "semantics_pool", "semantics_precision",
+        "semantics_batch", "depth_batch"])]
+    pub plan: Option<PathBuf>,
+    /// With --plan: compute slice i of N (shards s with s mod N = i). Without it the slice comes from
+    /// SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT or JOB_COMPLETION_INDEX (with --workers); with none
+    /// of them, every shard is computed and merged.
+    #[arg(long, requires = "plan", value_parser = crate::cluster::WorkerSlot::parse)]
+    pub worker: Option<crate::cluster::WorkerSlot>,
+    /// With --plan: the number of workers, when the index comes from JOB_COMPLETION_INDEX.
+    #[arg(long, requires = "plan")]
+    pub workers: Option<usize>,
     /// Dataset directory; without it the embedded synthetic sample is used.
     #[arg(long)]
     pub source: Option<PathBuf>,
@@ -227,7 +263,13 @@ impl DeviceArgs {
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Devices(args) => devices(&args),
-        Command::Run(args) => run(&args, !cli.quiet),
+        Command::Run(args) => match &args.plan {
+            Some(plan) => run_planned(&args, plan, !cli.quiet),
+            None => run(&args, !cli.quiet),
+        },
+        Command::Plan(args) => plan(&args, !cli.quiet),
+        Command::Status { plan, stale_after } => status(&plan, stale_after),
+        Command::Merge { plan } => merge(&plan),
         Command::Verify { dir } => verify(&dir),
         Command::Inspect { dir } => crate::inspect::inspect(&dir),
         Command::Infer {
@@ -280,11 +322,12 @@ pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
+/// The options `args` ask for.
+fn run_options(args: &RunArgs, progress: bool) -> anyhow::Result<crate::run::RunOptions> {
     if !args.motion_cameras.contains(&MotionCamera::Main) {
         anyhow::bail!("--motion-cameras must include main (the labels the trainer reads are the main camera's)");
     }
-    let options = crate::run::RunOptions {
+    Ok(crate::run::RunOptions {
         source: args.source.clone(),
         format: Some(args.format.clone()),
         roles: crate::sources::RoleChoices {
@@ -293,7 +336,7 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
             fps: args.fps,
             rotate_180: args.rotate_180,
         },
-        dataset: args.dataset.clone(),
+        dataset: args.dataset.clone().unwrap_or_default(),
         weights: args.weights.clone(),
         out: args.out.clone(),
         jobs: args.jobs.unwrap_or_else(|| {
@@ -321,15 +364,220 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
         },
         depth_batch: args.depth_batch,
         progress,
+    })
+}
+
+/// The arguments of `args` that fix the output, every one spelled out and paths absolute: what a plan
+/// seals, and what its workers parse back (no --out, --jobs or --device, which are the worker's own).
+fn canonical_args(args: &RunArgs) -> anyhow::Result<Vec<String>> {
+    fn name<T: ValueEnum>(value: &T) -> String {
+        value
+            .to_possible_value()
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default()
+    }
+    let absolute = |p: &std::path::Path| -> anyhow::Result<String> {
+        Ok(std::path::absolute(p)?.display().to_string())
     };
-    // Everything inside an episode (the CPU backend, the CPU references) runs on rayon's global pool:
-    // --jobs threads, like the episodes themselves. Set once per process, before any parallel work.
+    let mut out: Vec<String> = Vec::new();
+    let mut flag = |f: &str, v: String| {
+        out.push(format!("--{f}"));
+        out.push(v);
+    };
+    flag("dataset", args.dataset.clone().unwrap_or_default());
+    if let Some(source) = &args.source {
+        flag("source", absolute(source)?);
+    }
+    flag("format", args.format.clone());
+    for (role, stream) in &args.roles {
+        flag("role", format!("{}={stream}", role.name()));
+    }
+    if let Some(text) = &args.instruction {
+        flag("instruction", text.clone());
+    }
+    if let Some(fps) = args.fps {
+        flag("fps", fps.to_string());
+    }
+    if let Some(weights) = &args.weights {
+        flag("weights", absolute(weights)?);
+    }
+    flag("engine", name(&args.engine));
+    flag("model-backend", name(&args.model_backend));
+    flag("on-error", name(&args.on_error));
+    flag("episodes-per-shard", args.episodes_per_shard.to_string());
+    flag("tracker", name(&args.tracker));
+    flag("motion-resolution", args.motion_resolution.to_string());
+    flag("motion-grid-step", args.motion_grid_step.to_string());
+    flag("motion-gap", args.motion_gap.to_string());
+    flag("motion-threshold", args.motion_threshold.to_string());
+    flag("motion-end", name(&args.motion_end));
+    let cameras: Vec<String> = args.motion_cameras.iter().map(name).collect();
+    flag("motion-cameras", cameras.join(","));
+    flag("motion-pool", args.motion_pool.to_string());
+    flag("semantics-pool", args.semantics_pool.to_string());
+    flag("semantics-precision", name(&args.semantics_precision));
+    flag("semantics-batch", args.semantics_batch.to_string());
+    flag("depth-batch", args.depth_batch.to_string());
+    if args.rotate_180 {
+        out.push("--rotate-180".into());
+    }
+    Ok(out)
+}
+
+/// Builds rayon's global pool with `jobs` threads (once per process, before any parallel work).
+fn thread_pool(jobs: usize) {
     if let Err(e) = rayon::ThreadPoolBuilder::new()
-        .num_threads(options.jobs.max(1))
+        .num_threads(jobs.max(1))
         .build_global()
     {
         tracing::debug!("rayon's global pool was already built: {e}");
     }
+}
+
+fn plan(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
+    if args.plan.is_some() || args.worker.is_some() || args.workers.is_some() {
+        anyhow::bail!(
+            "`prep plan` makes a plan: --plan, --worker and --workers belong to `prep run`"
+        );
+    }
+    let options = run_options(args, progress)?;
+    thread_pool(options.jobs);
+    let start = std::time::Instant::now();
+    let sealed = crate::cluster::seal(&options, canonical_args(args)?)?;
+    let frames: usize = sealed.body.episodes.iter().map(|e| e.frames).sum();
+    deltavla_core::outln!(
+        "prep plan: {} episodes, {frames} frames in {} shards → {} (sha256 {}) in {:.1} s",
+        sealed.body.episodes.len(),
+        sealed.body.shards.len(),
+        options.out.join(crate::cluster::PLAN_FILE).display(),
+        &sealed.sha256[..16],
+        start.elapsed().as_secs_f64()
+    )?;
+    Ok(())
+}
+
+/// `prep run --plan`: this worker's slice, or every shard and the merge.
+fn run_planned(args: &RunArgs, plan_path: &std::path::Path, progress: bool) -> anyhow::Result<()> {
+    let sealed = crate::cluster::SealedPlan::load(plan_path)?;
+    let mut argv: Vec<String> = vec!["prep".into(), "run".into()];
+    argv.extend(sealed.body.args.iter().cloned());
+    argv.extend(["--out".into(), sealed.out.display().to_string()]);
+    let Command::Run(planned) = Cli::try_parse_from(&argv)
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "{}: the plan's arguments do not parse: {e}",
+                plan_path.display()
+            )
+        })?
+        .command
+    else {
+        anyhow::bail!(
+            "{}: the plan's arguments are not a `prep run`",
+            plan_path.display()
+        );
+    };
+    let mut options = run_options(&planned, progress)?;
+    if let Some(jobs) = args.jobs {
+        options.jobs = jobs;
+    }
+    options.device = args.device.options()?;
+    thread_pool(options.jobs);
+    let slot = match args.worker {
+        Some(slot) => Some(slot),
+        None => crate::cluster::WorkerSlot::from_environment(args.workers)
+            .map_err(anyhow::Error::msg)?,
+    };
+    let start = std::time::Instant::now();
+    let slot_or_all = slot.unwrap_or(crate::cluster::WorkerSlot { index: 0, count: 1 });
+    let report = crate::cluster::run_slice(&sealed, &options, slot_or_all)?;
+    deltavla_core::outln!(
+        "prep run: worker {} of plan {}: {} shards ({} computed, {} already done, {} committed first by another worker) in {:.1} s",
+        slot_or_all.name(),
+        &sealed.sha256[..16],
+        report.shards,
+        report.computed,
+        report.skipped,
+        report.raced,
+        start.elapsed().as_secs_f64()
+    )?;
+    if slot.is_none() {
+        merge(plan_path)?;
+    }
+    Ok(())
+}
+
+fn status(plan_path: &std::path::Path, stale_after: u64) -> anyhow::Result<()> {
+    use crate::cluster::ShardState;
+    let sealed = crate::cluster::SealedPlan::load(plan_path)?;
+    let status = crate::cluster::status(&sealed, stale_after)?;
+    let done = status
+        .shards
+        .iter()
+        .filter(|(_, s)| matches!(s, ShardState::Done { .. }))
+        .count();
+    for (file, state) in &status.shards {
+        let said = match state {
+            ShardState::Done { worker, host } => format!("done (worker {worker} on {host})"),
+            ShardState::Damaged => "DAMAGED (a record, but the file is missing or changed)".into(),
+            ShardState::Missing => "missing".into(),
+        };
+        deltavla_core::outln!("{file}: {said}")?;
+    }
+    for worker in &status.workers {
+        let beat = &worker.heartbeat;
+        deltavla_core::outln!(
+            "worker {} on {} (pid {}): {}/{} shards, last heartbeat {} s ago{}",
+            beat.worker,
+            beat.host,
+            beat.pid,
+            beat.shards_done,
+            beat.shards_total,
+            crate::cluster::record::now_unix().saturating_sub(beat.updated_unix),
+            if worker.stale { " — STALE" } else { "" }
+        )?;
+    }
+    deltavla_core::outln!(
+        "prep status: {done} of {} shards done{}",
+        status.shards.len(),
+        if status.all_done() {
+            "; run `prep merge`"
+        } else {
+            ""
+        }
+    )?;
+    if status.all_done() {
+        Ok(())
+    } else {
+        anyhow::bail!("{} shards are not done", status.shards.len() - done)
+    }
+}
+
+fn merge(plan_path: &std::path::Path) -> anyhow::Result<()> {
+    let sealed = crate::cluster::SealedPlan::load(plan_path)?;
+    let report = crate::cluster::merge(&sealed)?;
+    deltavla_core::outln!(
+        "prep merge: {} shards, {} episodes, {} frames from {} worker(s) → {}",
+        report.shards,
+        report.episodes,
+        report.frames,
+        report.workers.len(),
+        deltavla_core::ShardManifest::path(&sealed.out).display()
+    )?;
+    deltavla_core::outln!(
+        "prep merge: data card: {}",
+        sealed.out.join(crate::card::CARD_MARKDOWN).display()
+    )?;
+    Ok(())
+}
+
+fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
+    if args.worker.is_some() || args.workers.is_some() {
+        anyhow::bail!("--worker and --workers compute a slice of a sealed plan: add --plan OUT/plan.json (made by `prep plan`)");
+    }
+    let options = run_options(args, progress)?;
+    // Everything inside an episode (the CPU backend, the CPU references) runs on rayon's global pool:
+    // --jobs threads, like the episodes themselves.
+    thread_pool(options.jobs);
     let start = std::time::Instant::now();
     let report = crate::run::run(&options)?;
     let seconds = start.elapsed().as_secs_f64();

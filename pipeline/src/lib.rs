@@ -7,6 +7,7 @@
 mod atomic;
 mod card;
 pub mod cli;
+pub mod cluster;
 mod dag;
 mod episode;
 mod error;

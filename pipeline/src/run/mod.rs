@@ -7,6 +7,7 @@ mod card_input;
 mod episode_task;
 mod options;
 mod parallel;
+pub(crate) mod planned;
 mod progress;
 mod shard_task;
 mod stage_set;
@@ -22,6 +23,7 @@ use crate::plan::{shard_count, shard_file, shard_of};
 use crate::sample::{write_embedded_sample, SampleSpec};
 use crate::sources::{self, EpisodeRef, Opened};
 
+pub(crate) use card_input::{write_card, CardParts};
 use episode_task::{EpisodeTask, Labelled};
 #[cfg(test)]
 pub(crate) use options::sample_options;
@@ -29,6 +31,7 @@ pub use options::{EngineChoice, ModelBackend, OnError, RunOptions, RunReport};
 use progress::Progress;
 use shard_task::ShardTask;
 use statistics::Summary;
+pub(crate) use statistics::SummaryTotals;
 
 /// Runs the whole job.
 pub fn run(options: &RunOptions) -> Result<RunReport> {
@@ -75,8 +78,8 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
     }
     progress.clear();
     let report = RunReport {
-        episodes: summary.episodes,
-        frames: summary.frames,
+        episodes: summary.totals.episodes,
+        frames: summary.totals.frames,
         shards_written: writer.written,
         shards_unchanged: writer.unchanged,
         stage_runs_computed: task.computed(),
@@ -88,15 +91,14 @@ pub fn run(options: &RunOptions) -> Result<RunReport> {
         .throughput
         .to_json(&stages, &engine.name(), options.jobs.max(1));
     throughput::log(&throughput);
-    card_input::write_run_card(
-        options,
-        &input,
-        engine,
-        &stages,
-        &layout,
+    let parts = card_input::card_parts(options, &input, engine, &stages, &layout)?;
+    card_input::write_card(
+        out,
+        &parts,
+        &summary.totals,
         &manifest,
-        summary,
         quarantined,
+        None,
         throughput,
     )?;
     Ok(report)

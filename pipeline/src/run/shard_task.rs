@@ -90,6 +90,11 @@ impl<'a> ShardTask<'a> {
         Ok(())
     }
 
+    /// The entry of the shard written last and the layout (a planned worker records both).
+    pub(super) fn last(&self) -> Option<(&ShardEntry, &ShardLayout)> {
+        Some((self.entries.last()?, self.layout.as_ref()?))
+    }
+
     /// Removes shards of an earlier run that are no longer part of the output and stores the manifest.
     pub(super) fn finish(self) -> Result<(ShardManifest, ShardLayout)> {
         let Some(layout) = self.layout else {

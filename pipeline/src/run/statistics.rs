@@ -5,6 +5,7 @@ use std::path::Path;
 
 use deltavla_core::hashing::KeyHasher;
 use deltavla_core::schema::column::{MOTION_DISPLACEMENT, MOTION_MASK, MOTION_VISIBLE};
+use serde::{Deserialize, Serialize};
 
 use crate::atomic::write_atomic;
 use crate::card::{self, MotionStatistics};
@@ -15,51 +16,36 @@ use crate::stages::motion::MotionParams;
 use super::episode_task::Labelled;
 
 /// Thumbnails the card shows.
-const THUMBNAILS: usize = 4;
+pub(crate) const THUMBNAILS: usize = 4;
 
-/// The card's statistics and thumbnails, accumulated shard by shard.
-pub(super) struct Summary<'a> {
-    out: &'a Path,
-    motion: &'a MotionParams,
-    pub(super) statistics: MotionStatistics,
-    pub(super) thumbnails: Vec<String>,
+/// What the card says about the episodes written: statistics, thumbnails, content hashes and counts. A
+/// plain run accumulates one for the whole output; a planned run keeps one per shard (in the shard's
+/// completion record), and the merge adds them up in shard order.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SummaryTotals {
+    pub statistics: MotionStatistics,
+    pub thumbnails: Vec<String>,
     /// (episode index, content hash) of every episode written, for the source's content hash.
-    content_hashes: Vec<(u32, String)>,
-    pub(super) episodes: usize,
-    pub(super) frames: usize,
+    pub content_hashes: Vec<(u32, String)>,
+    pub episodes: usize,
+    pub frames: usize,
 }
 
-impl<'a> Summary<'a> {
-    pub(super) fn new(out: &'a Path, motion: &'a MotionParams) -> Self {
-        Summary {
-            out,
-            motion,
-            statistics: MotionStatistics::default(),
-            thumbnails: Vec::new(),
-            content_hashes: Vec::new(),
-            episodes: 0,
-            frames: 0,
-        }
-    }
-
-    /// Adds one shard's episodes.
-    pub(super) fn add_all(&mut self, shard: &[Labelled]) -> Result<()> {
-        for labelled in shard {
-            self.content_hashes
-                .push((labelled.episode.index, labelled.content_hash.clone()));
-            self.episodes += 1;
-            self.frames += labelled.episode.frames;
-            accumulate(&mut self.statistics, labelled, self.motion);
-            if self.thumbnails.len() < THUMBNAILS {
-                let thumbnail = write_thumbnail(self.out, labelled, self.motion)?;
-                self.thumbnails.push(thumbnail);
-            }
-        }
-        Ok(())
+impl SummaryTotals {
+    /// Adds the next shard's totals: the first [`THUMBNAILS`] thumbnails in shard order are kept.
+    pub(crate) fn absorb(&mut self, shard: &SummaryTotals) {
+        self.statistics.add(&shard.statistics);
+        let room = THUMBNAILS.saturating_sub(self.thumbnails.len());
+        self.thumbnails
+            .extend(shard.thumbnails.iter().take(room).cloned());
+        self.content_hashes
+            .extend(shard.content_hashes.iter().cloned());
+        self.episodes += shard.episodes;
+        self.frames += shard.frames;
     }
 
     /// The content hash of everything written: every episode's content, by episode index.
-    pub(super) fn source_content_sha256(&self) -> String {
+    pub(crate) fn source_content_sha256(&self) -> String {
         let mut sorted = self.content_hashes.clone();
         sorted.sort();
         let mut hash = KeyHasher::new("deltavla.source.v1");
@@ -67,6 +53,41 @@ impl<'a> Summary<'a> {
             hash.field(&index.to_le_bytes()).str(content);
         }
         hash.finish()
+    }
+}
+
+/// The card's statistics and thumbnails, accumulated shard by shard.
+pub(super) struct Summary<'a> {
+    out: &'a Path,
+    motion: &'a MotionParams,
+    pub(super) totals: SummaryTotals,
+}
+
+impl<'a> Summary<'a> {
+    pub(super) fn new(out: &'a Path, motion: &'a MotionParams) -> Self {
+        Summary {
+            out,
+            motion,
+            totals: SummaryTotals::default(),
+        }
+    }
+
+    /// Adds one shard's episodes.
+    pub(super) fn add_all(&mut self, shard: &[Labelled]) -> Result<()> {
+        let totals = &mut self.totals;
+        for labelled in shard {
+            totals
+                .content_hashes
+                .push((labelled.episode.index, labelled.content_hash.clone()));
+            totals.episodes += 1;
+            totals.frames += labelled.episode.frames;
+            accumulate(&mut totals.statistics, labelled, self.motion);
+            if totals.thumbnails.len() < THUMBNAILS {
+                let thumbnail = write_thumbnail(self.out, labelled, self.motion)?;
+                totals.thumbnails.push(thumbnail);
+            }
+        }
+        Ok(())
     }
 }
 
