@@ -305,7 +305,8 @@ mod tests {
                 ]),
                 "17 bytes",
             ),
-            (b"\xc1".to_vec(), "not a msgpack message"),
+            (b"\x81\xa1".to_vec(), "not a msgpack message"),
+            (b"\x90".to_vec(), "not a msgpack map"),
         ];
         for (bytes, expected) in cases {
             let err = decode_observation(&bytes).unwrap_err().to_string();
