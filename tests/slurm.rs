@@ -235,6 +235,7 @@ fn a_slurm_array_with_a_killed_task_merges_to_the_single_machine_bytes() {
         .unwrap();
     assert!(submitted.status.success(), "{}", text(&submitted.stderr));
     let job = text(&submitted.stdout).trim().to_string();
+    let submitted_at = Instant::now();
 
     // Kill task 1's prep as soon as it has begun its shard, and check its shard was not committed.
     let sealed: serde_json::Value =
@@ -277,6 +278,14 @@ fn a_slurm_array_with_a_killed_task_merges_to_the_single_machine_bytes() {
         .output()
         .unwrap();
     assert!(requeued.status.success(), "{}", text(&requeued.stderr));
+    // Slurm holds a requeued job back for a while (its begin time); let it start now.
+    let now = cluster
+        .command("scontrol")
+        .args(["update", &format!("JobId={task}"), "StartTime=now"])
+        .output()
+        .unwrap();
+    assert!(now.status.success(), "{}", text(&now.stderr));
+    let requeued_at = Instant::now();
     wait_for("every shard", Duration::from_secs(300), || {
         prep()
             .args(["status", "--plan"])
@@ -286,6 +295,11 @@ fn a_slurm_array_with_a_killed_task_merges_to_the_single_machine_bytes() {
             .status
             .success()
     });
+    eprintln!(
+        "[slurm test] every shard done {:.1} s after the requeue, {:.1} s after the submission",
+        requeued_at.elapsed().as_secs_f64(),
+        submitted_at.elapsed().as_secs_f64()
+    );
     wait_for("the array to finish", Duration::from_secs(60), || {
         let queued = cluster
             .command("squeue")
