@@ -199,3 +199,63 @@ fn plan_arguments_are_checked() {
     refused(&["run", "--dataset", "libero", "--worker", "0/2"], "--plan");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn status_tells_running_workers_from_stale_ones() {
+    let dir = fresh_dir("scale-out-status");
+    let plan = plan_in(&dir);
+    let sealed: Value = serde_json::from_str(&std::fs::read_to_string(&plan).unwrap()).unwrap();
+    let running = dir
+        .join(format!(
+            ".plan-{}",
+            &sealed["sha256"].as_str().unwrap()[..16]
+        ))
+        .join("running");
+    std::fs::create_dir_all(&running).unwrap();
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .unwrap()
+        .trim()
+        .to_string();
+    let now = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .unwrap()
+        .as_secs();
+    // A live process with a fresh heartbeat, a process that is gone, and one silent for an hour.
+    let mut alive = std::process::Command::new("sleep")
+        .arg("30")
+        .spawn()
+        .unwrap();
+    let mut gone = std::process::Command::new("true").spawn().unwrap();
+    gone.wait().unwrap();
+    for (worker, pid, updated) in [
+        ("0/3", alive.id(), now),
+        ("1/3", gone.id(), now),
+        ("2/3", alive.id(), now - 3600),
+    ] {
+        let beat = serde_json::json!({"worker": worker, "host": host, "pid": pid, "started_unix": now - 3600,
+            "updated_unix": updated, "shards_done": 0, "shards_total": 2});
+        std::fs::write(
+            running.join(format!("worker-{}.json", worker.replace('/', "-of-"))),
+            beat.to_string(),
+        )
+        .unwrap();
+    }
+    let out = prep()
+        .args(["status", "--plan", plan.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let said = text(&out.stdout);
+    let line = |worker: &str| {
+        said.lines()
+            .find(|l| l.starts_with(&format!("worker {worker} ")))
+            .unwrap()
+            .to_string()
+    };
+    assert!(!line("0/3").contains("STALE"), "{said}");
+    assert!(line("1/3").contains("STALE"), "{said}");
+    assert!(line("2/3").contains("STALE"), "{said}");
+    let _ = alive.kill();
+    let _ = alive.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+}
