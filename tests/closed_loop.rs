@@ -20,7 +20,7 @@ use std::sync::OnceLock;
 use common::{fresh_dir, run_prep, text};
 use deltavla_core::schema::{camera, column};
 use deltavla_trainer::data::{read_episode, DatasetIndex, Wanted};
-use deltavla_trainer::{CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
+use deltavla_trainer::{Backend, CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
 use serde_json::Value;
 
 /// The Python with the simulator and openpi's client, or None outside CI when it is not installed.
@@ -526,4 +526,48 @@ fn train_serve_refuses_what_it_cannot_serve_by_name() {
     let port = taken.local_addr().unwrap().port().to_string();
     let said = serve_with(&["--run", run.to_str().unwrap(), "--port", &port]);
     assert!(said.contains(&format!("127.0.0.1:{port}")), "{said}");
+}
+
+#[test]
+fn the_policy_acts_alike_on_burns_cpu_and_wgpu_backends() {
+    let (shards, run) = trained_run();
+    let index = DatasetIndex::open(std::slice::from_ref(shards)).unwrap();
+    let wanted = Wanted {
+        labels: false,
+        actions: false,
+        state: true,
+        wrist: false,
+        future_labels: false,
+    };
+    let entry = &index.episodes[0];
+    let loaded = read_episode(&index, entry, 8, wanted).unwrap();
+    let state_dim = loaded.state.len() / loaded.frames;
+    let observation = Observation {
+        image: shard_frame(shards, &column::image(camera::MAIN), 0),
+        wrist_image: Some(shard_frame(shards, &column::image(camera::WRIST), 0)),
+        state: Some(loaded.state[..state_dim].to_vec()),
+        prompt: entry.instruction.clone(),
+    };
+    let act = |backend| {
+        Policy::load(
+            run,
+            CheckpointChoice::Latest,
+            FrameOrientation::Upright,
+            Some(backend),
+        )
+        .unwrap()
+        .act(&observation)
+        .unwrap()
+        .values
+    };
+    let (cpu, wgpu) = (act(Backend::Cpu), act(Backend::Wgpu));
+    let worst = cpu
+        .iter()
+        .zip(&wgpu)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    eprintln!("[closed-loop] largest action difference, Flex vs wgpu: {worst:e}");
+    // Measured 3.6e-7 on lavapipe (the same ops in another summation order); 1e-4 leaves room for
+    // other adapters and still catches a wrong preprocessing or weight load, which moves actions by O(0.1).
+    assert!(worst < 1e-4, "Flex and wgpu actions differ by {worst}");
 }

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::time::SystemTime;
 
-use common::{assert_same_outputs, fresh_dir, prep, text};
+use common::{assert_same_outputs, copy_dir, fresh_dir, prep, text};
 use serde_json::Value;
 
 fn prep_ok(args: &[&str]) -> Output {
@@ -40,18 +40,6 @@ fn plan_in(dir: &Path) -> PathBuf {
         dir.to_str().unwrap(),
     ]);
     dir.join("plan.json")
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap().flatten() {
-        let target = to.join(entry.file_name());
-        if entry.path().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), &target).unwrap();
-        }
-    }
 }
 
 /// Modification times of every file under `dir`.

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{assert_same_outputs, fresh_dir, prep, text};
+use common::{assert_same_outputs, copy_dir, fresh_dir, prep, text};
 
 fn tool(name: &str) -> bool {
     Command::new("sh")
@@ -162,18 +162,6 @@ impl Drop for Cluster {
             if let Ok(pid) = std::fs::read_to_string(self.dir.join(pid_file)) {
                 let _ = Command::new("kill").arg(pid.trim()).status();
             }
-        }
-    }
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap().flatten() {
-        let target = to.join(entry.file_name());
-        if entry.path().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), &target).unwrap();
         }
     }
 }
