@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 
-use common::{fresh_dir, run_prep, text};
+use common::{fresh_dir, sample_shards, text};
 use deltavla_core::schema::{camera, column};
 use deltavla_trainer::data::{read_episode, DatasetIndex, Wanted};
 use deltavla_trainer::{Backend, CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
@@ -92,18 +92,7 @@ fn trained_run() -> &'static (PathBuf, PathBuf) {
     static RUN: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     RUN.get_or_init(|| {
         let dir = fresh_dir("closed-loop-run");
-        let shards = dir.join("shards");
-        let made = run_prep(&[
-            "run",
-            "--dataset",
-            "libero",
-            "--quiet",
-            "--engine",
-            "cpu",
-            "--out",
-            shards.to_str().unwrap(),
-        ]);
-        assert!(made.status.success(), "{}", text(&made.stderr));
+        let shards = sample_shards(&dir, &[]);
         let trained = train(&manifest(&dir.join("run"), &shards, ""));
         assert!(trained.status.success(), "{}", text(&trained.stderr));
         (shards, dir.join("run"))

@@ -11,7 +11,7 @@ use std::process::{Command, Output};
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use common::{fresh_dir, run_prep, text};
+use common::{fresh_dir, sample_shards, text};
 
 fn train_command(manifest: &Path, resume: bool) -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_train"));
@@ -32,25 +32,6 @@ fn train(manifest: &Path, resume: bool) -> Output {
 fn shards() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| sample_shards(&fresh_dir("train-shards"), &[]))
-}
-
-/// Shards of the embedded sample in `dir/shards` (CPU engine), with `extra` arguments to `prep run`.
-fn sample_shards(dir: &Path, extra: &[&str]) -> PathBuf {
-    let shards = dir.join("shards");
-    let mut args = vec![
-        "run",
-        "--dataset",
-        "libero",
-        "--quiet",
-        "--engine",
-        "cpu",
-        "--out",
-        shards.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    let made = run_prep(&args);
-    assert!(made.status.success(), "{}", text(&made.stderr));
-    shards
 }
 
 /// Shards of the embedded sample in `dir/shards`, labelled with the models in `weights` (CPU engine).

@@ -24,6 +24,25 @@ pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }
 
+/// Shards of the embedded sample in `dir/shards` (CPU engine), with `extra` arguments to `prep run`.
+pub fn sample_shards(dir: &Path, extra: &[&str]) -> PathBuf {
+    let shards = dir.join("shards");
+    let mut args = vec![
+        "run",
+        "--dataset",
+        "libero",
+        "--quiet",
+        "--engine",
+        "cpu",
+        "--out",
+        shards.to_str().expect("a UTF-8 path"),
+    ];
+    args.extend_from_slice(extra);
+    let made = run_prep(&args);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    shards
+}
+
 /// Copies the tree at `from` to `to` (a plan directory with its embedded sample, for a second run of the
 /// same plan).
 pub fn copy_dir(from: &Path, to: &Path) {

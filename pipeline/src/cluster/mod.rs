@@ -15,7 +15,7 @@ use serde_json::json;
 
 use crate::error::{PipelineError, Result};
 use crate::run::planned::{run_shards, scan};
-use crate::run::{write_card, RunOptions, SummaryTotals};
+use crate::run::{remove_unlisted, write_card, RunOptions, SummaryTotals};
 use record::{CompletionRecord, Heartbeat};
 pub use sealed::{PlanBody, SealedPlan, PLAN_FILE};
 
@@ -350,18 +350,4 @@ pub fn merge(plan: &SealedPlan) -> Result<MergeReport> {
         frames: totals.frames,
         workers,
     })
-}
-
-/// Removes files `dir/*{suffix}` of `out` that `keep` (given `dir/name`) does not list.
-fn remove_unlisted(out: &Path, dir: &str, suffix: &str, keep: impl Fn(&str) -> bool) -> Result<()> {
-    let Ok(entries) = std::fs::read_dir(out.join(dir)) else {
-        return Ok(());
-    };
-    for entry in entries.flatten() {
-        let name = format!("{dir}/{}", entry.file_name().to_string_lossy());
-        if name.ends_with(suffix) && !keep(&name) {
-            std::fs::remove_file(entry.path()).map_err(|e| PipelineError::io(entry.path(), e))?;
-        }
-    }
-    Ok(())
 }

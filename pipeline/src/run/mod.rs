@@ -29,6 +29,7 @@ use episode_task::{EpisodeTask, Labelled};
 pub(crate) use options::sample_options;
 pub use options::{EngineChoice, ModelBackend, OnError, RunOptions, RunReport};
 use progress::Progress;
+pub(crate) use shard_task::remove_unlisted;
 use shard_task::ShardTask;
 use statistics::Summary;
 pub(crate) use statistics::SummaryTotals;

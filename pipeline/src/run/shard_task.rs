@@ -156,13 +156,25 @@ fn shard_key(layout: &ShardLayout, episodes: &[Labelled]) -> Result<String> {
 
 /// Shards of an earlier run with another shard count are no longer part of the output.
 fn remove_stale_shards(out: &Path, keep: &[ShardEntry]) -> Result<()> {
-    let dir = out.join("shards");
-    let Ok(entries) = std::fs::read_dir(&dir) else {
+    remove_unlisted(out, "shards", ".parquet", |name| {
+        keep.iter().any(|e| e.file == name)
+    })
+}
+
+/// Removes the files `dir/*{suffix}` of `out` that `keep` (given `dir/name`) does not list: a plain run's
+/// stale shards, and a merge's unlisted shards and thumbnails.
+pub(crate) fn remove_unlisted(
+    out: &Path,
+    dir: &str,
+    suffix: &str,
+    keep: impl Fn(&str) -> bool,
+) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(out.join(dir)) else {
         return Ok(());
     };
     for entry in entries.flatten() {
-        let name = format!("shards/{}", entry.file_name().to_string_lossy());
-        if name.ends_with(".parquet") && !keep.iter().any(|e| e.file == name) {
+        let name = format!("{dir}/{}", entry.file_name().to_string_lossy());
+        if name.ends_with(suffix) && !keep(&name) {
             std::fs::remove_file(entry.path()).map_err(|e| PipelineError::io(entry.path(), e))?;
         }
     }

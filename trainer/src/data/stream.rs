@@ -27,7 +27,7 @@ pub struct SampleRef {
     pub t: usize,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Batch {
     pub size: usize,
     /// `size × 3 × S × S` each, values in [0, 1].
@@ -226,20 +226,8 @@ impl SampleStream {
         position: LoaderPosition,
     ) -> Batch {
         let mut batch = Batch {
-            size: 0,
-            images_t: Vec::new(),
-            images_tn: Vec::new(),
-            tokens: Vec::new(),
-            actions: Vec::new(),
-            state: Vec::new(),
-            wrist_t: Vec::new(),
-            mask_t: None,
-            mask_tn: None,
-            depth_t: None,
-            depth_tn: None,
-            semantics_t: None,
-            semantics_tn: None,
             position,
+            ..Batch::default()
         };
         let (gap, chunk, dim) = (self.shape.gap, self.shape.chunk, self.shape.action_dim);
         let scale = scale_frame;

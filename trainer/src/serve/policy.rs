@@ -13,7 +13,7 @@ use crate::context::{
 };
 use crate::data::episode::resize_planar_u8;
 use crate::data::stream::scale_frame;
-use crate::data::{Batch, LoaderPosition};
+use crate::data::Batch;
 use crate::error::{Result, TrainError};
 use crate::host::host_f32;
 use crate::manifest::Backend;
@@ -235,19 +235,8 @@ impl Policy {
             .map_err(|reason| bad(format!("prompt: {reason}")))?;
         let mut batch = Batch {
             size: 1,
-            images_t: Vec::new(),
-            images_tn: Vec::new(),
             tokens: tokens_row,
-            actions: Vec::new(),
-            state: Vec::new(),
-            wrist_t: Vec::new(),
-            mask_t: None,
-            mask_tn: None,
-            depth_t: None,
-            depth_tn: None,
-            semantics_t: None,
-            semantics_tn: None,
-            position: LoaderPosition::default(),
+            ..Batch::default()
         };
         scale_frame(
             &self.model_frame(&observation.image, "observation/image")?,
