@@ -329,6 +329,7 @@ fn run_options(args: &RunArgs, progress: bool) -> anyhow::Result<crate::run::Run
     }
     Ok(crate::run::RunOptions {
         source: args.source.clone(),
+        source_url: None,
         format: Some(args.format.clone()),
         roles: crate::sources::RoleChoices {
             names: args.roles.clone(),
@@ -386,7 +387,12 @@ fn canonical_args(args: &RunArgs) -> anyhow::Result<Vec<String>> {
     };
     flag("dataset", args.dataset.clone().unwrap_or_default());
     if let Some(source) = &args.source {
-        flag("source", absolute(source)?);
+        let text = source.display().to_string();
+        if crate::storage::is_remote(&text) {
+            flag("source", text);
+        } else {
+            flag("source", absolute(source)?);
+        }
     }
     flag("format", args.format.clone());
     for (role, stream) in &args.roles {
@@ -440,16 +446,22 @@ fn plan(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
             "`prep plan` makes a plan: --plan, --worker and --workers belong to `prep run`"
         );
     }
-    let options = run_options(args, progress)?;
+    let mut options = run_options(args, progress)?;
+    let resolved = crate::storage::resolve::resolve(&mut options)?;
     thread_pool(options.jobs);
     let start = std::time::Instant::now();
-    let sealed = crate::cluster::seal(&options, canonical_args(args)?)?;
+    let sealed = crate::cluster::seal(
+        &options,
+        canonical_args(args)?,
+        resolved.out,
+        resolved.source.as_deref(),
+    )?;
     let frames: usize = sealed.body.episodes.iter().map(|e| e.frames).sum();
     deltavla_core::outln!(
         "prep plan: {} episodes, {frames} frames in {} shards → {} (sha256 {}) in {:.1} s",
         sealed.body.episodes.len(),
         sealed.body.shards.len(),
-        options.out.join(crate::cluster::PLAN_FILE).display(),
+        crate::cluster::record::location(&sealed, crate::cluster::PLAN_FILE).display(),
         &sealed.sha256[..16],
         start.elapsed().as_secs_f64()
     )?;
@@ -458,7 +470,7 @@ fn plan(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
 
 /// `prep run --plan`: this worker's slice, or every shard and the merge.
 fn run_planned(args: &RunArgs, plan_path: &std::path::Path, progress: bool) -> anyhow::Result<()> {
-    let sealed = crate::cluster::SealedPlan::load(plan_path)?;
+    let sealed = crate::cluster::SealedPlan::open(&plan_path.display().to_string())?;
     let mut argv: Vec<String> = vec!["prep".into(), "run".into()];
     argv.extend(sealed.body.args.iter().cloned());
     argv.extend(["--out".into(), sealed.out.display().to_string()]);
@@ -477,6 +489,8 @@ fn run_planned(args: &RunArgs, plan_path: &std::path::Path, progress: bool) -> a
         );
     };
     let mut options = run_options(&planned, progress)?;
+    // A source in object storage is mirrored here too; the output is the plan's (staged when remote).
+    crate::storage::resolve::resolve(&mut options)?;
     if let Some(jobs) = args.jobs {
         options.jobs = jobs;
     }
@@ -508,7 +522,7 @@ fn run_planned(args: &RunArgs, plan_path: &std::path::Path, progress: bool) -> a
 
 fn status(plan_path: &std::path::Path, stale_after: u64) -> anyhow::Result<()> {
     use crate::cluster::ShardState;
-    let sealed = crate::cluster::SealedPlan::load(plan_path)?;
+    let sealed = crate::cluster::SealedPlan::open(&plan_path.display().to_string())?;
     let status = crate::cluster::status(&sealed, stale_after)?;
     let done = status
         .shards
@@ -553,19 +567,20 @@ fn status(plan_path: &std::path::Path, stale_after: u64) -> anyhow::Result<()> {
 }
 
 fn merge(plan_path: &std::path::Path) -> anyhow::Result<()> {
-    let sealed = crate::cluster::SealedPlan::load(plan_path)?;
+    let sealed = crate::cluster::SealedPlan::open(&plan_path.display().to_string())?;
     let report = crate::cluster::merge(&sealed)?;
+    let location = |name: &str| crate::cluster::record::location(&sealed, name);
     deltavla_core::outln!(
         "prep merge: {} shards, {} episodes, {} frames from {} worker(s) → {}",
         report.shards,
         report.episodes,
         report.frames,
         report.workers.len(),
-        deltavla_core::ShardManifest::path(&sealed.out).display()
+        location(deltavla_core::schema::MANIFEST_FILE).display()
     )?;
     deltavla_core::outln!(
         "prep merge: data card: {}",
-        sealed.out.join(crate::card::CARD_MARKDOWN).display()
+        location(crate::card::CARD_MARKDOWN).display()
     )?;
     Ok(())
 }
@@ -574,7 +589,8 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
     if args.worker.is_some() || args.workers.is_some() {
         anyhow::bail!("--worker and --workers compute a slice of a sealed plan: add --plan OUT/plan.json (made by `prep plan`)");
     }
-    let options = run_options(args, progress)?;
+    let mut options = run_options(args, progress)?;
+    let resolved = crate::storage::resolve::resolve(&mut options)?;
     // Everything inside an episode (the CPU backend, the CPU references) runs on rayon's global pool:
     // --jobs threads, like the episodes themselves.
     thread_pool(options.jobs);
@@ -592,13 +608,35 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
         report.stage_runs_cached,
         report.quarantined
     )?;
-    if report.shards_written == 0 && report.stage_runs_computed == 0 {
-        deltavla_core::outln!("prep: up to date: nothing was recomputed or rewritten")?;
-    }
-    deltavla_core::outln!(
-        "prep: data card: {}",
-        args.out.join(crate::card::CARD_MARKDOWN).display()
-    )?;
+    let card = match &resolved.out {
+        Some(remote) => {
+            let published = crate::storage::resolve::publish_run(remote, &options.out)?;
+            deltavla_core::outln!(
+                "prep: published to {} ({} files uploaded, {} unchanged; staged in {})",
+                remote.url(),
+                published.uploaded,
+                published.unchanged,
+                options.out.display()
+            )?;
+            if report.shards_written == 0
+                && report.stage_runs_computed == 0
+                && published.uploaded == 0
+            {
+                deltavla_core::outln!("prep: up to date: nothing was recomputed or rewritten")?;
+            }
+            remote.url_of(crate::card::CARD_MARKDOWN)
+        }
+        None => {
+            if report.shards_written == 0 && report.stage_runs_computed == 0 {
+                deltavla_core::outln!("prep: up to date: nothing was recomputed or rewritten")?;
+            }
+            args.out
+                .join(crate::card::CARD_MARKDOWN)
+                .display()
+                .to_string()
+        }
+    };
+    deltavla_core::outln!("prep: data card: {card}")?;
     Ok(())
 }
 

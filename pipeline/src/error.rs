@@ -21,6 +21,10 @@ pub enum PipelineError {
         source: std::io::Error,
     },
 
+    /// An object-store request that failed, or an object that is not what it should be.
+    #[error("{url}: {reason}")]
+    Storage { url: String, reason: String },
+
     #[error(transparent)]
     Kernel(#[from] deltavla_kernels::KernelError),
 

@@ -22,6 +22,7 @@ mod sample;
 mod shards;
 mod sources;
 mod stages;
+pub mod storage;
 mod validate;
 
 pub use card::{CARD_JSON, CARD_MARKDOWN, THROUGHPUT_HEADING, THROUGHPUT_KEY};

@@ -4,12 +4,18 @@
 //! checks every record and shard and writes `shards.json` and the data card. A worker skips shards whose
 //! record and file are intact, and resumes a preempted shard from the per-episode cache; the shard bytes
 //! depend only on the plan, so any split into workers merges to the same output.
+//!
+//! The output may be an object-store prefix (`--out s3://…`): workers compute in a local staging
+//! directory, upload each shard by multipart upload (invisible until complete) before creating its record,
+//! and the merge re-hashes every shard object as it streams and writes the manifest and card there.
 
 pub mod record;
 pub mod sealed;
 
 use std::path::Path;
+use std::sync::Arc;
 
+use deltavla_core::schema::MANIFEST_FILE;
 use deltavla_core::{ShardManifest, SCHEMA_VERSION};
 use serde_json::json;
 
@@ -72,10 +78,29 @@ impl WorkerSlot {
     }
 }
 
-/// `prep plan`: scans the sources once and seals the plan into the output directory.
-pub fn seal(options: &RunOptions, args: Vec<String>) -> Result<SealedPlan> {
+/// `prep plan`: scans the sources once and seals the plan into the output directory (and into `remote`,
+/// when the output is in object storage; `options.out` is then its staging directory). Episode files of
+/// a mirrored source are recorded by their URL under `source_url`.
+pub fn seal(
+    options: &RunOptions,
+    args: Vec<String>,
+    remote: Option<Arc<crate::storage::Remote>>,
+    source_url: Option<&str>,
+) -> Result<SealedPlan> {
     std::fs::create_dir_all(&options.out).map_err(|e| PipelineError::io(&options.out, e))?;
-    let scanned = scan(options)?;
+    let mut scanned = scan(options)?;
+    if let (Some(url), Some(dir)) = (source_url, &options.source) {
+        let dir = dir.display().to_string();
+        for episode in &mut scanned.episodes {
+            if let Some(rel) = episode.path.strip_prefix(&dir) {
+                episode.path = format!(
+                    "{}/{}",
+                    url.trim_end_matches('/'),
+                    rel.trim_start_matches('/')
+                );
+            }
+        }
+    }
     let shards = sealed::balance(&scanned.episodes, options.episodes_per_shard);
     SealedPlan::write(
         &options.out,
@@ -87,6 +112,7 @@ pub fn seal(options: &RunOptions, args: Vec<String>) -> Result<SealedPlan> {
             stages: scanned.stages,
             shards,
         },
+        remote,
     )
 }
 
@@ -111,7 +137,7 @@ pub fn run_slice(plan: &SealedPlan, options: &RunOptions, slot: WorkerSlot) -> R
     let mut todo = Vec::new();
     for &s in &mine {
         match record::read(plan, s)? {
-            Some(done) if record::shard_intact(&plan.out, &done) => report.skipped += 1,
+            Some(done) if record::shard_intact(plan, &done)? => report.skipped += 1,
             _ => todo.push(plan.shard_to_run(s)),
         }
     }
@@ -137,6 +163,7 @@ pub fn run_slice(plan: &SealedPlan, options: &RunOptions, slot: WorkerSlot) -> R
         &plan.body.stages,
         &todo,
         |outcome| {
+            let stored = publish(plan, &outcome.entry.file, &outcome.totals.thumbnails)?;
             let committed = record::commit(
                 plan,
                 &CompletionRecord {
@@ -150,6 +177,7 @@ pub fn run_slice(plan: &SealedPlan, options: &RunOptions, slot: WorkerSlot) -> R
                     worker: worker.clone(),
                     host: host.clone(),
                     throughput: outcome.throughput,
+                    stored,
                 },
             )?;
             match committed {
@@ -163,6 +191,25 @@ pub fn run_slice(plan: &SealedPlan, options: &RunOptions, slot: WorkerSlot) -> R
     );
     record::end_heartbeat(plan, &worker);
     result.map(|()| report)
+}
+
+/// For a plan in object storage: uploads a computed shard (multipart) and its thumbnails from the
+/// staging directory, before its record is created.
+fn publish(
+    plan: &SealedPlan,
+    file: &str,
+    thumbnails: &[String],
+) -> Result<Option<crate::storage::StoredObject>> {
+    let Some(remote) = &plan.remote else {
+        return Ok(None);
+    };
+    let stored = remote.upload(file, &plan.out.join(file))?;
+    for thumbnail in thumbnails {
+        let path = plan.out.join(thumbnail);
+        let bytes = std::fs::read(&path).map_err(|e| PipelineError::io(&path, e))?;
+        remote.put(thumbnail, &bytes)?;
+    }
+    Ok(Some(stored))
 }
 
 /// One shard's state.
@@ -203,7 +250,7 @@ pub fn status(plan: &SealedPlan, stale_after_s: u64) -> Result<Status> {
     let mut shards = Vec::new();
     for (s, shard) in plan.body.shards.iter().enumerate() {
         let state = match record::read(plan, s)? {
-            Some(r) if record::shard_intact(&plan.out, &r) => ShardState::Done {
+            Some(r) if record::shard_intact(plan, &r)? => ShardState::Done {
                 worker: r.worker,
                 host: r.host,
             },
@@ -214,7 +261,7 @@ pub fn status(plan: &SealedPlan, stale_after_s: u64) -> Result<Status> {
     }
     let here = record::host_name();
     let now = record::now_unix();
-    let workers = record::heartbeats(plan)
+    let workers = record::heartbeats(plan)?
         .into_iter()
         .map(|heartbeat| {
             let gone =
@@ -227,6 +274,43 @@ pub fn status(plan: &SealedPlan, stale_after_s: u64) -> Result<Status> {
         })
         .collect();
     Ok(Status { shards, workers })
+}
+
+/// A shard's bytes against its entry: the file re-hashed, or the object re-hashed as it streams.
+fn check_shard(plan: &SealedPlan, entry: &deltavla_core::ShardEntry) -> Result<()> {
+    let problem = match &plan.remote {
+        Some(remote) => match remote.sha256(&entry.file)? {
+            None => Some("no such object".to_string()),
+            Some(sha) if sha != entry.sha256 => Some(format!("its SHA-256 is {sha}")),
+            Some(_) => None,
+        },
+        None => ShardManifest::check(&plan.out, entry)
+            .err()
+            .map(|p| p.to_string()),
+    };
+    match problem {
+        None => Ok(()),
+        Some(problem) => Err(PipelineError::input(
+            record::location(plan, &entry.file),
+            None,
+            format!("not the bytes its completion record lists ({problem}); rerun its worker"),
+        )),
+    }
+}
+
+/// The object-store twin of `remove_unlisted`: objects `dir/*{suffix}` that `keep` does not list go.
+fn remove_unlisted_objects(
+    remote: &crate::storage::Remote,
+    dir: &str,
+    suffix: &str,
+    keep: impl Fn(&str) -> bool,
+) -> Result<()> {
+    for (name, _) in remote.list(dir)? {
+        if name.ends_with(suffix) && !keep(&name) {
+            remote.delete(&name)?;
+        }
+    }
+    Ok(())
 }
 
 /// What the merge wrote.
@@ -254,13 +338,7 @@ pub fn merge(plan: &SealedPlan) -> Result<MergeReport> {
                         format!("the record does not describe the plan's {}", shard.file),
                     ));
                 }
-                ShardManifest::check(out, &r.entry).map_err(|problem| {
-                    PipelineError::input(
-                        out.join(&shard.file),
-                        None,
-                        format!("not the bytes its completion record lists ({problem}); rerun its worker"),
-                    )
-                })?;
+                check_shard(plan, &r.entry)?;
                 records.push(r);
             }
             None => missing.push(shard.file.clone()),
@@ -303,12 +381,18 @@ pub fn merge(plan: &SealedPlan) -> Result<MergeReport> {
         totals.absorb(&r.totals);
         quarantined.extend(r.quarantined.iter().cloned());
     }
-    remove_unlisted(out, "thumbnails", ".png", |name| {
-        totals.thumbnails.iter().any(|t| t == name)
-    })?;
-    remove_unlisted(out, "shards", ".parquet", |name| {
-        plan.body.shards.iter().any(|s| s.file == name)
-    })?;
+    let keep_thumbnail = |name: &str| totals.thumbnails.iter().any(|t| t == name);
+    let keep_shard = |name: &str| plan.body.shards.iter().any(|s| s.file == name);
+    match &plan.remote {
+        Some(remote) => {
+            remove_unlisted_objects(remote, "thumbnails", ".png", keep_thumbnail)?;
+            remove_unlisted_objects(remote, "shards", ".parquet", keep_shard)?;
+        }
+        None => {
+            remove_unlisted(out, "thumbnails", ".png", keep_thumbnail)?;
+            remove_unlisted(out, "shards", ".parquet", keep_shard)?;
+        }
+    }
     let manifest = ShardManifest {
         schema_version: SCHEMA_VERSION,
         shards: records.iter().map(|r| r.entry.clone()).collect(),
@@ -344,6 +428,18 @@ pub fn merge(plan: &SealedPlan) -> Result<MergeReport> {
         Some(plan_json),
         throughput,
     )?;
+    if let Some(remote) = &plan.remote {
+        // The manifest last: a reader that finds it finds the card and every shard it lists.
+        for name in [
+            crate::card::CARD_JSON,
+            crate::card::CARD_MARKDOWN,
+            MANIFEST_FILE,
+        ] {
+            let path = out.join(name);
+            let bytes = std::fs::read(&path).map_err(|e| PipelineError::io(&path, e))?;
+            remote.put(name, &bytes)?;
+        }
+    }
     Ok(MergeReport {
         shards: records.len(),
         episodes: totals.episodes,

@@ -1,8 +1,10 @@
 //! What a worker leaves behind: a completion record per shard (create-only: written to a temporary file,
 //! then hard-linked to its name, which fails if another worker got there first) and a heartbeat file
-//! while it runs. Both live in `<out>/.plan-<hash>/`, so records of another plan never count.
+//! while it runs. Both live in `<out>/.plan-<hash>/`, so records of another plan never count. For a
+//! plan in object storage they are objects under the same names: the record created with S3's
+//! `If-None-Match: *` (one of two racing workers gets a refusal), the heartbeat overwritten whole.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use deltavla_core::ShardEntry;
@@ -13,6 +15,7 @@ use crate::atomic::write_atomic;
 use crate::card::Quarantined;
 use crate::error::{PipelineError, Result};
 use crate::run::{CardParts, SummaryTotals};
+use crate::storage::StoredObject;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -28,6 +31,10 @@ pub struct CompletionRecord {
     pub host: String,
     pub device: String,
     pub throughput: serde_json::Value,
+    /// For a plan in object storage: the shard object the worker uploaded (a later overwrite has another
+    /// entity tag).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stored: Option<StoredObject>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -57,22 +64,37 @@ pub fn host_name() -> String {
         .unwrap_or_else(|| "unknown-host".into())
 }
 
-fn plan_dir(plan: &SealedPlan) -> PathBuf {
-    plan.out.join(format!(".plan-{}", plan.short()))
+/// Where the plan's records and heartbeats live, relative to the output.
+fn plan_dir(plan: &SealedPlan) -> String {
+    format!(".plan-{}", plan.short())
+}
+
+fn record_name(plan: &SealedPlan, shard: usize) -> String {
+    format!("{}/done/shard-{shard:05}.json", plan_dir(plan))
+}
+
+fn heartbeat_dir(plan: &SealedPlan) -> String {
+    format!("{}/running", plan_dir(plan))
+}
+
+fn heartbeat_name(plan: &SealedPlan, worker: &str) -> String {
+    format!(
+        "{}/worker-{}.json",
+        heartbeat_dir(plan),
+        worker.replace('/', "-of-")
+    )
+}
+
+/// Where `rel` is: a path in the output directory, or the object's URL.
+pub fn location(plan: &SealedPlan, rel: &str) -> PathBuf {
+    match &plan.remote {
+        Some(remote) => PathBuf::from(remote.url_of(rel)),
+        None => plan.out.join(rel),
+    }
 }
 
 pub fn record_path(plan: &SealedPlan, shard: usize) -> PathBuf {
-    plan_dir(plan)
-        .join("done")
-        .join(format!("shard-{shard:05}.json"))
-}
-
-pub fn heartbeat_dir(plan: &SealedPlan) -> PathBuf {
-    plan_dir(plan).join("running")
-}
-
-pub fn heartbeat_path(plan: &SealedPlan, worker: &str) -> PathBuf {
-    heartbeat_dir(plan).join(format!("worker-{}.json", worker.replace('/', "-of-")))
+    location(plan, &record_name(plan, shard))
 }
 
 /// Whether this call committed the record, or another worker had already.
@@ -84,11 +106,22 @@ pub enum Committed {
 
 /// Commits `record` create-only.
 pub fn commit(plan: &SealedPlan, record: &CompletionRecord) -> Result<Committed> {
+    let text =
+        serde_json::to_string_pretty(record).map_err(|e| PipelineError::Other(e.to_string()))?;
+    if let Some(remote) = &plan.remote {
+        let created = remote.create(
+            &record_name(plan, record.shard),
+            format!("{text}\n").as_bytes(),
+        )?;
+        return Ok(if created {
+            Committed::Now
+        } else {
+            Committed::Before
+        });
+    }
     let path = record_path(plan, record.shard);
     let dir = path.parent().unwrap_or(&plan.out).to_path_buf();
     std::fs::create_dir_all(&dir).map_err(|e| PipelineError::io(&dir, e))?;
-    let text =
-        serde_json::to_string_pretty(record).map_err(|e| PipelineError::Other(e.to_string()))?;
     let staged = dir.join(format!(
         ".shard-{:05}.{}.{}.tmp",
         record.shard,
@@ -109,10 +142,16 @@ pub fn commit(plan: &SealedPlan, record: &CompletionRecord) -> Result<Committed>
 /// plan or shard, is an error naming its file.
 pub fn read(plan: &SealedPlan, shard: usize) -> Result<Option<CompletionRecord>> {
     let path = record_path(plan, shard);
-    let text = match std::fs::read_to_string(&path) {
-        Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(PipelineError::io(&path, e)),
+    let text = match &plan.remote {
+        Some(remote) => match remote.get(&record_name(plan, shard))? {
+            Some(bytes) => String::from_utf8_lossy(&bytes).into_owned(),
+            None => return Ok(None),
+        },
+        None => match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(PipelineError::io(&path, e)),
+        },
     };
     let record: CompletionRecord = serde_json::from_str(&text).map_err(|e| {
         PipelineError::input(&path, None, format!("corrupt completion record: {e}"))
@@ -128,33 +167,66 @@ pub fn read(plan: &SealedPlan, shard: usize) -> Result<Option<CompletionRecord>>
 }
 
 pub fn beat(plan: &SealedPlan, heartbeat: &Heartbeat) -> Result<()> {
-    let path = heartbeat_path(plan, &heartbeat.worker);
-    let dir = heartbeat_dir(plan);
-    std::fs::create_dir_all(&dir).map_err(|e| PipelineError::io(&dir, e))?;
+    let name = heartbeat_name(plan, &heartbeat.worker);
     let text = serde_json::to_string(heartbeat).map_err(|e| PipelineError::Other(e.to_string()))?;
-    write_atomic(&path, text.as_bytes())
+    if let Some(remote) = &plan.remote {
+        return remote.put(&name, text.as_bytes()).map(|_| ());
+    }
+    let dir = plan.out.join(heartbeat_dir(plan));
+    std::fs::create_dir_all(&dir).map_err(|e| PipelineError::io(&dir, e))?;
+    write_atomic(&plan.out.join(name), text.as_bytes())
 }
 
-pub fn heartbeats(plan: &SealedPlan) -> Vec<Heartbeat> {
-    let mut beats: Vec<Heartbeat> = std::fs::read_dir(heartbeat_dir(plan))
-        .map(|entries| {
-            entries
-                .flatten()
-                .filter(|e| e.file_name().to_string_lossy().ends_with(".json"))
-                .filter_map(|e| std::fs::read_to_string(e.path()).ok())
-                .filter_map(|t| serde_json::from_str(&t).ok())
-                .collect()
-        })
-        .unwrap_or_default();
+/// Every worker's last heartbeat; one that cannot be read is left out (a worker mid-write, or gone).
+pub fn heartbeats(plan: &SealedPlan) -> Result<Vec<Heartbeat>> {
+    let texts: Vec<Vec<u8>> = match &plan.remote {
+        Some(remote) => {
+            let mut texts = Vec::new();
+            for (name, _) in remote.list(&heartbeat_dir(plan))? {
+                if name.ends_with(".json") {
+                    texts.extend(remote.get(&name)?);
+                }
+            }
+            texts
+        }
+        None => std::fs::read_dir(plan.out.join(heartbeat_dir(plan)))
+            .map(|entries| {
+                entries
+                    .flatten()
+                    .filter(|e| e.file_name().to_string_lossy().ends_with(".json"))
+                    .filter_map(|e| std::fs::read(e.path()).ok())
+                    .collect()
+            })
+            .unwrap_or_default(),
+    };
+    let mut beats: Vec<Heartbeat> = texts
+        .iter()
+        .filter_map(|t| serde_json::from_slice(t).ok())
+        .collect();
     beats.sort_by(|a: &Heartbeat, b| a.worker.cmp(&b.worker));
-    beats
+    Ok(beats)
 }
 
 pub fn end_heartbeat(plan: &SealedPlan, worker: &str) {
-    let _ = std::fs::remove_file(heartbeat_path(plan, worker));
+    let name = heartbeat_name(plan, worker);
+    match &plan.remote {
+        Some(remote) => {
+            if let Err(e) = remote.delete(&name) {
+                tracing::warn!("the heartbeat stays behind: {e}");
+            }
+        }
+        None => {
+            let _ = std::fs::remove_file(plan.out.join(name));
+        }
+    }
 }
 
-/// Whether the file a record names still has the recorded bytes.
-pub fn shard_intact(out: &Path, record: &CompletionRecord) -> bool {
-    deltavla_core::ShardManifest::check(out, &record.entry).is_ok()
+/// Whether the shard a record names still has the recorded bytes: re-hashed in a local output; in
+/// object storage, the object the worker uploaded (same size and entity tag) is still there.
+pub fn shard_intact(plan: &SealedPlan, record: &CompletionRecord) -> Result<bool> {
+    match &plan.remote {
+        Some(remote) => Ok(record.stored.is_some()
+            && remote.head(&record.entry.file)?.as_ref() == record.stored.as_ref()),
+        None => Ok(deltavla_core::ShardManifest::check(&plan.out, &record.entry).is_ok()),
+    }
 }

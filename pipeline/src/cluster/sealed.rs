@@ -4,6 +4,7 @@
 //! a plan whose hash does not match its content is refused, and every completion record names the hash.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -11,6 +12,7 @@ use crate::atomic::write_atomic;
 use crate::error::{PipelineError, Result};
 use crate::plan::{shard_count, shard_file};
 use crate::run::planned::{ScannedEpisode, ShardToRun};
+use crate::storage::{is_remote, staging_dir, Remote};
 
 pub const PLAN_FILE: &str = "plan.json";
 const PLAN_VERSION: u32 = 1;
@@ -49,7 +51,12 @@ struct PlanFile {
 pub struct SealedPlan {
     pub sha256: String,
     pub body: PlanBody,
+    /// The output directory; for a plan in object storage, the local staging directory the workers
+    /// compute in before they upload.
     pub out: PathBuf,
+    /// The object-store prefix the plan sits in, when it does: shards, records, heartbeats, the
+    /// manifest and the card go there.
+    pub remote: Option<Arc<Remote>>,
 }
 
 fn digest(body: &PlanBody) -> Result<String> {
@@ -85,8 +92,8 @@ pub fn balance(episodes: &[ScannedEpisode], per_shard: usize) -> Vec<PlannedShar
 }
 
 impl SealedPlan {
-    /// Seals `body` into `out/plan.json` (atomically).
-    pub fn write(out: &Path, body: PlanBody) -> Result<SealedPlan> {
+    /// Seals `body` into `out/plan.json` (atomically), and into the object store when there is one.
+    pub fn write(out: &Path, body: PlanBody, remote: Option<Arc<Remote>>) -> Result<SealedPlan> {
         let sha256 = digest(&body)?;
         let file = PlanFile {
             sha256: sha256.clone(),
@@ -94,18 +101,61 @@ impl SealedPlan {
         };
         let text =
             serde_json::to_string_pretty(&file).map_err(|e| PipelineError::Other(e.to_string()))?;
-        write_atomic(&out.join(PLAN_FILE), format!("{text}\n").as_bytes())?;
+        let bytes = format!("{text}\n");
+        write_atomic(&out.join(PLAN_FILE), bytes.as_bytes())?;
+        if let Some(remote) = &remote {
+            remote.put(PLAN_FILE, bytes.as_bytes())?;
+        }
         Ok(SealedPlan {
             sha256,
             body: file.plan,
             out: out.to_path_buf(),
+            remote,
         })
+    }
+
+    /// Reads and checks the plan at `location`: a local path, or the URL of a `plan.json` in object
+    /// storage (whose prefix is then the output, staged locally under [`staging_dir`]).
+    pub fn open(location: &str) -> Result<SealedPlan> {
+        if !is_remote(location) {
+            return SealedPlan::load(Path::new(location));
+        }
+        let (prefix, name) = location
+            .trim_end_matches('/')
+            .rsplit_once('/')
+            .filter(|(prefix, _)| !prefix.ends_with(':') && !prefix.ends_with(":/"))
+            .ok_or_else(|| PipelineError::Storage {
+                url: location.into(),
+                reason: "name the plan object itself (…/plan.json)".into(),
+            })?;
+        let remote = Remote::open(prefix)?;
+        let bytes = remote.get(name)?.ok_or_else(|| PipelineError::Storage {
+            url: location.into(),
+            reason: "no plan here (`prep plan --out` with this prefix makes one)".into(),
+        })?;
+        let text = String::from_utf8(bytes).map_err(|_| PipelineError::Storage {
+            url: location.into(),
+            reason: "not a plan: not UTF-8 text".into(),
+        })?;
+        let out = staging_dir(prefix)?;
+        std::fs::create_dir_all(&out).map_err(|e| PipelineError::io(&out, e))?;
+        let mut plan = SealedPlan::parse(&text, Path::new(location), out)?;
+        plan.remote = Some(Arc::new(remote));
+        Ok(plan)
     }
 
     /// Reads and checks a plan: its hash must be its content's.
     pub fn load(path: &Path) -> Result<SealedPlan> {
         let text = std::fs::read_to_string(path).map_err(|e| PipelineError::io(path, e))?;
-        let file: PlanFile = serde_json::from_str(&text)
+        let out = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        SealedPlan::parse(&text, path, out)
+    }
+
+    fn parse(text: &str, path: &Path, out: PathBuf) -> Result<SealedPlan> {
+        let file: PlanFile = serde_json::from_str(text)
             .map_err(|e| PipelineError::input(path, None, format!("not a plan: {e}")))?;
         if file.plan.version != PLAN_VERSION {
             return Err(PipelineError::input(
@@ -129,14 +179,11 @@ impl SealedPlan {
                 ),
             ));
         }
-        let out = path
-            .parent()
-            .map(Path::to_path_buf)
-            .unwrap_or_else(|| PathBuf::from("."));
         Ok(SealedPlan {
             sha256: file.sha256,
             body: file.plan,
             out,
+            remote: None,
         })
     }
 
@@ -204,7 +251,7 @@ mod tests {
             episodes: list,
             stages: serde_json::json!([]),
         };
-        let sealed = SealedPlan::write(&dir, body).unwrap();
+        let sealed = SealedPlan::write(&dir, body, None).unwrap();
         let path = dir.join(PLAN_FILE);
         assert_eq!(SealedPlan::load(&path).unwrap().sha256, sealed.sha256);
         let text = std::fs::read_to_string(&path).unwrap();

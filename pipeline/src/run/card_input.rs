@@ -47,7 +47,12 @@ pub(super) fn card_parts(
         source_description: if input.synthetic {
             "embedded synthetic LIBERO-like sample (deltavla), read back through the LeRobot v2 and LIBERO HDF5 readers".into()
         } else {
-            input.description.clone()
+            match (&options.source_url, &options.source) {
+                (Some(url), Some(mirror)) => input
+                    .description
+                    .replace(&mirror.display().to_string(), url),
+                _ => input.description.clone(),
+            }
         },
         source_roles: input
             .sources

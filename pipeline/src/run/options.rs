@@ -39,6 +39,9 @@ pub enum ModelBackend {
 pub struct RunOptions {
     /// Dataset to read; `None`: the embedded synthetic sample, written under `out`.
     pub source: Option<PathBuf>,
+    /// The object-store URL `source` is a local mirror of (`--source s3://…`): the card names the URL,
+    /// so the card does not depend on where a worker kept its copy.
+    pub source_url: Option<String>,
     /// The source's format (a name in `sources::FORMATS`); `None`: recognised from the path.
     pub format: Option<String>,
     /// `--role`, `--instruction`, `--fps`, `--rotate-180`: how the source's streams become an episode.
@@ -81,6 +84,7 @@ pub struct RunReport {
 pub(crate) fn sample_options(out: &std::path::Path, motion: MotionParams) -> RunOptions {
     RunOptions {
         source: None,
+        source_url: None,
         format: None,
         roles: Default::default(),
         dataset: "libero".into(),
