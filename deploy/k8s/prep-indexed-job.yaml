@@ -10,6 +10,10 @@
 # (backoffLimitPerIndex, Kubernetes 1.29+) and skips the shards it already committed. The output directory must be a
 # volume every pod mounts read-write (ReadWriteMany). One GPU per pod: the pod sees only its own GPU, so
 # the default adapter choice is right.
+#
+# Without a shared volume, put the output in object storage: `prep plan … --out s3://bucket/spatial`,
+# `--plan s3://bucket/spatial/plan.json` below, AWS_* credentials from a Secret (envFrom), and
+# DELTAVLA_STAGING on an emptyDir (the pod's scratch: shards are uploaded as they finish).
 apiVersion: batch/v1
 kind: Job
 metadata:

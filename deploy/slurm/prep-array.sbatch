@@ -14,8 +14,10 @@
 #
 # Environment: PREP (the prep binary; default: `prep` on PATH), PREP_JOBS (threads per task; default: the
 # CPUs Slurm gave the task), PREP_DEVICE (the adapter, as `prep run --device` takes it, e.g. "#1"; default:
-# $DELTAVLA_DEVICE, else the best adapter. Vulkan does not read CUDA_VISIBLE_DEVICES: on a node with several
-# GPUs give each task its own, e.g. PREP_DEVICE="#${SLURM_LOCALID}").
+# $DELTAVLA_DEVICE, else the GPU Slurm assigned: with --gres=gpu:1 (add it below on GPU nodes) the first
+# index in CUDA_VISIBLE_DEVICES picks the hardware adapter of that rank, as `prep devices` lists them).
+# The output may be an object-store prefix (PLAN=s3://bucket/prefix/plan.json; AWS_* in the environment);
+# DELTAVLA_STAGING then names the node-local scratch directory the task computes in.
 #SBATCH --job-name=deltavla-prep
 #SBATCH --ntasks=1
 #SBATCH --cpus-per-task=2

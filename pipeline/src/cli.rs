@@ -43,7 +43,7 @@ pub enum Command {
     /// Which shards of a plan are done, which workers are running (or stale), what is missing; the
     /// exit status is 0 only when every shard is done.
     Status {
-        /// The plan (OUT/plan.json).
+        /// The plan (OUT/plan.json, or its object-store URL, e.g. s3://bucket/prefix/plan.json).
         #[arg(long)]
         plan: PathBuf,
         /// A worker whose heartbeat is older than this many seconds is reported stale.
@@ -52,7 +52,7 @@ pub enum Command {
     },
     /// Check every shard's completion record and bytes, then write shards.json and the data card.
     Merge {
-        /// The plan (OUT/plan.json).
+        /// The plan (OUT/plan.json, or its object-store URL, e.g. s3://bucket/prefix/plan.json).
         #[arg(long)]
         plan: PathBuf,
     },
@@ -158,7 +158,8 @@ pub struct RunArgs {
     /// With --plan: the number of workers, when the index comes from JOB_COMPLETION_INDEX.
     #[arg(long, requires = "plan")]
     pub workers: Option<usize>,
-    /// Dataset directory; without it the embedded synthetic sample is used.
+    /// Dataset directory, or an object-store prefix (s3://, gs://, az://: mirrored to a local staging
+    /// directory first); without it the embedded synthetic sample is used.
     #[arg(long)]
     pub source: Option<PathBuf>,
     /// The source's format: auto (recognised from the path), lerobot (v2.x / v3.x, images or MP4 video),
@@ -182,7 +183,8 @@ pub struct RunArgs {
     /// Directory holding label-model weights under their official file names.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Output directory for shards and the data card.
+    /// Output directory for shards and the data card, or an object-store prefix (s3://bucket/prefix,
+    /// gs://, az://; computed in $DELTAVLA_STAGING, then uploaded).
     #[arg(long, default_value = "out/libero")]
     pub out: PathBuf,
     /// Threads: episodes processed in parallel, and the CPU backend's threads inside them (default: every
@@ -495,6 +497,19 @@ fn run_planned(args: &RunArgs, plan_path: &std::path::Path, progress: bool) -> a
         options.jobs = jobs;
     }
     options.device = args.device.options()?;
+    if args.device.device.is_none()
+        && std::env::var("DELTAVLA_DEVICE").map_or(true, |v| v.trim().is_empty())
+        && options.engine == crate::run::EngineChoice::Wgpu
+    {
+        let var = |name: &str| std::env::var(name).ok().filter(|v| !v.trim().is_empty());
+        if let Some((slot, from)) = crate::cluster::local_gpu::slot_from(var) {
+            let adapters = deltavla_kernels::list_adapters(&options.device);
+            if let Some(index) = crate::cluster::local_gpu::adapter_for(&adapters, slot) {
+                tracing::info!("GPU slot {slot} (from {from}): adapter #{index}");
+                options.device.selector = deltavla_kernels::DeviceSelector::Index(index);
+            }
+        }
+    }
     thread_pool(options.jobs);
     let slot = match args.worker {
         Some(slot) => Some(slot),

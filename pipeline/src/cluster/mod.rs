@@ -9,6 +9,7 @@
 //! directory, upload each shard by multipart upload (invisible until complete) before creating its record,
 //! and the merge re-hashes every shard object as it streams and writes the manifest and card there.
 
+pub mod local_gpu;
 pub mod record;
 pub mod sealed;
 
