@@ -278,7 +278,25 @@ fn workers_writing_to_s3_merge_to_the_bytes_of_a_local_run() {
         serde_json::from_slice(&std::fs::read(&before).unwrap()).unwrap();
     let shard = record_json["entry"]["file"].as_str().unwrap();
     let slot = format!("{}/2", record_json["shard"].as_u64().unwrap() % 2);
+    ok(
+        s3.prep(&planning).args(["verify", "s3://lab/libero"]),
+        "prep verify s3://",
+    );
     s3.tool(&["rm", &format!("s3://lab/libero/{shard}")]);
+    let broken = s3
+        .prep(&planning)
+        .args(["verify", "s3://lab/libero"])
+        .output()
+        .unwrap();
+    assert!(
+        !broken.status.success(),
+        "a deleted shard object is found out"
+    );
+    assert!(
+        text(&broken.stdout).contains(&format!("s3://lab/libero/{shard}: missing")),
+        "{}",
+        text(&broken.stdout)
+    );
     let again = ok(
         &mut worker(
             &s3,
@@ -303,6 +321,10 @@ fn workers_writing_to_s3_merge_to_the_bytes_of_a_local_run() {
     assert_eq!(
         std::fs::read(&before).unwrap(),
         std::fs::read(&after).unwrap()
+    );
+    ok(
+        s3.prep(&planning).args(["verify", "s3://lab/libero"]),
+        "prep verify after the shard was computed again",
     );
 }
 

@@ -60,7 +60,7 @@ pub enum Command {
     Devices(DeviceArgs),
     /// Re-hash an output directory's shards against its shard manifest and report mismatches.
     Verify {
-        /// Output directory of `prep run` (holds shards.json).
+        /// Output directory of `prep run` (holds shards.json), or its object-store prefix.
         dir: PathBuf,
     },
     /// Print the shard schema, label provenance and a summary of an output directory.
@@ -656,6 +656,21 @@ fn run(args: &RunArgs, progress: bool) -> anyhow::Result<()> {
 }
 
 fn verify(dir: &std::path::Path) -> anyhow::Result<()> {
+    let url = dir.display().to_string();
+    if crate::storage::is_remote(&url) {
+        let (shards, problems) = crate::storage::resolve::verify_remote(&url)?;
+        for problem in &problems {
+            deltavla_core::outln!("MISMATCH {problem}")?;
+        }
+        if !problems.is_empty() {
+            anyhow::bail!(
+                "{} of {shards} shards do not match the manifest",
+                problems.len()
+            );
+        }
+        deltavla_core::outln!("prep verify: {shards} shards match {url}/shards.json")?;
+        return Ok(());
+    }
     let manifest = ShardManifest::load(dir)?;
     let problems = manifest.verify(dir);
     if problems.is_empty() {

@@ -127,6 +127,37 @@ pub fn publish_run(remote: &Remote, staging: &Path) -> Result<Published> {
     Ok(published)
 }
 
+/// `prep verify` of an output in object storage: every shard object `shards.json` lists, re-hashed as
+/// it streams. The shard count and one line per missing or changed object.
+pub fn verify_remote(url: &str) -> Result<(usize, Vec<String>)> {
+    let remote = Remote::open(url)?;
+    let bytes = remote
+        .get(MANIFEST_FILE)?
+        .ok_or_else(|| PipelineError::Storage {
+            url: remote.url_of(MANIFEST_FILE),
+            reason: "no shard manifest here (is this the output of `prep run` or `prep merge`?)"
+                .into(),
+        })?;
+    let manifest: ShardManifest =
+        serde_json::from_slice(&bytes).map_err(|e| PipelineError::Storage {
+            url: remote.url_of(MANIFEST_FILE),
+            reason: format!("not a shard manifest: {e}"),
+        })?;
+    let mut problems = Vec::new();
+    for entry in &manifest.shards {
+        match remote.sha256(&entry.file)? {
+            None => problems.push(format!("{}: missing", remote.url_of(&entry.file))),
+            Some(sha) if sha != entry.sha256 => problems.push(format!(
+                "{}: SHA-256 is {sha}, the manifest says {}",
+                remote.url_of(&entry.file),
+                entry.sha256
+            )),
+            Some(_) => {}
+        }
+    }
+    Ok((manifest.shards.len(), problems))
+}
+
 fn file_sha256(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).map_err(|e| PipelineError::io(path, e))?;
     Ok(sha256_hex(&bytes))
