@@ -224,8 +224,7 @@ fn vq_bench(device: &Device, runs: usize) {
                 times[times.len() / 2]
             };
             let (t_fused, t_plain) = (time(&fused), time(&plain));
-            let same =
-                fused().0.try_into_vec_as::<i64>().ok() == plain().0.try_into_vec_as::<i64>().ok();
+            let same = agreement(&z, &codebook, fused().0, plain().0);
             println!(
                 "| {rows} | {codes} | {:.2} | {:.2} | {:.2}× | {same} |",
                 t_fused * 1e3,
@@ -234,6 +233,40 @@ fn vq_bench(device: &Device, runs: usize) {
             );
         }
     }
+}
+
+/// Whether two index sets agree; where they do not, which is nearer in f64 on each differing row (both are
+/// f32 computations in another order, so a near-tie can go either way).
+fn agreement(z: &Tensor<2>, codebook: &Tensor<2>, a: Tensor<1, Int>, b: Tensor<1, Int>) -> String {
+    let (a, b) = (
+        a.try_into_vec_as::<i64>().unwrap(),
+        b.try_into_vec_as::<i64>().unwrap(),
+    );
+    if a == b {
+        return "true".into();
+    }
+    let dim = z.dims()[1];
+    let z: Vec<f32> = z.clone().into_data().to_vec().unwrap();
+    let codes: Vec<f32> = codebook.clone().into_data().to_vec().unwrap();
+    let distance = |row: usize, code: usize| -> f64 {
+        (0..dim)
+            .map(|c| f64::from(z[row * dim + c]) - f64::from(codes[code * dim + c]))
+            .map(|d| d * d)
+            .sum()
+    };
+    let (mut fused_nearer, mut plain_nearer, mut ties) = (0, 0, 0);
+    for (row, (&x, &y)) in a.iter().zip(&b).enumerate().filter(|(_, (x, y))| x != y) {
+        let (dx, dy) = (distance(row, x as usize), distance(row, y as usize));
+        match dx.total_cmp(&dy) {
+            std::cmp::Ordering::Less => fused_nearer += 1,
+            std::cmp::Ordering::Greater => plain_nearer += 1,
+            std::cmp::Ordering::Equal => ties += 1,
+        }
+    }
+    format!(
+        "false: {} rows differ (nearer in f64: fused {fused_nearer}, plain {plain_nearer}; equal {ties})",
+        fused_nearer + plain_nearer + ties
+    )
 }
 
 fn main() {

@@ -63,10 +63,11 @@ impl VqBackend for CubeBackend {
         let error = empty_f32(&z, &[n]);
         let distance_shape = if with_distances { [n, k] } else { [1, 1] };
         let distances = empty_f32(&z, &distance_shape);
+        let d4 = d.div_ceil(4) as u32;
         launch(
             &client,
             NEAREST,
-            Vec::new(),
+            vec![("d4", d4), ("chunk_vec4s", 32 * d4)],
             grid,
             &[
                 &params,

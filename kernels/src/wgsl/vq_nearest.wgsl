@@ -2,11 +2,13 @@
 // the quantised row e_k and its squared error ||z_i − e_k||². The codebook is streamed through workgroup
 // memory 32 codes at a time, so any K works; D ≤ 128. Bindings are all read_write (see
 // masked_attention/common.wgsl: cubecl's tensors share buffers) and numbered in launch order.
+// D4 = ⌈D / 4⌉ is a compile-time constant of each launch (cube_launch.rs): the row and the dot-product loops
+// have a fixed trip count, so the compiler can unroll them and keep the row in registers, instead of a
+// 32-vec4 private array indexed at run time.
 
 const ROWS: u32 = 64u;
 const CHUNK: u32 = 32u;
-const MAX_D: u32 = 128u;
-const MAX_D4: u32 = 32u;      // rows are handled as vec4 lanes, zero-padded past D
+const D4: u32 = {{d4}}u;      // rows are handled as vec4 lanes, zero-padded past D
 
 struct Params {
     rows: u32,
@@ -27,7 +29,7 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> sq_error: array<f32>;
 @group(0) @binding(6) var<storage, read_write> distances: array<f32>;
 
-var<workgroup> chunk: array<vec4<f32>, 1024>;     // CHUNK × MAX_D4
+var<workgroup> chunk: array<vec4<f32>, {{chunk_vec4s}}>;     // CHUNK × D4
 var<workgroup> chunk_norm: array<f32, 32>;
 
 fn lane_sum(x: vec4<f32>) -> f32 {
@@ -39,11 +41,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
     let i = gid.x + gid.y * params.row_items;
     let valid = i < params.rows;
     let d = params.dim;
-    let d4 = (d + 3u) / 4u;
     let row = min(i, params.rows - 1u);
-    var zrow: array<vec4<f32>, MAX_D4>;
+    var zrow: array<vec4<f32>, D4>;
     var z_norm4 = vec4<f32>(0.0);
-    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+    for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
         zrow[c4] = read4_z(row * d, c4, d);
         z_norm4 = z_norm4 + zrow[c4] * zrow[c4];
     }
@@ -55,10 +56,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
             let code = start + slot;
             var norm4 = vec4<f32>(0.0);
-            for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+            for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
                 var value = vec4<f32>(0.0);
                 if (code < params.codes) { value = read4_codebook(code * d, c4, d); }
-                chunk[slot * MAX_D4 + c4] = value;
+                chunk[slot * D4 + c4] = value;
                 norm4 = norm4 + value * value;
             }
             chunk_norm[slot] = lane_sum(norm4);
@@ -69,7 +70,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
                 let code = start + slot;
                 if (code >= params.codes) { break; }
                 var dot4 = vec4<f32>(0.0);
-                for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { dot4 = dot4 + zrow[c4] * chunk[slot * MAX_D4 + c4]; }
+                for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) { dot4 = dot4 + zrow[c4] * chunk[slot * D4 + c4]; }
                 let distance = z_norm - 2.0 * lane_sum(dot4) + chunk_norm[slot];
                 if (params.write_distances != 0u) { distances[i * params.codes + code] = distance; }
                 // Strictly smaller: the lowest index wins ties.
@@ -84,7 +85,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
     if (valid) {
         indices[i] = best;
         var error4 = vec4<f32>(0.0);
-        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+        for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
             let e = read4_codebook(best * d, c4, d);
             write4_quantized(i * d, c4, d, e);
             let diff = zrow[c4] - e;
