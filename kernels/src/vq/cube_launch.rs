@@ -19,6 +19,14 @@ const NEAREST: WgslKernel = WgslKernel {
     workgroup: 64,
 };
 
+/// Rows each invocation owns: each code it reads from workgroup memory serves that many dot products. At
+/// most 64 vec4 of rows per invocation (8 rows at D = 32, 2 at D = 128), measured on lavapipe (D = 32:
+/// 1, 2, 4, 8 rows gave 0.90×, 1.23×, 1.87×, 1.88× plain Burn at N = 65,536, K = 512); a GPU's register
+/// file may want fewer, not yet measured.
+fn rows_per_invocation(d4: u32) -> u32 {
+    (64 / d4.max(1)).clamp(1, 8)
+}
+
 /// `Params` of vq_nearest.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -46,7 +54,12 @@ impl VqBackend for CubeBackend {
         let (n, d, k) = (z.shape()[0], z.shape()[1], codebook.shape()[0]);
         assert!(d <= MAX_DIM, "vq_nearest: dimension {d} exceeds {MAX_DIM}");
         let client = z.client.clone();
-        let (grid, row_items) = grid_for_items(n as u64, NEAREST.workgroup);
+        let d4 = d.div_ceil(4) as u32;
+        let rows_per_invocation = rows_per_invocation(d4);
+        let (grid, row_items) = grid_for_items(
+            (n as u64).div_ceil(rows_per_invocation.into()),
+            NEAREST.workgroup,
+        );
         let params = upload(
             &client,
             &[Params {
@@ -63,11 +76,14 @@ impl VqBackend for CubeBackend {
         let error = empty_f32(&z, &[n]);
         let distance_shape = if with_distances { [n, k] } else { [1, 1] };
         let distances = empty_f32(&z, &distance_shape);
-        let d4 = d.div_ceil(4) as u32;
         launch(
             &client,
             NEAREST,
-            vec![("d4", d4), ("chunk_vec4s", 32 * d4)],
+            vec![
+                ("d4", d4),
+                ("chunk_vec4s", 32 * d4),
+                ("rows_per_invocation", rows_per_invocation),
+            ],
             grid,
             &[
                 &params,

@@ -6,9 +6,10 @@
 // have a fixed trip count, so the compiler can unroll them and keep the row in registers, instead of a
 // 32-vec4 private array indexed at run time.
 
-const ROWS: u32 = 64u;
+const ROWS: u32 = 64u;       // invocations per workgroup
 const CHUNK: u32 = 32u;
 const D4: u32 = {{d4}}u;      // rows are handled as vec4 lanes, zero-padded past D
+const R: u32 = {{rows_per_invocation}}u;
 
 struct Params {
     rows: u32,
@@ -38,19 +39,25 @@ fn lane_sum(x: vec4<f32>) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let i = gid.x + gid.y * params.row_items;
-    let valid = i < params.rows;
+    // Each invocation owns R consecutive rows: every code read from workgroup memory serves R dot products.
+    let first = (gid.x + gid.y * params.row_items) * R;
+    let any_valid = first < params.rows;
     let d = params.dim;
-    let row = min(i, params.rows - 1u);
-    var zrow: array<vec4<f32>, D4>;
-    var z_norm4 = vec4<f32>(0.0);
-    for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
-        zrow[c4] = read4_z(row * d, c4, d);
-        z_norm4 = z_norm4 + zrow[c4] * zrow[c4];
+    var zrows: array<array<vec4<f32>, D4>, R>;
+    var z_norms: array<f32, R>;
+    var bests: array<u32, R>;
+    var best_distances: array<f32, R>;
+    for (var r = 0u; r < R; r = r + 1u) {
+        let row = min(first + r, params.rows - 1u);
+        var z_norm4 = vec4<f32>(0.0);
+        for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
+            zrows[r][c4] = read4_z(row * d, c4, d);
+            z_norm4 = z_norm4 + zrows[r][c4] * zrows[r][c4];
+        }
+        z_norms[r] = lane_sum(z_norm4);
+        bests[r] = 0u;
+        best_distances[r] = 3.0e38;
     }
-    let z_norm = lane_sum(z_norm4);
-    var best = 0u;
-    var best_distance = 3.0e38;
     for (var start = 0u; start < params.codes; start = start + CHUNK) {
         // Cooperative load of codes start..start+CHUNK (two codes per invocation at most).
         for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
@@ -65,32 +72,45 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
             chunk_norm[slot] = lane_sum(norm4);
         }
         workgroupBarrier();
-        if (valid) {
+        if (any_valid) {
             for (var slot = 0u; slot < CHUNK; slot = slot + 1u) {
                 let code = start + slot;
                 if (code >= params.codes) { break; }
-                var dot4 = vec4<f32>(0.0);
-                for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) { dot4 = dot4 + zrow[c4] * chunk[slot * D4 + c4]; }
-                let distance = z_norm - 2.0 * lane_sum(dot4) + chunk_norm[slot];
-                if (params.write_distances != 0u) { distances[i * params.codes + code] = distance; }
-                // Strictly smaller: the lowest index wins ties.
-                if (distance < best_distance) {
-                    best_distance = distance;
-                    best = code;
+                var dots: array<vec4<f32>, R>;
+                for (var r = 0u; r < R; r = r + 1u) { dots[r] = vec4<f32>(0.0); }
+                for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
+                    let e = chunk[slot * D4 + c4];
+                    for (var r = 0u; r < R; r = r + 1u) { dots[r] = dots[r] + zrows[r][c4] * e; }
+                }
+                for (var r = 0u; r < R; r = r + 1u) {
+                    let i = first + r;
+                    let distance = z_norms[r] - 2.0 * lane_sum(dots[r]) + chunk_norm[slot];
+                    if (params.write_distances != 0u && i < params.rows) {
+                        distances[i * params.codes + code] = distance;
+                    }
+                    // Strictly smaller: the lowest index wins ties.
+                    if (distance < best_distances[r]) {
+                        best_distances[r] = distance;
+                        bests[r] = code;
+                    }
                 }
             }
         }
         workgroupBarrier();
     }
-    if (valid) {
-        indices[i] = best;
-        var error4 = vec4<f32>(0.0);
-        for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
-            let e = read4_codebook(best * d, c4, d);
-            write4_quantized(i * d, c4, d, e);
-            let diff = zrow[c4] - e;
-            error4 = error4 + diff * diff;
+    for (var r = 0u; r < R; r = r + 1u) {
+        let i = first + r;
+        if (i < params.rows) {
+            let best = bests[r];
+            indices[i] = best;
+            var error4 = vec4<f32>(0.0);
+            for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
+                let e = read4_codebook(best * d, c4, d);
+                write4_quantized(i * d, c4, d, e);
+                let diff = zrows[r][c4] - e;
+                error4 = error4 + diff * diff;
+            }
+            sq_error[i] = lane_sum(error4);
         }
-        sq_error[i] = lane_sum(error4);
     }
 }
