@@ -187,20 +187,50 @@ fn worker(s3: &S3, endpoint: &str, staging: &Path, plan: &str, slot: &str) -> Co
     c
 }
 
-#[test]
-fn workers_writing_to_s3_merge_to_the_bytes_of_a_local_run() {
-    let Some(s3) = S3::start() else { return };
-    let root = fresh_dir("object-storage-workers");
+/// What the worker tests start from: moto up, a local run of a plan, and the same plan sealed into
+/// `s3://{bucket}/{prefix}` from the staging directory `staging`.
+struct Planned {
+    s3: S3,
+    root: PathBuf,
+    local: PathBuf,
+    plan: String,
+    staging: PathBuf,
+}
+
+fn planned_in_bucket(test: &str, bucket: &str, prefix: &str, staging: &str) -> Option<Planned> {
+    let s3 = S3::start()?;
+    let root = fresh_dir(test);
     let (source, local) = local_run(&root);
-    s3.tool(&["mb", "s3://lab"]);
-    let plan = "s3://lab/libero/plan.json";
-    let planning = root.join("staging-planner");
+    s3.tool(&["mb", &format!("s3://{bucket}")]);
+    let staging = root.join(staging);
     ok(
-        s3.prep(&planning)
+        s3.prep(&staging)
             .args(plan_args(&source))
-            .args(["--out", "s3://lab/libero"]),
+            .args(["--out", &format!("s3://{bucket}/{prefix}")]),
         "prep plan --out s3://",
     );
+    Some(Planned {
+        s3,
+        root,
+        local,
+        plan: format!("s3://{bucket}/{prefix}/plan.json"),
+        staging,
+    })
+}
+
+#[test]
+fn workers_writing_to_s3_merge_to_the_bytes_of_a_local_run() {
+    let Some(Planned {
+        s3,
+        root,
+        local,
+        plan,
+        staging: planning,
+    }) = planned_in_bucket("object-storage-workers", "lab", "libero", "staging-planner")
+    else {
+        return;
+    };
+    let plan = plan.as_str();
     assert_eq!(
         std::fs::read(local.join("plan.json")).unwrap(),
         {
@@ -387,18 +417,17 @@ fn completing_request(chunk: &[u8]) -> Option<usize> {
 
 #[test]
 fn a_worker_killed_mid_upload_leaves_no_shard_object_and_the_rerun_completes() {
-    let Some(s3) = S3::start() else { return };
-    let root = fresh_dir("object-storage-killed");
-    let (source, local) = local_run(&root);
-    s3.tool(&["mb", "s3://preempted"]);
-    let plan = "s3://preempted/run/plan.json";
-    let staging = root.join("staging");
-    ok(
-        s3.prep(&staging)
-            .args(plan_args(&source))
-            .args(["--out", "s3://preempted/run"]),
-        "prep plan --out s3://",
-    );
+    let Some(Planned {
+        s3,
+        root,
+        local,
+        plan,
+        staging,
+    }) = planned_in_bucket("object-storage-killed", "preempted", "run", "staging")
+    else {
+        return;
+    };
+    let plan = plan.as_str();
     let (proxy, stalled) = stalling_proxy(s3.port);
     let mut doomed = worker(
         &s3,

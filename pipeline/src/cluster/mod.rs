@@ -299,21 +299,6 @@ fn check_shard(plan: &SealedPlan, entry: &deltavla_core::ShardEntry) -> Result<(
     }
 }
 
-/// The object-store twin of `remove_unlisted`: objects `dir/*{suffix}` that `keep` does not list go.
-fn remove_unlisted_objects(
-    remote: &crate::storage::Remote,
-    dir: &str,
-    suffix: &str,
-    keep: impl Fn(&str) -> bool,
-) -> Result<()> {
-    for (name, _) in remote.list(dir)? {
-        if name.ends_with(suffix) && !keep(&name) {
-            remote.delete(&name)?;
-        }
-    }
-    Ok(())
-}
-
 /// What the merge wrote.
 pub struct MergeReport {
     pub shards: usize,
@@ -386,8 +371,8 @@ pub fn merge(plan: &SealedPlan) -> Result<MergeReport> {
     let keep_shard = |name: &str| plan.body.shards.iter().any(|s| s.file == name);
     match &plan.remote {
         Some(remote) => {
-            remove_unlisted_objects(remote, "thumbnails", ".png", keep_thumbnail)?;
-            remove_unlisted_objects(remote, "shards", ".parquet", keep_shard)?;
+            remote.remove_unlisted("thumbnails", ".png", keep_thumbnail)?;
+            remote.remove_unlisted("shards", ".parquet", keep_shard)?;
         }
         None => {
             remove_unlisted(out, "thumbnails", ".png", keep_thumbnail)?;

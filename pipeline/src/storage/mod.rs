@@ -275,6 +275,22 @@ impl Remote {
         }
     }
 
+    /// Removes the objects `dir/*{suffix}` that `keep` (given `dir/name`) does not list: the object-store
+    /// twin of the shard writer's `remove_unlisted`.
+    pub fn remove_unlisted(
+        &self,
+        dir: &str,
+        suffix: &str,
+        keep: impl Fn(&str) -> bool,
+    ) -> Result<()> {
+        for (name, _) in self.list(dir)? {
+            if name.ends_with(suffix) && !keep(&name) {
+                self.delete(&name)?;
+            }
+        }
+        Ok(())
+    }
+
     /// The SHA-256 of the object's bytes, read as a stream; `None` when there is none.
     pub fn sha256(&self, rel: &str) -> Result<Option<String>> {
         let key = self.key(rel);
@@ -289,13 +305,7 @@ impl Remote {
             while let Some(chunk) = stream.next().await {
                 hasher.update(chunk.map_err(|e| self.error(rel, e))?);
             }
-            Ok(Some(
-                hasher
-                    .finalize()
-                    .iter()
-                    .map(|b| format!("{b:02x}"))
-                    .collect(),
-            ))
+            Ok(Some(deltavla_core::hashing::hex(&hasher.finalize())))
         })
     }
 

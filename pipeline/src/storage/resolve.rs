@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use deltavla_core::hashing::sha256_hex;
+use deltavla_core::hashing::sha256_file_hex;
 use deltavla_core::schema::MANIFEST_FILE;
 use deltavla_core::ShardManifest;
 
@@ -88,7 +88,7 @@ pub fn publish_run(remote: &Remote, staging: &Path) -> Result<Published> {
     };
     for file in &files {
         let path = staging.join(file);
-        let sha256 = file_sha256(&path)?;
+        let sha256 = sha256_file_hex(&path).map_err(|e| PipelineError::io(&path, e))?;
         let same = match index.get(file) {
             Some(last) if last.sha256 == sha256 => {
                 remote.head(file)?.as_ref() == Some(&last.object)
@@ -108,13 +108,9 @@ pub fn publish_run(remote: &Remote, staging: &Path) -> Result<Published> {
         index.insert(file.clone(), Uploaded { sha256, object });
         published.uploaded += 1;
     }
-    for dir in ["shards", "thumbnails"] {
-        for (name, _) in remote.list(dir)? {
-            if !files.contains(&name) {
-                remote.delete(&name)?;
-            }
-        }
-    }
+    let keep = |name: &str| files.iter().any(|f| f == name);
+    remote.remove_unlisted("shards", ".parquet", keep)?;
+    remote.remove_unlisted("thumbnails", ".png", keep)?;
     index.retain(|file, _| files.contains(file));
     let text =
         serde_json::to_string_pretty(&index).map_err(|e| PipelineError::Other(e.to_string()))?;
@@ -156,11 +152,6 @@ pub fn verify_remote(url: &str) -> Result<(usize, Vec<String>)> {
         }
     }
     Ok((manifest.shards.len(), problems))
-}
-
-fn file_sha256(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| PipelineError::io(path, e))?;
-    Ok(sha256_hex(&bytes))
 }
 
 /// `dir/*{suffix}` under `root`, sorted, as `dir/name`.
