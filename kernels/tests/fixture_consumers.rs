@@ -16,16 +16,10 @@ use deltavla_kernels::testing::fixtures::{fixtures_dir, glob_matches};
 use serde_json::Value;
 
 /// Fixtures whose consumer is a later issue's work.
-const FIXTURES_NOT_CONSUMED_YET: &[(&str, &str)] = &[(
-    "openvla_tiny",
-    "issue #21: the OpenVLA-7B backbone (Prismatic vision encoders, projector, Llama-2) is not built yet",
-)];
+const FIXTURES_NOT_CONSUMED_YET: &[(&str, &str)] = &[];
 
 /// Checkpoint key listings whose consumer is a later issue's work.
-const LISTINGS_NOT_CONSUMED_YET: &[(&str, &str)] = &[(
-    "openvla_7b",
-    "issue #21: the OpenVLA-7B key tree needs the backbone port",
-)];
+const LISTINGS_NOT_CONSUMED_YET: &[(&str, &str)] = &[];
 
 /// One `Consumer { … }` declaration found in a source file.
 #[derive(Debug)]

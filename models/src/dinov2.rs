@@ -9,9 +9,9 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::{gelu, softmax};
+use burn::tensor::activation::gelu;
 
-use crate::layers::{Conv2d, ConvShape, LayerNorm, Linear};
+use crate::layers::{qkv_self_attention, Conv2d, LayerNorm, Linear};
 use crate::resample::bicubic_scale_factor;
 use crate::weights::{key, WeightSource};
 
@@ -68,26 +68,8 @@ struct Attention {
 
 impl Attention {
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, n, c] = x.dims();
-        let hd = c / self.heads;
-        let qkv = self
-            .qkv
-            .forward(x)
-            .reshape([b, n, 3, self.heads, hd])
-            .permute([2, 0, 3, 1, 4]);
-        let q: Tensor<4> = qkv
-            .clone()
-            .slice_dim(0, 0..1)
-            .reshape([b, self.heads, n, hd]);
-        let k: Tensor<4> = qkv
-            .clone()
-            .slice_dim(0, 1..2)
-            .reshape([b, self.heads, n, hd]);
-        let v: Tensor<4> = qkv.slice_dim(0, 2..3).reshape([b, self.heads, n, hd]);
-        let q = q.mul_scalar((hd as f64).powf(-0.5));
-        let attn = softmax(q.matmul(k.swap_dims(2, 3)), 3);
-        let out = attn.matmul(v).swap_dims(1, 2).reshape([b, n, c]);
-        self.proj.forward(out)
+        self.proj
+            .forward(qkv_self_attention(self.qkv.forward(x), self.heads))
     }
 }
 
@@ -161,13 +143,7 @@ impl DinoV2 {
             cls_token: ws.param(&key(prefix, "cls_token"), [1, 1, c]),
             pos_embed: ws.param(&key(prefix, "pos_embed"), [1, tokens, c]),
             mask_token: ws.param(&key(prefix, "mask_token"), [1, c]),
-            patch_embed: Conv2d::load(
-                ws,
-                &key(prefix, "patch_embed.proj"),
-                ConvShape::same(3, c, cfg.patch)
-                    .stride(cfg.patch)
-                    .padding(0),
-            ),
+            patch_embed: Conv2d::patch_embedding(ws, prefix, c, cfg.patch),
             blocks: (0..cfg.depth)
                 .map(|i| Block::load(ws, &key(prefix, &format!("blocks.{i}")), cfg))
                 .collect(),

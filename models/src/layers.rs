@@ -3,6 +3,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
+use burn::tensor::activation::softmax;
 use burn::tensor::module::{conv2d, conv_transpose2d};
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
 
@@ -27,6 +28,19 @@ impl Linear {
         Linear {
             weight_t: Param::from_tensor(weight.transpose()),
             bias: bias.then(|| ws.param(&key(prefix, "bias"), [outputs])),
+        }
+    }
+
+    /// Wᵀ, `[in, out]`.
+    pub fn weight_t(&self) -> Tensor<2> {
+        self.weight_t.val()
+    }
+
+    /// The same layer with its weight and bias excluded from gradients.
+    pub fn frozen(self) -> Linear {
+        Linear {
+            weight_t: self.weight_t.set_require_grad(false),
+            bias: self.bias.map(|b| b.set_require_grad(false)),
         }
     }
 
@@ -181,6 +195,21 @@ impl Conv2d {
         }
     }
 
+    /// A ViT's patch embedding (`patch_embed.proj` under `prefix`): a `patch`×`patch` convolution with
+    /// stride `patch`, no padding, from RGB to `dim` channels.
+    pub fn patch_embedding(
+        ws: &mut WeightSource,
+        prefix: &str,
+        dim: usize,
+        patch: usize,
+    ) -> Conv2d {
+        Conv2d::load(
+            ws,
+            &key(prefix, "patch_embed.proj"),
+            ConvShape::same(3, dim, patch).stride(patch).padding(0),
+        )
+    }
+
     /// `[B, C_in, H, W]` → `[B, C_out, H', W']`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         conv2d(
@@ -223,4 +252,27 @@ impl ConvTranspose2d {
             ConvTransposeOptions::new([self.stride; 2], [0, 0], [0, 0], [1, 1], 1),
         )
     }
+}
+
+/// timm's (and DINOv2's) unmasked multi-head self-attention core: the fused `qkv` projection's output
+/// `[B, N, 3C]` (q, k, v, each split into `heads`) → `softmax(q kᵀ / sqrt(C/heads)) v`, heads merged back:
+/// `[B, N, C]` (before the output projection).
+pub fn qkv_self_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
+    let [b, n, c3] = qkv.dims();
+    let c = c3 / 3;
+    let hd = c / heads;
+    let qkv = qkv.reshape([b, n, 3, heads, hd]).permute([2, 0, 3, 1, 4]);
+    let part = |i: usize| -> Tensor<4> {
+        qkv.clone()
+            .slice_dim(0, i..i + 1)
+            .reshape([b, heads, n, hd])
+    };
+    let (q, k, v) = (part(0), part(1), part(2));
+    let scores = q
+        .mul_scalar((hd as f64).powf(-0.5))
+        .matmul(k.swap_dims(2, 3));
+    softmax(scores, 3)
+        .matmul(v)
+        .swap_dims(1, 2)
+        .reshape([b, n, c])
 }

@@ -7,6 +7,9 @@
 //! - [`load_depth_anything`], [`load_sam_encoder`] (`locate.rs`): finding a model in a weights directory.
 //! - [`Cotracker3`] (`cotracker3.rs`, with `cotracker_encoder.rs` and `cotracker_update.rs`): CoTracker3's
 //!   offline tracker (the model; the predictor, the online mode and the motion stage follow).
+//! - [`OpenVla`] (`openvla.rs`, with `timm_vit.rs` and `llama.rs`): OpenVLA-7B's Prismatic DINOv2 + SigLIP
+//!   backbone, projector and Llama-2, from the Hugging Face checkpoint ([`HfCheckpoint`],
+//!   `hf_checkpoint.rs`: sharded safetensors read one tensor at a time), with LoRA adapters (`lora.rs`).
 //! - `layers.rs`, `resample.rs`: the PyTorch-exact building blocks they share.
 
 mod cotracker3;
@@ -19,10 +22,17 @@ mod cotracker_update;
 mod depth_anything;
 mod dinov2;
 mod dpt_head;
+mod hf_checkpoint;
 mod layers;
+mod llama;
 mod locate;
+mod lora;
+mod lora_files;
+mod openvla;
+mod openvla_prompt;
 mod resample;
 mod sam_vit;
+mod timm_vit;
 mod tiny_vit;
 mod weights;
 
@@ -39,11 +49,23 @@ pub use cotracker_update::{UpdateFormer, UpdateFormerConfig};
 pub use depth_anything::{DepthAnythingConfig, DepthAnythingV2};
 pub use dinov2::{DinoV2, DinoV2Config};
 pub use dpt_head::DptHeadConfig;
+pub use hf_checkpoint::{HfCheckpoint, INDEX_FILE, SINGLE_FILE};
+pub use llama::{Llama, LlamaConfig};
 pub use locate::{
     load_depth_anything, load_sam_encoder, LocatedDepthModel, LocatedSamEncoder, SamEncoder,
     CUSTOM_CONFIG_FILE, SAM_CONFIG_FILE,
 };
+pub use lora::{AdaptedLinear, LoraAdapter, LoraConfig};
+pub use lora_files::{
+    load_adapters, read_adapter_config, save_adapters, write_merged, MergeReport, ADAPTER_CONFIG,
+    ADAPTER_WEIGHTS,
+};
+pub use openvla::{
+    pixel_values_at_model_size, OpenVla, OpenVlaConfig, OpenVlaInputError, OpenVlaTrace,
+};
+pub use openvla_prompt::{openvla_prompt, OpenVlaTokenizer};
 pub use resample::bilinear_align_corners;
 pub use sam_vit::{SamVit, SamVitConfig};
+pub use timm_vit::{TimmVit, TimmVitConfig, DINOV2_REG4_ID, SIGLIP_SO400M_ID};
 pub use tiny_vit::{is_ignored as tiny_vit_key_is_ignored, TinyVit, TinyVitConfig};
-pub use weights::{Checkpoint, HostTensor, WeightError, WeightSource};
+pub use weights::{Checkpoint, HostTensor, TensorStore, WeightError, WeightSource};

@@ -253,13 +253,7 @@ impl SamVit {
         let (c, g, o) = (cfg.dim, cfg.grid(), cfg.out_chans);
         SamVit {
             pos_embed: ws.param(&key(prefix, "pos_embed"), [1, g, g, c]),
-            patch_embed: Conv2d::load(
-                ws,
-                &key(prefix, "patch_embed.proj"),
-                ConvShape::same(3, c, cfg.patch)
-                    .stride(cfg.patch)
-                    .padding(0),
-            ),
+            patch_embed: Conv2d::patch_embedding(ws, prefix, c, cfg.patch),
             blocks: (0..cfg.depth)
                 .map(|i| {
                     let window = if cfg.global_blocks.contains(&i) {

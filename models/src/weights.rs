@@ -192,8 +192,8 @@ fn read_pytorch(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError
 }
 
 /// The element types a weight may be stored in (all converted to f32 on reading).
-#[derive(Debug, Clone, Copy)]
-enum Element {
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Element {
     F32,
     F64,
     F16,
@@ -202,7 +202,7 @@ enum Element {
 }
 
 impl Element {
-    fn decode(self, data: &[u8]) -> Vec<f32> {
+    pub(crate) fn decode(self, data: &[u8]) -> Vec<f32> {
         match self {
             Element::F32 => le_chunks::<4>(data).map(f32::from_le_bytes).collect(),
             Element::F64 => le_chunks::<8>(data)
@@ -231,23 +231,64 @@ fn le_chunks<const N: usize>(data: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ 
     })
 }
 
+/// Tensors by key, read when a layer asks for them: a [`Checkpoint`] held in memory, or a sharded
+/// Hugging Face directory read one tensor at a time ([`crate::HfCheckpoint`]).
+pub trait TensorStore {
+    /// The file or directory named in error messages.
+    fn location(&self) -> &Path;
+    /// Every key, sorted.
+    fn keys(&self) -> Vec<String>;
+    fn shape(&self, key: &str) -> Option<Vec<usize>>;
+    /// The tensor's values as f32 (converted from the stored dtype).
+    fn read(&self, key: &str) -> Result<Vec<f32>, WeightError>;
+}
+
+impl TensorStore for Checkpoint {
+    fn location(&self) -> &Path {
+        &self.path
+    }
+
+    fn keys(&self) -> Vec<String> {
+        self.tensors.keys().cloned().collect()
+    }
+
+    fn shape(&self, key: &str) -> Option<Vec<usize>> {
+        self.tensors.get(key).map(|t| t.shape.clone())
+    }
+
+    fn read(&self, key: &str) -> Result<Vec<f32>, WeightError> {
+        match self.tensors.get(key) {
+            Some(t) => Ok(t.values.clone()),
+            None => Err(WeightError::Read {
+                path: self.path.clone(),
+                reason: format!("no tensor '{key}'"),
+            }),
+        }
+    }
+}
+
 /// Where a model's tensors come from while it is being built.
 pub struct WeightSource<'a> {
-    checkpoint: Option<&'a Checkpoint>,
+    checkpoint: Option<&'a dyn TensorStore>,
     device: Device,
     requested: Vec<(String, Vec<usize>)>,
     missing: Vec<String>,
     misshaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+    unreadable: Vec<String>,
+    /// While set, tensors are checked and counted as used but not loaded (see [`WeightSource::skipping`]).
+    skip: bool,
 }
 
 impl<'a> WeightSource<'a> {
-    pub fn new(checkpoint: &'a Checkpoint, device: &Device) -> WeightSource<'a> {
+    pub fn new(checkpoint: &'a dyn TensorStore, device: &Device) -> WeightSource<'a> {
         WeightSource {
             checkpoint: Some(checkpoint),
             device: device.clone(),
             requested: Vec::new(),
             missing: Vec::new(),
             misshaped: Vec::new(),
+            unreadable: Vec::new(),
+            skip: false,
         }
     }
 
@@ -260,7 +301,20 @@ impl<'a> WeightSource<'a> {
             requested: Vec::new(),
             missing: Vec::new(),
             misshaped: Vec::new(),
+            unreadable: Vec::new(),
+            skip: false,
         }
+    }
+
+    /// Runs `build` with loading switched off: every tensor it asks for is checked (present, right shape)
+    /// and counted as used, but not read; the layers it builds hold placeholders and must be dropped.
+    /// For parts of a checkpoint a model never computes (OpenVLA's unused last ViT block, SigLIP's pooling
+    /// head), so they cost neither reading time nor memory yet the key matching stays strict.
+    pub fn skipping<T>(&mut self, build: impl FnOnce(&mut Self) -> T) -> T {
+        let before = std::mem::replace(&mut self.skip, true);
+        let built = build(self);
+        self.skip = before;
+        built
     }
 
     pub fn device(&self) -> &Device {
@@ -274,19 +328,24 @@ impl<'a> WeightSource<'a> {
         let Some(checkpoint) = self.checkpoint else {
             return placeholder();
         };
-        match checkpoint.tensors.get(key) {
+        match checkpoint.shape(key) {
             None => {
                 self.missing.push(key.to_string());
                 placeholder()
             }
-            Some(found) if found.shape != shape => {
+            Some(found) if found != shape => {
                 self.misshaped
-                    .push((key.to_string(), shape.to_vec(), found.shape.clone()));
+                    .push((key.to_string(), shape.to_vec(), found));
                 placeholder()
             }
-            Some(found) => {
-                Tensor::from_data(TensorData::new(found.values.clone(), shape), &self.device)
-            }
+            Some(_) if self.skip => placeholder(),
+            Some(_) => match checkpoint.read(key) {
+                Ok(values) => Tensor::from_data(TensorData::new(values, shape), &self.device),
+                Err(err) => {
+                    self.unreadable.push(format!("{key}: {err}"));
+                    placeholder()
+                }
+            },
         }
     }
 
@@ -297,11 +356,11 @@ impl<'a> WeightSource<'a> {
         let Some(checkpoint) = self.checkpoint else {
             return;
         };
-        match checkpoint.tensors.get(key) {
+        match checkpoint.shape(key) {
             None => self.missing.push(key.to_string()),
-            Some(found) if found.shape != shape => {
+            Some(found) if found != shape => {
                 self.misshaped
-                    .push((key.to_string(), shape.to_vec(), found.shape.clone()));
+                    .push((key.to_string(), shape.to_vec(), found));
             }
             Some(_) => {}
         }
@@ -323,11 +382,17 @@ impl<'a> WeightSource<'a> {
             return Ok(());
         };
         let wanted: BTreeSet<&str> = self.requested.iter().map(|(k, _)| k.as_str()).collect();
-        let unexpected: Vec<&String> = checkpoint
-            .tensors
+        let unexpected: Vec<String> = checkpoint
             .keys()
+            .into_iter()
             .filter(|k| !wanted.contains(k.as_str()) && !ignored(k))
             .collect();
+        if !self.unreadable.is_empty() {
+            return Err(WeightError::Read {
+                path: checkpoint.location().to_path_buf(),
+                reason: self.unreadable.join("; "),
+            });
+        }
         if self.missing.is_empty() && self.misshaped.is_empty() && unexpected.is_empty() {
             return Ok(());
         }
@@ -342,11 +407,11 @@ impl<'a> WeightSource<'a> {
             );
         }
         for key in &unexpected {
-            let shape = &checkpoint.tensors[key.as_str()].shape;
+            let shape = checkpoint.shape(key).unwrap_or_default();
             let _ = writeln!(details, "  unexpected: {key} {shape:?}");
         }
         Err(WeightError::Mismatch {
-            path: checkpoint.path.clone(),
+            path: checkpoint.location().to_path_buf(),
             summary: format!(
                 "{} missing, {} mis-shaped, {} unexpected",
                 self.missing.len(),

@@ -12,7 +12,7 @@ use burn::prelude::*;
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::assert_close;
 use deltavla_kernels::testing::fixtures::{
-    as_usize, checkpoint_listing, Consumer, Fixture, Manifest,
+    as_usize, checkpoint_listing, key_tree_diff, Consumer, Fixture, Manifest,
 };
 use deltavla_models::{Checkpoint, DepthAnythingConfig, DepthAnythingV2, WeightError};
 use deltavla_models::{DinoV2Config, DptHeadConfig};
@@ -253,25 +253,6 @@ fn official_keys(model: &str) -> KeyTree {
     checkpoint_listing(model).keys
 }
 
-fn diff(ours: &KeyTree, theirs: &KeyTree) -> String {
-    let mut out = String::new();
-    for (k, s) in ours {
-        match theirs.get(k) {
-            None => out += &format!("  only in the port: {k} {s:?}\n"),
-            Some(t) if t != s => {
-                out += &format!("  shape differs: {k} port {s:?} checkpoint {t:?}\n")
-            }
-            _ => {}
-        }
-    }
-    for (k, s) in theirs {
-        if !ours.contains_key(k) {
-            out += &format!("  only in the checkpoint: {k} {s:?}\n");
-        }
-    }
-    out
-}
-
 #[test]
 fn depth_anything_key_tree_matches_official_vits_vitb_vitl() {
     for (name, cfg) in [
@@ -283,7 +264,7 @@ fn depth_anything_key_tree_matches_official_vits_vitb_vitl() {
             .into_iter()
             .collect();
         let theirs = official_keys(name);
-        let d = diff(&ours, &theirs);
+        let d = key_tree_diff(&ours, &theirs);
         assert!(
             d.is_empty(),
             "{name}: the port's parameter tree differs:\n{d}"
@@ -315,7 +296,7 @@ fn depth_anything_key_tree_of_the_tiny_config_matches_the_fixture_file() {
         .iter()
         .map(|(k, t)| (k.clone(), t.shape.clone()))
         .collect();
-    let d = diff(&ours, &theirs);
+    let d = key_tree_diff(&ours, &theirs);
     assert!(d.is_empty(), "tiny config vs fixture weights:\n{d}");
 }
 

@@ -50,6 +50,46 @@ pub enum Command {
     /// Serve a trained run's policy over openpi's websocket protocol (msgpack observations
     /// `observation/image`, `observation/wrist_image`, `observation/state`, `prompt`; replies `actions`).
     Serve(ServeArgs),
+    /// Fold LoRA adapters (a PEFT-layout directory: adapter_model.safetensors + adapter_config.json) into
+    /// a Hugging Face checkpoint directory (e.g. openvla/openvla-7b), writing a new directory with the
+    /// same shards, index and dtypes in which only the adapted weights changed.
+    LoraMerge(LoraMergeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct LoraMergeArgs {
+    /// The base checkpoint directory (model.safetensors.index.json + shards, or model.safetensors).
+    #[arg(long)]
+    pub base: PathBuf,
+    /// The adapter directory.
+    #[arg(long)]
+    pub adapters: PathBuf,
+    /// Where the merged directory is written (created; its shards are replaced atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Where the merged weights are computed.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub backend: Backend,
+}
+
+/// `train lora-merge`.
+fn lora_merge(args: LoraMergeArgs) -> anyhow::Result<()> {
+    if args.out == args.base {
+        anyhow::bail!(
+            "--out must not be the base directory {}",
+            args.base.display()
+        );
+    }
+    let base = deltavla_models::HfCheckpoint::open(&args.base)?;
+    let device = crate::context::device_for(args.backend);
+    let report = deltavla_models::write_merged(&base, &args.adapters, &args.out, &device)?;
+    deltavla_core::outln!(
+        "train lora-merge: {} adapted weights merged, {} files written to {}",
+        report.merged_tensors,
+        report.copied_files,
+        args.out.display()
+    )?;
+    Ok(())
 }
 
 #[derive(Debug, clap::Args)]
@@ -95,6 +135,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
 pub fn main_with(cli: Cli) -> anyhow::Result<()> {
     let path = match cli.command {
         Some(Command::Serve(args)) => return serve(args),
+        Some(Command::LoraMerge(args)) => return lora_merge(args),
         None => cli
             .manifest
             .ok_or_else(|| anyhow::anyhow!("--manifest is required"))?,

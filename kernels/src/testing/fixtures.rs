@@ -222,7 +222,8 @@ pub fn checkpoint_listing(model: &str) -> KeyListing {
         .unwrap_or_else(|| panic!("{}: no 'keys' object", path.display()))
         .iter()
         .map(|(key, entry)| {
-            let shape = (entry["shape"].as_array())
+            // `{"shape": [...], ...}`, or the shape alone (the OpenVLA listing's form).
+            let shape = (entry["shape"].as_array().or(entry.as_array()))
                 .unwrap_or_else(|| panic!("{}: {key} has no shape", path.display()))
                 .iter()
                 .map(|d| as_usize(d, key))
@@ -231,6 +232,30 @@ pub fn checkpoint_listing(model: &str) -> KeyListing {
         })
         .collect();
     KeyListing { json, keys }
+}
+
+/// The differences between a port's key tree and a checkpoint's (`key → shape`), one line each; empty when
+/// they are equal.
+pub fn key_tree_diff(
+    port: &BTreeMap<String, Vec<usize>>,
+    checkpoint: &BTreeMap<String, Vec<usize>>,
+) -> String {
+    let mut out = String::new();
+    for (k, s) in port {
+        match checkpoint.get(k) {
+            None => out += &format!("  only in the port: {k} {s:?}\n"),
+            Some(t) if t != s => {
+                out += &format!("  shape differs: {k} port {s:?} checkpoint {t:?}\n")
+            }
+            _ => {}
+        }
+    }
+    for (k, s) in checkpoint {
+        if !port.contains_key(k) {
+            out += &format!("  only in the checkpoint: {k} {s:?}\n");
+        }
+    }
+    out
 }
 
 /// One entry of `manifest.json`'s `fixtures`.
