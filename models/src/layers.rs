@@ -6,6 +6,7 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use burn::tensor::module::{conv2d, conv_transpose2d};
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
 
 use crate::weights::{key, WeightSource};
 
@@ -34,6 +35,17 @@ impl Linear {
     /// Wᵀ, `[in, out]`.
     pub fn weight_t(&self) -> Tensor<2> {
         self.weight_t.val()
+    }
+
+    /// A new layer (new, trainable parameters) holding this one's current values.
+    pub fn copied(&self) -> Linear {
+        Linear {
+            weight_t: Param::from_tensor(self.weight_t.val().detach()),
+            bias: self
+                .bias
+                .as_ref()
+                .map(|b| Param::from_tensor(b.val().detach())),
+        }
     }
 
     /// The same layer with its weight and bias excluded from gradients.
@@ -259,20 +271,38 @@ impl ConvTranspose2d {
 /// `[B, N, C]` (before the output projection).
 pub fn qkv_self_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
     let [b, n, c3] = qkv.dims();
-    let c = c3 / 3;
-    let hd = c / heads;
-    let qkv = qkv.reshape([b, n, 3, heads, hd]).permute([2, 0, 3, 1, 4]);
-    let part = |i: usize| -> Tensor<4> {
-        qkv.clone()
-            .slice_dim(0, i..i + 1)
-            .reshape([b, heads, n, hd])
-    };
-    let (q, k, v) = (part(0), part(1), part(2));
+    let hd = c3 / 3 / heads;
+    let (q, k, v) = split_qkv(qkv, heads);
     let scores = q
         .mul_scalar((hd as f64).powf(-0.5))
         .matmul(k.swap_dims(2, 3));
     softmax(scores, 3)
         .matmul(v)
         .swap_dims(1, 2)
-        .reshape([b, n, c])
+        .reshape([b, n, c3 / 3])
+}
+
+/// The same attention restricted by a token-group layout, through the fused masked-attention op (whose
+/// scale is the layout's, `1/sqrt(head_dim)`).
+pub fn qkv_masked_attention(qkv: Tensor<3>, heads: usize, layout: &AttentionLayout) -> Tensor<3> {
+    let [b, n, c3] = qkv.dims();
+    let (q, k, v) = split_qkv(qkv, heads);
+    match fused_masked_attention(q, k, v, layout) {
+        Ok(out) => out.swap_dims(1, 2).reshape([b, n, c3 / 3]),
+        // Callers build the layout for this very sequence and head size: a mismatch is a bug.
+        Err(err) => panic!("masked ViT attention: {err}"),
+    }
+}
+
+/// q, k, v `[B, heads, N, C/heads]` of a fused `[B, N, 3C]` projection (timm's layout: q, k, v blocks).
+fn split_qkv(qkv: Tensor<3>, heads: usize) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+    let [b, n, c3] = qkv.dims();
+    let hd = c3 / 3 / heads;
+    let qkv = qkv.reshape([b, n, 3, heads, hd]).permute([2, 0, 3, 1, 4]);
+    let part = |i: usize| -> Tensor<4> {
+        qkv.clone()
+            .slice_dim(0, i..i + 1)
+            .reshape([b, heads, n, hd])
+    };
+    (part(0), part(1), part(2))
 }

@@ -30,6 +30,7 @@ mod lora;
 mod lora_files;
 mod openvla;
 mod openvla_prompt;
+mod pwke_vit;
 mod resample;
 mod sam_vit;
 mod timm_vit;
@@ -64,6 +65,7 @@ pub use openvla::{
     pixel_values_at_model_size, OpenVla, OpenVlaConfig, OpenVlaInputError, OpenVlaTrace,
 };
 pub use openvla_prompt::{openvla_prompt, OpenVlaTokenizer};
+pub use pwke_vit::{pwke_layout, PwkeTokens, PwkeVit};
 pub use resample::bilinear_align_corners;
 pub use sam_vit::{SamVit, SamVitConfig};
 pub use timm_vit::{TimmVit, TimmVitConfig, DINOV2_REG4_ID, SIGLIP_SO400M_ID};

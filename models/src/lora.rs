@@ -70,6 +70,16 @@ impl AdaptedLinear {
         }
     }
 
+    /// A new, trainable, unadapted layer keyed `key` with this one's base values (an expert initialised
+    /// from a pretrained layer).
+    pub fn copied(&self, key: &str) -> AdaptedLinear {
+        AdaptedLinear {
+            base: self.base.copied(),
+            adapter: None,
+            key: key.to_string(),
+        }
+    }
+
     /// The checkpoint key of the layer (`language_model.model.layers.0.self_attn.q_proj`).
     pub fn key(&self) -> &str {
         &self.key
@@ -180,7 +190,7 @@ fn stream_seed(seed: u64, key: &str) -> u64 {
 }
 
 /// `n` draws from N(0, std²): splitmix64 uniforms through Box–Muller, in f64, identical on every machine.
-fn gaussian(n: usize, std: f64, seed: u64) -> Vec<f32> {
+pub(crate) fn gaussian(n: usize, std: f64, seed: u64) -> Vec<f32> {
     let mut state = seed;
     let mut uniform = move || {
         state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);

@@ -21,7 +21,9 @@ use burn::module::Param;
 use burn::prelude::*;
 use burn::tensor::activation::gelu;
 
-use crate::layers::{qkv_self_attention, Conv2d, LayerNorm};
+use deltavla_kernels::attention::AttentionLayout;
+
+use crate::layers::{qkv_masked_attention, qkv_self_attention, Conv2d, LayerNorm};
 use crate::lora::AdaptedLinear;
 use crate::weights::{key, WeightSource};
 
@@ -107,16 +109,65 @@ impl Attention {
         self.proj
             .forward(qkv_self_attention(self.qkv.forward(x), self.heads))
     }
+
+    /// The same attention restricted by a token-group layout (the fused masked-attention op).
+    fn forward_masked(&self, x: Tensor<3>, layout: &AttentionLayout) -> Tensor<3> {
+        self.proj.forward(qkv_masked_attention(
+            self.qkv.forward(x),
+            self.heads,
+            layout,
+        ))
+    }
+}
+
+/// timm's `Mlp`: fc1 → exact GELU → fc2.
+#[derive(Module, Debug)]
+pub(crate) struct Mlp {
+    fc1: AdaptedLinear,
+    fc2: AdaptedLinear,
+}
+
+impl Mlp {
+    fn load(ws: &mut WeightSource, prefix: &str, dim: usize, hidden: usize) -> Mlp {
+        Mlp {
+            fc1: AdaptedLinear::load(ws, &key(prefix, "fc1"), dim, hidden, true),
+            fc2: AdaptedLinear::load(ws, &key(prefix, "fc2"), hidden, dim, true),
+        }
+    }
+
+    pub(crate) fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.fc2.forward(gelu(self.fc1.forward(x)))
+    }
+
+    /// A new, trainable MLP with this one's current values (an expert initialised from the pretrained one),
+    /// its layers keyed under `prefix`.
+    pub(crate) fn copied(&self, prefix: &str) -> Mlp {
+        Mlp {
+            fc1: self.fc1.copied(&key(prefix, "fc1")),
+            fc2: self.fc2.copied(&key(prefix, "fc2")),
+        }
+    }
+
+    pub(crate) fn linears(&self) -> [&AdaptedLinear; 2] {
+        [&self.fc1, &self.fc2]
+    }
+}
+
+/// `y · γ` with LayerScale, `y` without.
+fn scaled(y: Tensor<3>, ls: &Option<Param<Tensor<1>>>) -> Tensor<3> {
+    match ls {
+        Some(g) => y * g.val().unsqueeze(),
+        None => y,
+    }
 }
 
 #[derive(Module, Debug)]
-struct Block {
+pub(crate) struct Block {
     norm1: LayerNorm,
     attn: Attention,
     ls1: Option<Param<Tensor<1>>>,
     norm2: LayerNorm,
-    fc1: AdaptedLinear,
-    fc2: AdaptedLinear,
+    mlp: Mlp,
     ls2: Option<Param<Tensor<1>>>,
 }
 
@@ -136,35 +187,67 @@ impl Block {
             },
             ls1: scale(ws, "ls1"),
             norm2: LayerNorm::load(ws, &key(prefix, "norm2"), c, 1e-6),
-            fc1: AdaptedLinear::load(ws, &key(prefix, "mlp.fc1"), c, cfg.mlp_hidden, true),
-            fc2: AdaptedLinear::load(ws, &key(prefix, "mlp.fc2"), cfg.mlp_hidden, c, true),
+            mlp: Mlp::load(ws, &key(prefix, "mlp"), c, cfg.mlp_hidden),
             ls2: scale(ws, "ls2"),
         }
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let scaled = |y: Tensor<3>, ls: &Option<Param<Tensor<1>>>| match ls {
-            Some(g) => y * g.val().unsqueeze(),
-            None => y,
-        };
         let x = x.clone() + scaled(self.attn.forward(self.norm1.forward(x)), &self.ls1);
-        let mlp = self
-            .fc2
-            .forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
+        let mlp = self.mlp.forward(self.norm2.forward(x.clone()));
         x + scaled(mlp, &self.ls2)
+    }
+
+    /// PWKE's block (Eqs. 1–3) over `[observation tokens, region tokens, world tokens]`: attention
+    /// restricted by `layout`; the first `split` tokens (observation + region) through this block's
+    /// pretrained MLP (FFN-R) with their normed input FiLM-modulated, `(1 + γ) ⊙ x + β`; the rest (world)
+    /// through `world_ffn` (FFN-W). LayerScale applies to both streams.
+    pub(crate) fn forward_streams(
+        &self,
+        x: Tensor<3>,
+        layout: &AttentionLayout,
+        split: usize,
+        film: Option<&(Tensor<3>, Tensor<3>)>,
+        world_ffn: &Mlp,
+    ) -> Tensor<3> {
+        let x = x.clone()
+            + scaled(
+                self.attn.forward_masked(self.norm1.forward(x), layout),
+                &self.ls1,
+            );
+        let normed = self.norm2.forward(x.clone());
+        let s = normed.dims()[1];
+        let mut region = normed.clone().slice_dim(1, 0..split);
+        if let Some((gamma, beta)) = film {
+            region = region * gamma.clone().add_scalar(1.0) + beta.clone();
+        }
+        let mut parts = vec![self.mlp.forward(region)];
+        if split < s {
+            parts.push(world_ffn.forward(normed.slice_dim(1, split..s)));
+        }
+        x + scaled(Tensor::cat(parts, 1), &self.ls2)
+    }
+
+    pub(crate) fn mlp(&self) -> &Mlp {
+        &self.mlp
     }
 
     fn linears_mut(&mut self) -> [&mut AdaptedLinear; 4] {
         [
             &mut self.attn.qkv,
             &mut self.attn.proj,
-            &mut self.fc1,
-            &mut self.fc2,
+            &mut self.mlp.fc1,
+            &mut self.mlp.fc2,
         ]
     }
 
     fn linears(&self) -> [&AdaptedLinear; 4] {
-        [&self.attn.qkv, &self.attn.proj, &self.fc1, &self.fc2]
+        [
+            &self.attn.qkv,
+            &self.attn.proj,
+            &self.mlp.fc1,
+            &self.mlp.fc2,
+        ]
     }
 }
 
@@ -239,6 +322,29 @@ impl TimmVit {
         }
     }
 
+    /// The computed blocks (up to the feature block).
+    pub(crate) fn blocks(&self) -> &[Block] {
+        &self.blocks
+    }
+
+    pub fn device(&self) -> Device {
+        self.pos_embed.val().device()
+    }
+
+    /// Patch tokens per picture.
+    pub fn patches(&self) -> usize {
+        self.pos_embed.val().dims()[1]
+    }
+
+    pub fn heads(&self) -> usize {
+        self.blocks.first().map_or(1, |b| b.attn.heads)
+    }
+
+    /// Class and register tokens in front of the patches.
+    pub fn prefix_tokens(&self) -> usize {
+        self.prefix_tokens
+    }
+
     pub fn unused_linears(&self) -> &[String] {
         &self.unused_linears
     }
@@ -253,7 +359,7 @@ impl TimmVit {
 
     /// Patch embedding, position embedding on the patches, then the prefix tokens in front:
     /// `[B, prefix + N, C]`.
-    fn prepare_tokens(&self, x: Tensor<4>) -> Tensor<3> {
+    pub(crate) fn prepare_tokens(&self, x: Tensor<4>) -> Tensor<3> {
         let [b, _, h, w] = x.dims();
         let n = (h / self.patch) * (w / self.patch);
         let patches = self
