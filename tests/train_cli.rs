@@ -12,6 +12,7 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use common::{fresh_dir, sample_shards, text};
+use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Manifest};
 
 fn train_command(manifest: &Path, resume: bool) -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_train"));
@@ -1187,4 +1188,103 @@ fn killed_training_resumes_to_the_same_checkpoints_metrics_and_eval() {
     assert!(started.status.success(), "{}", text(&started.stderr));
     assert!(fresh.join("logs/eval.json").is_file());
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The reduced OpenVLA fixture as a weights directory: its weights as `model.safetensors` and a
+/// `deltavla-openvla.json` written from the manifest's description of the reduced model.
+fn openvla_weights_dir(name: &str) -> (PathBuf, usize) {
+    const OPENVLA_WEIGHTS: Consumer = Consumer {
+        fixture: "openvla_tiny",
+        files: &["weights"],
+        tensors: &[],
+    };
+    let fixture = Manifest::load().fixture(&OPENVLA_WEIGHTS);
+    let dir = fresh_dir(name);
+    std::fs::copy(fixture.file("weights"), dir.join("model.safetensors")).unwrap();
+    let cfg = fixture.config();
+    let vit = |section: &str| {
+        let s = &cfg[section];
+        serde_json::json!({
+            "timm_id": s["timm_id"], "img_size": s["img_size"],
+            "dim": s["overrides"]["embed_dim"], "depth": s["overrides"]["depth"],
+            "heads": s["overrides"]["num_heads"],
+        })
+    };
+    let description = serde_json::json!({
+        "featurizer": vit("featurizer"),
+        "fused_featurizer": vit("fused_featurizer"),
+        "text_config": cfg["text_config"],
+        "random_test_weights": true,
+    });
+    std::fs::write(dir.join("deltavla-openvla.json"), description.to_string()).unwrap();
+    let size = as_usize(&cfg["featurizer"]["img_size"], "img_size");
+    (dir, size)
+}
+
+#[test]
+fn openvla_featurizers_drive_both_pwke_encoders_with_lora() {
+    let (weights, size) = openvla_weights_dir("train-openvla-weights");
+    let dir = fresh_dir("train-openvla");
+    let with_openvla = |sub: &str, image_size: usize, openvla: bool| {
+        let path = manifest_in(&dir.join(sub), shards(), "");
+        edit_manifest(&path, |text| {
+            let text = text
+                .replace("image_size = 32", &format!("image_size = {image_size}"))
+                .replace("pwke_steps = 24", "pwke_steps = 12")
+                .replace("lwvq_steps = 24", "lwvq_steps = 4")
+                .replace("policy_steps = 24", "policy_steps = 4");
+            if openvla {
+                text.replace(
+                    "[model]\n",
+                    &format!(
+                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\n",
+                        weights.display()
+                    ),
+                )
+            } else {
+                text
+            }
+        });
+        path
+    };
+    let out = train(&with_openvla("openvla", size, true), false);
+    let stderr = text(&out.stderr);
+    assert!(out.status.success(), "{}{stderr}", text(&out.stdout));
+    assert!(
+        stderr.contains("OpenVLA's pretrained featurizers"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("RANDOM TEST WEIGHTS"), "{stderr}");
+    let lines = metrics(&dir.join("openvla"));
+    assert_eq!(lines.len(), 20, "every step of the three stages is logged");
+    assert!(lines
+        .iter()
+        .all(|l| l["terms"]["loss"].as_f64().unwrap().is_finite()));
+    let pwke: Vec<f64> = (lines.iter())
+        .filter(|l| l["stage"] == "pwke")
+        .map(|l| l["terms"]["loss"].as_f64().unwrap())
+        .collect();
+    let (first, last) = (&pwke[..4], &pwke[pwke.len() - 4..]);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(
+        mean(last) < mean(first),
+        "PWKE's loss does not fall: {pwke:?}"
+    );
+    // The same manifest without the backbone trains other numbers.
+    let out = train(&with_openvla("scratch", size, false), false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let scratch: Vec<f64> = (metrics(&dir.join("scratch")).iter())
+        .filter(|l| l["stage"] == "pwke")
+        .map(|l| l["terms"]["loss"].as_f64().unwrap())
+        .collect();
+    assert_ne!(pwke, scratch, "the OpenVLA encoders changed nothing");
+    // A picture size the checkpoint was not made for is refused before training.
+    let out = train(&with_openvla("bad-size", size / 2, true), false);
+    assert!(!out.status.success());
+    let stderr = text(&out.stderr);
+    assert!(
+        stderr.contains(&format!("data.image_size = {size}")),
+        "{stderr}"
+    );
+    let _ = std::fs::remove_dir_all(&weights);
 }

@@ -62,7 +62,8 @@ pub use lora_files::{
     ADAPTER_WEIGHTS,
 };
 pub use openvla::{
-    pixel_values_at_model_size, OpenVla, OpenVlaConfig, OpenVlaInputError, OpenVlaTrace,
+    load_openvla_featurizers, pixel_values_at_model_size, OpenVla, OpenVlaConfig,
+    OpenVlaInputError, OpenVlaTrace, OFFICIAL_CONFIG, REDUCED_CONFIG,
 };
 pub use openvla_prompt::{openvla_prompt, OpenVlaTokenizer};
 pub use pwke_vit::{pwke_layout, PwkeTokens, PwkeVit};

@@ -28,6 +28,11 @@ pub struct OpenVlaConfig {
     pub llm: LlamaConfig,
 }
 
+/// The official checkpoint's config file.
+pub const OFFICIAL_CONFIG: &str = "config.json";
+/// A reduced test model's description (see [`OpenVlaConfig::from_dir`]).
+pub const REDUCED_CONFIG: &str = "deltavla-openvla.json";
+
 /// An input the model cannot take (wrong picture size, token id outside the vocabulary, …).
 #[derive(Debug, thiserror::Error)]
 #[error("OpenVLA input: {0}")]
@@ -97,6 +102,69 @@ impl OpenVlaConfig {
         })
     }
 
+    /// The config of a weights directory: the official `config.json` when there is one, else a reduced test
+    /// model's `deltavla-openvla.json` (each featurizer's `timm_id`, `dim`, `depth`, `heads`, `img_size`,
+    /// the `text_config`, and `random_test_weights`). Returns the config and whether the weights are random
+    /// test weights (the caller warns).
+    pub fn from_dir(dir: &std::path::Path) -> Result<(OpenVlaConfig, bool), WeightError> {
+        let read = |name: &str| -> Result<Option<Value>, WeightError> {
+            let path = dir.join(name);
+            if !path.is_file() {
+                return Ok(None);
+            }
+            let text = std::fs::read(&path).map_err(|e| WeightError::Read {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+            serde_json::from_slice(&text)
+                .map(Some)
+                .map_err(|e| WeightError::Read {
+                    path,
+                    reason: format!("not JSON: {e}"),
+                })
+        };
+        let unsupported = |name: &str, reason: String| WeightError::Unsupported {
+            path: dir.join(name),
+            reason,
+        };
+        if let Some(json) = read(OFFICIAL_CONFIG)? {
+            let cfg = OpenVlaConfig::from_hf_config(&json)
+                .map_err(|reason| unsupported(OFFICIAL_CONFIG, reason))?;
+            return Ok((cfg, false));
+        }
+        let Some(json) = read(REDUCED_CONFIG)? else {
+            return Err(WeightError::Read {
+                path: dir.to_path_buf(),
+                reason: format!(
+                    "neither {OFFICIAL_CONFIG} nor {REDUCED_CONFIG} is in this directory"
+                ),
+            });
+        };
+        let vit = |section: &str| -> Result<TimmVitConfig, String> {
+            let s = &json[section];
+            let get = |k: &str| {
+                s[k].as_u64()
+                    .map(|v| v as usize)
+                    .ok_or_else(|| format!("{section}.{k} is not a non-negative integer"))
+            };
+            let id = s["timm_id"]
+                .as_str()
+                .ok_or_else(|| format!("{section}.timm_id is missing"))?;
+            Ok(TimmVitConfig::for_timm_id(id, get("img_size")?)
+                .ok_or_else(|| format!("timm id '{id}' is not supported"))?
+                .with_size(get("dim")?, get("depth")?, get("heads")?))
+        };
+        let cfg = (|| -> Result<OpenVlaConfig, String> {
+            Ok(OpenVlaConfig {
+                featurizer: vit("featurizer")?,
+                fused_featurizer: vit("fused_featurizer")?,
+                llm: LlamaConfig::from_hf(&json["text_config"])?,
+            })
+        })()
+        .map_err(|reason| unsupported(REDUCED_CONFIG, reason))?;
+        Ok((cfg, json["random_test_weights"].as_bool() == Some(true)))
+    }
+
     pub fn vision_dim(&self) -> usize {
         self.featurizer.dim + self.fused_featurizer.dim
     }
@@ -120,6 +188,30 @@ impl OpenVlaConfig {
         }
         Ok(())
     }
+}
+
+/// OpenVLA's two pretrained featurizers (DINOv2, SigLIP) from a weights directory (official config and
+/// shards, or a reduced test model), strictly for the `vision_backbone.*` keys (the rest of the checkpoint
+/// is not read), with the directory's config.
+pub fn load_openvla_featurizers(
+    dir: &std::path::Path,
+    device: &Device,
+) -> Result<(TimmVit, TimmVit, OpenVlaConfig, bool), WeightError> {
+    let (cfg, random) = OpenVlaConfig::from_dir(dir)?;
+    cfg.check().map_err(|reason| WeightError::Unsupported {
+        path: dir.to_path_buf(),
+        reason,
+    })?;
+    let store = crate::hf_checkpoint::HfCheckpoint::open(dir)?;
+    let mut ws = WeightSource::new(&store, device);
+    let featurizer = TimmVit::load(&mut ws, "vision_backbone.featurizer", &cfg.featurizer);
+    let fused = TimmVit::load(
+        &mut ws,
+        "vision_backbone.fused_featurizer",
+        &cfg.fused_featurizer,
+    );
+    ws.finish(|k| !k.starts_with("vision_backbone."))?;
+    Ok((featurizer, fused, cfg, random))
 }
 
 /// `PrismaticProjector` for a fused backbone.

@@ -24,7 +24,7 @@ use burn::tensor::activation::gelu;
 use deltavla_kernels::attention::AttentionLayout;
 
 use crate::layers::{qkv_masked_attention, qkv_self_attention, Conv2d, LayerNorm};
-use crate::lora::AdaptedLinear;
+use crate::lora::{AdaptedLinear, LoraConfig};
 use crate::weights::{key, WeightSource};
 
 /// A timm ViT's structure.
@@ -391,6 +391,15 @@ impl TimmVit {
         }
         let n = tokens.dims()[1];
         tokens.slice_dim(1, self.prefix_tokens..n)
+    }
+
+    /// Freezes every pretrained tensor and attaches a LoRA adapter to each computed linear layer.
+    pub fn attach_lora(self, cfg: &LoraConfig) -> TimmVit {
+        let mut vit = self.no_grad();
+        for linear in vit.linears_mut() {
+            linear.attach(cfg);
+        }
+        vit
     }
 
     pub fn linears(&self) -> Vec<&AdaptedLinear> {

@@ -13,13 +13,13 @@ use crate::data::{
     Wanted,
 };
 use crate::error::{Result, TrainError};
-use crate::manifest::{Backend, Manifest, VariationKind};
+use crate::manifest::{BackboneKind, Backend, Manifest, VariationKind};
 use crate::model::lwvq::Lwvq;
 use crate::model::policy::{Extras, FutureMaps, Policy, PolicyShape};
 use crate::model::pwke::{Backbone, LabelMaps, Pwke, WorldKnowledge};
 use crate::phase::PhaseKind;
 use crate::tokenizer::InstructionTokenizer;
-use deltavla_models::DinoV2;
+use deltavla_models::{DinoV2, LoraConfig, TimmVit};
 
 /// What building, loading and running the models needs, and nothing about the data stream: training holds
 /// one inside its [`Context`], `train serve` builds one from a run's record (`run_record.rs`), so both
@@ -35,6 +35,8 @@ pub(crate) struct ModelSpec {
     pub(crate) maps: LabelMaps,
     /// The DINOv2 encoder named by `model.geometry_backbone`, loaded once.
     pub(crate) geometry_backbone: Option<DinoV2>,
+    /// OpenVLA's pretrained featurizers (DINOv2, SigLIP) of `model.weights`, loaded once, with LoRA.
+    pub(crate) openvla: Option<(TimmVit, TimmVit)>,
     pub(crate) tokenizer: Arc<InstructionTokenizer>,
 }
 
@@ -86,6 +88,49 @@ pub(crate) fn load_geometry_backbone(
         tracing::warn!("the geometry backbone has RANDOM TEST WEIGHTS");
     }
     Ok(Some(located.model.encoder().clone()))
+}
+
+/// OpenVLA's featurizers of `model.weights` when `model.backbone = "openvla"`, LoRA attached (seeded by
+/// the run's seed) and every pretrained tensor frozen; the image size is checked against the checkpoint's.
+pub(crate) fn load_openvla(
+    manifest: &Manifest,
+    device: &Device,
+) -> Result<Option<(TimmVit, TimmVit)>> {
+    let (BackboneKind::Openvla, Some(dir)) = (manifest.model.backbone, &manifest.model.weights)
+    else {
+        return Ok(None);
+    };
+    let (dino, siglip, cfg, random) = deltavla_models::load_openvla_featurizers(dir, device)
+        .map_err(|e| TrainError::shards(dir, e.to_string()))?;
+    let size = manifest.data.image_size;
+    if cfg.featurizer.img_size != size || cfg.fused_featurizer.img_size != size {
+        return Err(TrainError::shards(
+            dir,
+            format!(
+                "the checkpoint's featurizers take {}-px pictures; set data.image_size = {} (it is {size})",
+                cfg.featurizer.img_size, cfg.featurizer.img_size
+            ),
+        ));
+    }
+    tracing::info!(
+        "PWKE encoders on OpenVLA's pretrained featurizers of {} (DINOv2 {} blocks × {}, SigLIP {} blocks × {}; LoRA r = {}, α = {})",
+        dir.display(),
+        cfg.featurizer.feature_block() + 1,
+        cfg.featurizer.dim,
+        cfg.fused_featurizer.feature_block() + 1,
+        cfg.fused_featurizer.dim,
+        manifest.model.lora_rank,
+        manifest.model.lora_alpha
+    );
+    if random {
+        tracing::warn!("the OpenVLA featurizers have RANDOM TEST WEIGHTS");
+    }
+    let lora = LoraConfig {
+        rank: manifest.model.lora_rank,
+        alpha: manifest.model.lora_alpha,
+        seed: manifest.train.seed,
+    };
+    Ok(Some((dino.attach_lora(&lora), siglip.attach_lora(&lora))))
 }
 
 pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {
@@ -217,6 +262,7 @@ impl ModelSpec {
             self.geometry_backbone
                 .as_ref()
                 .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),
+            self.openvla.clone(),
             &self.device,
         )
     }

@@ -86,6 +86,17 @@ pub struct ModelConfig {
     /// DINOv2 encoder, frozen, gives the geometry encoder its patch tokens instead of a linear patch
     /// embedding. `data.image_size` must then be a multiple of 14.
     pub geometry_backbone: Option<PathBuf>,
+    /// What PWKE's two encoders are: `scratch` (default: ViTs of `dim`/`depth`/`heads` trained from
+    /// nothing) or `openvla`: OpenVLA's pretrained SigLIP (semantic encoder) and DINOv2 (geometry encoder)
+    /// from `model.weights`, each with PWKE's region and world tokens inside it, LoRA on its linear layers
+    /// and its outputs projected to `dim`. `data.image_size` must then be the checkpoint's image size.
+    pub backbone: BackboneKind,
+    /// The OpenVLA weights directory for `backbone = "openvla"`: `openvla/openvla-7b` as Hugging Face
+    /// publishes it (config.json + sharded safetensors), or a reduced test model (deltavla-openvla.json).
+    pub weights: Option<PathBuf>,
+    /// LoRA rank and α of the pretrained encoders' adapters (the paper: r = 32, α = 64).
+    pub lora_rank: usize,
+    pub lora_alpha: f64,
     /// Run attention and the VQ nearest-code search as the fused ops (WGSL kernels on wgpu, the same ops in
     /// plain Burn on the CPU). `false`: the plain Burn formulation (dense attention bias, distance matrix +
     /// argmin), kept as the baseline the fused path is tested and benchmarked against.
@@ -118,11 +129,23 @@ impl Default for ModelConfig {
             lwvq_layers: 1,
             decoder_layers: 1,
             geometry_backbone: None,
+            backbone: BackboneKind::Scratch,
+            weights: None,
+            lora_rank: 32,
+            lora_alpha: 64.0,
             fused_kernels: true,
             tokenizer: None,
             instruction_tokens: 32,
         }
     }
+}
+
+/// `model.backbone`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackboneKind {
+    Scratch,
+    Openvla,
 }
 
 /// `model.region_tokens_from`.
@@ -396,6 +419,7 @@ impl Manifest {
         manifest.output.log_dir = resolve(&manifest.output.log_dir);
         manifest.model.geometry_backbone = manifest.model.geometry_backbone.as_ref().map(resolve);
         manifest.model.tokenizer = manifest.model.tokenizer.as_ref().map(resolve);
+        manifest.model.weights = manifest.model.weights.as_ref().map(resolve);
         manifest.eval.script = manifest.eval.script.as_ref().map(resolve);
         if manifest.eval.python.components().count() > 1 {
             manifest.eval.python = resolve(&manifest.eval.python);
@@ -450,6 +474,23 @@ impl Manifest {
                 "model.geometry_backbone needs data.image_size to be a multiple of {DINOV2_PATCH}, got {}",
                 self.data.image_size
             ));
+        }
+        match (self.model.backbone, &self.model.weights) {
+            (BackboneKind::Openvla, None) => {
+                return fail("model.backbone = \"openvla\" needs model.weights (an OpenVLA weights directory)".into())
+            }
+            (BackboneKind::Openvla, Some(_)) if self.model.geometry_backbone.is_some() => {
+                return fail("model.geometry_backbone and model.backbone = \"openvla\" exclude each other (OpenVLA brings its own DINOv2)".into())
+            }
+            (BackboneKind::Scratch, Some(_)) => {
+                return fail("model.weights is only read with model.backbone = \"openvla\"".into())
+            }
+            _ => {}
+        }
+        if self.model.backbone == BackboneKind::Openvla
+            && (self.model.lora_rank == 0 || !self.model.lora_alpha.is_finite())
+        {
+            return fail("model.lora_rank must be positive and model.lora_alpha a number".into());
         }
         if self.train.commitment_beta < 0.0 || !self.train.commitment_beta.is_finite() {
             return fail(format!(

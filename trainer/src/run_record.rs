@@ -68,6 +68,12 @@ impl RunRecord {
             .as_deref()
             .map(absolute)
             .transpose()?;
+        manifest.model.weights = manifest
+            .model
+            .weights
+            .as_deref()
+            .map(absolute)
+            .transpose()?;
         manifest.eval.script = manifest.eval.script.as_deref().map(absolute).transpose()?;
         let first = index.episodes.first().ok_or_else(|| {
             TrainError::shards(&manifest.data.shards[0], "the shards hold no episode")

@@ -5,7 +5,9 @@ use std::sync::Arc;
 
 use deltavla_core::schema::column;
 
-use crate::context::{device_for, episode_tokens, load_geometry_backbone, Context, ModelSpec};
+use crate::context::{
+    device_for, episode_tokens, load_geometry_backbone, load_openvla, Context, ModelSpec,
+};
 use crate::data::{
     record_split, stratified_split, DatasetIndex, EpisodeEntry, SampleStream, StreamShape,
     DEPTH_GRID,
@@ -125,6 +127,7 @@ pub fn train(
     );
     let device = device_for(manifest.train.backend).autodiff();
     let geometry_backbone = load_geometry_backbone(&manifest, &device)?;
+    let openvla = load_openvla(&manifest, &device)?;
     let shape = StreamShape {
         batch_size: manifest.train.batch_size,
         seed: manifest.train.seed,
@@ -142,6 +145,7 @@ pub fn train(
         spec: ModelSpec {
             device,
             geometry_backbone,
+            openvla,
             labels,
             action_dim,
             state_dim: index.layout.state_dim,

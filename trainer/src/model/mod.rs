@@ -6,4 +6,5 @@ pub mod block;
 pub mod label_decoder;
 pub mod lwvq;
 pub mod policy;
+pub mod pretrained_encoder;
 pub mod pwke;

@@ -13,10 +13,11 @@ use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use deltavla_models::DinoV2;
+use deltavla_models::{DinoV2, PwkeTokens, TimmVit};
 
 use super::block::{AttentionMask, ExpertBlock};
 use super::label_decoder::{DecoderShape, LabelDecoder};
+use super::pretrained_encoder::{Featurizer, PretrainedEncoder};
 use crate::manifest::{AblationConfig, ModelConfig, RegionTokens};
 
 /// A frozen pretrained encoder that replaces the linear patch embedding: its last layer's patch tokens,
@@ -196,10 +197,30 @@ pub struct WorldKnowledge {
     pub depth: Tensor<3>,
 }
 
+/// A PWKE encoder: trained from nothing, or OpenVLA's pretrained featurizer with the tokens inside it.
+#[derive(Module, Debug)]
+pub enum Encoder {
+    Scratch(PwkeEncoder),
+    Pretrained(PretrainedEncoder),
+}
+
+impl Encoder {
+    fn forward(
+        &self,
+        images: Tensor<4>,
+        film: Option<(Tensor<3>, Tensor<3>)>,
+    ) -> (Tensor<3>, Tensor<3>) {
+        match self {
+            Encoder::Scratch(e) => e.forward(images, film),
+            Encoder::Pretrained(e) => e.forward(images, film),
+        }
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct Pwke {
-    semantic: PwkeEncoder,
-    geometry: PwkeEncoder,
+    semantic: Encoder,
+    geometry: Encoder,
     instruction: Embedding,
     film: Linear,
     motion_decoder: LabelDecoder,
@@ -239,6 +260,7 @@ impl Pwke {
         vocab_rows: usize,
         maps: LabelMaps,
         geometry_backbone: Option<Backbone>,
+        openvla: Option<(TimmVit, TimmVit)>,
         device: &Device,
     ) -> Self {
         let decoder = |tokens: usize, cells: usize, channels: usize| {
@@ -247,9 +269,49 @@ impl Pwke {
                 device,
             )
         };
+        let (semantic, geometry) = match openvla {
+            // The paper's split: semantic cues from SigLIP, depth cues from DINOv2.
+            Some((dino, siglip)) => {
+                let tokens = |seed: u64| PwkeTokens {
+                    region: model.region_tokens,
+                    world: model.world_tokens,
+                    init_std: 0.02,
+                    seed,
+                    bidirectional: !ablation.masked_attention,
+                };
+                (
+                    Encoder::Pretrained(PretrainedEncoder::new(
+                        siglip,
+                        Featurizer::Siglip,
+                        "semantic",
+                        &tokens(1),
+                        model.dim,
+                        device,
+                    )),
+                    Encoder::Pretrained(PretrainedEncoder::new(
+                        dino,
+                        Featurizer::Dino,
+                        "geometry",
+                        &tokens(2),
+                        model.dim,
+                        device,
+                    )),
+                )
+            }
+            None => (
+                Encoder::Scratch(PwkeEncoder::new(model, ablation, image_size, None, device)),
+                Encoder::Scratch(PwkeEncoder::new(
+                    model,
+                    ablation,
+                    image_size,
+                    geometry_backbone,
+                    device,
+                )),
+            ),
+        };
         Pwke {
-            semantic: PwkeEncoder::new(model, ablation, image_size, None, device),
-            geometry: PwkeEncoder::new(model, ablation, image_size, geometry_backbone, device),
+            semantic,
+            geometry,
             instruction: EmbeddingConfig::new(vocab_rows, model.dim).init(device),
             film: LinearConfig::new(model.dim, 2 * model.dim).init(device),
             motion_decoder: decoder(model.region_tokens, maps.motion_cells, 1),
@@ -343,6 +405,7 @@ mod tests {
             64,
             maps,
             None,
+            None,
             &device,
         );
         let images =
@@ -354,7 +417,10 @@ mod tests {
             .powi_scalar(2)
             .mean()
             .backward();
-        pwke.semantic
+        let Encoder::Scratch(semantic) = &pwke.semantic else {
+            unreachable!("built without OpenVLA")
+        };
+        semantic
             .region
             .val()
             .grad(&grads)

@@ -9,7 +9,8 @@ use std::sync::Arc;
 
 use crate::checkpoint;
 use crate::context::{
-    device_for, extras, images, instruction_lengths, load_geometry_backbone, tokens, ModelSpec,
+    device_for, extras, images, instruction_lengths, load_geometry_backbone, load_openvla, tokens,
+    ModelSpec,
 };
 use crate::data::episode::resize_planar_u8;
 use crate::data::stream::scale_frame;
@@ -127,6 +128,7 @@ impl Policy {
         let device = device_for(backend.unwrap_or(manifest.train.backend));
         let spec = ModelSpec {
             geometry_backbone: load_geometry_backbone(&manifest, &device)?,
+            openvla: load_openvla(&manifest, &device)?,
             device,
             labels: record.labels.clone(),
             action_dim: record.action_dim,

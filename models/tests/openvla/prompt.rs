@@ -2,10 +2,6 @@
 //! `tokenizers` (Python) gives for the same prompt, on a tokenizer built like Llama-2's (BPE with byte
 //! fallback, "▁" normalizer, BOS post-processor) by `tests/python/llama_tokenizer_reference.py`.
 
-#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
-
-mod openvla_common;
-
 use std::path::Path;
 use std::process::Command;
 
@@ -13,10 +9,10 @@ use deltavla_models::{openvla_prompt, OpenVlaTokenizer};
 
 #[test]
 fn openvla_prompt_ids_match_the_python_tokenizer() {
-    let Some(python) = openvla_common::python_with(&["tokenizers"]) else {
+    let Some(python) = crate::common::python_with(&["tokenizers"]) else {
         return;
     };
-    let dir = openvla_common::scratch("prompt");
+    let dir = crate::common::scratch("prompt");
     let instructions = [
         "Put the black bowl on the plate",
         "open the top drawer and put the bowl inside",

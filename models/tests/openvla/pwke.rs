@@ -4,10 +4,7 @@
 //! identity; FFN-W starts as the pretrained MLP; only PWKE's additions receive gradients when the
 //! pretrained encoder is frozen.
 
-#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
-
-mod openvla_common;
-
+use crate::common::{inputs, tiny_config, values, INPUTS};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
@@ -15,7 +12,6 @@ use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::Manifest;
 use deltavla_kernels::testing::{assert_close, Tolerance};
 use deltavla_models::{Checkpoint, PwkeTokens, PwkeVit, TimmVit, TimmVitConfig, WeightSource};
-use openvla_common::{inputs, tiny_config, values, INPUTS};
 
 const PREFIXES: [&str; 2] = [
     "vision_backbone.featurizer",

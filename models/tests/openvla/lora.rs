@@ -3,10 +3,7 @@
 //! adapter directories written by numpy + safetensors load strictly; `write_merged` changes only the adapted
 //! weights of a sharded bf16 directory, checked by numpy.
 
-#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
-
-mod openvla_common;
-
+use crate::common::{inputs, tiny_config, values, INPUTS};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
@@ -14,7 +11,6 @@ use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::{Fixture, Manifest};
 use deltavla_kernels::testing::{assert_close, Tolerance};
 use deltavla_models::{Checkpoint, LoraConfig, OpenVla};
-use openvla_common::{inputs, tiny_config, values, INPUTS};
 
 fn adapted_on(fixture: &Fixture, device: &Device) -> (OpenVla, OpenVla) {
     let cfg = tiny_config(fixture);
@@ -164,7 +160,7 @@ fn trained(mut model: OpenVla, device: &Device) -> OpenVla {
 }
 
 fn run_script(script: &str, args: &[&std::path::Path], extra: &[&str]) -> String {
-    let python = openvla_common::python_with(&["safetensors", "ml_dtypes", "numpy"]).unwrap();
+    let python = crate::common::python_with(&["safetensors", "ml_dtypes", "numpy"]).unwrap();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../tests/python")
         .join(script);
@@ -184,7 +180,7 @@ fn run_script(script: &str, args: &[&std::path::Path], extra: &[&str]) -> String
 
 #[test]
 fn openvla_lora_adapter_directories_round_trip_and_load_strictly() {
-    if openvla_common::python_with(&["safetensors", "ml_dtypes", "numpy"]).is_none() {
+    if crate::common::python_with(&["safetensors", "ml_dtypes", "numpy"]).is_none() {
         return;
     }
     let fixture = Manifest::load().fixture(&INPUTS);
@@ -193,7 +189,7 @@ fn openvla_lora_adapter_directories_round_trip_and_load_strictly() {
     let adapted = trained(adapted, &device);
     let (pixels, ids) = inputs(&fixture, &device);
     let logits = |m: &OpenVla| values(&m.trace(pixels.clone(), &ids).unwrap().logits).1;
-    let dir = openvla_common::scratch("lora-files");
+    let dir = crate::common::scratch("lora-files");
     // Ours, saved and read back: the same adapted model bit for bit.
     let ours = dir.join("ours");
     let cfg = LoraConfig {
@@ -208,7 +204,7 @@ fn openvla_lora_adapter_directories_round_trip_and_load_strictly() {
     // A PEFT directory written by numpy + safetensors, with adapters for every linear layer of the
     // checkpoint, the never-computed ones included (as PEFT's all-linear saves them).
     let shards = dir.join("f32");
-    assert!(openvla_common::sharded(
+    assert!(crate::common::sharded(
         &fixture.file("weights"),
         &shards,
         "f32",
@@ -260,16 +256,16 @@ fn openvla_lora_adapter_directories_round_trip_and_load_strictly() {
 
 #[test]
 fn openvla_lora_merge_rewrites_only_the_adapted_weights() {
-    if openvla_common::python_with(&["safetensors", "ml_dtypes", "numpy"]).is_none() {
+    if crate::common::python_with(&["safetensors", "ml_dtypes", "numpy"]).is_none() {
         return;
     }
     let fixture = Manifest::load().fixture(&INPUTS);
     let cfg = tiny_config(&fixture);
     let device = Device::flex();
-    let dir = openvla_common::scratch("lora-merge");
+    let dir = crate::common::scratch("lora-merge");
     for dtype in ["bf16", "f32"] {
         let base_dir = dir.join(format!("base-{dtype}"));
-        assert!(openvla_common::sharded(
+        assert!(crate::common::sharded(
             &fixture.file("weights"),
             &base_dir,
             dtype,

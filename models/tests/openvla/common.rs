@@ -1,8 +1,6 @@
 //! What the OpenVLA tests share: the fixture declarations, the reduced config read from the manifest, the
 //! fixture's inputs, and Hugging Face directories written by the `safetensors` library.
 
-#![allow(dead_code, clippy::unwrap_used)]
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -5,13 +5,10 @@
 //! sharded directory (written by the `safetensors` library, bf16 and f32) loads to the same model; bad
 //! directories are refused naming the file. (LoRA: `openvla_lora.rs`.)
 
-#![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
-
-mod openvla_common;
-
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use crate::common::{inputs, scratch, sharded, tiny_config, values, INPUTS, PARITY, WEIGHTS};
 use burn::prelude::*;
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::{as_usize, checkpoint_listing, key_tree_diff, Manifest};
@@ -20,7 +17,6 @@ use deltavla_models::{
     pixel_values_at_model_size, Checkpoint, HfCheckpoint, OpenVla, OpenVlaConfig, OpenVlaTrace,
     TensorStore, WeightError,
 };
-use openvla_common::{inputs, scratch, sharded, tiny_config, values, INPUTS, PARITY, WEIGHTS};
 use serde_json::Value;
 
 fn traced(trace: &OpenVlaTrace) -> BTreeMap<&'static str, (Vec<usize>, Vec<f32>)> {
