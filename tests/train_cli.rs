@@ -313,7 +313,12 @@ fn loader_memory_does_not_grow_with_the_dataset() {
 
 #[test]
 fn the_shipped_manifests_parse() {
-    for name in ["tiny.toml", "libero_spatial.toml", "paper.toml"] {
+    for name in [
+        "tiny.toml",
+        "libero_spatial.toml",
+        "paper.toml",
+        "paper_openvla.toml",
+    ] {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("manifests")
             .join(name);
@@ -1222,7 +1227,7 @@ fn openvla_weights_dir(name: &str) -> (PathBuf, usize) {
 }
 
 #[test]
-fn openvla_featurizers_drive_both_pwke_encoders_with_lora() {
+fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
     let (weights, size) = openvla_weights_dir("train-openvla-weights");
     let dir = fresh_dir("train-openvla");
     let with_openvla = |sub: &str, image_size: usize, openvla: bool| {
@@ -1278,6 +1283,17 @@ fn openvla_featurizers_drive_both_pwke_encoders_with_lora() {
         .map(|l| l["terms"]["loss"].as_f64().unwrap())
         .collect();
     assert_ne!(pwke, scratch, "the OpenVLA encoders changed nothing");
+    let policy = |lines: &[serde_json::Value]| -> Vec<f64> {
+        (lines.iter())
+            .filter(|l| l["stage"] == "policy")
+            .map(|l| l["terms"]["loss"].as_f64().unwrap())
+            .collect()
+    };
+    assert_ne!(
+        policy(&lines),
+        policy(&metrics(&dir.join("scratch"))),
+        "the policy on the LM trains as the from-scratch one"
+    );
     // A picture size the checkpoint was not made for is refused before training.
     let out = train(&with_openvla("bad-size", size / 2, true), false);
     assert!(!out.status.success());
@@ -1286,5 +1302,73 @@ fn openvla_featurizers_drive_both_pwke_encoders_with_lora() {
         stderr.contains(&format!("data.image_size = {size}")),
         "{stderr}"
     );
+    let _ = std::fs::remove_dir_all(&weights);
+}
+
+/// ΔVLA on the OpenVLA fixture killed inside the policy phase (the LM under CV-Atten, LoRA) resumes to
+/// the metrics and final checkpoints of an uninterrupted run.
+#[test]
+fn openvla_training_killed_in_the_policy_phase_resumes_bit_identically() {
+    let (weights, size) = openvla_weights_dir("train-openvla-kill-weights");
+    let dir = fresh_dir("train-openvla-kill");
+    let manifest_for = |sub: &str| {
+        let path = manifest_in(&dir.join(sub), shards(), "");
+        edit_manifest(&path, |text| {
+            text.replace("image_size = 32", &format!("image_size = {size}"))
+                .replace("pwke_steps = 24", "pwke_steps = 4")
+                .replace("lwvq_steps = 24", "lwvq_steps = 4")
+                .replace("policy_steps = 24", "policy_steps = 16")
+                .replace("checkpoint_every = 8", "checkpoint_every = 4")
+                .replace(
+                    "[model]\n",
+                    &format!(
+                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\n",
+                        weights.display()
+                    ),
+                )
+        });
+        path
+    };
+    let reference = dir.join("reference");
+    let out = train(&manifest_for("reference"), false);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let run = dir.join("killed");
+    let manifest = manifest_for("killed");
+    let mut child = train_command(&manifest, false)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    while !latest_checkpoint(&run.join("checkpoints"), "policy")
+        .is_some_and(|(s, finished, _)| s >= 8 && !finished)
+    {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "train ended before the kill point"
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "the kill point was never reached"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().unwrap(); // SIGKILL
+    let _ = child.wait();
+    let (kept, finished, _) = latest_checkpoint(&run.join("checkpoints"), "policy").unwrap();
+    assert!(!finished && kept >= 8, "killed inside the policy phase");
+    let resumed = train(&manifest, true);
+    let said = text(&resumed.stderr);
+    assert!(resumed.status.success(), "{said}");
+    assert!(
+        said.contains(&format!("resuming stage policy at step {kept}")),
+        "{said}"
+    );
+    assert_eq!(metrics(&run), metrics(&reference), "metrics");
+    assert!(
+        final_checkpoints(&run) == final_checkpoints(&reference),
+        "final checkpoints differ"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&weights);
 }

@@ -62,8 +62,8 @@ pub use lora_files::{
     ADAPTER_WEIGHTS,
 };
 pub use openvla::{
-    load_openvla_featurizers, pixel_values_at_model_size, OpenVla, OpenVlaConfig,
-    OpenVlaInputError, OpenVlaTrace, OFFICIAL_CONFIG, REDUCED_CONFIG,
+    load_openvla_featurizers, load_openvla_language_model, pixel_values_at_model_size, OpenVla,
+    OpenVlaConfig, OpenVlaInputError, OpenVlaTrace, OFFICIAL_CONFIG, REDUCED_CONFIG,
 };
 pub use openvla_prompt::{openvla_prompt, OpenVlaTokenizer};
 pub use pwke_vit::{pwke_layout, PwkeTokens, PwkeVit};

@@ -15,7 +15,7 @@ use burn::tensor::activation::silu;
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
 use serde_json::Value;
 
-use crate::lora::AdaptedLinear;
+use crate::lora::{AdaptedLinear, LoraConfig};
 use crate::weights::{key, WeightSource};
 
 /// The fields of a Hugging Face `LlamaConfig` the model depends on.
@@ -369,14 +369,41 @@ impl Llama {
     /// The last hidden state (after the final norm) of the input embeddings.
     pub fn hidden_states(&self, embeds: Tensor<3>) -> Tensor<3> {
         let s = embeds.dims()[1];
+        self.hidden_states_with_layout(embeds, &Llama::causal_layout(s, self.head_dim))
+    }
+
+    /// The last hidden state with another attention layout than the causal one (ΔVLA's policy runs the
+    /// LM under CV-Atten); rotary positions are still 0..S.
+    pub fn hidden_states_with_layout(
+        &self,
+        embeds: Tensor<3>,
+        layout: &AttentionLayout,
+    ) -> Tensor<3> {
+        let s = embeds.dims()[1];
         let device = embeds.device();
         let rotary = Rotary::new(s, self.head_dim, self.rope_theta, &device);
-        let layout = Llama::causal_layout(s, self.head_dim);
         let mut x = embeds;
         for layer in &self.layers {
-            x = layer.forward(x, &rotary, &layout);
+            x = layer.forward(x, &rotary, layout);
         }
         self.norm.forward(x)
+    }
+
+    pub fn hidden_size(&self) -> usize {
+        self.embed_tokens.val().dims()[1]
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.head_dim
+    }
+
+    /// Freezes every pretrained tensor and attaches a LoRA adapter to each linear layer (not `lm_head`).
+    pub fn attach_lora(self, cfg: &LoraConfig) -> Llama {
+        let mut lm = self.no_grad();
+        for linear in lm.linears_mut() {
+            linear.attach(cfg);
+        }
+        lm
     }
 
     pub fn logits(&self, hidden: Tensor<3>) -> Tensor<3> {

@@ -214,6 +214,20 @@ pub fn load_openvla_featurizers(
     Ok((featurizer, fused, cfg, random))
 }
 
+/// OpenVLA's language model (Llama-2) from a weights directory, strictly for the `language_model.*` keys,
+/// with its config.
+pub fn load_openvla_language_model(
+    dir: &std::path::Path,
+    device: &Device,
+) -> Result<(Llama, LlamaConfig), WeightError> {
+    let (cfg, _) = OpenVlaConfig::from_dir(dir)?;
+    let store = crate::hf_checkpoint::HfCheckpoint::open(dir)?;
+    let mut ws = WeightSource::new(&store, device);
+    let lm = Llama::load(&mut ws, "language_model", &cfg.llm);
+    ws.finish(|k| !k.starts_with("language_model."))?;
+    Ok((lm, cfg.llm))
+}
+
 /// `PrismaticProjector` for a fused backbone.
 #[derive(Module, Debug)]
 struct Projector {

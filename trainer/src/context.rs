@@ -16,10 +16,10 @@ use crate::error::{Result, TrainError};
 use crate::manifest::{BackboneKind, Backend, Manifest, VariationKind};
 use crate::model::lwvq::Lwvq;
 use crate::model::policy::{Extras, FutureMaps, Policy, PolicyShape};
-use crate::model::pwke::{Backbone, LabelMaps, Pwke, WorldKnowledge};
+use crate::model::pwke::{Backbone, EncoderSource, LabelMaps, Pwke, WorldKnowledge};
 use crate::phase::PhaseKind;
 use crate::tokenizer::InstructionTokenizer;
-use deltavla_models::{DinoV2, LoraConfig, TimmVit};
+use deltavla_models::{DinoV2, Llama, LoraConfig, TimmVit};
 
 /// What building, loading and running the models needs, and nothing about the data stream: training holds
 /// one inside its [`Context`], `train serve` builds one from a run's record (`run_record.rs`), so both
@@ -37,6 +37,8 @@ pub(crate) struct ModelSpec {
     pub(crate) geometry_backbone: Option<DinoV2>,
     /// OpenVLA's pretrained featurizers (DINOv2, SigLIP) of `model.weights`, loaded once, with LoRA.
     pub(crate) openvla: Option<(TimmVit, TimmVit)>,
+    /// OpenVLA's language model of `model.weights`, loaded once, with LoRA (the policy's transformer).
+    pub(crate) openvla_lm: Option<Llama>,
     pub(crate) tokenizer: Arc<InstructionTokenizer>,
 }
 
@@ -131,6 +133,29 @@ pub(crate) fn load_openvla(
         seed: manifest.train.seed,
     };
     Ok(Some((dino.attach_lora(&lora), siglip.attach_lora(&lora))))
+}
+
+/// OpenVLA's language model of `model.weights` when `model.backbone = "openvla"`, LoRA attached and every
+/// pretrained tensor frozen.
+pub(crate) fn load_openvla_lm(manifest: &Manifest, device: &Device) -> Result<Option<Llama>> {
+    let (BackboneKind::Openvla, Some(dir)) = (manifest.model.backbone, &manifest.model.weights)
+    else {
+        return Ok(None);
+    };
+    let (lm, cfg) = deltavla_models::load_openvla_language_model(dir, device)
+        .map_err(|e| TrainError::shards(dir, e.to_string()))?;
+    tracing::info!(
+        "policy on OpenVLA's language model ({} layers × {}, {} heads) under CV-Atten",
+        cfg.layers,
+        cfg.hidden_size,
+        cfg.heads
+    );
+    let lora = LoraConfig {
+        rank: manifest.model.lora_rank,
+        alpha: manifest.model.lora_alpha,
+        seed: manifest.train.seed ^ 0x11_4d,
+    };
+    Ok(Some(lm.attach_lora(&lora)))
 }
 
 pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {
@@ -259,10 +284,15 @@ impl ModelSpec {
             m.data.image_size,
             self.tokenizer.embedding_rows(),
             self.maps,
-            self.geometry_backbone
-                .as_ref()
-                .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),
-            self.openvla.clone(),
+            match self.openvla.clone() {
+                Some((dino, siglip)) => EncoderSource::Openvla { dino, siglip },
+                None => EncoderSource::Scratch {
+                    geometry_backbone: self
+                        .geometry_backbone
+                        .as_ref()
+                        .map(|encoder| Backbone::new(encoder.clone(), m.model.dim, &self.device)),
+                },
+            },
             &self.device,
         )
     }
@@ -292,6 +322,7 @@ impl ModelSpec {
                 vocab_rows: self.tokenizer.embedding_rows(),
                 future,
             },
+            self.openvla_lm.clone(),
             &self.device,
         )
     }

@@ -6,7 +6,8 @@ use std::sync::Arc;
 use deltavla_core::schema::column;
 
 use crate::context::{
-    device_for, episode_tokens, load_geometry_backbone, load_openvla, Context, ModelSpec,
+    device_for, episode_tokens, load_geometry_backbone, load_openvla, load_openvla_lm, Context,
+    ModelSpec,
 };
 use crate::data::{
     record_split, stratified_split, DatasetIndex, EpisodeEntry, SampleStream, StreamShape,
@@ -128,6 +129,7 @@ pub fn train(
     let device = device_for(manifest.train.backend).autodiff();
     let geometry_backbone = load_geometry_backbone(&manifest, &device)?;
     let openvla = load_openvla(&manifest, &device)?;
+    let openvla_lm = load_openvla_lm(&manifest, &device)?;
     let shape = StreamShape {
         batch_size: manifest.train.batch_size,
         seed: manifest.train.seed,
@@ -146,6 +148,7 @@ pub fn train(
             device,
             geometry_backbone,
             openvla,
+            openvla_lm,
             labels,
             action_dim,
             state_dim: index.layout.state_dim,

@@ -4,6 +4,7 @@
 
 pub mod block;
 pub mod label_decoder;
+pub mod lm_core;
 pub mod lwvq;
 pub mod policy;
 pub mod pretrained_encoder;

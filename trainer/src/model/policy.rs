@@ -13,9 +13,11 @@
 use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
+use deltavla_models::Llama;
 
 use super::block::{AttentionMask, ExpertBlock};
 use super::label_decoder::{DecoderShape, LabelDecoder};
+use super::lm_core::LmCore;
 use super::pwke::WorldKnowledge;
 use crate::manifest::{AblationConfig, ModelConfig, VariationKind};
 
@@ -33,6 +35,8 @@ pub struct Policy {
     /// Learned positions of the whole sequence `[S, D]`.
     position: Param<Tensor<2>>,
     blocks: Vec<ExpertBlock>,
+    /// OpenVLA's language model in place of `blocks` (`model.backbone = "openvla"`).
+    lm: Option<LmCore>,
     norm: LayerNorm,
     action_head: Linear,
     variation_head: Linear,
@@ -270,6 +274,9 @@ impl Policy {
         let s: usize = self.sizes.iter().sum();
         let all = Tensor::<3>::ones([1, s, 1], &device);
         let run = |mut x: Tensor<3>, real: usize| {
+            if let Some(lm) = &self.lm {
+                return lm.forward(x, real);
+            }
             let mask = self.masks[real.clamp(1, self.masks.len()) - 1].prepare(&device);
             for block in &self.blocks {
                 x = block.forward(x, &mask, std::slice::from_ref(&all), None);
@@ -306,6 +313,7 @@ impl Policy {
         model: &ModelConfig,
         ablation: &AblationConfig,
         shape: PolicyShape,
+        lm: Option<Llama>,
         device: &Device,
     ) -> Self {
         let PolicyShape {
@@ -323,21 +331,23 @@ impl Policy {
             .map(|&g| group_size(g, model, chunk, image_size))
             .collect();
         let head_dim = model.dim / model.heads;
-        let masks = (1..=model.instruction_tokens)
+        let layouts: Vec<(Vec<usize>, Vec<bool>)> = (1..=model.instruction_tokens)
             .map(|real| {
                 let (layout_groups, layout_sizes) = with_padding(&groups, &sizes, real);
-                AttentionMask::new(
-                    &layout_sizes,
-                    permissions(
-                        &layout_groups,
-                        ablation.separated_variation,
-                        ablation.cv_atten,
-                    ),
-                    head_dim,
-                    model.fused_kernels,
-                )
+                let allowed = permissions(
+                    &layout_groups,
+                    ablation.separated_variation,
+                    ablation.cv_atten,
+                );
+                (layout_sizes, allowed)
             })
             .collect();
+        let masks = (layouts.iter())
+            .map(|(layout_sizes, allowed)| {
+                AttentionMask::new(layout_sizes, allowed.clone(), head_dim, model.fused_kernels)
+            })
+            .collect();
+        let lm = lm.map(|lm| LmCore::new(lm, model.dim, layouts, device));
         let variation_dim = match ablation.variation {
             VariationKind::Future => model.dim,
             _ => model.codebook_dim,
@@ -368,9 +378,12 @@ impl Policy {
             }),
             actions: param([chunk, model.dim]),
             position: param([sizes.iter().sum(), model.dim]),
+            // With the pretrained LM the from-scratch blocks are not built.
             blocks: (0..model.policy_depth)
+                .filter(|_| lm.is_none())
                 .map(|_| ExpertBlock::new(model.dim, model.heads, 1, device))
                 .collect(),
+            lm,
             norm: LayerNormConfig::new(model.dim).init(device),
             action_head: LinearConfig::new(model.dim, action_dim).init(device),
             variation_head: LinearConfig::new(model.dim, variation_dim).init(device),
@@ -542,7 +555,7 @@ mod tests {
                 vocab_rows: 12,
                 future: None,
             };
-            let policy = Policy::new(&model, &AblationConfig::default(), shape, &device);
+            let policy = Policy::new(&model, &AblationConfig::default(), shape, None, &device);
             let random = |n: usize| {
                 Tensor::<3>::random([2, n, 16], burn::tensor::Distribution::Default, &device)
             };

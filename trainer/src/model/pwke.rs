@@ -198,6 +198,8 @@ pub struct WorldKnowledge {
 }
 
 /// A PWKE encoder: trained from nothing, or OpenVLA's pretrained featurizer with the tokens inside it.
+// Two per model; the size difference between the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Encoder {
     Scratch(PwkeEncoder),
@@ -215,6 +217,15 @@ impl Encoder {
             Encoder::Pretrained(e) => e.forward(images, film),
         }
     }
+}
+
+/// Where PWKE's encoders come from.
+pub enum EncoderSource {
+    /// Trained from nothing; the geometry encoder's patches may come from a frozen DINOv2
+    /// (`model.geometry_backbone`).
+    Scratch { geometry_backbone: Option<Backbone> },
+    /// OpenVLA's pretrained featurizers (LoRA attached).
+    Openvla { dino: TimmVit, siglip: TimmVit },
 }
 
 #[derive(Module, Debug)]
@@ -259,8 +270,7 @@ impl Pwke {
         image_size: usize,
         vocab_rows: usize,
         maps: LabelMaps,
-        geometry_backbone: Option<Backbone>,
-        openvla: Option<(TimmVit, TimmVit)>,
+        encoders: EncoderSource,
         device: &Device,
     ) -> Self {
         let decoder = |tokens: usize, cells: usize, channels: usize| {
@@ -269,9 +279,9 @@ impl Pwke {
                 device,
             )
         };
-        let (semantic, geometry) = match openvla {
+        let (semantic, geometry) = match encoders {
             // The paper's split: semantic cues from SigLIP, depth cues from DINOv2.
-            Some((dino, siglip)) => {
+            EncoderSource::Openvla { dino, siglip } => {
                 let tokens = |seed: u64| PwkeTokens {
                     region: model.region_tokens,
                     world: model.world_tokens,
@@ -298,7 +308,7 @@ impl Pwke {
                     )),
                 )
             }
-            None => (
+            EncoderSource::Scratch { geometry_backbone } => (
                 Encoder::Scratch(PwkeEncoder::new(model, ablation, image_size, None, device)),
                 Encoder::Scratch(PwkeEncoder::new(
                     model,
@@ -404,8 +414,9 @@ mod tests {
             16,
             64,
             maps,
-            None,
-            None,
+            EncoderSource::Scratch {
+                geometry_backbone: None,
+            },
             &device,
         );
         let images =

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use crate::checkpoint;
 use crate::context::{
-    device_for, extras, images, instruction_lengths, load_geometry_backbone, load_openvla, tokens,
-    ModelSpec,
+    device_for, extras, images, instruction_lengths, load_geometry_backbone, load_openvla,
+    load_openvla_lm, tokens, ModelSpec,
 };
 use crate::data::episode::resize_planar_u8;
 use crate::data::stream::scale_frame;
@@ -129,6 +129,7 @@ impl Policy {
         let spec = ModelSpec {
             geometry_backbone: load_geometry_backbone(&manifest, &device)?,
             openvla: load_openvla(&manifest, &device)?,
+            openvla_lm: load_openvla_lm(&manifest, &device)?,
             device,
             labels: record.labels.clone(),
             action_dim: record.action_dim,
