@@ -1369,6 +1369,28 @@ fn openvla_training_killed_in_the_policy_phase_resumes_bit_identically() {
         final_checkpoints(&run) == final_checkpoints(&reference),
         "final checkpoints differ"
     );
+    // `train serve`'s policy rebuilds the OpenVLA model from run.json and acts, the same chunk each time.
+    use deltavla_trainer::{CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
+    let policy = Policy::load(
+        &run.join("logs"),
+        CheckpointChoice::Latest,
+        FrameOrientation::Upright,
+        None,
+    )
+    .unwrap();
+    let observation = Observation {
+        image: Frame {
+            height: 40,
+            width: 48,
+            rgb: (0..40 * 48 * 3).map(|i| (i * 7 % 251) as u8).collect(),
+        },
+        wrist_image: None,
+        state: None,
+        prompt: "put the bowl on the plate".into(),
+    };
+    let first = policy.act(&observation).unwrap();
+    assert!(first.values.iter().all(|v| v.is_finite()));
+    assert_eq!(policy.act(&observation).unwrap(), first);
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&weights);
 }
