@@ -243,7 +243,9 @@ pub fn write_merged(
     let shards = base.files();
     let mut merged_tensors = 0;
     for shard in &shards {
-        let name = shard.file_name().map(PathBuf::from).unwrap_or_default();
+        let Some(name) = shard.file_name().map(PathBuf::from) else {
+            return Err(io_err(shard, "a shard path without a file name"));
+        };
         let target = out.join(&name);
         let temporary = out.join(format!(".{}.{}.tmp", name.display(), std::process::id()));
         std::fs::copy(shard, &temporary).map_err(|e| io_err(&temporary, e))?;
@@ -261,7 +263,13 @@ pub fn write_merged(
             }
             let (ka, kb) = adapter_keys(layer);
             let (a, b) = (&file.tensors[&ka], &file.tensors[&kb]);
-            let shape = base.shape(&weight_key).unwrap_or_default();
+            let (Some(shape), Some(dtype)) = (base.shape(&weight_key), base.dtype(&weight_key))
+            else {
+                return Err(io_err(
+                    shard,
+                    format!("{weight_key}: no shape or dtype in the header"),
+                ));
+            };
             let w = Tensor::<2>::from_data(
                 TensorData::new(base.read(&weight_key)?, [shape[0], shape[1]]),
                 device,
@@ -275,7 +283,7 @@ pub fn write_merged(
                 device,
             );
             let merged = host_f32(w + b_t.matmul(a_t).mul_scalar(cfg.scale()), &target)?;
-            let bytes = encode(&merged, base.dtype(&weight_key).unwrap_or("F32"));
+            let bytes = encode(&merged, dtype);
             if bytes.len() != len {
                 return Err(io_err(
                     shard,
