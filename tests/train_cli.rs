@@ -1222,6 +1222,24 @@ fn openvla_weights_dir(name: &str) -> (PathBuf, usize) {
         "random_test_weights": true,
     });
     std::fs::write(dir.join("deltavla-openvla.json"), description.to_string()).unwrap();
+    // A checkpoint's tokenizer.json, small enough for the reduced LM's vocabulary (the policy embeds the
+    // instruction with the LM's own embedding), trained by Hugging Face tokenizers on LIBERO-like phrases.
+    let python = common::python_with(&["tokenizers"]).expect("python3 with tokenizers");
+    let texts = dir.join("texts.txt");
+    std::fs::write(
+        &texts,
+        "move the red block to the left of the table\nput the yellow bowl on the right plate\n\
+         pick up the black bowl and place it in the basket\nopen the top drawer\n",
+    )
+    .unwrap();
+    let made = Command::new(python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/tokenizers_reference.py"))
+        .arg(&texts)
+        .arg(dir.join("tokenizer.json"))
+        .arg("--train-bpe")
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", text(&made.stderr));
     let size = as_usize(&cfg["featurizer"]["img_size"], "img_size");
     (dir, size)
 }

@@ -135,6 +135,31 @@ pub(crate) fn load_openvla(
     Ok(Some((dino.attach_lora(&lora), siglip.attach_lora(&lora))))
 }
 
+/// The instruction tokenizer's file: `model.tokenizer`, or with `model.backbone = "openvla"` and no
+/// `model.tokenizer`, the weights directory's own `tokenizer.json` (the policy embeds instructions with the
+/// LM's embedding, so its ids must be the LM's); `None`: the shipped one.
+pub(crate) fn instruction_tokenizer(manifest: &Manifest) -> Result<Option<PathBuf>> {
+    match (
+        &manifest.model.tokenizer,
+        manifest.model.backbone,
+        &manifest.model.weights,
+    ) {
+        (Some(path), _, _) => Ok(Some(path.clone())),
+        (None, BackboneKind::Openvla, Some(dir)) => {
+            let file = dir.join("tokenizer.json");
+            if file.is_file() {
+                Ok(Some(file))
+            } else {
+                Err(TrainError::shards(
+                    dir,
+                    "has no tokenizer.json; with model.backbone = \"openvla\" the instructions are read with the checkpoint's tokenizer (or set model.tokenizer)",
+                ))
+            }
+        }
+        _ => Ok(None),
+    }
+}
+
 /// OpenVLA's language model of `model.weights` when `model.backbone = "openvla"`, LoRA attached and every
 /// pretrained tensor frozen.
 pub(crate) fn load_openvla_lm(manifest: &Manifest, device: &Device) -> Result<Option<Llama>> {

@@ -59,7 +59,7 @@ pub fn train(
     std::fs::create_dir_all(&manifest.output.log_dir)
         .map_err(|e| TrainError::io(&manifest.output.log_dir, e))?;
     let tokenizer = InstructionTokenizer::load(
-        manifest.model.tokenizer.as_deref(),
+        crate::context::instruction_tokenizer(&manifest)?.as_deref(),
         manifest.model.instruction_tokens,
     )?;
     // Every instruction is tokenized before any training: one that does not fit fails now, by name.
@@ -130,6 +130,20 @@ pub fn train(
     let geometry_backbone = load_geometry_backbone(&manifest, &device)?;
     let openvla = load_openvla(&manifest, &device)?;
     let openvla_lm = load_openvla_lm(&manifest, &device)?;
+    if let Some(lm) = &openvla_lm {
+        // The policy embeds instruction tokens with the LM's own embedding: every id must be one of its rows.
+        if tokenizer.embedding_rows() - 1 > lm.vocab_size() {
+            return Err(TrainError::shards(
+                manifest.model.weights.as_deref().unwrap_or(std::path::Path::new("")),
+                format!(
+                    "the instruction tokenizer {} has {} tokens, more than the language model's {} embedding rows; use the checkpoint's own tokenizer.json",
+                    tokenizer.name(),
+                    tokenizer.embedding_rows() - 1,
+                    lm.vocab_size()
+                ),
+            ));
+        }
+    }
     let shape = StreamShape {
         batch_size: manifest.train.batch_size,
         seed: manifest.train.seed,

@@ -269,13 +269,19 @@ fn with_padding(groups: &[Group], sizes: &[usize], real: usize) -> (Vec<Group>, 
 impl Policy {
     /// The transformer blocks over `x` `[B, S, D]`, each sample under the layout of its instruction length:
     /// the samples of one length run together, and the outputs come back in batch order.
-    fn blocks_by_length(&self, x: Tensor<3>, lengths: &[usize]) -> Tensor<3> {
+    fn blocks_by_length(
+        &self,
+        x: Tensor<3>,
+        lengths: &[usize],
+        instruction: Option<Tensor<3>>,
+    ) -> Tensor<3> {
         let device = x.device();
         let s: usize = self.sizes.iter().sum();
         let all = Tensor::<3>::ones([1, s, 1], &device);
-        let run = |mut x: Tensor<3>, real: usize| {
-            if let Some(lm) = &self.lm {
-                return lm.forward(x, real);
+        let span = self.span(Group::Instruction).unwrap_or(0..0);
+        let run = |mut x: Tensor<3>, instruction: Option<Tensor<3>>, real: usize| {
+            if let (Some(lm), Some(instruction)) = (&self.lm, instruction) {
+                return lm.forward(x, real, span.clone(), instruction);
             }
             let mask = self.masks[real.clamp(1, self.masks.len()) - 1].prepare(&device);
             for block in &self.blocks {
@@ -289,7 +295,7 @@ impl Policy {
         }
         if by_length.len() == 1 {
             let real = by_length.keys().next().copied().unwrap_or(1);
-            return run(x, real);
+            return run(x, instruction, real);
         }
         let as_index = |samples: &[usize]| {
             let values: Vec<i64> = samples.iter().map(|&i| i as i64).collect();
@@ -298,7 +304,9 @@ impl Policy {
         let mut order = Vec::with_capacity(lengths.len());
         let mut outputs = Vec::with_capacity(by_length.len());
         for (real, samples) in &by_length {
-            outputs.push(run(x.clone().select(0, as_index(samples)), *real));
+            let rows = as_index(samples);
+            let instruction = instruction.clone().map(|i| i.select(0, rows.clone()));
+            outputs.push(run(x.clone().select(0, rows), instruction, *real));
             order.extend_from_slice(samples);
         }
         // `order[j]` is the sample in row j of the concatenation; put each back at its place.
@@ -460,7 +468,19 @@ impl Policy {
         if self.groups.contains(&Group::Depth) {
             parts.push(knowledge.depth.clone());
         }
-        parts.push(self.instruction.forward(tokens));
+        // With the pretrained LM the instruction enters through its own token embedding (in `blocks_by_length`);
+        // its span here only holds the place.
+        let lm_instruction = self
+            .lm
+            .as_ref()
+            .map(|lm| lm.embed_instruction(tokens.clone()));
+        parts.push(match &lm_instruction {
+            Some(_) => {
+                let [_, l] = tokens.dims();
+                Tensor::zeros([b, l, d], &knowledge.region.device())
+            }
+            None => self.instruction.forward(tokens),
+        });
         if let (Some(project), Some(state)) = (&self.state, extras.state) {
             parts.push(project.forward(state).unsqueeze_dim::<3>(1));
         }
@@ -478,7 +498,9 @@ impl Policy {
         }
         parts.push(batched(&self.actions));
         let x = Tensor::cat(parts, 1) + self.position.val().unsqueeze::<3>();
-        let x = self.norm.forward(self.blocks_by_length(x, lengths));
+        let x = self
+            .norm
+            .forward(self.blocks_by_length(x, lengths, lm_instruction));
         let variation_groups = [
             Group::VarSemantic,
             Group::VarDepth,
