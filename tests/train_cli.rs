@@ -1228,8 +1228,9 @@ fn openvla_weights_dir(name: &str) -> (PathBuf, usize) {
     let texts = dir.join("texts.txt");
     std::fs::write(
         &texts,
-        "move the red block to the left of the table\nput the yellow bowl on the right plate\n\
-         pick up the black bowl and place it in the basket\nopen the top drawer\n",
+        "In: What action should the robot take to move the red block to the left of the table?\nOut:\n\
+         put the yellow bowl on the right plate\npick up the black bowl and place it in the basket\n\
+         open the top drawer\n",
     )
     .unwrap();
     let made = Command::new(python)
@@ -1260,7 +1261,7 @@ fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
                 text.replace(
                     "[model]\n",
                     &format!(
-                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\n",
+                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\ninstruction_tokens = 64\n",
                         weights.display()
                     ),
                 )
@@ -1278,6 +1279,16 @@ fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
         "{stderr}"
     );
     assert!(stderr.contains("RANDOM TEST WEIGHTS"), "{stderr}");
+    assert!(
+        stderr.contains("policy on OpenVLA's language model"),
+        "{stderr}"
+    );
+    // The checkpoint's own tokenizer reads the instructions, inside OpenVLA's prompt.
+    assert!(
+        stderr.contains("instructions in OpenVLA's prompt")
+            && stderr.contains("train-openvla-weights/tokenizer.json"),
+        "{stderr}"
+    );
     let lines = metrics(&dir.join("openvla"));
     assert_eq!(lines.len(), 20, "every step of the three stages is logged");
     assert!(lines
@@ -1340,7 +1351,7 @@ fn openvla_training_killed_in_the_policy_phase_resumes_bit_identically() {
                 .replace(
                     "[model]\n",
                     &format!(
-                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\n",
+                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\ninstruction_tokens = 64\n",
                         weights.display()
                     ),
                 )

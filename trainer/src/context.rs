@@ -160,6 +160,18 @@ pub(crate) fn instruction_tokenizer(manifest: &Manifest) -> Result<Option<PathBu
     }
 }
 
+/// With `model.backbone = "openvla"` instructions are read as OpenVLA reads them: inside its prompt,
+/// BOS first (`deltavla_models::openvla_prompt`); otherwise as they are.
+pub(crate) fn with_prompt(
+    manifest: &Manifest,
+    tokenizer: InstructionTokenizer,
+) -> InstructionTokenizer {
+    match manifest.model.backbone {
+        BackboneKind::Openvla => tokenizer.with_openvla_prompt(),
+        BackboneKind::Scratch => tokenizer,
+    }
+}
+
 /// OpenVLA's language model of `model.weights` when `model.backbone = "openvla"`, LoRA attached and every
 /// pretrained tensor frozen.
 pub(crate) fn load_openvla_lm(manifest: &Manifest, device: &Device) -> Result<Option<Llama>> {

@@ -23,6 +23,9 @@ pub struct InstructionTokenizer {
     json: Vec<u8>,
     sha256: String,
     name: String,
+    /// Encode `openvla_prompt(instruction)` with the tokenizer's special tokens (BOS first), as OpenVLA
+    /// reads instructions, rather than the instruction alone (`model.backbone = "openvla"`).
+    openvla_prompt: bool,
 }
 
 impl std::fmt::Debug for InstructionTokenizer {
@@ -78,7 +81,22 @@ impl InstructionTokenizer {
             json,
             sha256,
             name,
+            openvla_prompt: false,
         })
+    }
+
+    /// The same tokenizer reading instructions as OpenVLA does: its prompt around the instruction, with
+    /// the tokenizer's special tokens.
+    pub fn with_openvla_prompt(self) -> InstructionTokenizer {
+        InstructionTokenizer {
+            openvla_prompt: true,
+            ..self
+        }
+    }
+
+    /// Whether instructions are read inside OpenVLA's prompt.
+    pub fn uses_openvla_prompt(&self) -> bool {
+        self.openvla_prompt
     }
 
     /// Rows of the instruction embedding: the vocabulary (added tokens included) plus the padding row.
@@ -108,7 +126,14 @@ impl InstructionTokenizer {
     pub fn encode(&self, text: &str) -> std::result::Result<Vec<u32>, String> {
         let encoding = self
             .inner
-            .encode(text, false)
+            .encode(
+                if self.openvla_prompt {
+                    deltavla_models::openvla_prompt(text)
+                } else {
+                    text.to_string()
+                },
+                self.openvla_prompt,
+            )
             .map_err(|e| format!("cannot tokenize the instruction {text:?}: {e}"))?;
         let ids = encoding.get_ids();
         if ids.is_empty() {

@@ -58,14 +58,22 @@ pub fn train(
     );
     std::fs::create_dir_all(&manifest.output.log_dir)
         .map_err(|e| TrainError::io(&manifest.output.log_dir, e))?;
-    let tokenizer = InstructionTokenizer::load(
-        crate::context::instruction_tokenizer(&manifest)?.as_deref(),
-        manifest.model.instruction_tokens,
-    )?;
+    let tokenizer = crate::context::with_prompt(
+        &manifest,
+        InstructionTokenizer::load(
+            crate::context::instruction_tokenizer(&manifest)?.as_deref(),
+            manifest.model.instruction_tokens,
+        )?,
+    );
     // Every instruction is tokenized before any training: one that does not fit fails now, by name.
     episode_tokens(&index, &index.episodes, &tokenizer)?;
     tracing::info!(
-        "instructions: {} ({} rows, sha256 {}), {} tokens each",
+        "instructions{}: {} ({} rows, sha256 {}), {} tokens each",
+        if tokenizer.uses_openvla_prompt() {
+            " in OpenVLA's prompt"
+        } else {
+            ""
+        },
         tokenizer.name(),
         tokenizer.embedding_rows(),
         &tokenizer.sha256()[..12],

@@ -118,7 +118,10 @@ impl Policy {
         let (log_dir, record) = RunRecord::locate(run)?;
         let manifest = record.manifest.clone();
         let kept = log_dir.join("tokenizer.json");
-        let tokenizer = InstructionTokenizer::load(Some(&kept), manifest.model.instruction_tokens)?;
+        let tokenizer = crate::context::with_prompt(
+            &manifest,
+            InstructionTokenizer::load(Some(&kept), manifest.model.instruction_tokens)?,
+        );
         if tokenizer.sha256() != record.tokenizer_sha256 {
             return Err(TrainError::shards(
                 &kept,
