@@ -1245,6 +1245,14 @@ fn openvla_weights_dir(name: &str) -> (PathBuf, usize) {
     (dir, size)
 }
 
+/// The `[model]` header with the OpenVLA backbone on `weights` (small LoRA, room for OpenVLA's prompt).
+fn openvla_model_section(weights: &Path) -> String {
+    format!(
+        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\ninstruction_tokens = 64\n",
+        weights.display()
+    )
+}
+
 #[test]
 fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
     let (weights, size) = openvla_weights_dir("train-openvla-weights");
@@ -1258,13 +1266,7 @@ fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
                 .replace("lwvq_steps = 24", "lwvq_steps = 4")
                 .replace("policy_steps = 24", "policy_steps = 4");
             if openvla {
-                text.replace(
-                    "[model]\n",
-                    &format!(
-                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\ninstruction_tokens = 64\n",
-                        weights.display()
-                    ),
-                )
+                text.replace("[model]\n", &openvla_model_section(&weights))
             } else {
                 text
             }
@@ -1348,13 +1350,7 @@ fn openvla_training_killed_in_the_policy_phase_resumes_bit_identically() {
                 .replace("lwvq_steps = 24", "lwvq_steps = 4")
                 .replace("policy_steps = 24", "policy_steps = 16")
                 .replace("checkpoint_every = 8", "checkpoint_every = 4")
-                .replace(
-                    "[model]\n",
-                    &format!(
-                        "[model]\nbackbone = \"openvla\"\nweights = \"{}\"\nlora_rank = 4\nlora_alpha = 8.0\ninstruction_tokens = 64\n",
-                        weights.display()
-                    ),
-                )
+                .replace("[model]\n", &openvla_model_section(&weights))
         });
         path
     };

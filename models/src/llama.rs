@@ -400,9 +400,7 @@ impl Llama {
     /// Freezes every pretrained tensor and attaches a LoRA adapter to each linear layer (not `lm_head`).
     pub fn attach_lora(self, cfg: &LoraConfig) -> Llama {
         let mut lm = self.no_grad();
-        for linear in lm.linears_mut() {
-            linear.attach(cfg);
-        }
+        crate::lora::attach_all(lm.linears_mut(), cfg);
         lm
     }
 

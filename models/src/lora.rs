@@ -37,6 +37,13 @@ impl LoraConfig {
     }
 }
 
+/// Attaches a fresh adapter to each of `linears` (the caller has frozen the rest of its model).
+pub(crate) fn attach_all(linears: Vec<&mut AdaptedLinear>, cfg: &LoraConfig) {
+    for linear in linears {
+        linear.attach(cfg);
+    }
+}
+
 /// The low-rank update of one linear layer, stored transposed for the forward pass.
 #[derive(Module, Debug)]
 pub struct LoraAdapter {

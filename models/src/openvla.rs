@@ -401,9 +401,7 @@ impl OpenVla {
     /// featurizers, the projector and the LM (not `lm_head`).
     pub fn attach_lora(self, cfg: &LoraConfig) -> OpenVla {
         let mut model = self.no_grad();
-        for linear in model.linears_mut() {
-            linear.attach(cfg);
-        }
+        crate::lora::attach_all(model.linears_mut(), cfg);
         model
     }
 

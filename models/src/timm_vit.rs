@@ -396,9 +396,7 @@ impl TimmVit {
     /// Freezes every pretrained tensor and attaches a LoRA adapter to each computed linear layer.
     pub fn attach_lora(self, cfg: &LoraConfig) -> TimmVit {
         let mut vit = self.no_grad();
-        for linear in vit.linears_mut() {
-            linear.attach(cfg);
-        }
+        crate::lora::attach_all(vit.linears_mut(), cfg);
         vit
     }
 

@@ -92,6 +92,15 @@ pub(crate) fn load_geometry_backbone(
     Ok(Some(located.model.encoder().clone()))
 }
 
+/// The manifest's LoRA rank and α, A seeded from the run's seed mixed with `salt` (one stream per model part).
+fn lora_config(manifest: &Manifest, salt: u64) -> LoraConfig {
+    LoraConfig {
+        rank: manifest.model.lora_rank,
+        alpha: manifest.model.lora_alpha,
+        seed: manifest.train.seed ^ salt,
+    }
+}
+
 /// OpenVLA's featurizers of `model.weights` when `model.backbone = "openvla"`, LoRA attached (seeded by
 /// the run's seed) and every pretrained tensor frozen; the image size is checked against the checkpoint's.
 pub(crate) fn load_openvla(
@@ -127,11 +136,7 @@ pub(crate) fn load_openvla(
     if random {
         tracing::warn!("the OpenVLA featurizers have RANDOM TEST WEIGHTS");
     }
-    let lora = LoraConfig {
-        rank: manifest.model.lora_rank,
-        alpha: manifest.model.lora_alpha,
-        seed: manifest.train.seed,
-    };
+    let lora = lora_config(manifest, 0);
     Ok(Some((dino.attach_lora(&lora), siglip.attach_lora(&lora))))
 }
 
@@ -187,12 +192,7 @@ pub(crate) fn load_openvla_lm(manifest: &Manifest, device: &Device) -> Result<Op
         cfg.hidden_size,
         cfg.heads
     );
-    let lora = LoraConfig {
-        rank: manifest.model.lora_rank,
-        alpha: manifest.model.lora_alpha,
-        seed: manifest.train.seed ^ 0x11_4d,
-    };
-    Ok(Some(lm.attach_lora(&lora)))
+    Ok(Some(lm.attach_lora(&lora_config(manifest, 0x11_4d))))
 }
 
 pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {
