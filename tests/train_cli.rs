@@ -1306,6 +1306,25 @@ fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
         mean(last) < mean(first),
         "PWKE's loss does not fall: {pwke:?}"
     );
+    // With Burn's gradient checkpointing (activations recomputed in the backward pass) the run is the same:
+    // every metric and every checkpoint byte.
+    let recomputed = with_openvla("recomputed", size, true);
+    edit_manifest(&recomputed, |text| {
+        text.replace("[train]\n", "[train]\ngradient_checkpointing = true\n")
+    });
+    let out = train(&recomputed, false);
+    let said = text(&out.stderr);
+    assert!(out.status.success(), "{said}");
+    assert!(said.contains("gradient checkpointing on"), "{said}");
+    assert_eq!(
+        metrics(&dir.join("recomputed")),
+        lines,
+        "metrics with gradient checkpointing"
+    );
+    assert!(
+        final_checkpoints(&dir.join("recomputed")) == final_checkpoints(&dir.join("openvla")),
+        "checkpoints with gradient checkpointing differ"
+    );
     // The same manifest without the backbone trains other numbers.
     let out = train(&with_openvla("scratch", size, false), false);
     assert!(out.status.success(), "{}", text(&out.stderr));
@@ -1382,6 +1401,55 @@ fn openvla_training_killed_in_the_policy_phase_resumes_bit_identically() {
     let _ = child.wait();
     let (kept, finished, _) = latest_checkpoint(&run.join("checkpoints"), "policy").unwrap();
     assert!(!finished && kept >= 8, "killed inside the policy phase");
+    // The checkpoints hold only what trains over the pretrained base: LoRA adapters and ΔVLA's modules
+    // (FFN-W, a trainable copy of a pretrained MLP, among them), no frozen base weight of an adapted layer.
+    for stage in ["pwke", "policy"] {
+        let (_, _, dir) = latest_checkpoint(&run.join("checkpoints"), stage).unwrap();
+        let pack = burn_pack::Reader::from_file(dir.join("model.bpk")).unwrap();
+        let names = pack.tensor_names();
+        assert!(
+            names.iter().any(|n| n.ends_with("adapter.a_t"))
+                && names.iter().any(|n| n.ends_with("adapter.b_t")),
+            "{stage}: no LoRA adapter in {names:?}"
+        );
+        let frozen: Vec<&&str> = names
+            .iter()
+            .filter(|n| n.ends_with("base.weight_t") || n.ends_with("base.bias"))
+            .filter(|n| !n.contains(".world_ffn."))
+            .collect();
+        assert!(
+            frozen.is_empty(),
+            "{stage} checkpoint holds frozen base tensors {frozen:?}"
+        );
+    }
+    // Resuming over other pretrained weights (one byte of the checkpoint changed) is refused, as those
+    // adapters were trained for another base; nothing is written.
+    let other = dir.join("other-weights");
+    std::fs::create_dir_all(&other).unwrap();
+    for entry in std::fs::read_dir(&weights).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), other.join(entry.file_name())).unwrap();
+    }
+    let mut bytes = std::fs::read(other.join("model.safetensors")).unwrap();
+    *bytes.last_mut().unwrap() ^= 0x01;
+    std::fs::write(other.join("model.safetensors"), bytes).unwrap();
+    let original = std::fs::read_to_string(&manifest).unwrap();
+    edit_manifest(&manifest, |text| {
+        text.replace(
+            &format!("weights = \"{}\"", weights.display()),
+            &format!("weights = \"{}\"", other.display()),
+        )
+    });
+    assert_ne!(std::fs::read_to_string(&manifest).unwrap(), original);
+    let refused = train(&manifest, true);
+    let said = text(&refused.stderr);
+    assert!(!refused.status.success(), "{said}");
+    assert!(said.contains("other pretrained weights"), "{said}");
+    assert_eq!(
+        latest_checkpoint(&run.join("checkpoints"), "policy").map(|(s, f, _)| (s, f)),
+        Some((kept, false))
+    );
+    std::fs::write(&manifest, original).unwrap();
     let resumed = train(&manifest, true);
     let said = text(&resumed.stderr);
     assert!(resumed.status.success(), "{said}");

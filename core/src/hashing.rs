@@ -33,6 +33,38 @@ pub fn sha256_file_hex(path: &std::path::Path) -> std::io::Result<String> {
     }
 }
 
+/// SHA-256 over a file's length and `samples` evenly spaced blocks of 64 KiB (the whole file when it is
+/// shorter than that): an identity for multi-gigabyte weight files that costs a few reads instead of a full
+/// pass. Two different fine-tunes of one model differ in nearly every block, so they differ here; a change
+/// confined to bytes between the sampled blocks would not be seen.
+pub fn sampled_sha256_hex(path: &std::path::Path, samples: u64) -> std::io::Result<String> {
+    use std::io::{Read, Seek, SeekFrom};
+    const BLOCK: u64 = 64 << 10;
+    let mut file = std::fs::File::open(path)?;
+    let len = file.metadata()?.len();
+    let mut hasher = Sha256::new();
+    hasher.update(len.to_le_bytes());
+    let samples = samples.max(1);
+    if len <= BLOCK * samples {
+        let mut bytes = Vec::with_capacity(len as usize);
+        file.read_to_end(&mut bytes)?;
+        hasher.update(&bytes);
+        return Ok(hex(&hasher.finalize()));
+    }
+    let mut block = vec![0u8; BLOCK as usize];
+    // Block i starts at i/(samples-1) of the way to the last block's start: the first and the last
+    // block of the file are always among them.
+    let span = u128::from(len - BLOCK);
+    let steps = u128::from((samples - 1).max(1));
+    for i in 0..samples {
+        let start = (u128::from(i) * span / steps) as u64;
+        file.seek(SeekFrom::Start(start))?;
+        file.read_exact(&mut block)?;
+        hasher.update(&block);
+    }
+    Ok(hex(&hasher.finalize()))
+}
+
 /// A hasher that frames every field with its length, so `("ab", "c")` and `("a", "bc")` differ.
 #[derive(Default, Clone)]
 pub struct KeyHasher(Sha256);
@@ -93,6 +125,32 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
         assert_eq!(sha256_file_hex(&path).unwrap(), sha256_hex(&bytes));
         assert!(sha256_file_hex(&dir.join("missing")).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_sampled_hash_sees_a_change_in_a_sampled_block_and_in_the_length() {
+        let dir = std::env::temp_dir().join(format!("deltavla-sampled-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("blob");
+        let bytes: Vec<u8> = (0..(4usize << 20) + 5)
+            .map(|i| (i * 7 % 253) as u8)
+            .collect();
+        std::fs::write(&path, &bytes).unwrap();
+        let original = sampled_sha256_hex(&path, 16).unwrap();
+        assert_eq!(sampled_sha256_hex(&path, 16).unwrap(), original);
+        // The last block is always sampled: change its final byte.
+        let mut changed = bytes.clone();
+        *changed.last_mut().unwrap() ^= 1;
+        std::fs::write(&path, &changed).unwrap();
+        assert_ne!(sampled_sha256_hex(&path, 16).unwrap(), original);
+        std::fs::write(&path, &bytes[..bytes.len() - 1]).unwrap();
+        assert_ne!(sampled_sha256_hex(&path, 16).unwrap(), original);
+        // A short file is hashed whole.
+        std::fs::write(&path, b"abc").unwrap();
+        let short = sampled_sha256_hex(&path, 16).unwrap();
+        std::fs::write(&path, b"abd").unwrap();
+        assert_ne!(sampled_sha256_hex(&path, 16).unwrap(), short);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -68,10 +68,15 @@ fn peak_kib() -> u64 {
         .unwrap_or(0)
 }
 
-/// Our side, in this (child) process: prints "<tokens/s> <peak KiB>".
-fn ours(steps: usize) {
+/// Our side, in this (child) process: prints "<tokens/s> <peak KiB>". With `recompute`, Burn's gradient
+/// checkpointing (the trainer's `train.gradient_checkpointing`).
+fn ours(steps: usize, recompute: bool) {
     let cfg = config();
-    let device = Device::flex().autodiff();
+    let device = if recompute {
+        Device::flex().autodiff().gradient_checkpointing()
+    } else {
+        Device::flex().autodiff()
+    };
     let keys = OpenVla::expected_keys(&cfg, &Device::flex());
     let weights = Checkpoint::seeded_random(keys, 7);
     let model = match OpenVla::from_store(&weights, &cfg, &device) {
@@ -129,7 +134,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let steps = common::number_after(&args, "--steps", 3).max(1);
     if args.iter().any(|a| a == "--ours") {
-        ours(steps);
+        ours(steps, args.iter().any(|a| a == "--recompute"));
         return;
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -152,13 +157,18 @@ fn main() {
         "/benches/python/openvla_reference.py"
     );
     for threads in thread_counts {
-        let exe = std::env::current_exe().unwrap_or_default();
-        let ours = Command::new(exe)
-            .args(["--ours", "--steps", &steps.to_string()])
-            .env("RAYON_NUM_THREADS", threads.to_string())
-            .output()
-            .ok()
-            .and_then(|o| parse(&o.stdout));
+        let run_ours = |extra: &[&str]| {
+            let exe = std::env::current_exe().unwrap_or_default();
+            Command::new(exe)
+                .args(["--ours", "--steps", &steps.to_string()])
+                .args(extra)
+                .env("RAYON_NUM_THREADS", threads.to_string())
+                .output()
+                .ok()
+                .and_then(|o| parse(&o.stdout))
+        };
+        let ours = run_ours(&[]);
+        let recomputed = run_ours(&["--recompute"]);
         let reference = Command::new("python3")
             .arg(script)
             .arg(config_json(&cfg))
@@ -183,6 +193,14 @@ fn main() {
                 show(a)
             ),
             (None, _) => println!("  {threads} thread(s): our run failed"),
+        }
+        if let (Some(a), Some(r)) = (ours, recomputed) {
+            println!(
+                "  {threads} thread(s): burn-flex with gradient checkpointing {} | speed {:.2}x, memory {:.2}x of burn-flex without",
+                show(r),
+                r.0 / a.0,
+                r.1 / a.1
+            );
         }
     }
 }

@@ -1,6 +1,7 @@
 //! Checkpoints: `<checkpoint_dir>/<stage>/step-NNNNNNNN/{model.bpk, optimizer.bpk, state.json}` written
 //! completely, then `<stage>/latest.json` atomically points at it (temp file + rename), then older step
 //! directories are removed. A killed run leaves at worst an unreferenced, incomplete step directory.
+//! `model.bpk` holds the trainable parameters only (`trainable_record.rs`).
 
 use std::path::{Path, PathBuf};
 
@@ -25,6 +26,11 @@ pub struct CheckpointState {
     /// checkpoints have none).
     #[serde(default)]
     pub tokenizer_sha256: Option<String>,
+    /// Fingerprint of the frozen pretrained weights the model was built on (`model.weights`,
+    /// `model.geometry_backbone`): the checkpoint holds only the trainable tensors, so it is only
+    /// meaningful over the same base. None: no pretrained weights (or an older checkpoint).
+    #[serde(default)]
+    pub base_weights: Option<String>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]

@@ -40,6 +40,8 @@ pub(crate) struct ModelSpec {
     /// OpenVLA's language model of `model.weights`, loaded once, with LoRA (the policy's transformer).
     pub(crate) openvla_lm: Option<Llama>,
     pub(crate) tokenizer: Arc<InstructionTokenizer>,
+    /// Fingerprint of the pretrained weights the frozen parts are built from ([`base_weights`]).
+    pub(crate) base_weights: Option<String>,
 }
 
 /// A training run: the model specification plus the shard index and the training stream. It derefs to its
@@ -68,10 +70,16 @@ pub(crate) fn device_for(backend: Backend) -> Device {
 }
 
 /// The frozen DINOv2 encoder of `model.geometry_backbone` (a Depth-Anything V2 checkpoint), when set.
+/// The frozen geometry encoder and the SHA-256 of the file it came from.
+pub(crate) struct GeometryBackbone {
+    pub(crate) encoder: DinoV2,
+    pub(crate) sha256: String,
+}
+
 pub(crate) fn load_geometry_backbone(
     manifest: &Manifest,
     device: &Device,
-) -> Result<Option<DinoV2>> {
+) -> Result<Option<GeometryBackbone>> {
     let Some(path) = &manifest.model.geometry_backbone else {
         return Ok(None);
     };
@@ -89,7 +97,39 @@ pub(crate) fn load_geometry_backbone(
     if located.random_test_weights {
         tracing::warn!("the geometry backbone has RANDOM TEST WEIGHTS");
     }
-    Ok(Some(located.model.encoder().clone()))
+    Ok(Some(GeometryBackbone {
+        encoder: located.model.encoder().clone(),
+        sha256: located.sha256,
+    }))
+}
+
+/// Fingerprint of the pretrained weights a model is built on: OpenVLA's `model.weights` directory (its
+/// index and shard headers, and sampled blocks of every shard's bytes) and the `model.geometry_backbone`
+/// file (its SHA-256, computed as it loads); None when the manifest names neither. Checkpoints record it, as they hold only
+/// the trainable tensors.
+pub(crate) fn base_weights(
+    manifest: &Manifest,
+    geometry: Option<&GeometryBackbone>,
+) -> Result<Option<String>> {
+    const SAMPLES: u64 = 64;
+    let mut hasher = deltavla_core::hashing::KeyHasher::new("deltavla.base-weights.v1");
+    let mut any = false;
+    if let (BackboneKind::Openvla, Some(dir)) = (manifest.model.backbone, &manifest.model.weights) {
+        let checkpoint = deltavla_models::HfCheckpoint::open(dir)
+            .map_err(|e| TrainError::shards(dir, e.to_string()))?;
+        hasher.str("openvla").str(checkpoint.fingerprint());
+        for file in checkpoint.files() {
+            let sampled = deltavla_core::hashing::sampled_sha256_hex(&file, SAMPLES)
+                .map_err(|e| TrainError::io(&file, e))?;
+            hasher.str(&sampled);
+        }
+        any = true;
+    }
+    if let Some(geometry) = geometry {
+        hasher.str("geometry").str(&geometry.sha256);
+        any = true;
+    }
+    Ok(any.then(|| hasher.finish()))
 }
 
 /// The manifest's LoRA rank and α, A seeded from the run's seed mixed with `salt` (one stream per model part).
@@ -372,16 +412,8 @@ impl ModelSpec {
     pub(crate) fn frozen<M: Module>(&self, stage: PhaseKind, fresh: M) -> Result<M> {
         match checkpoint::latest(&self.checkpoints(), stage.name())? {
             Some((dir, state)) if state.finished => {
-                self.same_tokenizer(&dir, &state)?;
-                fresh
-                    .try_load_file(dir.join("model.bpk"))
-                    .map(|m| m.valid())
-                    .map_err(|e| {
-                        TrainError::shards(
-                            dir,
-                            format!("cannot load the {} checkpoint: {e}", stage.name()),
-                        )
-                    })
+                self.same_inputs(&dir, &state)?;
+                crate::trainable_record::load(fresh, &dir.join("model.bpk")).map(|m| m.valid())
             }
             _ => Err(TrainError::shards(
                 self.checkpoints().join(stage.name()),
@@ -394,12 +426,27 @@ impl ModelSpec {
         }
     }
 
-    /// A checkpoint trained with another tokenizer maps token ids to other embedding rows: refused.
-    pub(crate) fn same_tokenizer(
+    /// A checkpoint trained with another tokenizer maps token ids to other embedding rows, and one trained
+    /// over other pretrained weights holds adapters for a base it does not have: both refused.
+    pub(crate) fn same_inputs(
         &self,
         dir: &std::path::Path,
         state: &checkpoint::CheckpointState,
     ) -> Result<()> {
+        if let Some(written) = &state.base_weights {
+            if self.base_weights.as_ref() != Some(written) {
+                return Err(TrainError::shards(
+                    dir,
+                    format!(
+                        "the checkpoint holds only trainable tensors, trained over other pretrained weights (fingerprint {}…) than the manifest's model.weights / model.geometry_backbone ({}); point them at the weights it was trained on",
+                        &written[..written.len().min(12)],
+                        self.base_weights
+                            .as_deref()
+                            .map_or("none".to_string(), |f| format!("fingerprint {}…", &f[..f.len().min(12)]))
+                    ),
+                ));
+            }
+        }
         match &state.tokenizer_sha256 {
             Some(written) if written != self.tokenizer.sha256() => Err(TrainError::shards(
                 dir,

@@ -24,6 +24,7 @@ pub mod serve;
 use deltavla_kernels::reduce;
 pub mod tokenizer;
 mod train;
+mod trainable_record;
 
 pub use data::{DatasetIndex, LabelsPresent, LoaderPosition};
 pub use error::{Result, TrainError};

@@ -200,6 +200,11 @@ pub struct TrainConfig {
     pub codebook_ema_eps: f64,
     /// Weights of L_cur's terms (the PWKE decoders' MSE per label map).
     pub l_cur_weights: CurrentLossWeights,
+    /// Burn's gradient checkpointing on the training device: the outputs of memory-bound operations
+    /// (element-wise, normalisation, activation) are recomputed in the backward pass instead of kept, for
+    /// a lower peak memory at the cost of that recomputation; matrix products and the fused attention
+    /// keep their outputs. Same results either way.
+    pub gradient_checkpointing: bool,
 }
 
 /// `[train.l_cur_weights]`: the weight of each PWKE decoder's MSE in L_cur (the paper sums them).
@@ -238,6 +243,7 @@ impl Default for TrainConfig {
             codebook_ema_decay: None,
             codebook_ema_eps: 1e-5,
             l_cur_weights: CurrentLossWeights::default(),
+            gradient_checkpointing: false,
         }
     }
 }

@@ -6,8 +6,8 @@ use std::sync::Arc;
 use deltavla_core::schema::column;
 
 use crate::context::{
-    device_for, episode_tokens, load_geometry_backbone, load_openvla, load_openvla_lm, Context,
-    ModelSpec,
+    base_weights, device_for, episode_tokens, load_geometry_backbone, load_openvla,
+    load_openvla_lm, Context, ModelSpec,
 };
 use crate::data::{
     record_split, stratified_split, DatasetIndex, EpisodeEntry, SampleStream, StreamShape,
@@ -135,7 +135,15 @@ pub fn train(
         manifest.output.log_dir.join("split.json").display()
     );
     let device = device_for(manifest.train.backend).autodiff();
-    let geometry_backbone = load_geometry_backbone(&manifest, &device)?;
+    let device = if manifest.train.gradient_checkpointing {
+        tracing::info!("gradient checkpointing on: memory-bound activations are recomputed in the backward pass");
+        device.gradient_checkpointing()
+    } else {
+        device
+    };
+    let geometry = load_geometry_backbone(&manifest, &device)?;
+    let base_weights = base_weights(&manifest, geometry.as_ref())?;
+    let geometry_backbone = geometry.map(|g| g.encoder);
     let openvla = load_openvla(&manifest, &device)?;
     let openvla_lm = load_openvla_lm(&manifest, &device)?;
     if let Some(lm) = &openvla_lm {
@@ -169,6 +177,7 @@ pub fn train(
         spec: ModelSpec {
             device,
             geometry_backbone,
+            base_weights,
             openvla,
             openvla_lm,
             labels,

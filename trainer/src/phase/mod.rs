@@ -194,12 +194,15 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
         .seed(context.manifest.train.seed.wrapping_add(kind.index()));
     let mut phase = P::prepare(context)?;
     let mut model = phase.build(context);
+    let (trainable, all) = crate::trainable_record::parameter_counts(&model);
+    tracing::info!(
+        "stage {}: {trainable} trainable parameters of {all} (checkpoints hold the trainable ones)",
+        kind.name()
+    );
     let mut optim = optimizer(context);
     let (mut start, mut position) = (0usize, LoaderPosition::default());
     if let Some((dir, state)) = &existing {
-        model = model
-            .try_load_file(dir.join("model.bpk"))
-            .map_err(|e| TrainError::shards(dir, format!("cannot load checkpoint: {e}")))?;
+        model = crate::trainable_record::load(model, &dir.join("model.bpk"))?;
         optim = optim
             .load(dir.join("optimizer.bpk"))
             .map_err(|e| TrainError::shards(dir, format!("cannot load optimiser state: {e}")))?;
@@ -212,7 +215,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
                 ),
             ));
         }
-        context.same_tokenizer(dir, state)?;
+        context.same_inputs(dir, state)?;
         start = state.step;
         position = state.position;
         tracing::info!("resuming stage {} at step {start}", kind.name());
@@ -262,10 +265,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
                 .sync_all()
                 .map_err(|e| TrainError::io(&metrics_path, e))?;
             let dir = checkpoint::begin(&root, kind.name(), step + 1)?;
-            model
-                .clone()
-                .save_file(dir.join("model.bpk"))
-                .map_err(|e| TrainError::shards(&dir, format!("cannot save checkpoint: {e}")))?;
+            crate::trainable_record::save(&model, &dir.join("model.bpk"))?;
             optim
                 .save(dir.join("optimizer.bpk"))
                 .map_err(|e| TrainError::shards(&dir, format!("cannot save optimiser: {e}")))?;
@@ -279,6 +279,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
                     finished: done,
                     shuffle_episodes: Some(context.manifest.data.shuffle_episodes),
                     tokenizer_sha256: Some(context.tokenizer.sha256().to_string()),
+                    base_weights: context.base_weights.clone(),
                 },
             )?;
             phase.after_checkpoint(context, &model, step + 1, &dir)?;

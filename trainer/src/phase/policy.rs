@@ -194,7 +194,7 @@ impl Phase for PolicyPhase {
             future_loss(model, &variation, batch, device, terms)?
         } else {
             let targets = variation_targets(lwvq, &now, &later, &m.ablation)?;
-            mean_all((variation - Tensor::from_inner(targets)).powi_scalar(2))
+            mean_all((variation - targets).powi_scalar(2))
         };
         terms.insert("l_var".into(), json!(scalar(&l_var)?));
         Ok(l_act + l_var.mul_scalar(f64::from(m.train.lambda_var)))

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use crate::checkpoint;
 use crate::context::{
-    device_for, extras, images, instruction_lengths, load_geometry_backbone, load_openvla,
-    load_openvla_lm, tokens, ModelSpec,
+    base_weights, device_for, extras, images, instruction_lengths, load_geometry_backbone,
+    load_openvla, load_openvla_lm, tokens, ModelSpec,
 };
 use crate::data::episode::resize_planar_u8;
 use crate::data::stream::scale_frame;
@@ -23,7 +23,6 @@ use crate::model::pwke::Pwke;
 use crate::phase::PhaseKind;
 use crate::run_record::RunRecord;
 use crate::tokenizer::InstructionTokenizer;
-use burn::module::Module;
 
 /// Largest frame side a request may carry (a 4K camera is 3840 wide); larger is a bad request, not an
 /// allocation.
@@ -129,8 +128,10 @@ impl Policy {
             ));
         }
         let device = device_for(backend.unwrap_or(manifest.train.backend));
+        let geometry = load_geometry_backbone(&manifest, &device)?;
         let spec = ModelSpec {
-            geometry_backbone: load_geometry_backbone(&manifest, &device)?,
+            base_weights: base_weights(&manifest, geometry.as_ref())?,
+            geometry_backbone: geometry.map(|g| g.encoder),
             openvla: load_openvla(&manifest, &device)?,
             openvla_lm: load_openvla_lm(&manifest, &device)?,
             device,
@@ -143,13 +144,9 @@ impl Policy {
         };
         let pwke = spec.frozen(PhaseKind::Pwke, spec.new_pwke())?;
         let (checkpoint_dir, state) = policy_checkpoint(&spec.checkpoints(), choice)?;
-        spec.same_tokenizer(&checkpoint_dir, &state)?;
-        let network = spec
-            .new_policy()
-            .try_load_file(checkpoint_dir.join("model.bpk"))
-            .map_err(|e| {
-                TrainError::shards(&checkpoint_dir, format!("cannot load the policy: {e}"))
-            })?;
+        spec.same_inputs(&checkpoint_dir, &state)?;
+        let network =
+            crate::trainable_record::load(spec.new_policy(), &checkpoint_dir.join("model.bpk"))?;
         Ok(Policy {
             spec,
             pwke,
