@@ -1281,6 +1281,11 @@ fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
         "{stderr}"
     );
     assert!(stderr.contains("RANDOM TEST WEIGHTS"), "{stderr}");
+    // `model.weights_dtype = "auto"` on the CPU keeps f32.
+    assert!(
+        stderr.contains("the featurizers' frozen weights are stored as F32"),
+        "{stderr}"
+    );
     assert!(
         stderr.contains("policy on OpenVLA's language model"),
         "{stderr}"
@@ -1325,6 +1330,36 @@ fn openvla_featurizers_drive_pwke_and_its_language_model_the_policy() {
         final_checkpoints(&dir.join("recomputed")) == final_checkpoints(&dir.join("openvla")),
         "checkpoints with gradient checkpointing differ"
     );
+    // The frozen weights stored as f16 train the same phases to nearby numbers (not the same: the
+    // products with the frozen weights run in f16).
+    let halved = with_openvla("f16", size, true);
+    edit_manifest(&halved, |text| {
+        text.replace("[model]\n", "[model]\nweights_dtype = \"f16\"\n")
+    });
+    let out = train(&halved, false);
+    let said = text(&out.stderr);
+    assert!(out.status.success(), "{said}");
+    assert!(
+        said.contains("the featurizers' frozen weights are stored as F16")
+            && said.contains("the language model's frozen weights are stored as F16"),
+        "{said}"
+    );
+    assert!(!said.contains("frozen weights are stored as F32"), "{said}");
+    let f16_lines = metrics(&dir.join("f16"));
+    assert_eq!(f16_lines.len(), lines.len());
+    let first_loss = |lines: &[serde_json::Value], stage: &str| {
+        (lines.iter())
+            .find(|l| l["stage"] == stage)
+            .map(|l| l["terms"]["loss"].as_f64().unwrap())
+            .unwrap()
+    };
+    for stage in ["pwke", "policy"] {
+        let (a, b) = (first_loss(&f16_lines, stage), first_loss(&lines, stage));
+        assert!(
+            (a - b).abs() <= 0.01 * b.abs() && a != b,
+            "{stage}: first loss {a} with f16 weights, {b} with f32"
+        );
+    }
     // The same manifest without the backbone trains other numbers.
     let out = train(&with_openvla("scratch", size, false), false);
     assert!(out.status.success(), "{}", text(&out.stderr));

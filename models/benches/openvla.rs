@@ -2,6 +2,8 @@
 //! Burn's CPU backend, against OpenVLA's own PyTorch model class at the same sizes and thread count in the
 //! same invocation: tokens per second (batch × multimodal sequence length over the median step) and each
 //! process's peak resident memory. Each side runs in its own child process, so the peaks are its own.
+//! Also ours with Burn's gradient checkpointing, and LoRA (r = 32, only adapters training) over an f32 and
+//! over an f16 base.
 //!
 //!     PATH=~/ref/openvla-venv/bin:$PATH OPENVLA_REPO=~/ref/openvla \
 //!         cargo bench --workspace --bench openvla [-- --steps 3]
@@ -12,7 +14,8 @@
 use std::process::Command;
 
 use burn::prelude::*;
-use deltavla_models::{Checkpoint, LlamaConfig, OpenVla, OpenVlaConfig, TimmVitConfig};
+use burn::tensor::FloatDType;
+use deltavla_models::{Checkpoint, LlamaConfig, LoraConfig, OpenVla, OpenVlaConfig, TimmVitConfig};
 use deltavla_models::{DINOV2_REG4_ID, SIGLIP_SO400M_ID};
 
 #[allow(dead_code)] // the PyTorch rate helper is for the label-model benches
@@ -70,7 +73,7 @@ fn peak_kib() -> u64 {
 
 /// Our side, in this (child) process: prints "<tokens/s> <peak KiB>". With `recompute`, Burn's gradient
 /// checkpointing (the trainer's `train.gradient_checkpointing`).
-fn ours(steps: usize, recompute: bool) {
+fn ours(steps: usize, recompute: bool, lora: Option<FloatDType>) {
     let cfg = config();
     let device = if recompute {
         Device::flex().autodiff().gradient_checkpointing()
@@ -82,6 +85,13 @@ fn ours(steps: usize, recompute: bool) {
     let model = match OpenVla::from_store(&weights, &cfg, &device) {
         Ok(model) => model,
         Err(err) => panic!("bench model: {err}"),
+    };
+    // LoRA: only adapters train, over a base stored as `dtype`.
+    let model = match lora {
+        Some(dtype) => model
+            .attach_lora(&LoraConfig::paper())
+            .store_frozen_as(dtype),
+        None => model,
     };
     let pixels = Tensor::<4>::random(
         [BATCH, 6, IMG, IMG],
@@ -134,7 +144,14 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let steps = common::number_after(&args, "--steps", 3).max(1);
     if args.iter().any(|a| a == "--ours") {
-        ours(steps, args.iter().any(|a| a == "--recompute"));
+        let lora = if args.iter().any(|a| a == "--lora-f16") {
+            Some(FloatDType::F16)
+        } else if args.iter().any(|a| a == "--lora") {
+            Some(FloatDType::F32)
+        } else {
+            None
+        };
+        ours(steps, args.iter().any(|a| a == "--recompute"), lora);
         return;
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -169,6 +186,8 @@ fn main() {
         };
         let ours = run_ours(&[]);
         let recomputed = run_ours(&["--recompute"]);
+        let lora32 = run_ours(&["--lora"]);
+        let lora16 = run_ours(&["--lora-f16"]);
         let reference = Command::new("python3")
             .arg(script)
             .arg(config_json(&cfg))
@@ -200,6 +219,15 @@ fn main() {
                 show(r),
                 r.0 / a.0,
                 r.1 / a.1
+            );
+        }
+        if let (Some(a), Some(b)) = (lora32, lora16) {
+            println!(
+                "  {threads} thread(s): LoRA r = 32 over an f32 base {} | over an f16 base {} | speed {:.2}x, memory {:.2}x",
+                show(a),
+                show(b),
+                b.0 / a.0,
+                b.1 / a.1
             );
         }
     }

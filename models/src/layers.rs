@@ -6,11 +6,34 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use burn::tensor::module::{conv2d, conv_transpose2d};
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+use burn::tensor::{DType, FloatDType};
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
 
 use crate::weights::{key, WeightSource};
 
+/// `t` as `dtype` (itself when it already is).
+pub(crate) fn as_float<const D: usize>(t: Tensor<D>, dtype: FloatDType) -> Tensor<D> {
+    if t.dtype() == DType::from(dtype) {
+        t
+    } else {
+        t.cast(dtype)
+    }
+}
+
+/// The float dtype of a tensor known to be float.
+fn float_dtype(dtype: DType) -> FloatDType {
+    match dtype {
+        DType::F16 => FloatDType::F16,
+        DType::BF16 => FloatDType::BF16,
+        DType::F64 => FloatDType::F64,
+        _ => FloatDType::F32,
+    }
+}
+
 /// `nn.Linear`: y = x Wᵀ + b. The weight is kept transposed (`[in, out]`) so the forward pass is one matmul.
+/// A frozen layer may store its weight and bias in f16 ([`Linear::stored_as`]): the product then runs in
+/// f16 (the input cast down, the result cast back), so neither the forward nor the backward pass holds an
+/// f32 copy of the weight.
 #[derive(Module, Debug)]
 pub struct Linear {
     weight_t: Param<Tensor<2>>,
@@ -37,15 +60,29 @@ impl Linear {
         self.weight_t.val()
     }
 
-    /// A new layer (new, trainable parameters) holding this one's current values.
+    /// A new layer (new, trainable f32 parameters) holding this one's current values.
     pub fn copied(&self) -> Linear {
         Linear {
-            weight_t: Param::from_tensor(self.weight_t.val().detach()),
+            weight_t: Param::from_tensor(as_float(self.weight_t.val().detach(), FloatDType::F32)),
             bias: self
                 .bias
                 .as_ref()
-                .map(|b| Param::from_tensor(b.val().detach())),
+                .map(|b| Param::from_tensor(as_float(b.val().detach(), FloatDType::F32))),
         }
+    }
+
+    /// The same layer with its weight and bias stored as `dtype` (for frozen layers: f16 halves their
+    /// memory; values are rounded to nearest).
+    pub fn stored_as(self, dtype: FloatDType) -> Linear {
+        Linear {
+            weight_t: self.weight_t.map(|w| as_float(w, dtype)),
+            bias: self.bias.map(|b| b.map(|b| as_float(b, dtype))),
+        }
+    }
+
+    /// The dtype the weight is stored in.
+    pub fn stored_dtype(&self) -> DType {
+        self.weight_t.val().dtype()
     }
 
     /// The same layer with its weight and bias excluded from gradients.
@@ -60,16 +97,17 @@ impl Linear {
         // One [rows, in] × [in, out] product over all leading axes: a broadcast batched matmul would run
         // one small product per leading index (784 products of 2 rows for CoTracker's time attention).
         let dims = x.dims();
-        let [inputs, outputs] = self.weight_t.val().dims();
+        let weight = self.weight_t.val();
+        let [inputs, outputs] = weight.dims();
         let rows = dims[..D - 1].iter().product::<usize>();
         let mut out_dims = dims;
         out_dims[D - 1] = outputs;
-        let y = x
-            .reshape([rows, inputs])
-            .matmul(self.weight_t.val())
-            .reshape(out_dims);
+        let compute = float_dtype(x.dtype());
+        let stored = float_dtype(weight.dtype());
+        let y = as_float(x.reshape([rows, inputs]), stored).matmul(weight);
+        let y = as_float(y, compute).reshape(out_dims);
         match &self.bias {
-            Some(b) => y + b.val().unsqueeze(),
+            Some(b) => y + as_float(b.val(), compute).unsqueeze(),
             None => y,
         }
     }

@@ -12,9 +12,11 @@
 use burn::module::Param;
 use burn::prelude::*;
 use burn::tensor::activation::silu;
+use burn::tensor::FloatDType;
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
 use serde_json::Value;
 
+use crate::layers::as_float;
 use crate::lora::{AdaptedLinear, LoraConfig};
 use crate::weights::{key, WeightSource};
 
@@ -341,10 +343,20 @@ impl Llama {
     pub fn embed(&self, ids: Tensor<2, Int>) -> Tensor<3> {
         let [b, s] = ids.dims();
         let h = self.embed_tokens.val().dims()[1];
-        self.embed_tokens
-            .val()
-            .select(0, ids.reshape([b * s]))
-            .reshape([b, s, h])
+        let rows = self.embed_tokens.val().select(0, ids.reshape([b * s]));
+        as_float(rows, FloatDType::F32).reshape([b, s, h])
+    }
+
+    /// Stores the frozen pretrained tensors that make up nearly all of its size — the token embedding,
+    /// `lm_head` and every adapted layer's base weight — as `dtype` (f16 halves them); norms, rotary
+    /// tables and adapters stay f32, and activations are f32 between layers.
+    pub fn store_frozen_as(mut self, dtype: FloatDType) -> Llama {
+        for linear in self.linears_mut() {
+            linear.store_base_as(dtype);
+        }
+        self.embed_tokens = self.embed_tokens.map(|t| as_float(t, dtype));
+        self.lm_head_t = self.lm_head_t.map(|t| as_float(t, dtype));
+        self
     }
 
     pub fn vocab_size(&self) -> usize {
@@ -406,11 +418,15 @@ impl Llama {
 
     pub fn logits(&self, hidden: Tensor<3>) -> Tensor<3> {
         let [b, s, h] = hidden.dims();
-        let v = self.lm_head_t.val().dims()[1];
-        hidden
-            .reshape([b * s, h])
-            .matmul(self.lm_head_t.val())
-            .reshape([b, s, v])
+        let head = self.lm_head_t.val();
+        let v = head.dims()[1];
+        let stored = if head.dtype() == burn::tensor::DType::F16 {
+            FloatDType::F16
+        } else {
+            FloatDType::F32
+        };
+        let logits = as_float(hidden.reshape([b * s, h]), stored).matmul(head);
+        as_float(logits, FloatDType::F32).reshape([b, s, v])
     }
 
     pub fn linears(&self) -> Vec<&AdaptedLinear> {

@@ -9,6 +9,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
+use burn::tensor::{DType, FloatDType};
 
 use crate::layers::Linear;
 use crate::weights::WeightSource;
@@ -112,6 +113,16 @@ impl AdaptedLinear {
         }
     }
 
+    /// Stores the (frozen) base weight and bias as `dtype`; the adapter stays f32.
+    pub fn store_base_as(&mut self, dtype: FloatDType) {
+        self.base = self.base.clone().stored_as(dtype);
+    }
+
+    /// The dtype the base weight is stored in.
+    pub fn base_dtype(&self) -> DType {
+        self.base.stored_dtype()
+    }
+
     /// Attaches a fresh adapter (A seeded from `cfg.seed` and this layer's key, B zero) and freezes the
     /// base weights.
     pub fn attach(&mut self, cfg: &LoraConfig) {
@@ -145,7 +156,7 @@ impl AdaptedLinear {
     /// The weight `[out, in]` with the adapter folded in: `W + (α/r) · B A` (the base weight alone without
     /// an adapter).
     pub fn merged_weight(&self) -> Tensor<2> {
-        let w_t = self.base.weight_t();
+        let w_t = crate::layers::as_float(self.base.weight_t(), FloatDType::F32);
         let merged_t = match &self.adapter {
             None => w_t,
             Some(a) => w_t + a.a_t.val().matmul(a.b_t.val()).mul_scalar(a.scale),

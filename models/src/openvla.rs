@@ -405,6 +405,23 @@ impl OpenVla {
         model
     }
 
+    /// Stores the frozen pretrained weights of every linear layer, the token embedding and `lm_head` as
+    /// `dtype` (f16: half their memory; for openvla-7b's bf16 tensors within f16's normal range the
+    /// conversion is exact). Meant after [`OpenVla::attach_lora`] or for inference.
+    pub fn store_frozen_as(mut self, dtype: burn::tensor::FloatDType) -> OpenVla {
+        self.featurizer = self.featurizer.store_frozen_as(dtype);
+        self.fused_featurizer = self.fused_featurizer.store_frozen_as(dtype);
+        for linear in [
+            &mut self.projector.fc1,
+            &mut self.projector.fc2,
+            &mut self.projector.fc3,
+        ] {
+            linear.store_base_as(dtype);
+        }
+        self.language_model = self.language_model.store_frozen_as(dtype);
+        self
+    }
+
     /// The keys of the checkpoint's linear layers that are never computed (see [`TimmVit::unused_linears`]).
     pub fn unused_linears(&self) -> Vec<String> {
         let mut out = self.featurizer.unused_linears().to_vec();

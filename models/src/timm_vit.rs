@@ -400,6 +400,15 @@ impl TimmVit {
         vit
     }
 
+    /// Stores every computed linear layer's (frozen) base weight as `dtype`; patch embedding, positions,
+    /// norms and LayerScale stay f32 (a few percent of the parameters).
+    pub fn store_frozen_as(mut self, dtype: burn::tensor::FloatDType) -> TimmVit {
+        for linear in self.linears_mut() {
+            linear.store_base_as(dtype);
+        }
+        self
+    }
+
     pub fn linears(&self) -> Vec<&AdaptedLinear> {
         self.blocks.iter().flat_map(|b| b.linears()).collect()
     }

@@ -7,6 +7,9 @@ uint8 for PIL) and `sizes.json` (the output size each case's own size rule gives
 - depth:     Depth-Anything V2's image2tensor: /255 in float64, cv2.resize INTER_CUBIC to the lower-bound
              multiple-of-14 size, ImageNet normalisation, float32, CHW.
 - sam:       SAM's ResizeLongestSide: Pillow's Image.resize(BILINEAR) to int(side * t / max + 0.5), uint8 HWC.
+- openvla:   OpenVLA's processor (`resize-naive`): Pillow's Image.resize((t, t), BICUBIC), uint8 HWC in
+             `<name>.out`; then torchvision's ToTensor (x / 255 in float32) and Normalize with ImageNet's
+             mean/std for DINOv2 and 0.5/0.5 for SigLIP, stacked to 6 channels, float32 CHW in `<name>.f32`.
 - cotracker: CoTracker's F.interpolate(bilinear, align_corners=True), written here in numpy float64
              straight from its definition (torch is not installed for the tests), per frame, CHW.
 """
@@ -51,6 +54,15 @@ def sam(image, target):
     return resized.astype(np.uint8), (out_h, out_w)
 
 
+def openvla(image, target):
+    resized = np.asarray(Image.fromarray(image).resize((target, target), Image.BICUBIC)).astype(np.uint8)
+    x = resized.astype(np.float32) / np.float32(255.0)
+    dino = (x - MEAN.astype(np.float32)) / STD.astype(np.float32)
+    siglip = (x - np.float32(0.5)) / np.float32(0.5)
+    stacked = np.concatenate([dino, siglip], axis=2).astype(np.float32).transpose(2, 0, 1)
+    return resized, np.ascontiguousarray(stacked), (target, target)
+
+
 def align_corners_axis(n_in, n_out):
     """Source index pairs and weights of a linear resize with align_corners=True."""
     if n_out == 1:
@@ -85,6 +97,9 @@ def main(folder):
             out, size = depth(images[0], case["target"])
         elif case["kind"] == "sam":
             out, size = sam(images[0], case["target"])
+        elif case["kind"] == "openvla":
+            out, planes, size = openvla(images[0], case["target"])
+            planes.tofile(folder / f"{name}.f32")
         elif case["kind"] == "cotracker":
             out = np.stack([cotracker(f, case["out_h"], case["out_w"]) for f in images])
             size = (case["out_h"], case["out_w"])

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use burn::module::Module;
 use burn::prelude::*;
+use burn::tensor::{DType, FloatDType};
 
 use crate::checkpoint;
 use crate::data::{
@@ -13,7 +14,7 @@ use crate::data::{
     Wanted,
 };
 use crate::error::{Result, TrainError};
-use crate::manifest::{BackboneKind, Backend, Manifest, VariationKind};
+use crate::manifest::{BackboneKind, Backend, Manifest, VariationKind, WeightsDtype};
 use crate::model::lwvq::Lwvq;
 use crate::model::policy::{Extras, FutureMaps, Policy, PolicyShape};
 use crate::model::pwke::{Backbone, EncoderSource, LabelMaps, Pwke, WorldKnowledge};
@@ -141,6 +142,24 @@ fn lora_config(manifest: &Manifest, salt: u64) -> LoraConfig {
     }
 }
 
+/// The dtype the frozen OpenVLA weights are stored in on `device` (`model.weights_dtype`; `auto` is f16 on
+/// a wgpu device with f16 support, else f32). `f16` on a device without it is refused.
+fn frozen_dtype(manifest: &Manifest, device: &Device) -> Result<FloatDType> {
+    let has_f16 = device.supports_dtype(DType::F16);
+    match manifest.model.weights_dtype {
+        WeightsDtype::F32 => Ok(FloatDType::F32),
+        WeightsDtype::F16 if has_f16 => Ok(FloatDType::F16),
+        WeightsDtype::F16 => Err(TrainError::shards(
+            manifest.model.weights.as_deref().unwrap_or(std::path::Path::new("")),
+            format!("model.weights_dtype = \"f16\", but {device:?} has no f16 support; use \"f32\" or \"auto\""),
+        )),
+        WeightsDtype::Auto if has_f16 && manifest.train.backend == Backend::Wgpu => {
+            Ok(FloatDType::F16)
+        }
+        WeightsDtype::Auto => Ok(FloatDType::F32),
+    }
+}
+
 /// OpenVLA's featurizers of `model.weights` when `model.backbone = "openvla"`, LoRA attached (seeded by
 /// the run's seed) and every pretrained tensor frozen; the image size is checked against the checkpoint's.
 pub(crate) fn load_openvla(
@@ -177,7 +196,12 @@ pub(crate) fn load_openvla(
         tracing::warn!("the OpenVLA featurizers have RANDOM TEST WEIGHTS");
     }
     let lora = lora_config(manifest, 0);
-    Ok(Some((dino.attach_lora(&lora), siglip.attach_lora(&lora))))
+    let dtype = frozen_dtype(manifest, device)?;
+    tracing::info!("the featurizers' frozen weights are stored as {dtype:?}");
+    Ok(Some((
+        dino.attach_lora(&lora).store_frozen_as(dtype),
+        siglip.attach_lora(&lora).store_frozen_as(dtype),
+    )))
 }
 
 /// The instruction tokenizer's file: `model.tokenizer`, or with `model.backbone = "openvla"` and no
@@ -232,7 +256,12 @@ pub(crate) fn load_openvla_lm(manifest: &Manifest, device: &Device) -> Result<Op
         cfg.hidden_size,
         cfg.heads
     );
-    Ok(Some(lm.attach_lora(&lora_config(manifest, 0x11_4d))))
+    let dtype = frozen_dtype(manifest, device)?;
+    tracing::info!("the language model's frozen weights are stored as {dtype:?}");
+    Ok(Some(
+        lm.attach_lora(&lora_config(manifest, 0x11_4d))
+            .store_frozen_as(dtype),
+    ))
 }
 
 pub(crate) fn images(batch: &Batch, later: bool, size: usize, device: &Device) -> Tensor<4> {

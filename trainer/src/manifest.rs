@@ -97,6 +97,10 @@ pub struct ModelConfig {
     /// LoRA rank and α of the pretrained encoders' adapters (the paper: r = 32, α = 64).
     pub lora_rank: usize,
     pub lora_alpha: f64,
+    /// The dtype the frozen pretrained weights of `model.weights` are stored in: `f16` halves them
+    /// (products with them run in f16, adapters and everything trainable stay f32), `f32`, or `auto`
+    /// (f16 on a wgpu device that has it, `SHADER_F16`; f32 on the CPU).
+    pub weights_dtype: WeightsDtype,
     /// Run attention and the VQ nearest-code search as the fused ops (WGSL kernels on wgpu, the same ops in
     /// plain Burn on the CPU). `false`: the plain Burn formulation (dense attention bias, distance matrix +
     /// argmin), kept as the baseline the fused path is tested and benchmarked against.
@@ -133,6 +137,7 @@ impl Default for ModelConfig {
             weights: None,
             lora_rank: 32,
             lora_alpha: 64.0,
+            weights_dtype: WeightsDtype::Auto,
             fused_kernels: true,
             tokenizer: None,
             instruction_tokens: 32,
@@ -146,6 +151,15 @@ impl Default for ModelConfig {
 pub enum BackboneKind {
     Scratch,
     Openvla,
+}
+
+/// `model.weights_dtype`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WeightsDtype {
+    Auto,
+    F32,
+    F16,
 }
 
 /// `model.region_tokens_from`.

@@ -6,7 +6,9 @@ use std::process::Command;
 
 use burn::prelude::*;
 use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture};
-use deltavla_models::{LlamaConfig, OpenVlaConfig, TimmVitConfig};
+use std::collections::BTreeMap;
+
+use deltavla_models::{LlamaConfig, OpenVlaConfig, OpenVlaTrace, TimmVitConfig};
 
 pub const PARITY: Consumer = Consumer {
     fixture: "openvla_tiny",
@@ -43,6 +45,17 @@ pub fn tiny_config(fixture: &Fixture) -> OpenVlaConfig {
         fused_featurizer: vit("fused_featurizer"),
         llm: LlamaConfig::from_hf(&cfg["text_config"]).expect("text_config"),
     }
+}
+
+pub fn traced(trace: &OpenVlaTrace) -> BTreeMap<&'static str, (Vec<usize>, Vec<f32>)> {
+    BTreeMap::from([
+        ("dino_patches", values(&trace.dino_patches)),
+        ("siglip_patches", values(&trace.siglip_patches)),
+        ("projector_out", values(&trace.projector_out)),
+        ("llm_inputs_embeds", values(&trace.llm_inputs_embeds)),
+        ("llm_last_hidden", values(&trace.llm_last_hidden)),
+        ("logits", values(&trace.logits)),
+    ])
 }
 
 pub fn values<const D: usize>(t: &Tensor<D>) -> (Vec<usize>, Vec<f32>) {

@@ -8,27 +8,18 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::common::{inputs, scratch, sharded, tiny_config, values, INPUTS, PARITY, WEIGHTS};
+use crate::common::{
+    inputs, scratch, sharded, tiny_config, traced, values, INPUTS, PARITY, WEIGHTS,
+};
 use burn::prelude::*;
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::{as_usize, checkpoint_listing, key_tree_diff, Manifest};
 use deltavla_kernels::testing::{assert_close, Tolerance};
 use deltavla_models::{
-    pixel_values_at_model_size, Checkpoint, HfCheckpoint, OpenVla, OpenVlaConfig, OpenVlaTrace,
-    TensorStore, WeightError,
+    pixel_values_at_model_size, Checkpoint, HfCheckpoint, OpenVla, OpenVlaConfig, TensorStore,
+    WeightError,
 };
 use serde_json::Value;
-
-fn traced(trace: &OpenVlaTrace) -> BTreeMap<&'static str, (Vec<usize>, Vec<f32>)> {
-    BTreeMap::from([
-        ("dino_patches", values(&trace.dino_patches)),
-        ("siglip_patches", values(&trace.siglip_patches)),
-        ("projector_out", values(&trace.projector_out)),
-        ("llm_inputs_embeds", values(&trace.llm_inputs_embeds)),
-        ("llm_last_hidden", values(&trace.llm_last_hidden)),
-        ("logits", values(&trace.logits)),
-    ])
-}
 
 fn check_against_reference(device: &Device) {
     let fixture = Manifest::load().fixture(&PARITY);
