@@ -19,7 +19,7 @@ use std::sync::OnceLock;
 
 use common::{fresh_dir, sample_shards, text};
 use deltavla_core::schema::{camera, column};
-use deltavla_trainer::data::{read_episode, DatasetIndex, Wanted};
+use deltavla_trainer::data::{read_episode, DatasetIndex, FrameSize, Wanted};
 use deltavla_trainer::{Backend, CheckpointChoice, Frame, FrameOrientation, Observation, Policy};
 use serde_json::Value;
 
@@ -273,7 +273,7 @@ fn served_frames_reach_the_model_as_the_training_loader_gives_them() {
         wrist: true,
         future_labels: false,
     };
-    let loaded = read_episode(&index, entry, size, wanted).unwrap();
+    let loaded = read_episode(&index, entry, FrameSize::bilinear(size), wanted).unwrap();
     let plane = 3 * size * size;
     for (camera, served, orientation) in [
         (camera::MAIN, &loaded.images, FrameOrientation::LiberoSim),
@@ -529,7 +529,7 @@ fn the_policy_acts_alike_on_burns_cpu_and_wgpu_backends() {
         future_labels: false,
     };
     let entry = &index.episodes[0];
-    let loaded = read_episode(&index, entry, 8, wanted).unwrap();
+    let loaded = read_episode(&index, entry, FrameSize::bilinear(8), wanted).unwrap();
     let state_dim = loaded.state.len() / loaded.frames;
     let observation = Observation {
         image: shard_frame(shards, &column::image(camera::MAIN), 0),

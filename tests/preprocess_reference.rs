@@ -1,5 +1,7 @@
 //! The preprocessing resizes against the real libraries on random sizes and images: Depth-Anything's
-//! `cv2.resize(INTER_CUBIC)` (OpenCV from `.ci/run`'s Python), SAM's Pillow `BILINEAR`, and CoTracker's
+//! `cv2.resize(INTER_CUBIC)` (OpenCV from `.ci/run`'s Python), SAM's Pillow `BILINEAR`, OpenVLA's processor
+//! (Pillow `BICUBIC` to the model's square, torchvision's `ToTensor` + `Normalize` written in numpy float32,
+//! six channels), and CoTracker's
 //! `align_corners=True` bilinear written in numpy from its definition (`tests/python/resize_reference.py`).
 //! None of that code shares anything with the coefficient tables of our launchers and CPU references, so a
 //! wrong coefficient, tap window or size rule fails here on both engines.
@@ -13,7 +15,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use deltavla_kernels::preprocess::{
-    CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess, ValueRange,
+    CotrackerPreprocess, DepthAnythingPreprocess, OpenvlaPreprocess, SamPreprocess, ValueRange,
 };
 use deltavla_kernels::testing::{assert_close, shared_gpu, Tolerance};
 use deltavla_kernels::{Engine, FrameBatch};
@@ -56,10 +58,12 @@ struct Case {
 fn cases() -> Vec<Case> {
     let mut random = Random(0x5eed_1234_abcd_0042);
     let mut cases = Vec::new();
-    for (kind, count) in [("depth", 10), ("sam", 10), ("cotracker", 6)] {
+    for (kind, count) in [("depth", 10), ("sam", 10), ("openvla", 8), ("cotracker", 6)] {
         for i in 0..count {
             let (h, w) = if i == 0 {
                 (random.between(1, 3), random.between(20, 90)) // a thin strip
+            } else if kind == "openvla" && i == 1 {
+                (256, 256)
             } else {
                 (random.between(5, 160), random.between(5, 160))
             };
@@ -73,6 +77,9 @@ fn cases() -> Vec<Case> {
                 // A strip's short side must keep at least one pixel (int(side · t / long + 0.5) ≥ 1).
                 "sam" if i == 0 => (random.between(2 * w, 4 * w), (0, 0)),
                 "sam" => (random.between(8, 200), (0, 0)),
+                // LIBERO's 256² and 128² frames to openvla-7b's 224 first, then random sizes both ways.
+                "openvla" if i == 1 => (224, (0, 0)),
+                "openvla" => (random.between(4, 240), (0, 0)),
                 _ => (0, (random.between(2, 120), random.between(2, 120))),
             };
             cases.push(Case {
@@ -93,7 +100,8 @@ fn cases() -> Vec<Case> {
 /// The random cases and what the real libraries made of each: output bytes and size.
 struct Reference {
     cases: Vec<Case>,
-    outputs: Vec<(Vec<u8>, (usize, usize))>,
+    /// Output bytes, size, and OpenVLA's `pixel_values` (openvla cases).
+    outputs: Vec<(Vec<u8>, (usize, usize), Option<Vec<f32>>)>,
 }
 
 /// The Python reference, run once for both engines' tests; `None` when Python or a module is missing
@@ -137,12 +145,14 @@ fn run_reference(python: &str, cases: Vec<Case>) -> Reference {
         .iter()
         .map(|case| {
             let bytes = std::fs::read(dir.join(format!("{}.out", case.name))).unwrap();
+            let planes = (case.kind == "openvla")
+                .then(|| f32s(&std::fs::read(dir.join(format!("{}.f32", case.name))).unwrap()));
             let size = &sizes[&case.name];
             let size = (
                 size[0].as_u64().unwrap() as usize,
                 size[1].as_u64().unwrap() as usize,
             );
-            (bytes, size)
+            (bytes, size, planes)
         })
         .collect();
     let _ = std::fs::remove_dir_all(&dir);
@@ -194,11 +204,18 @@ const COTRACKER_TOLERANCE: Tolerance = Tolerance {
     max_rel: 1e-6,
 };
 
+/// OpenVLA's `pixel_values` from identical bytes: the same f32 formula, `(v / 255 − mean) / std`; a GPU's
+/// division may round differently by an ulp or two (values are at most 2.7 in magnitude).
+const OPENVLA_TOLERANCE: Tolerance = Tolerance {
+    max_abs: 1e-6,
+    max_rel: 0.0,
+};
+
 fn check(engine: Engine<'_>) {
     let Some(reference) = reference() else {
         return;
     };
-    for (case, (expected_bytes, theirs)) in reference.cases.iter().zip(&reference.outputs) {
+    for (case, (expected_bytes, theirs, planes)) in reference.cases.iter().zip(&reference.outputs) {
         let (expected_bytes, theirs) = (expected_bytes.as_slice(), *theirs);
         let what = format!(
             "{} ({}×{}, {} frame(s), target {}) on {}",
@@ -228,6 +245,15 @@ fn check(engine: Engine<'_>) {
                     "{what}: size"
                 );
                 assert_same_pixels(&what, &out.resized, expected_bytes, out.resized_width);
+            }
+            "openvla" => {
+                let out = OpenvlaPreprocess::new(case.target)
+                    .run(engine, &batch)
+                    .unwrap();
+                assert_eq!((case.target, case.target), theirs, "{what}: size");
+                assert_same_pixels(&what, &out.resized, expected_bytes, case.target);
+                let planes = planes.as_ref().unwrap();
+                assert_close(&what, &out.tensor.data, planes, OPENVLA_TOLERANCE);
             }
             _ => {
                 let cotracker = CotrackerPreprocess {

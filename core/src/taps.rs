@@ -115,14 +115,46 @@ fn linear_table(
 /// Fixed-point precision of Pillow's 8-bit resampler (32 − 8 − 2 bits).
 pub const PIL_PRECISION_BITS: u32 = 22;
 
-/// Pillow's `Image.resize(..., BILINEAR)` along one axis for 8-bit images: a triangle filter whose support
+/// Pillow's `Image.resize(..., BILINEAR)` along one axis for 8-bit images: a triangle filter (support 1).
+/// See [`pil_table`].
+pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
+    pil_table(input_len, output_len, 1.0, |x| {
+        if x < 1.0 {
+            1.0 - x
+        } else {
+            0.0
+        }
+    })
+}
+
+/// Pillow's `Image.resize(..., BICUBIC)` along one axis for 8-bit images: the cubic convolution kernel with
+/// a = −0.5 (support 2). See [`pil_table`].
+pub fn pil_bicubic(input_len: usize, output_len: usize) -> AxisTaps<i32> {
+    const A: f64 = -0.5;
+    pil_table(input_len, output_len, 2.0, |x| {
+        if x < 1.0 {
+            ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+        } else if x < 2.0 {
+            (((x - 5.0) * x + 8.0) * x - 4.0) * A
+        } else {
+            0.0
+        }
+    })
+}
+
+/// Pillow's 8-bit resample table for a filter of `filter_support` evaluated at `|distance|`: the support
 /// widens with the downscale factor (antialiasing), window `[int(c − s + 0.5), int(c + s + 0.5))` around
 /// `c = (o + 0.5) · in/out`, weights normalised and then quantised to 22-bit fixed point, rounding half away
 /// from zero. Rows shorter than the widest are padded with zero weights on the last valid index.
-pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
+fn pil_table(
+    input_len: usize,
+    output_len: usize,
+    filter_support: f64,
+    filter: impl Fn(f64) -> f64,
+) -> AxisTaps<i32> {
     let scale = input_len as f64 / output_len as f64;
     let filter_scale = scale.max(1.0);
-    let support = filter_scale; // the triangle filter's own support is 1
+    let support = filter_support * filter_scale;
     let inverse_filter_scale = 1.0 / filter_scale;
     let taps = (support.ceil() as usize) * 2 + 1;
     let mut index = Vec::with_capacity(output_len * taps);
@@ -133,14 +165,7 @@ pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
         let start = ((center - support + 0.5) as i64).max(0) as usize;
         let end = ((center + support + 0.5) as i64).min(input_len as i64) as usize;
         let raw: Vec<f64> = (start..end)
-            .map(|i| {
-                let distance = ((i as f64 - center + 0.5) * inverse_filter_scale).abs();
-                if distance < 1.0 {
-                    1.0 - distance
-                } else {
-                    0.0
-                }
-            })
+            .map(|i| filter(((i as f64 - center + 0.5) * inverse_filter_scale).abs()))
             .collect();
         let total: f64 = raw.iter().sum();
         for k in 0..taps {

@@ -246,8 +246,8 @@ fn agreement(z: &Tensor<2>, codebook: &Tensor<2>, a: Tensor<1, Int>, b: Tensor<1
         return "true".into();
     }
     let dim = z.dims()[1];
-    let z: Vec<f32> = z.clone().into_data().to_vec().unwrap();
-    let codes: Vec<f32> = codebook.clone().into_data().to_vec().unwrap();
+    let z: Vec<f32> = z.clone().into_data().try_to_vec().unwrap();
+    let codes: Vec<f32> = codebook.clone().into_data().try_to_vec().unwrap();
     let distance = |row: usize, code: usize| -> f64 {
         (0..dim)
             .map(|c| f64::from(z[row * dim + c]) - f64::from(codes[code * dim + c]))

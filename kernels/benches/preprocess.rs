@@ -9,7 +9,9 @@
 
 use std::time::{Duration, Instant};
 
-use deltavla_kernels::preprocess::{CotrackerPreprocess, DepthAnythingPreprocess, SamPreprocess};
+use deltavla_kernels::preprocess::{
+    CotrackerPreprocess, DepthAnythingPreprocess, OpenvlaPreprocess, SamPreprocess,
+};
 use deltavla_kernels::testing::{shared_gpu, synthetic_frames};
 use deltavla_kernels::{Engine, FrameBatch};
 
@@ -55,6 +57,11 @@ fn main() {
     let cpu = median_time(|| drop(sam.run(Engine::CpuReference, &batch).expect("cpu")));
     let wgpu = median_time(|| drop(sam.run(Engine::Wgpu(gpu), &batch).expect("gpu")));
     report("sam (pil bilinear + pad)", "3×1024×1024", cpu, wgpu);
+
+    let openvla = OpenvlaPreprocess::new(224);
+    let cpu = median_time(|| drop(openvla.run(Engine::CpuReference, &batch).expect("cpu")));
+    let wgpu = median_time(|| drop(openvla.run(Engine::Wgpu(gpu), &batch).expect("gpu")));
+    report("openvla (pil bicubic, 2 norms)", "6×224×224", cpu, wgpu);
 
     let cotracker = CotrackerPreprocess::default();
     let cpu = median_time(|| drop(cotracker.run(Engine::CpuReference, &batch).expect("cpu")));

@@ -62,7 +62,7 @@ pub use lora_files::{
     ADAPTER_WEIGHTS,
 };
 pub use openvla::{
-    load_openvla_featurizers, load_openvla_language_model, pixel_values_at_model_size, OpenVla,
+    load_openvla_featurizers, load_openvla_language_model, openvla_pixel_values, OpenVla,
     OpenVlaConfig, OpenVlaInputError, OpenVlaTrace, OFFICIAL_CONFIG, REDUCED_CONFIG,
 };
 pub use openvla_prompt::{openvla_prompt, OpenVlaTokenizer};

@@ -15,6 +15,9 @@ use burn::prelude::*;
 use burn::tensor::activation::gelu;
 use serde_json::Value;
 
+use deltavla_kernels::preprocess::OpenvlaPreprocess;
+use deltavla_kernels::{Engine, FrameBatch};
+
 use crate::llama::{Llama, LlamaConfig};
 use crate::lora::{AdaptedLinear, LoraConfig};
 use crate::timm_vit::{TimmVit, TimmVitConfig, DINOV2_REG4_ID, SIGLIP_SO400M_ID};
@@ -464,37 +467,20 @@ impl OpenVla {
     }
 }
 
-/// ImageNet's mean and std (DINOv2's normalisation in OpenVLA's processor).
-const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
-/// SigLIP's normalisation.
-const SIGLIP_MEAN_STD: f32 = 0.5;
-
-/// OpenVLA's `pixel_values` `[6, size, size]` (channel-major) of an RGB picture (`HWC`, u8) that is
-/// already `size`×`size`: `x/255`, normalised with ImageNet's mean/std for channels 0–2 and with 0.5/0.5
-/// for 3–5, as `PrismaticProcessor` stacks them. Other sizes are refused: the processor's resize
-/// (`resize-naive`) is not ported yet.
-pub fn pixel_values_at_model_size(
+/// OpenVLA's `pixel_values` `[6, size, size]` (channel-major) of an RGB picture (`HWC`, u8, any size), as
+/// `PrismaticProcessor` makes them with `resize-naive`: Pillow's BICUBIC resize to `size`², `x/255`,
+/// ImageNet's mean/std for channels 0–2 and 0.5/0.5 for 3–5 (`deltavla_kernels::preprocess::
+/// OpenvlaPreprocess`, whose GPU launcher gives the same bytes).
+pub fn openvla_pixel_values(
     rgb: &[u8],
     height: usize,
     width: usize,
     size: usize,
 ) -> Result<Vec<f32>, OpenVlaInputError> {
-    if height != size || width != size || rgb.len() != height * width * 3 {
-        return Err(OpenVlaInputError(format!(
-            "a {width}×{height} picture ({} bytes) is not a {size}×{size} RGB picture; resizing \
-             to the model's size is not supported yet",
-            rgb.len()
-        )));
-    }
-    let plane = height * width;
-    let mut out = vec![0f32; 6 * plane];
-    for (p, px) in rgb.chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            let x = f32::from(px[c]) / 255.0;
-            out[c * plane + p] = (x - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
-            out[(3 + c) * plane + p] = (x - SIGLIP_MEAN_STD) / SIGLIP_MEAN_STD;
-        }
-    }
-    Ok(out)
+    let batch = FrameBatch::new("openvla pixel values", 1, height, width, rgb)
+        .map_err(|e| OpenVlaInputError(e.to_string()))?;
+    OpenvlaPreprocess::new(size)
+        .run(Engine::CpuReference, &batch)
+        .map(|out| out.tensor.data)
+        .map_err(|e| OpenVlaInputError(e.to_string()))
 }

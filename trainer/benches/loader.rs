@@ -18,7 +18,8 @@ use arrow_schema::{DataType, Field, Schema};
 use deltavla_core::schema::{camera, column, metadata, CREATED_BY, SCHEMA_VERSION};
 use deltavla_core::{ShardEntry, ShardManifest};
 use deltavla_trainer::data::{
-    read_episode, DatasetIndex, LoaderPosition, Prefetcher, SampleStream, StreamShape, Wanted,
+    read_episode, DatasetIndex, FrameSize, LoaderPosition, Prefetcher, SampleStream, StreamShape,
+    Wanted,
 };
 use parquet::arrow::ArrowWriter;
 use parquet::file::properties::WriterProperties;
@@ -208,7 +209,9 @@ fn main() {
             actions: true,
             future_labels: false,
         };
-        let loader = Arc::new(move |i: usize| read_episode(&index, &list[i], SIZE, wanted));
+        let loader = Arc::new(move |i: usize| {
+            read_episode(&index, &list[i], FrameSize::bilinear(SIZE), wanted)
+        });
         let mut prefetch = Prefetcher::start(
             Arc::clone(&stream),
             loader,

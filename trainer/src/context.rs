@@ -10,8 +10,8 @@ use burn::tensor::{DType, FloatDType};
 
 use crate::checkpoint;
 use crate::data::{
-    read_episode, Batch, DatasetIndex, EpisodeEntry, EpisodeLoader, LabelsPresent, SampleStream,
-    Wanted,
+    read_episode, Batch, DatasetIndex, EpisodeEntry, EpisodeLoader, FrameResize, FrameSize,
+    LabelsPresent, SampleStream, Wanted,
 };
 use crate::error::{Result, TrainError};
 use crate::manifest::{BackboneKind, Backend, Manifest, VariationKind, WeightsDtype};
@@ -334,15 +334,28 @@ pub(crate) fn episode_tokens(
         .collect()
 }
 
-/// Reads episode `i` of `episodes` (the columns `wanted`, frames at `size`²).
+/// The frames' size and resize of a manifest: `data.image_size`², with OpenVLA's processor resize
+/// (Pillow's BICUBIC) under `model.backbone = "openvla"`, else the loader's bilinear one. Training, the
+/// held-out evaluation and `train serve` all resize through this.
+pub(crate) fn frame_size_of(manifest: &Manifest) -> FrameSize {
+    FrameSize {
+        size: manifest.data.image_size,
+        resize: match manifest.model.backbone {
+            BackboneKind::Openvla => FrameResize::PillowBicubic,
+            BackboneKind::Scratch => FrameResize::Bilinear,
+        },
+    }
+}
+
+/// Reads episode `i` of `episodes` (the columns `wanted`, frames as `frame` says).
 pub(crate) fn episode_loader(
     index: &Arc<DatasetIndex>,
     episodes: &Arc<Vec<EpisodeEntry>>,
-    size: usize,
+    frame: FrameSize,
     wanted: Wanted,
 ) -> EpisodeLoader {
     let (index, episodes) = (Arc::clone(index), Arc::clone(episodes));
-    Arc::new(move |i| read_episode(&index, &episodes[i], size, wanted))
+    Arc::new(move |i| read_episode(&index, &episodes[i], frame, wanted))
 }
 
 impl Context {
@@ -351,7 +364,7 @@ impl Context {
         episode_loader(
             &self.index,
             &self.train_episodes,
-            self.manifest.data.image_size,
+            frame_size_of(&self.manifest),
             wanted,
         )
     }

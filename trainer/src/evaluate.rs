@@ -36,7 +36,7 @@ pub(crate) fn evaluate(context: &Context) -> Result<serde_json::Value> {
     let read = episode_loader(
         &context.index,
         &episodes,
-        size,
+        crate::context::frame_size_of(&context.manifest),
         Wanted {
             labels: false,
             actions: true,

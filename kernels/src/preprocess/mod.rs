@@ -1,14 +1,19 @@
-//! The image preprocessing of the three label models, each a WGSL launcher plus a CPU reference.
+//! The image preprocessing of the three label models and of OpenVLA's processor, each a WGSL launcher plus a
+//! CPU reference (Pillow's resize, which SAM and OpenVLA share, is `pil_resize.rs`).
 
 mod cotracker;
 mod cotracker_reference;
 mod depth_anything;
 mod depth_anything_reference;
+mod openvla;
+mod openvla_reference;
+mod pil_resize;
 mod sam;
 mod sam_reference;
 
 pub use cotracker::{CotrackerPreprocess, ValueRange};
 pub use depth_anything::DepthAnythingPreprocess;
+pub use openvla::{pixel_value as openvla_pixel_value, OpenvlaPreprocess, OpenvlaPreprocessed};
 pub use sam::{SamPreprocess, SamPreprocessed};
 
 #[cfg(test)]
@@ -35,6 +40,13 @@ mod tests {
         let whole = sam.run(Engine::Wgpu(gpu), &batch).unwrap();
         let chunked = sam
             .run_gpu(gpu, &batch, (3 * 48 * 48 * 4) as u64 + 4)
+            .unwrap();
+        assert_eq!(whole, chunked);
+
+        let openvla = OpenvlaPreprocess::new(20);
+        let whole = openvla.run(Engine::Wgpu(gpu), &batch).unwrap();
+        let chunked = openvla
+            .run_gpu(gpu, &batch, (6 * 20 * 20 * 4) as u64 + 4)
             .unwrap();
         assert_eq!(whole, chunked);
 

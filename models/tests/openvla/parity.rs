@@ -16,7 +16,7 @@ use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::{as_usize, checkpoint_listing, key_tree_diff, Manifest};
 use deltavla_kernels::testing::{assert_close, Tolerance};
 use deltavla_models::{
-    pixel_values_at_model_size, Checkpoint, HfCheckpoint, OpenVla, OpenVlaConfig, TensorStore,
+    openvla_pixel_values, Checkpoint, HfCheckpoint, OpenVla, OpenVlaConfig, TensorStore,
     WeightError,
 };
 use serde_json::Value;
@@ -30,8 +30,8 @@ fn check_against_reference(device: &Device) {
     // The processor: the stored picture normalised both ways equals the stored pixel_values.
     let image = io.u8("image_u8");
     let [h, w] = [image.shape[0], image.shape[1]];
-    let ours = pixel_values_at_model_size(&image.data, h, w, cfg.featurizer.img_size)
-        .expect("pixel values");
+    let ours =
+        openvla_pixel_values(&image.data, h, w, cfg.featurizer.img_size).expect("pixel values");
     let reference = io.f32("pixel_values");
     assert_close(
         "pixel_values",

@@ -51,13 +51,71 @@ pub struct LoadedEpisode {
     pub future_labels: bool,
 }
 
-/// Reads episode `entry` of `index`, with frames at `image_size`².
+/// How frames are resized to the model's square input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameResize {
+    /// The loader's bilinear filter ([`resize_planar_u8`]; the from-scratch model).
+    Bilinear,
+    /// OpenVLA's processor (`resize-naive`): Pillow's 8-bit BICUBIC, bit for bit
+    /// (`deltavla_kernels::preprocess::OpenvlaPreprocess`; its GPU launcher gives the same bytes).
+    PillowBicubic,
+}
+
+/// The frames' size (`size`²) and how they are brought to it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameSize {
+    pub size: usize,
+    pub resize: FrameResize,
+}
+
+impl FrameSize {
+    /// Bilinear to `size`².
+    pub fn bilinear(size: usize) -> FrameSize {
+        FrameSize {
+            size,
+            resize: FrameResize::Bilinear,
+        }
+    }
+
+    /// Resizes one HWC RGB frame to planar `3 × size²` u8, appended to `out`.
+    pub fn resize(
+        self,
+        rgb: &[u8],
+        height: usize,
+        width: usize,
+        out: &mut Vec<u8>,
+    ) -> std::result::Result<(), String> {
+        match self.resize {
+            FrameResize::Bilinear => {
+                resize_planar_u8(rgb, height, width, self.size, out);
+                Ok(())
+            }
+            FrameResize::PillowBicubic => {
+                let hwc = deltavla_kernels::preprocess::OpenvlaPreprocess::new(self.size)
+                    .resize_rgb(rgb, height, width)
+                    .map_err(|e| e.to_string())?;
+                let plane = self.size * self.size;
+                let start = out.len();
+                out.resize(start + 3 * plane, 0);
+                for (p, px) in hwc.chunks_exact(3).enumerate() {
+                    for c in 0..3 {
+                        out[start + c * plane + p] = px[c];
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Reads episode `entry` of `index`, with frames at `frame.size`².
 pub fn read_episode(
     index: &DatasetIndex,
     entry: &EpisodeEntry,
-    image_size: usize,
+    frame: FrameSize,
     wanted: Wanted,
 ) -> Result<LoadedEpisode> {
+    let image_size = frame.size;
     let path = &index.files[entry.file];
     let image_column = column::image(camera::MAIN);
     let wrist_column = column::image(camera::WRIST);
@@ -115,13 +173,16 @@ pub fn read_episode(
                         ))
                     })?
                     .to_rgb8();
-                resize_planar_u8(
-                    decoded.as_raw(),
-                    decoded.height() as usize,
-                    decoded.width() as usize,
-                    image_size,
-                    out,
-                );
+                frame
+                    .resize(
+                        decoded.as_raw(),
+                        decoded.height() as usize,
+                        decoded.width() as usize,
+                        out,
+                    )
+                    .map_err(|e| {
+                        in_episode(format!("{name} frame {}: {e}", episode.frames + row))
+                    })?;
             }
         }
         if wanted.actions {
@@ -339,6 +400,36 @@ mod tests {
         out.clear();
         resize_planar_u8(&rgb, h, w, 4, &mut out);
         assert_eq!(out.len(), 3 * 16);
+    }
+
+    #[test]
+    fn openvla_frames_are_the_processors_resize_in_planar_layout() {
+        let (h, w) = (37, 51);
+        let rgb: Vec<u8> = (0..h * w * 3).map(|i| (i * 53 % 251) as u8).collect();
+        let frame = FrameSize {
+            size: 24,
+            resize: FrameResize::PillowBicubic,
+        };
+        let mut out = vec![9u8; 2]; // appended after what is already there
+        frame.resize(&rgb, h, w, &mut out).unwrap();
+        assert_eq!(out.len(), 2 + 3 * 24 * 24);
+        let batch = deltavla_kernels::FrameBatch::new("t", 1, h, w, &rgb).unwrap();
+        let processed = deltavla_kernels::preprocess::OpenvlaPreprocess::new(24)
+            .run(deltavla_kernels::Engine::CpuReference, &batch)
+            .unwrap();
+        for p in 0..24 * 24 {
+            for c in 0..3 {
+                assert_eq!(out[2 + c * 576 + p], processed.resized[p * 3 + c]);
+            }
+        }
+        // Not the bilinear resize.
+        let mut bilinear = Vec::new();
+        FrameSize::bilinear(24)
+            .resize(&rgb, h, w, &mut bilinear)
+            .unwrap();
+        assert_ne!(bilinear, out[2..]);
+        // A frame whose bytes do not match its size is an error, not a panic.
+        assert!(frame.resize(&rgb[..10], h, w, &mut out).is_err());
     }
 
     #[test]

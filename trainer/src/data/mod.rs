@@ -9,7 +9,9 @@ pub mod index;
 pub mod split;
 pub mod stream;
 
-pub use episode::{frame_size, read_episode, LoadedEpisode, Wanted, DEPTH_GRID};
+pub use episode::{
+    frame_size, read_episode, FrameResize, FrameSize, LoadedEpisode, Wanted, DEPTH_GRID,
+};
 pub use index::{ColumnLayout, DatasetIndex, DepthRange, EpisodeEntry, LabelsPresent};
 pub use split::{record_split, stratified_split, Split};
 pub use stream::{

@@ -1,7 +1,7 @@
 //! [`Policy`]: a trained run's PWKE and policy, loaded from its checkpoints, answering one observation with
 //! an action chunk. The frames go through the functions the shards and the training loader used: turned
 //! upright by `deltavla_core::orientation::rotate_180` (what `prep` applies to raw LIBERO HDF5 frames),
-//! resized by the loader's `resize_planar_u8`, scaled to [0, 1] by the batch assembler's `scale_frame`, and
+//! resized as the loader resizes them (`context::frame_size_of`: bilinear, or OpenVLA's Pillow bicubic), scaled to [0, 1] by the batch assembler's `scale_frame`, and
 //! turned into tensors by the same `images` / `tokens` / `extras` conversions training and `evaluate` use.
 
 use std::path::{Path, PathBuf};
@@ -12,7 +12,6 @@ use crate::context::{
     base_weights, device_for, extras, images, instruction_lengths, load_geometry_backbone,
     load_openvla, load_openvla_lm, tokens, ModelSpec,
 };
-use crate::data::episode::resize_planar_u8;
 use crate::data::stream::scale_frame;
 use crate::data::Batch;
 use crate::error::{Result, TrainError};
@@ -213,13 +212,9 @@ impl Policy {
             deltavla_core::orientation::rotate_180(&mut pixels, h, w);
         }
         let mut planar = Vec::new();
-        resize_planar_u8(
-            &pixels,
-            h,
-            w,
-            self.spec.manifest.data.image_size,
-            &mut planar,
-        );
+        crate::context::frame_size_of(&self.spec.manifest)
+            .resize(&pixels, h, w, &mut planar)
+            .map_err(|e| bad(format!("{what}: {e}")))?;
         Ok(planar)
     }
 

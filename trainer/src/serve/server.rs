@@ -91,8 +91,14 @@ pub fn preprocessing(policy: &Policy) -> String {
         super::FrameOrientation::LiberoSim => "turned 180° by deltavla_core::orientation::rotate_180 (as prep turns raw LIBERO HDF5 frames), ",
         super::FrameOrientation::Upright => "taken as upright (--frames upright), ",
     };
+    let resize = match crate::context::frame_size_of(&record.manifest).resize {
+        crate::data::FrameResize::Bilinear => "the training loader's bilinear resize_planar_u8",
+        crate::data::FrameResize::PillowBicubic => {
+            "OpenVLA's processor resize (Pillow BICUBIC), as the training loader does"
+        }
+    };
     format!(
-        "frames {turn}resized to {size}×{size} by the training loader's resize_planar_u8 and scaled by its scale_frame (the shards' frames are {}×{}; the simulator should render at that size)",
+        "frames {turn}resized to {size}×{size} by {resize} and scaled by its scale_frame (the shards' frames are {}×{}; the simulator should render at that size)",
         record.frame_size[0], record.frame_size[1]
     )
 }
