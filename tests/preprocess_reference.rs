@@ -97,11 +97,13 @@ fn cases() -> Vec<Case> {
     cases
 }
 
+/// Output bytes, size, and OpenVLA's `pixel_values` (openvla cases).
+type Output = (Vec<u8>, (usize, usize), Option<Vec<f32>>);
+
 /// The random cases and what the real libraries made of each: output bytes and size.
 struct Reference {
     cases: Vec<Case>,
-    /// Output bytes, size, and OpenVLA's `pixel_values` (openvla cases).
-    outputs: Vec<(Vec<u8>, (usize, usize), Option<Vec<f32>>)>,
+    outputs: Vec<Output>,
 }
 
 /// The Python reference, run once for both engines' tests; `None` when Python or a module is missing

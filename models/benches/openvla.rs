@@ -73,7 +73,7 @@ fn peak_kib() -> u64 {
 
 /// Our side, in this (child) process: prints "<tokens/s> <peak KiB>". With `recompute`, Burn's gradient
 /// checkpointing (the trainer's `train.gradient_checkpointing`).
-fn ours(steps: usize, recompute: bool, lora: Option<FloatDType>) {
+fn ours(steps: usize, recompute: bool, lora: Option<FloatDType>, batch: usize) {
     let cfg = config();
     let device = if recompute {
         Device::flex().autodiff().gradient_checkpointing()
@@ -94,11 +94,11 @@ fn ours(steps: usize, recompute: bool, lora: Option<FloatDType>) {
         None => model,
     };
     let pixels = Tensor::<4>::random(
-        [BATCH, 6, IMG, IMG],
+        [batch, 6, IMG, IMG],
         burn::tensor::Distribution::Normal(0.0, 1.0),
         &device,
     );
-    let ids: Vec<Vec<i64>> = (0..BATCH)
+    let ids: Vec<Vec<i64>> = (0..batch)
         .map(|b| {
             (0..TEXT_TOKENS)
                 .map(|t| {
@@ -131,7 +131,70 @@ fn ours(steps: usize, recompute: bool, lora: Option<FloatDType>) {
         .collect();
     times.sort_by(f64::total_cmp);
     let median = times[times.len() / 2];
-    println!("{} {}", (BATCH * seq) as f64 / median, peak_kib());
+    println!("{} {}", (batch * seq) as f64 / median, peak_kib());
+}
+
+/// Σ over the computed layers of tokens × width: what activation memory per sample scales with (each
+/// family keeps its MLP ratio at the reduced sizes, so one constant per element serves all layers).
+fn token_widths(
+    vit: [(usize, usize, usize); 2],
+    lm_layers: usize,
+    lm_tokens: usize,
+    lm_width: usize,
+) -> f64 {
+    let vits: usize = vit
+        .iter()
+        .map(|(blocks, tokens, width)| blocks * tokens * width)
+        .sum();
+    (vits + lm_layers * lm_tokens * lm_width) as f64
+}
+
+/// Activation memory per sample of LoRA fine-tuning, from the peak at batch 1 and 4 (without and with
+/// gradient checkpointing), extrapolated to openvla-7b by tokens × width over the computed layers.
+fn memory_per_sample(run_ours: &dyn Fn(&[&str]) -> Option<(f64, f64)>, cfg: &OpenVlaConfig) {
+    let patches = cfg.patches();
+    let reduced = token_widths(
+        [
+            (
+                cfg.featurizer.feature_block() + 1,
+                patches + 5,
+                cfg.featurizer.dim,
+            ),
+            (
+                cfg.fused_featurizer.feature_block() + 1,
+                patches,
+                cfg.fused_featurizer.dim,
+            ),
+        ],
+        cfg.llm.layers,
+        patches + TEXT_TOKENS,
+        cfg.llm.hidden_size,
+    );
+    // openvla-7b: DINOv2-L/14 computes 23 of its 24 blocks (261 tokens, width 1024), SigLIP-SO400M 26 of
+    // 27 (256 tokens, 1152), Llama-2-7B 32 layers of 4096 over ~290 tokens (256 patches + prompt + actions).
+    let full = token_widths([(23, 261, 1024), (26, 256, 1152)], 32, 290, 4096);
+    for (label, extra) in [
+        ("LoRA", &["--lora"][..]),
+        (
+            "LoRA + gradient checkpointing",
+            &["--lora", "--recompute"][..],
+        ),
+    ] {
+        let at = |batch: &str| {
+            let mut args = extra.to_vec();
+            args.extend(["--batch", batch, "--steps", "2"]);
+            run_ours(&args)
+        };
+        if let (Some(one), Some(four)) = (at("1"), at("4")) {
+            let per_sample = (four.1 - one.1) * 1024.0 / 3.0;
+            let per_element = per_sample / reduced;
+            println!(
+                "  {label}: {:.1} MiB per sample here ({per_element:.1} bytes per token × width × layer); openvla-7b ≈ {:.2} GB per sample",
+                per_sample / (1 << 20) as f64,
+                per_element * full / 1e9
+            );
+        }
+    }
 }
 
 fn parse(out: &[u8]) -> Option<(f64, f64)> {
@@ -151,7 +214,8 @@ fn main() {
         } else {
             None
         };
-        ours(steps, args.iter().any(|a| a == "--recompute"), lora);
+        let batch = common::number_after(&args, "--batch", BATCH).max(1);
+        ours(steps, args.iter().any(|a| a == "--recompute"), lora, batch);
         return;
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -220,6 +284,9 @@ fn main() {
                 r.0 / a.0,
                 r.1 / a.1
             );
+        }
+        if threads == 1 {
+            memory_per_sample(&run_ours, &cfg);
         }
         if let (Some(a), Some(b)) = (lora32, lora16) {
             println!(

@@ -115,17 +115,15 @@ impl PilResize {
         }
     }
 
-    /// Records both passes over `n` frames: `pixels` (packed HWC u8 frames) → `mid` → `small` (one value
-    /// per u32 word, `[n, out_h, out_w, 3]`). The caller sizes `mid` and `small` ([`PilResize::mid_size`]).
-    pub fn record(
+    /// Records both passes over `n` frames: `[pixels, mid, small]`, the packed HWC u8 frames → the
+    /// intermediate ([`PilResize::mid_size`]) → the resized picture, one value per u32 word.
+    fn record(
         &self,
         gpu: &GpuDevice,
         kernel_name: &'static str,
         commands: &mut CommandBatch<'_>,
         n: usize,
-        pixels: &wgpu::Buffer,
-        mid: &wgpu::Buffer,
-        small: &wgpu::Buffer,
+        [pixels, mid, small]: [&wgpu::Buffer; 3],
     ) -> Result<()> {
         let bindings = [
             Access::Uniform,
@@ -240,7 +238,7 @@ impl PilResize {
             let small = gpu.storage_output("resized", per_frame[2] * n as u64);
             let out = gpu.storage_output("floats", per_frame[3] * n as u64);
             let mut commands = CommandBatch::new(gpu, kernel_name);
-            self.record(gpu, kernel_name, &mut commands, n, &pixels, &mid, &small)?;
+            self.record(gpu, kernel_name, &mut commands, n, [&pixels, &mid, &small])?;
             then(&mut commands, n, &small, &out)?;
             commands.submit()?;
             let values: Vec<u32> = gpu.read_back(kernel_name, &small, n * out_h * out_w * 3)?;
