@@ -149,8 +149,9 @@ fn token_widths(
     (vits + lm_layers * lm_tokens * lm_width) as f64
 }
 
-/// Activation memory per sample of LoRA fine-tuning, from the peak at batch 1 and 4 (without and with
-/// gradient checkpointing), extrapolated to openvla-7b by tokens × width over the computed layers.
+/// Activation memory per sample, from the peak at batch 1 and 8 (the slope), for full and LoRA training,
+/// with and without gradient checkpointing, extrapolated to openvla-7b by tokens × width over the computed
+/// layers.
 fn memory_per_sample(run_ours: &dyn Fn(&[&str]) -> Option<(f64, f64)>, cfg: &OpenVlaConfig) {
     let patches = cfg.patches();
     let reduced = token_widths(
@@ -174,9 +175,15 @@ fn memory_per_sample(run_ours: &dyn Fn(&[&str]) -> Option<(f64, f64)>, cfg: &Ope
     // 27 (256 tokens, 1152), Llama-2-7B 32 layers of 4096 over ~290 tokens (256 patches + prompt + actions).
     let full = token_widths([(23, 261, 1024), (26, 256, 1152)], 32, 290, 4096);
     for (label, extra) in [
-        ("LoRA", &["--lora"][..]),
+        ("every parameter trains", &[][..]),
         (
-            "LoRA + gradient checkpointing",
+            "every parameter trains, gradient checkpointing",
+            &["--recompute"][..],
+        ),
+        ("LoRA r = 32, f32 base", &["--lora"][..]),
+        ("LoRA r = 32, f16 base", &["--lora-f16"][..]),
+        (
+            "LoRA r = 32, f32 base, gradient checkpointing",
             &["--lora", "--recompute"][..],
         ),
     ] {
@@ -185,11 +192,11 @@ fn memory_per_sample(run_ours: &dyn Fn(&[&str]) -> Option<(f64, f64)>, cfg: &Ope
             args.extend(["--batch", batch, "--steps", "2"]);
             run_ours(&args)
         };
-        if let (Some(one), Some(four)) = (at("1"), at("4")) {
-            let per_sample = (four.1 - one.1) * 1024.0 / 3.0;
+        if let (Some(one), Some(eight)) = (at("1"), at("8")) {
+            let per_sample = (eight.1 - one.1) * 1024.0 / 7.0;
             let per_element = per_sample / reduced;
             println!(
-                "  {label}: {:.1} MiB per sample here ({per_element:.1} bytes per token × width × layer); openvla-7b ≈ {:.2} GB per sample",
+                "  activations, {label}: {:.1} MiB per sample here ({per_element:.1} bytes per token × width × layer); openvla-7b ≈ {:.2} GB per sample",
                 per_sample / (1 << 20) as f64,
                 per_element * full / 1e9
             );

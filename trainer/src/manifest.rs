@@ -217,7 +217,8 @@ pub struct TrainConfig {
     /// Burn's gradient checkpointing on the training device: the outputs of memory-bound operations
     /// (element-wise, normalisation, activation) are recomputed in the backward pass instead of kept, for
     /// a lower peak memory at the cost of that recomputation; matrix products and the fused attention
-    /// keep their outputs. Same results either way.
+    /// keep their outputs. Same results either way. It pays when every parameter trains (0.56× the
+    /// activations, measured); under LoRA it keeps more, not less (1.34×), so leave it off there.
     pub gradient_checkpointing: bool,
 }
 
