@@ -348,6 +348,50 @@ fn phase(lines: &[serde_json::Value], name: &str) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// `train.accumulation_steps = 2` trains each step on two micro-batches of half the size: the same samples
+/// and, up to float rounding, the same loss and update as one batch of the full size.
+#[test]
+fn gradient_accumulation_trains_the_step_of_the_whole_batch() {
+    let dir = fresh_dir("train-accumulation");
+    let pwke_only = |t: String| t.replace("seed = 3\n", "seed = 3\nstage = \"pwke\"\n");
+    let whole = phase(&short_run(&dir.join("whole"), pwke_only), "pwke");
+    let halves = phase(
+        &short_run(&dir.join("halves"), |t| {
+            pwke_only(t).replace("[train]\n", "[train]\naccumulation_steps = 2\n")
+        }),
+        "pwke",
+    );
+    assert_eq!(
+        whole.len(),
+        halves.len(),
+        "one metric line per optimiser step"
+    );
+    let loss = |l: &serde_json::Value| l["terms"]["loss"].as_f64().unwrap();
+    for (step, (a, b)) in whole.iter().zip(&halves).enumerate() {
+        let (a, b) = (loss(a), loss(b));
+        assert!(
+            (a - b).abs() <= 1e-4 * a.abs(),
+            "step {step}: loss {b} accumulated over two halves, {a} in one batch"
+        );
+    }
+    assert_ne!(whole, halves, "the accumulated run computed the same bits");
+    // An accumulation that does not divide the batch is refused before training.
+    let manifest = manifest_in(&dir.join("bad"), shards(), "");
+    edit_manifest(&manifest, |t| {
+        t.replace("[train]\n", "[train]\naccumulation_steps = 3\n")
+    });
+    let out = train(&manifest, false);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains(
+            "train.accumulation_steps (3) must be positive and divide train.batch_size (8)"
+        ),
+        "{}",
+        text(&out.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn ablation_switches_and_the_state_and_wrist_inputs_change_training() {
     let dir = fresh_dir("train-table-v");

@@ -220,6 +220,11 @@ pub struct TrainConfig {
     /// keep their outputs. Same results either way. It pays when every parameter trains (0.56× the
     /// activations, measured); under LoRA it keeps more, not less (1.34×), so leave it off there.
     pub gradient_checkpointing: bool,
+    /// Gradient accumulation: each optimiser step sums the gradients of this many micro-batches of
+    /// `batch_size / accumulation_steps` samples (their mean loss), so a batch that does not fit in memory
+    /// at once still trains as one step. 1 = off. LWVQ's codebook EMA and dead-code reset see the last
+    /// micro-batch.
+    pub accumulation_steps: usize,
 }
 
 /// `[train.l_cur_weights]`: the weight of each PWKE decoder's MSE in L_cur (the paper sums them).
@@ -259,6 +264,7 @@ impl Default for TrainConfig {
             codebook_ema_eps: 1e-5,
             l_cur_weights: CurrentLossWeights::default(),
             gradient_checkpointing: false,
+            accumulation_steps: 1,
         }
     }
 }
@@ -467,6 +473,13 @@ impl Manifest {
             return fail(
                 "data.chunk, data.shuffle_episodes, train.batch_size and model.instruction_tokens must be positive".into(),
             );
+        }
+        let k = self.train.accumulation_steps;
+        if k == 0 || !self.train.batch_size.is_multiple_of(k) {
+            return fail(format!(
+                "train.accumulation_steps ({k}) must be positive and divide train.batch_size ({})",
+                self.train.batch_size
+            ));
         }
         if !self.model.dim.is_multiple_of(self.model.heads.max(1)) {
             return fail(format!(

@@ -161,7 +161,8 @@ pub fn train(
         }
     }
     let shape = StreamShape {
-        batch_size: manifest.train.batch_size,
+        // The stream yields micro-batches; each optimiser step takes `accumulation_steps` of them.
+        batch_size: manifest.train.batch_size / manifest.train.accumulation_steps.max(1),
         seed: manifest.train.seed,
         window: manifest.data.shuffle_episodes,
         gap,

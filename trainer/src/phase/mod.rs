@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use serde_json::{json, Map, Value};
 
@@ -154,6 +154,55 @@ pub(crate) fn read_losses(path: &Path) -> Vec<f64> {
         .collect()
 }
 
+/// One optimiser step's gradients: the loss of `train.accumulation_steps` micro-batches (each divided by
+/// their number, so the sum is their mean), their gradients summed; the loss terms averaged. With one
+/// micro-batch this is exactly the plain step (nothing is divided or added). Returns the last
+/// micro-batch (its position is where the stream resumes), the terms, the loss and the gradients.
+fn accumulated_gradients<P: Phase>(
+    phase: &mut P,
+    context: &Context,
+    model: &P::Model,
+    prefetch: &mut Prefetcher,
+    step: usize,
+) -> Result<(Batch, Map<String, Value>, f64, GradientsParams)> {
+    let micro_batches = context.manifest.train.accumulation_steps.max(1);
+    let mut batch = prefetch.next_batch()?;
+    let mut terms = Map::new();
+    let loss = phase.loss(context, model, &batch, step, &mut terms)?;
+    if micro_batches == 1 {
+        let loss_value = scalar(&loss)?;
+        let grads = GradientsParams::from_grads(loss.backward(), model);
+        return Ok((batch, terms, loss_value, grads));
+    }
+    let share = 1.0 / micro_batches as f64;
+    let mut accumulator = GradientsAccumulator::<P::Model>::new();
+    let mut loss_value = 0.0;
+    let mut summed: Map<String, Value> = Map::new();
+    let mut add_terms = |terms: &Map<String, Value>| {
+        for (name, value) in terms {
+            if let Some(v) = value.as_f64() {
+                let so_far = summed.get(name).and_then(Value::as_f64).unwrap_or(0.0);
+                summed.insert(name.clone(), json!(so_far + v * share));
+            } else {
+                summed.insert(name.clone(), value.clone());
+            }
+        }
+    };
+    let mut loss = loss;
+    for micro in 0..micro_batches {
+        if micro > 0 {
+            batch = prefetch.next_batch()?;
+            terms = Map::new();
+            loss = phase.loss(context, model, &batch, step, &mut terms)?;
+        }
+        add_terms(&terms);
+        let part = loss.clone().mul_scalar(share);
+        loss_value += scalar(&part)?;
+        accumulator.accumulate(model, GradientsParams::from_grads(part.backward(), model));
+    }
+    Ok((batch, summed, loss_value, accumulator.grads()))
+}
+
 /// What one phase run did: steps, first and last loss.
 pub(crate) type PhaseOutcome = (usize, f64, f64);
 
@@ -230,9 +279,9 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
     );
     let mut losses = read_losses(&metrics_path);
     let clip = f64::from(context.manifest.optimizer.grad_clip);
+    let micro_batches = context.manifest.train.accumulation_steps.max(1);
     for step in start..steps {
         let started = Instant::now();
-        let batch = prefetch.next_batch()?;
         let lr = learning_rate(
             context.peak_lr(kind),
             step,
@@ -240,11 +289,9 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
             context.manifest.optimizer.warmup_steps,
             context.manifest.optimizer.schedule,
         );
-        let mut terms = Map::new();
-        let loss = phase.loss(context, &model, &batch, step, &mut terms)?;
-        let loss_value = scalar(&loss)?;
+        let (batch, mut terms, loss_value, mut grads) =
+            accumulated_gradients(&mut phase, context, &model, &mut prefetch, step)?;
         terms.insert("loss".into(), json!(loss_value));
-        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let grad_norm = clip_global_norm(&model, &mut grads, clip);
         model = optim.step(lr, model, grads);
         model = phase.after_step(context, model, step, &mut terms)?;
@@ -256,7 +303,7 @@ pub(crate) fn run_phase<P: Phase>(context: &Context, resume: bool) -> Result<Pha
             "lr": lr,
             "grad_norm": grad_norm,
             "terms": terms,
-            "samples_per_s": batch.size as f64 / seconds.max(1e-9),
+            "samples_per_s": (batch.size * micro_batches) as f64 / seconds.max(1e-9),
         });
         writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
         let done = step + 1 == steps;
