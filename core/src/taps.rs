@@ -116,7 +116,7 @@ fn linear_table(
 pub const PIL_PRECISION_BITS: u32 = 22;
 
 /// Pillow's `Image.resize(..., BILINEAR)` along one axis for 8-bit images: a triangle filter (support 1).
-/// See [`pil_table`].
+/// See `pil_table`.
 pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
     pil_table(input_len, output_len, 1.0, |x| {
         if x < 1.0 {
@@ -128,7 +128,7 @@ pub fn pil_triangle(input_len: usize, output_len: usize) -> AxisTaps<i32> {
 }
 
 /// Pillow's `Image.resize(..., BICUBIC)` along one axis for 8-bit images: the cubic convolution kernel with
-/// a = −0.5 (support 2). See [`pil_table`].
+/// a = −0.5 (support 2). See `pil_table`.
 pub fn pil_bicubic(input_len: usize, output_len: usize) -> AxisTaps<i32> {
     const A: f64 = -0.5;
     pil_table(input_len, output_len, 2.0, |x| {

@@ -54,7 +54,7 @@ pub struct LoadedEpisode {
 /// How frames are resized to the model's square input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FrameResize {
-    /// The loader's bilinear filter ([`resize_planar_u8`]; the from-scratch model).
+    /// The loader's bilinear filter (`resize_planar_u8`; the from-scratch model).
     Bilinear,
     /// OpenVLA's processor (`resize-naive`): Pillow's 8-bit BICUBIC, bit for bit
     /// (`deltavla_kernels::preprocess::OpenvlaPreprocess`; its GPU launcher gives the same bytes).
