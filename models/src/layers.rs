@@ -21,7 +21,7 @@ pub(crate) fn as_float<const D: usize>(t: Tensor<D>, dtype: FloatDType) -> Tenso
 }
 
 /// The float dtype of a tensor known to be float.
-fn float_dtype(dtype: DType) -> FloatDType {
+pub(crate) fn float_dtype(dtype: DType) -> FloatDType {
     match dtype {
         DType::F16 => FloatDType::F16,
         DType::BF16 => FloatDType::BF16,

@@ -16,7 +16,7 @@ use burn::tensor::FloatDType;
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
 use serde_json::Value;
 
-use crate::layers::as_float;
+use crate::layers::{as_float, float_dtype};
 use crate::lora::{AdaptedLinear, LoraConfig};
 use crate::weights::{key, WeightSource};
 
@@ -420,11 +420,7 @@ impl Llama {
         let [b, s, h] = hidden.dims();
         let head = self.lm_head_t.val();
         let v = head.dims()[1];
-        let stored = if head.dtype() == burn::tensor::DType::F16 {
-            FloatDType::F16
-        } else {
-            FloatDType::F32
-        };
+        let stored = float_dtype(head.dtype());
         let logits = as_float(hidden.reshape([b * s, h]), stored).matmul(head);
         as_float(logits, FloatDType::F32).reshape([b, s, v])
     }

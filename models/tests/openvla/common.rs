@@ -58,6 +58,37 @@ pub fn traced(trace: &OpenVlaTrace) -> BTreeMap<&'static str, (Vec<usize>, Vec<f
     ])
 }
 
+/// Every traced tensor the manifest lists (all but its inputs) against the fixture's reference values, by
+/// `check(name, ours, reference)`, after checking shapes against the reference and the manifest; the
+/// trace may hold nothing the manifest does not list.
+pub fn compare_traced(
+    fixture: &Fixture,
+    trace: &OpenVlaTrace,
+    mut check: impl FnMut(&str, &[f32], &[f32]),
+) {
+    let ours = traced(trace);
+    let io = fixture.tensors("io");
+    let mut compared = 0;
+    for name in fixture.tensor_names() {
+        if fixture.tensor_meta(name)["role"] == "input" {
+            continue;
+        }
+        let (shape, data) = ours
+            .get(name.as_str())
+            .unwrap_or_else(|| panic!("{name}: the port does not produce this tensor"));
+        let expected = io.f32(name);
+        assert_eq!(shape, &expected.shape, "{name}: shape");
+        assert_eq!(shape, &fixture.shape(name), "{name}: manifest shape");
+        check(name, data, &expected.data);
+        compared += 1;
+    }
+    assert_eq!(
+        compared,
+        ours.len(),
+        "every traced tensor is in the manifest"
+    );
+}
+
 pub fn values<const D: usize>(t: &Tensor<D>) -> (Vec<usize>, Vec<f32>) {
     let data = t.to_data();
     (

@@ -3,7 +3,7 @@
 //! the model still matches OpenVLA's own outputs within an f16 tolerance, and LoRA trains over the f16
 //! base: gradients reach the adapters (close to the f32 model's) and no base tensor.
 
-use crate::common::{inputs, tiny_config, traced, values, INPUTS};
+use crate::common::{compare_traced, inputs, tiny_config, values, INPUTS};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::{DType, FloatDType};
@@ -75,26 +75,9 @@ fn check_f16_weights(device: &Device) {
     // Every traced tensor the manifest lists against OpenVLA's own (f32) outputs.
     let (pixels, ids) = inputs(&fixture, device);
     let trace = half.trace(pixels, &ids).expect("trace");
-    let ours = traced(&trace);
-    let io = fixture.tensors("io");
-    let mut compared = 0;
-    for name in fixture.tensor_names() {
-        if fixture.tensor_meta(name)["role"] == "input" {
-            continue;
-        }
-        let (shape, data) = ours
-            .get(name.as_str())
-            .unwrap_or_else(|| panic!("{name}: the port does not produce this tensor"));
-        let expected = io.f32(name);
-        assert_eq!(shape, &expected.shape, "{name}: shape");
-        assert_f16_close(&format!("{name} on {device:?}"), data, &expected.data);
-        compared += 1;
-    }
-    assert_eq!(
-        compared,
-        ours.len(),
-        "every traced tensor is in the manifest"
-    );
+    compare_traced(&fixture, &trace, |name, ours, reference| {
+        assert_f16_close(&format!("{name} on {device:?}"), ours, reference)
+    });
 }
 
 fn check_lora_over_f16(device: &Device) {

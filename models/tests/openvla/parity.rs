@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::common::{
-    inputs, scratch, sharded, tiny_config, traced, values, INPUTS, PARITY, WEIGHTS,
+    compare_traced, inputs, scratch, sharded, tiny_config, values, INPUTS, PARITY, WEIGHTS,
 };
 use burn::prelude::*;
 use deltavla_kernels::burn_device_tests;
@@ -44,31 +44,14 @@ fn check_against_reference(device: &Device) {
     );
     let (pixels, ids) = inputs(&fixture, device);
     let trace = model.trace(pixels, &ids).expect("trace");
-    let ours = traced(&trace);
-    let mut compared = 0;
-    for name in fixture.tensor_names() {
-        if fixture.tensor_meta(name)["role"] == "input" {
-            continue;
-        }
-        let (shape, data) = ours
-            .get(name.as_str())
-            .unwrap_or_else(|| panic!("{name}: the port does not produce this tensor"));
-        let expected = io.f32(name);
-        assert_eq!(shape, &expected.shape, "{name}: shape");
-        assert_eq!(shape, &fixture.shape(name), "{name}: manifest shape");
+    compare_traced(&fixture, &trace, |name, ours, reference| {
         assert_close(
             &format!("{name} on {device:?}"),
-            data,
-            &expected.data,
+            ours,
+            reference,
             fixture.tolerance(name),
-        );
-        compared += 1;
-    }
-    assert_eq!(
-        compared,
-        ours.len(),
-        "every traced tensor is in the manifest"
-    );
+        )
+    });
 }
 
 burn_device_tests! {
