@@ -59,10 +59,51 @@ pub fn copy_dir(from: &Path, to: &Path) {
 
 /// A new, empty directory for one test.
 pub fn fresh_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("deltavla-e2e-{}-{name}", std::process::id()));
+    scratch_dir("e2e", name)
+}
+
+/// `$TMPDIR/deltavla-{kind}-{pid}-{name}`, new and empty. The first call of a test process also removes the
+/// scratch directories that earlier test processes left (those whose process id no longer runs): the
+/// directories shared by a binary's tests live as long as the process, and a failed test keeps its own for
+/// inspection, so without this every `cargo test` would leave some behind until the disk fills.
+fn scratch_dir(kind: &str, name: &str) -> PathBuf {
+    static SWEPT: std::sync::Once = std::sync::Once::new();
+    SWEPT.call_once(remove_scratch_of_finished_runs);
+    let dir = std::env::temp_dir().join(format!("deltavla-{kind}-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("temp dir");
     dir
+}
+
+fn remove_scratch_of_finished_runs() {
+    // Without procfs no process can be told to be finished; then nothing is removed.
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file_name = entry.file_name();
+        let Some(owner) = file_name.to_str().and_then(scratch_owner) else {
+            continue;
+        };
+        if !Path::new("/proc").join(owner.to_string()).exists() {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// The process id in a `deltavla-{e2e|depth}-{pid}-{name}` name.
+fn scratch_owner(file_name: &str) -> Option<u32> {
+    let rest = file_name
+        .strip_prefix("deltavla-e2e-")
+        .or_else(|| file_name.strip_prefix("deltavla-depth-"))?;
+    let (pid, name) = rest.split_once('-')?;
+    if name.is_empty() {
+        return None;
+    }
+    pid.parse().ok()
 }
 
 fn collect(root: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
@@ -202,9 +243,7 @@ pub fn tiny_weights_dir(name: &str, input_size: Option<usize>) -> PathBuf {
 /// description of that model from the manifest.
 pub fn depth_weights_dir(name: &str, weights: &Path, input_size: Option<usize>) -> PathBuf {
     let tiny = Manifest::load().fixture(&DEPTH_CONFIG);
-    let dir = std::env::temp_dir().join(format!("deltavla-depth-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("tmp");
+    let dir = scratch_dir("depth", name);
     let file_name = weights
         .file_name()
         .expect("a weights file")
