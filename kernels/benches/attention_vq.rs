@@ -79,6 +79,8 @@ fn sync(device: &Device) {
 
 struct Measured {
     seconds: f64,
+    /// The warm-up pass: with the first mask of a shape it includes compiling the kernels.
+    first_seconds: f64,
     graph_bytes: Option<u64>,
 }
 
@@ -91,11 +93,14 @@ fn measure(
     mut pass: impl FnMut() -> (Tensor<4>, Box<dyn FnOnce(Tensor<4>)>),
 ) -> Measured {
     sync(device);
+    let first = Instant::now();
     let before = device_bytes_in_use(device);
     let (out, finish) = pass();
     sync(device);
     let after = device_bytes_in_use(device);
     finish(out);
+    sync(device);
+    let first_seconds = first.elapsed().as_secs_f64();
     let graph_bytes = before.zip(after).map(|(b, a)| a.saturating_sub(b));
     let mut times = Vec::new();
     for _ in 0..runs {
@@ -109,14 +114,15 @@ fn measure(
     times.sort_by(f64::total_cmp);
     Measured {
         seconds: times[times.len() / 2],
+        first_seconds,
         graph_bytes,
     }
 }
 
 fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
     println!("\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}");
-    println!("| S | D | mask | skipped tiles | fused ms | Burn ms | speed-up | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| S | D | mask | skipped tiles | fused ms | Burn ms | speed-up | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let ad = device.clone().autodiff();
     for seq in list("DELTAVLA_BENCH_SEQ", &[256, 1024]) {
         for dim in list("DELTAVLA_BENCH_DIM", &[64]) {
@@ -170,7 +176,7 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                     _ => "n/a".into(),
                 };
                 println!(
-                    "| {seq} | {dim} | {name} | {:.0} % | {:.2} | {:.2} | {:.2}× | {} | {} | {ratio} | {:.2} |",
+                    "| {seq} | {dim} | {name} | {:.0} % | {:.2} | {:.2} | {:.2}× | {} | {} | {ratio} | {:.2} | {:.1} / {:.1} |",
                     100.0 * mask.skipped_tile_fraction(),
                     fused.seconds * 1e3,
                     burn.seconds * 1e3,
@@ -178,6 +184,8 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                     mib(fused.graph_bytes),
                     mib(burn.graph_bytes),
                     flops / fused.seconds / 1e9,
+                    fused.first_seconds,
+                    burn.first_seconds,
                 );
             }
         }

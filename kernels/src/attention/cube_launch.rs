@@ -112,7 +112,10 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
         tile_grid: [tiles as u32, (b * h) as u32],
         delta_grid,
         dims,
-        constants: vec![("lanes", d.div_ceil(4) as u32)],
+        constants: vec![
+            ("lanes", d.div_ceil(4) as u32),
+            ("tile_vec4s", (TILE * d.div_ceil(4)) as u32),
+        ],
     }
 }
 

@@ -1,4 +1,5 @@
 // dq[i] = scale · Σ_j p_ij (dout_i · v_j − delta_i) k_j, scores recomputed tile by tile from q, k and lse.
+// One invocation per query row, key tiles streamed through workgroup memory (loops as common.wgsl says).
 @group(0) @binding(7) var<storage, read_write> dout: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
@@ -9,16 +10,16 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let qt = wid.x;
     let bh = wid.y;
     let d = params.dim;
-    let d4 = (d + 3u) / 4u;
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;
     let row = min(i, params.seq - 1u);
+    let row_group = group_of[row];
     var qrow: array<vec4<f32>, LANES>;
     var drow: array<vec4<f32>, LANES>;
     var acc: array<vec4<f32>, LANES>;
-    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
-        qrow[c4] = read4_q(base + row * d, c4, d);
+    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+        qrow[c4] = read4_q(base + row * d, c4, d) * params.scale;
         drow[c4] = read4_dout(base + row * d, c4, d);
         acc[c4] = vec4<f32>(0.0);
     }
@@ -27,29 +28,24 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     for (var kt = 0u; kt < params.tiles; kt = kt + 1u) {
         let kind = tile_kind(qt, kt, lid);
         if (kind == 0u) { continue; }
-        load_key_tile(kt, lid, base, d, d4);
+        load_key_tile(kt, lid, base, d);
         workgroupBarrier();
-        if (valid) {
-            for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-                let j = kt * TILE + jj;
-                if (j < params.seq && (kind == 1u || pair_allowed(i, j))) {
-                    var s4 = vec4<f32>(0.0);
-                    var dp4 = vec4<f32>(0.0);
-                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
-                        s4 = s4 + qrow[c4] * tile_a[jj * MAX_D4 + c4];
-                        dp4 = dp4 + drow[c4] * tile_b[jj * MAX_D4 + c4];
-                    }
-                    let s = s4.x + s4.y + s4.z + s4.w;
-                    let dp = dp4.x + dp4.y + dp4.z + dp4.w;
-                    let p = exp(s * params.scale - row_lse);
-                    let ds = p * (dp - row_delta);
-                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { acc[c4] = acc[c4] + ds * tile_a[jj * MAX_D4 + c4]; }
-                }
+        for (var jj = 0u; jj < TILE; jj = jj + 1u) {
+            var s4 = vec4<f32>(0.0);
+            var dp4 = vec4<f32>(0.0);
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                s4 = s4 + qrow[c4] * tile_a[jj * LANES + c4];
+                dp4 = dp4 + drow[c4] * tile_b[jj * LANES + c4];
             }
+            let s = (s4.x + s4.y) + (s4.z + s4.w);
+            let dp = (dp4.x + dp4.y) + (dp4.z + dp4.w);
+            let p = select(0.0, exp(s - row_lse), key_allowed(kind, row_group, jj));
+            let ds = p * (dp - row_delta);
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] + ds * tile_a[jj * LANES + c4]; }
         }
         workgroupBarrier();
     }
     if (valid) {
-        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { write4_dq(base + i * d, c4, d, acc[c4] * params.scale); }
+        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_dq(base + i * d, c4, d, acc[c4] * params.scale); }
     }
 }

@@ -11,12 +11,16 @@
 // 2 = mixed (per-element test). One workgroup handles 16 rows (or keys) of one (batch, head).
 
 const TILE: u32 = 16u;
-const MAX_D4: u32 = 32u;   // workgroup tiles are sized for D ≤ 128
 // Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
-// workgroup memory, never read or written past D. The per-row register arrays are sized for the launch's
-// head width (the launcher fills {{lanes}} = ceil(D / 4), one cached pipeline per width) so a narrow head
-// does not reserve registers for 128 columns; loop bounds stay runtime values, which keeps shader
-// compilation fast (constant bounds get fully unrolled, and lavapipe then spends minutes compiling).
+// workgroup memory, never read or written past D. The launcher fills {{lanes}} = ceil(D / 4) (one cached
+// pipeline per width) and {{tile_vec4s}} = TILE · LANES. Every loop over a row's lanes or a tile's tokens
+// has a compile-time trip count, so the shader compiler unrolls it and keeps the per-invocation arrays in
+// registers; with run-time bounds they were private arrays indexed at run time, which lavapipe keeps in
+// memory (half the speed, against Burn's attention in the same run, at S = 1024, D = 64). Not further: R
+// rows per invocation (each tile element read from workgroup memory serving R products) ran about 2.5×
+// faster again on lavapipe at R = 8, but Mesa 22.3 then takes minutes to compile each head width (README,
+// "Trainer kernels"). The dk/dv kernel's query-tile load has load_key_tile's shape over other buffers:
+// WGSL cannot pass a storage array to a function.
 const LANES: u32 = {{lanes}}u;
 const NEG_INF: f32 = -3.0e38;
 

@@ -1,4 +1,6 @@
 // Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row.
+// Loops as common.wgsl says; masked pairs are excluded by select, not by branches, and get probability 0
+// exactly.
 @group(0) @binding(7) var<storage, read_write> out: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 
@@ -7,56 +9,48 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let qt = wid.x;
     let bh = wid.y;
     let d = params.dim;
-    let d4 = (d + 3u) / 4u;
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;
     let row = min(i, params.seq - 1u);
+    let row_group = group_of[row];
     var qrow: array<vec4<f32>, LANES>;
     var acc: array<vec4<f32>, LANES>;
-    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
         acc[c4] = vec4<f32>(0.0);
-        qrow[c4] = read4_q(base + row * d, c4, d);
+        qrow[c4] = read4_q(base + row * d, c4, d) * params.scale;
     }
     var m = NEG_INF;
     var l = 0.0;
     for (var kt = 0u; kt < params.tiles; kt = kt + 1u) {
         let kind = tile_kind(qt, kt, lid);
         if (kind == 0u) { continue; }
-        load_key_tile(kt, lid, base, d, d4);
+        load_key_tile(kt, lid, base, d);
         workgroupBarrier();
-        if (valid) {
-            var s: array<f32, 16>;
-            var tile_max = NEG_INF;
-            for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-                let j = kt * TILE + jj;
-                s[jj] = NEG_INF;
-                if (j < params.seq && (kind == 1u || pair_allowed(i, j))) {
-                    var dot4 = vec4<f32>(0.0);
-                    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { dot4 = dot4 + qrow[c4] * tile_a[jj * MAX_D4 + c4]; }
-                    s[jj] = (dot4.x + dot4.y + dot4.z + dot4.w) * params.scale;
-                    tile_max = max(tile_max, s[jj]);
-                }
-            }
-            if (tile_max > NEG_INF) {
-                let m_new = max(m, tile_max);
-                let correction = exp(m - m_new);
-                l = l * correction;
-                for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { acc[c4] = acc[c4] * correction; }
-                for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-                    if (s[jj] > NEG_INF) {
-                        let p = exp(s[jj] - m_new);
-                        l = l + p;
-                        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { acc[c4] = acc[c4] + p * tile_b[jj * MAX_D4 + c4]; }
-                    }
-                }
-                m = m_new;
-            }
+        var s: array<f32, TILE>;
+        var ok: array<bool, TILE>;
+        var tile_max = NEG_INF;
+        for (var jj = 0u; jj < TILE; jj = jj + 1u) {
+            var dot4 = vec4<f32>(0.0);
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dot4 = dot4 + qrow[c4] * tile_a[jj * LANES + c4]; }
+            ok[jj] = key_allowed(kind, row_group, jj);
+            s[jj] = select(NEG_INF, (dot4.x + dot4.y) + (dot4.z + dot4.w), ok[jj]);
+            tile_max = max(tile_max, s[jj]);
         }
+        let m_new = max(m, tile_max);
+        let correction = exp(m - m_new);
+        l = l * correction;
+        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] * correction; }
+        for (var jj = 0u; jj < TILE; jj = jj + 1u) {
+            let p = select(0.0, exp(s[jj] - m_new), ok[jj]);
+            l = l + p;
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] + p * tile_b[jj * LANES + c4]; }
+        }
+        m = m_new;
         workgroupBarrier();
     }
     if (valid) {
-        for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) { write4_out(base + i * d, c4, d, acc[c4] / l); }
+        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_out(base + i * d, c4, d, acc[c4] / l); }
         lse[bh * params.seq + i] = m + log(l);
     }
 }

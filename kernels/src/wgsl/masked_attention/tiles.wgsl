@@ -1,6 +1,6 @@
 // What the three tile kernels (forward, backward_dq, backward_dkdv) share: their first seven bindings, the
-// workgroup tiles, the mask helpers and the key-tile load (which uses the q/k/v row access every tile
-// kernel instantiates). Each kernel's own file declares bindings 7 and up.
+// workgroup tiles, the mask helpers and the key-tile load (which uses the q/k/v row access every tile kernel
+// instantiates). Each kernel's own file declares bindings 7 and up.
 @group(0) @binding(0) var<storage, read_write> params: Params;
 @group(0) @binding(1) var<storage, read_write> q: array<f32>;
 @group(0) @binding(2) var<storage, read_write> k: array<f32>;
@@ -9,13 +9,12 @@
 @group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
 @group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 
-var<workgroup> tile_a: array<vec4<f32>, 512>;   // 16 rows × MAX_D4
-var<workgroup> tile_b: array<vec4<f32>, 512>;
+// Two tiles of TILE rows × LANES vec4 (keys and values, or queries and output gradients), zero past S and D,
+// and the group of each of the tile's TILE tokens, read once per tile.
+var<workgroup> tile_a: array<vec4<f32>, {{tile_vec4s}}>;
+var<workgroup> tile_b: array<vec4<f32>, {{tile_vec4s}}>;
+var<workgroup> tile_groups: array<u32, TILE>;
 var<workgroup> class_shared: u32;
-
-fn pair_allowed(i: u32, j: u32) -> bool {
-    return allowed[group_of[i] * params.groups + group_of[j]] != 0u;
-}
 
 // The class of tile (qt, kt), read once and shared so the whole workgroup takes the same branch.
 fn tile_kind(qt: u32, kt: u32, lid: u32) -> u32 {
@@ -23,17 +22,42 @@ fn tile_kind(qt: u32, kt: u32, lid: u32) -> u32 {
     return workgroupUniformLoad(&class_shared);
 }
 
-// Keys (into tile_a) and values (into tile_b) of key tile kt: invocation lid loads one row, zeros past S.
-fn load_key_tile(kt: u32, lid: u32, base: u32, d: u32, d4: u32) {
+// Whether this invocation's token (group `own_group`) and the tile's token `jj` may meet: key_allowed when the
+// own token is the query, query_allowed when it is the key. Tokens past S are in group `params.groups`, which
+// meets nothing.
+fn key_allowed(kind: u32, own_group: u32, jj: u32) -> bool {
+    let other = tile_groups[jj];
+    if (other >= params.groups) { return false; }
+    if (kind == 1u) { return true; }
+    return allowed[own_group * params.groups + other] != 0u;
+}
+
+fn query_allowed(kind: u32, own_group: u32, ii: u32) -> bool {
+    let other = tile_groups[ii];
+    if (other >= params.groups) { return false; }
+    if (kind == 1u) { return true; }
+    return allowed[other * params.groups + own_group] != 0u;
+}
+
+// The group of token `tile * TILE + lid` into tile_groups.
+fn load_tile_group(tile: u32, lid: u32) {
+    let token = tile * TILE + lid;
+    tile_groups[lid] = select(params.groups, group_of[min(token, params.seq - 1u)], token < params.seq);
+}
+
+// Keys (into tile_a) and values (into tile_b) of key tile kt with their groups: invocation lid loads one row.
+fn load_key_tile(kt: u32, lid: u32, base: u32, d: u32) {
     let key = kt * TILE + lid;
-    for (var c4 = 0u; c4 < d4; c4 = c4 + 1u) {
+    let start = base + min(key, params.seq - 1u) * d;
+    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
         var kv = vec4<f32>(0.0);
         var vv = vec4<f32>(0.0);
         if (key < params.seq) {
-            kv = read4_k(base + key * d, c4, d);
-            vv = read4_v(base + key * d, c4, d);
+            kv = read4_k(start, c4, d);
+            vv = read4_v(start, c4, d);
         }
-        tile_a[lid * MAX_D4 + c4] = kv;
-        tile_b[lid * MAX_D4 + c4] = vv;
+        tile_a[lid * LANES + c4] = kv;
+        tile_b[lid * LANES + c4] = vv;
     }
+    load_tile_group(kt, lid);
 }
