@@ -66,7 +66,11 @@ pub fn fresh_dir(name: &str) -> PathBuf {
 /// scratch directories that earlier test processes left (those whose process id no longer runs): the
 /// directories shared by a binary's tests live as long as the process, and a failed test keeps its own for
 /// inspection, so without this every `cargo test` would leave some behind until the disk fills.
-fn scratch_dir(kind: &str, name: &str) -> PathBuf {
+fn scratch_dir(kind: &'static str, name: &str) -> PathBuf {
+    assert!(
+        SCRATCH_KINDS.contains(&kind),
+        "scratch kind {kind} is not swept"
+    );
     static SWEPT: std::sync::Once = std::sync::Once::new();
     SWEPT.call_once(remove_scratch_of_finished_runs);
     let dir = std::env::temp_dir().join(format!("deltavla-{kind}-{}-{name}", std::process::id()));
@@ -94,11 +98,15 @@ fn remove_scratch_of_finished_runs() {
     }
 }
 
-/// The process id in a `deltavla-{e2e|depth}-{pid}-{name}` name.
+/// The kinds of `scratch_dir` (each the second word of its directories' names).
+const SCRATCH_KINDS: [&str; 2] = ["e2e", "depth"];
+
+/// The process id in a `deltavla-{kind}-{pid}-{name}` name.
 fn scratch_owner(file_name: &str) -> Option<u32> {
-    let rest = file_name
-        .strip_prefix("deltavla-e2e-")
-        .or_else(|| file_name.strip_prefix("deltavla-depth-"))?;
+    let rest = file_name.strip_prefix("deltavla-")?;
+    let rest = SCRATCH_KINDS
+        .iter()
+        .find_map(|kind| rest.strip_prefix(kind)?.strip_prefix('-'))?;
     let (pid, name) = rest.split_once('-')?;
     if name.is_empty() {
         return None;
