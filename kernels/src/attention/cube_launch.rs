@@ -113,6 +113,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
         delta_grid,
         dims,
         constants: vec![
+            ("dim", d as u32),
             ("lanes", d.div_ceil(4) as u32),
             ("tile_vec4s", (TILE * d.div_ceil(4)) as u32),
         ],

@@ -14,7 +14,7 @@ var<workgroup> tile_delta: array<f32, TILE>;
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let kt = wid.x;
     let bh = wid.y;
-    let d = params.dim;
+    let d = DIM;
     let base = bh * params.seq * d;
     let j = kt * TILE + lid;
     let valid = j < params.seq;
@@ -35,15 +35,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         if (kind == 0u) { continue; }
         let query = qt * TILE + lid;
         let start = base + min(query, params.seq - 1u) * d;
+        let inside = query < params.seq;
         for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-            var qv = vec4<f32>(0.0);
-            var gv = vec4<f32>(0.0);
-            if (query < params.seq) {
-                qv = read4_q(start, c4, d);
-                gv = read4_dout(start, c4, d);
-            }
-            tile_a[lid * LANES + c4] = qv;
-            tile_b[lid * LANES + c4] = gv;
+            tile_a[lid * LANES + c4] = select(vec4<f32>(0.0), read4_q(start, c4, d), inside);
+            tile_b[lid * LANES + c4] = select(vec4<f32>(0.0), read4_dout(start, c4, d), inside);
         }
         load_tile_group(qt, lid);
         let r = min(query, params.seq - 1u);

@@ -9,7 +9,7 @@
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let qt = wid.x;
     let bh = wid.y;
-    let d = params.dim;
+    let d = DIM;
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;

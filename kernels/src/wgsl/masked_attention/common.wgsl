@@ -12,15 +12,17 @@
 
 const TILE: u32 = 16u;
 // Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
-// workgroup memory, never read or written past D. The launcher fills {{lanes}} = ceil(D / 4) (one cached
-// pipeline per width) and {{tile_vec4s}} = TILE · LANES. Every loop over a row's lanes or a tile's tokens
-// has a compile-time trip count, so the shader compiler unrolls it and keeps the per-invocation arrays in
-// registers; with run-time bounds they were private arrays indexed at run time, which lavapipe keeps in
-// memory (half the speed, against Burn's attention in the same run, at S = 1024, D = 64). Not further: R
-// rows per invocation (each tile element read from workgroup memory serving R products) ran about 2.5×
-// faster again on lavapipe at R = 8, but Mesa 22.3 then takes minutes to compile each head width (README,
-// "Trainer kernels"). The dk/dv kernel's query-tile load has load_key_tile's shape over other buffers:
-// WGSL cannot pass a storage array to a function.
+// workgroup memory, never read or written past D. The launcher fills {{dim}} = D (tiles.wgsl), {{lanes}} =
+// ceil(D / 4) (one cached pipeline per width) and {{tile_vec4s}} = TILE · LANES. Every loop over a row's
+// lanes has a compile-time trip count, so the shader compiler unrolls it and keeps the per-invocation row
+// arrays in registers; with run-time bounds they were private arrays indexed at run time, which lavapipe
+// keeps in memory (half the speed, against Burn's attention in the same run, at S = 1024, D = 64). No
+// private array is indexed by a tile's token (see forward.wgsl's scores), and the per-element steps have no
+// branches: lavapipe compiles every compute shader as an LLVM coroutine, and building its frame takes time
+// that grows steeply with both. Not further: R rows per invocation (each tile element read from workgroup
+// memory serving R products) ran about 2.5× faster again on lavapipe at R = 8, but Mesa 22.3 then took
+// minutes to compile each head width (README, "Trainer kernels"). The dk/dv kernel's query-tile load has
+// load_key_tile's shape over other buffers: WGSL cannot pass a storage array to a function.
 const LANES: u32 = {{lanes}}u;
 const NEG_INF: f32 = -3.0e38;
 

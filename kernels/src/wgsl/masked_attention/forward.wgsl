@@ -4,11 +4,18 @@
 @group(0) @binding(7) var<storage, read_write> out: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 
+// Each invocation's TILE scores of the current key tile, between the max pass and the accumulate pass. They
+// live in workgroup memory rather than a private array: the token loop is not unrolled, so a private array
+// indexed by it stays an array, and lavapipe (LLVM's coroutine frame building) then took 16 s to compile this
+// kernel at D = 64 and 85 s at D = 128, against 1.5 s and 2.5 s this way, at the same run time. A masked pair
+// is stored as NEG_INF, which no allowed score of finite inputs reaches.
+var<workgroup> scores: array<f32, TILE * TILE>;
+
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let qt = wid.x;
     let bh = wid.y;
-    let d = params.dim;
+    let d = DIM;
     let base = bh * params.seq * d;
     let i = qt * TILE + lid;
     let valid = i < params.seq;
@@ -27,22 +34,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         if (kind == 0u) { continue; }
         load_key_tile(kt, lid, base, d);
         workgroupBarrier();
-        var s: array<f32, TILE>;
-        var ok: array<bool, TILE>;
         var tile_max = NEG_INF;
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
             var dot4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dot4 = dot4 + qrow[c4] * tile_a[jj * LANES + c4]; }
-            ok[jj] = key_allowed(kind, row_group, jj);
-            s[jj] = select(NEG_INF, (dot4.x + dot4.y) + (dot4.z + dot4.w), ok[jj]);
-            tile_max = max(tile_max, s[jj]);
+            let score = select(NEG_INF, (dot4.x + dot4.y) + (dot4.z + dot4.w), key_allowed(kind, row_group, jj));
+            scores[lid * TILE + jj] = score;
+            tile_max = max(tile_max, score);
         }
         let m_new = max(m, tile_max);
         let correction = exp(m - m_new);
         l = l * correction;
         for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] * correction; }
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-            let p = select(0.0, exp(s[jj] - m_new), ok[jj]);
+            let score = scores[lid * TILE + jj];
+            let p = select(0.0, exp(score - m_new), score > NEG_INF);
             l = l + p;
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] + p * tile_b[jj * LANES + c4]; }
         }

@@ -9,6 +9,9 @@
 @group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
 @group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 
+// The head width (one pipeline per width: the row accesses' lane tests fold away).
+const DIM: u32 = {{dim}}u;
+
 // Two tiles of TILE rows × LANES vec4 (keys and values, or queries and output gradients), zero past S and D,
 // and the group of each of the tile's TILE tokens, read once per tile.
 var<workgroup> tile_a: array<vec4<f32>, {{tile_vec4s}}>;
@@ -24,19 +27,19 @@ fn tile_kind(qt: u32, kt: u32, lid: u32) -> u32 {
 
 // Whether this invocation's token (group `own_group`) and the tile's token `jj` may meet: key_allowed when the
 // own token is the query, query_allowed when it is the key. Tokens past S are in group `params.groups`, which
-// meets nothing.
+// meets nothing. Branch-free (non-short-circuit `&`, a clamped index), like every per-element step of the
+// tile loops: lavapipe compiles a shader with barriers as a coroutine, in time that grows with its basic
+// blocks, and the unrolled loops would multiply each branch by TILE.
 fn key_allowed(kind: u32, own_group: u32, jj: u32) -> bool {
     let other = tile_groups[jj];
-    if (other >= params.groups) { return false; }
-    if (kind == 1u) { return true; }
-    return allowed[own_group * params.groups + other] != 0u;
+    let pair = own_group * params.groups + min(other, params.groups - 1u);
+    return (other < params.groups) & ((kind == 1u) | (allowed[pair] != 0u));
 }
 
 fn query_allowed(kind: u32, own_group: u32, ii: u32) -> bool {
     let other = tile_groups[ii];
-    if (other >= params.groups) { return false; }
-    if (kind == 1u) { return true; }
-    return allowed[other * params.groups + own_group] != 0u;
+    let pair = min(other, params.groups - 1u) * params.groups + own_group;
+    return (other < params.groups) & ((kind == 1u) | (allowed[pair] != 0u));
 }
 
 // The group of token `tile * TILE + lid` into tile_groups.
@@ -49,15 +52,10 @@ fn load_tile_group(tile: u32, lid: u32) {
 fn load_key_tile(kt: u32, lid: u32, base: u32, d: u32) {
     let key = kt * TILE + lid;
     let start = base + min(key, params.seq - 1u) * d;
+    let inside = key < params.seq;
     for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-        var kv = vec4<f32>(0.0);
-        var vv = vec4<f32>(0.0);
-        if (key < params.seq) {
-            kv = read4_k(start, c4, d);
-            vv = read4_v(start, c4, d);
-        }
-        tile_a[lid * LANES + c4] = kv;
-        tile_b[lid * LANES + c4] = vv;
+        tile_a[lid * LANES + c4] = select(vec4<f32>(0.0), read4_k(start, c4, d), inside);
+        tile_b[lid * LANES + c4] = select(vec4<f32>(0.0), read4_v(start, c4, d), inside);
     }
     load_tile_group(kt, lid);
 }
