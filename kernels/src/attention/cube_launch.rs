@@ -15,16 +15,33 @@ use crate::cube_wgsl::{
 const COMMON: &str = include_str!("../wgsl/masked_attention/common.wgsl");
 const TILES: &str = include_str!("../wgsl/masked_attention/tiles.wgsl");
 
-const FORWARD: WgslKernel = WgslKernel {
-    name: "masked_attention.forward",
-    parts: &[
-        COMMON,
-        TILES,
-        include_str!("../wgsl/masked_attention/forward.wgsl"),
-    ],
-    row_buffers: &["q", "k", "v", "out"],
-    workgroup: TILE as u32,
-};
+/// A tile kernel: common.wgsl + tiles.wgsl + its own file.
+macro_rules! tile_kernel {
+    ($name:literal, $file:literal, $row_buffers:expr) => {
+        WgslKernel {
+            name: concat!("masked_attention.", $name),
+            parts: &[
+                COMMON,
+                TILES,
+                include_str!(concat!("../wgsl/masked_attention/", $file)),
+            ],
+            row_buffers: $row_buffers,
+            workgroup: TILE as u32,
+        }
+    };
+}
+
+const FORWARD: WgslKernel = tile_kernel!("forward", "forward.wgsl", &["q", "k", "v", "out"]);
+const BACKWARD_DQ: WgslKernel = tile_kernel!(
+    "backward_dq",
+    "backward_dq.wgsl",
+    &["q", "k", "v", "dout", "dq"]
+);
+const BACKWARD_DKDV: WgslKernel = tile_kernel!(
+    "backward_dkdv",
+    "backward_dkdv.wgsl",
+    &["q", "k", "v", "dout", "dk", "dv"]
+);
 const ROW_DELTA: WgslKernel = WgslKernel {
     name: "masked_attention.row_delta",
     parts: &[
@@ -33,26 +50,6 @@ const ROW_DELTA: WgslKernel = WgslKernel {
     ],
     row_buffers: &[],
     workgroup: 64,
-};
-const BACKWARD_DQ: WgslKernel = WgslKernel {
-    name: "masked_attention.backward_dq",
-    parts: &[
-        COMMON,
-        TILES,
-        include_str!("../wgsl/masked_attention/backward_dq.wgsl"),
-    ],
-    row_buffers: &["q", "k", "v", "dout", "dq"],
-    workgroup: TILE as u32,
-};
-const BACKWARD_DKDV: WgslKernel = WgslKernel {
-    name: "masked_attention.backward_dkdv",
-    parts: &[
-        COMMON,
-        TILES,
-        include_str!("../wgsl/masked_attention/backward_dkdv.wgsl"),
-    ],
-    row_buffers: &["q", "k", "v", "dout", "dk", "dv"],
-    workgroup: TILE as u32,
 };
 
 /// `Params` of common.wgsl.
@@ -86,6 +83,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
     let shape = q.shape();
     let dims = [shape[0], shape[1], shape[2], shape[3]];
     let [b, h, s, d] = dims;
+    let lanes = d.div_ceil(4) as u32;
     let tiles = s.div_ceil(TILE);
     assert!(
         tiles <= MAX_WORKGROUPS as usize && b * h <= MAX_WORKGROUPS as usize,
@@ -114,8 +112,8 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
         dims,
         constants: vec![
             ("dim", d as u32),
-            ("lanes", d.div_ceil(4) as u32),
-            ("tile_vec4s", (TILE * d.div_ceil(4)) as u32),
+            ("lanes", lanes),
+            ("tile_vec4s", TILE as u32 * lanes),
         ],
     }
 }

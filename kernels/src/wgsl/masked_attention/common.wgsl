@@ -1,5 +1,5 @@
 // Shared by the four masked-attention kernels (forward, row_delta, backward_dq, backward_dkdv); each kernel's
-// source is this file + (for the tile kernels) tiles.wgsl + its own file, which declares exactly the bindings
+// source is this file + (for the tile kernels) tiles.wgsl and a tile source + its own file, which declares exactly the bindings
 // it uses, numbered from 0 in order (the pipeline layout is derived from the shader). Every binding is
 // read_write, inputs too: cubecl sub-allocates tensors from shared buffers, and wgpu tracks usage per buffer,
 // so a read-only and a writable slice of one buffer in the same dispatch would conflict.
@@ -21,8 +21,7 @@ const TILE: u32 = 16u;
 // branches: lavapipe compiles every compute shader as an LLVM coroutine, and building its frame takes time
 // that grows steeply with both. Not further: R rows per invocation (each tile element read from workgroup
 // memory serving R products) ran about 2.5× faster again on lavapipe at R = 8, but Mesa 22.3 then took
-// minutes to compile each head width (README, "Trainer kernels"). The dk/dv kernel's query-tile load has
-// load_key_tile's shape over other buffers: WGSL cannot pass a storage array to a function.
+// minutes to compile each head width (README, "Trainer kernels").
 const LANES: u32 = {{lanes}}u;
 const NEG_INF: f32 = -3.0e38;
 
