@@ -93,6 +93,21 @@ fn prep_devices_selects_an_adapter() {
         stdout.lines().any(|l| l.starts_with("selected: #")),
         "{stdout}"
     );
+    // Every listed adapter is followed by what its shader compiler offers the kernels.
+    let lines: Vec<&str> = stdout.lines().collect();
+    let adapters: Vec<usize> = (0..lines.len())
+        .filter(|&i| lines[i].starts_with('#'))
+        .collect();
+    assert!(!adapters.is_empty(), "{stdout}");
+    for i in adapters {
+        let next = lines.get(i + 1).copied().unwrap_or("");
+        assert!(
+            next.trim_start().starts_with("shader f16: ")
+                && next.contains(", subgroups: ")
+                && next.contains(", cooperative matrix: "),
+            "{stdout}"
+        );
+    }
 }
 
 #[test]

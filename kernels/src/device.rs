@@ -90,6 +90,7 @@ pub struct AdapterSummary {
     pub backend: wgpu::Backend,
     pub device_type: wgpu::DeviceType,
     pub driver: String,
+    pub capabilities: crate::capabilities::ShaderCapabilities,
 }
 
 impl std::fmt::Display for AdapterSummary {
@@ -165,6 +166,7 @@ fn summarise(index: usize, adapter: &wgpu::Adapter) -> AdapterSummary {
         backend: info.backend,
         device_type: info.device_type,
         driver: info.driver_info,
+        capabilities: crate::capabilities::ShaderCapabilities::of(adapter),
     }
 }
 

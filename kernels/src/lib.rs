@@ -3,6 +3,7 @@
 //! with [`Engine`].
 
 pub mod attention;
+mod capabilities;
 mod chunking;
 pub mod correlation;
 mod cube_wgsl;
@@ -24,6 +25,7 @@ pub mod testing;
 pub mod tracking;
 pub mod vq;
 
+pub use capabilities::{CooperativeMatrixShape, ShaderCapabilities};
 pub use device::{list_adapters, AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};
 pub use frames::FrameBatch;

@@ -6,6 +6,7 @@
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
+use burn::backend::DispatchDevice;
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::attention::{
     fused_masked_attention, fused_masked_attention_backward, fused_masked_attention_forward,
@@ -387,4 +388,51 @@ fn offset_views(device: Device) {
 
 burn_device_tests! {
     fn views_into_a_larger_buffer_work(device) { offset_views(device) }
+}
+
+/// On wgpu the layout's mask buffers and the parameters of each input shape are uploaded once per device and
+/// kept with the layout (clones share them): repeated calls, from another thread too, reuse them and give the
+/// same bytes; a new shape adds its parameters only. Flex uploads nothing.
+fn uploads_once(device: Device) {
+    let (s, d) = (37, 8);
+    let mask = GroupMask::from_sizes(&[20, 17], vec![true, false, true, true]).unwrap();
+    let layout = AttentionLayout::new(mask, d).unwrap();
+    let values = |b: usize, seed: usize| -> Tensor<4> {
+        let data: Vec<f32> = (0..b * s * d)
+            .map(|i| ((i * 7 + seed * 13) % 23) as f32 / 11.0 - 1.0)
+            .collect();
+        Tensor::from_data(TensorData::new(data, [b, 1, s, d]), &device)
+    };
+    let pass = |layout: &AttentionLayout, b: usize| -> Vec<f32> {
+        let (q, k, v, g) = (values(b, 1), values(b, 2), values(b, 3), values(b, 4));
+        let (out, lse) =
+            fused_masked_attention_forward(q.clone(), k.clone(), v.clone(), layout).unwrap();
+        let (dq, dk, dv) =
+            fused_masked_attention_backward(q, k, v, out.clone(), lse, g, layout).unwrap();
+        [out, dq, dk, dv]
+            .into_iter()
+            .flat_map(host_values)
+            .collect()
+    };
+    let on_wgpu = matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Cube(_)
+    );
+    let first = pass(&layout, 1);
+    let after_first = layout.device_uploads();
+    assert_eq!(after_first, if on_wgpu { 2 } else { 0 }, "{device:?}");
+    assert_eq!(pass(&layout.clone(), 1), first);
+    let from_thread = {
+        let layout = layout.clone();
+        let pass = &pass;
+        std::thread::scope(|scope| scope.spawn(move || pass(&layout, 1)).join().unwrap())
+    };
+    assert_eq!(from_thread, first);
+    assert_eq!(layout.device_uploads(), after_first);
+    pass(&layout, 2);
+    assert_eq!(layout.device_uploads(), if on_wgpu { 3 } else { 0 });
+}
+
+burn_device_tests! {
+    fn the_layout_is_uploaded_once_per_device(device) { uploads_once(device) }
 }

@@ -147,3 +147,34 @@ fn wrong_number_of_buffers_is_an_error_not_a_panic() {
     let err = kernel.dispatch(gpu, &[&out], grid).unwrap_err();
     assert!(err.to_string().contains("1 buffers bound"), "{err}");
 }
+
+/// #20's cooperative-matrix probe: which of f16, subgroups and cooperative matrices each adapter offers and
+/// in which shapes (printed, as `prep devices` prints it), with what wgpu promises about them checked.
+#[test]
+fn cooperative_matrix_probe_reports_every_adapter() {
+    let opened = &shared_gpu().adapter;
+    let adapters = deltavla_kernels::list_adapters(&Default::default());
+    assert!(
+        adapters.iter().any(|a| a.name == opened.name),
+        "the opened adapter {opened} is not among those listed"
+    );
+    for adapter in &adapters {
+        let offered = &adapter.capabilities;
+        eprintln!("{adapter}\n    {offered}");
+        if let Some((min, max)) = offered.subgroups {
+            assert!(
+                min.is_power_of_two() && max.is_power_of_two() && min <= max,
+                "{adapter}: subgroup widths {min}..{max}"
+            );
+        }
+        for shape in &offered.cooperative_matrix {
+            assert!(shape.m * shape.n * shape.k > 0, "{adapter}: {shape}");
+        }
+        let line = offered.to_string();
+        assert_eq!(
+            line.ends_with("cooperative matrix: no"),
+            offered.cooperative_matrix.is_empty(),
+            "{line}"
+        );
+    }
+}

@@ -697,6 +697,7 @@ fn devices(args: &DeviceArgs) -> anyhow::Result<()> {
     let adapters = deltavla_kernels::list_adapters(&options);
     for adapter in &adapters {
         deltavla_core::outln!("{adapter}")?;
+        deltavla_core::outln!("    {}", adapter.capabilities)?;
     }
     let chosen = GpuDevice::open(&options)?;
     deltavla_core::outln!("selected: {}", chosen.describe())?;

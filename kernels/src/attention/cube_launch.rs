@@ -66,6 +66,14 @@ struct Params {
     pad: u32,
 }
 
+/// The layout's mask on one device, uploaded once (`AttentionLayout::device_cached`).
+#[derive(Clone)]
+struct MaskBuffers {
+    group_of: Handle,
+    allowed: Handle,
+    tile_class: Handle,
+}
+
 /// Everything the kernels read besides the tensors: parameters and the mask buffers.
 struct Setup {
     params: Handle,
@@ -102,11 +110,17 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
         row_items,
         pad: 0,
     };
-    Setup {
-        params: upload(client, &[params]),
+    let device = q.handle.service;
+    let mask = layout.device_cached(device, || MaskBuffers {
         group_of: upload(client, &layout.mask().group_of),
         allowed: upload(client, layout.allowed_u32()),
         tile_class: upload(client, layout.tile_classes()),
+    });
+    Setup {
+        params: layout.device_cached((device, dims), || upload(client, &[params])),
+        group_of: mask.group_of,
+        allowed: mask.allowed,
+        tile_class: mask.tile_class,
         tile_grid: [tiles as u32, (b * h) as u32],
         delta_grid,
         dims,

@@ -3,7 +3,8 @@
 //! and by `Autodiff<B, C>` with a hand-written backward (`autodiff.rs`). Callers use [`fused_masked_attention`]
 //! on `Tensor<4>` values of any device; it validates the shapes against the layout first.
 
-use std::sync::Arc;
+use std::any::Any;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use burn::backend::{backend_extension, tensor::FloatTensor, Backend};
 use burn::tensor::Tensor;
@@ -24,6 +25,9 @@ struct LayoutInner {
     scale: f32,
     tile_classes: Vec<u32>,
     allowed_u32: Vec<u32>,
+    /// What a backend uploaded from this layout, per device (`cube_launch.rs`: the mask's buffers, the
+    /// parameters of each input shape), kept as long as the layout so each is uploaded once, not per call.
+    device_buffers: Mutex<Vec<Box<dyn Any + Send + Sync>>>,
 }
 
 impl AttentionLayout {
@@ -42,8 +46,42 @@ impl AttentionLayout {
                 scale,
                 tile_classes,
                 allowed_u32,
+                device_buffers: Mutex::new(Vec::new()),
             }),
         })
+    }
+
+    /// The value cached under `key` (a device, or a device and a shape), made by `make` on first use.
+    pub(crate) fn device_cached<K, V>(&self, key: K, make: impl FnOnce() -> V) -> V
+    where
+        K: PartialEq + Send + Sync + 'static,
+        V: Clone + Send + Sync + 'static,
+    {
+        let mut entries = self
+            .inner
+            .device_buffers
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        let found = entries
+            .iter()
+            .filter_map(|entry| entry.downcast_ref::<(K, V)>())
+            .find(|(k, _)| *k == key);
+        if let Some((_, value)) = found {
+            return value.clone();
+        }
+        let value = make();
+        entries.push(Box::new((key, value.clone())));
+        value
+    }
+
+    /// How many device-side copies of this layout's data exist (mask buffers per device, parameters per
+    /// device and input shape): each was uploaded once.
+    pub fn device_uploads(&self) -> usize {
+        self.inner
+            .device_buffers
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .len()
     }
 
     pub fn mask(&self) -> &GroupMask {

@@ -53,6 +53,7 @@ mod tests {
             backend,
             device_type: kind,
             driver: String::new(),
+            capabilities: Default::default(),
         }
     }
 
