@@ -77,9 +77,7 @@ struct MaskBuffers {
 /// Everything the kernels read besides the tensors: parameters and the mask buffers.
 struct Setup {
     params: Handle,
-    group_of: Handle,
-    allowed: Handle,
-    tile_class: Handle,
+    mask: MaskBuffers,
     tile_grid: [u32; 2],
     delta_grid: [u32; 2],
     dims: [usize; 4],
@@ -118,9 +116,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
     });
     Setup {
         params: layout.device_cached((device, dims), || upload(client, &[params])),
-        group_of: mask.group_of,
-        allowed: mask.allowed,
-        tile_class: mask.tile_class,
+        mask,
         tile_grid: [tiles as u32, (b * h) as u32],
         delta_grid,
         dims,
@@ -146,9 +142,9 @@ impl Setup {
             &q.handle,
             &k.handle,
             &v.handle,
-            &self.group_of,
-            &self.allowed,
-            &self.tile_class,
+            &self.mask.group_of,
+            &self.mask.allowed,
+            &self.mask.tile_class,
         ];
         let buffers: Vec<&Handle> = shared.into_iter().chain(own.iter().copied()).collect();
         launch(

@@ -1,5 +1,5 @@
 // dv[j] = Σ_i p_ij dout_i;  dk[j] = scale · Σ_i p_ij (dout_i · v_j − delta_i) q_i. One invocation per key row,
-// query tiles (A = q, B = dout) from the tile source; forbidden tiles are skipped. Loops as common.wgsl says.
+// query tiles (A = q, B = dout) loaded by tiles.wgsl; forbidden tiles are skipped. Loops as common.wgsl says.
 @group(0) @binding(7) var<storage, read_write> dout: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
@@ -48,7 +48,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
             let s = (s4.x + s4.y) + (s4.z + s4.w);
             let dp = (dp4.x + dp4.y) + (dp4.z + dp4.w);
-            let p = select(0.0, exp(s - lse[query]), query_allowed(kind, key_group, tile_group_at(ii)));
+            let p = select(0.0, exp(s - lse[query]), pair_allowed(kind, tile_group_at(ii), key_group));
             let ds = p * (dp - delta[query]);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                 dv_acc[c4] = dv_acc[c4] + p * tile_b_at(ii, c4);

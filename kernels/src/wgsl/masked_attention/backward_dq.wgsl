@@ -1,5 +1,5 @@
 // dq[i] = scale · Σ_j p_ij (dout_i · v_j − delta_i) k_j, scores recomputed tile by tile from q, k and lse.
-// One invocation per query row, key tiles (A = k, B = v) from the tile source (loops as common.wgsl says).
+// One invocation per query row, key tiles (A = k, B = v) loaded by tiles.wgsl (loops as common.wgsl says).
 @group(0) @binding(7) var<storage, read_write> dout: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
@@ -45,7 +45,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
             let s = (s4.x + s4.y) + (s4.z + s4.w);
             let dp = (dp4.x + dp4.y) + (dp4.z + dp4.w);
-            let p = select(0.0, exp(s - row_lse), key_allowed(kind, row_group, tile_group_at(jj)));
+            let p = select(0.0, exp(s - row_lse), pair_allowed(kind, row_group, tile_group_at(jj)));
             let ds = p * (dp - row_delta);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] + ds * tile_a_at(jj, c4); }
         }

@@ -1,5 +1,5 @@
 // Shared by the four masked-attention kernels (forward, row_delta, backward_dq, backward_dkdv); each kernel's
-// source is this file + (for the tile kernels) tiles.wgsl and a tile source + its own file, which declares exactly the bindings
+// source is this file + (for the tile kernels) tiles.wgsl + its own file, which declares exactly the bindings
 // it uses, numbered from 0 in order (the pipeline layout is derived from the shader). Every binding is
 // read_write, inputs too: cubecl sub-allocates tensors from shared buffers, and wgpu tracks usage per buffer,
 // so a read-only and a writable slice of one buffer in the same dispatch would conflict.

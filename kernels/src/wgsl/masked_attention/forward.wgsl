@@ -1,5 +1,5 @@
 // Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. One
-// invocation per query row, key tiles (A = k, B = v) from the tile source. Loops as common.wgsl says; masked
+// invocation per query row, key tiles (A = k, B = v) loaded by tiles.wgsl. Loops as common.wgsl says; masked
 // pairs are excluded by select, not by branches, and get probability 0 exactly.
 @group(0) @binding(7) var<storage, read_write> out: array<f32>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
@@ -45,7 +45,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
             var dot4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dot4 = dot4 + qrow[c4] * tile_a_at(jj, c4); }
-            let ok = key_allowed(kind, row_group, tile_group_at(jj));
+            let ok = pair_allowed(kind, row_group, tile_group_at(jj));
             let score = select(NEG_INF, (dot4.x + dot4.y) + (dot4.z + dot4.w), ok);
             scores[lid * TILE + jj] = score;
             tile_max = max(tile_max, score);

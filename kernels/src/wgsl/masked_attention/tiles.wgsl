@@ -26,19 +26,15 @@ fn group_or_sentinel(token: u32) -> u32 {
     return select(params.groups, group_of[min(token, params.seq - 1u)], token < params.seq);
 }
 
-// Whether this invocation's token (group `own_group`) and a tile token of group `other` may meet:
-// key_allowed when the own token is the query, query_allowed when it is the key. Branch-free (non-short-
-// circuit `&`, a clamped index), like every per-element step of the tile loops: lavapipe compiles every
-// compute shader as an LLVM coroutine, in time that grows steeply with its basic blocks, and the unrolled
-// loops would multiply each branch.
-fn key_allowed(kind: u32, own_group: u32, other: u32) -> bool {
-    let pair = own_group * params.groups + min(other, params.groups - 1u);
-    return (other < params.groups) & ((kind == 1u) | (allowed[pair] != 0u));
-}
-
-fn query_allowed(kind: u32, own_group: u32, other: u32) -> bool {
-    let pair = min(other, params.groups - 1u) * params.groups + own_group;
-    return (other < params.groups) & ((kind == 1u) | (allowed[pair] != 0u));
+// Whether a query of group `query` may attend to a key of group `key` in a tile of class `kind`. One of the
+// two is the tile's token, which past S is in the sentinel group `params.groups` and meets nothing.
+// Branch-free (non-short-circuit `&`, clamped indices), like every per-element step of the tile loops:
+// lavapipe compiles every compute shader as an LLVM coroutine, in time that grows steeply with its basic
+// blocks, and the unrolled loops would multiply each branch.
+fn pair_allowed(kind: u32, query: u32, key: u32) -> bool {
+    let last = params.groups - 1u;
+    let pair = min(query, last) * params.groups + min(key, last);
+    return (max(query, key) < params.groups) & ((kind == 1u) | (allowed[pair] != 0u));
 }
 
 // A tile's A and B rows (zero past S and D) and its tokens' groups, loaded once into workgroup memory by the
