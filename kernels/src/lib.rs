@@ -2,7 +2,9 @@
 //! preprocessing kernels of the label models. Every kernel has a plain-Rust CPU reference; callers choose
 //! with [`Engine`].
 
+pub mod activation;
 pub mod attention;
+pub mod axis_taps;
 mod capabilities;
 mod chunking;
 pub mod correlation;

@@ -1,8 +1,8 @@
 //! Burn's CPU backend (Flex, built with its rayon and SIMD features) gives the same bytes at any thread
 //! count for the ops the label models are made of, at sizes above its parallel thresholds: matmuls (one
 //! matrix, batched, broadcast), convolutions, reductions along an axis and over everything, softmax,
-//! elementwise maths and gathers, and our preprocessing resample op. Each op runs in rayon pools of 1, 2
-//! and 3 threads.
+//! elementwise maths and gathers, Flex's layer norm, our preprocessing resample op and our host ops (the
+//! vectorised softmax and GELU, the tap tables). Each op runs in rayon pools of 1, 2 and 3 threads.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
@@ -127,5 +127,33 @@ fn flex_preprocessing_resample_is_thread_count_independent() {
         deltavla_kernels::preprocess::DepthAnythingPreprocess::with_input_size(70)
             .to_tensor(&batch, d)
             .unwrap()
+    });
+}
+
+#[test]
+fn our_host_ops_and_flex_layer_norm_are_thread_count_independent() {
+    use burn::tensor::module::layer_norm;
+    use deltavla_core::taps::align_corners_linear;
+    use deltavla_kernels::activation;
+    use deltavla_kernels::axis_taps::apply_axis_taps;
+
+    same_bytes_at_any_thread_count("our softmax over the last axis", |d| {
+        activation::softmax_last(input([6, 1370, 1370], 21, d))
+    });
+    same_bytes_at_any_thread_count("our exact GELU", |d| {
+        activation::gelu(input([1370, 1536], 22, d))
+    });
+    same_bytes_at_any_thread_count("Flex's layer norm", |d| {
+        layer_norm(
+            input([1370, 384], 23, d),
+            input([384], 24, d),
+            Some(input([384], 25, d)),
+            1e-6,
+        )
+    });
+    same_bytes_at_any_thread_count("tap tables along the width and the height", |d| {
+        let x = input([1, 64, 74, 74], 26, d);
+        let x = apply_axis_taps(x, 3, &align_corners_linear(74, 148));
+        apply_axis_taps(x, 2, &align_corners_linear(74, 148))
     });
 }

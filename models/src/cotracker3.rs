@@ -18,8 +18,9 @@
 //!   `(t, x, y)` in pixels → tracks `[B, T, N, 2]` (x, y), visibility and confidence `[B, T, N]` in (0, 1).
 
 use burn::prelude::*;
-use burn::tensor::activation::{gelu, sigmoid};
+use burn::tensor::activation::sigmoid;
 use deltavla_core::taps::pytorch_linear;
+use deltavla_kernels::activation::gelu;
 
 use crate::cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
 use deltavla_kernels::correlation::{correlation_volume, MAX_RADIUS};

@@ -12,7 +12,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::softmax;
+use deltavla_kernels::activation::softmax_last;
 
 use crate::layers::{LayerNorm, Linear};
 use crate::weights::{key, WeightSource};
@@ -106,7 +106,7 @@ impl Attention {
         let similarity = q
             .matmul(k.swap_dims(2, 3))
             .mul_scalar((d as f64).powf(-0.5));
-        let out = softmax(similarity, 3)
+        let out = softmax_last(similarity)
             .matmul(v)
             .swap_dims(1, 2)
             .reshape([b, n1, c]);

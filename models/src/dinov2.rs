@@ -9,7 +9,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::gelu;
+use deltavla_kernels::activation::gelu;
 
 use crate::layers::{qkv_self_attention, Conv2d, LayerNorm, Linear};
 use crate::resample::bicubic_scale_factor;

@@ -3,11 +3,12 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::softmax;
-use burn::tensor::module::{conv2d, conv_transpose2d};
-use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+use burn::tensor::module::{attention, conv2d, conv_transpose2d, layer_norm};
+use burn::tensor::ops::{AttentionModuleOptions, ConvOptions, ConvTransposeOptions};
 use burn::tensor::{DType, FloatDType};
+use deltavla_kernels::activation::softmax_last;
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
+use deltavla_kernels::resample_op::is_host_device;
 
 use crate::weights::{key, WeightSource};
 
@@ -131,12 +132,16 @@ impl LayerNorm {
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let last = D - 1;
-        let mean = x.clone().mean_dim(last);
-        let centred = x - mean;
-        let var = centred.clone().powi_scalar(2).mean_dim(last);
-        let normed = centred / (var + self.eps).sqrt();
-        normed * self.weight.val().unsqueeze() + self.bias.val().unsqueeze()
+        // Burn's layer-norm op: one fused, row-parallel pass on Flex (the mean, centred variance, scale
+        // and shift as separate ops were eight full passes over the activations), the same composition
+        // as before on other backends and under Autodiff.
+        let dtype = float_dtype(x.dtype());
+        layer_norm(
+            x,
+            as_float(self.weight.val(), dtype),
+            Some(as_float(self.bias.val(), dtype)),
+            self.eps,
+        )
     }
 }
 
@@ -304,20 +309,44 @@ impl ConvTranspose2d {
     }
 }
 
+/// Query rows per block of the host attention. Measured on Depth-Anything V2-S at 518² and 518×686 (1 and
+/// 2 threads, blocks of 16 to 512 rows): 128 to 256 were fastest, 20-30 % ahead of Burn's own tiled
+/// attention on Flex, which was itself 10-15 % ahead of materialising all `[N, N]` scores at once.
+const HOST_ATTENTION_ROWS: usize = 128;
+
 /// timm's (and DINOv2's) unmasked multi-head self-attention core: the fused `qkv` projection's output
 /// `[B, N, 3C]` (q, k, v, each split into `heads`) → `softmax(q kᵀ / sqrt(C/heads)) v`, heads merged back:
 /// `[B, N, C]` (before the output projection).
+///
+/// On a host device the queries go in blocks of [`HOST_ATTENTION_ROWS`]: each block's scores are small
+/// enough to stay in cache through the products and the softmax. On a GPU, Burn's attention op.
 pub fn qkv_self_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
     let [b, n, c3] = qkv.dims();
     let hd = c3 / 3 / heads;
     let (q, k, v) = split_qkv(qkv, heads);
-    let scores = q
-        .mul_scalar((hd as f64).powf(-0.5))
-        .matmul(k.swap_dims(2, 3));
-    softmax(scores, 3)
-        .matmul(v)
-        .swap_dims(1, 2)
-        .reshape([b, n, c3 / 3])
+    let scale = (hd as f64).powf(-0.5);
+    let out = if is_host_device(&q.device()) {
+        let q = q.mul_scalar(scale);
+        let k_t = k.swap_dims(2, 3);
+        let blocks: Vec<Tensor<4>> = (0..n)
+            .step_by(HOST_ATTENTION_ROWS)
+            .map(|start| {
+                let rows = q
+                    .clone()
+                    .slice_dim(2, start..(start + HOST_ATTENTION_ROWS).min(n));
+                softmax_last(rows.matmul(k_t.clone())).matmul(v.clone())
+            })
+            .collect();
+        Tensor::cat(blocks, 2)
+    } else {
+        let options = AttentionModuleOptions {
+            scale: Some(scale),
+            softcap: None,
+            is_causal: false,
+        };
+        attention(q, k, v, None, None, options)
+    };
+    out.swap_dims(1, 2).reshape([b, n, c3 / 3])
 }
 
 /// The same attention restricted by a token-group layout, through the fused masked-attention op (whose

@@ -12,7 +12,7 @@
 //! (PEFT's `all-linear`); everything else is then frozen.
 
 use burn::prelude::*;
-use burn::tensor::activation::gelu;
+use deltavla_kernels::activation::gelu;
 use serde_json::Value;
 
 use deltavla_kernels::preprocess::OpenvlaPreprocess;

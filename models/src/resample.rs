@@ -4,34 +4,16 @@
 //! which moves DINOv2's interpolated position embedding by 5–13 %.
 //!
 //! Both are separable: the tap tables come from `deltavla_core::taps` (PyTorch's formulas, in f32), and are
-//! applied here as gathers along the width and then the height.
+//! applied along the width and then the height by the kernel crate's tap op.
 
 use burn::prelude::*;
 use deltavla_core::taps::{align_corners_linear, pytorch_bicubic_scale_factor, AxisTaps};
+use deltavla_kernels::axis_taps::apply_axis_taps;
 
-/// Applies `taps` along `axis` (2 = height, 3 = width) of `[B, C, H, W]`.
+/// Applies `taps` along `axis` (2 = height, 3 = width) of `[B, C, H, W]` (the kernel crate's op: one
+/// host pass on Flex, gathers and sums elsewhere).
 pub fn resample_axis(x: Tensor<4>, axis: usize, taps: &AxisTaps<f32>) -> Tensor<4> {
-    let device = x.device();
-    let outputs = taps.output_len;
-    let mut weight_shape = [1usize; 4];
-    weight_shape[axis] = outputs;
-    let mut acc: Option<Tensor<4>> = None;
-    for j in 0..taps.taps {
-        let index: Vec<i64> = (0..outputs)
-            .map(|o| taps.index[o * taps.taps + j] as i64)
-            .collect();
-        let weight: Vec<f32> = (0..outputs)
-            .map(|o| taps.weight[o * taps.taps + j])
-            .collect();
-        let index = Tensor::<1, Int>::from_data(TensorData::new(index, [outputs]), &device);
-        let weight = Tensor::<4>::from_data(TensorData::new(weight, weight_shape), &device);
-        let term = x.clone().select(axis, index) * weight;
-        acc = Some(match acc {
-            None => term,
-            Some(sum) => sum + term,
-        });
-    }
-    acc.unwrap_or(x)
+    apply_axis_taps(x, axis, taps)
 }
 
 /// `F.interpolate(x, size=(h, w), mode="bilinear", align_corners=True)`.

@@ -9,7 +9,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::{gelu, softmax};
+use deltavla_kernels::activation::{gelu, softmax_last};
 
 use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
@@ -82,6 +82,9 @@ fn relative_table(rel_pos: Tensor<2>, size: usize) -> Tensor<3> {
     rel_pos.select(0, index).reshape([size, size, c])
 }
 
+/// Query positions per block of the attention (about; whole rows of the map at a time).
+const QUERY_BLOCK: usize = 128;
+
 impl Attention {
     /// `[N, H, W, C]` → `[N, H, W, C]`, attention over all H·W positions of each of the N maps.
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -104,9 +107,9 @@ impl Attention {
             .reshape([n * heads, h * w, hd]);
         let v: Tensor<3> = qkv.slice_dim(0, 2..3).reshape([n * heads, h * w, hd]);
         let scale = (hd as f64).powf(-0.5);
-        let attn = q.clone().mul_scalar(scale).matmul(k.swap_dims(1, 2));
         // Decomposed relative positions use the unscaled queries.
         let bn = n * heads;
+        let q_scaled = q.clone().mul_scalar(scale);
         let rq = q.reshape([bn, h, w, hd]);
         let table_h = relative_table(self.rel_pos_h.val(), h); // [h, kh, hd]
         let table_w = relative_table(self.rel_pos_w.val(), w); // [w, kw, hd]
@@ -123,12 +126,27 @@ impl Attention {
             .matmul(table_w.swap_dims(1, 2))
             .reshape([w, bn, h, w])
             .permute([1, 2, 0, 3]); // [bn, qh, qw, kw]
-        let attn = attn.reshape([bn, h, w, h, w])
-            + rel_h.unsqueeze_dim::<5>(4)
-            + rel_w.unsqueeze_dim::<5>(3);
-        let attn = softmax(attn.reshape([bn, h * w, h * w]), 2);
-        let out = attn
-            .matmul(v)
+
+        // Query rows in blocks of about QUERY_BLOCK positions: the [bn, h·w, h·w] scores of a global
+        // block at 1024² are 800 MB at once, a block's stay in cache through the bias and the softmax.
+        let rows = (QUERY_BLOCK / w).clamp(1, h);
+        let k_t = k.swap_dims(1, 2);
+        let blocks: Vec<Tensor<3>> = (0..h)
+            .step_by(rows)
+            .map(|top| {
+                let end = (top + rows).min(h);
+                let span = end - top;
+                let scores = q_scaled
+                    .clone()
+                    .slice_dim(1, top * w..end * w)
+                    .matmul(k_t.clone())
+                    .reshape([bn, span, w, h, w])
+                    + rel_h.clone().slice_dim(1, top..end).unsqueeze_dim::<5>(4)
+                    + rel_w.clone().slice_dim(1, top..end).unsqueeze_dim::<5>(3);
+                softmax_last(scores.reshape([bn, span * w, h * w])).matmul(v.clone())
+            })
+            .collect();
+        let out = Tensor::cat(blocks, 1)
             .reshape([n, heads, h, w, hd])
             .permute([0, 2, 3, 1, 4])
             .reshape([n, h, w, c]);

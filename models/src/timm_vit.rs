@@ -19,7 +19,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::gelu;
+use deltavla_kernels::activation::gelu;
 
 use deltavla_kernels::attention::AttentionLayout;
 

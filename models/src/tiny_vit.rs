@@ -10,7 +10,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::activation::{gelu, softmax};
+use deltavla_kernels::activation::{gelu, softmax_last};
 
 use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
@@ -226,7 +226,7 @@ impl Attention {
             .matmul(k.swap_dims(2, 3))
             .mul_scalar((hd as f64).powf(-0.5))
             + bias;
-        let out = softmax(attn, 3)
+        let out = softmax_last(attn)
             .matmul(v)
             .swap_dims(1, 2)
             .reshape([b, n, c]);
