@@ -21,6 +21,7 @@ use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 use deltavla_core::taps::pytorch_linear;
 use deltavla_kernels::activation::gelu;
+use deltavla_kernels::axis_taps::apply_axis_taps;
 
 use crate::cotracker_encoder::{CotrackerEncoder, CotrackerEncoderConfig};
 use deltavla_kernels::correlation::{correlation_volume, MAX_RADIUS};
@@ -30,7 +31,6 @@ use crate::cotracker_sampling::{
 };
 use crate::cotracker_update::{UpdateFormer, UpdateFormerConfig};
 use crate::layers::Linear;
-use crate::resample::resample_axis;
 use crate::weights::{Checkpoint, WeightError, WeightSource};
 
 /// CoTracker3's sizes: every number the reference hard-codes is a field (the fixtures use reduced ones).
@@ -275,7 +275,7 @@ impl Cotracker3 {
             return embedding;
         }
         let taps = pytorch_linear(window, frames);
-        resample_axis(embedding.reshape([1, 1, window, dim]), 2, &taps).reshape([1, frames, dim])
+        apply_axis_taps(embedding.reshape([1, 1, window, dim]), 2, &taps).reshape([1, frames, dim])
     }
 
     /// The features of one support patch per query at its own frame: `[B·N, (2r+1)², C]` per level.

@@ -1,6 +1,8 @@
 //! The few layers the label models are made of, built straight from checkpoint tensors in PyTorch's layouts
 //! (so nothing is renamed or re-indexed on the way in) and computed the way PyTorch computes them.
 
+use std::ops::Range;
+
 use burn::module::Param;
 use burn::prelude::*;
 use burn::tensor::module::{attention, conv2d, conv_transpose2d, layer_norm};
@@ -309,35 +311,55 @@ impl ConvTranspose2d {
     }
 }
 
-/// Query rows per block of the host attention. Measured on Depth-Anything V2-S at 518² and 518×686 (1 and
-/// 2 threads, blocks of 16 to 512 rows): 128 to 256 were fastest, 20-30 % ahead of Burn's own tiled
-/// attention on Flex, which was itself 10-15 % ahead of materialising all `[N, N]` scores at once.
-const HOST_ATTENTION_ROWS: usize = 128;
+/// Query positions per block of the host attention. Measured on Depth-Anything V2-S at 518² and 518×686
+/// (1 and 2 threads, blocks of 16 to 512 rows): 128 to 256 were fastest, 20-30 % ahead of Burn's own
+/// tiled attention on Flex, which was itself 10-15 % ahead of materialising all `[N, N]` scores at once.
+pub const QUERY_BLOCK: usize = 128;
+
+/// `softmax(biased(q kᵀ)) v` with the queries (axis `D - 2` of `q_scaled`, already scaled) taken `block`
+/// at a time, so each block's scores stay in cache through the products and the softmax. `biased` gets a
+/// block's scores and its query range (to add a bias; the identity for none).
+pub fn attention_in_query_blocks<const D: usize>(
+    q_scaled: Tensor<D>,
+    k_t: Tensor<D>,
+    v: Tensor<D>,
+    block: usize,
+    biased: impl Fn(Tensor<D>, Range<usize>) -> Tensor<D>,
+) -> Tensor<D> {
+    let queries = q_scaled.dims()[D - 2];
+    let blocks: Vec<Tensor<D>> = (0..queries)
+        .step_by(block.max(1))
+        .map(|start| {
+            let range = start..(start + block.max(1)).min(queries);
+            let scores = q_scaled
+                .clone()
+                .slice_dim(D - 2, range.clone())
+                .matmul(k_t.clone());
+            softmax_last(biased(scores, range)).matmul(v.clone())
+        })
+        .collect();
+    Tensor::cat(blocks, D - 2)
+}
 
 /// timm's (and DINOv2's) unmasked multi-head self-attention core: the fused `qkv` projection's output
 /// `[B, N, 3C]` (q, k, v, each split into `heads`) → `softmax(q kᵀ / sqrt(C/heads)) v`, heads merged back:
 /// `[B, N, C]` (before the output projection).
 ///
-/// On a host device the queries go in blocks of [`HOST_ATTENTION_ROWS`]: each block's scores are small
-/// enough to stay in cache through the products and the softmax. On a GPU, Burn's attention op.
+/// On a host device through [`attention_in_query_blocks`] ([`QUERY_BLOCK`] rows at a time); on a GPU,
+/// Burn's attention op.
 pub fn qkv_self_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
     let [b, n, c3] = qkv.dims();
     let hd = c3 / 3 / heads;
     let (q, k, v) = split_qkv(qkv, heads);
     let scale = (hd as f64).powf(-0.5);
     let out = if is_host_device(&q.device()) {
-        let q = q.mul_scalar(scale);
-        let k_t = k.swap_dims(2, 3);
-        let blocks: Vec<Tensor<4>> = (0..n)
-            .step_by(HOST_ATTENTION_ROWS)
-            .map(|start| {
-                let rows = q
-                    .clone()
-                    .slice_dim(2, start..(start + HOST_ATTENTION_ROWS).min(n));
-                softmax_last(rows.matmul(k_t.clone())).matmul(v.clone())
-            })
-            .collect();
-        Tensor::cat(blocks, 2)
+        attention_in_query_blocks(
+            q.mul_scalar(scale),
+            k.swap_dims(2, 3),
+            v,
+            QUERY_BLOCK,
+            |scores, _| scores,
+        )
     } else {
         let options = AttentionModuleOptions {
             scale: Some(scale),

@@ -7,20 +7,14 @@
 //! applied along the width and then the height by the kernel crate's tap op.
 
 use burn::prelude::*;
-use deltavla_core::taps::{align_corners_linear, pytorch_bicubic_scale_factor, AxisTaps};
+use deltavla_core::taps::{align_corners_linear, pytorch_bicubic_scale_factor};
 use deltavla_kernels::axis_taps::apply_axis_taps;
-
-/// Applies `taps` along `axis` (2 = height, 3 = width) of `[B, C, H, W]` (the kernel crate's op: one
-/// host pass on Flex, gathers and sums elsewhere).
-pub fn resample_axis(x: Tensor<4>, axis: usize, taps: &AxisTaps<f32>) -> Tensor<4> {
-    apply_axis_taps(x, axis, taps)
-}
 
 /// `F.interpolate(x, size=(h, w), mode="bilinear", align_corners=True)`.
 pub fn bilinear_align_corners(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
-    let x = resample_axis(x, 3, &align_corners_linear(w, width));
-    resample_axis(x, 2, &align_corners_linear(h, height))
+    let x = apply_axis_taps(x, 3, &align_corners_linear(w, width));
+    apply_axis_taps(x, 2, &align_corners_linear(h, height))
 }
 
 /// `F.interpolate(x, scale_factor=(sh, sw), mode="bicubic", align_corners=False)`; the output size is
@@ -29,8 +23,8 @@ pub fn bicubic_scale_factor(x: Tensor<4>, scale_h: f64, scale_w: f64) -> Tensor<
     let [_, _, h, w] = x.dims();
     let out_h = (h as f64 * scale_h).floor() as usize;
     let out_w = (w as f64 * scale_w).floor() as usize;
-    let x = resample_axis(x, 3, &pytorch_bicubic_scale_factor(w, out_w, scale_w));
-    resample_axis(x, 2, &pytorch_bicubic_scale_factor(h, out_h, scale_h))
+    let x = apply_axis_taps(x, 3, &pytorch_bicubic_scale_factor(w, out_w, scale_w));
+    apply_axis_taps(x, 2, &pytorch_bicubic_scale_factor(h, out_h, scale_h))
 }
 
 #[cfg(test)]

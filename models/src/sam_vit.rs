@@ -7,11 +7,15 @@
 //! - input `[B, 3, S, S]` (normalised and zero-padded as `Sam.preprocess`, S = `img_size`)
 //! - output `[B, out_chans, S/16, S/16]`
 
+use std::ops::Range;
+
 use burn::module::Param;
 use burn::prelude::*;
-use deltavla_kernels::activation::{gelu, softmax_last};
+use deltavla_kernels::activation::gelu;
 
-use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
+use crate::layers::{
+    attention_in_query_blocks, Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear, QUERY_BLOCK,
+};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -82,9 +86,6 @@ fn relative_table(rel_pos: Tensor<2>, size: usize) -> Tensor<3> {
     rel_pos.select(0, index).reshape([size, size, c])
 }
 
-/// Query positions per block of the attention (about; whole rows of the map at a time).
-const QUERY_BLOCK: usize = 128;
-
 impl Attention {
     /// `[N, H, W, C]` → `[N, H, W, C]`, attention over all H·W positions of each of the N maps.
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -127,26 +128,18 @@ impl Attention {
             .reshape([w, bn, h, w])
             .permute([1, 2, 0, 3]); // [bn, qh, qw, kw]
 
-        // Query rows in blocks of about QUERY_BLOCK positions: the [bn, h·w, h·w] scores of a global
-        // block at 1024² are 800 MB at once, a block's stay in cache through the bias and the softmax.
+        // Whole rows of the map per block, about QUERY_BLOCK positions: the [bn, h·w, h·w] scores of a
+        // global block at 1024² are 800 MB at once.
         let rows = (QUERY_BLOCK / w).clamp(1, h);
-        let k_t = k.swap_dims(1, 2);
-        let blocks: Vec<Tensor<3>> = (0..h)
-            .step_by(rows)
-            .map(|top| {
-                let end = (top + rows).min(h);
-                let span = end - top;
-                let scores = q_scaled
-                    .clone()
-                    .slice_dim(1, top * w..end * w)
-                    .matmul(k_t.clone())
-                    .reshape([bn, span, w, h, w])
-                    + rel_h.clone().slice_dim(1, top..end).unsqueeze_dim::<5>(4)
-                    + rel_w.clone().slice_dim(1, top..end).unsqueeze_dim::<5>(3);
-                softmax_last(scores.reshape([bn, span * w, h * w])).matmul(v.clone())
-            })
-            .collect();
-        let out = Tensor::cat(blocks, 1)
+        let biased = |scores: Tensor<3>, queries: Range<usize>| {
+            let (top, end) = (queries.start / w, queries.end / w);
+            let span = end - top;
+            (scores.reshape([bn, span, w, h, w])
+                + rel_h.clone().slice_dim(1, top..end).unsqueeze_dim::<5>(4)
+                + rel_w.clone().slice_dim(1, top..end).unsqueeze_dim::<5>(3))
+            .reshape([bn, span * w, h * w])
+        };
+        let out = attention_in_query_blocks(q_scaled, k.swap_dims(1, 2), v, rows * w, biased)
             .reshape([n, heads, h, w, hd])
             .permute([0, 2, 3, 1, 4])
             .reshape([n, h, w, c]);

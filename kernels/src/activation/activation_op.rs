@@ -16,29 +16,29 @@ pub trait ActivationBackend: Backend {
     fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
-fn last_axis<T: TensorMetadata>(x: &T) -> usize {
-    x.shape().num_dims().saturating_sub(1)
+/// Burn's own softmax over the last axis (the cubecl and Autodiff path, and Flex's for non-f32 tensors).
+pub(super) fn burn_softmax_last<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
+    let axis = x.shape().num_dims().saturating_sub(1);
+    B::softmax(x, axis)
 }
 
 impl ActivationBackend for CubeBackend {
     fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        let axis = last_axis(&x);
-        <Self as ActivationOps<Self>>::softmax(x, axis)
+        burn_softmax_last::<Self>(x)
     }
 
     fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        <Self as ActivationOps<Self>>::gelu(x)
+        Self::gelu(x)
     }
 }
 
 impl<B: Backend + ActivationBackend, C: CheckpointStrategy> ActivationBackend for Autodiff<B, C> {
     fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        let axis = last_axis(&x);
-        <Self as ActivationOps<Self>>::softmax(x, axis)
+        burn_softmax_last::<Self>(x)
     }
 
     fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        <Self as ActivationOps<Self>>::gelu(x)
+        Self::gelu(x)
     }
 }
 

@@ -5,7 +5,7 @@ use burn::backend::ops::{ActivationOps, FloatTensorOps};
 use burn::backend::{tensor::FloatTensor, Flex, TensorMetadata};
 use burn::tensor::TensorData;
 
-use super::activation_op::ActivationBackend;
+use super::activation_op::{burn_softmax_last, ActivationBackend};
 use super::host_kernel;
 
 impl ActivationBackend for Flex {
@@ -20,7 +20,7 @@ impl ActivationBackend for Flex {
                 let out = host_kernel::softmax_rows(values, row_len);
                 Self::float_from_data(TensorData::new(out, shape), &contiguous.device())
             }
-            None => <Self as ActivationOps<Self>>::softmax(x, shape.num_dims() - 1),
+            None => burn_softmax_last::<Self>(x),
         }
     }
 
@@ -31,7 +31,7 @@ impl ActivationBackend for Flex {
                 let out = host_kernel::gelu(values);
                 Self::float_from_data(TensorData::new(out, x.shape()), &contiguous.device())
             }
-            None => <Self as ActivationOps<Self>>::gelu(x),
+            None => Self::gelu(x),
         }
     }
 }

@@ -11,4 +11,4 @@ mod host_kernel;
 mod op;
 mod plain_burn;
 
-pub use op::{apply_axis_taps, AxisTapsBackend, TapTable};
+pub use op::{apply_axis_taps, AxisTapsBackend};

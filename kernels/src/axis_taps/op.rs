@@ -8,33 +8,30 @@ use deltavla_core::taps::AxisTaps;
 
 use super::plain_burn;
 
-/// A tap table for one axis, owned (so it can travel through the backend dispatch).
-#[derive(Debug, Clone)]
-pub struct TapTable {
-    pub axis: usize,
-    pub output_len: usize,
-    pub taps: usize,
-    /// `[output_len, taps]` input indices along `axis`.
-    pub index: Vec<u32>,
-    /// `[output_len, taps]` weights.
-    pub weight: Vec<f32>,
-}
-
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait AxisTapsBackend: Backend {
-    /// `out[.., o, ..] = Σ_t weight[o, t] · x[.., index[o, t], ..]` along `table.axis`, terms in `t` order.
-    fn apply_axis_taps(x: FloatTensor<Self>, table: TapTable) -> FloatTensor<Self>;
+    /// `out[.., o, ..] = Σ_t weight[o, t] · x[.., index[o, t], ..]` along `axis`, terms in `t` order.
+    fn apply_axis_taps(x: FloatTensor<Self>, axis: usize, taps: AxisTaps<f32>)
+        -> FloatTensor<Self>;
 }
 
 impl AxisTapsBackend for CubeBackend {
-    fn apply_axis_taps(x: FloatTensor<Self>, table: TapTable) -> FloatTensor<Self> {
-        plain_burn::apply::<Self>(x, &table)
+    fn apply_axis_taps(
+        x: FloatTensor<Self>,
+        axis: usize,
+        taps: AxisTaps<f32>,
+    ) -> FloatTensor<Self> {
+        plain_burn::apply::<Self>(x, axis, &taps)
     }
 }
 
 impl<B: Backend + AxisTapsBackend, C: CheckpointStrategy> AxisTapsBackend for Autodiff<B, C> {
-    fn apply_axis_taps(x: FloatTensor<Self>, table: TapTable) -> FloatTensor<Self> {
-        plain_burn::apply::<Self>(x, &table)
+    fn apply_axis_taps(
+        x: FloatTensor<Self>,
+        axis: usize,
+        taps: AxisTaps<f32>,
+    ) -> FloatTensor<Self> {
+        plain_burn::apply::<Self>(x, axis, &taps)
     }
 }
 
@@ -71,14 +68,11 @@ pub fn apply_axis_taps<const D: usize>(
         taps.index.iter().all(|&i| (i as usize) < taps.input_len),
         "apply_axis_taps: index beyond the axis"
     );
-    let table = TapTable {
-        axis,
-        output_len: taps.output_len,
-        taps: taps.taps,
-        index: taps.index.clone(),
-        weight: taps.weight.clone(),
-    };
     Tensor::from_dispatch(
-        <burn::backend::Dispatch as AxisTapsBackend>::apply_axis_taps(x.into_dispatch(), table),
+        <burn::backend::Dispatch as AxisTapsBackend>::apply_axis_taps(
+            x.into_dispatch(),
+            axis,
+            taps.clone(),
+        ),
     )
 }

@@ -5,15 +5,18 @@ use burn::backend::{
     get_or_init_device_settings, tensor::FloatTensor, Backend, Shape, TensorMetadata,
 };
 use burn::tensor::TensorData;
+use deltavla_core::taps::AxisTaps;
 
-use super::op::TapTable;
-
-pub(crate) fn apply<B: Backend>(x: FloatTensor<B>, table: &TapTable) -> FloatTensor<B> {
+pub(crate) fn apply<B: Backend>(
+    x: FloatTensor<B>,
+    axis: usize,
+    table: &AxisTaps<f32>,
+) -> FloatTensor<B> {
     let device = x.device();
     let rank = x.shape().num_dims();
     let int_dtype = get_or_init_device_settings::<B>(&device).int_dtype;
     let mut weight_shape = vec![1usize; rank];
-    weight_shape[table.axis] = table.output_len;
+    weight_shape[axis] = table.output_len;
     let mut sum: Option<FloatTensor<B>> = None;
     for t in 0..table.taps {
         let column = |o: usize| o * table.taps + t;
@@ -31,7 +34,7 @@ pub(crate) fn apply<B: Backend>(x: FloatTensor<B>, table: &TapTable) -> FloatTen
             TensorData::new(weight, Shape::from(weight_shape.clone())),
             &device,
         );
-        let term = B::float_mul(B::float_select(x.clone(), table.axis, index), weight);
+        let term = B::float_mul(B::float_select(x.clone(), axis, index), weight);
         sum = Some(match sum {
             None => term,
             Some(sum) => B::float_add(sum, term),
