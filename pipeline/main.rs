@@ -5,6 +5,8 @@ use clap::Parser;
 fn main() -> std::process::ExitCode {
     // Panics inside guarded calls into other parsers are reported as errors, not printed.
     deltavla_core::foreign::install_panic_hook();
+    // Freed tensor memory is kept for the next frame instead of being paged in again (host_memory.rs).
+    deltavla_core::host_memory::keep_freed_memory();
     let cli = deltavla_pipeline::cli::Cli::parse();
     deltavla_core::logging::init(
         "prep",

@@ -8,6 +8,7 @@ pub mod atomic;
 pub mod f16;
 pub mod foreign;
 pub mod hashing;
+pub mod host_memory;
 pub mod logging;
 pub mod manifest;
 pub mod orientation;

@@ -9,6 +9,7 @@ mod capabilities;
 mod chunking;
 pub mod correlation;
 mod cube_wgsl;
+pub mod dense;
 mod device;
 mod error;
 mod frames;

@@ -7,7 +7,8 @@
 //!
 //! Weights are seeded random values under the official keys (speed does not depend on them).
 //!
-//!     cargo bench --workspace --bench cotracker        (add `-- --clips N`, default 2; `--threads N`; `--wgpu`)
+//!     cargo bench --workspace --bench cotracker        (add `-- --clips N`, default 2; `--threads N`; `--wgpu`;
+//!                                                      `--reference-glibc-defaults`, see `label_models.rs`)
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
@@ -96,6 +97,7 @@ fn time_on(device: &Device, clips: usize) -> f64 {
 }
 
 fn main() {
+    deltavla_core::host_memory::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let clips = common::number_after(&args, "--clips", 2);
     let threads = common::number_after(&args, "--threads", 1);
@@ -108,7 +110,7 @@ fn main() {
     println!(
         "cotracker3 offline predictor, {clips} two-frame 224² clips × 784 points, 6 iterations at 384×512, {threads} thread(s):"
     );
-    match pytorch_reference_fps(clips, threads) {
+    match pytorch_reference_fps(clips, threads, common::reference_glibc_defaults(&args)) {
         Some(reference) => println!(
             "  burn-flex {ours:.4} frames/s, PyTorch reference {reference:.4} frames/s, ratio {:.2}x",
             ours / reference
@@ -132,7 +134,7 @@ fn main() {
 /// Frames/s of the reference predictor on the same workload at `threads` threads, or `None` when torch or the
 /// `cotracker` package cannot be imported. The reference predictor takes one clip per call (a batch of two
 /// fails in its `coords.view(B * T, N, 2)`), so it runs the clips one after another.
-fn pytorch_reference_fps(clips: usize, threads: usize) -> Option<f64> {
+fn pytorch_reference_fps(clips: usize, threads: usize, glibc_defaults: bool) -> Option<f64> {
     let script = format!(
         "import time, torch\n\
          from cotracker.models.core.cotracker.cotracker3_offline import CoTrackerThreeOffline\n\
@@ -155,5 +157,5 @@ fn pytorch_reference_fps(clips: usize, threads: usize) -> Option<f64> {
          \x20   for _ in range({clips}): p(video, queries=q)\n\
          \x20   print({clips} / (time.perf_counter() - t))\n"
     );
-    common::python_rate(&script)
+    common::python_rate(&script, glibc_defaults)
 }

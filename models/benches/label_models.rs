@@ -11,6 +11,11 @@
 //!
 //!     cargo bench --workspace --bench label_models
 //!         [-- --frames N (default 2)] [--only depth|tinyvit|sam-b] [--gpu-batch N (default 8)] [--wgpu]
+//!         [--reference-glibc-defaults]
+//!
+//! Both sides run under the binaries' heap policy (`deltavla_core::host_memory`: freed memory kept for
+//! reuse, which speeds PyTorch up as much as us); `--reference-glibc-defaults` runs the reference under
+//! glibc's defaults instead, as a plain PyTorch script would.
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
@@ -136,7 +141,9 @@ fn frames_per_second(
 }
 
 fn main() {
+    deltavla_core::host_memory::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
+    let glibc_defaults = common::reference_glibc_defaults(&args);
     let frames = common::number_after(&args, "--frames", 2).max(1);
     let gpu_batch = common::number_after(&args, "--gpu-batch", 8).max(1);
     let only = args.iter().skip_while(|a| *a != "--only").nth(1).cloned();
@@ -164,7 +171,7 @@ fn main() {
             report(
                 &format!("{} burn-flex {threads} thread(s)", case.name),
                 ours,
-                reference_fps(case, 1, frames, threads, false),
+                reference_fps(case, 1, frames, threads, false, glibc_defaults),
             );
         }
         if let Some((gpu, device)) = &gpu {
@@ -176,7 +183,7 @@ fn main() {
                     case.name, gpu.adapter.name
                 ),
                 ours,
-                reference_fps(case, gpu_batch, frames, cores, true),
+                reference_fps(case, gpu_batch, frames, cores, true, glibc_defaults),
             );
         }
     }
@@ -216,6 +223,7 @@ fn reference_fps(
     passes: usize,
     threads: usize,
     cuda: bool,
+    glibc_defaults: bool,
 ) -> Option<f64> {
     let (h, w) = (case.height, case.width);
     let script = format!(
@@ -236,5 +244,5 @@ fn reference_fps(
         construct = case.reference,
         cuda = if cuda { "True" } else { "False" },
     );
-    common::python_rate(&script)
+    common::python_rate(&script, glibc_defaults)
 }

@@ -10,6 +10,7 @@ use burn::tensor::ops::{AttentionModuleOptions, ConvOptions, ConvTransposeOption
 use burn::tensor::{DType, FloatDType};
 use deltavla_kernels::activation::softmax_last;
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
+use deltavla_kernels::dense;
 use deltavla_kernels::resample_op::is_host_device;
 
 use crate::weights::{key, WeightSource};
@@ -107,6 +108,12 @@ impl Linear {
         out_dims[D - 1] = outputs;
         let compute = float_dtype(x.dtype());
         let stored = float_dtype(weight.dtype());
+        if compute == FloatDType::F32 && stored == FloatDType::F32 {
+            // Burn's matmul and a separate bias pass on other backends; on Flex one row-blocked product
+            // onto the bias, which uses every core.
+            let bias = self.bias.as_ref().map(|b| b.val());
+            return dense::linear(x.reshape([rows, inputs]), weight, bias).reshape(out_dims);
+        }
         let y = as_float(x.reshape([rows, inputs]), stored).matmul(weight);
         let y = as_float(y, compute).reshape(out_dims);
         match &self.bias {
@@ -252,6 +259,21 @@ impl Conv2d {
         }
     }
 
+    /// This convolution followed by `y · scale + shift` per output channel, as one convolution (an
+    /// inference-mode BatchNorm folded in: the weights scaled, the bias `bias · scale + shift`).
+    pub fn with_channel_affine(self, scale: Tensor<1>, shift: Tensor<1>) -> Conv2d {
+        let [outputs, _, _, _] = self.weight.val().dims();
+        let bias = match &self.bias {
+            Some(b) => b.val() * scale.clone() + shift,
+            None => shift,
+        };
+        Conv2d {
+            weight: Param::from_tensor(self.weight.val() * scale.reshape([outputs, 1, 1, 1])),
+            bias: Some(Param::from_tensor(bias)),
+            ..self
+        }
+    }
+
     /// A ViT's patch embedding (`patch_embed.proj` under `prefix`): a `patch`×`patch` convolution with
     /// stride `patch`, no padding, from RGB to `dim` channels.
     pub fn patch_embedding(
@@ -269,6 +291,17 @@ impl Conv2d {
 
     /// `[B, C_in, H, W]` → `[B, C_out, H', W']`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if self.groups == 1 {
+            // Im2col blocks over gemm on Flex (Flex's own strided 3×3 path ran at a third of PyTorch's
+            // speed), Burn's conv2d elsewhere.
+            return dense::conv2d_ungrouped(
+                x,
+                self.weight.val(),
+                self.bias.as_ref().map(|b| b.val()),
+                self.stride,
+                self.padding,
+            );
+        }
         conv2d(
             x,
             self.weight.val(),

@@ -49,14 +49,12 @@ const BN_EPS: f64 = 1e-5;
 const LN_EPS: f64 = 1e-5;
 const NECK_EPS: f64 = 1e-6;
 
-/// `Conv2d_BN`: a bias-free convolution and an inference-mode BatchNorm.
+/// `Conv2d_BN`: a bias-free convolution and an inference-mode BatchNorm, folded into one convolution at
+/// load (`w · γ/√(σ² + ε)`, bias `β − μ · γ/√(σ² + ε)`): the four per-channel passes over every output
+/// ran on one core and took 6 % of a 2-thread frame.
 #[derive(Module, Debug)]
 struct ConvBn {
     conv: Conv2d,
-    weight: Param<Tensor<1>>,
-    bias: Param<Tensor<1>>,
-    mean: Param<Tensor<1>>,
-    var: Param<Tensor<1>>,
 }
 
 impl ConvBn {
@@ -64,24 +62,20 @@ impl ConvBn {
         let o = shape.outputs;
         let bn = |name: &str| key(prefix, &format!("bn.{name}"));
         let conv = Conv2d::load(ws, &key(prefix, "c"), shape.no_bias());
-        let out = ConvBn {
-            conv,
-            weight: ws.param(&bn("weight"), [o]),
-            bias: ws.param(&bn("bias"), [o]),
-            mean: ws.param(&bn("running_mean"), [o]),
-            var: ws.param(&bn("running_var"), [o]),
-        };
+        let weight: Tensor<1> = ws.tensor(&bn("weight"), [o]);
+        let bias: Tensor<1> = ws.tensor(&bn("bias"), [o]);
+        let mean: Tensor<1> = ws.tensor(&bn("running_mean"), [o]);
+        let var: Tensor<1> = ws.tensor(&bn("running_var"), [o]);
         ws.unused(&bn("num_batches_tracked"), &[]);
-        out
+        let scale = weight / (var + BN_EPS).sqrt();
+        let shift = bias - mean * scale.clone();
+        ConvBn {
+            conv: conv.with_channel_affine(scale, shift),
+        }
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = self.conv.forward(x);
-        let [_, c, _, _] = y.dims();
-        let per_channel = |p: &Param<Tensor<1>>| p.val().reshape([1, c, 1, 1]);
-        (y - per_channel(&self.mean)) / (per_channel(&self.var) + BN_EPS).sqrt()
-            * per_channel(&self.weight)
-            + per_channel(&self.bias)
+        self.conv.forward(x)
     }
 }
 

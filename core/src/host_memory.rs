@@ -1,0 +1,39 @@
+//! The heap policy of our binaries. glibc hands every freed block above its mmap threshold (128 KiB,
+//! adapting up to 32 MiB) straight back to the kernel, so the next tensor of that size is paged in and
+//! zeroed again, one fault per 4 KiB page: on the 2-core EPYC VM a 67 MB elementwise pass took 53 ms
+//! that way and 8 ms with the freed memory kept for reuse, and MobileSAM's encoder ran 20–25 % faster per
+//! frame. The binaries call [`keep_freed_memory`] first; the price is that the resident size stays at
+//! its high-water mark, which the next frame reaches again anyway. Values are unaffected (only where
+//! buffers come from changes), so tests and libraries run with the default policy.
+
+/// The same policy as glibc tunables, for a child process (the benchmarks give it to the PyTorch
+/// reference, so both sides of a ratio allocate alike).
+pub const GLIBC_TUNABLES: &str =
+    "glibc.malloc.mmap_threshold=2147483647:glibc.malloc.trim_threshold=2147483647";
+
+/// Asks glibc's allocator to serve blocks up to 2 GiB from its heaps and to keep up to 2 GiB of freed
+/// memory for reuse. Returns whether the allocator took both settings (always `false` off glibc).
+pub fn keep_freed_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only changes allocator parameters; it is called before other threads start.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, i32::MAX) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn glibc_takes_the_policy() {
+        // glibc rejects thresholds it cannot honour, so this fails if the policy is not in force.
+        assert!(super::keep_freed_memory());
+    }
+}

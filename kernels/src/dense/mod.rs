@@ -1,0 +1,17 @@
+//! The label models' dense products on the CPU: linear layers and the ungrouped convolutions, as one
+//! Burn op each. On Flex they are host kernels over `gemm` (`host_kernel.rs`), split into blocks whose
+//! shapes depend only on the problem, never on the thread count, so every block's sums run in the same
+//! order at 1 or N threads: a linear layer's rows in blocks of [`LINEAR_ROW_BLOCK`], a convolution's
+//! output positions in blocks sized to keep each block's im2col columns in cache. The bias is written
+//! first and the product added onto it in the same pass. Flex's own matmul left a second core mostly idle
+//! on these shapes, and its convolution spent 3–10× PyTorch's time on the patch embeddings' strided 3×3
+//! kernels (measurements in `docs/decisions.md`). On the cubecl backend and under Autodiff the ops are
+//! Burn's matmul, add and conv2d (`plain_burn.rs`).
+
+mod flex_launch;
+mod host_kernel;
+mod op;
+mod plain_burn;
+
+pub use host_kernel::{ConvGeometry, LINEAR_ROW_BLOCK};
+pub use op::{conv2d_ungrouped, linear, DenseBackend};
