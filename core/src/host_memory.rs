@@ -8,17 +8,21 @@
 
 /// The same policy as glibc tunables, for a child process (the benchmarks give it to the PyTorch
 /// reference, so both sides of a ratio allocate alike).
-pub const GLIBC_TUNABLES: &str =
-    "glibc.malloc.mmap_threshold=2147483647:glibc.malloc.trim_threshold=2147483647";
+pub const GLIBC_TUNABLES: &str = "glibc.malloc.mmap_threshold=2147483647:\
+glibc.malloc.trim_threshold=2147483647:glibc.malloc.arena_max=1";
 
-/// Asks glibc's allocator to serve blocks up to 2 GiB from its heaps and to keep up to 2 GiB of freed
-/// memory for reuse. Returns whether the allocator took both settings (always `false` off glibc).
+/// Asks glibc's allocator to serve blocks up to 2 GiB from its heaps, to keep up to 2 GiB of freed memory
+/// for reuse, and to use one arena for every thread: the models run on rayon workers, and a worker's own
+/// arena grows in 64 MiB heaps, so its larger tensors would still be mapped and unmapped each time (the
+/// arena's lock costs nothing measurable beside tensors of megabytes). Returns whether the allocator
+/// took all three settings (always `false` off glibc).
 pub fn keep_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         // SAFETY: mallopt only changes allocator parameters; it is called before other threads start.
         unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, i32::MAX) == 1
+            libc::mallopt(libc::M_ARENA_MAX, 1) == 1
+                && libc::mallopt(libc::M_MMAP_THRESHOLD, i32::MAX) == 1
                 && libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX) == 1
         }
     }
