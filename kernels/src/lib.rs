@@ -14,6 +14,8 @@ mod device;
 mod error;
 mod frames;
 pub mod harness;
+#[cfg(test)]
+mod host_test_inputs;
 mod planar;
 pub mod preprocess;
 pub mod reduce;

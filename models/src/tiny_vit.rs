@@ -49,54 +49,41 @@ const BN_EPS: f64 = 1e-5;
 const LN_EPS: f64 = 1e-5;
 const NECK_EPS: f64 = 1e-6;
 
-/// `Conv2d_BN`: a bias-free convolution and an inference-mode BatchNorm, folded into one convolution at
-/// load (`w · γ/√(σ² + ε)`, bias `β − μ · γ/√(σ² + ε)`): the four per-channel passes over every output
-/// ran on one core and took 6 % of a 2-thread frame.
-#[derive(Module, Debug)]
-struct ConvBn {
-    conv: Conv2d,
-}
-
-impl ConvBn {
-    fn load(ws: &mut WeightSource, prefix: &str, shape: ConvShape) -> ConvBn {
-        let o = shape.outputs;
-        let bn = |name: &str| key(prefix, &format!("bn.{name}"));
-        let conv = Conv2d::load(ws, &key(prefix, "c"), shape.no_bias());
-        let weight: Tensor<1> = ws.tensor(&bn("weight"), [o]);
-        let bias: Tensor<1> = ws.tensor(&bn("bias"), [o]);
-        let mean: Tensor<1> = ws.tensor(&bn("running_mean"), [o]);
-        let var: Tensor<1> = ws.tensor(&bn("running_var"), [o]);
-        ws.unused(&bn("num_batches_tracked"), &[]);
-        let scale = weight / (var + BN_EPS).sqrt();
-        let shift = bias - mean * scale.clone();
-        ConvBn {
-            conv: conv.with_channel_affine(scale, shift),
-        }
-    }
-
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.conv.forward(x)
-    }
+/// `Conv2d_BN` under `prefix`: a bias-free convolution and an inference-mode BatchNorm, folded into one
+/// convolution at load (`w · γ/√(σ² + ε)`, bias `β − μ · γ/√(σ² + ε)`): the four per-channel passes over
+/// every output ran on one core and took 6 % of a 2-thread frame.
+fn conv_bn(ws: &mut WeightSource, prefix: &str, shape: ConvShape) -> Conv2d {
+    let o = shape.outputs;
+    let bn = |name: &str| key(prefix, &format!("bn.{name}"));
+    let conv = Conv2d::load(ws, &key(prefix, "c"), shape.no_bias());
+    let weight: Tensor<1> = ws.tensor(&bn("weight"), [o]);
+    let bias: Tensor<1> = ws.tensor(&bn("bias"), [o]);
+    let mean: Tensor<1> = ws.tensor(&bn("running_mean"), [o]);
+    let var: Tensor<1> = ws.tensor(&bn("running_var"), [o]);
+    ws.unused(&bn("num_batches_tracked"), &[]);
+    let scale = weight / (var + BN_EPS).sqrt();
+    let shift = bias - mean * scale.clone();
+    conv.with_channel_affine(scale, shift)
 }
 
 #[derive(Module, Debug)]
 struct MbConv {
-    conv1: ConvBn,
-    conv2: ConvBn,
-    conv3: ConvBn,
+    conv1: Conv2d,
+    conv2: Conv2d,
+    conv3: Conv2d,
 }
 
 impl MbConv {
     fn load(ws: &mut WeightSource, prefix: &str, dim: usize, expand: f64) -> MbConv {
         let hidden = (dim as f64 * expand) as usize;
         MbConv {
-            conv1: ConvBn::load(ws, &key(prefix, "conv1"), ConvShape::same(dim, hidden, 1)),
-            conv2: ConvBn::load(
+            conv1: conv_bn(ws, &key(prefix, "conv1"), ConvShape::same(dim, hidden, 1)),
+            conv2: conv_bn(
                 ws,
                 &key(prefix, "conv2"),
                 ConvShape::same(hidden, hidden, 3).groups(hidden),
             ),
-            conv3: ConvBn::load(ws, &key(prefix, "conv3"), ConvShape::same(hidden, dim, 1)),
+            conv3: conv_bn(ws, &key(prefix, "conv3"), ConvShape::same(hidden, dim, 1)),
         }
     }
 
@@ -111,22 +98,22 @@ impl MbConv {
 /// in, tokens `[B, L, C']` out.
 #[derive(Module, Debug)]
 struct PatchMerging {
-    conv1: ConvBn,
-    conv2: ConvBn,
-    conv3: ConvBn,
+    conv1: Conv2d,
+    conv2: Conv2d,
+    conv3: Conv2d,
 }
 
 impl PatchMerging {
     fn load(ws: &mut WeightSource, prefix: &str, dim: usize, out: usize) -> PatchMerging {
         let stride = if matches!(out, 320 | 448 | 576) { 1 } else { 2 };
         PatchMerging {
-            conv1: ConvBn::load(ws, &key(prefix, "conv1"), ConvShape::same(dim, out, 1)),
-            conv2: ConvBn::load(
+            conv1: conv_bn(ws, &key(prefix, "conv1"), ConvShape::same(dim, out, 1)),
+            conv2: conv_bn(
                 ws,
                 &key(prefix, "conv2"),
                 ConvShape::same(out, out, 3).stride(stride).groups(out),
             ),
-            conv3: ConvBn::load(ws, &key(prefix, "conv3"), ConvShape::same(out, out, 1)),
+            conv3: conv_bn(ws, &key(prefix, "conv3"), ConvShape::same(out, out, 1)),
         }
     }
 
@@ -234,7 +221,7 @@ struct TinyVitBlock {
     norm: LayerNorm,
     fc1: Linear,
     fc2: Linear,
-    local_conv: ConvBn,
+    local_conv: Conv2d,
     window: usize,
 }
 
@@ -253,7 +240,7 @@ impl TinyVitBlock {
             norm: LayerNorm::load(ws, &key(prefix, "mlp.norm"), dim, LN_EPS),
             fc1: Linear::load(ws, &key(prefix, "mlp.fc1"), dim, hidden, true),
             fc2: Linear::load(ws, &key(prefix, "mlp.fc2"), hidden, dim, true),
-            local_conv: ConvBn::load(
+            local_conv: conv_bn(
                 ws,
                 &key(prefix, "local_conv"),
                 ConvShape::same(dim, dim, cfg.local_conv_size).groups(dim),
@@ -316,8 +303,8 @@ pub struct TinyVitTrace {
 
 #[derive(Module, Debug)]
 pub struct TinyVit {
-    patch_embed1: ConvBn,
-    patch_embed2: ConvBn,
+    patch_embed1: Conv2d,
+    patch_embed2: Conv2d,
     mbconv: Vec<MbConv>,
     stages: Vec<Vec<TinyVitBlock>>,
     merges: Vec<PatchMerging>,
@@ -338,12 +325,12 @@ impl TinyVit {
     pub fn load(ws: &mut WeightSource, prefix: &str, cfg: &TinyVitConfig) -> TinyVit {
         let d = cfg.embed_dims;
         let p = |name: &str| key(prefix, name);
-        let patch_embed1 = ConvBn::load(
+        let patch_embed1 = conv_bn(
             ws,
             &p("patch_embed.seq.0"),
             ConvShape::same(3, d[0] / 2, 3).stride(2),
         );
-        let patch_embed2 = ConvBn::load(
+        let patch_embed2 = conv_bn(
             ws,
             &p("patch_embed.seq.2"),
             ConvShape::same(d[0] / 2, d[0], 3).stride(2),

@@ -3,17 +3,20 @@
 //! they are Burn's own ops, so training and the GPU path keep their graphs and kernels.
 
 use burn::backend::autodiff::{checkpoint::strategy::CheckpointStrategy, Autodiff};
-use burn::backend::ops::ActivationOps;
 use burn::backend::wgpu::CubeBackend;
 use burn::backend::{backend_extension, tensor::FloatTensor, Backend, TensorMetadata};
 use burn::tensor::Tensor;
 
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait ActivationBackend: Backend {
-    /// Softmax over the last axis.
-    fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self>;
-    /// x · (1 + erf(x / √2)) / 2.
-    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// Softmax over the last axis. By default Burn's own (the cubecl backend, Autodiff).
+    fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        burn_softmax_last::<Self>(x)
+    }
+    /// x · (1 + erf(x / √2)) / 2. By default Burn's own GELU.
+    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::gelu(x)
+    }
 }
 
 /// Burn's own softmax over the last axis (the cubecl and Autodiff path, and Flex's for non-f32 tensors).
@@ -22,25 +25,9 @@ pub(super) fn burn_softmax_last<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B>
     B::softmax(x, axis)
 }
 
-impl ActivationBackend for CubeBackend {
-    fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        burn_softmax_last::<Self>(x)
-    }
+impl ActivationBackend for CubeBackend {}
 
-    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu(x)
-    }
-}
-
-impl<B: Backend + ActivationBackend, C: CheckpointStrategy> ActivationBackend for Autodiff<B, C> {
-    fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        burn_softmax_last::<Self>(x)
-    }
-
-    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu(x)
-    }
-}
+impl<B: Backend + ActivationBackend, C: CheckpointStrategy> ActivationBackend for Autodiff<B, C> {}
 
 /// Softmax over the last axis of `x`, on its device.
 pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {

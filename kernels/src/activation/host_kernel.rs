@@ -122,13 +122,7 @@ mod tests {
     }
 
     fn pseudo_random(n: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 * 40.0 - 20.0
-            })
-            .collect()
+        crate::host_test_inputs::pseudo_random(n, seed, -20.0, 20.0)
     }
 
     #[test]
@@ -156,11 +150,7 @@ mod tests {
     fn the_bytes_do_not_depend_on_the_thread_count() {
         let input = pseudo_random(1370 * 64 + 7 * 1370, 9);
         let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| (softmax_rows(&input, 1370), gelu(&input)))
+            crate::host_test_inputs::in_pool(threads, || (softmax_rows(&input, 1370), gelu(&input)))
         };
         let one = run(1);
         for threads in [2, 3] {

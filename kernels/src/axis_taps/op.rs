@@ -1,4 +1,5 @@
-//! The op's trait, its Cube and Autodiff implementations (plain Burn ops) and the public function.
+//! The op's trait (plain Burn ops by default: the Cube and Autodiff implementations) and the public
+//! function.
 
 use burn::backend::autodiff::{checkpoint::strategy::CheckpointStrategy, Autodiff};
 use burn::backend::wgpu::CubeBackend;
@@ -11,11 +12,7 @@ use super::plain_burn;
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait AxisTapsBackend: Backend {
     /// `out[.., o, ..] = Σ_t weight[o, t] · x[.., index[o, t], ..]` along `axis`, terms in `t` order.
-    fn apply_axis_taps(x: FloatTensor<Self>, axis: usize, taps: AxisTaps<f32>)
-        -> FloatTensor<Self>;
-}
-
-impl AxisTapsBackend for CubeBackend {
+    /// By default plain Burn ops (the cubecl backend, Autodiff); Flex has its host pass.
     fn apply_axis_taps(
         x: FloatTensor<Self>,
         axis: usize,
@@ -25,15 +22,9 @@ impl AxisTapsBackend for CubeBackend {
     }
 }
 
-impl<B: Backend + AxisTapsBackend, C: CheckpointStrategy> AxisTapsBackend for Autodiff<B, C> {
-    fn apply_axis_taps(
-        x: FloatTensor<Self>,
-        axis: usize,
-        taps: AxisTaps<f32>,
-    ) -> FloatTensor<Self> {
-        plain_burn::apply::<Self>(x, axis, &taps)
-    }
-}
+impl AxisTapsBackend for CubeBackend {}
+
+impl<B: Backend + AxisTapsBackend, C: CheckpointStrategy> AxisTapsBackend for Autodiff<B, C> {}
 
 /// Applies `taps` along `axis` of `x`, on its device.
 ///

@@ -279,14 +279,10 @@ pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], bias: Option<&[f32]>)
 mod tests {
     use super::*;
 
+    use crate::host_test_inputs::in_pool;
+
     fn pseudo_random(n: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
+        crate::host_test_inputs::pseudo_random(n, seed, -1.0, 1.0)
     }
 
     /// The convolution in f64 straight from its definition, one output element at a time: each value
@@ -420,13 +416,6 @@ mod tests {
 
     #[test]
     fn same_bits_at_any_thread_count() {
-        let in_pool = |threads: usize, f: &(dyn Fn() -> Vec<f32> + Sync)| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .map(|pool| pool.install(f))
-                .unwrap_or_else(|e| panic!("pool of {threads}: {e}"))
-        };
         let g = ConvGeometry {
             batch: 2,
             inputs: 16,
@@ -444,20 +433,12 @@ mod tests {
         let (rows, inputs, outputs) = (3 * LINEAR_ROW_BLOCK + 11, 96, 80);
         let lx = pseudo_random(rows * inputs, 6);
         let lw = pseudo_random(inputs * outputs, 7);
-        let lin = || {
-            linear(
-                &lx,
-                rows,
-                inputs,
-                &lw,
-                outputs,
-                Some(&b[..1]).filter(|_| false),
-            )
-        };
-        let (conv1, lin1) = (in_pool(1, &conv), in_pool(1, &lin));
+        let lb = pseudo_random(outputs, 8);
+        let lin = || linear(&lx, rows, inputs, &lw, outputs, Some(&lb));
+        let (conv1, lin1) = (in_pool(1, conv), in_pool(1, lin));
         for threads in [2, 3] {
-            assert_eq!(in_pool(threads, &conv), conv1, "conv at {threads} threads");
-            assert_eq!(in_pool(threads, &lin), lin1, "linear at {threads} threads");
+            assert_eq!(in_pool(threads, conv), conv1, "conv at {threads} threads");
+            assert_eq!(in_pool(threads, lin), lin1, "linear at {threads} threads");
         }
     }
 }

@@ -1,4 +1,5 @@
-//! The ops' trait, their Cube and Autodiff implementations (plain Burn ops) and the public functions.
+//! The ops' trait (Burn's own ops by default: the Cube and Autodiff implementations) and the public
+//! functions.
 
 use burn::backend::autodiff::{checkpoint::strategy::CheckpointStrategy, Autodiff};
 use burn::backend::wgpu::CubeBackend;
@@ -10,36 +11,19 @@ use super::plain_burn;
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait DenseBackend: Backend {
     /// `x · weight_t (+ bias)` for `x` `[rows, in]`, `weight_t` `[in, out]`, `bias` `[out]`, added only
-    /// when `with_bias` (Burn 0.22's extension macro does not route `Option` tensors).
+    /// when `with_bias` (Burn 0.22's extension macro does not route `Option` tensors). By default Burn's
+    /// matmul and add (the cubecl backend, Autodiff); Flex has its host kernel.
     fn linear_rows(
         x: FloatTensor<Self>,
         weight_t: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         with_bias: bool,
-    ) -> FloatTensor<Self>;
+    ) -> FloatTensor<Self> {
+        plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias))
+    }
 
     /// An ungrouped convolution of `[B, C_in, H, W]` with `[C_out, C_in, k, k]` (+ `bias` `[C_out]` when
-    /// `with_bias`).
-    fn conv2d_ungrouped(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        with_bias: bool,
-        stride: usize,
-        padding: usize,
-    ) -> FloatTensor<Self>;
-}
-
-impl DenseBackend for CubeBackend {
-    fn linear_rows(
-        x: FloatTensor<Self>,
-        weight_t: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        with_bias: bool,
-    ) -> FloatTensor<Self> {
-        plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias))
-    }
-
+    /// `with_bias`). By default Burn's conv2d; Flex has its host kernel.
     fn conv2d_ungrouped(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -52,27 +36,9 @@ impl DenseBackend for CubeBackend {
     }
 }
 
-impl<B: Backend + DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {
-    fn linear_rows(
-        x: FloatTensor<Self>,
-        weight_t: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        with_bias: bool,
-    ) -> FloatTensor<Self> {
-        plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias))
-    }
+impl DenseBackend for CubeBackend {}
 
-    fn conv2d_ungrouped(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        with_bias: bool,
-        stride: usize,
-        padding: usize,
-    ) -> FloatTensor<Self> {
-        plain_burn::conv2d::<Self>(x, weight, with_bias.then_some(bias), stride, padding)
-    }
-}
+impl<B: Backend + DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {}
 
 /// `x · weight_t + bias` (`[rows, in]` · `[in, out]` + `[out]`), on `x`'s device.
 ///

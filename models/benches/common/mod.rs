@@ -9,7 +9,10 @@ pub fn python_rate(script: &str, glibc_defaults: bool) -> Option<f64> {
     let mut python = Command::new("python3");
     python.arg("-c").arg(script);
     if !glibc_defaults {
-        python.env("GLIBC_TUNABLES", deltavla_core::host_memory::GLIBC_TUNABLES);
+        python.env(
+            "GLIBC_TUNABLES",
+            deltavla_core::host_memory::glibc_tunables(),
+        );
     }
     let output = python.output().ok()?;
     if !output.status.success() {
