@@ -28,6 +28,7 @@ use deltavla_core::taps;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
 pub mod tracking;
+mod uninit;
 pub mod vq;
 
 pub use capabilities::{CooperativeMatrixShape, ShaderCapabilities};

@@ -9,7 +9,7 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use deltavla_kernels::activation::gelu;
+use deltavla_kernels::dense::Then;
 
 use crate::layers::{qkv_self_attention, Conv2d, LayerNorm, Linear};
 use crate::resample::bicubic_scale_factor;
@@ -67,9 +67,11 @@ struct Attention {
 }
 
 impl Attention {
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    /// `residual + scale · attention(x)`.
+    fn forward_plus(&self, x: Tensor<3>, residual: Tensor<3>, scale: Tensor<1>) -> Tensor<3> {
+        let attended = qkv_self_attention(self.qkv.forward(x), self.heads);
         self.proj
-            .forward(qkv_self_attention(self.qkv.forward(x), self.heads))
+            .forward_then(attended, Then::plus_scaled(residual, scale))
     }
 }
 
@@ -102,12 +104,17 @@ impl Block {
         }
     }
 
+    /// `x + ls1 · attn(norm1(x))`, then `+ ls2 · mlp(norm2(·))`, each residual and LayerScale applied in
+    /// its output projection.
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let x = x.clone() + self.attn.forward(self.norm1.forward(x)) * self.ls1.val().unsqueeze();
-        let mlp = self
-            .fc2
-            .forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
-        x + mlp * self.ls2.val().unsqueeze()
+        let x = self
+            .attn
+            .forward_plus(self.norm1.forward(x.clone()), x, self.ls1.val());
+        let hidden = self
+            .fc1
+            .forward_then(self.norm2.forward(x.clone()), Then::gelu());
+        self.fc2
+            .forward_then(hidden, Then::plus_scaled(x, self.ls2.val()))
     }
 }
 

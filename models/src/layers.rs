@@ -8,9 +8,9 @@ use burn::prelude::*;
 use burn::tensor::module::{attention, conv2d, conv_transpose2d, layer_norm};
 use burn::tensor::ops::{AttentionModuleOptions, ConvOptions, ConvTransposeOptions};
 use burn::tensor::{DType, FloatDType};
-use deltavla_kernels::activation::softmax_last;
+use deltavla_kernels::activation::{gelu, softmax_last};
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
-use deltavla_kernels::dense;
+use deltavla_kernels::dense::{self, Then};
 use deltavla_kernels::resample_op::is_host_device;
 
 use crate::weights::{key, WeightSource};
@@ -98,6 +98,12 @@ impl Linear {
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        self.forward_then(x, Then::nothing())
+    }
+
+    /// The layer followed by `then` (a residual of the output's shape added, then the GELU) in the same
+    /// op where the backend has one.
+    pub fn forward_then<const D: usize>(&self, x: Tensor<D>, then: Then<D>) -> Tensor<D> {
         // One [rows, in] × [in, out] product over all leading axes: a broadcast batched matmul would run
         // one small product per leading index (784 products of 2 rows for CoTracker's time attention).
         let dims = x.dims();
@@ -109,17 +115,46 @@ impl Linear {
         let compute = float_dtype(x.dtype());
         let stored = float_dtype(weight.dtype());
         if compute == FloatDType::F32 && stored == FloatDType::F32 {
-            // Burn's matmul and a separate bias pass on other backends; on Flex one row-blocked product
-            // onto the bias, which uses every core.
+            // Burn's matmul and separate passes on other backends; on Flex one row-blocked product onto
+            // the bias and residual, which uses every core.
             let bias = self.bias.as_ref().map(|b| b.val());
-            return dense::linear(x.reshape([rows, inputs]), weight, bias).reshape(out_dims);
+            let then = Then {
+                scale: then.scale,
+                residual: then.residual.map(|r| r.reshape([rows, outputs])),
+                gelu: then.gelu,
+            };
+            return dense::linear(x.reshape([rows, inputs]), weight, bias, then).reshape(out_dims);
         }
         let y = as_float(x.reshape([rows, inputs]), stored).matmul(weight);
         let y = as_float(y, compute).reshape(out_dims);
-        match &self.bias {
+        let y = match &self.bias {
             Some(b) => y + as_float(b.val(), compute).unsqueeze(),
             None => y,
+        };
+        apply_then(y, then, D - 1)
+    }
+}
+
+/// `then` in Burn's own ops on `y`, whose channels are axis `channel_axis`: the scale, the residual,
+/// the GELU.
+fn apply_then<const D: usize>(y: Tensor<D>, then: Then<D>, channel_axis: usize) -> Tensor<D> {
+    let y = match then.scale {
+        Some(s) => {
+            let mut shape = [1; D];
+            shape[channel_axis] = s.dims()[0];
+            let dtype = float_dtype(y.dtype());
+            y * as_float(s, dtype).reshape(shape)
         }
+        None => y,
+    };
+    let y = match then.residual {
+        Some(r) => y + r,
+        None => y,
+    };
+    if then.gelu {
+        gelu(y)
+    } else {
+        y
     }
 }
 
@@ -291,23 +326,21 @@ impl Conv2d {
 
     /// `[B, C_in, H, W]` → `[B, C_out, H', W']`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward_then(x, Then::nothing())
+    }
+
+    /// The convolution followed by `then` (a residual of the output's shape added, then the GELU), in the
+    /// same op for ungrouped convolutions.
+    pub fn forward_then(&self, x: Tensor<4>, then: Then<4>) -> Tensor<4> {
+        let bias = self.bias.as_ref().map(|b| b.val());
         if self.groups == 1 {
             // Im2col blocks over gemm on Flex (Flex's own strided 3×3 path ran at a third of PyTorch's
             // speed), Burn's conv2d elsewhere.
-            return dense::conv2d_ungrouped(
-                x,
-                self.weight.val(),
-                self.bias.as_ref().map(|b| b.val()),
-                self.stride,
-                self.padding,
-            );
+            let geometry = (self.stride, self.padding);
+            return dense::conv2d_ungrouped(x, self.weight.val(), bias, geometry, then);
         }
-        conv2d(
-            x,
-            self.weight.val(),
-            self.bias.as_ref().map(|b| b.val()),
-            ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], self.groups),
-        )
+        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], self.groups);
+        apply_then(conv2d(x, self.weight.val(), bias, options), then, 1)
     }
 }
 

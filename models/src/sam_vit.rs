@@ -11,7 +11,7 @@ use std::ops::Range;
 
 use burn::module::Param;
 use burn::prelude::*;
-use deltavla_kernels::activation::gelu;
+use deltavla_kernels::dense::Then;
 
 use crate::layers::{
     attention_in_query_blocks, Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear, QUERY_BLOCK,
@@ -226,10 +226,10 @@ impl Block {
             self.attn.forward(normed)
         };
         let x = x + attended;
-        let mlp = self
-            .lin2
-            .forward(gelu(self.lin1.forward(self.norm2.forward(x.clone()))));
-        x + mlp
+        let hidden = self
+            .lin1
+            .forward_then(self.norm2.forward(x.clone()), Then::gelu());
+        self.lin2.forward_then(hidden, Then::plus(x))
     }
 }
 

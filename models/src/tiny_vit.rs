@@ -10,7 +10,8 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use deltavla_kernels::activation::{gelu, softmax_last};
+use deltavla_kernels::activation::scaled_softmax_last;
+use deltavla_kernels::dense::Then;
 
 use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
@@ -88,9 +89,9 @@ impl MbConv {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = gelu(self.conv1.forward(x.clone()));
-        let y = gelu(self.conv2.forward(y));
-        gelu(self.conv3.forward(y) + x)
+        let y = self.conv1.forward_then(x.clone(), Then::gelu());
+        let y = self.conv2.forward_then(y, Then::gelu());
+        self.conv3.forward_then(y, Then::plus(x).then_gelu())
     }
 }
 
@@ -119,8 +120,8 @@ impl PatchMerging {
 
     /// Returns the tokens and the merged grid's height and width.
     fn forward(&self, x: Tensor<4>) -> (Tensor<3>, usize, usize) {
-        let y = gelu(self.conv1.forward(x));
-        let y = gelu(self.conv2.forward(y));
+        let y = self.conv1.forward_then(x, Then::gelu());
+        let y = self.conv2.forward_then(y, Then::gelu());
         let y = self.conv3.forward(y);
         let [b, c, h, w] = y.dims();
         (y.reshape([b, c, h * w]).swap_dims(1, 2), h, w)
@@ -183,14 +184,15 @@ impl Attention {
         }
     }
 
-    /// Tokens of windows `[N, window², C]`.
+    /// `x` plus the attention of its windows' tokens `[N, window², C]` (the block's residual, added in
+    /// the output projection).
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, n, c] = x.dims();
         let (h, hd) = (self.heads, c / self.heads);
         // Per head the projection holds [q | k | v] contiguously (key_dim = head dim, attn_ratio 1).
         let qkv = self
             .qkv
-            .forward(self.norm.forward(x))
+            .forward(self.norm.forward(x.clone()))
             .reshape([b, n, h, 3 * hd]);
         let part = |i: usize| {
             qkv.clone()
@@ -203,15 +205,12 @@ impl Attention {
             .val()
             .select(1, self.bias_index.clone())
             .reshape([1, h, n, n]);
-        let attn = q
-            .matmul(k.swap_dims(2, 3))
-            .mul_scalar((hd as f64).powf(-0.5))
-            + bias;
-        let out = softmax_last(attn)
+        let scores = q.matmul(k.swap_dims(2, 3));
+        let out = scaled_softmax_last(scores, (hd as f64).powf(-0.5), Some(bias))
             .matmul(v)
             .swap_dims(1, 2)
             .reshape([b, n, c]);
-        self.proj.forward(out)
+        self.proj.forward_then(out, Then::plus(x))
     }
 }
 
@@ -253,12 +252,13 @@ impl TinyVitBlock {
     fn forward(&self, x: Tensor<3>, h: usize, w: usize) -> Tensor<3> {
         let [b, l, c] = x.dims();
         let ws = self.window;
-        let attended = if h == ws && w == ws {
-            self.attn.forward(x.clone())
+        // The residual rides through the windows with the tokens: the padding's zeros are cut off again.
+        let x = if h == ws && w == ws {
+            self.attn.forward(x)
         } else {
             let (ph, pw) = (h.div_ceil(ws) * ws, w.div_ceil(ws) * ws);
             let device = x.device();
-            let mut grid = x.clone().reshape([b, h, w, c]);
+            let mut grid = x.reshape([b, h, w, c]);
             if pw > w {
                 grid = Tensor::cat(vec![grid, Tensor::zeros([b, h, pw - w, c], &device)], 2);
             }
@@ -278,17 +278,16 @@ impl TinyVitBlock {
                 .slice([0..b, 0..h, 0..w, 0..c])
                 .reshape([b, l, c])
         };
-        let x = x + attended;
         let map = x.swap_dims(1, 2).reshape([b, c, h, w]);
         let x = self
             .local_conv
             .forward(map)
             .reshape([b, c, l])
             .swap_dims(1, 2);
-        let mlp = self
-            .fc2
-            .forward(gelu(self.fc1.forward(self.norm.forward(x.clone()))));
-        x + mlp
+        let hidden = self
+            .fc1
+            .forward_then(self.norm.forward(x.clone()), Then::gelu());
+        self.fc2.forward_then(hidden, Then::plus(x))
     }
 }
 
@@ -420,7 +419,7 @@ impl TinyVit {
     pub fn trace(&self, x: Tensor<4>) -> TinyVitTrace {
         let patch_embed = self
             .patch_embed2
-            .forward(gelu(self.patch_embed1.forward(x)));
+            .forward(self.patch_embed1.forward_then(x, Then::gelu()));
         let mut map = patch_embed.clone();
         for block in &self.mbconv {
             map = block.forward(map);

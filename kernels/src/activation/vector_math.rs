@@ -84,6 +84,7 @@ pub fn gelu(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::host_test_inputs::erf_f64;
 
     /// Units in the last place between two finite f32 of the same sign.
     fn ulps(a: f32, b: f32) -> u32 {
@@ -125,31 +126,6 @@ mod tests {
         assert!(worst < 5e-7, "worst error {worst:e}");
         assert_eq!(erf(f32::INFINITY), 1.0);
         assert!(erf(f32::NAN).is_nan());
-    }
-
-    /// erf in f64 from its Taylor series (|x| < 3) and the asymptotic continued fraction beyond: an
-    /// independent reference (no shared code or constants with the f32 approximation).
-    fn erf_f64(x: f64) -> f64 {
-        let ax = x.abs();
-        let value = if ax < 3.0 {
-            let mut term = ax;
-            let mut sum = ax;
-            let mut n = 0.0;
-            while term.abs() > 1e-17 * sum.abs() {
-                n += 1.0;
-                term *= -ax * ax / n;
-                sum += term / (2.0 * n + 1.0);
-            }
-            sum * 2.0 / std::f64::consts::PI.sqrt()
-        } else {
-            // erfc(x) = e^(−x²)/√π · 1/(x + 1/2/(x + 1/(x + 3/2/(x + …)))), 60 terms from the back.
-            let mut frac = 0.0;
-            for k in (1..60).rev() {
-                frac = (k as f64 / 2.0) / (ax + frac);
-            }
-            1.0 - (-ax * ax).exp() / std::f64::consts::PI.sqrt() / (ax + frac)
-        };
-        value.copysign(x)
     }
 
     #[test]

@@ -5,27 +5,53 @@ use burn::backend::ops::FloatTensorOps;
 use burn::backend::{tensor::FloatTensor, Flex, Shape, TensorMetadata};
 use burn::tensor::TensorData;
 
-use super::host_kernel::{self, ConvGeometry};
+use super::host_kernel::{self, ConvGeometry, Epilogue};
 use super::op::DenseBackend;
-use super::plain_burn;
+use super::plain_burn::{self, After};
 
-/// `kernel` on the f32 storage of the input, weight and bias (each made contiguous) and the input's and
-/// weight's shapes, its values and output shape as a Flex tensor; `None` when any operand is not f32.
+/// The operands after the product: bias, scale and residual with their flags, and the GELU flag.
+struct Operands {
+    bias: (FloatTensor<Flex>, bool),
+    scale: (FloatTensor<Flex>, bool),
+    residual: (FloatTensor<Flex>, bool),
+    gelu: bool,
+}
+
+impl Operands {
+    /// The same in Burn's ops, for the non-f32 fallback.
+    fn into_plain(self) -> (Option<FloatTensor<Flex>>, After<Flex>) {
+        let after = After {
+            scale: self.scale.1.then_some(self.scale.0),
+            residual: self.residual.1.then_some(self.residual.0),
+            gelu: self.gelu,
+        };
+        (self.bias.1.then_some(self.bias.0), after)
+    }
+}
+
+/// `kernel` on the f32 storage of the input, the weight and the epilogue's operands (each made
+/// contiguous) and the input's and weight's shapes, its values and output shape as a Flex tensor;
+/// `None` when any operand is not f32.
 fn on_host_f32<const D: usize>(
-    [x, weight, bias]: [&FloatTensor<Flex>; 3],
-    kernel: impl FnOnce([&[f32]; 3], &Shape, &Shape) -> (Vec<f32>, [usize; D]),
+    x: &FloatTensor<Flex>,
+    weight: &FloatTensor<Flex>,
+    after: &Operands,
+    kernel: impl FnOnce(&[f32], &[f32], Epilogue<'_>, &Shape, &Shape) -> (Vec<f32>, [usize; D]),
 ) -> Option<FloatTensor<Flex>> {
-    let (xc, wc, bc) = (
-        x.to_contiguous(),
-        weight.to_contiguous(),
-        bias.to_contiguous(),
+    let (xc, wc) = (x.to_contiguous(), weight.to_contiguous());
+    let (bc, sc, rc) = (
+        after.bias.0.to_contiguous(),
+        after.scale.0.to_contiguous(),
+        after.residual.0.to_contiguous(),
     );
-    let slices = [
-        xc.as_slice::<f32>()?,
-        wc.as_slice::<f32>()?,
-        bc.as_slice::<f32>()?,
-    ];
-    let (values, shape) = kernel(slices, &xc.shape(), &wc.shape());
+    let epilogue = Epilogue {
+        bias: Some(bc.as_slice::<f32>()?).filter(|_| after.bias.1),
+        scale: Some(sc.as_slice::<f32>()?).filter(|_| after.scale.1),
+        residual: Some(rc.as_slice::<f32>()?).filter(|_| after.residual.1),
+        gelu: after.gelu,
+    };
+    let (xs, ws) = (xc.as_slice::<f32>()?, wc.as_slice::<f32>()?);
+    let (values, shape) = kernel(xs, ws, epilogue, &xc.shape(), &wc.shape());
     Some(Flex::float_from_data(
         TensorData::new(values, shape),
         &xc.device(),
@@ -38,14 +64,27 @@ impl DenseBackend for Flex {
         weight_t: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         with_bias: bool,
+        scale: FloatTensor<Self>,
+        with_scale: bool,
+        residual: FloatTensor<Self>,
+        with_residual: bool,
+        gelu: bool,
     ) -> FloatTensor<Self> {
-        let host = on_host_f32([&x, &weight_t, &bias], |[xs, ws, bs], x_dims, w_dims| {
+        let after = Operands {
+            bias: (bias, with_bias),
+            scale: (scale, with_scale),
+            residual: (residual, with_residual),
+            gelu,
+        };
+        let host = on_host_f32(&x, &weight_t, &after, |xs, ws, epilogue, x_dims, w_dims| {
             let (rows, inputs, outputs) = (x_dims[0], x_dims[1], w_dims[1]);
-            let bias = with_bias.then_some(bs);
-            let out = host_kernel::linear(xs, rows, inputs, ws, outputs, bias);
+            let out = host_kernel::linear(xs, rows, inputs, ws, outputs, epilogue);
             (out, [rows, outputs])
         });
-        host.unwrap_or_else(|| plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias)))
+        host.unwrap_or_else(|| {
+            let (bias, after) = after.into_plain();
+            plain_burn::linear::<Self>(x, weight_t, bias, after)
+        })
     }
 
     fn conv2d_ungrouped(
@@ -55,8 +94,19 @@ impl DenseBackend for Flex {
         with_bias: bool,
         stride: usize,
         padding: usize,
+        scale: FloatTensor<Self>,
+        with_scale: bool,
+        residual: FloatTensor<Self>,
+        with_residual: bool,
+        gelu: bool,
     ) -> FloatTensor<Self> {
-        let host = on_host_f32([&x, &weight, &bias], |[xs, ws, bs], x_dims, w_dims| {
+        let after = Operands {
+            bias: (bias, with_bias),
+            scale: (scale, with_scale),
+            residual: (residual, with_residual),
+            gelu,
+        };
+        let host = on_host_f32(&x, &weight, &after, |xs, ws, epilogue, x_dims, w_dims| {
             let g = ConvGeometry {
                 batch: x_dims[0],
                 inputs: x_dims[1],
@@ -67,11 +117,12 @@ impl DenseBackend for Flex {
                 stride,
                 padding,
             };
-            let out = host_kernel::conv2d(xs, &g, ws, with_bias.then_some(bs));
+            let out = host_kernel::conv2d(xs, &g, ws, epilogue);
             (out, [g.batch, g.outputs, g.out_height(), g.out_width()])
         });
         host.unwrap_or_else(|| {
-            plain_burn::conv2d::<Self>(x, weight, with_bias.then_some(bias), stride, padding)
+            let (bias, after) = after.into_plain();
+            plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding), after)
         })
     }
 }

@@ -1,7 +1,12 @@
 //! The dense products on host slices: `gemm` calls on fixed-shape blocks, run in parallel with rayon.
 
+use std::mem::MaybeUninit;
+
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
+
+use crate::activation::gelu_in_place;
+use crate::uninit::assume_init;
 
 /// Rows of a linear layer's input per task. On the 2-core EPYC, 192–512 rows ran at the same speed at 1
 /// and 2 threads; 128 lost 10–20 % to per-call packing and 1024 left a core idle on Depth-Anything's
@@ -56,8 +61,77 @@ unsafe fn gemm_rows(
     }
 }
 
-/// `x · weight_t + bias` for `x` of `rows` × `inputs` and `weight_t` of `inputs` × `outputs` (row-major),
-/// in blocks of [`LINEAR_ROW_BLOCK`] rows.
+/// What a dense product adds and applies element by element: `gelu?(residual + scale · (product +
+/// bias))`, in PyTorch's order of operations. The bias is written into the output first and the product
+/// accumulated onto it; the scale, residual and GELU run on each block while it is still in cache, so
+/// none of them is a pass of its own.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// One value per output channel.
+    pub bias: Option<&'a [f32]>,
+    /// One factor per output channel (a ViT's LayerScale).
+    pub scale: Option<&'a [f32]>,
+    /// A tensor of the output's shape and layout.
+    pub residual: Option<&'a [f32]>,
+    /// PyTorch's exact GELU last.
+    pub gelu: bool,
+}
+
+/// Writes `value` into every slot of `out`.
+fn fill(out: &mut [MaybeUninit<f32>], value: f32) {
+    out.iter_mut().for_each(|o| {
+        o.write(value);
+    });
+}
+
+impl Epilogue<'_> {
+    /// The first write of one output row whose elements are the channels: the bias, or zeros.
+    fn prefill_row(&self, out: &mut [MaybeUninit<f32>]) {
+        match self.bias {
+            Some(b) => out.iter_mut().zip(b).for_each(|(o, &b)| {
+                o.write(b);
+            }),
+            None => fill(out, 0.0),
+        }
+    }
+
+    /// The scale, residual and GELU on one output row whose elements are the channels; `residual` is the
+    /// row's own.
+    fn finish_row(&self, row: &mut [f32], residual: Option<&[f32]>) {
+        if let Some(s) = self.scale {
+            row.iter_mut().zip(s).for_each(|(v, &s)| *v *= s);
+        }
+        if let Some(r) = residual {
+            row.iter_mut().zip(r).for_each(|(v, &r)| *v = r + *v);
+        }
+        if self.gelu {
+            gelu_in_place(row);
+        }
+    }
+
+    /// The same on one run of a single channel `channel`.
+    fn finish_run(&self, run: &mut [f32], channel: usize, residual: Option<&[f32]>) {
+        if let Some(s) = self.scale {
+            let s = s[channel];
+            run.iter_mut().for_each(|v| *v *= s);
+        }
+        if let Some(r) = residual {
+            run.iter_mut().zip(r).for_each(|(v, &r)| *v = r + *v);
+        }
+        if self.gelu {
+            gelu_in_place(run);
+        }
+    }
+
+    /// Nothing after the product and bias.
+    fn is_plain(&self) -> bool {
+        self.scale.is_none() && self.residual.is_none() && !self.gelu
+    }
+}
+
+/// `x · weight_t` with the epilogue, for `x` of `rows` × `inputs` and `weight_t` of `inputs` × `outputs`
+/// (row-major), in blocks of [`LINEAR_ROW_BLOCK`] rows. Nothing is zeroed first: each block's first write
+/// is its residual and bias.
 ///
 /// # Panics
 /// If a slice's length does not match the shape.
@@ -67,47 +141,62 @@ pub fn linear(
     inputs: usize,
     weight_t: &[f32],
     outputs: usize,
-    bias: Option<&[f32]>,
+    epilogue: Epilogue<'_>,
 ) -> Vec<f32> {
     assert_eq!(x.len(), rows * inputs, "linear: input length");
     assert_eq!(weight_t.len(), inputs * outputs, "linear: weight length");
-    if let Some(b) = bias {
-        assert_eq!(b.len(), outputs, "linear: bias length");
-    }
-    let mut out = vec![0f32; rows * outputs];
-    if rows == 0 || outputs == 0 {
-        return out;
-    }
-    if inputs == 0 {
-        if let Some(b) = bias {
-            out.chunks_exact_mut(outputs)
-                .for_each(|row| row.copy_from_slice(b));
+    for (what, per_channel) in [("bias", epilogue.bias), ("scale", epilogue.scale)] {
+        if let Some(v) = per_channel {
+            assert_eq!(v.len(), outputs, "linear: {what} length");
         }
+    }
+    if let Some(r) = epilogue.residual {
+        assert_eq!(r.len(), rows * outputs, "linear: residual length");
+    }
+    let len = rows * outputs;
+    let mut out = Vec::with_capacity(len);
+    if len == 0 {
         return out;
     }
-    out.par_chunks_mut(LINEAR_ROW_BLOCK * outputs)
-        .zip(x.par_chunks(LINEAR_ROW_BLOCK * inputs))
-        .for_each(|(dst, src)| {
-            let m = dst.len() / outputs;
-            if let Some(b) = bias {
-                dst.chunks_exact_mut(outputs)
-                    .for_each(|row| row.copy_from_slice(b));
+    let block = LINEAR_ROW_BLOCK * outputs;
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(block)
+        .enumerate()
+        .for_each(|(j, slots)| {
+            let m = slots.len() / outputs;
+            let first = j * LINEAR_ROW_BLOCK;
+            slots
+                .chunks_exact_mut(outputs)
+                .for_each(|row| epilogue.prefill_row(row));
+            // SAFETY: every row of the block was just written.
+            let dst = unsafe { assume_init(slots) };
+            if inputs > 0 {
+                let src = &x[first * inputs..(first + m) * inputs];
+                // SAFETY: `dst` is this task's own m×outputs block, `src` its m×inputs rows,
+                // `weight_t` inputs×outputs, all contiguous.
+                unsafe {
+                    gemm_rows(
+                        (m, outputs, inputs),
+                        dst.as_mut_ptr(),
+                        outputs,
+                        true,
+                        src.as_ptr(),
+                        inputs,
+                        weight_t.as_ptr(),
+                        outputs,
+                    );
+                }
             }
-            // SAFETY: `dst` is this task's own m×outputs block, `src` its m×inputs rows, `weight_t`
-            // inputs×outputs, all contiguous.
-            unsafe {
-                gemm_rows(
-                    (m, outputs, inputs),
-                    dst.as_mut_ptr(),
-                    outputs,
-                    bias.is_some(),
-                    src.as_ptr(),
-                    inputs,
-                    weight_t.as_ptr(),
-                    outputs,
-                );
+            if !epilogue.is_plain() {
+                for (r, row) in dst.chunks_exact_mut(outputs).enumerate() {
+                    let at = (first + r) * outputs;
+                    let residual = epilogue.residual.map(|res| &res[at..at + outputs]);
+                    epilogue.finish_row(row, residual);
+                }
             }
         });
+    // SAFETY: the blocks cover all `len` slots and each task wrote all of its own.
+    unsafe { out.set_len(len) };
     out
 }
 
@@ -200,11 +289,12 @@ fn im2col_block(x: &[f32], g: &ConvGeometry, p0: usize, n: usize, cols: &mut [f3
 }
 
 /// The convolution of `x` (`[batch, inputs, height, width]`) with `weight` (`[outputs, inputs, kernel,
-/// kernel]`) plus `bias`, as `[batch, outputs, out_height, out_width]`.
+/// kernel]`) and the epilogue (a residual of the output's shape), as `[batch, outputs, out_height,
+/// out_width]`. Nothing is zeroed first: each task's first write is its block's bias.
 ///
 /// # Panics
 /// If a slice's length does not match the geometry, or the kernel is larger than the padded input.
-pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], epilogue: Epilogue<'_>) -> Vec<f32> {
     let plane = g.height * g.width;
     assert_eq!(x.len(), g.batch * g.inputs * plane, "conv2d: input length");
     assert_eq!(weight.len(), g.outputs * g.depth(), "conv2d: weight length");
@@ -217,12 +307,18 @@ pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], bias: Option<&[f32]>)
         g.width,
         g.padding
     );
-    if let Some(b) = bias {
-        assert_eq!(b.len(), g.outputs, "conv2d: bias length");
+    for (what, per_channel) in [("bias", epilogue.bias), ("scale", epilogue.scale)] {
+        if let Some(v) = per_channel {
+            assert_eq!(v.len(), g.outputs, "conv2d: {what} length");
+        }
     }
     let positions = g.out_height() * g.out_width();
-    let mut out = vec![0f32; g.batch * g.outputs * positions];
-    if out.is_empty() {
+    let len = g.batch * g.outputs * positions;
+    if let Some(r) = epilogue.residual {
+        assert_eq!(r.len(), len, "conv2d: residual length");
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    if len == 0 {
         return out;
     }
     let block = g.block_positions().min(positions);
@@ -237,41 +333,57 @@ pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], bias: Option<&[f32]>)
             let p0 = j * block;
             let n = block.min(positions - p0);
             let item = &x[b * g.inputs * plane..(b + 1) * g.inputs * plane];
+            let base = b * g.outputs * positions + p0;
             // SAFETY: rows `b·outputs + co`, columns `p0..p0 + n` belong to this task alone, and lie
-            // inside `out`, which outlives the parallel loop.
-            let dst = unsafe { shared.0.add(b * g.outputs * positions + p0) };
-            if let Some(bias) = bias {
-                for (co, &value) in bias.iter().enumerate() {
-                    // SAFETY: as above, one row segment of this task's block.
-                    unsafe { std::slice::from_raw_parts_mut(dst.add(co * positions), n) }
-                        .fill(value);
+            // inside `out`'s capacity, which outlives the parallel loop.
+            let dst = unsafe { shared.0.add(base) };
+            for co in 0..g.outputs {
+                // SAFETY: one row segment of this task's block, not yet written.
+                let slots = unsafe {
+                    std::slice::from_raw_parts_mut(
+                        dst.add(co * positions).cast::<MaybeUninit<f32>>(),
+                        n,
+                    )
+                };
+                let bias = epilogue.bias.map_or(0.0, |b| b[co]);
+                fill(slots, bias);
+            }
+            if depth > 0 {
+                let (rhs, rhs_rs) = if g.is_pointwise() {
+                    (item[p0..].as_ptr(), positions)
+                } else {
+                    cols.resize(depth * n, 0.0);
+                    im2col_block(item, g, p0, n, &mut cols[..depth * n]);
+                    (cols.as_ptr(), n)
+                };
+                // SAFETY: `dst` as above (outputs rows of n at stride `positions`, all written just
+                // now); `weight` is outputs×depth; `rhs` is depth rows of n at stride `rhs_rs` inside
+                // `item` or `cols`.
+                unsafe {
+                    gemm_rows(
+                        (g.outputs, n, depth),
+                        dst,
+                        positions,
+                        true,
+                        weight.as_ptr(),
+                        depth,
+                        rhs,
+                        rhs_rs,
+                    );
                 }
             }
-            if depth == 0 {
-                return;
-            }
-            let (rhs, rhs_rs) = if g.is_pointwise() {
-                (item[p0..].as_ptr(), positions)
-            } else {
-                cols.resize(depth * n, 0.0);
-                im2col_block(item, g, p0, n, &mut cols[..depth * n]);
-                (cols.as_ptr(), n)
-            };
-            // SAFETY: `dst` as above (outputs rows of n at stride `positions`); `weight` is
-            // outputs×depth; `rhs` is depth rows of n at stride `rhs_rs` inside `item` or `cols`.
-            unsafe {
-                gemm_rows(
-                    (g.outputs, n, depth),
-                    dst,
-                    positions,
-                    bias.is_some(),
-                    weight.as_ptr(),
-                    depth,
-                    rhs,
-                    rhs_rs,
-                );
+            if !epilogue.is_plain() {
+                for co in 0..g.outputs {
+                    // SAFETY: as above, one row segment of this task's block, written by now.
+                    let run = unsafe { std::slice::from_raw_parts_mut(dst.add(co * positions), n) };
+                    let at = base + co * positions;
+                    epilogue.finish_run(run, co, epilogue.residual.map(|r| &r[at..at + n]));
+                }
             }
         });
+    // SAFETY: the tasks' (batch item, column block) regions cover every output element, and each task
+    // wrote all of its own before the product.
+    unsafe { out.set_len(len) };
     out
 }
 
@@ -279,7 +391,7 @@ pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], bias: Option<&[f32]>)
 mod tests {
     use super::*;
 
-    use crate::host_test_inputs::in_pool;
+    use crate::host_test_inputs::{erf_f64, in_pool};
 
     fn pseudo_random(n: usize, seed: u32) -> Vec<f32> {
         crate::host_test_inputs::pseudo_random(n, seed, -1.0, 1.0)
@@ -343,6 +455,117 @@ mod tests {
         }
     }
 
+    fn biased(bias: Option<&[f32]>) -> Epilogue<'_> {
+        Epilogue {
+            bias,
+            ..Epilogue::default()
+        }
+    }
+
+    /// GELU in f64 from its definition.
+    fn gelu_f64(x: f64) -> f64 {
+        0.5 * x * (1.0 + erf_f64(x / std::f64::consts::SQRT_2))
+    }
+
+    /// `gelu(residual + value)` against the f64 value: the pre-activation's rounding bound (as in
+    /// [`assert_close`]) times GELU's largest slope (1.13), plus the f32 GELU's own error (1e-6 relative,
+    /// as its unit test bounds it).
+    fn assert_close_after(got: &[f32], want: &[(f64, f64)], residual: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: length");
+        for (i, ((&g, &(w, magnitude)), &r)) in got.iter().zip(want).zip(residual).enumerate() {
+            let pre = w + r as f64;
+            let exact = gelu_f64(pre);
+            let bound = 1.13 * (magnitude + r.abs() as f64 + 1e-3) / (1u32 << 20) as f64
+                + 1e-6 * (1.0 + exact.abs());
+            assert!(
+                (g as f64 - exact).abs() <= bound,
+                "{what}[{i}]: {g} vs gelu({pre}) = {exact}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_epilogue_adds_the_residual_then_applies_the_gelu() {
+        for (i, g) in geometries().iter().enumerate() {
+            let x = pseudo_random(g.batch * g.inputs * g.height * g.width, 11 + i as u32);
+            let w = pseudo_random(g.outputs * g.depth(), 110 + i as u32);
+            let b = pseudo_random(g.outputs, 210 + i as u32);
+            let len = g.batch * g.outputs * g.out_height() * g.out_width();
+            let residual: Vec<f32> = pseudo_random(len, 310 + i as u32)
+                .iter()
+                .map(|v| 3.0 * v)
+                .collect();
+            let want = conv_reference(&x, g, &w, Some(&b));
+            let after = Epilogue {
+                bias: Some(&b),
+                scale: None,
+                residual: Some(&residual),
+                gelu: true,
+            };
+            assert_close_after(
+                &conv2d(&x, g, &w, after),
+                &want,
+                &residual,
+                &format!("{g:?}"),
+            );
+            // The GELU alone (no residual): a zero residual in the reference.
+            let gelu_only = Epilogue {
+                residual: None,
+                ..after
+            };
+            let zeros = vec![0f32; len];
+            let got = conv2d(&x, g, &w, gelu_only);
+            assert_close_after(&got, &want, &zeros, &format!("{g:?} gelu only"));
+        }
+        let (rows, inputs, outputs) = (LINEAR_ROW_BLOCK + 3, 21, 10);
+        let x = pseudo_random(rows * inputs, 41);
+        let w = pseudo_random(inputs * outputs, 42);
+        let residual = pseudo_random(rows * outputs, 43);
+        let want: Vec<(f64, f64)> = (0..rows * outputs)
+            .map(|i| {
+                let (r, o) = (i / outputs, i % outputs);
+                let terms: Vec<f64> = (0..inputs)
+                    .map(|c| x[r * inputs + c] as f64 * w[c * outputs + o] as f64)
+                    .collect();
+                (terms.iter().sum(), terms.iter().map(|t| t.abs()).sum())
+            })
+            .collect();
+        let plus = Epilogue {
+            residual: Some(&residual),
+            ..Epilogue::default()
+        };
+        let got = linear(&x, rows, inputs, &w, outputs, plus);
+        let pre: Vec<(f64, f64)> = want
+            .iter()
+            .zip(&residual)
+            .map(|(&(v, m), &r)| (v + r as f64, m + r.abs() as f64))
+            .collect();
+        assert_close(&got, &pre, "linear plus residual");
+        let both = Epilogue { gelu: true, ..plus };
+        let got = linear(&x, rows, inputs, &w, outputs, both);
+        assert_close_after(&got, &want, &residual, "linear plus residual, gelu");
+        // LayerScale: the residual plus the scaled product and bias.
+        let (b, scale) = (pseudo_random(outputs, 44), pseudo_random(outputs, 45));
+        let scaled = Epilogue {
+            bias: Some(&b),
+            scale: Some(&scale),
+            residual: Some(&residual),
+            gelu: false,
+        };
+        let got = linear(&x, rows, inputs, &w, outputs, scaled);
+        let pre: Vec<(f64, f64)> = want
+            .iter()
+            .enumerate()
+            .map(|(i, &(v, m))| {
+                let (o, r) = (i % outputs, residual[i] as f64);
+                let s = scale[o] as f64;
+                let biased = v + b[o] as f64;
+                (r + s * biased, r.abs() + s.abs() * (m + b[o].abs() as f64))
+            })
+            .collect();
+        assert_close(&got, &pre, "linear, scaled, plus residual");
+    }
+
     fn geometries() -> Vec<ConvGeometry> {
         let g = |batch, inputs, height, width, outputs, kernel, stride, padding| ConvGeometry {
             batch,
@@ -379,7 +602,7 @@ mod tests {
             let w = pseudo_random(g.outputs * g.depth(), 100 + i as u32);
             let b = pseudo_random(g.outputs, 200 + i as u32);
             for bias in [None, Some(b.as_slice())] {
-                let got = conv2d(&x, g, &w, bias);
+                let got = conv2d(&x, g, &w, biased(bias));
                 let want = conv_reference(&x, g, &w, bias);
                 assert_close(&got, &want, &format!("{g:?} bias {}", bias.is_some()));
             }
@@ -393,7 +616,7 @@ mod tests {
             let w = pseudo_random(inputs * outputs, 7 + inputs as u32);
             let b = pseudo_random(outputs, 9);
             for bias in [None, Some(b.as_slice())] {
-                let got = linear(&x, rows, inputs, &w, outputs, bias);
+                let got = linear(&x, rows, inputs, &w, outputs, biased(bias));
                 let want: Vec<(f64, f64)> = (0..rows * outputs)
                     .map(|i| {
                         let (r, o) = (i / outputs, i % outputs);
@@ -409,7 +632,7 @@ mod tests {
         }
         // No inputs: the bias alone.
         assert_eq!(
-            linear(&[], 2, 0, &[], 2, Some(&[1.5, -2.0])),
+            linear(&[], 2, 0, &[], 2, biased(Some(&[1.5, -2.0]))),
             [1.5, -2.0, 1.5, -2.0]
         );
     }
@@ -429,12 +652,20 @@ mod tests {
         let x = pseudo_random(g.batch * g.inputs * g.height * g.width, 3);
         let w = pseudo_random(g.outputs * g.depth(), 4);
         let b = pseudo_random(g.outputs, 5);
-        let conv = || conv2d(&x, &g, &w, Some(&b));
+        let residual = pseudo_random(g.batch * g.outputs * g.height * g.width, 9);
+        let scale = pseudo_random(g.outputs, 10);
+        let after = Epilogue {
+            bias: Some(&b),
+            scale: Some(&scale),
+            residual: Some(&residual),
+            gelu: true,
+        };
+        let conv = || conv2d(&x, &g, &w, after);
         let (rows, inputs, outputs) = (3 * LINEAR_ROW_BLOCK + 11, 96, 80);
         let lx = pseudo_random(rows * inputs, 6);
         let lw = pseudo_random(inputs * outputs, 7);
         let lb = pseudo_random(outputs, 8);
-        let lin = || linear(&lx, rows, inputs, &lw, outputs, Some(&lb));
+        let lin = || linear(&lx, rows, inputs, &lw, outputs, biased(Some(&lb)));
         let (conv1, lin1) = (in_pool(1, conv), in_pool(1, lin));
         for threads in [2, 3] {
             assert_eq!(in_pool(threads, conv), conv1, "conv at {threads} threads");

@@ -6,24 +6,41 @@ use burn::backend::wgpu::CubeBackend;
 use burn::backend::{backend_extension, tensor::FloatTensor, Backend};
 use burn::tensor::Tensor;
 
-use super::plain_burn;
+use super::plain_burn::{self, After};
 
+/// Burn 0.22's extension macro does not route `Option` tensors, so each optional operand travels as a
+/// tensor (a one-element placeholder when absent) and a flag.
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait DenseBackend: Backend {
-    /// `x · weight_t (+ bias)` for `x` `[rows, in]`, `weight_t` `[in, out]`, `bias` `[out]`, added only
-    /// when `with_bias` (Burn 0.22's extension macro does not route `Option` tensors). By default Burn's
-    /// matmul and add (the cubecl backend, Autodiff); Flex has its host kernel.
+    /// `gelu?(residual + scale · (x · weight_t + bias))` for `x` `[rows, in]`, `weight_t` `[in, out]`,
+    /// `bias` and `scale` `[out]` and `residual` `[rows, out]`, each used only when its flag is set and
+    /// the GELU applied only when `gelu`. By default Burn's matmul, adds and GELU (the cubecl backend, Autodiff); Flex has
+    /// its host kernel.
+    #[allow(clippy::too_many_arguments)]
     fn linear_rows(
         x: FloatTensor<Self>,
         weight_t: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         with_bias: bool,
+        scale: FloatTensor<Self>,
+        with_scale: bool,
+        residual: FloatTensor<Self>,
+        with_residual: bool,
+        gelu: bool,
     ) -> FloatTensor<Self> {
-        plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias))
+        let after = After {
+            scale: with_scale.then_some(scale),
+            residual: with_residual.then_some(residual),
+            gelu,
+        };
+        plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias), after)
     }
 
-    /// An ungrouped convolution of `[B, C_in, H, W]` with `[C_out, C_in, k, k]` (+ `bias` `[C_out]` when
-    /// `with_bias`). By default Burn's conv2d; Flex has its host kernel.
+    /// `gelu?(residual + scale · (conv(x, weight) + bias))`: an ungrouped convolution of `[B, C_in, H, W]`
+    /// with `[C_out, C_in, k, k]`, `bias` and `scale` `[C_out]` and `residual` of the output's shape, each
+    /// used when flagged.
+    /// By default Burn's conv2d, add and GELU; Flex has its host kernel.
+    #[allow(clippy::too_many_arguments)]
     fn conv2d_ungrouped(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -31,8 +48,19 @@ pub trait DenseBackend: Backend {
         with_bias: bool,
         stride: usize,
         padding: usize,
+        scale: FloatTensor<Self>,
+        with_scale: bool,
+        residual: FloatTensor<Self>,
+        with_residual: bool,
+        gelu: bool,
     ) -> FloatTensor<Self> {
-        plain_burn::conv2d::<Self>(x, weight, with_bias.then_some(bias), stride, padding)
+        let after = After {
+            scale: with_scale.then_some(scale),
+            residual: with_residual.then_some(residual),
+            gelu,
+        };
+        let bias = with_bias.then_some(bias);
+        plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding), after)
     }
 }
 
@@ -40,28 +68,127 @@ impl DenseBackend for CubeBackend {}
 
 impl<B: Backend + DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {}
 
-/// `x · weight_t + bias` (`[rows, in]` · `[in, out]` + `[out]`), on `x`'s device.
+/// What follows a dense product in the same op, in this order: a factor per output channel (a ViT's
+/// LayerScale), a residual of the output's shape added, PyTorch's exact GELU. On Flex none of them is a
+/// pass over memory of its own.
+#[derive(Debug, Clone)]
+pub struct Then<const D: usize> {
+    pub scale: Option<Tensor<1>>,
+    pub residual: Option<Tensor<D>>,
+    pub gelu: bool,
+}
+
+impl<const D: usize> Then<D> {
+    /// The product (and its bias) alone.
+    pub fn nothing() -> Then<D> {
+        Then {
+            scale: None,
+            residual: None,
+            gelu: false,
+        }
+    }
+
+    /// The GELU of the product.
+    pub fn gelu() -> Then<D> {
+        Then {
+            scale: None,
+            residual: None,
+            gelu: true,
+        }
+    }
+
+    /// `residual` plus the product.
+    pub fn plus(residual: Tensor<D>) -> Then<D> {
+        Then {
+            scale: None,
+            residual: Some(residual),
+            gelu: false,
+        }
+    }
+
+    /// `residual` plus the product (and bias) scaled per output channel.
+    pub fn plus_scaled(residual: Tensor<D>, scale: Tensor<1>) -> Then<D> {
+        Then {
+            scale: Some(scale),
+            ..Then::plus(residual)
+        }
+    }
+
+    /// The GELU after whatever else this adds.
+    pub fn then_gelu(self) -> Then<D> {
+        Then { gelu: true, ..self }
+    }
+
+    /// The scale and residual as the op's operands and flags (one-element placeholders when absent).
+    fn operands(
+        self,
+        out_dims: [usize; D],
+        channels: usize,
+        device: &burn::prelude::Device,
+    ) -> Operands<D> {
+        let scale = match self.scale {
+            Some(s) => {
+                assert_eq!(s.dims(), [channels], "dense product: scale length");
+                (s, true)
+            }
+            None => (Tensor::zeros([1], device), false),
+        };
+        let residual = match self.residual {
+            Some(r) => {
+                assert_eq!(r.dims(), out_dims, "dense product: residual shape");
+                (r, true)
+            }
+            None => (Tensor::zeros([1; D], device), false),
+        };
+        Operands {
+            scale,
+            residual,
+            gelu: self.gelu,
+        }
+    }
+}
+
+/// A [`Then`] as the op's operands.
+struct Operands<const D: usize> {
+    scale: (Tensor<1>, bool),
+    residual: (Tensor<D>, bool),
+    gelu: bool,
+}
+
+/// `x · weight_t + bias`, then `then` (`[rows, in]` · `[in, out]` + `[out]`), on `x`'s device.
 ///
 /// # Panics
 /// If the shapes do not agree (they come from a layer's own parameters, so a mismatch is a bug).
-pub fn linear(x: Tensor<2>, weight_t: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
-    let ([_, inputs], [weight_in, outputs]) = (x.dims(), weight_t.dims());
+pub fn linear(
+    x: Tensor<2>,
+    weight_t: Tensor<2>,
+    bias: Option<Tensor<1>>,
+    then: Then<2>,
+) -> Tensor<2> {
+    let ([rows, inputs], [weight_in, outputs]) = (x.dims(), weight_t.dims());
     assert_eq!(inputs, weight_in, "linear: input width vs weight rows");
     if let Some(b) = &bias {
         assert_eq!(b.dims(), [outputs], "linear: bias length");
     }
+    let device = x.device();
     let with_bias = bias.is_some();
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([outputs], &x.device()));
+    let bias = bias.unwrap_or_else(|| Tensor::zeros([outputs], &device));
+    let after = then.operands([rows, outputs], outputs, &device);
     Tensor::from_dispatch(<burn::backend::Dispatch as DenseBackend>::linear_rows(
         x.into_dispatch(),
         weight_t.into_dispatch(),
         bias.into_dispatch(),
         with_bias,
+        after.scale.0.into_dispatch(),
+        after.scale.1,
+        after.residual.0.into_dispatch(),
+        after.residual.1,
+        after.gelu,
     ))
 }
 
 /// The ungrouped convolution of `x` (`[B, C_in, H, W]`) with `weight` (`[C_out, C_in, k, k]`), stride and
-/// zero padding the same on both axes, plus `bias`, on `x`'s device.
+/// zero padding the same on both axes, plus `bias`, then `then`, on `x`'s device.
 ///
 /// # Panics
 /// If the shapes do not agree, the kernel is not square or is larger than the padded input, or the
@@ -70,10 +197,10 @@ pub fn conv2d_ungrouped(
     x: Tensor<4>,
     weight: Tensor<4>,
     bias: Option<Tensor<1>>,
-    stride: usize,
-    padding: usize,
+    (stride, padding): (usize, usize),
+    then: Then<4>,
 ) -> Tensor<4> {
-    let ([_, inputs, h, w], [outputs, weight_in, kh, kw]) = (x.dims(), weight.dims());
+    let ([batch, inputs, h, w], [outputs, weight_in, kh, kw]) = (x.dims(), weight.dims());
     assert_eq!(inputs, weight_in, "conv2d: input channels vs weight");
     assert_eq!(kh, kw, "conv2d: square kernels only");
     assert!(
@@ -83,8 +210,16 @@ pub fn conv2d_ungrouped(
     if let Some(b) = &bias {
         assert_eq!(b.dims(), [outputs], "conv2d: bias length");
     }
+    let device = x.device();
     let with_bias = bias.is_some();
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([outputs], &x.device()));
+    let bias = bias.unwrap_or_else(|| Tensor::zeros([outputs], &device));
+    let out_dims = [
+        batch,
+        outputs,
+        (h + 2 * padding - kh) / stride + 1,
+        (w + 2 * padding - kh) / stride + 1,
+    ];
+    let after = then.operands(out_dims, outputs, &device);
     Tensor::from_dispatch(<burn::backend::Dispatch as DenseBackend>::conv2d_ungrouped(
         x.into_dispatch(),
         weight.into_dispatch(),
@@ -92,5 +227,10 @@ pub fn conv2d_ungrouped(
         with_bias,
         stride,
         padding,
+        after.scale.0.into_dispatch(),
+        after.scale.1,
+        after.residual.0.into_dispatch(),
+        after.residual.1,
+        after.gelu,
     ))
 }
