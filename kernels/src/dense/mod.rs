@@ -5,10 +5,10 @@
 //! output positions in blocks sized to keep each block's im2col columns in cache. The bias is the
 //! block's first write (nothing is zeroed beforehand) and the product is added onto it; what the models
 //! do next — a LayerScale factor, the residual, the GELU ([`Then`], [`Epilogue`]) — runs on the block
-//! while it is in cache instead of as passes of their own over memory. Flex's own matmul left a second core mostly idle
-//! on these shapes, and its convolution spent 3–10× PyTorch's time on the patch embeddings' strided 3×3
-//! kernels (measurements in `docs/decisions.md`). On the cubecl backend and under Autodiff the ops are
-//! Burn's matmul, add and conv2d (`plain_burn.rs`).
+//! while it is in cache instead of as passes of their own over memory. Flex's own matmul left a second
+//! core mostly idle on these shapes, and its convolution spent 3–10× PyTorch's time on the patch
+//! embeddings' strided 3×3 kernels (measurements in `docs/decisions.md`). On the cubecl backend and
+//! under Autodiff the ops are Burn's matmul, add, multiply, conv2d and GELU (`plain_burn.rs`).
 
 mod flex_launch;
 mod host_kernel;
