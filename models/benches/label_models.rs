@@ -7,11 +7,16 @@
 //! sees one), and the ratio is printed (`… ratio N.NNx`; above 1 means we are faster). README, "Benchmarks",
 //! says how to set the reference up.
 //!
+//! Each side's number is its fastest pass: the two sides take turns (`--rounds` rounds of `--frames`
+//! passes each, ours then the reference's, after a warm-up pass), so a slow spell of a shared machine
+//! hits both, and the fastest pass is the one least disturbed by it. On the 2-core VM the mean of one
+//! block of passes moved by up to 30 % between runs.
+//!
 //! Weights are seeded random values under the official keys (speed does not depend on them).
 //!
 //!     cargo bench --workspace --bench label_models
-//!         [-- --frames N (default 2)] [--only depth|tinyvit|sam-b] [--gpu-batch N (default 8)] [--wgpu]
-//!         [--reference-glibc-defaults]
+//!         [-- --frames N (default 2)] [--rounds R (default 2)] [--only depth|tinyvit|sam-b]
+//!         [--gpu-batch N (default 8)] [--wgpu] [--reference-glibc-defaults]
 //!
 //! Both sides run under the binaries' heap policy (`deltavla_core::host_memory`: freed memory kept for
 //! reuse, which speeds PyTorch up as much as us); `--reference-glibc-defaults` runs the reference under
@@ -123,7 +128,8 @@ const CASES: &[Case] = &[
     },
 ];
 
-/// Frames/s of `forward` over `passes` passes of a `batch`-frame input, after one warm-up pass.
+/// Frames/s of the fastest of `passes` passes of `forward` on a `batch`-frame input, after one warm-up
+/// pass.
 fn frames_per_second(
     forward: &Forward,
     device: &Device,
@@ -133,11 +139,22 @@ fn frames_per_second(
 ) -> f64 {
     let x = Tensor::<4>::zeros([batch, 3, case.height, case.width], device).add_scalar(0.1);
     let _ = forward(x.clone());
-    let start = Instant::now();
-    for _ in 0..passes {
-        let _ = forward(x.clone());
+    let fastest = (0..passes)
+        .map(|_| {
+            let start = Instant::now();
+            let _ = forward(x.clone());
+            start.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    batch as f64 / fastest
+}
+
+/// The faster of two rates, either possibly absent.
+fn faster(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b),
     }
-    (passes * batch) as f64 / start.elapsed().as_secs_f64()
 }
 
 fn main() {
@@ -145,6 +162,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let glibc_defaults = common::reference_glibc_defaults(&args);
     let frames = common::number_after(&args, "--frames", 2).max(1);
+    let rounds = common::number_after(&args, "--rounds", 2).max(1);
     let gpu_batch = common::number_after(&args, "--gpu-batch", 8).max(1);
     let only = args.iter().skip_while(|a| *a != "--only").nth(1).cloned();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -163,27 +181,38 @@ fn main() {
                 .build()
                 .unwrap();
             // Built inside the pool: Burn's modules are not `Sync`, so the model stays on this side.
-            let ours = pool.install(|| {
+            let (ours, reference) = pool.install(|| {
                 let flex = Device::flex();
                 let forward = (case.build)(&flex);
-                frames_per_second(&forward, &flex, case, 1, frames)
+                let (mut ours, mut reference) = (0f64, None);
+                for _ in 0..rounds {
+                    ours = ours.max(frames_per_second(&forward, &flex, case, 1, frames));
+                    let theirs = reference_fps(case, 1, frames, threads, false, glibc_defaults);
+                    reference = faster(reference, theirs);
+                }
+                (ours, reference)
             });
             report(
                 &format!("{} burn-flex {threads} thread(s)", case.name),
                 ours,
-                reference_fps(case, 1, frames, threads, false, glibc_defaults),
+                reference,
             );
         }
         if let Some((gpu, device)) = &gpu {
             let forward = (case.build)(device);
-            let ours = frames_per_second(&forward, device, case, gpu_batch, frames);
+            let (mut ours, mut reference) = (0f64, None);
+            for _ in 0..rounds {
+                ours = ours.max(frames_per_second(&forward, device, case, gpu_batch, frames));
+                let theirs = reference_fps(case, gpu_batch, frames, cores, true, glibc_defaults);
+                reference = faster(reference, theirs);
+            }
             report(
                 &format!(
                     "{} burn-wgpu batch {gpu_batch} on {}",
                     case.name, gpu.adapter.name
                 ),
                 ours,
-                reference_fps(case, gpu_batch, frames, cores, true, glibc_defaults),
+                reference,
             );
         }
     }
@@ -215,8 +244,9 @@ fn gpu_device(force: bool) -> Option<(GpuDevice, Device)> {
     Some((gpu, device))
 }
 
-/// Frames/s of the reference network of `case` on the same input (`batch` frames, `passes` passes after a
-/// warm-up) at `threads` threads — on CUDA when `cuda` is set and torch has it — or `None` if it cannot run.
+/// Frames/s of the reference network of `case` on the same input (`batch` frames), its fastest of `passes`
+/// passes after a warm-up, at `threads` threads — on CUDA when `cuda` is set and torch has it — or `None`
+/// if it cannot run.
 fn reference_fps(
     case: &Case,
     batch: usize,
@@ -237,10 +267,11 @@ fn reference_fps(
          sync = torch.cuda.synchronize if dev == 'cuda' else (lambda: None)\n\
          with torch.no_grad():\n\
          \x20   m(x); sync()\n\
-         \x20   t = time.perf_counter()\n\
-         \x20   for _ in range({passes}): m(x)\n\
-         \x20   sync()\n\
-         \x20   print({passes} * {batch} / (time.perf_counter() - t))\n",
+         \x20   fastest = float('inf')\n\
+         \x20   for _ in range({passes}):\n\
+         \x20       t = time.perf_counter(); m(x); sync()\n\
+         \x20       fastest = min(fastest, time.perf_counter() - t)\n\
+         \x20   print({batch} / fastest)\n",
         construct = case.reference,
         cuda = if cuda { "True" } else { "False" },
     );

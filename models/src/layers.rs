@@ -5,8 +5,8 @@ use std::ops::Range;
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::module::{attention, conv2d, conv_transpose2d, layer_norm};
-use burn::tensor::ops::{AttentionModuleOptions, ConvOptions, ConvTransposeOptions};
+use burn::tensor::module::{attention, conv_transpose2d, layer_norm};
+use burn::tensor::ops::{AttentionModuleOptions, ConvTransposeOptions};
 use burn::tensor::{DType, FloatDType};
 use deltavla_kernels::activation::{gelu, softmax_last};
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
@@ -332,15 +332,12 @@ impl Conv2d {
     /// The convolution followed by `then` (a residual of the output's shape added, then the GELU), in the
     /// same op for ungrouped convolutions.
     pub fn forward_then(&self, x: Tensor<4>, then: Then<4>) -> Tensor<4> {
+        // Im2col blocks over gemm for ungrouped convolutions and a per-plane kernel for depthwise ones
+        // on Flex (Flex's own strided 3×3 path ran at a third of PyTorch's speed, its grouped one
+        // mostly on one core); Burn's conv2d elsewhere.
         let bias = self.bias.as_ref().map(|b| b.val());
-        if self.groups == 1 {
-            // Im2col blocks over gemm on Flex (Flex's own strided 3×3 path ran at a third of PyTorch's
-            // speed), Burn's conv2d elsewhere.
-            let geometry = (self.stride, self.padding);
-            return dense::conv2d_ungrouped(x, self.weight.val(), bias, geometry, then);
-        }
-        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], self.groups);
-        apply_then(conv2d(x, self.weight.val(), bias, options), then, 1)
+        let geometry = (self.stride, self.padding, self.groups);
+        dense::conv2d(x, self.weight.val(), bias, geometry, then)
     }
 }
 

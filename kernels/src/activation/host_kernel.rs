@@ -16,6 +16,8 @@ use super::vector_math;
 const LANES: usize = 16;
 /// Rows per rayon task (short rows would otherwise be one task each).
 const ROW_TASK_ELEMS: usize = 1 << 14;
+/// Elements the GELU loops compute side by side: four AVX2 vectors (two AVX-512 ones).
+const GELU_GROUP: usize = 32;
 /// Elements per rayon task of the elementwise GELU.
 const ELEMENTWISE_TASK: usize = 1 << 15;
 
@@ -157,7 +159,18 @@ pub fn softmax_rows_of_scores(input: &[f32], row_len: usize, affine: ScoreAffine
 
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn gelu_in_task(input: &[f32], output: &mut [MaybeUninit<f32>]) {
-    for (o, &x) in output.iter_mut().zip(input) {
+    // Fixed-size groups the compiler unrolls into independent vectors: one vector at a time left the
+    // long exp/erf dependency chain's latency exposed.
+    let split = input.len() - input.len() % GELU_GROUP;
+    for (o, x) in output[..split]
+        .chunks_exact_mut(GELU_GROUP)
+        .zip(input[..split].chunks_exact(GELU_GROUP))
+    {
+        for lane in 0..GELU_GROUP {
+            o[lane].write(vector_math::gelu(x[lane]));
+        }
+    }
+    for (o, &x) in output[split..].iter_mut().zip(&input[split..]) {
         o.write(vector_math::gelu(x));
     }
 }
@@ -179,7 +192,13 @@ pub fn gelu(input: &[f32]) -> Vec<f32> {
 /// on data still in cache).
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn gelu_in_place(values: &mut [f32]) {
-    for v in values.iter_mut() {
+    let split = values.len() - values.len() % GELU_GROUP;
+    for group in values[..split].chunks_exact_mut(GELU_GROUP) {
+        for lane in 0..GELU_GROUP {
+            group[lane] = vector_math::gelu(group[lane]);
+        }
+    }
+    for v in values[split..].iter_mut() {
         *v = vector_math::gelu(*v);
     }
 }

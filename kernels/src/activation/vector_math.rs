@@ -52,26 +52,46 @@ pub fn exp(x: f32) -> f32 {
     }
 }
 
-/// Abramowitz and Stegun 7.1.26's coefficients: erf(x) ≈ 1 − t·(a₁ + t(a₂ + …)) e^(−x²), t = 1/(1 + p x).
-const ERF_P: f32 = 0.327_591_1;
-const ERF_POLY: [f32; 5] = [
-    1.061_405_4,
-    -1.453_152,
-    1.421_413_7,
-    -0.284_496_74,
-    0.254_829_6,
+/// Beyond this |x|, erf(x) is ±1 to f32 precision (1 − erf(3.92) ≈ 5e-8), so the input is clamped to it.
+const ERF_CLAMP: f32 = 3.92;
+/// erf(x) ≈ x · P(x²) / Q(x²) on |x| ≤ [`ERF_CLAMP`]: a rational fit made for this file (a weighted least-
+/// squares fit in f64 at 6,000 Chebyshev points, iterated towards the minimax error; 4e-8 in exact
+/// arithmetic, 4e-7 once rounded to f32). Lowest degree first.
+const ERF_P: [f32; 6] = [
+    1.128_379_1,
+    0.186_456_44,
+    0.052_290_79,
+    0.003_615_974_2,
+    0.000_284_903_68,
+    2.123_278_6e-6,
+];
+const ERF_Q: [f32; 6] = [
+    1.0,
+    0.498_575_54,
+    0.112_535_61,
+    0.014_664_049,
+    0.001_132_742_4,
+    3.885_494_5e-5,
 ];
 
-/// erf(x) within 5e-7 of the exact value (A&S 7.1.26: 1.5e-7 in exact arithmetic; f32 adds the rest).
+/// erf(x) within 5e-7 of the exact value. No exp, one division: half the instructions of the
+/// Abramowitz–Stegun form (whose e^(−x²) alone was a Cody–Waite exp), which made GELU 11 % of a
+/// MobileSAM frame.
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {
+    // Comparison rather than min so that NaN stays NaN.
     let ax = x.abs();
-    let t = 1.0 / (1.0 + ERF_P * ax);
-    let mut p = ERF_POLY[0];
-    for c in &ERF_POLY[1..] {
-        p = p * t + c;
+    let ax = if ax > ERF_CLAMP { ERF_CLAMP } else { ax };
+    let t = ax * ax;
+    let mut p = ERF_P[5];
+    let mut q = ERF_Q[5];
+    for k in (0..5).rev() {
+        p = p * t + ERF_P[k];
+        q = q * t + ERF_Q[k];
     }
-    let y = 1.0 - (p * t) * exp(-(ax * ax));
+    // The fit overshoots 1 by 2e-7 near the clamp; erf never does.
+    let y = (ax * p) / q;
+    let y = if y > 1.0 { 1.0 } else { y };
     y.copysign(x)
 }
 

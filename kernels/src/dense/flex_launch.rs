@@ -5,6 +5,7 @@ use burn::backend::ops::FloatTensorOps;
 use burn::backend::{tensor::FloatTensor, Flex, Shape, TensorMetadata};
 use burn::tensor::TensorData;
 
+use super::depthwise;
 use super::host_kernel::{self, ConvGeometry, Epilogue};
 use super::op::DenseBackend;
 use super::plain_burn::{self, After};
@@ -87,13 +88,14 @@ impl DenseBackend for Flex {
         })
     }
 
-    fn conv2d_ungrouped(
+    fn conv2d_then(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         with_bias: bool,
         stride: usize,
         padding: usize,
+        groups: usize,
         scale: FloatTensor<Self>,
         with_scale: bool,
         residual: FloatTensor<Self>,
@@ -106,6 +108,11 @@ impl DenseBackend for Flex {
             residual: (residual, with_residual),
             gelu,
         };
+        let depthwise = groups > 1 && groups == x.shape()[1] && groups == weight.shape()[0];
+        if groups != 1 && !depthwise {
+            let (bias, after) = after.into_plain();
+            return plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding, groups), after);
+        }
         let host = on_host_f32(&x, &weight, &after, |xs, ws, epilogue, x_dims, w_dims| {
             let g = ConvGeometry {
                 batch: x_dims[0],
@@ -117,12 +124,16 @@ impl DenseBackend for Flex {
                 stride,
                 padding,
             };
-            let out = host_kernel::conv2d(xs, &g, ws, epilogue);
+            let out = if depthwise {
+                depthwise::depthwise_conv2d(xs, &g, ws, epilogue)
+            } else {
+                host_kernel::conv2d(xs, &g, ws, epilogue)
+            };
             (out, [g.batch, g.outputs, g.out_height(), g.out_width()])
         });
         host.unwrap_or_else(|| {
             let (bias, after) = after.into_plain();
-            plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding), after)
+            plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding, groups), after)
         })
     }
 }

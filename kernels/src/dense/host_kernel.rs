@@ -110,7 +110,7 @@ impl Epilogue<'_> {
     }
 
     /// The same on one run of a single channel `channel`.
-    fn finish_run(&self, run: &mut [f32], channel: usize, residual: Option<&[f32]>) {
+    pub(super) fn finish_run(&self, run: &mut [f32], channel: usize, residual: Option<&[f32]>) {
         if let Some(s) = self.scale {
             let s = s[channel];
             run.iter_mut().for_each(|v| *v *= s);
@@ -120,6 +120,18 @@ impl Epilogue<'_> {
         }
         if self.gelu {
             gelu_in_place(run);
+        }
+    }
+
+    /// Panics unless the per-channel operands have `channels` values and the residual `len`.
+    pub(super) fn check_lengths(&self, channels: usize, len: usize, what: &str) {
+        for (name, per_channel) in [("bias", self.bias), ("scale", self.scale)] {
+            if let Some(v) = per_channel {
+                assert_eq!(v.len(), channels, "{what}: {name} length");
+            }
+        }
+        if let Some(r) = self.residual {
+            assert_eq!(r.len(), len, "{what}: residual length");
         }
     }
 
@@ -145,15 +157,8 @@ pub fn linear(
 ) -> Vec<f32> {
     assert_eq!(x.len(), rows * inputs, "linear: input length");
     assert_eq!(weight_t.len(), inputs * outputs, "linear: weight length");
-    for (what, per_channel) in [("bias", epilogue.bias), ("scale", epilogue.scale)] {
-        if let Some(v) = per_channel {
-            assert_eq!(v.len(), outputs, "linear: {what} length");
-        }
-    }
-    if let Some(r) = epilogue.residual {
-        assert_eq!(r.len(), rows * outputs, "linear: residual length");
-    }
     let len = rows * outputs;
+    epilogue.check_lengths(outputs, len, "linear");
     let mut out = Vec::with_capacity(len);
     if len == 0 {
         return out;
@@ -307,16 +312,9 @@ pub fn conv2d(x: &[f32], g: &ConvGeometry, weight: &[f32], epilogue: Epilogue<'_
         g.width,
         g.padding
     );
-    for (what, per_channel) in [("bias", epilogue.bias), ("scale", epilogue.scale)] {
-        if let Some(v) = per_channel {
-            assert_eq!(v.len(), g.outputs, "conv2d: {what} length");
-        }
-    }
     let positions = g.out_height() * g.out_width();
     let len = g.batch * g.outputs * positions;
-    if let Some(r) = epilogue.residual {
-        assert_eq!(r.len(), len, "conv2d: residual length");
-    }
+    epilogue.check_lengths(g.outputs, len, "conv2d");
     let mut out: Vec<f32> = Vec::with_capacity(len);
     if len == 0 {
         return out;

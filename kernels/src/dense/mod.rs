@@ -1,5 +1,5 @@
-//! The label models' dense products on the CPU: linear layers and the ungrouped convolutions, as one
-//! Burn op each. On Flex they are host kernels over `gemm` (`host_kernel.rs`), split into blocks whose
+//! The label models' dense products on the CPU: linear layers and convolutions, as one Burn op each,
+//! with host kernels for ungrouped and depthwise (`depthwise.rs`) convolutions. On Flex they are host kernels over `gemm` (`host_kernel.rs`), split into blocks whose
 //! shapes depend only on the problem, never on the thread count, so every block's sums run in the same
 //! order at 1 or N threads: a linear layer's rows in blocks of [`LINEAR_ROW_BLOCK`], a convolution's
 //! output positions in blocks sized to keep each block's im2col columns in cache. The bias is the
@@ -10,10 +10,11 @@
 //! embeddings' strided 3×3 kernels (measurements in `docs/decisions.md`). On the cubecl backend and
 //! under Autodiff the ops are Burn's matmul, add, multiply, conv2d and GELU (`plain_burn.rs`).
 
+mod depthwise;
 mod flex_launch;
 mod host_kernel;
 mod op;
 mod plain_burn;
 
 pub use host_kernel::{ConvGeometry, Epilogue, LINEAR_ROW_BLOCK};
-pub use op::{conv2d_ungrouped, linear, DenseBackend, Then};
+pub use op::{conv2d, linear, DenseBackend, Then};

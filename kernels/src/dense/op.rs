@@ -36,18 +36,19 @@ pub trait DenseBackend: Backend {
         plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias), after)
     }
 
-    /// `gelu?(residual + scale · (conv(x, weight) + bias))`: an ungrouped convolution of `[B, C_in, H, W]`
-    /// with `[C_out, C_in, k, k]`, `bias` and `scale` `[C_out]` and `residual` of the output's shape, each
-    /// used when flagged.
-    /// By default Burn's conv2d, add and GELU; Flex has its host kernel.
+    /// `gelu?(residual + scale · (conv(x, weight) + bias))`: a convolution of `[B, C_in, H, W]` with
+    /// `[C_out, C_in / groups, k, k]`, `bias` and `scale` `[C_out]` and `residual` of the output's shape,
+    /// each used when flagged. By default Burn's conv2d, multiply, add and GELU; Flex has host kernels
+    /// for ungrouped and depthwise convolutions.
     #[allow(clippy::too_many_arguments)]
-    fn conv2d_ungrouped(
+    fn conv2d_then(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         with_bias: bool,
         stride: usize,
         padding: usize,
+        groups: usize,
         scale: FloatTensor<Self>,
         with_scale: bool,
         residual: FloatTensor<Self>,
@@ -60,7 +61,7 @@ pub trait DenseBackend: Backend {
             gelu,
         };
         let bias = with_bias.then_some(bias);
-        plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding), after)
+        plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding, groups), after)
     }
 }
 
@@ -187,21 +188,24 @@ pub fn linear(
     ))
 }
 
-/// The ungrouped convolution of `x` (`[B, C_in, H, W]`) with `weight` (`[C_out, C_in, k, k]`), stride and
-/// zero padding the same on both axes, plus `bias`, then `then`, on `x`'s device.
+/// The convolution of `x` (`[B, C_in, H, W]`) with `weight` (`[C_out, C_in / groups, k, k]`), stride
+/// and zero padding the same on both axes, plus `bias`, then `then`, on `x`'s device.
 ///
 /// # Panics
 /// If the shapes do not agree, the kernel is not square or is larger than the padded input, or the
-/// stride is 0.
-pub fn conv2d_ungrouped(
+/// stride or the group count is 0.
+pub fn conv2d(
     x: Tensor<4>,
     weight: Tensor<4>,
     bias: Option<Tensor<1>>,
-    (stride, padding): (usize, usize),
+    (stride, padding, groups): (usize, usize, usize),
     then: Then<4>,
 ) -> Tensor<4> {
     let ([batch, inputs, h, w], [outputs, weight_in, kh, kw]) = (x.dims(), weight.dims());
-    assert_eq!(inputs, weight_in, "conv2d: input channels vs weight");
+    assert!(
+        groups >= 1 && inputs == weight_in * groups && outputs % groups == 0,
+        "conv2d: {inputs} input channels, {outputs} outputs of {weight_in} in {groups} groups"
+    );
     assert_eq!(kh, kw, "conv2d: square kernels only");
     assert!(
         stride >= 1 && kh <= h.min(w) + 2 * padding,
@@ -220,13 +224,14 @@ pub fn conv2d_ungrouped(
         (w + 2 * padding - kh) / stride + 1,
     ];
     let after = then.operands(out_dims, outputs, &device);
-    Tensor::from_dispatch(<burn::backend::Dispatch as DenseBackend>::conv2d_ungrouped(
+    Tensor::from_dispatch(<burn::backend::Dispatch as DenseBackend>::conv2d_then(
         x.into_dispatch(),
         weight.into_dispatch(),
         bias.into_dispatch(),
         with_bias,
         stride,
         padding,
+        groups,
         after.scale.0.into_dispatch(),
         after.scale.1,
         after.residual.0.into_dispatch(),

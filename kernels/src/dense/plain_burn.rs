@@ -49,7 +49,7 @@ pub(crate) fn conv2d<B: Backend>(
     x: FloatTensor<B>,
     weight: FloatTensor<B>,
     bias: Option<FloatTensor<B>>,
-    (stride, padding): (usize, usize),
+    (stride, padding, groups): (usize, usize, usize),
     after: After<B>,
 ) -> FloatTensor<B> {
     let outputs = weight.shape()[0];
@@ -57,7 +57,7 @@ pub(crate) fn conv2d<B: Backend>(
         x,
         weight,
         bias,
-        ConvOptions::new([stride; 2], [padding; 2], [1, 1], 1),
+        ConvOptions::new([stride; 2], [padding; 2], [1, 1], groups),
     );
     after.apply(y, Shape::from([1, outputs, 1, 1]))
 }
