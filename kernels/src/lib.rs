@@ -18,6 +18,7 @@ pub mod harness;
 mod host_test_inputs;
 mod planar;
 pub mod preprocess;
+pub mod qkv_attention;
 pub mod reduce;
 mod resample_f32;
 pub mod resample_op;

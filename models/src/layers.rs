@@ -5,13 +5,12 @@ use std::ops::Range;
 
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::module::{attention, conv_transpose2d, layer_norm};
-use burn::tensor::ops::{AttentionModuleOptions, ConvTransposeOptions};
+use burn::tensor::module::{conv_transpose2d, layer_norm};
+use burn::tensor::ops::ConvTransposeOptions;
 use burn::tensor::{DType, FloatDType};
 use deltavla_kernels::activation::{gelu, softmax_last};
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout};
 use deltavla_kernels::dense::{self, Then};
-use deltavla_kernels::resample_op::is_host_device;
 
 use crate::weights::{key, WeightSource};
 
@@ -405,33 +404,10 @@ pub fn attention_in_query_blocks<const D: usize>(
 }
 
 /// timm's (and DINOv2's) unmasked multi-head self-attention core: the fused `qkv` projection's output
-/// `[B, N, 3C]` (q, k, v, each split into `heads`) → `softmax(q kᵀ / sqrt(C/heads)) v`, heads merged back:
-/// `[B, N, C]` (before the output projection).
-///
-/// On a host device through [`attention_in_query_blocks`] ([`QUERY_BLOCK`] rows at a time); on a GPU,
-/// Burn's attention op.
+/// `[B, N, 3C]` → `softmax(q kᵀ / sqrt(C/heads)) v`, heads merged back: `[B, N, C]` (before the output
+/// projection). One op: on Flex a host kernel reading q, k and v in place, elsewhere Burn's attention.
 pub fn qkv_self_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
-    let [b, n, c3] = qkv.dims();
-    let hd = c3 / 3 / heads;
-    let (q, k, v) = split_qkv(qkv, heads);
-    let scale = (hd as f64).powf(-0.5);
-    let out = if is_host_device(&q.device()) {
-        attention_in_query_blocks(
-            q.mul_scalar(scale),
-            k.swap_dims(2, 3),
-            v,
-            QUERY_BLOCK,
-            |scores, _| scores,
-        )
-    } else {
-        let options = AttentionModuleOptions {
-            scale: Some(scale),
-            softcap: None,
-            is_causal: false,
-        };
-        attention(q, k, v, None, None, options)
-    };
-    out.swap_dims(1, 2).reshape([b, n, c3 / 3])
+    deltavla_kernels::qkv_attention::qkv_self_attention(qkv, heads)
 }
 
 /// The same attention restricted by a token-group layout, through the fused masked-attention op (whose

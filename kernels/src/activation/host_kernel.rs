@@ -60,7 +60,6 @@ fn softmax_rows_in_task(
     bias: Option<&[f32]>,
     bias_at: usize,
 ) {
-    let split = row_len - row_len % LANES;
     for (r, (row, slots)) in input
         .chunks_exact(row_len)
         .zip(output.chunks_exact_mut(row_len))
@@ -81,36 +80,52 @@ fn softmax_rows_in_task(
             }
         }
         // SAFETY: the loop above wrote every element of the row.
-        let out = unsafe { assume_init(slots) };
-        let mut maxima = [f32::NEG_INFINITY; LANES];
-        for chunk in out[..split].chunks_exact(LANES) {
-            for lane in 0..LANES {
-                maxima[lane] = larger(maxima[lane], chunk[lane]);
-            }
-        }
-        let max = out[split..].iter().fold(
-            maxima.iter().copied().fold(f32::NEG_INFINITY, larger),
-            |m, &x| larger(m, x),
-        );
+        normalise_row(unsafe { assume_init(slots) });
+    }
+}
 
-        let mut sums = [0f32; LANES];
-        for o in out[..split].chunks_exact_mut(LANES) {
-            for lane in 0..LANES {
-                let e = vector_math::exp(o[lane] - max);
-                o[lane] = e;
-                sums[lane] += e;
-            }
+/// `row ← exp(row − max) / Σ exp(row − max)` in place: the softmax of scores already written.
+#[inline(always)]
+fn normalise_row(out: &mut [f32]) {
+    let split = out.len() - out.len() % LANES;
+    let mut maxima = [f32::NEG_INFINITY; LANES];
+    for chunk in out[..split].chunks_exact(LANES) {
+        for lane in 0..LANES {
+            maxima[lane] = larger(maxima[lane], chunk[lane]);
         }
-        let mut tail = 0f32;
-        for o in out[split..].iter_mut() {
-            let e = vector_math::exp(*o - max);
-            *o = e;
-            tail += e;
+    }
+    let max = out[split..].iter().fold(
+        maxima.iter().copied().fold(f32::NEG_INFINITY, larger),
+        |m, &x| larger(m, x),
+    );
+
+    let mut sums = [0f32; LANES];
+    for o in out[..split].chunks_exact_mut(LANES) {
+        for lane in 0..LANES {
+            let e = vector_math::exp(o[lane] - max);
+            o[lane] = e;
+            sums[lane] += e;
         }
-        let inverse = 1.0 / (lane_total(&sums) + tail);
-        for o in out.iter_mut() {
-            *o *= inverse;
-        }
+    }
+    let mut tail = 0f32;
+    for o in out[split..].iter_mut() {
+        let e = vector_math::exp(*o - max);
+        *o = e;
+        tail += e;
+    }
+    let inverse = 1.0 / (lane_total(&sums) + tail);
+    for o in out.iter_mut() {
+        *o *= inverse;
+    }
+}
+
+/// The softmax of each `row_len`-long row of `scores · scale`, in place on the calling thread: the same
+/// operations, in the same order, as [`softmax_rows_of_scores`] without a bias.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+pub fn scaled_softmax_rows_in_place(scores: &mut [f32], row_len: usize, scale: f32) {
+    for row in scores.chunks_exact_mut(row_len) {
+        row.iter_mut().for_each(|v| *v *= scale);
+        normalise_row(row);
     }
 }
 

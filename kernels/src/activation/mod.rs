@@ -11,4 +11,4 @@ mod host_kernel;
 mod vector_math;
 
 pub use activation_op::{gelu, scaled_softmax_last, softmax_last, ActivationBackend};
-pub(crate) use host_kernel::gelu_in_place;
+pub(crate) use host_kernel::{gelu_in_place, scaled_softmax_rows_in_place};

@@ -1,0 +1,30 @@
+//! The attention on Flex: the host kernel on the projection's f32 storage, or Burn's attention for other
+//! float types.
+
+use burn::backend::ops::FloatTensorOps;
+use burn::backend::{tensor::FloatTensor, Flex, TensorMetadata};
+use burn::tensor::TensorData;
+
+use super::host_kernel::{self, QkvShape};
+use super::op::{burn_qkv_attention, QkvAttentionBackend};
+
+impl QkvAttentionBackend for Flex {
+    fn qkv_attention(qkv: FloatTensor<Self>, heads: usize, scale: f64) -> FloatTensor<Self> {
+        let dims = qkv.shape();
+        let shape = QkvShape {
+            batch: dims[0],
+            tokens: dims[1],
+            heads,
+            head_dim: dims[2] / 3 / heads,
+        };
+        let contiguous = qkv.to_contiguous();
+        match contiguous.as_slice::<f32>() {
+            Some(values) => {
+                let out = host_kernel::qkv_attention(values, &shape, scale as f32);
+                let out_dims = [shape.batch, shape.tokens, heads * shape.head_dim];
+                Self::float_from_data(TensorData::new(out, out_dims), &contiguous.device())
+            }
+            None => burn_qkv_attention::<Self>(qkv, heads, scale),
+        }
+    }
+}
