@@ -51,9 +51,10 @@ impl Linear {
         outputs: usize,
         bias: bool,
     ) -> Linear {
-        let weight = ws.tensor(&key(prefix, "weight"), [outputs, inputs]);
         Linear {
-            weight_t: Param::from_tensor(weight.transpose()),
+            weight_t: Param::from_tensor(
+                ws.matrix_transposed(&key(prefix, "weight"), [outputs, inputs]),
+            ),
             bias: bias.then(|| ws.param(&key(prefix, "bias"), [outputs])),
         }
     }

@@ -323,27 +323,46 @@ impl<'a> WeightSource<'a> {
 
     /// The tensor stored under `key`, which must have `shape`.
     pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Tensor<D> {
+        match self.values(key, shape) {
+            Some(values) => Tensor::from_data(TensorData::new(values, shape), &self.device),
+            None => Tensor::<D>::zeros([1; D], &self.device),
+        }
+    }
+
+    /// The `[rows, cols]` matrix under `key`, transposed on the host into a contiguous `[cols, rows]`
+    /// tensor (a linear layer's `Wᵀ`: a transposed view would be copied again by every product that
+    /// reads it). Problems are recorded as for [`WeightSource::tensor`].
+    pub fn matrix_transposed(&mut self, key: &str, [rows, cols]: [usize; 2]) -> Tensor<2> {
+        match self.values(key, [rows, cols]) {
+            Some(values) => {
+                let data = TensorData::new(transpose(&values, rows, cols), [cols, rows]);
+                Tensor::from_data(data, &self.device)
+            }
+            None => Tensor::<2>::zeros([1; 2], &self.device),
+        }
+    }
+
+    /// The values under `key` if it is present with `shape` and readable (and values are wanted);
+    /// otherwise the problem is recorded and `None` returned (the caller then makes a placeholder).
+    fn values<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Option<Vec<f32>> {
         self.requested.push((key.to_string(), shape.to_vec()));
-        let placeholder = || Tensor::<D>::zeros([1; D], &self.device);
-        let Some(checkpoint) = self.checkpoint else {
-            return placeholder();
-        };
+        let checkpoint = self.checkpoint?;
         match checkpoint.shape(key) {
             None => {
                 self.missing.push(key.to_string());
-                placeholder()
+                None
             }
             Some(found) if found != shape => {
                 self.misshaped
                     .push((key.to_string(), shape.to_vec(), found));
-                placeholder()
+                None
             }
-            Some(_) if self.skip => placeholder(),
+            Some(_) if self.skip => None,
             Some(_) => match checkpoint.read(key) {
-                Ok(values) => Tensor::from_data(TensorData::new(values, shape), &self.device),
+                Ok(values) => Some(values),
                 Err(err) => {
                     self.unreadable.push(format!("{key}: {err}"));
-                    placeholder()
+                    None
                 }
             },
         }
@@ -429,5 +448,54 @@ pub fn key(prefix: &str, name: &str) -> String {
         name.to_string()
     } else {
         format!("{prefix}.{name}")
+    }
+}
+
+/// The `cols × rows` transpose of a row-major `rows × cols` matrix, in 64×64 tiles so that reads and
+/// writes both stay in cache (an element-at-a-time transpose of a 4096 × 11008 matrix strides through
+/// memory on every write).
+fn transpose(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const TILE: usize = 64;
+    let mut out = vec![0f32; values.len()];
+    for r0 in (0..rows).step_by(TILE) {
+        for c0 in (0..cols).step_by(TILE) {
+            for r in r0..(r0 + TILE).min(rows) {
+                for c in c0..(c0 + TILE).min(cols) {
+                    out[c * rows + r] = values[r * cols + c];
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_transposed_matrix_holds_the_transpose_of_the_stored_one() {
+        // Neither side a multiple of the tile.
+        let (rows, cols) = (70, 131);
+        let checkpoint = Checkpoint::seeded_random(vec![("w".to_string(), vec![rows, cols])], 7);
+        let device = Device::flex();
+        let mut ws = WeightSource::new(&checkpoint, &device);
+        let stored = ws
+            .tensor::<2>("w", [rows, cols])
+            .into_data()
+            .try_to_vec::<f32>();
+        let mut ws = WeightSource::new(&checkpoint, &device);
+        let transposed = ws
+            .matrix_transposed("w", [rows, cols])
+            .into_data()
+            .try_to_vec::<f32>();
+        let (Ok(stored), Ok(transposed)) = (stored, transposed) else {
+            panic!("reading the tensors back");
+        };
+        for r in 0..rows {
+            for c in 0..cols {
+                assert_eq!(transposed[c * rows + r], stored[r * cols + c], "({r}, {c})");
+            }
+        }
     }
 }
