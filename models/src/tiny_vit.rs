@@ -10,8 +10,8 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use deltavla_kernels::activation::scaled_softmax_last;
 use deltavla_kernels::dense::Then;
+use deltavla_kernels::qkv_attention::{qkv_attention, QkvLayout};
 
 use crate::layers::{Conv2d, ConvShape, LayerNorm, LayerNorm2d, Linear};
 use crate::weights::{key, Checkpoint, WeightError, WeightSource};
@@ -187,29 +187,16 @@ impl Attention {
     /// `x` plus the attention of its windows' tokens `[N, window², C]` (the block's residual, added in
     /// the output projection).
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, n, c] = x.dims();
-        let (h, hd) = (self.heads, c / self.heads);
-        // Per head the projection holds [q | k | v] contiguously (key_dim = head dim, attn_ratio 1).
-        let qkv = self
-            .qkv
-            .forward(self.norm.forward(x.clone()))
-            .reshape([b, n, h, 3 * hd]);
-        let part = |i: usize| {
-            qkv.clone()
-                .slice_dim(3, i * hd..(i + 1) * hd)
-                .swap_dims(1, 2)
-        };
-        let (q, k, v) = (part(0), part(1), part(2));
+        let [_, n, _] = x.dims();
+        let h = self.heads;
+        let qkv = self.qkv.forward(self.norm.forward(x.clone()));
         let bias = self
             .attention_biases
             .val()
             .select(1, self.bias_index.clone())
-            .reshape([1, h, n, n]);
-        let scores = q.matmul(k.swap_dims(2, 3));
-        let out = scaled_softmax_last(scores, (hd as f64).powf(-0.5), Some(bias))
-            .matmul(v)
-            .swap_dims(1, 2)
-            .reshape([b, n, c]);
+            .reshape([h, n, n]);
+        // Per head the projection holds [q | k | v] side by side (key_dim = head dim, attn_ratio 1).
+        let out = qkv_attention(qkv, h, QkvLayout::HeadsThenParts, Some(bias));
         self.proj.forward_then(out, Then::plus(x))
     }
 }

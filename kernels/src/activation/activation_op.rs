@@ -13,17 +13,6 @@ pub trait ActivationBackend: Backend {
     fn softmax_last(x: FloatTensor<Self>) -> FloatTensor<Self> {
         burn_softmax_last::<Self>(x)
     }
-    /// Softmax over the last axis of `x · scale (+ bias)`, `bias` (same rank, leading axes of length 1)
-    /// broadcast over `x`'s leading axes and added only when `with_bias`. By default Burn's multiply, add
-    /// and softmax.
-    fn scaled_softmax_last(
-        x: FloatTensor<Self>,
-        scale: f64,
-        bias: FloatTensor<Self>,
-        with_bias: bool,
-    ) -> FloatTensor<Self> {
-        burn_scaled_softmax_last::<Self>(x, scale, with_bias.then_some(bias))
-    }
     /// x · (1 + erf(x / √2)) / 2. By default Burn's own GELU.
     fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
         Self::gelu(x)
@@ -36,20 +25,6 @@ pub(super) fn burn_softmax_last<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B>
     B::softmax(x, axis)
 }
 
-/// Burn's own `softmax(x · scale + bias)` over the last axis.
-pub(super) fn burn_scaled_softmax_last<B: Backend>(
-    x: FloatTensor<B>,
-    scale: f64,
-    bias: Option<FloatTensor<B>>,
-) -> FloatTensor<B> {
-    let scores = B::float_mul_scalar(x, scale.into());
-    let scores = match bias {
-        Some(bias) => B::float_add(scores, bias),
-        None => scores,
-    };
-    burn_softmax_last::<B>(scores)
-}
-
 impl ActivationBackend for CubeBackend {}
 
 impl<B: Backend + ActivationBackend, C: CheckpointStrategy> ActivationBackend for Autodiff<B, C> {}
@@ -58,26 +33,6 @@ impl<B: Backend + ActivationBackend, C: CheckpointStrategy> ActivationBackend fo
 pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(
         <burn::backend::Dispatch as ActivationBackend>::softmax_last(x.into_dispatch()),
-    )
-}
-
-/// Softmax over the last axis of `x · scale + bias` (PyTorch's `(q @ k.T) * scale + bias` before the
-/// softmax), `bias` broadcast over the axes where it has length 1, on `x`'s device. On Flex the scores are
-/// never materialised when `bias` varies only along `x`'s trailing axes.
-pub fn scaled_softmax_last<const D: usize>(
-    x: Tensor<D>,
-    scale: f64,
-    bias: Option<Tensor<D>>,
-) -> Tensor<D> {
-    let with_bias = bias.is_some();
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([1; D], &x.device()));
-    Tensor::from_dispatch(
-        <burn::backend::Dispatch as ActivationBackend>::scaled_softmax_last(
-            x.into_dispatch(),
-            scale,
-            bias.into_dispatch(),
-            with_bias,
-        ),
     )
 }
 

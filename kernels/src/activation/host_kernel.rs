@@ -42,42 +42,15 @@ fn lane_total(lanes: &[f32; LANES]) -> f32 {
     level[0]
 }
 
-/// The scores of one task's rows before the softmax: `x · scale (+ bias)`, `bias` read cyclically from
-/// `bias_at` (the offset of the task's first element in the bias period).
-#[derive(Clone, Copy)]
-pub struct ScoreAffine<'a> {
-    pub scale: f32,
-    /// Added element by element, repeating every `bias.len()` elements (a multiple of the row length).
-    pub bias: Option<&'a [f32]>,
-}
-
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
-fn softmax_rows_in_task(
-    input: &[f32],
-    output: &mut [MaybeUninit<f32>],
-    row_len: usize,
-    scale: f32,
-    bias: Option<&[f32]>,
-    bias_at: usize,
-) {
-    for (r, (row, slots)) in input
+fn softmax_rows_in_task(input: &[f32], output: &mut [MaybeUninit<f32>], row_len: usize) {
+    for (row, slots) in input
         .chunks_exact(row_len)
         .zip(output.chunks_exact_mut(row_len))
-        .enumerate()
     {
-        // The row's scores, written once into the output, then exponentiated and normalised in place.
-        match bias {
-            None => {
-                for (o, &x) in slots.iter_mut().zip(row) {
-                    o.write(x * scale);
-                }
-            }
-            Some(bias) => {
-                let at = (bias_at + r * row_len) % bias.len();
-                for ((o, &x), &b) in slots.iter_mut().zip(row).zip(&bias[at..at + row_len]) {
-                    o.write(x * scale + b);
-                }
-            }
+        // The row written once into the output, then exponentiated and normalised in place.
+        for (o, &x) in slots.iter_mut().zip(row) {
+            o.write(x);
         }
         // SAFETY: the loop above wrote every element of the row.
         normalise_row(unsafe { assume_init(slots) });
@@ -119,55 +92,44 @@ fn normalise_row(out: &mut [f32]) {
     }
 }
 
-/// The softmax of each `row_len`-long row of `scores · scale`, in place on the calling thread: the same
-/// operations, in the same order, as [`softmax_rows_of_scores`] without a bias.
+/// The softmax of each `row_len`-long row of `scores · scale + bias` (`bias` as long as `scores`), in
+/// place on the calling thread (the same operations as [`softmax_rows`] after the scale and bias).
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
-pub fn scaled_softmax_rows_in_place(scores: &mut [f32], row_len: usize, scale: f32) {
+pub fn scaled_softmax_rows_in_place(
+    scores: &mut [f32],
+    row_len: usize,
+    scale: f32,
+    bias: Option<&[f32]>,
+) {
+    match bias {
+        None => scores.iter_mut().for_each(|v| *v *= scale),
+        Some(b) => scores
+            .iter_mut()
+            .zip(b)
+            .for_each(|(v, &b)| *v = *v * scale + b),
+    }
     for row in scores.chunks_exact_mut(row_len) {
-        row.iter_mut().for_each(|v| *v *= scale);
         normalise_row(row);
     }
 }
 
 /// Softmax of each `row_len`-long row of `input` (row-major), as PyTorch defines it: exp(x − max) / Σ.
-pub fn softmax_rows(input: &[f32], row_len: usize) -> Vec<f32> {
-    let plain = ScoreAffine {
-        scale: 1.0,
-        bias: None,
-    };
-    softmax_rows_of_scores(input, row_len, plain)
-}
-
-/// Softmax of each row of `x · scale + bias` (`bias` repeating over the rows, see [`ScoreAffine`]) without
-/// materialising the scores first. `x · 1` is `x` exactly, so with scale 1 and no bias this is
-/// [`softmax_rows`] bit for bit.
 ///
 /// # Panics
-/// If the input or the bias period is not a whole number of rows.
-pub fn softmax_rows_of_scores(input: &[f32], row_len: usize, affine: ScoreAffine<'_>) -> Vec<f32> {
+/// If the input is not a whole number of rows.
+pub fn softmax_rows(input: &[f32], row_len: usize) -> Vec<f32> {
     let n = input.len();
     let mut output = Vec::with_capacity(n);
     if row_len == 0 || n == 0 {
         return output;
     }
     assert_eq!(n % row_len, 0, "softmax of {n} values in rows of {row_len}");
-    if let Some(bias) = affine.bias {
-        assert!(
-            !bias.is_empty() && bias.len() % row_len == 0,
-            "softmax bias of {} values over rows of {row_len}",
-            bias.len()
-        );
-    }
     let task = (ROW_TASK_ELEMS / row_len).max(1) * row_len;
     output.spare_capacity_mut()[..n]
         .par_chunks_mut(task)
         .zip(input.par_chunks(task))
-        .enumerate()
-        .for_each(|(t, (out, rows))| {
-            let bias_at = affine.bias.map_or(0, |b| t * task % b.len());
-            softmax_rows_in_task(rows, out, row_len, affine.scale, affine.bias, bias_at)
-        });
-    // SAFETY: the tasks cover all n slots (every row is whole: n is a multiple of row_len) and write each.
+        .for_each(|(out, rows)| softmax_rows_in_task(rows, out, row_len));
+    // SAFETY: the tasks cover all n slots (every row is whole) and write each.
     unsafe { output.set_len(n) };
     output
 }
@@ -246,41 +208,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn scaled_biased_softmax_matches_the_definition_across_task_boundaries() {
-        // Rows of 49 (a 7×7 window), a bias of two heads' 49×49 tables repeating over 300 windows: the
-        // tasks' row counts are not a multiple of the bias period, so each task starts mid-period.
-        let (row_len, period) = (49, 2 * 49 * 49);
-        let input = pseudo_random(period * 300, 5);
-        let bias = pseudo_random(period, 6);
-        let scale = 0.176_776_7f32;
-        let affine = ScoreAffine {
-            scale,
-            bias: Some(&bias),
-        };
-        let got = softmax_rows_of_scores(&input, row_len, affine);
-        for (r, (row, out)) in input.chunks(row_len).zip(got.chunks(row_len)).enumerate() {
-            let at = r * row_len % period;
-            let scores: Vec<f32> = row
-                .iter()
-                .zip(&bias[at..at + row_len])
-                .map(|(&x, &b)| x * scale + b)
-                .collect();
-            for (g, w) in out.iter().zip(reference(&scores)) {
-                assert!(
-                    (*g as f64 - w).abs() <= 1e-6 * w.max(1e-3),
-                    "row {r}: {g} vs {w}"
-                );
-            }
-        }
-        let many =
-            crate::host_test_inputs::in_pool(3, || softmax_rows_of_scores(&input, row_len, affine));
-        assert!(got
-            .iter()
-            .zip(&many)
-            .all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     #[test]

@@ -10,5 +10,5 @@ mod flex_launch;
 mod host_kernel;
 mod vector_math;
 
-pub use activation_op::{gelu, scaled_softmax_last, softmax_last, ActivationBackend};
+pub use activation_op::{gelu, softmax_last, ActivationBackend};
 pub(crate) use host_kernel::{gelu_in_place, scaled_softmax_rows_in_place};

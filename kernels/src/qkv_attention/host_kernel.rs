@@ -13,6 +13,15 @@ use crate::activation::scaled_softmax_rows_in_place;
 /// product. Measured on Depth-Anything V2-S (1,370 tokens) at 1 and 2 threads.
 pub const QUERY_BLOCK: usize = 128;
 
+/// Where a fused projection keeps each head's q, k and v within a token's `3 · heads · head_dim` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QkvLayout {
+    /// timm's and DINOv2's: all heads' q, then all k, then all v.
+    PartsThenHeads,
+    /// TinyViT's: each head's q, k and v side by side.
+    HeadsThenParts,
+}
+
 /// The attention's shape: `batch` items of `tokens` tokens, `heads` heads of `head_dim` each.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QkvShape {
@@ -20,11 +29,20 @@ pub struct QkvShape {
     pub tokens: usize,
     pub heads: usize,
     pub head_dim: usize,
+    pub layout: QkvLayout,
 }
 
 impl QkvShape {
     fn width(&self) -> usize {
         self.heads * self.head_dim
+    }
+
+    /// The offset of `part` (0 q, 1 k, 2 v) of `head` within a token's projection.
+    fn offset(&self, part: usize, head: usize) -> usize {
+        match self.layout {
+            QkvLayout::PartsThenHeads => (part * self.heads + head) * self.head_dim,
+            QkvLayout::HeadsThenParts => (head * 3 + part) * self.head_dim,
+        }
     }
 }
 
@@ -72,18 +90,22 @@ unsafe fn product(
     }
 }
 
-/// `softmax(q kᵀ · scale) v` per head for `qkv` `[batch, tokens, 3 · heads · head_dim]` (timm's layout:
-/// the q, k and v blocks, each split into heads), as `[batch, tokens, heads · head_dim]`.
+/// `softmax(q kᵀ · scale + bias) v` per head for `qkv` `[batch, tokens, 3 · heads · head_dim]` (in
+/// `s.layout`), `bias` `[heads, tokens, tokens]` shared by every item, as `[batch, tokens, heads ·
+/// head_dim]`.
 ///
 /// # Panics
-/// If `qkv`'s length does not match the shape.
-pub fn qkv_attention(qkv: &[f32], s: &QkvShape, scale: f32) -> Vec<f32> {
+/// If `qkv`'s or `bias`'s length does not match the shape.
+pub fn qkv_attention(qkv: &[f32], s: &QkvShape, scale: f32, bias: Option<&[f32]>) -> Vec<f32> {
     let (n, c, hd) = (s.tokens, s.width(), s.head_dim);
     assert_eq!(
         qkv.len(),
         s.batch * n * 3 * c,
         "qkv attention: input length"
     );
+    if let Some(b) = bias {
+        assert_eq!(b.len(), s.heads * n * n, "qkv attention: bias length");
+    }
     let len = s.batch * n * c;
     let mut out: Vec<f32> = Vec::with_capacity(len);
     if len == 0 {
@@ -104,9 +126,9 @@ pub fn qkv_attention(qkv: &[f32], s: &QkvShape, scale: f32) -> Vec<f32> {
             let m = QUERY_BLOCK.min(n - q0);
             let rows = &qkv[item * n * 3 * c..(item + 1) * n * 3 * c];
             let (q, k, v) = (
-                rows[q0 * 3 * c + head * hd..].as_ptr(),
-                rows[c + head * hd..].as_ptr(),
-                rows[2 * c + head * hd..].as_ptr(),
+                rows[q0 * 3 * c + s.offset(0, head)..].as_ptr(),
+                rows[s.offset(1, head)..].as_ptr(),
+                rows[s.offset(2, head)..].as_ptr(),
             );
             scores.resize(m * n, 0.0);
             // SAFETY: q is m rows of hd at stride 3c; kᵀ reads k's n rows of hd (row d of kᵀ is
@@ -119,7 +141,8 @@ pub fn qkv_attention(qkv: &[f32], s: &QkvShape, scale: f32) -> Vec<f32> {
                     (k, 1, 3 * c),
                 )
             };
-            scaled_softmax_rows_in_place(scores, n, scale);
+            let bias = bias.map(|b| &b[(head * n + q0) * n..(head * n + q0 + m) * n]);
+            scaled_softmax_rows_in_place(scores, n, scale, bias);
             // SAFETY: rows q0..q0 + m, columns head·hd.. of item `item` belong to this task alone and
             // lie inside `out`'s capacity; v is n rows of hd at stride 3c.
             unsafe {
@@ -140,21 +163,26 @@ mod tests {
     use crate::host_test_inputs::{in_pool, pseudo_random};
 
     /// The attention in f64 from its definition, one query at a time.
-    fn reference(qkv: &[f32], s: &QkvShape, scale: f64) -> Vec<f64> {
+    fn reference(qkv: &[f32], s: &QkvShape, scale: f64, bias: Option<&[f32]>) -> Vec<f64> {
         let (n, c, hd) = (s.tokens, s.width(), s.head_dim);
         let at = |b: usize, t: usize, part: usize, h: usize, d: usize| {
-            qkv[(b * n + t) * 3 * c + part * c + h * hd + d] as f64
+            let within = match s.layout {
+                QkvLayout::PartsThenHeads => part * c + h * hd,
+                QkvLayout::HeadsThenParts => h * 3 * hd + part * hd,
+            };
+            qkv[(b * n + t) * 3 * c + within + d] as f64
         };
+        let bias_at =
+            |h: usize, i: usize, j: usize| bias.map_or(0.0, |v| v[(h * n + i) * n + j] as f64);
         let mut out = vec![0f64; s.batch * n * c];
         for b in 0..s.batch {
             for h in 0..s.heads {
                 for i in 0..n {
                     let scores: Vec<f64> = (0..n)
                         .map(|j| {
-                            (0..hd)
-                                .map(|d| at(b, i, 0, h, d) * at(b, j, 1, h, d))
-                                .sum::<f64>()
-                                * scale
+                            let dot: f64 =
+                                (0..hd).map(|d| at(b, i, 0, h, d) * at(b, j, 1, h, d)).sum();
+                            dot * scale + bias_at(h, i, j)
                         })
                         .collect();
                     let max = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
@@ -173,20 +201,27 @@ mod tests {
     #[test]
     fn attention_matches_its_definition_over_ragged_query_blocks() {
         // 2·QUERY_BLOCK + 37 tokens: the last block is short.
-        let s = QkvShape {
-            batch: 2,
-            tokens: 2 * QUERY_BLOCK + 37,
-            heads: 3,
-            head_dim: 8,
-        };
-        let qkv = pseudo_random(s.batch * s.tokens * 3 * s.width(), 3, -2.0, 2.0);
-        let scale = (s.head_dim as f64).powf(-0.5);
-        let got = qkv_attention(&qkv, &s, scale as f32);
-        let want = reference(&qkv, &s, scale);
-        assert_eq!(got.len(), want.len());
-        for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-            // Outputs are convex combinations of values in [-2, 2]; f32 sums of a few hundred terms.
-            assert!((g as f64 - w).abs() <= 2e-5, "[{i}]: {g} vs {w}");
+        for layout in [QkvLayout::PartsThenHeads, QkvLayout::HeadsThenParts] {
+            let s = QkvShape {
+                batch: 2,
+                tokens: 2 * QUERY_BLOCK + 37,
+                heads: 3,
+                head_dim: 8,
+                layout,
+            };
+            let qkv = pseudo_random(s.batch * s.tokens * 3 * s.width(), 3, -2.0, 2.0);
+            let table = pseudo_random(s.heads * s.tokens * s.tokens, 4, -3.0, 3.0);
+            let scale = (s.head_dim as f64).powf(-0.5);
+            for bias in [None, Some(table.as_slice())] {
+                let got = qkv_attention(&qkv, &s, scale as f32, bias);
+                let want = reference(&qkv, &s, scale, bias);
+                assert_eq!(got.len(), want.len());
+                for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                    // Convex combinations of values in [-2, 2]; f32 sums of a few hundred terms.
+                    let what = format!("{layout:?} bias {}", bias.is_some());
+                    assert!((g as f64 - w).abs() <= 2e-5, "{what} [{i}]: {g} vs {w}");
+                }
+            }
         }
     }
 
@@ -197,11 +232,13 @@ mod tests {
             tokens: 3 * QUERY_BLOCK + 5,
             heads: 2,
             head_dim: 16,
+            layout: QkvLayout::HeadsThenParts,
         };
         let qkv = pseudo_random(s.batch * s.tokens * 3 * s.width(), 4, -3.0, 3.0);
-        let one = in_pool(1, || qkv_attention(&qkv, &s, 0.25));
+        let table = pseudo_random(s.heads * s.tokens * s.tokens, 5, -1.0, 1.0);
+        let one = in_pool(1, || qkv_attention(&qkv, &s, 0.25, Some(&table)));
         for threads in [2, 3] {
-            let many = in_pool(threads, || qkv_attention(&qkv, &s, 0.25));
+            let many = in_pool(threads, || qkv_attention(&qkv, &s, 0.25, Some(&table)));
             assert!(one
                 .iter()
                 .zip(&many)
