@@ -339,6 +339,26 @@ impl Conv2d {
         let geometry = (self.stride, self.padding, self.groups);
         dense::conv2d(x, self.weight.val(), bias, geometry, then)
     }
+
+    /// The convolution of a channels-last map `[B, H, W, C_in]` (a ViT's tokens seen as a grid) into
+    /// `[B, H', W', C_out]`, then `then` in that layout. Depthwise convolutions run as one op in that
+    /// layout (no transpose to planes and back on Flex); others go through planes.
+    pub fn forward_channels_last(&self, x: Tensor<4>, then: Then<4>) -> Tensor<4> {
+        let [outputs, per_group, _, _] = self.weight.val().dims();
+        let bias = self.bias.as_ref().map(|b| b.val());
+        if per_group == 1 && self.groups == outputs {
+            let geometry = (self.stride, self.padding);
+            return dense::depthwise_conv2d_channels_last(
+                x,
+                self.weight.val(),
+                bias,
+                geometry,
+                then,
+            );
+        }
+        let planes = self.forward(x.permute([0, 3, 1, 2]));
+        apply_then(planes.permute([0, 2, 3, 1]), then, 3)
+    }
 }
 
 /// `nn.ConvTranspose2d` with kernel = stride and no padding (the DPT head's upsampling layers).

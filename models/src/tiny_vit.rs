@@ -265,12 +265,11 @@ impl TinyVitBlock {
                 .slice([0..b, 0..h, 0..w, 0..c])
                 .reshape([b, l, c])
         };
-        let map = x.swap_dims(1, 2).reshape([b, c, h, w]);
+        // The tokens are already the channels-last map the depthwise local convolution reads.
         let x = self
             .local_conv
-            .forward(map)
-            .reshape([b, c, l])
-            .swap_dims(1, 2);
+            .forward_channels_last(x.reshape([b, h, w, c]), Then::nothing())
+            .reshape([b, l, c]);
         let hidden = self
             .fc1
             .forward_then(self.norm.forward(x.clone()), Then::gelu());

@@ -142,6 +142,114 @@ pub fn depthwise_conv2d(
     out
 }
 
+/// `out[ox] += w · line[ox · stride + start]` per channel over output pixels `lo..hi` of a channels-last
+/// row (`channels` values per pixel, `w` one factor per channel).
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn add_tap_channels_last(
+    out: &mut [f32],
+    line: &[f32],
+    w: &[f32],
+    (lo, hi): (usize, usize),
+    stride: usize,
+    start: usize,
+) {
+    let c = w.len();
+    for (i, pixel) in out[lo * c..hi * c].chunks_exact_mut(c).enumerate() {
+        let src = &line[(start + i * stride) * c..][..c];
+        for ((o, &v), &w) in pixel.iter_mut().zip(src).zip(w) {
+            *o += w * v;
+        }
+    }
+}
+
+/// The depthwise convolution of a channels-last `x` (`[batch, height, width, channels]`: a ViT's tokens
+/// seen as a map) with `weight` (`[channels, 1, kernel, kernel]`) and the epilogue (a residual laid out
+/// as the output), as `[batch, out_height, out_width, channels]`: the same sums, tap for tap, as
+/// [`depthwise_conv2d`], without transposing the tokens to planes and back. One task per output row.
+///
+/// # Panics
+/// As [`depthwise_conv2d`].
+pub fn depthwise_conv2d_channels_last(
+    x: &[f32],
+    g: &ConvGeometry,
+    weight: &[f32],
+    epilogue: Epilogue<'_>,
+) -> Vec<f32> {
+    let (c, k, ow) = (g.inputs, g.kernel, g.out_width());
+    assert_eq!(g.outputs, c, "depthwise conv2d: outputs vs channels");
+    assert_eq!(
+        x.len(),
+        g.batch * c * g.height * g.width,
+        "depthwise conv2d: input length"
+    );
+    assert_eq!(weight.len(), c * k * k, "depthwise conv2d: weight length");
+    assert!(
+        k >= 1 && g.stride >= 1 && k <= g.height.min(g.width) + 2 * g.padding,
+        "depthwise conv2d: kernel {k} stride {} on {}×{} padded by {}",
+        g.stride,
+        g.height,
+        g.width,
+        g.padding
+    );
+    let len = g.batch * g.out_height() * ow * c;
+    epilogue.check_lengths(c, len, "depthwise conv2d");
+    let mut out = Vec::with_capacity(len);
+    if len == 0 {
+        return out;
+    }
+    // Tap-major weights: each tap's factors for all channels side by side.
+    let taps: Vec<f32> = (0..k * k)
+        .flat_map(|t| (0..c).map(move |ch| weight[ch * k * k + t]))
+        .collect();
+    let columns: Vec<(usize, usize)> = (0..k).map(|kx| valid_columns(kx, g)).collect();
+    let image = g.height * g.width * c;
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(ow * c)
+        .enumerate()
+        .for_each(|(r, slots)| {
+            let (item, oy) = (r / g.out_height(), r % g.out_height());
+            match epilogue.bias {
+                Some(b) => slots.chunks_exact_mut(c).for_each(|pixel| {
+                    pixel.iter_mut().zip(b).for_each(|(o, &b)| {
+                        o.write(b);
+                    })
+                }),
+                None => slots.iter_mut().for_each(|o| {
+                    o.write(0.0);
+                }),
+            }
+            // SAFETY: every element of the row was just written.
+            let row = unsafe { assume_init(slots) };
+            let input = &x[item * image..(item + 1) * image];
+            for ky in 0..k {
+                let Some(iy) = (oy * g.stride + ky)
+                    .checked_sub(g.padding)
+                    .filter(|&iy| iy < g.height)
+                else {
+                    continue;
+                };
+                let line = &input[iy * g.width * c..(iy + 1) * g.width * c];
+                for (kx, &range) in columns.iter().enumerate() {
+                    if range.0 < range.1 {
+                        let start = range.0 * g.stride + kx - g.padding;
+                        let w = &taps[(ky * k + kx) * c..(ky * k + kx + 1) * c];
+                        add_tap_channels_last(row, line, w, range, g.stride, start);
+                    }
+                }
+            }
+            if !epilogue.is_plain() {
+                let at = r * ow * c;
+                for (p, pixel) in row.chunks_exact_mut(c).enumerate() {
+                    let residual = epilogue.residual.map(|v| &v[at + p * c..at + (p + 1) * c]);
+                    epilogue.finish_row(pixel, residual);
+                }
+            }
+        });
+    // SAFETY: the rows cover all `len` slots and each task wrote every element of its own.
+    unsafe { out.set_len(len) };
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -280,6 +388,58 @@ mod tests {
                 .iter()
                 .zip(&many)
                 .all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+    }
+
+    /// `[b, c, h, w]` values as `[b, h, w, c]`.
+    fn to_channels_last(x: &[f32], (b, c, h, w): (usize, usize, usize, usize)) -> Vec<f32> {
+        let mut out = vec![0f32; x.len()];
+        for i in 0..b {
+            for ch in 0..c {
+                for p in 0..h * w {
+                    out[(i * h * w + p) * c + ch] = x[(i * c + ch) * h * w + p];
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn channels_last_gives_the_planar_kernels_bits_transposed() {
+        for g in [
+            geometry((2, 5, 13, 17), 3, 1, 1),
+            geometry((1, 4, 15, 9), 3, 2, 1),
+            geometry((1, 3, 16, 14), 5, 3, 2),
+            geometry((1, 2, 3, 4), 3, 1, 2),
+        ] {
+            let (oh, ow) = (g.out_height(), g.out_width());
+            let x = pseudo_random(g.batch * g.inputs * g.height * g.width, 7, -2.0, 2.0);
+            let w = pseudo_random(g.inputs * g.kernel * g.kernel, 8, -1.0, 1.0);
+            let b = pseudo_random(g.inputs, 9, -1.0, 1.0);
+            let s = pseudo_random(g.inputs, 10, -2.0, 2.0);
+            let r = pseudo_random(g.batch * g.inputs * oh * ow, 11, -3.0, 3.0);
+            let planar = Epilogue {
+                bias: Some(&b),
+                scale: Some(&s),
+                residual: Some(&r),
+                gelu: true,
+            };
+            let want = depthwise_conv2d(&x, &g, &w, planar);
+            let out_dims = (g.batch, g.inputs, oh, ow);
+            let r_last = to_channels_last(&r, out_dims);
+            let last = Epilogue {
+                residual: Some(&r_last),
+                ..planar
+            };
+            let x_last = to_channels_last(&x, (g.batch, g.inputs, g.height, g.width));
+            let got = depthwise_conv2d_channels_last(&x_last, &g, &w, last);
+            let want = to_channels_last(&want, out_dims);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{g:?}"
+            );
         }
     }
 }

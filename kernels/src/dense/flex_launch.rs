@@ -136,4 +136,43 @@ impl DenseBackend for Flex {
             plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding, groups), after)
         })
     }
+
+    fn depthwise_conv2d_channels_last(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        with_bias: bool,
+        stride: usize,
+        padding: usize,
+        scale: FloatTensor<Self>,
+        with_scale: bool,
+        residual: FloatTensor<Self>,
+        with_residual: bool,
+        gelu: bool,
+    ) -> FloatTensor<Self> {
+        let after = Operands {
+            bias: (bias, with_bias),
+            scale: (scale, with_scale),
+            residual: (residual, with_residual),
+            gelu,
+        };
+        let host = on_host_f32(&x, &weight, &after, |xs, ws, epilogue, x_dims, w_dims| {
+            let g = ConvGeometry {
+                batch: x_dims[0],
+                inputs: x_dims[3],
+                height: x_dims[1],
+                width: x_dims[2],
+                outputs: w_dims[0],
+                kernel: w_dims[2],
+                stride,
+                padding,
+            };
+            let out = depthwise::depthwise_conv2d_channels_last(xs, &g, ws, epilogue);
+            (out, [g.batch, g.out_height(), g.out_width(), g.outputs])
+        });
+        host.unwrap_or_else(|| {
+            let (bias, after) = after.into_plain();
+            plain_burn::depthwise_channels_last::<Self>(x, weight, bias, (stride, padding), after)
+        })
+    }
 }

@@ -97,7 +97,7 @@ impl Epilogue<'_> {
 
     /// The scale, residual and GELU on one output row whose elements are the channels; `residual` is the
     /// row's own.
-    fn finish_row(&self, row: &mut [f32], residual: Option<&[f32]>) {
+    pub(super) fn finish_row(&self, row: &mut [f32], residual: Option<&[f32]>) {
         if let Some(s) = self.scale {
             row.iter_mut().zip(s).for_each(|(v, &s)| *v *= s);
         }
@@ -136,7 +136,7 @@ impl Epilogue<'_> {
     }
 
     /// Nothing after the product and bias.
-    fn is_plain(&self) -> bool {
+    pub(super) fn is_plain(&self) -> bool {
         self.scale.is_none() && self.residual.is_none() && !self.gelu
     }
 }

@@ -17,4 +17,4 @@ mod op;
 mod plain_burn;
 
 pub use host_kernel::{ConvGeometry, Epilogue, LINEAR_ROW_BLOCK};
-pub use op::{conv2d, linear, DenseBackend, Then};
+pub use op::{conv2d, depthwise_conv2d_channels_last, linear, DenseBackend, Then};

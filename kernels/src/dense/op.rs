@@ -63,6 +63,32 @@ pub trait DenseBackend: Backend {
         let bias = with_bias.then_some(bias);
         plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding, groups), after)
     }
+
+    /// `gelu?(residual + scale · (depthwise(x, weight) + bias))` for channels-last `x` `[B, H, W, C]`,
+    /// `weight` `[C, 1, k, k]`, output and residual `[B, H', W', C]`; each operand used when flagged.
+    /// By default Burn's grouped conv2d between two permutes; Flex has its host kernel.
+    #[allow(clippy::too_many_arguments)]
+    fn depthwise_conv2d_channels_last(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        with_bias: bool,
+        stride: usize,
+        padding: usize,
+        scale: FloatTensor<Self>,
+        with_scale: bool,
+        residual: FloatTensor<Self>,
+        with_residual: bool,
+        gelu: bool,
+    ) -> FloatTensor<Self> {
+        let after = After {
+            scale: with_scale.then_some(scale),
+            residual: with_residual.then_some(residual),
+            gelu,
+        };
+        let bias = with_bias.then_some(bias);
+        plain_burn::depthwise_channels_last::<Self>(x, weight, bias, (stride, padding), after)
+    }
 }
 
 impl DenseBackend for CubeBackend {}
@@ -238,4 +264,58 @@ pub fn conv2d(
         after.residual.1,
         after.gelu,
     ))
+}
+
+/// The depthwise convolution of channels-last `x` (`[B, H, W, C]`, a ViT's tokens as a map) with `weight`
+/// (`[C, 1, k, k]`), stride and zero padding the same on both axes, plus `bias`, then `then` (a residual
+/// laid out as the output, `[B, H', W', C]`), on `x`'s device.
+///
+/// # Panics
+/// If the shapes do not agree, the kernel is not square or is larger than the padded input, or the
+/// stride is 0.
+pub fn depthwise_conv2d_channels_last(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    (stride, padding): (usize, usize),
+    then: Then<4>,
+) -> Tensor<4> {
+    let ([batch, h, w, channels], [outputs, per_group, kh, kw]) = (x.dims(), weight.dims());
+    assert!(
+        outputs == channels && per_group == 1,
+        "depthwise conv2d: weight {outputs}×{per_group} for {channels} channels"
+    );
+    assert_eq!(kh, kw, "depthwise conv2d: square kernels only");
+    assert!(
+        stride >= 1 && kh <= h.min(w) + 2 * padding,
+        "depthwise conv2d: kernel {kh}, stride {stride} on {h}×{w} padded by {padding}"
+    );
+    if let Some(b) = &bias {
+        assert_eq!(b.dims(), [channels], "depthwise conv2d: bias length");
+    }
+    let device = x.device();
+    let with_bias = bias.is_some();
+    let bias = bias.unwrap_or_else(|| Tensor::zeros([channels], &device));
+    let out_dims = [
+        batch,
+        (h + 2 * padding - kh) / stride + 1,
+        (w + 2 * padding - kh) / stride + 1,
+        channels,
+    ];
+    let after = then.operands(out_dims, channels, &device);
+    Tensor::from_dispatch(
+        <burn::backend::Dispatch as DenseBackend>::depthwise_conv2d_channels_last(
+            x.into_dispatch(),
+            weight.into_dispatch(),
+            bias.into_dispatch(),
+            with_bias,
+            stride,
+            padding,
+            after.scale.0.into_dispatch(),
+            after.scale.1,
+            after.residual.0.into_dispatch(),
+            after.residual.1,
+            after.gelu,
+        ),
+    )
 }

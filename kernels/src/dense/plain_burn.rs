@@ -61,3 +61,19 @@ pub(crate) fn conv2d<B: Backend>(
     );
     after.apply(y, Shape::from([1, outputs, 1, 1]))
 }
+
+/// A depthwise convolution of channels-last `x` (`[B, H, W, C]`) in Burn's ops: to planes, Burn's
+/// grouped conv2d, back to channels last, then the epilogue.
+pub(crate) fn depthwise_channels_last<B: Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    bias: Option<FloatTensor<B>>,
+    (stride, padding): (usize, usize),
+    after: After<B>,
+) -> FloatTensor<B> {
+    let channels = weight.shape()[0];
+    let planes = B::float_permute(x, &[0, 3, 1, 2]);
+    let options = ConvOptions::new([stride; 2], [padding; 2], [1, 1], channels);
+    let y = B::float_permute(B::conv2d(planes, weight, bias, options), &[0, 2, 3, 1]);
+    after.apply(y, Shape::from([1, 1, 1, channels]))
+}
