@@ -12,6 +12,26 @@ use rayon::prelude::*;
 use super::host_kernel::{ConvGeometry, Epilogue};
 use crate::uninit::assume_init;
 
+/// Panics unless the input and weight lengths match the geometry and it is a depthwise one.
+fn check_geometry(x: &[f32], g: &ConvGeometry, weight: &[f32]) {
+    let (c, k) = (g.inputs, g.kernel);
+    assert_eq!(g.outputs, c, "depthwise conv2d: outputs vs channels");
+    assert_eq!(
+        x.len(),
+        g.batch * c * g.height * g.width,
+        "depthwise conv2d: input length"
+    );
+    assert_eq!(weight.len(), c * k * k, "depthwise conv2d: weight length");
+    assert!(
+        k >= 1 && g.stride >= 1 && k <= g.height.min(g.width) + 2 * g.padding,
+        "depthwise conv2d: kernel {k} stride {} on {}×{} padded by {}",
+        g.stride,
+        g.height,
+        g.width,
+        g.padding
+    );
+}
+
 /// The output columns `lo..hi` whose input column `ox · stride + tap − padding` lies inside a row of
 /// `width`.
 fn valid_columns(tap: usize, g: &ConvGeometry) -> (usize, usize) {
@@ -99,21 +119,7 @@ pub fn depthwise_conv2d(
     epilogue: Epilogue<'_>,
 ) -> Vec<f32> {
     let (c, k) = (g.inputs, g.kernel);
-    assert_eq!(g.outputs, c, "depthwise conv2d: outputs vs channels");
-    assert_eq!(
-        x.len(),
-        g.batch * c * g.height * g.width,
-        "depthwise conv2d: input length"
-    );
-    assert_eq!(weight.len(), c * k * k, "depthwise conv2d: weight length");
-    assert!(
-        k >= 1 && g.stride >= 1 && k <= g.height.min(g.width) + 2 * g.padding,
-        "depthwise conv2d: kernel {k} stride {} on {}×{} padded by {}",
-        g.stride,
-        g.height,
-        g.width,
-        g.padding
-    );
+    check_geometry(x, g, weight);
     epilogue.check_lengths(
         c,
         g.batch * c * g.out_height() * g.out_width(),
@@ -176,21 +182,7 @@ pub fn depthwise_conv2d_channels_last(
     epilogue: Epilogue<'_>,
 ) -> Vec<f32> {
     let (c, k, ow) = (g.inputs, g.kernel, g.out_width());
-    assert_eq!(g.outputs, c, "depthwise conv2d: outputs vs channels");
-    assert_eq!(
-        x.len(),
-        g.batch * c * g.height * g.width,
-        "depthwise conv2d: input length"
-    );
-    assert_eq!(weight.len(), c * k * k, "depthwise conv2d: weight length");
-    assert!(
-        k >= 1 && g.stride >= 1 && k <= g.height.min(g.width) + 2 * g.padding,
-        "depthwise conv2d: kernel {k} stride {} on {}×{} padded by {}",
-        g.stride,
-        g.height,
-        g.width,
-        g.padding
-    );
+    check_geometry(x, g, weight);
     let len = g.batch * g.out_height() * ow * c;
     epilogue.check_lengths(c, len, "depthwise conv2d");
     let mut out = Vec::with_capacity(len);
