@@ -137,17 +137,15 @@ pub fn softmax_rows(input: &[f32], row_len: usize) -> Vec<f32> {
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn gelu_in_task(input: &[f32], output: &mut [MaybeUninit<f32>]) {
     // Fixed-size groups the compiler unrolls into independent vectors: one vector at a time left the
-    // long exp/erf dependency chain's latency exposed.
-    let split = input.len() - input.len() % GELU_GROUP;
-    for (o, x) in output[..split]
-        .chunks_exact_mut(GELU_GROUP)
-        .zip(input[..split].chunks_exact(GELU_GROUP))
-    {
-        for lane in 0..GELU_GROUP {
-            o[lane].write(vector_math::gelu(x[lane]));
+    // division's latency exposed.
+    let (in_groups, in_tail) = input.as_chunks::<GELU_GROUP>();
+    let (out_groups, out_tail) = output.as_chunks_mut::<GELU_GROUP>();
+    for (o, x) in out_groups.iter_mut().zip(in_groups) {
+        for (o, &x) in o.iter_mut().zip(x) {
+            o.write(vector_math::gelu(x));
         }
     }
-    for (o, &x) in output[split..].iter_mut().zip(&input[split..]) {
+    for (o, &x) in out_tail.iter_mut().zip(in_tail) {
         o.write(vector_math::gelu(x));
     }
 }
@@ -169,13 +167,13 @@ pub fn gelu(input: &[f32]) -> Vec<f32> {
 /// on data still in cache).
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn gelu_in_place(values: &mut [f32]) {
-    let split = values.len() - values.len() % GELU_GROUP;
-    for group in values[..split].chunks_exact_mut(GELU_GROUP) {
-        for lane in 0..GELU_GROUP {
-            group[lane] = vector_math::gelu(group[lane]);
+    let (groups, tail) = values.as_chunks_mut::<GELU_GROUP>();
+    for group in groups {
+        for v in group.iter_mut() {
+            *v = vector_math::gelu(*v);
         }
     }
-    for v in values[split..].iter_mut() {
+    for v in tail.iter_mut() {
         *v = vector_math::gelu(*v);
     }
 }

@@ -58,7 +58,8 @@ const ERF_CLAMP: f32 = 3.92;
 /// squares fit in f64 at 6,000 Chebyshev points, iterated towards the minimax error; 4e-8 in exact
 /// arithmetic, 4e-7 once rounded to f32). Lowest degree first.
 const ERF_P: [f32; 6] = [
-    1.128_379_1,
+    // The fit's leading coefficient is erf′(0) = 2/√π to within an f32 ulp; the constant itself.
+    std::f32::consts::FRAC_2_SQRT_PI,
     0.186_456_44,
     0.052_290_79,
     0.003_615_974_2,

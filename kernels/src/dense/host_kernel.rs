@@ -102,7 +102,7 @@ impl Epilogue<'_> {
             row.iter_mut().zip(s).for_each(|(v, &s)| *v *= s);
         }
         if let Some(r) = residual {
-            row.iter_mut().zip(r).for_each(|(v, &r)| *v = r + *v);
+            row.iter_mut().zip(r).for_each(|(v, &r)| *v += r);
         }
         if self.gelu {
             gelu_in_place(row);
@@ -116,7 +116,7 @@ impl Epilogue<'_> {
             run.iter_mut().for_each(|v| *v *= s);
         }
         if let Some(r) = residual {
-            run.iter_mut().zip(r).for_each(|(v, &r)| *v = r + *v);
+            run.iter_mut().zip(r).for_each(|(v, &r)| *v += r);
         }
         if self.gelu {
             gelu_in_place(run);
