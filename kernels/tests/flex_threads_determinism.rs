@@ -2,7 +2,9 @@
 //! count for the ops the label models are made of, at sizes above its parallel thresholds: matmuls (one
 //! matrix, batched, broadcast), convolutions, reductions along an axis and over everything, softmax,
 //! elementwise maths and gathers, Flex's layer norm, our preprocessing resample op and our host ops (the
-//! vectorised softmax and GELU, the tap tables). Each op runs in rayon pools of 1, 2 and 3 threads.
+//! vectorised softmax and GELU, the tap tables, the dense products with what follows them, the depthwise
+//! convolutions and the attention on a fused projection). Each op runs in rayon pools of 1, 2 and 3
+//! threads.
 
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
@@ -156,4 +158,59 @@ fn our_host_ops_and_flex_layer_norm_are_thread_count_independent() {
         let x = apply_axis_taps(x, 3, &align_corners_linear(74, 148));
         apply_axis_taps(x, 2, &align_corners_linear(74, 148))
     });
+}
+
+#[test]
+fn the_dense_ops_and_the_qkv_attention_are_thread_count_independent() {
+    use deltavla_kernels::dense::{self, Then};
+    use deltavla_kernels::qkv_attention::{qkv_attention, QkvLayout};
+
+    same_bytes_at_any_thread_count("linear with LayerScale, residual and GELU", |d| {
+        let then = Then::plus_scaled(input([1370, 384], 31, d), input([384], 32, d)).then_gelu();
+        dense::linear(
+            input([1370, 1536], 33, d),
+            input([1536, 384], 34, d),
+            Some(input([384], 35, d)),
+            then,
+        )
+    });
+    same_bytes_at_any_thread_count("depthwise convolution, stride 2, with GELU", |d| {
+        let geometry = (2, 1, 96);
+        dense::conv2d(
+            input([1, 96, 129, 131], 36, d),
+            input([96, 1, 3, 3], 37, d),
+            Some(input([96], 38, d)),
+            geometry,
+            Then::gelu(),
+        )
+    });
+    same_bytes_at_any_thread_count("channels-last depthwise convolution", |d| {
+        dense::depthwise_conv2d_channels_last(
+            input([1, 64, 64, 160], 39, d),
+            input([160, 1, 3, 3], 40, d),
+            Some(input([160], 41, d)),
+            (1, 1),
+            Then::nothing(),
+        )
+    });
+    same_bytes_at_any_thread_count("attention on a fused projection (DINOv2's layout)", |d| {
+        qkv_attention(
+            input([1, 1370, 1152], 42, d),
+            6,
+            QkvLayout::PartsThenHeads,
+            None,
+        )
+    });
+    same_bytes_at_any_thread_count(
+        "window attention with offset biases (TinyViT's layout)",
+        |d| {
+            let bias = input([5, 196, 196], 43, d);
+            qkv_attention(
+                input([21, 196, 480], 44, d),
+                5,
+                QkvLayout::HeadsThenParts,
+                Some(bias),
+            )
+        },
+    );
 }
