@@ -182,6 +182,43 @@ struct Operands<const D: usize> {
     gelu: bool,
 }
 
+/// The bias as the op's operand and flag (zeros when absent), checked to have one value per channel.
+fn bias_operand(
+    bias: Option<Tensor<1>>,
+    channels: usize,
+    device: &burn::prelude::Device,
+    what: &str,
+) -> (Tensor<1>, bool) {
+    match bias {
+        Some(b) => {
+            assert_eq!(b.dims(), [channels], "{what}: bias length");
+            (b, true)
+        }
+        None => (Tensor::zeros([channels], device), false),
+    }
+}
+
+/// The output height and width of a square `kernel` over `h`×`w` at `stride` and zero `padding`.
+///
+/// # Panics
+/// If the kernel is not square, is larger than the padded input, or the stride is 0.
+fn spatial_output(
+    (h, w): (usize, usize),
+    (kh, kw): (usize, usize),
+    (stride, padding): (usize, usize),
+    what: &str,
+) -> (usize, usize) {
+    assert_eq!(kh, kw, "{what}: square kernels only");
+    assert!(
+        stride >= 1 && kh <= h.min(w) + 2 * padding,
+        "{what}: kernel {kh}, stride {stride} on {h}×{w} padded by {padding}"
+    );
+    (
+        (h + 2 * padding - kh) / stride + 1,
+        (w + 2 * padding - kh) / stride + 1,
+    )
+}
+
 /// `x · weight_t + bias`, then `then` (`[rows, in]` · `[in, out]` + `[out]`), on `x`'s device.
 ///
 /// # Panics
@@ -194,12 +231,8 @@ pub fn linear(
 ) -> Tensor<2> {
     let ([rows, inputs], [weight_in, outputs]) = (x.dims(), weight_t.dims());
     assert_eq!(inputs, weight_in, "linear: input width vs weight rows");
-    if let Some(b) = &bias {
-        assert_eq!(b.dims(), [outputs], "linear: bias length");
-    }
     let device = x.device();
-    let with_bias = bias.is_some();
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([outputs], &device));
+    let (bias, with_bias) = bias_operand(bias, outputs, &device, "linear");
     let after = then.operands([rows, outputs], outputs, &device);
     Tensor::from_dispatch(<burn::backend::Dispatch as DenseBackend>::linear_rows(
         x.into_dispatch(),
@@ -232,23 +265,10 @@ pub fn conv2d(
         groups >= 1 && inputs == weight_in * groups && outputs % groups == 0,
         "conv2d: {inputs} input channels, {outputs} outputs of {weight_in} in {groups} groups"
     );
-    assert_eq!(kh, kw, "conv2d: square kernels only");
-    assert!(
-        stride >= 1 && kh <= h.min(w) + 2 * padding,
-        "conv2d: kernel {kh}, stride {stride} on {h}×{w} padded by {padding}"
-    );
-    if let Some(b) = &bias {
-        assert_eq!(b.dims(), [outputs], "conv2d: bias length");
-    }
+    let (oh, ow) = spatial_output((h, w), (kh, kw), (stride, padding), "conv2d");
     let device = x.device();
-    let with_bias = bias.is_some();
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([outputs], &device));
-    let out_dims = [
-        batch,
-        outputs,
-        (h + 2 * padding - kh) / stride + 1,
-        (w + 2 * padding - kh) / stride + 1,
-    ];
+    let (bias, with_bias) = bias_operand(bias, outputs, &device, "conv2d");
+    let out_dims = [batch, outputs, oh, ow];
     let after = then.operands(out_dims, outputs, &device);
     Tensor::from_dispatch(<burn::backend::Dispatch as DenseBackend>::conv2d_then(
         x.into_dispatch(),
@@ -285,23 +305,11 @@ pub fn depthwise_conv2d_channels_last(
         outputs == channels && per_group == 1,
         "depthwise conv2d: weight {outputs}×{per_group} for {channels} channels"
     );
-    assert_eq!(kh, kw, "depthwise conv2d: square kernels only");
-    assert!(
-        stride >= 1 && kh <= h.min(w) + 2 * padding,
-        "depthwise conv2d: kernel {kh}, stride {stride} on {h}×{w} padded by {padding}"
-    );
-    if let Some(b) = &bias {
-        assert_eq!(b.dims(), [channels], "depthwise conv2d: bias length");
-    }
+    let what = "depthwise conv2d";
+    let (oh, ow) = spatial_output((h, w), (kh, kw), (stride, padding), what);
     let device = x.device();
-    let with_bias = bias.is_some();
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([channels], &device));
-    let out_dims = [
-        batch,
-        (h + 2 * padding - kh) / stride + 1,
-        (w + 2 * padding - kh) / stride + 1,
-        channels,
-    ];
+    let (bias, with_bias) = bias_operand(bias, channels, &device, what);
+    let out_dims = [batch, oh, ow, channels];
     let after = then.operands(out_dims, channels, &device);
     Tensor::from_dispatch(
         <burn::backend::Dispatch as DenseBackend>::depthwise_conv2d_channels_last(
