@@ -10,7 +10,8 @@ use rayon::prelude::*;
 use crate::activation::scaled_softmax_rows_in_place;
 
 /// Queries per task: their scores (`QUERY_BLOCK × N`) stay in cache through the softmax and the second
-/// product. Measured on Depth-Anything V2-S (1,370 tokens) at 1 and 2 threads.
+/// product. The block size that measured fastest for the earlier tensor-level blocked attention
+/// (`models::layers::QUERY_BLOCK`, Depth-Anything V2-S at 1 and 2 threads); not re-tuned for this kernel.
 pub const QUERY_BLOCK: usize = 128;
 
 /// Where a fused projection keeps each head's q, k and v within a token's `3 · heads · head_dim` values.
