@@ -3,7 +3,7 @@
 //! The embedded sample is labelled three times with the fixtures' reduced Depth-Anything V2 and SAM ViT
 //! (random test weights): `--engine cpu --model-backend flex` (CPU references, Burn's CPU
 //! backend), `--engine wgpu --model-backend flex` (WGSL preprocessing, Burn's CPU backend) and `--engine wgpu
-//! --model-backend wgpu` (everything on the wgpu adapter: lavapipe in CI; the depth model's input is then
+//! --model-backend wgpu` (everything on the wgpu adapter: lavapipe in CI; both models' inputs are then
 //! computed on Burn's device). The depth and semantics columns of the two wgpu runs are compared with the
 //! CPU run's by numpy's allclose rule, `|x − ref| ≤ atol + rtol·|ref|`, with `rtol = 2e-3` and
 //! `atol = 2e-3 · max|ref|` of the column: the columns are stored as f16 (one step is 4.9e-4 relative), and
@@ -175,11 +175,22 @@ fn label_columns_agree_across_engines_and_model_backends() {
             );
         }
     }
-    let wgpu_card = common::read_card(&wgpu_wgpu);
-    assert_eq!(
-        common::stage_record(&wgpu_card, "depth")["params"]["preprocessing_on"],
-        "the model's device (Burn op)"
-    );
+    // With the models on wgpu, both models' inputs are computed on their device (no host round trip);
+    // with the models on Flex, the engine preprocesses.
+    for (out, expected) in [
+        (&wgpu_wgpu, "the model's device (Burn op)"),
+        (&wgpu_flex, "the engine"),
+    ] {
+        let card = common::read_card(out);
+        for stage in ["depth", "semantics"] {
+            assert_eq!(
+                common::stage_record(&card, stage)["params"]["preprocessing_on"],
+                expected,
+                "{stage} in {}",
+                out.display()
+            );
+        }
+    }
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&weights);
 }

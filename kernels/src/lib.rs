@@ -16,6 +16,7 @@ mod frames;
 pub mod harness;
 #[cfg(test)]
 mod host_test_inputs;
+pub mod pil_canvas_op;
 mod planar;
 pub mod preprocess;
 pub mod qkv_attention;

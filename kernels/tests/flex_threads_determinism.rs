@@ -120,13 +120,18 @@ fn flex_reductions_softmax_and_elementwise_are_thread_count_independent() {
     });
 }
 
-/// The preprocessing resample as a Burn op (its Flex path runs frames in parallel).
+/// The preprocessing ops as Burn ops (their Flex paths run frames in parallel).
 #[test]
 fn flex_preprocessing_resample_is_thread_count_independent() {
     let pixels = deltavla_kernels::testing::synthetic_frames(5, 61, 83, 7);
     let batch = deltavla_kernels::FrameBatch::new("test", 5, 61, 83, &pixels).unwrap();
     same_bytes_at_any_thread_count("Depth-Anything preprocessing", |d| {
         deltavla_kernels::preprocess::DepthAnythingPreprocess::with_input_size(70)
+            .to_tensor(&batch, d)
+            .unwrap()
+    });
+    same_bytes_at_any_thread_count("SAM preprocessing", |d| {
+        deltavla_kernels::preprocess::SamPreprocess::with_target_length(96)
             .to_tensor(&batch, d)
             .unwrap()
     });

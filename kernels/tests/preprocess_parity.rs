@@ -25,6 +25,20 @@ const SAM: Consumer = Consumer {
     tensors: &["*_image_rgb_u8", "*_resized_u8", "*_tensor"],
 };
 
+/// What the SAM op's test reads: the op returns the model input only, not the resized picture.
+const SAM_OP: Consumer = Consumer {
+    fixture: "sam_preprocess",
+    files: &["io"],
+    tensors: &["*_image_rgb_u8", "*_tensor"],
+};
+
+/// What the CoTracker op's test reads (the query scaling is not part of the op).
+const COTRACKER_OP: Consumer = Consumer {
+    fixture: "cotracker_resize",
+    files: &["io"],
+    tensors: &["video_u8", "resized"],
+};
+
 const COTRACKER: Consumer = Consumer {
     fixture: "cotracker_resize",
     files: &["io"],
@@ -131,10 +145,8 @@ fn check_depth_on_burn(device: &burn::tensor::Device) {
     }
 }
 
-/// Every case of the SAM preprocessing fixture on `engine`: the resized uint8 picture and the tensor.
-fn check_sam(engine: Engine<'_>) {
-    let fixture = Manifest::load().fixture(&SAM);
-    let io = fixture.tensors("io");
+/// The SAM preprocessing the fixture describes (`config.target_length`, `pixel_mean`, `pixel_std`).
+fn sam_config(fixture: &Fixture) -> SamPreprocess {
     let config = fixture.config();
     let triple = |key: &str| -> [f32; 3] {
         let values: Vec<f32> = config[key]
@@ -145,11 +157,18 @@ fn check_sam(engine: Engine<'_>) {
             .collect();
         [values[0], values[1], values[2]]
     };
-    let sam = SamPreprocess {
+    SamPreprocess {
         target_length: fixture.config_usize("target_length"),
         pixel_mean: triple("pixel_mean"),
         pixel_std: triple("pixel_std"),
-    };
+    }
+}
+
+/// Every case of the SAM preprocessing fixture on `engine`: the resized uint8 picture and the tensor.
+fn check_sam(engine: Engine<'_>) {
+    let fixture = Manifest::load().fixture(&SAM);
+    let io = fixture.tensors("io");
+    let sam = sam_config(&fixture);
     for (name, case) in case_names(&fixture) {
         let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
         let image = io.u8(&format!("{name}_image_rgb_u8"));
@@ -183,6 +202,57 @@ fn check_sam(engine: Engine<'_>) {
     }
 }
 
+/// The SAM preprocessing as the Burn op (`to_tensor`: Pillow's resize, normalisation and padding on the
+/// model's device) on `device`, every fixture case, against Pillow's tensor with the fixture's tolerance. A
+/// resize one byte off moves a value by 1/std, far outside it.
+fn check_sam_on_burn(device: &burn::tensor::Device) {
+    let fixture = Manifest::load().fixture(&SAM_OP);
+    let io = fixture.tensors("io");
+    let sam = sam_config(&fixture);
+    for (name, case) in case_names(&fixture) {
+        let (h, w) = (as_usize(&case["h"], "h"), as_usize(&case["w"], "w"));
+        let image = io.u8(&format!("{name}_image_rgb_u8"));
+        let batch = FrameBatch::new("test", 1, h, w, &image.data).unwrap();
+        let tensor_name = format!("{name}_tensor");
+        let expected = io.f32(&tensor_name);
+        let out = sam.to_tensor(&batch, device).unwrap();
+        assert_eq!(
+            out.dims().to_vec(),
+            fixture.shape(&tensor_name),
+            "{tensor_name}"
+        );
+        assert_close(
+            &format!("{tensor_name} as a Burn op on {device:?}"),
+            &host_values(out),
+            &expected.data,
+            fixture.tolerance(&tensor_name),
+        );
+    }
+}
+
+/// The SAM op on batches of several frames, at sizes the fixture may not have (up- and downscaling, the
+/// vertical pass first and second), against the CPU reference: the same bytes, since both resize in
+/// Pillow's integer arithmetic and normalise with one f32 subtraction and division.
+fn check_sam_batches_on_burn(device: &burn::tensor::Device) {
+    for (h, w, target) in [(20, 28, 64), (90, 30, 32), (33, 70, 48), (48, 48, 48)] {
+        let sam = SamPreprocess::with_target_length(target);
+        let pixels = deltavla_kernels::testing::synthetic_frames(3, h, w, (h * w) as u64);
+        let batch = FrameBatch::new("test", 3, h, w, &pixels).unwrap();
+        let expected = sam.run(Engine::CpuReference, &batch).unwrap().tensor;
+        let got = host_values(sam.to_tensor(&batch, device).unwrap());
+        assert_eq!(got.len(), expected.data.len());
+        let differing = got
+            .iter()
+            .zip(&expected.data)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(
+            differing, 0,
+            "{h}×{w} → {target} on {device:?}: {differing} values differ"
+        );
+    }
+}
+
 /// The fixture's video is [B, T, 3, H, W]; kernels take HWC frames.
 fn chw_to_hwc(chw: &[u8], frames: usize, h: usize, w: usize) -> Vec<u8> {
     let mut hwc = vec![0u8; chw.len()];
@@ -198,9 +268,11 @@ fn chw_to_hwc(chw: &[u8], frames: usize, h: usize, w: usize) -> Vec<u8> {
     hwc
 }
 
-fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
-    let fixture = Manifest::load().fixture(&COTRACKER);
-    let io = fixture.tensors("io");
+/// The fixture's video as HWC frames and the resize it describes (`config.hw`, `model_resolution`, `T`).
+fn cotracker_case(
+    fixture: &Fixture,
+    range: ValueRange,
+) -> (Vec<u8>, [usize; 3], CotrackerPreprocess) {
     let config = fixture.config();
     let pair = |key: &str| {
         (
@@ -211,14 +283,21 @@ fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
     let (h, w) = pair("hw");
     let (model_h, model_w) = pair("model_resolution");
     let frames = fixture.config_usize("T");
-    let video = io.u8("video_u8");
+    let video = fixture.tensors("io").u8("video_u8");
     let pixels = chw_to_hwc(&video.data, frames, h, w);
-    let batch = FrameBatch::new("test", frames, h, w, &pixels).unwrap();
     let cotracker = CotrackerPreprocess {
         height: model_h,
         width: model_w,
         range,
     };
+    (pixels, [frames, h, w], cotracker)
+}
+
+fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
+    let fixture = Manifest::load().fixture(&COTRACKER);
+    let io = fixture.tensors("io");
+    let (pixels, [frames, h, w], cotracker) = cotracker_case(&fixture, range);
+    let batch = FrameBatch::new("test", frames, h, w, &pixels).unwrap();
     let out = cotracker.run(engine, &batch).unwrap();
     let expected = io.f32("resized");
     assert_eq!(
@@ -269,6 +348,25 @@ fn check_cotracker(engine: Engine<'_>, range: ValueRange) {
     );
 }
 
+/// The CoTracker resize as the Burn op (`to_tensor`, on the tracker's device) on `device`, against the
+/// reference's 0..255 values with the fixture's tolerance.
+fn check_cotracker_on_burn(device: &burn::tensor::Device) {
+    let fixture = Manifest::load().fixture(&COTRACKER_OP);
+    let (pixels, [frames, h, w], cotracker) = cotracker_case(&fixture, ValueRange::Raw255);
+    let batch = FrameBatch::new("test", frames, h, w, &pixels).unwrap();
+    let out = cotracker.to_tensor(&batch, device).unwrap();
+    let expected = fixture.tensors("io").f32("resized");
+    let mut shape = vec![1];
+    shape.extend(out.dims());
+    assert_eq!(shape, fixture.shape("resized"));
+    assert_close(
+        &format!("resized as a Burn op on {device:?}"),
+        &host_values(out),
+        &expected.data,
+        fixture.tolerance("resized"),
+    );
+}
+
 engine_tests! {
     fn depth_anything_preprocess_parity(engine) { check_depth(engine) }
     fn sam_preprocess_parity(engine) { check_sam(engine) }
@@ -278,4 +376,7 @@ engine_tests! {
 
 burn_device_tests! {
     fn depth_anything_preprocess_op_parity(device) { check_depth_on_burn(&device) }
+    fn sam_preprocess_op_parity(device) { check_sam_on_burn(&device) }
+    fn sam_preprocess_op_matches_the_reference_on_batches(device) { check_sam_batches_on_burn(&device) }
+    fn cotracker_preprocess_op_parity(device) { check_cotracker_on_burn(&device) }
 }

@@ -2,10 +2,13 @@
 //! resolution, and the model's own mapping of 0..255 to [−1, 1]; plus the matching query-point scaling.
 //! GPU launcher here; the CPU reference is in `cotracker_reference.rs`.
 
+use burn::tensor::{Device, Tensor};
+
 use crate::error::{KernelError, Result};
 use crate::frames::FrameBatch;
 use crate::planar::PlanarBatch;
 use crate::resample_f32::{resample_to_planar, ChannelAffine};
+use crate::resample_op::{resample_to_planar_tensor, PlanarResample};
 use crate::taps::{align_corners_linear, AxisTaps};
 use crate::{Engine, GpuDevice};
 
@@ -80,6 +83,19 @@ impl CotrackerPreprocess {
             Engine::CpuReference => self.run_reference(batch),
             Engine::Wgpu(gpu) => self.run_gpu(gpu, batch, gpu.max_binding_bytes()),
         }
+    }
+
+    /// Resizes `batch` into a `[frames, 3, height, width]` tensor on `device` without a host round trip: on
+    /// Burn's wgpu backend the resample runs on that device (see [`crate::resample_op`]).
+    pub fn to_tensor(&self, batch: &FrameBatch<'_>, device: &Device) -> Result<Tensor<4>> {
+        let batch = &batch.validated(KERNEL)?;
+        let (rows, cols) = self.tables(batch)?;
+        let spec = PlanarResample {
+            rows,
+            cols,
+            affine: self.affine(),
+        };
+        resample_to_planar_tensor(KERNEL, batch, &spec, device)
     }
 
     pub(crate) fn run_gpu(

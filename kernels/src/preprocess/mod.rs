@@ -7,7 +7,7 @@ mod depth_anything;
 mod depth_anything_reference;
 mod openvla;
 mod openvla_reference;
-mod pil_resize;
+pub(crate) mod pil_resize;
 mod sam;
 mod sam_reference;
 

@@ -3,10 +3,13 @@
 //! 0..255 scale, zero-pad right and bottom to a `target_length²` canvas. GPU launcher here; the CPU reference is
 //! in `sam_reference.rs`.
 
+use burn::tensor::{Device, Tensor};
+
 use super::pil_resize::PilResize;
 use crate::error::{KernelError, Result};
 use crate::frames::FrameBatch;
 use crate::harness::{Access, DispatchGrid};
+use crate::pil_canvas_op::{pil_canvas_tensor, PilCanvas};
 use crate::planar::PlanarBatch;
 use crate::taps::pil_triangle;
 use crate::{Engine, GpuDevice};
@@ -93,6 +96,27 @@ impl SamPreprocess {
             rows: pil_triangle(batch.height, out_h),
             cols: pil_triangle(batch.width, out_w),
         })
+    }
+
+    /// The model input this preprocessing computes from `height × width` frames, as the Burn op takes it.
+    pub fn canvas_spec(&self, height: usize, width: usize) -> Result<PilCanvas> {
+        let (out_h, out_w) = self.resized_size(height, width)?;
+        Ok(PilCanvas {
+            rows: pil_triangle(height, out_h),
+            cols: pil_triangle(width, out_w),
+            canvas: self.target_length,
+            mean: self.pixel_mean,
+            std: self.pixel_std,
+        })
+    }
+
+    /// Preprocesses `batch` into the `[frames, 3, target_length, target_length]` model input on `device`
+    /// without a host round trip: on Burn's wgpu backend the resize runs on that device (see
+    /// [`crate::pil_canvas_op`]). The resized pictures themselves are not returned.
+    pub fn to_tensor(&self, batch: &FrameBatch<'_>, device: &Device) -> Result<Tensor<4>> {
+        let batch = &batch.validated(KERNEL)?;
+        let spec = self.canvas_spec(batch.height, batch.width)?;
+        pil_canvas_tensor(KERNEL, batch, &spec, device)
     }
 
     pub fn run(&self, engine: Engine<'_>, batch: &FrameBatch<'_>) -> Result<SamPreprocessed> {

@@ -10,18 +10,29 @@ use super::op::{PlanarResample, PlanarResampleBackend};
 
 impl PlanarResampleBackend for Flex {
     fn resample_to_planar(frames: FloatTensor<Self>, spec: PlanarResample) -> FloatTensor<Self> {
-        let mut frames = frames.to_contiguous();
-        if frames.as_slice::<f32>().is_none() {
-            frames = Self::float_cast(frames, burn::tensor::FloatDType::F32).to_contiguous();
-        }
-        let n = frames.shape()[0];
-        let device = frames.device();
-        let values = frames
-            .as_slice::<f32>()
-            .expect("a contiguous f32 Flex tensor has an f32 slice");
-        let out = resample(values, n, &spec);
-        Self::float_from_data(TensorData::new(out, spec.output_shape(n)), &device)
+        map_frames(frames, |values, n| {
+            (resample(values, n, &spec), spec.output_shape(n))
+        })
     }
+}
+
+/// Runs a preprocessing op's host kernel `f(values, frames)` over a Flex frames tensor's f32 values and
+/// wraps what it returns (values and shape) as a tensor on the same device.
+pub(crate) fn map_frames(
+    frames: FloatTensor<Flex>,
+    f: impl FnOnce(&[f32], usize) -> (Vec<f32>, [usize; 4]),
+) -> FloatTensor<Flex> {
+    let mut frames = frames.to_contiguous();
+    if frames.as_slice::<f32>().is_none() {
+        frames = Flex::float_cast(frames, burn::tensor::FloatDType::F32).to_contiguous();
+    }
+    let n = frames.shape()[0];
+    let device = frames.device();
+    let values = frames
+        .as_slice::<f32>()
+        .expect("a contiguous f32 Flex tensor has an f32 slice");
+    let (out, shape) = f(values, n);
+    Flex::float_from_data(TensorData::new(out, shape), &device)
 }
 
 /// `[n, in_h, in_w, 3]` → `[n, 3, out_h, out_w]` with `spec`.

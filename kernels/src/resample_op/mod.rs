@@ -5,7 +5,7 @@
 //! preprocessing's CPU references (f64, OpenCV's order) are the independent check.
 
 mod cube_launch;
-mod host;
-mod op;
+pub(crate) mod host;
+pub(crate) mod op;
 
 pub use op::{is_host_device, resample_to_planar_tensor, PlanarResample, PlanarResampleBackend};

@@ -57,25 +57,41 @@ pub fn resample_to_planar_tensor(
     spec: &PlanarResample,
     device: &Device,
 ) -> Result<Tensor<4>> {
-    if spec.rows.input_len != batch.height || spec.cols.input_len != batch.width {
-        return Err(KernelError::invalid(
-            kernel,
-            format!(
-                "tap tables for {}×{} frames, given {}×{}",
-                spec.rows.input_len, spec.cols.input_len, batch.height, batch.width
-            ),
-        ));
-    }
-    let bytes = &batch.pixels[..batch.frames * batch.frame_bytes()];
-    let values: Vec<f32> = bytes.iter().map(|&b| f32::from(b)).collect();
-    let frames = Tensor::<4>::from_data(
-        TensorData::new(values, [batch.frames, batch.height, batch.width, 3]),
+    let frames = frames_tensor(
+        kernel,
+        batch,
+        (spec.rows.input_len, spec.cols.input_len),
         device,
-    );
+    )?;
     Ok(Tensor::from_dispatch(
         <burn::backend::Dispatch as PlanarResampleBackend>::resample_to_planar(
             frames.into_dispatch(),
             spec.clone(),
         ),
+    ))
+}
+
+/// `batch` as a `[frames, height, width, 3]` tensor of f32 byte values on `device`, the input of the
+/// preprocessing ops, after checking that the op's tap tables were made for `tables_in` (height, width).
+pub(crate) fn frames_tensor(
+    kernel: &str,
+    batch: &FrameBatch<'_>,
+    tables_in: (usize, usize),
+    device: &Device,
+) -> Result<Tensor<4>> {
+    if tables_in != (batch.height, batch.width) {
+        return Err(KernelError::invalid(
+            kernel,
+            format!(
+                "tap tables for {}×{} frames, given {}×{}",
+                tables_in.0, tables_in.1, batch.height, batch.width
+            ),
+        ));
+    }
+    let bytes = &batch.pixels[..batch.frames * batch.frame_bytes()];
+    let values: Vec<f32> = bytes.iter().map(|&b| f32::from(b)).collect();
+    Ok(Tensor::<4>::from_data(
+        TensorData::new(values, [batch.frames, batch.height, batch.width, 3]),
+        device,
     ))
 }

@@ -15,7 +15,6 @@ use std::sync::Mutex;
 
 use burn::prelude::*;
 use deltavla_kernels::preprocess::DepthAnythingPreprocess;
-use deltavla_kernels::resample_op::is_host_device;
 use deltavla_kernels::FrameBatch;
 use deltavla_models::bilinear_align_corners;
 use deltavla_models::{load_depth_anything, DepthAnythingV2, LocatedDepthModel};
@@ -29,7 +28,10 @@ use crate::dag::{
 };
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
-use crate::stages::model_label::{main_camera_frames, producer_of, read_back, run_in_batches};
+use crate::stages::model_label::{
+    main_camera_frames, preprocesses_on_device, producer_of, run_in_batches,
+    run_resident_in_batches,
+};
 use crate::stages::{Planned, StageSetup};
 
 pub use deltavla_models::CUSTOM_CONFIG_FILE;
@@ -116,7 +118,7 @@ impl DepthStage {
     /// Whether the model input is computed on the model's own device (Burn's wgpu backend) rather than
     /// by the engine and uploaded.
     fn resident(&self) -> bool {
-        !is_host_device(&self.device)
+        preprocesses_on_device(&self.device)
     }
 
     pub fn random_test_weights(&self) -> bool {
@@ -147,16 +149,16 @@ impl DepthStage {
             .model
             .lock()
             .map_err(|_| PipelineError::Other("depth model lock poisoned".into()))?;
-        let mut out = Vec::with_capacity(frames.frames * frames.height * frames.width);
-        for start in (0..frames.frames).step_by(self.batch) {
-            let part = frames.slice(start, (start + self.batch).min(frames.frames));
-            let depth = model.forward(preprocess.to_tensor(&part, &self.device)?);
-            let [n, h, w] = depth.dims();
-            let resized =
-                bilinear_align_corners(depth.reshape([n, 1, h, w]), frames.height, frames.width);
-            out.extend(read_back(resized)?);
-        }
-        Ok(out)
+        run_resident_in_batches(
+            frames,
+            self.batch,
+            |part| Ok(preprocess.to_tensor(part, &self.device)?),
+            |x| {
+                let depth = model.forward(x);
+                let [n, h, w] = depth.dims();
+                bilinear_align_corners(depth.reshape([n, 1, h, w]), frames.height, frames.width)
+            },
+        )
     }
 
     /// Depth of `[frames, 3, H', W']` preprocessed planes, resized to `height × width`.

@@ -1,7 +1,9 @@
 //! What the model-label stages (depth, semantics) share: who produced their columns, the main camera's
-//! frames as a kernel batch, and running a Burn model over preprocessed planes a few frames at a time.
+//! frames as a kernel batch, and running a Burn model a few frames at a time, either over planes the
+//! engine preprocessed or over inputs computed on the model's own device.
 
 use burn::prelude::*;
+use deltavla_kernels::resample_op::is_host_device;
 use deltavla_kernels::{FrameBatch, PlanarBatch};
 
 use deltavla_core::WeightsOrigin;
@@ -50,6 +52,29 @@ pub fn run_in_batches(
             device,
         );
         out.extend(read_back(model(x))?);
+    }
+    Ok(out)
+}
+
+/// Whether a model on `device` gets its input computed on that device (Burn's wgpu backend: the
+/// preprocessing runs there as a Burn op, and only the model's output is read back) rather than by the
+/// engine and uploaded (Flex, whose tensors are host memory anyway).
+pub fn preprocesses_on_device(device: &Device) -> bool {
+    !is_host_device(device)
+}
+
+/// Runs `model` on `frames` `batch` frames at a time, each part's input computed by `input` on the model's
+/// device; one read-back per part. Returns every output, flattened.
+pub fn run_resident_in_batches(
+    frames: &FrameBatch<'_>,
+    batch: usize,
+    input: impl Fn(&FrameBatch<'_>) -> Result<Tensor<4>>,
+    model: impl Fn(Tensor<4>) -> Tensor<4>,
+) -> Result<Vec<f32>> {
+    let mut out = Vec::new();
+    for start in (0..frames.frames).step_by(batch.max(1)) {
+        let part = frames.slice(start, (start + batch.max(1)).min(frames.frames));
+        out.extend(read_back(model(input(&part)?))?);
     }
     Ok(out)
 }

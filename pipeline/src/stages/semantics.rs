@@ -26,7 +26,10 @@ use crate::dag::{
 };
 use crate::episode::{Episode, MAIN_CAMERA};
 use crate::error::{PipelineError, Result};
-use crate::stages::model_label::{main_camera_frames, producer_of, run_in_batches};
+use crate::stages::model_label::{
+    main_camera_frames, preprocesses_on_device, producer_of, run_in_batches,
+    run_resident_in_batches,
+};
 use crate::stages::{Planned, StageSetup};
 pub use deltavla_models::SAM_CONFIG_FILE;
 
@@ -159,20 +162,25 @@ impl SemanticsStage {
         self.shape.iter().product::<usize>() * if self.half_precision { 2 } else { 4 }
     }
 
+    /// Whether the encoder's input is computed on the encoder's own device (Burn's wgpu backend) rather
+    /// than by the engine and uploaded.
+    fn resident(&self) -> bool {
+        preprocesses_on_device(&self.device)
+    }
+
     /// Pooled features `[frames, C, G, G]` (flattened) of a batch of RGB frames.
     pub fn features_of(
         &self,
         engine: deltavla_kernels::Engine<'_>,
         batch: &FrameBatch<'_>,
     ) -> Result<Vec<f32>> {
-        let prepared = SamPreprocess::with_target_length(self.img_size).run(engine, batch)?;
-        let planes = &prepared.tensor;
+        let preprocess = SamPreprocess::with_target_length(self.img_size);
         let encoder = self
             .encoder
             .lock()
             .map_err(|_| PipelineError::Other("SAM encoder lock poisoned".into()))?;
         let p = self.pool;
-        run_in_batches(planes, self.batch, &self.device, |x| {
+        let pooled = |x: Tensor<4>| {
             let features = encoder.forward(x);
             let [n, c, g, _] = features.dims();
             // Non-overlapping p×p means, as a reshape: [n, c, g/p, p, g/p, p] averaged over both p axes.
@@ -181,7 +189,17 @@ impl SemanticsStage {
                 .mean_dim(5)
                 .mean_dim(3)
                 .reshape([n, c, g / p, g / p])
-        })
+        };
+        if self.resident() {
+            return run_resident_in_batches(
+                batch,
+                self.batch,
+                |part| Ok(preprocess.to_tensor(part, &self.device)?),
+                pooled,
+            );
+        }
+        let prepared = preprocess.run(engine, batch)?;
+        run_in_batches(&prepared.tensor, self.batch, &self.device, pooled)
     }
 }
 
@@ -208,6 +226,7 @@ impl Stage for SemanticsStage {
             "shape": self.shape,
             "model_device": self.device_name,
             "batch": self.batch,
+            "preprocessing_on": if self.resident() { "the model's device (Burn op)" } else { "the engine" },
             "random_test_weights": self.origin.random_test_weights,
         })
     }
