@@ -115,6 +115,80 @@ fn cotracker_motion_columns_carry_their_provenance_and_are_reproducible() {
 
 /// `prep infer track` draws the tracks of a grid over the first frame of a clip; frames of another size are
 /// refused naming the file.
+/// CoTracker3 with its model on Burn's wgpu device resizes each group's frames there (the resample as a
+/// Burn op, no host round trip); on Flex the engine resizes them. Both give the same tracks within a
+/// stated tolerance: 1e-3 px + 1e-3 relative on the displacements (the preprocessing is the same f32
+/// arithmetic on both; the network's sums run in another order on each backend), and visibility may flip
+/// only for a few points (at most 5 %), where the score is at the 0.9 threshold.
+#[test]
+fn cotracker_tracks_agree_between_flex_and_the_resident_wgpu_path() {
+    use deltavla_kernels::preprocess::{CotrackerPreprocess, ValueRange};
+    use deltavla_kernels::{Engine, FrameBatch};
+    use deltavla_pipeline::{CotrackerTracker, PointTracker};
+
+    let root = common::fresh_dir("cotracker-resident");
+    let weights = root.join("weights");
+    std::fs::create_dir_all(&weights).unwrap();
+    common::add_tiny_cotracker_weights(&weights);
+    let (frames, h, w) = (4, 48, 40);
+    let pixels = deltavla_kernels::testing::synthetic_frames(frames, h, w, 9);
+    let batch = FrameBatch::new("test", frames, h, w, &pixels).unwrap();
+    let resize = CotrackerPreprocess {
+        height: 32,
+        width: 32,
+        range: ValueRange::Raw255,
+    };
+    let pairs = [(0, 2), (1, 3)];
+    let queries: Vec<[f32; 2]> = (0..3)
+        .flat_map(|gy| (0..3).map(move |gx| [(gx * 10 + 6) as f32, (gy * 10 + 6) as f32]))
+        .collect();
+    let track = |device: burn::tensor::Device, name: &str| {
+        let tracker = CotrackerTracker::from_weights_dir(&weights, device, name)
+            .unwrap()
+            .expect("the tiny CoTracker3 weights");
+        let engine = Engine::Wgpu(deltavla_kernels::testing::shared_gpu());
+        let params = tracker.params();
+        let tracks = tracker
+            .track(engine, &resize, &batch, &pairs, &queries)
+            .unwrap();
+        (params, tracks)
+    };
+    let (flex_params, (flex, flex_visible)) = track(burn::tensor::Device::flex(), "burn-flex");
+    let (wgpu_params, (wgpu, wgpu_visible)) = track(
+        burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+        "burn-wgpu",
+    );
+    assert_eq!(flex_params["preprocessing_on"], "the engine");
+    assert_eq!(
+        wgpu_params["preprocessing_on"],
+        "the model's device (Burn op)"
+    );
+    assert_eq!(flex.len(), pairs.len() * queries.len());
+    assert_eq!(wgpu.len(), flex.len());
+    let mut worst = 0f32;
+    for (i, (a, b)) in flex.iter().zip(&wgpu).enumerate() {
+        for axis in 0..2 {
+            let diff = (a[axis] - b[axis]).abs();
+            worst = worst.max(diff);
+            assert!(
+                diff <= 1e-3 + 1e-3 * a[axis].abs(),
+                "track {i}: Flex {a:?}, wgpu {b:?}"
+            );
+        }
+    }
+    let flipped = flex_visible
+        .iter()
+        .zip(&wgpu_visible)
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        flipped * 20 <= flex_visible.len(),
+        "{flipped} visibility flags differ"
+    );
+    println!("CoTracker3 Flex vs resident wgpu: max |Δ| {worst:.3e} px, {flipped} visibility flags differ");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 #[test]
 fn prep_infer_track_draws_tracks_and_rejects_mismatched_frames() {
     use deltavla_kernels::testing::fixtures::{Consumer, Manifest};

@@ -3,9 +3,10 @@
 #![allow(clippy::unwrap_used)] // Tests may unwrap: a panic is their failure report.
 
 use deltavla_kernels::engine_tests;
+use deltavla_kernels::preprocess::{CotrackerPreprocess, ValueRange};
 use deltavla_kernels::testing::shared_gpu;
 use deltavla_kernels::tracking::LucasKanade;
-use deltavla_kernels::{Engine, KernelError, PlanarBatch};
+use deltavla_kernels::{Engine, FrameBatch, KernelError, PlanarBatch};
 
 const SIZE: usize = 128;
 
@@ -109,6 +110,48 @@ fn engines_agree_lucas_kanade() {
         visibility_differs * 100 <= cpu.visible.len(),
         "{visibility_differs} visibility flags differ"
     );
+}
+
+/// Tracking frames that still need the resize, with the resize recorded into the tracker's own command
+/// batch on the GPU (`run_on_frames`), gives exactly what resizing first and tracking the planes gives:
+/// same displacements, visibility and residuals, bit for bit.
+fn check_run_on_frames_matches_resize_then_run(engine: Engine<'_>) {
+    let (frames, h, w) = (7, 96, 80);
+    let pixels = deltavla_kernels::testing::synthetic_frames(frames, h, w, 41);
+    let batch = FrameBatch::new("test", frames, h, w, &pixels).unwrap();
+    let resize = CotrackerPreprocess {
+        height: 64,
+        width: 72,
+        range: ValueRange::Raw255,
+    };
+    let pairs: Vec<(u32, u32)> = (0..frames as u32).map(|t| (t, (t + 3).min(6))).collect();
+    let queries: Vec<[f32; 2]> = (0..8)
+        .flat_map(|gy| (0..9).map(move |gx| [(gx * 8 + 4) as f32, (gy * 8 + 4) as f32]))
+        .collect();
+    let lk = LucasKanade::default();
+    let planes = resize.run(engine, &batch).unwrap();
+    let expected = lk.run(engine, &planes, &pairs, &queries).unwrap();
+    let got = lk
+        .run_on_frames(engine, &resize, &batch, &pairs, &queries)
+        .unwrap();
+    let bits = |t: &deltavla_kernels::tracking::Tracks| -> Vec<u32> {
+        (t.displacement.iter().flatten())
+            .chain(&t.residual)
+            .map(|v| v.to_bits())
+            .collect()
+    };
+    assert_eq!(got.visible, expected.visible);
+    assert_eq!(bits(&got), bits(&expected));
+    assert!(
+        expected.visible.iter().any(|v| *v),
+        "no point is visible: nothing is compared"
+    );
+}
+
+/// On the GPU only: on the CPU engine `run_on_frames` is `resize.run` followed by `run`, by definition.
+#[test]
+fn lucas_kanade_on_frames_matches_resize_then_track() {
+    check_run_on_frames_matches_resize_then_run(Engine::Wgpu(shared_gpu()))
 }
 
 #[test]

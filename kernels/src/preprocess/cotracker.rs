@@ -85,6 +85,15 @@ impl CotrackerPreprocess {
         }
     }
 
+    /// The resample this preprocessing applies to `batch`: row and column tables and the value mapping.
+    pub(crate) fn resample(
+        &self,
+        batch: &FrameBatch<'_>,
+    ) -> Result<(AxisTaps<f32>, AxisTaps<f32>, ChannelAffine)> {
+        let (rows, cols) = self.tables(batch)?;
+        Ok((rows, cols, self.affine()))
+    }
+
     /// Resizes `batch` into a `[frames, 3, height, width]` tensor on `device` without a host round trip: on
     /// Burn's wgpu backend the resample runs on that device (see [`crate::resample_op`]).
     pub fn to_tensor(&self, batch: &FrameBatch<'_>, device: &Device) -> Result<Tensor<4>> {

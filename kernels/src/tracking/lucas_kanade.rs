@@ -5,8 +5,11 @@
 use crate::chunking::frames_per_chunk;
 use crate::device::GpuDevice;
 use crate::error::{KernelError, Result};
+use crate::frames::FrameBatch;
 use crate::harness::{Access, CommandBatch, DispatchGrid};
 use crate::planar::PlanarBatch;
+use crate::preprocess::CotrackerPreprocess;
+use crate::resample_f32::GpuResample;
 use crate::Engine;
 
 pub const KERNEL: &str = "lucas_kanade";
@@ -56,6 +59,33 @@ pub struct Tracks {
     pub visible: Vec<bool>,
     /// Mean absolute grey-level residual of the final window.
     pub residual: Vec<f32>,
+}
+
+/// Where a window's planes come from: planes already on the host, or frames resized on the device.
+enum WindowSource<'a> {
+    Planes(&'a PlanarBatch),
+    Frames {
+        batch: &'a FrameBatch<'a>,
+        resample: &'a GpuResample<'a>,
+    },
+}
+
+/// Frames, height and width of the RGB planes being tracked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct PlanesShape {
+    pub frames: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl PlanesShape {
+    pub(crate) fn of(planes: &PlanarBatch) -> PlanesShape {
+        PlanesShape {
+            frames: planes.frames,
+            height: planes.height,
+            width: planes.width,
+        }
+    }
 }
 
 /// Level sizes and offsets inside one frame's pyramid.
@@ -126,6 +156,21 @@ impl LucasKanade {
         pairs: &[(u32, u32)],
         queries: &[[f32; 2]],
     ) -> Result<()> {
+        if frames.channels != 3 {
+            return Err(KernelError::invalid(
+                KERNEL,
+                "frames must be a non-empty batch of RGB planes",
+            ));
+        }
+        self.check_shape(PlanesShape::of(frames), pairs, queries)
+    }
+
+    fn check_shape(
+        &self,
+        frames: PlanesShape,
+        pairs: &[(u32, u32)],
+        queries: &[[f32; 2]],
+    ) -> Result<()> {
         let fail = |reason: String| Err(KernelError::invalid(KERNEL, reason));
         if self.levels == 0 || self.levels > MAX_LEVELS {
             return fail(format!(
@@ -139,7 +184,7 @@ impl LucasKanade {
                 self.radius
             ));
         }
-        if frames.channels != 3 || frames.frames == 0 || frames.width == 0 || frames.height == 0 {
+        if frames.frames == 0 || frames.width == 0 || frames.height == 0 {
             return fail("frames must be a non-empty batch of RGB planes".into());
         }
         if pairs.is_empty() || queries.is_empty() {
@@ -169,8 +214,53 @@ impl LucasKanade {
         self.check(frames, pairs, queries)?;
         match engine {
             Engine::CpuReference => Ok(self.run_reference(frames, pairs, queries)),
-            Engine::Wgpu(gpu) => self.run_gpu(gpu, frames, pairs, queries),
+            Engine::Wgpu(gpu) => self.run_gpu(
+                gpu,
+                WindowSource::Planes(frames),
+                PlanesShape::of(frames),
+                pairs,
+                queries,
+            ),
         }
+    }
+
+    /// Tracks like [`LucasKanade::run`] on frames that still need `resize` (the motion stage's resize to the
+    /// tracking resolution, values 0..255). On the GPU each window's frames are resized into the buffer its
+    /// pyramid is built from, in the same command batch: the planes never come back to the host. The
+    /// results are the same as resizing with `resize.run` on the same engine and calling `run`.
+    pub fn run_on_frames(
+        &self,
+        engine: Engine<'_>,
+        resize: &CotrackerPreprocess,
+        batch: &FrameBatch<'_>,
+        pairs: &[(u32, u32)],
+        queries: &[[f32; 2]],
+    ) -> Result<Tracks> {
+        let gpu = match engine {
+            Engine::CpuReference => {
+                return self.run(engine, &resize.run(engine, batch)?, pairs, queries)
+            }
+            Engine::Wgpu(gpu) => gpu,
+        };
+        let batch = &batch.validated(KERNEL)?;
+        let (rows, cols, affine) = resize.resample(batch)?;
+        let resample = GpuResample::new(gpu, &rows, &cols, affine)?;
+        let shape = PlanesShape {
+            frames: batch.frames,
+            height: resize.height,
+            width: resize.width,
+        };
+        self.check_shape(shape, pairs, queries)?;
+        self.run_gpu(
+            gpu,
+            WindowSource::Frames {
+                batch,
+                resample: &resample,
+            },
+            shape,
+            pairs,
+            queries,
+        )
     }
 
     /// Frames are uploaded in windows small enough for the device's buffer limit; each window covers the
@@ -178,17 +268,18 @@ impl LucasKanade {
     fn run_gpu(
         &self,
         gpu: &GpuDevice,
-        frames: &PlanarBatch,
+        source: WindowSource<'_>,
+        frames: PlanesShape,
         pairs: &[(u32, u32)],
         queries: &[[f32; 2]],
     ) -> Result<Tracks> {
         let (layout, stride) = pyramid_layout(frames.width, frames.height, self.levels);
         let plane_bytes = (3 * frames.width * frames.height * 4) as u64;
-        let max_frames = frames_per_chunk(
-            KERNEL,
-            &[plane_bytes, (stride * 4) as u64],
-            gpu.max_binding_bytes(),
-        )?;
+        let mut per_frame = vec![plane_bytes, (stride * 4) as u64];
+        if let WindowSource::Frames { batch, resample } = &source {
+            per_frame.extend(resample.bytes_per_frame(batch));
+        }
+        let max_frames = frames_per_chunk(KERNEL, &per_frame, gpu.max_binding_bytes())?;
         let mut tracks = Tracks {
             pairs: pairs.len(),
             queries: queries.len(),
@@ -225,6 +316,7 @@ impl LucasKanade {
                 .collect();
             self.track_window(
                 gpu,
+                &source,
                 frames,
                 lo as usize,
                 (hi - lo) as usize + 1,
@@ -243,7 +335,8 @@ impl LucasKanade {
     fn track_window(
         &self,
         gpu: &GpuDevice,
-        frames: &PlanarBatch,
+        source: &WindowSource<'_>,
+        frames: PlanesShape,
         first: usize,
         count: usize,
         pairs: &[(u32, u32)],
@@ -280,12 +373,20 @@ impl LucasKanade {
             ],
         )?;
         let plane = 3 * frames.width * frames.height;
-        let planes = gpu.storage_from(
-            "planes",
-            &frames.data[first * plane..(first + count) * plane],
-        );
-        let pyramid = gpu.storage_output("pyramid", (count * stride * 4) as u64);
         let mut commands = CommandBatch::new(gpu, KERNEL);
+        let planes = match source {
+            WindowSource::Planes(planes) => gpu.storage_from(
+                "planes",
+                &planes.data[first * plane..(first + count) * plane],
+            ),
+            WindowSource::Frames { batch, resample } => resample.record(
+                gpu,
+                KERNEL,
+                &mut commands,
+                &batch.slice(first, first + count),
+            )?,
+        };
+        let pyramid = gpu.storage_output("pyramid", (count * stride * 4) as u64);
         let mut uniforms = Vec::new();
         for (l, level) in layout.iter().enumerate() {
             let items = (count * level.width * level.height) as u64;

@@ -10,13 +10,15 @@ use std::sync::Mutex;
 
 use burn::prelude::*;
 use deltavla_core::WeightsOrigin;
-use deltavla_kernels::{Engine, PlanarBatch};
+use deltavla_kernels::preprocess::CotrackerPreprocess;
+use deltavla_kernels::{Engine, FrameBatch};
 use deltavla_models::{
     load_cotracker3, Cotracker3, PREDICTOR_ITERS, SUPPORT_GRID, VISIBILITY_THRESHOLD,
 };
 use serde_json::json;
 
 use crate::error::{PipelineError, Result};
+use crate::stages::model_label::preprocesses_on_device;
 use crate::stages::motion::PointTracker;
 
 /// Clips per refinement pass, and clips whose frames are encoded together (each frame once, though it
@@ -62,6 +64,11 @@ impl CotrackerTracker {
     pub fn random_test_weights(&self) -> bool {
         self.origin.random_test_weights
     }
+
+    /// Whether the frames are resized on the model's own device (Burn's wgpu backend).
+    fn resident(&self) -> bool {
+        preprocesses_on_device(&self.device)
+    }
 }
 
 impl PointTracker for CotrackerTracker {
@@ -77,6 +84,7 @@ impl PointTracker for CotrackerTracker {
             "iterations": PREDICTOR_ITERS,
             "visibility_threshold": VISIBILITY_THRESHOLD,
             "model_device": self.device_name,
+            "preprocessing_on": if self.resident() { "the model's device (Burn op)" } else { "the engine" },
             "random_test_weights": self.origin.random_test_weights,
         })
     }
@@ -95,8 +103,9 @@ impl PointTracker for CotrackerTracker {
 
     fn track(
         &self,
-        _engine: Engine<'_>,
-        frames: &PlanarBatch,
+        engine: Engine<'_>,
+        resize: &CotrackerPreprocess,
+        frames: &FrameBatch<'_>,
         pairs: &[(u32, u32)],
         queries: &[[f32; 2]],
     ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
@@ -104,8 +113,14 @@ impl PointTracker for CotrackerTracker {
             .model
             .lock()
             .map_err(|_| PipelineError::Other("CoTracker3 model lock poisoned".into()))?;
-        let (c, h, w) = (frames.channels, frames.height, frames.width);
-        let frame_len = c * h * w;
+        // On Burn's wgpu backend each group's frames are resized on the model's device (the resample as a
+        // Burn op); on Flex the engine resizes the episode once and the planes are host memory already.
+        let planes = if self.resident() {
+            None
+        } else {
+            Some(resize.run(engine, frames)?)
+        };
+        let (h, w) = (resize.height, resize.width);
         let n = queries.len();
         let query_values: Vec<f32> = queries.iter().flat_map(|q| [0.0, q[0], q[1]]).collect();
         let mut displacement = Vec::with_capacity(pairs.len() * n);
@@ -114,11 +129,15 @@ impl PointTracker for CotrackerTracker {
             let first = group.iter().map(|p| p.0.min(p.1)).min().unwrap_or(0) as usize;
             let last = group.iter().map(|p| p.0.max(p.1)).max().unwrap_or(0) as usize;
             let span = last + 1 - first;
-            let pixels = frames.data[first * frame_len..(last + 1) * frame_len].to_vec();
-            let encoded = model.encode(model.resize_for_model(Tensor::<4>::from_data(
-                TensorData::new(pixels, [span, c, h, w]),
-                &self.device,
-            )));
+            let clip_frames = match &planes {
+                Some(planes) => {
+                    let frame_len = 3 * h * w;
+                    let pixels = planes.data[first * frame_len..(last + 1) * frame_len].to_vec();
+                    Tensor::<4>::from_data(TensorData::new(pixels, [span, 3, h, w]), &self.device)
+                }
+                None => resize.to_tensor(&frames.slice(first, last + 1), &self.device)?,
+            };
+            let encoded = model.encode(model.resize_for_model(clip_frames));
             for chunk in group.chunks(CLIPS_PER_BATCH) {
                 let rows: Vec<usize> = chunk
                     .iter()

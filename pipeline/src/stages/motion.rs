@@ -41,11 +41,14 @@ pub trait PointTracker: Sync {
     fn random_test_weights(&self) -> bool {
         false
     }
-    /// Displacements `[pairs × queries]` and visibility for RGB planes (0..255) at the tracking resolution.
+    /// Displacements `[pairs × queries]` and visibility of the query points (pixels of the tracking
+    /// resolution) in `frames` once `resize` has brought them to the tracking resolution (RGB, 0..255).
+    /// The tracker runs the resize where its own computation runs, so on a GPU the resized frames stay there.
     fn track(
         &self,
         engine: Engine<'_>,
-        frames: &deltavla_kernels::PlanarBatch,
+        resize: &CotrackerPreprocess,
+        frames: &FrameBatch<'_>,
         pairs: &[(u32, u32)],
         queries: &[[f32; 2]],
     ) -> Result<(Vec<[f32; 2]>, Vec<bool>)>;
@@ -74,11 +77,12 @@ impl PointTracker for LucasKanade {
     fn track(
         &self,
         engine: Engine<'_>,
-        frames: &deltavla_kernels::PlanarBatch,
+        resize: &CotrackerPreprocess,
+        frames: &FrameBatch<'_>,
         pairs: &[(u32, u32)],
         queries: &[[f32; 2]],
     ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
-        let tracks = self.run(engine, frames, pairs, queries)?;
+        let tracks = self.run_on_frames(engine, resize, frames, pairs, queries)?;
         Ok((tracks.displacement, tracks.visible))
     }
 }
@@ -209,11 +213,12 @@ impl<T: PointTracker + ?Sized> PointTracker for Box<T> {
     fn track(
         &self,
         engine: Engine<'_>,
-        frames: &deltavla_kernels::PlanarBatch,
+        resize: &CotrackerPreprocess,
+        frames: &FrameBatch<'_>,
         pairs: &[(u32, u32)],
         queries: &[[f32; 2]],
     ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
-        (**self).track(engine, frames, pairs, queries)
+        (**self).track(engine, resize, frames, pairs, queries)
     }
 }
 
@@ -489,7 +494,6 @@ impl<T: PointTracker> MotionStage<T> {
             width: p.resolution,
             range: ValueRange::Raw255,
         };
-        let frames = resize.run(context.engine, &batch)?;
         let last = episode.frames as u32 - 1;
         let pairs: Vec<(u32, u32)> = (0..episode.frames as u32)
             .map(|t| (t, (t + p.gap as u32).min(last)))
@@ -502,7 +506,7 @@ impl<T: PointTracker> MotionStage<T> {
         };
         let (mut displacement, mut visible) =
             self.tracker
-                .track(context.engine, &frames, &pairs[..tracked], &queries)?;
+                .track(context.engine, &resize, &batch, &pairs[..tracked], &queries)?;
         displacement.resize(pairs.len() * queries.len(), [0.0, 0.0]);
         visible.resize(pairs.len() * queries.len(), false);
         let pairs: Vec<(u32, u32)> = pairs
