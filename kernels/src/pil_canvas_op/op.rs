@@ -28,7 +28,8 @@ impl PilCanvas {
         [frames, 3, self.canvas, self.canvas]
     }
 
-    /// Whether Pillow runs the vertical pass first for this resize (see [`pil_vertical_first`]).
+    /// Whether Pillow runs the vertical pass first for this resize (when the height shrinks by more than
+    /// twice as many pixels as the width; see `preprocess/pil_resize.rs`).
     pub fn vertical_first(&self) -> bool {
         pil_vertical_first(
             self.rows.input_len,
