@@ -8,7 +8,8 @@
 //!   gather).
 //!
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
-//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`; the defaults fit a 2-core CI machine).
+//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`, input types `DELTAVLA_BENCH_DTYPE=f32,f16`;
+//! the defaults fit a 2-core CI machine).
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
@@ -18,7 +19,7 @@ use burn::backend::DispatchDevice;
 use burn::cubecl::MemoryScope;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
-use burn::tensor::{Bool, Device, DeviceKind, Distribution, Int, Tensor, TensorData};
+use burn::tensor::{Bool, Device, DeviceKind, Distribution, FloatDType, Int, Tensor, TensorData};
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
 use deltavla_kernels::vq::nearest_codes;
 
@@ -121,62 +122,68 @@ fn measure(
 
 fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
     println!("\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}");
-    println!("| S | D | mask | skipped tiles | fused ms | Burn ms | speed-up | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| S | D | dtype | mask | skipped tiles | fused ms | Burn ms | speed-up | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let ad = device.clone().autodiff();
     for seq in list("DELTAVLA_BENCH_SEQ", &[256, 1024]) {
         for dim in list("DELTAVLA_BENCH_DIM", &[64]) {
-            let shape = [batch, heads, seq, dim];
-            let input =
-                || Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
-            let (q, k, v, g) = (input(), input(), input(), input().detach());
-            for (name, mask) in masks(seq) {
-                let layout = AttentionLayout::new(mask.clone(), dim).expect("layout");
-                let fused = measure(&ad, runs, || {
-                    let out = fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
-                        .expect("fused attention");
-                    let g = g.clone();
-                    (
-                        out,
-                        Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
-                    )
-                });
-                // Burn's mask: true = masked out, dense [B, H, S, S].
-                let forbidden: Vec<bool> = (0..seq * seq)
-                    .map(|p| !mask.allows(p / seq, p % seq))
-                    .collect();
-                let dense =
-                    Tensor::<2, Bool>::from_data(TensorData::new(forbidden, [seq, seq]), &ad)
-                        .unsqueeze::<4>()
-                        .expand([batch, heads, seq, seq]);
-                let burn = measure(&ad, runs, || {
-                    let out = attention(
-                        q.clone(),
-                        k.clone(),
-                        v.clone(),
-                        Some(dense.clone()),
-                        None,
-                        AttentionModuleOptions::default(),
-                    );
-                    let g = g.clone();
-                    (
-                        out,
-                        Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
-                    )
-                });
-                let flops = 4.0
-                    * (batch * heads * seq * seq * dim) as f64
-                    * layout.allowed_fraction()
-                    * 3.5;
-                let mib = |b: Option<u64>| {
-                    b.map_or("n/a".into(), |b| format!("{:.1}", b as f64 / 1048576.0))
+            for dtype in dtypes() {
+                let shape = [batch, heads, seq, dim];
+                // Both sides get the same inputs in `dtype` (Burn's attention computes in it; ours stores it
+                // and computes in f32).
+                let input = || {
+                    Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &ad)
+                        .cast(dtype)
+                        .require_grad()
                 };
-                let ratio = match (fused.graph_bytes, burn.graph_bytes) {
-                    (Some(f), Some(b)) if b > 0 => format!("{:.3}", f as f64 / b as f64),
-                    _ => "n/a".into(),
-                };
-                println!(
-                    "| {seq} | {dim} | {name} | {:.0} % | {:.2} | {:.2} | {:.2}× | {} | {} | {ratio} | {:.2} | {:.1} / {:.1} |",
+                let (q, k, v, g) = (input(), input(), input(), input().detach());
+                for (name, mask) in masks(seq) {
+                    let layout = AttentionLayout::new(mask.clone(), dim).expect("layout");
+                    let fused = measure(&ad, runs, || {
+                        let out = fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
+                            .expect("fused attention");
+                        let g = g.clone();
+                        (
+                            out,
+                            Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
+                        )
+                    });
+                    // Burn's mask: true = masked out, dense [B, H, S, S].
+                    let forbidden: Vec<bool> = (0..seq * seq)
+                        .map(|p| !mask.allows(p / seq, p % seq))
+                        .collect();
+                    let dense =
+                        Tensor::<2, Bool>::from_data(TensorData::new(forbidden, [seq, seq]), &ad)
+                            .unsqueeze::<4>()
+                            .expand([batch, heads, seq, seq]);
+                    let burn = measure(&ad, runs, || {
+                        let out = attention(
+                            q.clone(),
+                            k.clone(),
+                            v.clone(),
+                            Some(dense.clone()),
+                            None,
+                            AttentionModuleOptions::default(),
+                        );
+                        let g = g.clone();
+                        (
+                            out,
+                            Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
+                        )
+                    });
+                    let flops = 4.0
+                        * (batch * heads * seq * seq * dim) as f64
+                        * layout.allowed_fraction()
+                        * 3.5;
+                    let mib = |b: Option<u64>| {
+                        b.map_or("n/a".into(), |b| format!("{:.1}", b as f64 / 1048576.0))
+                    };
+                    let ratio = match (fused.graph_bytes, burn.graph_bytes) {
+                        (Some(f), Some(b)) if b > 0 => format!("{:.3}", f as f64 / b as f64),
+                        _ => "n/a".into(),
+                    };
+                    println!(
+                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} | {:.2} | {:.2}× | {} | {} | {ratio} | {:.2} | {:.1} / {:.1} |",
                     100.0 * mask.skipped_tile_fraction(),
                     fused.seconds * 1e3,
                     burn.seconds * 1e3,
@@ -187,9 +194,23 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                     fused.first_seconds,
                     burn.first_seconds,
                 );
+                }
             }
         }
     }
+}
+
+/// The input element types to measure: `DELTAVLA_BENCH_DTYPE=f32,f16` (both by default).
+fn dtypes() -> Vec<FloatDType> {
+    let names = std::env::var("DELTAVLA_BENCH_DTYPE").unwrap_or_else(|_| "f32,f16".into());
+    names
+        .split(',')
+        .map(|name| match name.trim() {
+            "f32" => FloatDType::F32,
+            "f16" => FloatDType::F16,
+            other => panic!("DELTAVLA_BENCH_DTYPE: unknown type {other:?} (f32 or f16)"),
+        })
+        .collect()
 }
 
 fn vq_bench(device: &Device, runs: usize) {

@@ -34,21 +34,63 @@ pub struct WgslKernel {
 /// Compile-time constants of one launch: `{{name}}` in the source becomes the value.
 pub type Constants = Vec<(&'static str, u32)>;
 
+/// The element type of a kernel's "io" buffers, which its source declares as `array<IO>` and converts
+/// with `f32(…)` / `IO(…)` (the row readers and writers do): f32, or f16 with f32 arithmetic (the source
+/// then starts with `enable f16;`, which needs the adapter's `SHADER_F16`). Each is its own pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum IoElement {
+    F32,
+    F16,
+}
+
+impl IoElement {
+    /// The element type of `dtype`, if the kernels take it.
+    pub fn of(dtype: DType) -> Option<IoElement> {
+        match dtype {
+            DType::F32 => Some(IoElement::F32),
+            DType::F16 => Some(IoElement::F16),
+            _ => None,
+        }
+    }
+
+    pub fn dtype(self) -> DType {
+        match self {
+            IoElement::F32 => DType::F32,
+            IoElement::F16 => DType::F16,
+        }
+    }
+
+    fn bytes(self) -> usize {
+        match self {
+            IoElement::F32 => 4,
+            IoElement::F16 => 2,
+        }
+    }
+
+    /// What the source is prefixed with: the alias `IO`, and the f16 extension where it is used.
+    fn prelude(self) -> &'static str {
+        match self {
+            IoElement::F32 => "alias IO = f32;\n",
+            IoElement::F16 => "enable f16;\nalias IO = f16;\n",
+        }
+    }
+}
+
 struct Source {
     kernel: WgslKernel,
     constants: Constants,
+    io: IoElement,
 }
 
 impl KernelSource for Source {
     fn source(&self) -> SourceTemplate {
-        let (first, rest) = self
+        let template = self
             .kernel
             .parts
-            .split_first()
-            .expect("a WGSL kernel has at least one source part");
-        let template = rest
             .iter()
-            .fold(SourceTemplate::new(*first), |t, part| t.add_template(*part));
+            .fold(SourceTemplate::new(self.io.prelude()), |t, part| {
+                t.add_template(*part)
+            });
         let template = self.kernel.row_buffers.iter().fold(template, |t, buffer| {
             t.add_template(ROW_ACCESS.replace("BUFFER", buffer))
         });
@@ -58,7 +100,7 @@ impl KernelSource for Source {
     }
 
     fn id(&self) -> KernelId {
-        KernelId::new::<Self>().info((self.kernel.name, self.constants.clone()))
+        KernelId::new::<Self>().info((self.kernel.name, self.constants.clone(), self.io))
     }
 
     fn lang(&self) -> &'static str {
@@ -75,12 +117,28 @@ pub fn launch(
     grid: [u32; 2],
     buffers: &[&Handle],
 ) {
+    launch_with_io(client, kernel, constants, IoElement::F32, grid, buffers);
+}
+
+/// [`launch`] with the kernel's io buffers of element type `io`.
+pub fn launch_with_io(
+    client: &Client,
+    kernel: WgslKernel,
+    constants: Constants,
+    io: IoElement,
+    grid: [u32; 2],
+    buffers: &[&Handle],
+) {
     let arguments = buffers.iter().fold(KernelArguments::new(), |args, handle| {
         args.with_buffer((*handle).clone().binding())
     });
     client.launch(
         Box::new(SourceKernel::new(
-            Source { kernel, constants },
+            Source {
+                kernel,
+                constants,
+                io,
+            },
             CubeDim::new_1d(kernel.workgroup),
         )),
         CubeCount::Static(grid[0], grid[1], 1),
@@ -100,10 +158,16 @@ pub fn grid_for_items(items: u64, workgroup: u32) -> ([u32; 2], u32) {
 /// starts mid-buffer would be copied; Burn 0.22's slices arrive as fresh buffers (see the attention parity
 /// test with views), so that copy is a guard, not a path the trainer takes.
 pub fn bindable(tensor: CubeTensor) -> CubeTensor {
+    bindable_as(tensor, IoElement::F32)
+}
+
+/// [`bindable`] for a tensor of element type `io`.
+pub fn bindable_as(tensor: CubeTensor, io: IoElement) -> CubeTensor {
     assert_eq!(
         tensor.dtype,
-        DType::F32,
-        "the fused kernels take f32 tensors, got {:?}",
+        io.dtype(),
+        "the kernel takes {:?} tensors here, got {:?}",
+        io.dtype(),
         tensor.dtype
     );
     let tensor = into_contiguous(tensor);
@@ -125,20 +189,25 @@ pub fn bindable(tensor: CubeTensor) -> CubeTensor {
         tensor.device.clone(),
         tensor.meta.shape().clone(),
         handle,
-        DType::F32,
+        io.dtype(),
     )
 }
 
 /// A fresh f32 output tensor of `shape` on `like`'s device.
 pub fn empty_f32(like: &CubeTensor, shape: &[usize]) -> CubeTensor {
+    empty_as(like, shape, IoElement::F32)
+}
+
+/// A fresh output tensor of `shape` and element type `io` on `like`'s device.
+pub fn empty_as(like: &CubeTensor, shape: &[usize], io: IoElement) -> CubeTensor {
     let elements: usize = shape.iter().product();
-    let handle = like.client.empty(elements * 4);
+    let handle = like.client.empty(elements * io.bytes());
     CubeTensor::new_contiguous(
         like.client.clone(),
         like.device.clone(),
         burn::tensor::Shape::from(shape.to_vec()),
         handle,
-        DType::F32,
+        io.dtype(),
     )
 }
 

@@ -60,6 +60,34 @@ const CV_WITHOUT_LSE: Consumer = Consumer {
     ],
 };
 
+/// The f16 test reads the inputs and the mask only (its reference is the f64 one on rounded inputs).
+const PWKE_INPUTS: Consumer = Consumer {
+    fixture: "masked_attention",
+    files: &["io"],
+    tensors: &[
+        "q",
+        "k",
+        "v",
+        "dout",
+        "pwke_group_ids",
+        "pwke_allowed",
+        "pwke_mask",
+    ],
+};
+const CV_INPUTS: Consumer = Consumer {
+    fixture: "masked_attention",
+    files: &["io"],
+    tensors: &[
+        "q",
+        "k",
+        "v",
+        "dout",
+        "cv_group_ids",
+        "cv_allowed",
+        "cv_mask",
+    ],
+};
+
 fn consumer(mask_name: &str, with_lse: bool) -> &'static Consumer {
     match (mask_name, with_lse) {
         ("pwke", true) => &PWKE,
@@ -80,7 +108,11 @@ struct Case {
 
 impl Case {
     fn load(mask_name: &'static str, with_lse: bool) -> Case {
-        let fixture = Manifest::load().fixture(consumer(mask_name, with_lse));
+        Case::load_with(consumer(mask_name, with_lse), mask_name)
+    }
+
+    fn load_with(consumer: &Consumer, mask_name: &'static str) -> Case {
+        let fixture = Manifest::load().fixture(consumer);
         let config = fixture.config();
         let layout = &config["masks"][mask_name];
         let sizes: Vec<usize> = layout["group_sizes"]
@@ -435,4 +467,152 @@ fn uploads_once(device: Device) {
 
 burn_device_tests! {
     fn the_layout_is_uploaded_once_per_device(device) { uploads_once(device) }
+}
+
+/// f16 inputs (half-precision storage, f32 arithmetic): q, k, v and dout rounded to f16 go in, out and the
+/// gradients come back in f16, lse in f32. The f64 reference is run on the same rounded inputs (and its
+/// backward on its own output rounded to f16, which is what the f16 backward reads), so what is measured is
+/// the kernels' own error: the f16 rounding of each result (half a step is 2^-11 ≈ 4.9e-4 relative) and the
+/// f32 arithmetic. Stated tolerance: |x − ref| ≤ 1e-3·|ref| + 1e-3·max|ref| for out, dq, dk, dv (two
+/// half-steps, plus a floor at 1e-3 of the tensor's scale for values near zero, whose error comes from
+/// terms of the tensor's full size), 1e-4 + 1e-4·|ref| for the f32 lse. Both the building blocks and the
+/// Autodiff path, on the fixture's inputs and masks and on a ragged layout with an odd element count.
+fn half_precision(device: Device) {
+    use burn::tensor::FloatDType;
+    for (mask_name, consumer) in [("pwke", &PWKE_INPUTS), ("cv", &CV_INPUTS)] {
+        let case = Case::load_with(consumer, mask_name);
+        let inputs = ["q", "k", "v", "dout"].map(|name| case.input(name));
+        half_precision_case(&device, mask_name, &case.mask, case.dims, inputs);
+    }
+    let sizes = [13, 11, 13];
+    let allowed = vec![true, false, true, true, true, false, false, true, true];
+    let mask = GroupMask::from_sizes(&sizes, allowed).unwrap();
+    let dims = [1, 1, 37, 13];
+    let n: usize = dims.iter().product();
+    let values = |seed: u32| -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| {
+                ((i.wrapping_mul(2_654_435_761).wrapping_add(seed * 97)) % 1000) as f32 / 500.0
+                    - 1.0
+            })
+            .collect()
+    };
+    half_precision_case(
+        &device,
+        "ragged",
+        &mask,
+        dims,
+        [values(1), values(2), values(3), values(4)],
+    );
+
+    // Mixed element types are an error, not a silent cast.
+    let layout = AttentionLayout::new(mask, dims[3]).unwrap();
+    let t = Tensor::<4>::from_data(TensorData::new(values(5), dims), &device);
+    let err =
+        fused_masked_attention(t.clone().cast(FloatDType::F16), t.clone(), t, &layout).unwrap_err();
+    assert!(err.to_string().contains("one element type"), "{err}");
+}
+
+fn half_precision_case(
+    device: &Device,
+    label: &str,
+    mask: &GroupMask,
+    dims: [usize; 4],
+    inputs: [Vec<f32>; 4],
+) {
+    use burn::tensor::{DType, FloatDType};
+    let round =
+        |x: &[f32]| -> Vec<f32> { x.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() };
+    let [q, k, v, dout] = inputs.map(|x| round(&x));
+    let [b, h, s, d] = dims;
+    let shape = AttentionShape {
+        batch_heads: b * h,
+        seq: s,
+        dim: d,
+    };
+    let reference = MaskedAttention::new(mask.clone(), d);
+    let (out_ref, lse_ref) = reference.forward(shape, &q, &k, &v).unwrap();
+    let grads_ref = reference
+        .backward(shape, &q, &k, &v, &round(&out_ref), &lse_ref, &dout)
+        .unwrap();
+    let layout = AttentionLayout::new(mask.clone(), d).unwrap();
+    let half_tensor = |x: &[f32], device: &Device| {
+        Tensor::<4>::from_data(TensorData::new(x.to_vec(), dims), device).cast(FloatDType::F16)
+    };
+    let check = |what: &str, actual: Tensor<4>, expected: &[f32]| {
+        assert_eq!(actual.dtype(), DType::F16, "{label} {what} on {device:?}");
+        let scale = expected.iter().fold(0f32, |m, x| m.max(x.abs())) as f64;
+        let actual = host_values(actual);
+        let (worst, _) = deltavla_kernels::testing::compare(
+            &actual.iter().map(|&x| f64::from(x)).collect::<Vec<_>>(),
+            &expected.iter().map(|&x| f64::from(x)).collect::<Vec<_>>(),
+            deltavla_kernels::testing::Tolerance {
+                max_abs: 0.0,
+                max_rel: 0.0,
+            },
+        );
+        println!(
+            "f16 {label} {what} on {device:?}: max |error| {worst:.2e} ({:.2e} of max |ref|)",
+            worst / scale
+        );
+        assert_close(
+            &format!("f16 {label} {what} on {device:?}"),
+            &actual,
+            expected,
+            deltavla_kernels::testing::Tolerance {
+                max_abs: 1e-3 * scale,
+                max_rel: 1e-3,
+            },
+        );
+    };
+
+    let (out, lse) = fused_masked_attention_forward(
+        half_tensor(&q, device),
+        half_tensor(&k, device),
+        half_tensor(&v, device),
+        &layout,
+    )
+    .unwrap();
+    check("out", out.clone(), &out_ref);
+    assert_eq!(lse.dtype(), DType::F32);
+    assert_close(
+        &format!("f16 {label} lse on {device:?}"),
+        &host_values(lse.clone()),
+        &lse_ref,
+        deltavla_kernels::testing::Tolerance {
+            max_abs: 1e-4,
+            max_rel: 1e-4,
+        },
+    );
+    let (dq, dk, dv) = fused_masked_attention_backward(
+        half_tensor(&q, device),
+        half_tensor(&k, device),
+        half_tensor(&v, device),
+        out,
+        lse,
+        half_tensor(&dout, device),
+        &layout,
+    )
+    .unwrap();
+    check("dq", dq, &grads_ref.dq);
+    check("dk", dk, &grads_ref.dk);
+    check("dv", dv, &grads_ref.dv);
+
+    let autodiff = device.clone().autodiff();
+    let (qa, ka, va) = (
+        half_tensor(&q, &autodiff).require_grad(),
+        half_tensor(&k, &autodiff).require_grad(),
+        half_tensor(&v, &autodiff).require_grad(),
+    );
+    let out = fused_masked_attention(qa.clone(), ka.clone(), va.clone(), &layout).unwrap();
+    check("out (autodiff)", out.clone(), &out_ref);
+    let grads = (out * half_tensor(&dout, &autodiff)).sum().backward();
+    let grad = |t: &Tensor<4>| t.grad(&grads).expect("a gradient");
+    check("dq (autodiff)", grad(&qa), &grads_ref.dq);
+    check("dk (autodiff)", grad(&ka), &grads_ref.dk);
+    check("dv (autodiff)", grad(&va), &grads_ref.dv);
+}
+
+burn_device_tests! {
+    fn masked_attention_parity_f16_inputs(device) { half_precision(device) }
 }

@@ -1,5 +1,6 @@
 //! The fused attention on Burn's cubecl backend: launches `wgsl/masked_attention/*.wgsl` on the tensors'
-//! own buffers (no host round trip). Forward: one kernel; backward: row deltas, then dq, then dk/dv.
+//! own buffers (no host round trip). Forward: one kernel; backward: row deltas, then dq, then dk/dv. f32 or
+//! f16 tensors (the kernels' io type; their arithmetic is f32 either way); lse and the row deltas are f32.
 
 use burn::backend::wgpu::{CubeBackend, CubeTensor};
 use burn::backend::{tensor::FloatTensor, TensorMetadata};
@@ -9,7 +10,8 @@ use burn::cubecl::server::Handle;
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 use super::group_mask::TILE;
 use crate::cube_wgsl::{
-    bindable, empty_f32, grid_for_items, launch, upload, Constants, WgslKernel, MAX_WORKGROUPS,
+    bindable, bindable_as, empty_as, empty_f32, grid_for_items, launch_with_io, upload, Constants,
+    IoElement, WgslKernel, MAX_WORKGROUPS,
 };
 
 const COMMON: &str = include_str!("../wgsl/masked_attention/common.wgsl");
@@ -83,9 +85,11 @@ struct Setup {
     dims: [usize; 4],
     /// The head width the kernels are compiled for.
     constants: Constants,
+    /// The element type of q, k, v, out, dout and the gradients (f32 or f16; lse and delta are f32).
+    io: IoElement,
 }
 
-fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
+fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElement) -> Setup {
     let shape = q.shape();
     let dims = [shape[0], shape[1], shape[2], shape[3]];
     let [b, h, s, d] = dims;
@@ -125,6 +129,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout) -> Setup {
             ("lanes", lanes),
             ("tile_vec4s", TILE as u32 * lanes),
         ],
+        io,
     }
 }
 
@@ -147,14 +152,22 @@ impl Setup {
             &self.mask.tile_class,
         ];
         let buffers: Vec<&Handle> = shared.into_iter().chain(own.iter().copied()).collect();
-        launch(
+        launch_with_io(
             client,
             kernel,
             self.constants.clone(),
+            self.io,
             self.tile_grid,
             &buffers,
         );
     }
+}
+
+/// The io element type of the op's tensors: q's dtype (`fused_op.rs` has checked that k, v, out and dout
+/// share it and that it is f32 or f16).
+fn io_element(q: &CubeTensor) -> IoElement {
+    IoElement::of(q.dtype)
+        .expect("the fused attention takes f32 or f16 tensors (checked by its entry points)")
 }
 
 impl FusedAttentionBackend for CubeBackend {
@@ -164,11 +177,12 @@ impl FusedAttentionBackend for CubeBackend {
         v: FloatTensor<Self>,
         layout: AttentionLayout,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let (q, k, v) = (bindable(q), bindable(k), bindable(v));
+        let io = io_element(&q);
+        let (q, k, v) = (bindable_as(q, io), bindable_as(k, io), bindable_as(v, io));
         let client = q.client.clone();
-        let setup = setup(&client, &q, &layout);
+        let setup = setup(&client, &q, &layout, io);
         let [b, h, s, _] = setup.dims;
-        let out = empty_f32(&q, &setup.dims);
+        let out = empty_as(&q, &setup.dims, io);
         let lse = empty_f32(&q, &[b, h, s]);
         setup.launch_tiles(&client, FORWARD, [&q, &k, &v], &[&out.handle, &lse.handle]);
         (out, lse)
@@ -183,27 +197,29 @@ impl FusedAttentionBackend for CubeBackend {
         dout: FloatTensor<Self>,
         layout: AttentionLayout,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (q, k, v) = (bindable(q), bindable(k), bindable(v));
-        let (out, lse, dout) = (bindable(out), bindable(lse), bindable(dout));
+        let io = io_element(&q);
+        let (q, k, v) = (bindable_as(q, io), bindable_as(k, io), bindable_as(v, io));
+        let (out, lse, dout) = (bindable_as(out, io), bindable(lse), bindable_as(dout, io));
         let client = q.client.clone();
-        let setup = setup(&client, &q, &layout);
+        let setup = setup(&client, &q, &layout, io);
         let [b, h, s, _] = setup.dims;
         let delta = empty_f32(&q, &[b, h, s]);
-        launch(
+        launch_with_io(
             &client,
             ROW_DELTA,
             setup.constants.clone(),
+            io,
             setup.delta_grid,
             &[&setup.params, &dout.handle, &out.handle, &delta.handle],
         );
-        let dq = empty_f32(&q, &setup.dims);
+        let dq = empty_as(&q, &setup.dims, io);
         setup.launch_tiles(
             &client,
             BACKWARD_DQ,
             [&q, &k, &v],
             &[&dout.handle, &lse.handle, &delta.handle, &dq.handle],
         );
-        let (dk, dv) = (empty_f32(&q, &setup.dims), empty_f32(&q, &setup.dims));
+        let (dk, dv) = (empty_as(&q, &setup.dims, io), empty_as(&q, &setup.dims, io));
         setup.launch_tiles(
             &client,
             BACKWARD_DKDV,

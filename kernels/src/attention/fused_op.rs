@@ -7,7 +7,7 @@ use std::any::Any;
 use std::sync::{Arc, Mutex, PoisonError};
 
 use burn::backend::{backend_extension, tensor::FloatTensor, Backend};
-use burn::tensor::Tensor;
+use burn::tensor::{DType, Tensor};
 
 use super::group_mask::{GroupMask, KERNEL, MAX_DIM};
 use crate::error::{KernelError, Result};
@@ -161,7 +161,8 @@ impl AttentionLayout {
     }
 }
 
-/// Fused group-masked softmax attention. q, k, v: `[B, H, S, D]` f32; out `[B, H, S, D]`; lse `[B, H, S]`.
+/// Fused group-masked softmax attention. q, k, v: `[B, H, S, D]`, all f32 or all f16 (half-precision
+/// storage, f32 arithmetic); out and the gradients `[B, H, S, D]` of the same type; lse `[B, H, S]` f32.
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait FusedAttentionBackend: Backend {
     /// `softmax(q kᵀ · scale | mask) v`, differentiable in q, k and v.
@@ -197,6 +198,24 @@ pub trait FusedAttentionBackend: Backend {
 
 type Dispatch = burn::backend::Dispatch;
 
+/// The tensors' element type must be one, f32 or f16 (f16: stored in half precision, computed in f32).
+fn check_dtypes(dtypes: &[DType]) -> Result<()> {
+    let first = dtypes[0];
+    if !matches!(first, DType::F32 | DType::F16) {
+        return Err(KernelError::invalid(
+            KERNEL,
+            format!("the inputs must be f32 or f16, got {first:?}"),
+        ));
+    }
+    if let Some(other) = dtypes.iter().find(|&&d| d != first) {
+        return Err(KernelError::invalid(
+            KERNEL,
+            format!("the inputs must share one element type, got {first:?} and {other:?}"),
+        ));
+    }
+    Ok(())
+}
+
 /// Differentiable fused masked attention on any device (wgpu: WGSL kernels; CPU: plain Burn ops).
 pub fn fused_masked_attention(
     q: Tensor<4>,
@@ -205,6 +224,7 @@ pub fn fused_masked_attention(
     layout: &AttentionLayout,
 ) -> Result<Tensor<4>> {
     layout.check_dims(&[q.dims(), k.dims(), v.dims()])?;
+    check_dtypes(&[q.dtype(), k.dtype(), v.dtype()])?;
     let out = <Dispatch as FusedAttentionBackend>::fused_masked_attention(
         q.into_dispatch(),
         k.into_dispatch(),
@@ -222,6 +242,7 @@ pub fn fused_masked_attention_forward(
     layout: &AttentionLayout,
 ) -> Result<(Tensor<4>, Tensor<3>)> {
     layout.check_dims(&[q.dims(), k.dims(), v.dims()])?;
+    check_dtypes(&[q.dtype(), k.dtype(), v.dtype()])?;
     let (out, lse) = <Dispatch as FusedAttentionBackend>::fused_masked_attention_forward(
         q.into_dispatch(),
         k.into_dispatch(),
@@ -243,11 +264,12 @@ pub fn fused_masked_attention_backward(
     layout: &AttentionLayout,
 ) -> Result<(Tensor<4>, Tensor<4>, Tensor<4>)> {
     layout.check_dims(&[q.dims(), k.dims(), v.dims(), out.dims(), dout.dims()])?;
+    check_dtypes(&[q.dtype(), k.dtype(), v.dtype(), out.dtype(), dout.dtype()])?;
     let [b, h, s, _] = q.dims();
-    if lse.dims() != [b, h, s] {
+    if lse.dims() != [b, h, s] || lse.dtype() != DType::F32 {
         return Err(KernelError::invalid(
             KERNEL,
-            "lse must have one value per score row",
+            "lse must have one f32 value per score row",
         ));
     }
     let (dq, dk, dv) = <Dispatch as FusedAttentionBackend>::fused_masked_attention_backward(

@@ -1,9 +1,12 @@
 //! The fused attention's contract in plain Burn primitive ops, for every backend without our kernels (Flex,
 //! the CPU backend training and tests use): dense scores with an additive −∞ bias, a max-shifted softmax and
 //! the same saved log-sum-exp, and the analytic backward (the same formulas as the WGSL kernels, densely).
+//! f16 inputs are computed in f32 and the results given back in f16 (the lse stays f32), as on the GPU.
 
-use burn::backend::{tensor::FloatTensor, Backend, Flex, Scalar, TensorMetadata};
-use burn::tensor::{Shape, TensorData};
+use burn::backend::{
+    ops::FloatTensorOps, tensor::FloatTensor, Backend, Flex, Scalar, TensorMetadata,
+};
+use burn::tensor::{DType, FloatDType, Shape, TensorData};
 
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 
@@ -65,6 +68,22 @@ pub(crate) fn backward<B: Backend>(
     (dq, dk, dv)
 }
 
+/// `t` in f32 (the plain path computes in f32 whatever the inputs' type, as the kernels do).
+fn in_f32(t: FloatTensor<Flex>) -> FloatTensor<Flex> {
+    match t.dtype() {
+        DType::F32 => t,
+        _ => Flex::float_cast(t, FloatDType::F32),
+    }
+}
+
+/// `t` (f32) in the inputs' type `dtype`.
+fn in_dtype(t: FloatTensor<Flex>, dtype: DType) -> FloatTensor<Flex> {
+    match dtype {
+        DType::F16 => Flex::float_cast(t, FloatDType::F16),
+        _ => t,
+    }
+}
+
 impl FusedAttentionBackend for Flex {
     fn fused_masked_attention_forward(
         q: FloatTensor<Self>,
@@ -72,7 +91,9 @@ impl FusedAttentionBackend for Flex {
         v: FloatTensor<Self>,
         layout: AttentionLayout,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        forward::<Self>(q, k, v, &layout)
+        let dtype = q.dtype();
+        let (out, lse) = forward::<Self>(in_f32(q), in_f32(k), in_f32(v), &layout);
+        (in_dtype(out, dtype), lse)
     }
 
     fn fused_masked_attention_backward(
@@ -84,6 +105,20 @@ impl FusedAttentionBackend for Flex {
         dout: FloatTensor<Self>,
         layout: AttentionLayout,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        backward::<Self>(q, k, v, out, lse, dout, &layout)
+        let dtype = q.dtype();
+        let (dq, dk, dv) = backward::<Self>(
+            in_f32(q),
+            in_f32(k),
+            in_f32(v),
+            in_f32(out),
+            in_f32(lse),
+            in_f32(dout),
+            &layout,
+        );
+        (
+            in_dtype(dq, dtype),
+            in_dtype(dk, dtype),
+            in_dtype(dv, dtype),
+        )
     }
 }

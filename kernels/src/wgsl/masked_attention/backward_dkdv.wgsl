@@ -1,10 +1,10 @@
 // dv[j] = Σ_i p_ij dout_i;  dk[j] = scale · Σ_i p_ij (dout_i · v_j − delta_i) q_i. One invocation per key row,
 // query tiles (A = q, B = dout) loaded by tiles.wgsl; forbidden tiles are skipped. Loops as common.wgsl says.
-@group(0) @binding(7) var<storage, read_write> dout: array<f32>;
+@group(0) @binding(7) var<storage, read_write> dout: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(10) var<storage, read_write> dk: array<f32>;
-@group(0) @binding(11) var<storage, read_write> dv: array<f32>;
+@group(0) @binding(10) var<storage, read_write> dk: array<IO>;
+@group(0) @binding(11) var<storage, read_write> dv: array<IO>;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_q(start, c4, DIM);

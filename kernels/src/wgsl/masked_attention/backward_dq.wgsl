@@ -1,9 +1,9 @@
 // dq[i] = scale · Σ_j p_ij (dout_i · v_j − delta_i) k_j, scores recomputed tile by tile from q, k and lse.
 // One invocation per query row, key tiles (A = k, B = v) loaded by tiles.wgsl (loops as common.wgsl says).
-@group(0) @binding(7) var<storage, read_write> dout: array<f32>;
+@group(0) @binding(7) var<storage, read_write> dout: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(10) var<storage, read_write> dq: array<f32>;
+@group(0) @binding(10) var<storage, read_write> dq: array<IO>;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_k(start, c4, DIM);

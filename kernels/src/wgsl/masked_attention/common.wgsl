@@ -4,7 +4,8 @@
 // read_write, inputs too: cubecl sub-allocates tensors from shared buffers, and wgpu tracks usage per buffer,
 // so a read-only and a writable slice of one buffer in the same dispatch would conflict.
 //
-// q, k, v, out, dout: [BH, S, D] f32 (BH = batch × heads), lse and delta: [BH, S].
+// q, k, v, out, dout: [BH, S, D] of the launch's io type IO (f32, or f16 read and written through f32
+// conversions: all arithmetic is f32); dq, dk, dv are of the same type; lse and delta: [BH, S] f32.
 // A token's group is group_of[token]; query i may attend to key j when allowed[g(i) * G + g(j)] != 0.
 // tile_class[qt * tiles + kt] classifies each 16 × 16 tile of the score matrix on the host:
 // 0 = no allowed pair (skipped: neither loaded nor computed), 1 = all pairs allowed (no per-element test),

@@ -1,7 +1,7 @@
 // Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. One
 // invocation per query row, key tiles (A = k, B = v) loaded by tiles.wgsl. Loops as common.wgsl says; masked
 // pairs are excluded by select, not by branches, and get probability 0 exactly.
-@group(0) @binding(7) var<storage, read_write> out: array<f32>;
+@group(0) @binding(7) var<storage, read_write> out: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
