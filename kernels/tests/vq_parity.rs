@@ -10,8 +10,8 @@ use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::{Consumer, Manifest};
 use deltavla_kernels::testing::{assert_close, host_values};
 use deltavla_kernels::vq::{
-    codebook_usage, ema_update, nearest_codes, vector_quantize, vq_gradients, vq_losses, EmaState,
-    VqNearest,
+    codebook_usage, ema_update, nearest_codes, nearest_codes_grouped, vector_quantize,
+    vector_quantize_grouped, vq_gradients, vq_losses, EmaState, VqNearest,
 };
 
 /// The Burn op and the straight-through quantiser: assignments, losses and gradients.
@@ -307,4 +307,152 @@ fn large_codebook(device: Device) {
 
 burn_device_tests! {
     fn vq_op_agrees_with_the_reference_on_a_large_codebook(device) { large_codebook(device) }
+}
+
+/// Several groups (LWVQ's modalities) in one dispatch: each group's rows are matched against its own
+/// codebook only, with indices within it, and give exactly what an ungrouped call on that group gives
+/// (indices, quantised rows, squared errors and distances, bit for bit), whose indices agree with the
+/// CPU reference's. Row counts that are not a multiple of a workgroup's rows, so groups start
+/// mid-grid; D not a multiple of 4.
+fn grouped(device: Device) {
+    let (groups, n, k, d) = (3, 300, 37, 13);
+    // splitmix64 of (salt, i): no two rows or codes alike, so no near-ties between the f32 expansion and
+    // the reference (the periodic values of the large-codebook test repeat at this width).
+    let value = |i: usize, salt: usize| {
+        let mut x = (salt as u64) << 32 ^ i as u64;
+        x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        x ^= x >> 31;
+        (x >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
+    };
+    let z: Vec<f32> = (0..groups * n * d).map(|i| value(i, 3)).collect();
+    let books: Vec<f32> = (0..groups * k * d).map(|i| value(i, 11)).collect();
+    let grouped = nearest_codes_grouped(
+        Tensor::<3>::from_data(TensorData::new(z.clone(), [groups, n, d]), &device),
+        Tensor::<3>::from_data(TensorData::new(books.clone(), [groups, k, d]), &device),
+        true,
+    )
+    .unwrap();
+    let indices =
+        |t: Tensor<1, burn::tensor::Int>| -> Vec<i64> { t.try_into_vec_as::<i64>().unwrap() };
+    let bits = |t: Tensor<2>| -> Vec<u32> { host_values(t).iter().map(|v| v.to_bits()).collect() };
+    let (all_indices, all_quantized) = (indices(grouped.indices), bits(grouped.quantized));
+    let all_errors: Vec<u32> = host_values(grouped.squared_error)
+        .iter()
+        .map(|v| v.to_bits())
+        .collect();
+    let all_distances = bits(grouped.distances.expect("distances were asked for"));
+    for g in 0..groups {
+        let z_g = z[g * n * d..(g + 1) * n * d].to_vec();
+        let book_g = books[g * k * d..(g + 1) * k * d].to_vec();
+        let single = nearest_codes(
+            Tensor::<2>::from_data(TensorData::new(z_g.clone(), [n, d]), &device),
+            Tensor::<2>::from_data(TensorData::new(book_g.clone(), [k, d]), &device),
+            true,
+        )
+        .unwrap();
+        let single_indices = indices(single.indices);
+        assert_eq!(
+            &all_indices[g * n..(g + 1) * n],
+            single_indices,
+            "group {g} indices"
+        );
+        assert_eq!(
+            &all_quantized[g * n * d..(g + 1) * n * d],
+            bits(single.quantized),
+            "group {g} rows"
+        );
+        let errors: Vec<u32> = host_values(single.squared_error)
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        assert_eq!(&all_errors[g * n..(g + 1) * n], errors, "group {g} errors");
+        assert_eq!(
+            &all_distances[g * n * k..(g + 1) * n * k],
+            bits(single.distances.unwrap()),
+            "group {g} distances"
+        );
+        let reference = VqNearest {
+            rows: n,
+            codes: k,
+            dim: d,
+        }
+        .run(&z_g, &book_g, false)
+        .unwrap();
+        let reference: Vec<i64> = reference.indices.iter().map(|&i| i64::from(i)).collect();
+        assert_eq!(
+            single_indices, reference,
+            "group {g} against the CPU reference"
+        );
+    }
+    // Another codebook count than row groups is an error.
+    let err = nearest_codes_grouped(
+        Tensor::<3>::zeros([2, 4, d], &device),
+        Tensor::<3>::zeros([3, k, d], &device),
+        false,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("codebooks"), "{err}");
+}
+
+/// The grouped straight-through quantisation gives each pair what the ungrouped one gives it: the same
+/// indices and straight-through values, losses, and gradients to z and to the pair's own codebook.
+fn grouped_straight_through(device: Device) {
+    let device = device.autodiff();
+    let (n, k, d) = (70, 9, 6);
+    let value =
+        |i: usize, salt: usize| (((i * 40503 + salt * 2654435761) % 997) as f32 / 300.0) - 1.5;
+    let tensor = |rows: usize, salt: usize| {
+        Tensor::<2>::from_data(
+            TensorData::new(
+                (0..rows * d).map(|i| value(i, salt)).collect::<Vec<f32>>(),
+                [rows, d],
+            ),
+            &device,
+        )
+        .require_grad()
+    };
+    let pairs: Vec<(Tensor<2>, Tensor<2>)> = (0..3)
+        .map(|g| (tensor(n, g + 1), tensor(k, g + 20)))
+        .collect();
+    let grouped = vector_quantize_grouped(pairs.clone()).unwrap();
+    for (g, ((z, book), together)) in pairs.iter().zip(&grouped).enumerate() {
+        let (z_alone, book_alone) = (
+            Tensor::<2>::from_data(z.to_data(), &device).require_grad(),
+            Tensor::<2>::from_data(book.to_data(), &device).require_grad(),
+        );
+        let alone = vector_quantize(z_alone.clone(), book_alone.clone()).unwrap();
+        assert_eq!(
+            together.indices.clone().try_into_vec_as::<i64>().unwrap(),
+            alone.indices.clone().try_into_vec_as::<i64>().unwrap(),
+            "group {g}"
+        );
+        assert_eq!(
+            host_values(together.straight_through.clone()),
+            host_values(alone.straight_through.clone())
+        );
+        let loss = |vq: &deltavla_kernels::vq::VectorQuantized| {
+            vq.loss(0.25)
+                + (vq.straight_through.clone() * vq.straight_through.clone())
+                    .sum()
+                    .reshape([1])
+        };
+        let (grads_together, grads_alone) = (loss(together).backward(), loss(&alone).backward());
+        assert_eq!(
+            host_values(z.grad(&grads_together).unwrap()),
+            host_values(z_alone.grad(&grads_alone).unwrap()),
+            "group {g}: dz"
+        );
+        assert_eq!(
+            host_values(book.grad(&grads_together).unwrap()),
+            host_values(book_alone.grad(&grads_alone).unwrap()),
+            "group {g}: d codebook"
+        );
+    }
+}
+
+burn_device_tests! {
+    fn vq_groups_in_one_dispatch_match_separate_calls(device) { grouped(device) }
+    fn vq_grouped_straight_through_matches_separate_calls(device) { grouped_straight_through(device) }
 }

@@ -1,4 +1,5 @@
-//! The nearest-code op on Burn's cubecl backend: `wgsl/vq_nearest.wgsl` on the tensors' own buffers.
+//! The nearest-code op on Burn's cubecl backend: `wgsl/vq_nearest.wgsl` on the tensors' own buffers, every
+//! group in one dispatch.
 
 use burn::backend::ops::IntTensorOps;
 use burn::backend::wgpu::{CubeBackend, CubeTensor};
@@ -36,13 +37,16 @@ struct Params {
     dim: u32,
     row_items: u32,
     write_distances: u32,
-    pad: [u32; 3],
+    groups: u32,
+    group_workgroups: u32,
+    pad: u32,
 }
 
 impl VqBackend for CubeBackend {
     fn vq_nearest_code(
         z: FloatTensor<Self>,
         codebook: FloatTensor<Self>,
+        groups: usize,
         with_distances: bool,
     ) -> (
         IntTensor<Self>,
@@ -53,28 +57,39 @@ impl VqBackend for CubeBackend {
         let (z, codebook) = (bindable(z), bindable(codebook));
         let (n, d, k) = (z.shape()[0], z.shape()[1], codebook.shape()[0]);
         assert!(d <= MAX_DIM, "vq_nearest: dimension {d} exceeds {MAX_DIM}");
+        // Per group: its rows and codes (the entry point checked that both divide evenly).
+        let (group_rows, group_codes) = (n / groups, k / groups);
         let client = z.client.clone();
         let d4 = d.div_ceil(4) as u32;
         let rows_per_invocation = rows_per_invocation(d4);
+        let workgroup = u64::from(NEAREST.workgroup);
+        let group_workgroups =
+            (group_rows as u64).div_ceil(workgroup * u64::from(rows_per_invocation));
         let (grid, row_items) = grid_for_items(
-            (n as u64).div_ceil(rows_per_invocation.into()),
+            groups as u64 * group_workgroups * workgroup,
             NEAREST.workgroup,
         );
         let params = upload(
             &client,
             &[Params {
-                rows: n as u32,
-                codes: k as u32,
+                rows: group_rows as u32,
+                codes: group_codes as u32,
                 dim: d as u32,
                 row_items,
                 write_distances: u32::from(with_distances),
-                pad: [0; 3],
+                groups: groups as u32,
+                group_workgroups: group_workgroups as u32,
+                pad: 0,
             }],
         );
         let indices_handle = client.empty(n * 4);
         let quantized = empty_f32(&z, &[n, d]);
         let error = empty_f32(&z, &[n]);
-        let distance_shape = if with_distances { [n, k] } else { [1, 1] };
+        let distance_shape = if with_distances {
+            [n, group_codes]
+        } else {
+            [1, 1]
+        };
         let distances = empty_f32(&z, &distance_shape);
         launch(
             &client,

@@ -12,8 +12,8 @@ mod straight_through;
 mod training;
 
 pub use nearest::{Nearest, VqNearest};
-pub use nearest_op::{nearest_codes, NearestCodes, VqBackend};
-pub use straight_through::{vector_quantize, VectorQuantized};
+pub use nearest_op::{nearest_codes, nearest_codes_grouped, NearestCodes, VqBackend};
+pub use straight_through::{vector_quantize, vector_quantize_grouped, VectorQuantized};
 pub use training::{
     codebook_usage, ema_update, reset_dead_codes, vq_gradients, vq_losses, EmaState, Usage,
     VqGradients, VqLosses,

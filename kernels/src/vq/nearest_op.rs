@@ -14,13 +14,15 @@ use burn::tensor::{Int, Tensor};
 use super::nearest::{KERNEL, MAX_DIM};
 use crate::error::{KernelError, Result};
 
-/// z `[N, D]`, codebook `[K, D]` (f32) → (indices `[N]`, quantised rows `[N, D]`, squared error `[N]`,
-/// distances `[N, K]` when asked for, else `[1, 1]`).
+/// z `[G·N, D]`, codebook `[G·K, D]` (f32; G `groups` of N rows and K codes, each group's rows matched
+/// against its own codes only) → (indices `[G·N]` within each group's codes, quantised rows `[G·N, D]`,
+/// squared error `[G·N]`, distances `[G·N, K]` when asked for, else `[1, 1]`).
 #[backend_extension(Cube, Flex, Autodiff)]
 pub trait VqBackend: Backend {
     fn vq_nearest_code(
         z: FloatTensor<Self>,
         codebook: FloatTensor<Self>,
+        groups: usize,
         with_distances: bool,
     ) -> (
         IntTensor<Self>,
@@ -34,6 +36,7 @@ impl<B: Backend + VqBackend, C: CheckpointStrategy> VqBackend for Autodiff<B, C>
     fn vq_nearest_code(
         z: FloatTensor<Self>,
         codebook: FloatTensor<Self>,
+        groups: usize,
         with_distances: bool,
     ) -> (
         IntTensor<Self>,
@@ -44,6 +47,7 @@ impl<B: Backend + VqBackend, C: CheckpointStrategy> VqBackend for Autodiff<B, C>
         let (indices, quantized, error, distances) = B::vq_nearest_code(
             z.into_primitive(),
             codebook.into_primitive(),
+            groups,
             with_distances,
         );
         (
@@ -71,8 +75,30 @@ pub fn nearest_codes(
     with_distances: bool,
 ) -> Result<NearestCodes> {
     let ([n, d], [k, dc]) = (z.dims(), codebook.dims());
-    if n == 0 || k == 0 || d == 0 {
+    nearest_codes_grouped(
+        z.reshape([1, n, d]),
+        codebook.reshape([1, k, dc]),
+        with_distances,
+    )
+}
+
+/// [`nearest_codes`] for G independent problems in one dispatch: z `[G, N, D]` against codebooks
+/// `[G, K, D]`, group g's rows against codebook g only. Results are flattened group-major (`[G·N]`,
+/// `[G·N, D]`), indices within each group's codebook; each group's are what [`nearest_codes`] gives it.
+pub fn nearest_codes_grouped(
+    z: Tensor<3>,
+    codebooks: Tensor<3>,
+    with_distances: bool,
+) -> Result<NearestCodes> {
+    let ([g, n, d], [gc, k, dc]) = (z.dims(), codebooks.dims());
+    if g == 0 || n == 0 || k == 0 || d == 0 {
         return Err(KernelError::invalid(KERNEL, "empty input or codebook"));
+    }
+    if g != gc {
+        return Err(KernelError::invalid(
+            KERNEL,
+            format!("{g} groups of rows but {gc} codebooks"),
+        ));
     }
     if d != dc {
         return Err(KernelError::invalid(
@@ -88,8 +114,9 @@ pub fn nearest_codes(
     }
     let (indices, quantized, squared_error, distances) =
         <burn::backend::Dispatch as VqBackend>::vq_nearest_code(
-            z.into_dispatch(),
-            codebook.into_dispatch(),
+            z.reshape([g * n, d]).into_dispatch(),
+            codebooks.reshape([g * k, d]).into_dispatch(),
+            g,
             with_distances,
         );
     Ok(NearestCodes {

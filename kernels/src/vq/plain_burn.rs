@@ -6,6 +6,7 @@ use burn::backend::{
     tensor::{FloatTensor, IntTensor},
     Backend, Flex, Shape, TensorMetadata,
 };
+use burn::tensor::Slice;
 
 use super::nearest_op::VqBackend;
 
@@ -46,10 +47,48 @@ pub(crate) fn nearest<B: Backend>(
     (indices, quantized, error, distances)
 }
 
+/// Every group through [`nearest`] in turn (rows and codes sliced), the results concatenated: the same
+/// operations on each group as one ungrouped call on it.
+pub(crate) fn nearest_grouped<B: Backend>(
+    z: FloatTensor<B>,
+    codebook: FloatTensor<B>,
+    groups: usize,
+    with_distances: bool,
+) -> (IntTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    if groups == 1 {
+        return nearest::<B>(z, codebook, with_distances);
+    }
+    let (n, k) = (z.shape()[0] / groups, codebook.shape()[0] / groups);
+    let mut parts = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for g in 0..groups {
+        let (indices, quantized, error, distances) = nearest::<B>(
+            B::float_slice(z.clone(), &[Slice::from(g * n..(g + 1) * n)]),
+            B::float_slice(codebook.clone(), &[Slice::from(g * k..(g + 1) * k)]),
+            with_distances,
+        );
+        parts.0.push(indices);
+        parts.1.push(quantized);
+        parts.2.push(error);
+        parts.3.push(distances);
+    }
+    let distances = if with_distances {
+        B::float_cat(parts.3, 0)
+    } else {
+        parts.3.swap_remove(0)
+    };
+    (
+        B::int_cat(parts.0, 0),
+        B::float_cat(parts.1, 0),
+        B::float_cat(parts.2, 0),
+        distances,
+    )
+}
+
 impl VqBackend for Flex {
     fn vq_nearest_code(
         z: FloatTensor<Self>,
         codebook: FloatTensor<Self>,
+        groups: usize,
         with_distances: bool,
     ) -> (
         IntTensor<Self>,
@@ -57,6 +96,6 @@ impl VqBackend for Flex {
         FloatTensor<Self>,
         FloatTensor<Self>,
     ) {
-        nearest::<Self>(z, codebook, with_distances)
+        nearest_grouped::<Self>(z, codebook, groups, with_distances)
     }
 }

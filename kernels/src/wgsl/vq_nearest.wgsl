@@ -1,5 +1,7 @@
 // VQ nearest code: for each row z_i, the code e_k minimising ||z_i||² − 2 z_i·e_k + ||e_k||² (ties: lowest k),
-// the quantised row e_k and its squared error ||z_i − e_k||². The codebook is streamed through workgroup
+// the quantised row e_k and its squared error ||z_i − e_k||². Several independent problems (groups: LWVQ's
+// modalities) in one dispatch: group g's rows g·N.. are matched against its codes g·K.. only, each
+// workgroup's rows lie in one group, and indices are within the group's codebook. The codebook is streamed through workgroup
 // memory 32 codes at a time, so any K works; D ≤ 128. Bindings are all read_write (see
 // masked_attention/common.wgsl: cubecl's tensors share buffers) and numbered in launch order.
 // D4 = ⌈D / 4⌉ is a compile-time constant of each launch (cube_launch.rs): the row and the dot-product loops
@@ -12,14 +14,14 @@ const D4: u32 = {{d4}}u;      // rows are handled as vec4 lanes, zero-padded pas
 const R: u32 = {{rows_per_invocation}}u;
 
 struct Params {
-    rows: u32,
-    codes: u32,
+    rows: u32,             // N: rows per group
+    codes: u32,            // K: codes per group
     dim: u32,
     row_items: u32,
     write_distances: u32,
+    groups: u32,
+    group_workgroups: u32, // workgroups per group: ceil(N / (ROWS · R))
     _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
 }
 
 @group(0) @binding(0) var<storage, read_write> params: Params;
@@ -39,16 +41,22 @@ fn lane_sum(x: vec4<f32>) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    // Each invocation owns R consecutive rows: every code read from workgroup memory serves R dot products.
-    let first = (gid.x + gid.y * params.row_items) * R;
-    let any_valid = first < params.rows;
+    // Each invocation owns R consecutive rows of its workgroup's group: every code read from workgroup
+    // memory serves R dot products. A workgroup past the last group (grid padding) computes nothing; it
+    // still takes part in the barriers, which every invocation reaches.
+    let workgroup = (gid.x + gid.y * params.row_items) / ROWS;
+    let group = min(workgroup / params.group_workgroups, params.groups - 1u);
+    let first = ((workgroup % params.group_workgroups) * ROWS + lid) * R;
+    let any_valid = first < params.rows && workgroup / params.group_workgroups < params.groups;
+    let row_base = group * params.rows;
+    let code_base = group * params.codes;
     let d = params.dim;
     var zrows: array<array<vec4<f32>, D4>, R>;
     var z_norms: array<f32, R>;
     var bests: array<u32, R>;
     var best_distances: array<f32, R>;
     for (var r = 0u; r < R; r = r + 1u) {
-        let row = min(first + r, params.rows - 1u);
+        let row = row_base + min(first + r, params.rows - 1u);
         var z_norm4 = vec4<f32>(0.0);
         for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
             zrows[r][c4] = read4_z(row * d, c4, d);
@@ -65,7 +73,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
             var norm4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
                 var value = vec4<f32>(0.0);
-                if (code < params.codes) { value = read4_codebook(code * d, c4, d); }
+                if (code < params.codes) { value = read4_codebook((code_base + code) * d, c4, d); }
                 chunk[slot * D4 + c4] = value;
                 norm4 = norm4 + value * value;
             }
@@ -86,7 +94,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
                     let i = first + r;
                     let distance = z_norms[r] - 2.0 * lane_sum(dots[r]) + chunk_norm[slot];
                     if (params.write_distances != 0u && i < params.rows) {
-                        distances[i * params.codes + code] = distance;
+                        distances[(row_base + i) * params.codes + code] = distance;
                     }
                     // Strictly smaller: the lowest index wins ties.
                     if (distance < best_distances[r]) {
@@ -99,13 +107,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         workgroupBarrier();
     }
     for (var r = 0u; r < R; r = r + 1u) {
-        let i = first + r;
-        if (i < params.rows) {
+        let i = row_base + first + r;
+        if (any_valid && first + r < params.rows) {
             let best = bests[r];
             indices[i] = best;
             var error4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
-                let e = read4_codebook(best * d, c4, d);
+                let e = read4_codebook((code_base + best) * d, c4, d);
                 write4_quantized(i * d, c4, d, e);
                 let diff = zrows[r][c4] - e;
                 error4 = error4 + diff * diff;

@@ -378,6 +378,42 @@ impl Lwvq {
         // Shapes come from the model config (code_dim ≤ 128 is checked by the manifest).
         let vq = vector_quantize(flat.clone(), codebook)
             .map_err(|e| TrainError::Device(format!("fused VQ: {e}")))?;
+        Self::quantized_from(vq, flat, [b, v, c])
+    }
+
+    /// Nearest codes of every unit's `z` (in `units` order). With the fused op and several units, one
+    /// dispatch finds all of them (each unit against its own codebook); each unit gets what
+    /// [`Lwvq::quantize`] gives it alone.
+    fn quantize_all(&self, units: &[(usize, &str)], zs: Vec<Tensor<3>>) -> Result<Vec<Quantized>> {
+        let one_shape = zs.windows(2).all(|pair| pair[0].dims() == pair[1].dims());
+        if !self.fused || self.shared || zs.len() < 2 || !one_shape {
+            return units
+                .iter()
+                .zip(zs)
+                .map(|(&(m, _), z)| self.quantize(m, z))
+                .collect();
+        }
+        let [b, v, c] = zs[0].dims();
+        let flats: Vec<Tensor<2>> = zs.iter().map(|z| z.clone().reshape([b * v, c])).collect();
+        let pairs = units
+            .iter()
+            .zip(&flats)
+            .map(|(&(m, _), flat)| (flat.clone(), self.codebooks[m].val()))
+            .collect();
+        let vqs = deltavla_kernels::vq::vector_quantize_grouped(pairs)
+            .map_err(|e| TrainError::Device(format!("fused VQ: {e}")))?;
+        vqs.into_iter()
+            .zip(flats)
+            .map(|(vq, flat)| Self::quantized_from(vq, flat, [b, v, c]))
+            .collect()
+    }
+
+    /// What the trainer keeps of one fused quantisation of `flat` (`[b·v, c]`).
+    fn quantized_from(
+        vq: deltavla_kernels::vq::VectorQuantized,
+        flat: Tensor<2>,
+        [b, v, c]: [usize; 3],
+    ) -> Result<Quantized> {
         Ok(Quantized {
             straight_through: vq.straight_through.reshape([b, v, c]),
             indices: host_indices(vq.indices, "the VQ code indices")?,
@@ -461,9 +497,30 @@ impl Lwvq {
         Ok((self, reset))
     }
 
-    /// All losses of modality m for a batch.
-    pub fn terms(&self, m: usize, now: &WorldKnowledge, later: &WorldKnowledge) -> Result<VqTerms> {
-        let z = self.encode(m, now, later);
+    /// Every unit's losses for a batch, in [`Lwvq::units`] order, the nearest codes of all units found
+    /// together (see [`Lwvq::quantize_all`]).
+    pub fn all_terms(&self, now: &WorldKnowledge, later: &WorldKnowledge) -> Result<Vec<VqTerms>> {
+        let units = self.units();
+        let zs = units
+            .iter()
+            .map(|&(m, _)| self.encode(m, now, later))
+            .collect();
+        let quantized = self.quantize_all(&units, zs)?;
+        units
+            .iter()
+            .zip(quantized)
+            .map(|(&(m, _), q)| self.terms_from(m, now, later, q))
+            .collect()
+    }
+
+    /// Unit m's losses from its quantisation.
+    fn terms_from(
+        &self,
+        m: usize,
+        now: &WorldKnowledge,
+        later: &WorldKnowledge,
+        quantized: Quantized,
+    ) -> Result<VqTerms> {
         let Quantized {
             straight_through: quantized,
             indices,
@@ -471,7 +528,7 @@ impl Lwvq {
             commitment,
             z,
             squared_error,
-        } = self.quantize(m, z)?;
+        } = quantized;
         let predicted = self.unit(m).decode(&self.sequence(m, now), quantized);
         let target = self.sequence(m, later);
         Ok(VqTerms {
@@ -487,13 +544,16 @@ impl Lwvq {
     /// The quantised variation targets for the policy (no gradient): `[B, V, C]` per unit (see
     /// [`Lwvq::units`]).
     pub fn targets(&self, now: &WorldKnowledge, later: &WorldKnowledge) -> Result<Vec<Tensor<3>>> {
-        self.units()
+        let units = self.units();
+        let zs = units
+            .iter()
+            .map(|&(m, _)| self.encode(m, now, later))
+            .collect();
+        Ok(self
+            .quantize_all(&units, zs)?
             .into_iter()
-            .map(|(m, _)| {
-                let z = self.encode(m, now, later);
-                Ok(self.quantize(m, z)?.straight_through.detach())
-            })
-            .collect()
+            .map(|q| q.straight_through.detach())
+            .collect())
     }
 }
 
@@ -547,7 +607,9 @@ mod tests {
             [2, 5, 16],
             "one output per token of W_{{t+n}}"
         );
-        let terms = lwvq.terms(1, &now, &later).unwrap();
+        // Unit 1 is the semantic modality (units in MODALITIES order, all present).
+        assert_eq!(lwvq.units()[1], (1, "semantic"));
+        let terms = lwvq.all_terms(&now, &later).unwrap().remove(1);
         assert!(scalar_of(&terms.reconstruction).is_finite());
         assert_eq!(terms.indices.len(), 2 * 2);
     }

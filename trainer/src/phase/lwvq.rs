@@ -56,8 +56,9 @@ impl Phase for LwvqPhase {
         let (now, later) = (detached(&now, device), detached(&later, device));
         let mut total: Option<Tensor<1>> = None;
         self.last.clear();
-        for (i, name) in model.units() {
-            let vq = model.terms(i, &now, &later)?;
+        // Every unit's nearest codes in one dispatch (with the fused op).
+        let all = model.all_terms(&now, &later)?;
+        for ((i, name), vq) in model.units().into_iter().zip(all) {
             let commitment = vq.commitment.clone().mul_scalar(t.commitment_beta);
             // Under EMA the codebook follows its assignments instead of the codebook loss.
             let loss = if t.codebook_ema_decay.is_some() {
