@@ -5,11 +5,12 @@
 //!   autodiff graph after the forward (what the backward has to keep: our q, k, v, out, lse vs Burn's
 //!   S × S scores). Achieved GFLOP/s counts only allowed score pairs (4·B·H·S²·D forward, 2.5× backward).
 //! - VQ nearest code: the fused op vs the same computation in plain Burn ops (distance matrix, argmin,
-//!   gather).
+//!   gather); and three groups (LWVQ's modalities) in one dispatch vs three calls.
 //!
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
-//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`, input types `DELTAVLA_BENCH_DTYPE=f32,f16`;
-//! the defaults fit a 2-core CI machine).
+//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`, `DELTAVLA_BENCH_GROUP_ROWS=256,4096`, input
+//! types `DELTAVLA_BENCH_DTYPE=f32,f16`; `DELTAVLA_BENCH_ONLY=vq` skips the attention; the defaults fit a
+//! 2-core CI machine).
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
 
@@ -21,7 +22,7 @@ use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Device, DeviceKind, Distribution, FloatDType, Int, Tensor, TensorData};
 use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
-use deltavla_kernels::vq::nearest_codes;
+use deltavla_kernels::vq::{nearest_codes, nearest_codes_grouped};
 
 fn list(name: &str, default: &[usize]) -> Vec<usize> {
     std::env::var(name)
@@ -298,11 +299,70 @@ fn agreement(z: &Tensor<2>, codebook: &Tensor<2>, a: Tensor<1, Int>, b: Tensor<1
     )
 }
 
+/// LWVQ's three modalities: one grouped dispatch against three separate calls, same inputs.
+fn vq_grouped_bench(device: &Device, runs: usize) {
+    println!(
+        "\n## VQ, 3 groups (LWVQ's modalities) in one dispatch vs 3 calls, D=32, median of {runs}"
+    );
+    println!("| N per group | K | grouped ms | 3 calls ms | speed-up | same bits |");
+    println!("|---|---|---|---|---|---|");
+    let (groups, dim) = (3, 32);
+    for rows in list("DELTAVLA_BENCH_GROUP_ROWS", &[256, 4096]) {
+        for codes in [8, 512] {
+            let z =
+                Tensor::<3>::random([groups, rows, dim], Distribution::Normal(0.0, 1.0), device);
+            let books =
+                Tensor::<3>::random([groups, codes, dim], Distribution::Normal(0.0, 1.0), device);
+            let grouped = || nearest_codes_grouped(z.clone(), books.clone(), false).expect("vq");
+            let separate = || -> Vec<_> {
+                (0..groups)
+                    .map(|g| {
+                        let part =
+                            |t: &Tensor<3>, n: usize| t.clone().narrow(0, g, 1).reshape([n, dim]);
+                        nearest_codes(part(&z, rows), part(&books, codes), false).expect("vq")
+                    })
+                    .collect()
+            };
+            let time = |f: &dyn Fn() -> Vec<Tensor<1, Int>>| {
+                let mut times = Vec::new();
+                for run in 0..=runs {
+                    sync(device);
+                    let start = Instant::now();
+                    let out = f();
+                    sync(device);
+                    if run > 0 {
+                        times.push(start.elapsed().as_secs_f64());
+                    }
+                    drop(out);
+                }
+                times.sort_by(f64::total_cmp);
+                times[times.len() / 2]
+            };
+            let t_grouped = time(&|| vec![grouped().indices]);
+            let t_separate = time(&|| separate().into_iter().map(|n| n.indices).collect());
+            let same = grouped().indices.try_into_vec_as::<i64>().unwrap()
+                == separate()
+                    .into_iter()
+                    .flat_map(|n| n.indices.try_into_vec_as::<i64>().unwrap())
+                    .collect::<Vec<_>>();
+            println!(
+                "| {rows} | {codes} | {:.2} | {:.2} | {:.2}× | {same} |",
+                t_grouped * 1e3,
+                t_separate * 1e3,
+                t_separate / t_grouped
+            );
+        }
+    }
+}
+
 fn main() {
     let device = Device::wgpu(DeviceKind::DefaultDevice);
     println!("device: {device:?}");
     let runs = list("DELTAVLA_BENCH_RUNS", &[3])[0].max(1);
     let (batch, heads) = (1, 4);
-    attention_bench(&device, batch, heads, runs);
+    if std::env::var("DELTAVLA_BENCH_ONLY").as_deref() != Ok("vq") {
+        attention_bench(&device, batch, heads, runs);
+    }
     vq_bench(&device, runs);
+    vq_grouped_bench(&device, runs);
 }
