@@ -14,6 +14,7 @@ mod device;
 mod error;
 mod frames;
 pub mod harness;
+mod host_device;
 #[cfg(test)]
 mod host_test_inputs;
 pub mod pil_canvas_op;
@@ -37,6 +38,7 @@ pub use capabilities::{CooperativeMatrixShape, ShaderCapabilities};
 pub use device::{list_adapters, AdapterSummary, DeviceOptions, DeviceSelector, GpuDevice};
 pub use error::{KernelError, Result};
 pub use frames::FrameBatch;
+pub use host_device::is_host_device;
 pub use planar::PlanarBatch;
 pub use resample_f32::ChannelAffine;
 /// The wgpu crate the kernels are built on (for adapter types in callers).

@@ -8,4 +8,4 @@ mod cube_launch;
 pub(crate) mod host;
 pub(crate) mod op;
 
-pub use op::{is_host_device, resample_to_planar_tensor, PlanarResample, PlanarResampleBackend};
+pub use op::{resample_to_planar_tensor, PlanarResample, PlanarResampleBackend};

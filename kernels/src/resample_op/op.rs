@@ -1,7 +1,6 @@
 //! The op's contract and its entry point on any Burn device.
 
 use burn::backend::autodiff::{checkpoint::strategy::CheckpointStrategy, Autodiff};
-use burn::backend::DispatchDevice;
 use burn::backend::{backend_extension, tensor::FloatTensor, AutodiffBackend, Backend};
 use burn::tensor::{Device, Tensor, TensorData};
 
@@ -39,14 +38,6 @@ impl<B: Backend + PlanarResampleBackend, C: CheckpointStrategy> PlanarResampleBa
     fn resample_to_planar(frames: FloatTensor<Self>, spec: PlanarResample) -> FloatTensor<Self> {
         Self::from_inner(B::resample_to_planar(Self::inner(frames), spec))
     }
-}
-
-/// Whether `device` keeps its tensors in host memory (Flex), where reading planes back costs nothing.
-pub fn is_host_device(device: &Device) -> bool {
-    matches!(
-        device.clone().inner().as_dispatch(),
-        DispatchDevice::Flex(_)
-    )
 }
 
 /// Resamples `batch` with `spec` into a `[frames, 3, out_h, out_w]` tensor on `device`: the frames are

@@ -3,8 +3,7 @@
 //! engine preprocessed or over inputs computed on the model's own device.
 
 use burn::prelude::*;
-use deltavla_kernels::resample_op::is_host_device;
-use deltavla_kernels::{FrameBatch, PlanarBatch};
+use deltavla_kernels::{is_host_device, FrameBatch, PlanarBatch};
 
 use deltavla_core::WeightsOrigin;
 
