@@ -238,22 +238,10 @@ fn vq_bench(device: &Device, runs: usize) {
                 let n = nearest_codes(z.clone(), codebook.clone(), false).expect("vq");
                 (n.indices, n.quantized)
             };
-            let time = |f: &dyn Fn() -> (Tensor<1, Int>, Tensor<2>)| {
-                let mut times = Vec::new();
-                for run in 0..=runs {
-                    sync(device);
-                    let start = Instant::now();
-                    let out = f();
-                    sync(device);
-                    if run > 0 {
-                        times.push(start.elapsed().as_secs_f64());
-                    }
-                    drop(out);
-                }
-                times.sort_by(f64::total_cmp);
-                times[times.len() / 2]
-            };
-            let (t_fused, t_plain) = (time(&fused), time(&plain));
+            let (t_fused, t_plain) = (
+                median_seconds(device, runs, fused),
+                median_seconds(device, runs, plain),
+            );
             let same = agreement(&z, &codebook, fused().0, plain().0);
             println!(
                 "| {rows} | {codes} | {:.2} | {:.2} | {:.2}× | {same} |",
@@ -263,6 +251,23 @@ fn vq_bench(device: &Device, runs: usize) {
             );
         }
     }
+}
+
+/// The median of `runs` timed calls of `f` after one untimed warm-up call, the device synced around each.
+fn median_seconds<T>(device: &Device, runs: usize, f: impl Fn() -> T) -> f64 {
+    let mut times = Vec::new();
+    for run in 0..=runs {
+        sync(device);
+        let start = Instant::now();
+        let out = f();
+        sync(device);
+        if run > 0 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+        drop(out);
+    }
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
 }
 
 /// Whether two index sets agree; where they do not, which is nearer in f64 on each differing row (both are
@@ -323,23 +328,8 @@ fn vq_grouped_bench(device: &Device, runs: usize) {
                     })
                     .collect()
             };
-            let time = |f: &dyn Fn() -> Vec<Tensor<1, Int>>| {
-                let mut times = Vec::new();
-                for run in 0..=runs {
-                    sync(device);
-                    let start = Instant::now();
-                    let out = f();
-                    sync(device);
-                    if run > 0 {
-                        times.push(start.elapsed().as_secs_f64());
-                    }
-                    drop(out);
-                }
-                times.sort_by(f64::total_cmp);
-                times[times.len() / 2]
-            };
-            let t_grouped = time(&|| vec![grouped().indices]);
-            let t_separate = time(&|| separate().into_iter().map(|n| n.indices).collect());
+            let t_grouped = median_seconds(device, runs, grouped);
+            let t_separate = median_seconds(device, runs, separate);
             let same = grouped().indices.try_into_vec_as::<i64>().unwrap()
                 == separate()
                     .into_iter()

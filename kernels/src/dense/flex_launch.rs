@@ -21,11 +21,7 @@ struct Operands {
 impl Operands {
     /// The same in Burn's ops, for the non-f32 fallback.
     fn into_plain(self) -> (Option<FloatTensor<Flex>>, After<Flex>) {
-        let after = After {
-            scale: self.scale.1.then_some(self.scale.0),
-            residual: self.residual.1.then_some(self.residual.0),
-            gelu: self.gelu,
-        };
+        let after = After::from_flags(self.scale, self.residual, self.gelu);
         (self.bias.1.then_some(self.bias.0), after)
     }
 }

@@ -28,11 +28,7 @@ pub trait DenseBackend: Backend {
         with_residual: bool,
         gelu: bool,
     ) -> FloatTensor<Self> {
-        let after = After {
-            scale: with_scale.then_some(scale),
-            residual: with_residual.then_some(residual),
-            gelu,
-        };
+        let after = After::from_flags((scale, with_scale), (residual, with_residual), gelu);
         plain_burn::linear::<Self>(x, weight_t, with_bias.then_some(bias), after)
     }
 
@@ -55,11 +51,7 @@ pub trait DenseBackend: Backend {
         with_residual: bool,
         gelu: bool,
     ) -> FloatTensor<Self> {
-        let after = After {
-            scale: with_scale.then_some(scale),
-            residual: with_residual.then_some(residual),
-            gelu,
-        };
+        let after = After::from_flags((scale, with_scale), (residual, with_residual), gelu);
         let bias = with_bias.then_some(bias);
         plain_burn::conv2d::<Self>(x, weight, bias, (stride, padding, groups), after)
     }
@@ -81,11 +73,7 @@ pub trait DenseBackend: Backend {
         with_residual: bool,
         gelu: bool,
     ) -> FloatTensor<Self> {
-        let after = After {
-            scale: with_scale.then_some(scale),
-            residual: with_residual.then_some(residual),
-            gelu,
-        };
+        let after = After::from_flags((scale, with_scale), (residual, with_residual), gelu);
         let bias = with_bias.then_some(bias);
         plain_burn::depthwise_channels_last::<Self>(x, weight, bias, (stride, padding), after)
     }

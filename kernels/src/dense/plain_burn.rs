@@ -12,6 +12,20 @@ pub(crate) struct After<B: Backend> {
 }
 
 impl<B: Backend> After<B> {
+    /// The epilogue from the ops' flagged operands (the extension macro's stand-in for `Option`s: an
+    /// operand whose flag is unset is a placeholder and dropped here).
+    pub(crate) fn from_flags(
+        (scale, with_scale): (FloatTensor<B>, bool),
+        (residual, with_residual): (FloatTensor<B>, bool),
+        gelu: bool,
+    ) -> After<B> {
+        After {
+            scale: with_scale.then_some(scale),
+            residual: with_residual.then_some(residual),
+            gelu,
+        }
+    }
+
     /// `channel_shape`: the scale's shape for broadcasting (`[1, C]` or `[1, C, 1, 1]`).
     fn apply(self, y: FloatTensor<B>, channel_shape: Shape) -> FloatTensor<B> {
         let y = match self.scale {

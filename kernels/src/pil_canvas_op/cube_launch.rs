@@ -51,12 +51,7 @@ impl PilCanvasBackend for CubeBackend {
         let n = frames.shape()[0];
         let (in_h, in_w) = (spec.rows.input_len, spec.cols.input_len);
         let (out_h, out_w) = (spec.rows.output_len, spec.cols.output_len);
-        let vertical_first = spec.vertical_first();
-        let mid_size = if vertical_first {
-            (out_h, in_w)
-        } else {
-            (in_h, out_w)
-        };
+        let (vertical_first, mid_size) = (spec.vertical_first(), spec.mid_size());
         let mid = empty_f32(&frames, &[n, mid_size.0, mid_size.1, 3]);
         let (first_taps, second_taps) = if vertical_first {
             (&spec.rows, &spec.cols)

@@ -6,7 +6,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::error::{KernelError, Result};
 use crate::frames::FrameBatch;
-use crate::preprocess::pil_resize::pil_vertical_first;
+use crate::preprocess::pil_resize::{pil_mid_size, pil_vertical_first};
 use crate::resample_op::op::frames_tensor;
 use crate::taps::AxisTaps;
 
@@ -32,6 +32,16 @@ impl PilCanvas {
     /// twice as many pixels as the width; see `preprocess/pil_resize.rs`).
     pub fn vertical_first(&self) -> bool {
         pil_vertical_first(
+            self.rows.input_len,
+            self.cols.input_len,
+            self.rows.output_len,
+            self.cols.output_len,
+        )
+    }
+
+    /// The picture between the two passes (`[out_h, in_w]` or `[in_h, out_w]`, by the pass order).
+    pub fn mid_size(&self) -> (usize, usize) {
+        pil_mid_size(
             self.rows.input_len,
             self.cols.input_len,
             self.rows.output_len,

@@ -24,6 +24,16 @@ pub fn pil_vertical_first(in_h: usize, in_w: usize, out_h: usize, out_w: usize) 
     shrink_h > 0 && shrink_h > 2 * shrink_w
 }
 
+/// The picture between Pillow's two passes: `[out_h, in_w]` after a vertical first pass, `[in_h, out_w]`
+/// after a horizontal one.
+pub(crate) fn pil_mid_size(in_h: usize, in_w: usize, out_h: usize, out_w: usize) -> (usize, usize) {
+    if pil_vertical_first(in_h, in_w, out_h, out_w) {
+        (out_h, in_w)
+    } else {
+        (in_h, out_w)
+    }
+}
+
 /// One resize: the row and column tables of an `in_h × in_w` picture.
 pub(crate) struct PilResize {
     pub rows: AxisTaps<i32>,
@@ -67,15 +77,10 @@ impl PilResize {
         pil_vertical_first(in_h, in_w, out_h, out_w)
     }
 
-    /// The intermediate picture's size: `[out_h, in_w]` after a vertical pass, `[in_h, out_w]` after a
-    /// horizontal one.
+    /// The intermediate picture's size (see [`pil_mid_size`]).
     pub fn mid_size(&self) -> (usize, usize) {
         let ((in_h, in_w), (out_h, out_w)) = (self.in_size(), self.out_size());
-        if self.vertical_first() {
-            (out_h, in_w)
-        } else {
-            (in_h, out_w)
-        }
+        pil_mid_size(in_h, in_w, out_h, out_w)
     }
 
     /// The resized picture (HWC u8) of one HWC u8 picture, on the CPU.
