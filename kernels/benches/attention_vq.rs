@@ -9,7 +9,7 @@
 //!
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
 //! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`, `DELTAVLA_BENCH_GROUP_ROWS=256,4096`, input
-//! types `DELTAVLA_BENCH_DTYPE=f32,f16`; `DELTAVLA_BENCH_ONLY=vq` skips the attention; the defaults fit a
+//! types `DELTAVLA_BENCH_DTYPE=f32,f16`; `DELTAVLA_BENCH_ONLY=vq` skips the attention and `=attention` the VQ; the defaults fit a
 //! 2-core CI machine).
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
@@ -350,9 +350,12 @@ fn main() {
     println!("device: {device:?}");
     let runs = list("DELTAVLA_BENCH_RUNS", &[3])[0].max(1);
     let (batch, heads) = (1, 4);
-    if std::env::var("DELTAVLA_BENCH_ONLY").as_deref() != Ok("vq") {
+    let only = std::env::var("DELTAVLA_BENCH_ONLY").ok();
+    if only.as_deref() != Some("vq") {
         attention_bench(&device, batch, heads, runs);
     }
-    vq_bench(&device, runs);
-    vq_grouped_bench(&device, runs);
+    if only.as_deref() != Some("attention") {
+        vq_bench(&device, runs);
+        vq_grouped_bench(&device, runs);
+    }
 }

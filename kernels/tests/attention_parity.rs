@@ -316,18 +316,19 @@ fn rows_with_no_allowed_key_are_an_error_not_nan() {
 
 /// Any S (not a multiple of the 16-token tile) and D up to 128 (also not a multiple of the kernels' 4-wide
 /// lanes): the wgpu kernels and the plain-Burn path agree with the f64 reference on a ragged layout with
-/// skipped, full and mixed tiles.
+/// skipped, full and mixed tiles. The longer layout has more key tiles than the one-pass backward has
+/// chunks, so each chunk sums several tiles into its dq partial.
 fn ragged(device: Device) {
     for d in [128, 13] {
-        ragged_case(&device, d);
+        ragged_case(&device, &[13, 11, 13], d);
     }
+    ragged_case(&device, &[101, 93, 109], 13);
 }
 
-fn ragged_case(device: &Device, d: usize) {
-    let (b, h, s) = (1, 2, 37);
-    let sizes = [13, 11, 13];
+fn ragged_case(device: &Device, sizes: &[usize], d: usize) {
+    let (b, h, s) = (1, 2, sizes.iter().sum::<usize>());
     let allowed = vec![true, false, true, true, true, false, false, true, true];
-    let mask = GroupMask::from_sizes(&sizes, allowed).unwrap();
+    let mask = GroupMask::from_sizes(sizes, allowed).unwrap();
     let layout = AttentionLayout::new(mask.clone(), d).unwrap();
     let n = b * h * s * d;
     let values = |seed: u32| -> Vec<f32> {
@@ -357,13 +358,13 @@ fn ragged_case(device: &Device, d: usize) {
         max_rel: 1e-4,
     };
     assert_close(
-        &format!("ragged out D={d}"),
+        &format!("ragged out S={s} D={d}"),
         &host_values(out.clone()),
         &out_ref,
         tolerance,
     );
     assert_close(
-        &format!("ragged lse D={d}"),
+        &format!("ragged lse S={s} D={d}"),
         &host_values(lse.clone()),
         &lse_ref,
         tolerance,
@@ -371,19 +372,19 @@ fn ragged_case(device: &Device, d: usize) {
     let (dq, dk, dv) =
         fused_masked_attention_backward(t(&q), t(&k), t(&v), out, lse, t(&dout), &layout).unwrap();
     assert_close(
-        &format!("ragged dq D={d}"),
+        &format!("ragged dq S={s} D={d}"),
         &host_values(dq),
         &grads_ref.dq,
         tolerance,
     );
     assert_close(
-        &format!("ragged dk D={d}"),
+        &format!("ragged dk S={s} D={d}"),
         &host_values(dk),
         &grads_ref.dk,
         tolerance,
     );
     assert_close(
-        &format!("ragged dv D={d}"),
+        &format!("ragged dv S={s} D={d}"),
         &host_values(dv),
         &grads_ref.dv,
         tolerance,

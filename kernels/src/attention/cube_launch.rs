@@ -1,5 +1,6 @@
 //! The fused attention on Burn's cubecl backend: launches `wgsl/masked_attention/*.wgsl` on the tensors'
-//! own buffers (no host round trip). Forward: one kernel; backward: row deltas, then dq, then dk/dv. f32 or
+//! own buffers (no host round trip). Forward: one kernel; backward: row deltas, then one pass over the score
+//! tiles for dk, dv and per-chunk dq partials, then the partials' sum. f32 or
 //! f16 tensors (the kernels' io type; their arithmetic is f32 either way); lse and the row deltas are f32.
 
 use burn::backend::wgpu::{CubeBackend, CubeTensor};
@@ -34,16 +35,20 @@ macro_rules! tile_kernel {
 }
 
 const FORWARD: WgslKernel = tile_kernel!("forward", "forward.wgsl", &["q", "k", "v", "out"]);
-const BACKWARD_DQ: WgslKernel = tile_kernel!(
-    "backward_dq",
-    "backward_dq.wgsl",
-    &["q", "k", "v", "dout", "dq"]
-);
-const BACKWARD_DKDV: WgslKernel = tile_kernel!(
-    "backward_dkdv",
-    "backward_dkdv.wgsl",
+const BACKWARD_ONE_PASS: WgslKernel = tile_kernel!(
+    "backward_one_pass",
+    "backward_one_pass.wgsl",
     &["q", "k", "v", "dout", "dk", "dv"]
 );
+const BACKWARD_DQ_SUM: WgslKernel = WgslKernel {
+    name: "masked_attention.backward_dq_sum",
+    parts: &[
+        COMMON,
+        include_str!("../wgsl/masked_attention/backward_dq_sum.wgsl"),
+    ],
+    row_buffers: &[],
+    workgroup: 64,
+};
 const ROW_DELTA: WgslKernel = WgslKernel {
     name: "masked_attention.row_delta",
     parts: &[
@@ -65,7 +70,7 @@ struct Params {
     scale: f32,
     rows: u32,
     row_items: u32,
-    pad: u32,
+    chunks: u32,
 }
 
 /// The layout's mask on one device, uploaded once (`AttentionLayout::device_cached`).
@@ -81,12 +86,28 @@ struct Setup {
     params: Handle,
     mask: MaskBuffers,
     tile_grid: [u32; 2],
+    /// The one-pass backward's grid: (key-tile chunks, batch·heads).
+    chunk_grid: [u32; 2],
     delta_grid: [u32; 2],
     dims: [usize; 4],
     /// The head width the kernels are compiled for.
     constants: Constants,
     /// The element type of q, k, v, out, dout and the gradients (f32 or f16; lse and delta are f32).
     io: IoElement,
+}
+
+/// Workgroups the one-pass backward aims for across all batch·heads, and at most this many dq partials.
+const BACKWARD_WORKGROUPS: usize = 64;
+const MAX_BACKWARD_CHUNKS: usize = 8;
+
+/// How many chunks the one-pass backward splits each head's key tiles into: enough workgroups to keep the
+/// device busy when batch·heads are few, each chunk costing one f32 dq-sized partial. A function of the
+/// shape only, so the gradients' bits do not depend on the machine's thread count.
+fn backward_chunks(tiles: usize, batch_heads: usize) -> usize {
+    BACKWARD_WORKGROUPS
+        .div_ceil(batch_heads)
+        .clamp(1, MAX_BACKWARD_CHUNKS)
+        .min(tiles)
 }
 
 fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElement) -> Setup {
@@ -110,7 +131,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         scale: layout.scale(),
         rows: rows as u32,
         row_items,
-        pad: 0,
+        chunks: backward_chunks(tiles, b * h) as u32,
     };
     let device = q.handle.service;
     let mask = layout.device_cached(device, || MaskBuffers {
@@ -122,6 +143,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         params: layout.device_cached((device, dims), || upload(client, &[params])),
         mask,
         tile_grid: [tiles as u32, (b * h) as u32],
+        chunk_grid: [params.chunks, (b * h) as u32],
         delta_grid,
         dims,
         constants: vec![
@@ -139,6 +161,7 @@ impl Setup {
         &self,
         client: &Client,
         kernel: WgslKernel,
+        grid: [u32; 2],
         [q, k, v]: [&CubeTensor; 3],
         own: &[&Handle],
     ) {
@@ -157,7 +180,7 @@ impl Setup {
             kernel,
             self.constants.clone(),
             self.io,
-            self.tile_grid,
+            grid,
             &buffers,
         );
     }
@@ -184,7 +207,13 @@ impl FusedAttentionBackend for CubeBackend {
         let [b, h, s, _] = setup.dims;
         let out = empty_as(&q, &setup.dims, io);
         let lse = empty_f32(&q, &[b, h, s]);
-        setup.launch_tiles(&client, FORWARD, [&q, &k, &v], &[&out.handle, &lse.handle]);
+        setup.launch_tiles(
+            &client,
+            FORWARD,
+            setup.tile_grid,
+            [&q, &k, &v],
+            &[&out.handle, &lse.handle],
+        );
         (out, lse)
     }
 
@@ -212,17 +241,13 @@ impl FusedAttentionBackend for CubeBackend {
             setup.delta_grid,
             &[&setup.params, &dout.handle, &out.handle, &delta.handle],
         );
-        let dq = empty_as(&q, &setup.dims, io);
-        setup.launch_tiles(
-            &client,
-            BACKWARD_DQ,
-            [&q, &k, &v],
-            &[&dout.handle, &lse.handle, &delta.handle, &dq.handle],
-        );
         let (dk, dv) = (empty_as(&q, &setup.dims, io), empty_as(&q, &setup.dims, io));
+        let chunks = setup.chunk_grid[0] as usize;
+        let dq_partial = empty_f32(&q, &[chunks, b, h, s, setup.dims[3]]);
         setup.launch_tiles(
             &client,
-            BACKWARD_DKDV,
+            BACKWARD_ONE_PASS,
+            setup.chunk_grid,
             [&q, &k, &v],
             &[
                 &dout.handle,
@@ -230,7 +255,17 @@ impl FusedAttentionBackend for CubeBackend {
                 &delta.handle,
                 &dk.handle,
                 &dv.handle,
+                &dq_partial.handle,
             ],
+        );
+        let dq = empty_as(&q, &setup.dims, io);
+        launch_with_io(
+            &client,
+            BACKWARD_DQ_SUM,
+            setup.constants.clone(),
+            io,
+            setup.delta_grid,
+            &[&setup.params, &dq_partial.handle, &dq.handle],
         );
         (dq, dk, dv)
     }

@@ -1,4 +1,4 @@
-// Shared by the four masked-attention kernels (forward, row_delta, backward_dq, backward_dkdv); each kernel's
+// Shared by the masked-attention kernels (forward, row_delta, backward_one_pass, backward_dq_sum); each kernel's
 // source is this file + (for the tile kernels) tiles.wgsl + its own file, which declares exactly the bindings
 // it uses, numbered from 0 in order (the pipeline layout is derived from the shader). Every binding is
 // read_write, inputs too: cubecl sub-allocates tensors from shared buffers, and wgpu tracks usage per buffer,
@@ -35,5 +35,5 @@ struct Params {
     scale: f32,
     rows: u32,        // BH * S, for the delta kernel
     row_items: u32,   // dispatch stride of the delta kernel
-    _pad: u32,
+    chunks: u32,      // key-tile chunks of the one-pass backward (its dq partials)
 }

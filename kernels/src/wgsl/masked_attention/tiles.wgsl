@@ -1,4 +1,4 @@
-// What the three tile kernels (forward, backward_dq, backward_dkdv) share: their first seven bindings, the
+// What the two tile kernels (forward, backward_one_pass) share: their first seven bindings, the
 // head width, the mask helpers and the tiles. Each kernel streams tiles of TILE rows of two buffers, A and B
 // (keys and values, or queries and output gradients), through workgroup memory; its own file says how a row
 // of each is read (`a_row` / `b_row`) and declares bindings 7 and up.
