@@ -96,6 +96,30 @@ struct Setup {
     io: IoElement,
 }
 
+/// Query rows each forward invocation owns, by head width: every key and value element read from workgroup
+/// memory then serves this many products. On lavapipe (same run, fwd+bwd, S = 256, D = 64) 4 rows run 1.20×
+/// faster than 1. The unrolled row loops make large basic blocks, which Mesa 22.3's LLVM schedules in time
+/// that grows steeply with their size: at D = 128, 4 rows took about a minute longer to compile than 2
+/// (README, "Trainer kernels").
+fn forward_rows(head_dim: usize) -> u32 {
+    if head_dim <= 64 {
+        4
+    } else {
+        2
+    }
+}
+
+/// Key rows each invocation of the one-pass backward owns, by head width. 4 rows run 1.6× (S = 256) to 2.8×
+/// (S = 1024) faster than 1 on lavapipe at D = 64; at D = 128, 2 rows (1.7× faster than 1 at S = 256) took
+/// about 70 s longer to compile than 1, and 4 rows minutes, so wide heads keep 1 (README, "Trainer kernels").
+fn backward_rows(head_dim: usize) -> u32 {
+    if head_dim <= 64 {
+        4
+    } else {
+        1
+    }
+}
+
 /// Workgroups the one-pass backward aims for across all batch·heads, and at most this many dq partials.
 const BACKWARD_WORKGROUPS: usize = 64;
 const MAX_BACKWARD_CHUNKS: usize = 8;
@@ -150,6 +174,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
             ("dim", d as u32),
             ("lanes", lanes),
             ("tile_vec4s", TILE as u32 * lanes),
+            ("tile_pair_vec4s", 2 * TILE as u32 * lanes),
         ],
         io,
     }
@@ -164,7 +189,13 @@ impl Setup {
         grid: [u32; 2],
         [q, k, v]: [&CubeTensor; 3],
         own: &[&Handle],
+        rows: u32,
     ) {
+        let mut kernel = kernel;
+        kernel.workgroup = TILE as u32 / rows;
+        let mut constants = self.constants.clone();
+        constants.push(("rows", rows));
+        constants.push(("invocations", kernel.workgroup));
         let shared = [
             &self.params,
             &q.handle,
@@ -175,14 +206,7 @@ impl Setup {
             &self.mask.tile_class,
         ];
         let buffers: Vec<&Handle> = shared.into_iter().chain(own.iter().copied()).collect();
-        launch_with_io(
-            client,
-            kernel,
-            self.constants.clone(),
-            self.io,
-            grid,
-            &buffers,
-        );
+        launch_with_io(client, kernel, constants, self.io, grid, &buffers);
     }
 }
 
@@ -213,6 +237,7 @@ impl FusedAttentionBackend for CubeBackend {
             setup.tile_grid,
             [&q, &k, &v],
             &[&out.handle, &lse.handle],
+            forward_rows(setup.dims[3]),
         );
         (out, lse)
     }
@@ -257,6 +282,7 @@ impl FusedAttentionBackend for CubeBackend {
                 &dv.handle,
                 &dq_partial.handle,
             ],
+            backward_rows(setup.dims[3]),
         );
         let dq = empty_as(&q, &setup.dims, io);
         launch_with_io(

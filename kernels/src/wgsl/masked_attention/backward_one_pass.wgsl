@@ -2,11 +2,13 @@
 // once, not once for dq and again for dk/dv (5 products of 16 × 16 × D per tile instead of 7).
 //   dv[j] = Σ_i p_ij dout_i;  dk[j] = scale · Σ_i ds_ij q_i;  dq[i] = scale · Σ_j ds_ij k_j,
 //   ds_ij = p_ij (dout_i · v_j − delta_i).
-// Workgroup (chunk, bh) takes the key tiles chunk, chunk + chunks, …; one invocation per key row holds its
-// k, v and dk/dv sums in registers while the query tiles (A = q, B = dout) stream through tiles.wgsl. Each
-// tile's ds goes to workgroup memory, where invocation ii then sums row ii's dq contribution over the
-// tile's keys into the chunk's own f32 partial (dq_partial[chunk]): a read-modify-write by one invocation
-// of one workgroup, in tile order, so the result does not depend on scheduling. backward_dq_sum.wgsl adds
+// Workgroup (chunk, bh) takes the key tiles chunk, chunk + chunks, …; each of its INVOCATIONS invocations
+// owns ROWS of the tile's keys (slots lid, lid + INVOCATIONS, …) and holds their k, v and dk/dv sums in
+// registers while the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from
+// workgroup memory serves ROWS products. Each tile's ds goes to workgroup memory, where the invocation
+// owning the same slots of the query tile then sums those rows' dq contributions over the tile's keys into
+// the chunk's own f32 partial (dq_partial[chunk]): a read-modify-write by one invocation of one workgroup,
+// in tile order, so the result does not depend on scheduling. backward_dq_sum.wgsl adds
 // the chunks' partials in chunk order. Forbidden tiles are skipped; loops as common.wgsl says.
 @group(0) @binding(7) var<storage, read_write> dout: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
@@ -14,6 +16,8 @@
 @group(0) @binding(10) var<storage, read_write> dk: array<IO>;
 @group(0) @binding(11) var<storage, read_write> dv: array<IO>;
 @group(0) @binding(12) var<storage, read_write> dq_partial: array<f32>;
+
+const ROWS: u32 = {{rows}}u;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_q(start, c4, DIM);
@@ -23,86 +27,143 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_dout(start, c4, DIM);
 }
 
-// The current key tile's k rows (unscaled, zero past S) for the dq sums, and the tile's ds, [query][key].
+// The current key tile's k rows (unscaled, zero past S) for the dq sums, and two tiles' ds, [half][query][key]
+// (see the query-tile loop).
 var<workgroup> own_keys: array<vec4<f32>, {{tile_vec4s}}>;
-var<workgroup> ds_tile: array<f32, TILE * TILE>;
+var<workgroup> ds_tile: array<f32, 2 * TILE * TILE>;
 
-@compute @workgroup_size(16)
+@compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let chunk = wid.x;
     let bh = wid.y;
     let base = bh * params.seq * DIM;
     let partial = (chunk * params.rows + bh * params.seq) * DIM;
-    // Rows lid, lid + TILE, …: the rows this invocation will add to (query ii = lid of every tile).
-    for (var r = lid; r < params.seq; r = r + TILE) {
-        for (var c = 0u; c < DIM; c = c + 1u) { dq_partial[partial + r * DIM + c] = 0.0; }
+    // The rows this invocation will add to: slot lid + r · INVOCATIONS of every query tile, i.e. every row
+    // ≡ lid (mod INVOCATIONS), TILE being a multiple of INVOCATIONS.
+    for (var row = lid; row < params.seq; row = row + INVOCATIONS) {
+        for (var c = 0u; c < DIM; c = c + 1u) { dq_partial[partial + row * DIM + c] = 0.0; }
     }
     for (var kt = chunk; kt < params.tiles; kt = kt + params.chunks) {
-        let j = kt * TILE + lid;
-        let valid = j < params.seq;
-        let row = min(j, params.seq - 1u);
-        let key_group = group_or_sentinel(j);
-        var krow: array<vec4<f32>, LANES>;
-        var vrow: array<vec4<f32>, LANES>;
-        var dk_acc: array<vec4<f32>, LANES>;
-        var dv_acc: array<vec4<f32>, LANES>;
-        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-            let key = select(vec4<f32>(0.0), read4_k(base + row * DIM, c4, DIM), valid);
-            own_keys[lid * LANES + c4] = key;
-            krow[c4] = key * params.scale;
-            vrow[c4] = read4_v(base + row * DIM, c4, DIM);
-            dk_acc[c4] = vec4<f32>(0.0);
-            dv_acc[c4] = vec4<f32>(0.0);
+        var krow: array<array<vec4<f32>, LANES>, ROWS>;
+        var vrow: array<array<vec4<f32>, LANES>, ROWS>;
+        var dk_acc: array<array<vec4<f32>, LANES>, ROWS>;
+        var dv_acc: array<array<vec4<f32>, LANES>, ROWS>;
+        var key_group: array<u32, ROWS>;
+        for (var r = 0u; r < ROWS; r = r + 1u) {
+            let slot = r * INVOCATIONS + lid;
+            let j = kt * TILE + slot;
+            let row = min(j, params.seq - 1u);
+            key_group[r] = group_or_sentinel(j);
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                let key = select(vec4<f32>(0.0), read4_k(base + row * DIM, c4, DIM), j < params.seq);
+                own_keys[slot * LANES + c4] = key;
+                krow[r][c4] = key * params.scale;
+                vrow[r][c4] = read4_v(base + row * DIM, c4, DIM);
+                dk_acc[r][c4] = vec4<f32>(0.0);
+                dv_acc[r][c4] = vec4<f32>(0.0);
+            }
         }
-        for (var qt = 0u; qt < params.tiles; qt = qt + 1u) {
-            let kind = tile_kind(qt, kt);
-            if (kind == 0u) { continue; }
-            // Its barrier also publishes own_keys (written before the first tile, or after the last
-            // tile's close_tile of the previous key tile).
-            open_tile(qt, lid, base);
-            for (var ii = 0u; ii < TILE; ii = ii + 1u) {
-                // The query's row statistics: one address for the whole workgroup (a broadcast read).
-                let query = bh * params.seq + min(qt * TILE + ii, params.seq - 1u);
-                var s4 = vec4<f32>(0.0);
-                var dp4 = vec4<f32>(0.0);
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    s4 = s4 + tile_a_at(ii, c4) * krow[c4];
-                    dp4 = dp4 + tile_b_at(ii, c4) * vrow[c4];
-                }
-                let s = (s4.x + s4.y) + (s4.z + s4.w);
-                let dp = (dp4.x + dp4.y) + (dp4.z + dp4.w);
-                let p = select(0.0, exp(s - lse[query]), pair_allowed(kind, tile_group_at(ii), key_group));
-                let ds = p * (dp - delta[query]);
-                ds_tile[ii * TILE + lid] = ds;
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    dv_acc[c4] = dv_acc[c4] + p * tile_b_at(ii, c4);
-                    dk_acc[c4] = dk_acc[c4] + ds * tile_a_at(ii, c4);
-                }
+        // Step qt loads query tile qt (when it is not skipped) and, after that tile's barrier, adds the dq
+        // contributions of the tile before it, whose ds every invocation has written by then; the extra
+        // last step only adds those of the last tile. So each tile costs one barrier (tiles.wgsl).
+        var half = 0u;
+        var pending = false;
+        var pending_qt = 0u;
+        for (var qt = 0u; qt <= params.tiles; qt = qt + 1u) {
+            let last_step = qt == params.tiles;
+            let kind = select(tile_kind(min(qt, params.tiles - 1u), kt), 0u, last_step);
+            if (kind == 0u && !last_step) { continue; }
+            if (last_step) {
+                if (!pending) { break; }
+                workgroupBarrier();
+            } else {
+                // Its barrier also publishes own_keys (written before the first step).
+                open_tile(qt, lid, base, half);
             }
-            workgroupBarrier();
-            var dq_acc: array<vec4<f32>, LANES>;
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dq_acc[c4] = vec4<f32>(0.0); }
-            for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-                let ds = ds_tile[lid * TILE + jj];
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dq_acc[c4] = dq_acc[c4] + ds * own_keys[jj * LANES + c4]; }
-            }
-            let i = qt * TILE + lid;
-            if (i < params.seq) {
-                let at = partial + i * DIM;
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    for (var e = 0u; e < 4u; e = e + 1u) {
-                        let c = c4 * 4u + e;
-                        if (c < DIM) { dq_partial[at + c] = dq_partial[at + c] + dq_acc[c4][e]; }
+            if (pending) {
+                // The previous tile's ds is in the other half of ds_tile.
+                let done = 1u - half;
+                var dq_acc: array<array<vec4<f32>, LANES>, ROWS>;
+                for (var r = 0u; r < ROWS; r = r + 1u) {
+                    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dq_acc[r][c4] = vec4<f32>(0.0); }
+                }
+                for (var jj = 0u; jj < TILE; jj = jj + 1u) {
+                    var ds_row: array<f32, ROWS>;
+                    for (var r = 0u; r < ROWS; r = r + 1u) {
+                        ds_row[r] = ds_tile[(done * TILE + r * INVOCATIONS + lid) * TILE + jj];
+                    }
+                    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                        let key = own_keys[jj * LANES + c4];
+                        for (var r = 0u; r < ROWS; r = r + 1u) { dq_acc[r][c4] = dq_acc[r][c4] + ds_row[r] * key; }
+                    }
+                }
+                for (var r = 0u; r < ROWS; r = r + 1u) {
+                    let i = pending_qt * TILE + r * INVOCATIONS + lid;
+                    if (i < params.seq) {
+                        let at = partial + i * DIM;
+                        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                            for (var e = 0u; e < 4u; e = e + 1u) {
+                                let c = c4 * 4u + e;
+                                if (c < DIM) { dq_partial[at + c] = dq_partial[at + c] + dq_acc[r][c4][e]; }
+                            }
+                        }
                     }
                 }
             }
-            close_tile();
+            if (last_step) { break; }
+            for (var ii = 0u; ii < TILE; ii = ii + 1u) {
+                // The query's row statistics: one address for the whole workgroup (a broadcast read).
+                let query = bh * params.seq + min(qt * TILE + ii, params.seq - 1u);
+                let query_lse = lse[query];
+                let query_delta = delta[query];
+                let query_group = tile_group_at(half, ii);
+                var s4: array<vec4<f32>, ROWS>;
+                var dp4: array<vec4<f32>, ROWS>;
+                for (var r = 0u; r < ROWS; r = r + 1u) {
+                    s4[r] = vec4<f32>(0.0);
+                    dp4[r] = vec4<f32>(0.0);
+                }
+                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                    let q4 = tile_a_at(half, ii, c4);
+                    let dout4 = tile_b_at(half, ii, c4);
+                    for (var r = 0u; r < ROWS; r = r + 1u) {
+                        s4[r] = s4[r] + q4 * krow[r][c4];
+                        dp4[r] = dp4[r] + dout4 * vrow[r][c4];
+                    }
+                }
+                var p: array<f32, ROWS>;
+                var ds: array<f32, ROWS>;
+                for (var r = 0u; r < ROWS; r = r + 1u) {
+                    let s = (s4[r].x + s4[r].y) + (s4[r].z + s4[r].w);
+                    let dp = (dp4[r].x + dp4[r].y) + (dp4[r].z + dp4[r].w);
+                    p[r] = select(0.0, exp(s - query_lse), pair_allowed(kind, query_group, key_group[r]));
+                    ds[r] = p[r] * (dp - query_delta);
+                    // [half][query][key]
+                    ds_tile[(half * TILE + ii) * TILE + r * INVOCATIONS + lid] = ds[r];
+                }
+                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                    let q4 = tile_a_at(half, ii, c4);
+                    let dout4 = tile_b_at(half, ii, c4);
+                    for (var r = 0u; r < ROWS; r = r + 1u) {
+                        dv_acc[r][c4] = dv_acc[r][c4] + p[r] * dout4;
+                        dk_acc[r][c4] = dk_acc[r][c4] + ds[r] * q4;
+                    }
+                }
+            }
+            pending = true;
+            pending_qt = qt;
+            half = 1u - half;
         }
-        if (valid) {
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                write4_dk(base + j * DIM, c4, DIM, dk_acc[c4] * params.scale);
-                write4_dv(base + j * DIM, c4, DIM, dv_acc[c4]);
+        for (var r = 0u; r < ROWS; r = r + 1u) {
+            let j = kt * TILE + r * INVOCATIONS + lid;
+            if (j < params.seq) {
+                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                    write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c4] * params.scale);
+                    write4_dv(base + j * DIM, c4, DIM, dv_acc[r][c4]);
+                }
             }
         }
+        // The last dq sums have read own_keys; the next key tile overwrites it.
+        workgroupBarrier();
     }
 }

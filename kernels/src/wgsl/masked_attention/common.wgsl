@@ -9,7 +9,9 @@
 // A token's group is group_of[token]; query i may attend to key j when allowed[g(i) * G + g(j)] != 0.
 // tile_class[qt * tiles + kt] classifies each 16 × 16 tile of the score matrix on the host:
 // 0 = no allowed pair (skipped: neither loaded nor computed), 1 = all pairs allowed (no per-element test),
-// 2 = mixed (per-element test). One workgroup handles 16 rows (or keys) of one (batch, head).
+// 2 = mixed (per-element test). A forward workgroup handles one query tile of one (batch, head), a backward
+// workgroup a chunk of its key tiles; each invocation owns ROWS of the tile's rows (cube_launch.rs picks
+// the count by head width), so each element read from workgroup memory serves that many products.
 
 const TILE: u32 = 16u;
 // Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
@@ -20,9 +22,8 @@ const TILE: u32 = 16u;
 // keeps in memory (half the speed, against Burn's attention in the same run, at S = 1024, D = 64). No
 // private array is indexed by a tile's token (see forward.wgsl's scores), and the per-element steps have no
 // branches: lavapipe compiles every compute shader as an LLVM coroutine, and building its frame takes time
-// that grows steeply with both. Not further: R rows per invocation (each tile element read from workgroup
-// memory serving R products) ran about 2.5× faster again on lavapipe at R = 8, but Mesa 22.3 then took
-// minutes to compile each head width (README, "Trainer kernels").
+// that grows steeply with both. So does LLVM's instruction scheduling with the size of the unrolled blocks,
+// which is what limits the rows per invocation at wide heads (README, "Trainer kernels").
 const LANES: u32 = {{lanes}}u;
 const NEG_INF: f32 = -3.0e38;
 

@@ -1,8 +1,12 @@
-// Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. One
-// invocation per query row, key tiles (A = k, B = v) loaded by tiles.wgsl. Loops as common.wgsl says; masked
-// pairs are excluded by select, not by branches, and get probability 0 exactly.
+// Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. Each of
+// the workgroup's INVOCATIONS invocations owns ROWS of the tile's query rows (slots lid, lid + INVOCATIONS,
+// …), so each key or value element read from workgroup memory serves ROWS products. Key tiles (A = k,
+// B = v) are loaded by tiles.wgsl. Loops as common.wgsl says (the row loops have compile-time trip counts
+// too); masked pairs are excluded by select, not by branches, and get probability 0 exactly.
 @group(0) @binding(7) var<storage, read_write> out: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
+
+const ROWS: u32 = {{rows}}u;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_k(start, c4, DIM);
@@ -12,59 +16,83 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_v(start, c4, DIM);
 }
 
-// Each invocation's TILE scores of the current key tile, between the max pass and the accumulate pass (its
-// own slots only, so no barrier). They live in workgroup memory rather than a private array: the token loop
-// is not unrolled, so a private array indexed by it stays an array, and lavapipe (LLVM's coroutine frame
-// building) then took 16 s to compile this kernel at D = 64 and 85 s at D = 128, against 1.5 s and 2.5 s
-// this way, at the same run time. A masked pair is stored as NEG_INF, which no allowed score of finite
-// inputs reaches.
+// Each row's TILE scores of the current key tile, between the max pass and the accumulate pass (each
+// invocation its own slots, so no barrier). They live in workgroup memory rather than a private array: the
+// token loop is not unrolled, so a private array indexed by it stays an array, and lavapipe (LLVM's
+// coroutine frame building) then took 16 s to compile this kernel at D = 64 and 85 s at D = 128, against
+// 1.5 s and 2.5 s this way, at the same run time. A masked pair is stored as NEG_INF, which no allowed
+// score of finite inputs reaches.
 var<workgroup> scores: array<f32, TILE * TILE>;
 
-@compute @workgroup_size(16)
+@compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let qt = wid.x;
     let bh = wid.y;
     let base = bh * params.seq * DIM;
-    let i = qt * TILE + lid;
-    let valid = i < params.seq;
-    let row = min(i, params.seq - 1u);
-    let row_group = group_of[row];
-    var qrow: array<vec4<f32>, LANES>;
-    var acc: array<vec4<f32>, LANES>;
-    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-        acc[c4] = vec4<f32>(0.0);
-        qrow[c4] = read4_q(base + row * DIM, c4, DIM) * params.scale;
+    var qrow: array<array<vec4<f32>, LANES>, ROWS>;
+    var acc: array<array<vec4<f32>, LANES>, ROWS>;
+    var row_group: array<u32, ROWS>;
+    var m: array<f32, ROWS>;
+    var l: array<f32, ROWS>;
+    for (var r = 0u; r < ROWS; r = r + 1u) {
+        let row = min(qt * TILE + r * INVOCATIONS + lid, params.seq - 1u);
+        row_group[r] = group_of[row];
+        m[r] = NEG_INF;
+        l[r] = 0.0;
+        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+            acc[r][c4] = vec4<f32>(0.0);
+            qrow[r][c4] = read4_q(base + row * DIM, c4, DIM) * params.scale;
+        }
     }
-    var m = NEG_INF;
-    var l = 0.0;
+    var half = 0u;
     for (var kt = 0u; kt < params.tiles; kt = kt + 1u) {
         let kind = tile_kind(qt, kt);
         if (kind == 0u) { continue; }
-        open_tile(kt, lid, base);
-        var tile_max = NEG_INF;
+        open_tile(kt, lid, base, half);
+        var tile_max: array<f32, ROWS>;
+        for (var r = 0u; r < ROWS; r = r + 1u) { tile_max[r] = NEG_INF; }
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-            var dot4 = vec4<f32>(0.0);
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dot4 = dot4 + qrow[c4] * tile_a_at(jj, c4); }
-            let ok = pair_allowed(kind, row_group, tile_group_at(jj));
-            let score = select(NEG_INF, (dot4.x + dot4.y) + (dot4.z + dot4.w), ok);
-            scores[lid * TILE + jj] = score;
-            tile_max = max(tile_max, score);
+            var dot4: array<vec4<f32>, ROWS>;
+            for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = vec4<f32>(0.0); }
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                let key = tile_a_at(half, jj, c4);
+                for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = dot4[r] + qrow[r][c4] * key; }
+            }
+            let key_group = tile_group_at(half, jj);
+            for (var r = 0u; r < ROWS; r = r + 1u) {
+                let ok = pair_allowed(kind, row_group[r], key_group);
+                let score = select(NEG_INF, (dot4[r].x + dot4[r].y) + (dot4[r].z + dot4[r].w), ok);
+                scores[(r * INVOCATIONS + lid) * TILE + jj] = score;
+                tile_max[r] = max(tile_max[r], score);
+            }
         }
-        let m_new = max(m, tile_max);
-        let correction = exp(m - m_new);
-        l = l * correction;
-        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] * correction; }
+        var m_new: array<f32, ROWS>;
+        for (var r = 0u; r < ROWS; r = r + 1u) {
+            m_new[r] = max(m[r], tile_max[r]);
+            let correction = exp(m[r] - m_new[r]);
+            l[r] = l[r] * correction;
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[r][c4] = acc[r][c4] * correction; }
+        }
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-            let score = scores[lid * TILE + jj];
-            let p = select(0.0, exp(score - m_new), score > NEG_INF);
-            l = l + p;
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[c4] = acc[c4] + p * tile_b_at(jj, c4); }
+            var p: array<f32, ROWS>;
+            for (var r = 0u; r < ROWS; r = r + 1u) {
+                let score = scores[(r * INVOCATIONS + lid) * TILE + jj];
+                p[r] = select(0.0, exp(score - m_new[r]), score > NEG_INF);
+                l[r] = l[r] + p[r];
+            }
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                let value = tile_b_at(half, jj, c4);
+                for (var r = 0u; r < ROWS; r = r + 1u) { acc[r][c4] = acc[r][c4] + p[r] * value; }
+            }
         }
-        m = m_new;
-        close_tile();
+        for (var r = 0u; r < ROWS; r = r + 1u) { m[r] = m_new[r]; }
+        half = 1u - half;
     }
-    if (valid) {
-        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_out(base + i * DIM, c4, DIM, acc[c4] / l); }
-        lse[bh * params.seq + i] = m + log(l);
+    for (var r = 0u; r < ROWS; r = r + 1u) {
+        let i = qt * TILE + r * INVOCATIONS + lid;
+        if (i < params.seq) {
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_out(base + i * DIM, c4, DIM, acc[r][c4] / l[r]); }
+            lse[bh * params.seq + i] = m[r] + log(l[r]);
+        }
     }
 }

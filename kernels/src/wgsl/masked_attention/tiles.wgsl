@@ -38,38 +38,44 @@ fn pair_allowed(kind: u32, query: u32, key: u32) -> bool {
 }
 
 // A tile's A and B rows (zero past S and D) and its tokens' groups, loaded once into workgroup memory by the
-// workgroup (one row per invocation) and read from there by every invocation. Not faster on lavapipe: every
-// invocation reading the rows straight from the storage buffers, with no barrier at all (README, "Trainer
-// kernels").
-var<workgroup> tile_a: array<vec4<f32>, {{tile_vec4s}}>;
-var<workgroup> tile_b: array<vec4<f32>, {{tile_vec4s}}>;
-var<workgroup> tile_groups: array<u32, TILE>;
+// workgroup and read from there by every invocation. Not faster on lavapipe: every invocation reading the
+// rows straight from the storage buffers, with no barrier at all (README, "Trainer kernels").
+//
+// Two buffers, used in turn (`half` = 0, 1, 0, …): a tile's loads go to the buffer the tile before last
+// used, whose readers all passed the previous tile's barrier, so one barrier per tile suffices. lavapipe
+// runs each invocation group as a coroutine that saves and restores every live register at each barrier,
+// and the time to compile grows with them.
+var<workgroup> tile_a: array<vec4<f32>, {{tile_pair_vec4s}}>;
+var<workgroup> tile_b: array<vec4<f32>, {{tile_pair_vec4s}}>;
+var<workgroup> tile_groups: array<u32, 2 * TILE>;
 
-fn open_tile(tile: u32, lid: u32, base: u32) {
-    let token = tile * TILE + lid;
-    let start = base + min(token, params.seq - 1u) * DIM;
-    let inside = token < params.seq;
-    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-        tile_a[lid * LANES + c4] = select(vec4<f32>(0.0), a_row(start, c4), inside);
-        tile_b[lid * LANES + c4] = select(vec4<f32>(0.0), b_row(start, c4), inside);
+// The workgroup's invocations ({{invocations}}: TILE, or fewer when each owns several rows) load the tile's
+// TILE rows between them.
+const INVOCATIONS: u32 = {{invocations}}u;
+
+fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
+    for (var slot = lid; slot < TILE; slot = slot + INVOCATIONS) {
+        let token = tile * TILE + slot;
+        let start = base + min(token, params.seq - 1u) * DIM;
+        let inside = token < params.seq;
+        let at = half * TILE + slot;
+        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+            tile_a[at * LANES + c4] = select(vec4<f32>(0.0), a_row(start, c4), inside);
+            tile_b[at * LANES + c4] = select(vec4<f32>(0.0), b_row(start, c4), inside);
+        }
+        tile_groups[at] = group_or_sentinel(token);
     }
-    tile_groups[lid] = group_or_sentinel(token);
     workgroupBarrier();
 }
 
-// Before the next tile overwrites this one.
-fn close_tile() {
-    workgroupBarrier();
+fn tile_a_at(half: u32, jj: u32, c4: u32) -> vec4<f32> {
+    return tile_a[(half * TILE + jj) * LANES + c4];
 }
 
-fn tile_a_at(jj: u32, c4: u32) -> vec4<f32> {
-    return tile_a[jj * LANES + c4];
+fn tile_b_at(half: u32, jj: u32, c4: u32) -> vec4<f32> {
+    return tile_b[(half * TILE + jj) * LANES + c4];
 }
 
-fn tile_b_at(jj: u32, c4: u32) -> vec4<f32> {
-    return tile_b[jj * LANES + c4];
-}
-
-fn tile_group_at(jj: u32) -> u32 {
-    return tile_groups[jj];
+fn tile_group_at(half: u32, jj: u32) -> u32 {
+    return tile_groups[half * TILE + jj];
 }
