@@ -85,8 +85,9 @@ struct MaskBuffers {
 struct Setup {
     params: Handle,
     mask: MaskBuffers,
-    tile_grid: [u32; 2],
-    /// The one-pass backward's grid: (key-tile chunks, batch·heads).
+    /// The forward's grid: (query spans, batch·heads).
+    forward_grid: [u32; 2],
+    /// The one-pass backward's grid: (key-span chunks, batch·heads).
     chunk_grid: [u32; 2],
     delta_grid: [u32; 2],
     dims: [usize; 4],
@@ -96,27 +97,47 @@ struct Setup {
     io: IoElement,
 }
 
-/// Query rows each forward invocation owns, by head width: every key and value element read from workgroup
-/// memory then serves this many products. On lavapipe (same run, fwd+bwd, S = 256, D = 64) 4 rows run 1.20×
-/// faster than 1. The unrolled row loops make large basic blocks, which Mesa 22.3's LLVM schedules in time
-/// that grows steeply with their size: at D = 128, 4 rows took about a minute longer to compile than 2
-/// (README, "Trainer kernels").
-fn forward_rows(head_dim: usize) -> u32 {
-    if head_dim <= 64 {
-        4
-    } else {
-        2
+/// How a tile kernel's workgroup divides its own side's rows (queries in the forward, keys in the backward):
+/// `invocations` (dividing TILE) own `rows` each, so each element read from workgroup memory serves `rows`
+/// products; the workgroup's rows (`own`) span one or two tiles.
+#[derive(Clone, Copy)]
+struct Blocking {
+    rows: u32,
+    invocations: u32,
+}
+
+impl Blocking {
+    fn own(self) -> usize {
+        (self.rows * self.invocations) as usize
     }
 }
 
-/// Key rows each invocation of the one-pass backward owns, by head width. 4 rows run 1.6× (S = 256) to 2.8×
-/// (S = 1024) faster than 1 on lavapipe at D = 64; at D = 128, 2 rows (1.7× faster than 1 at S = 256) took
-/// about 70 s longer to compile than 1, and 4 rows minutes, so wide heads keep 1 (README, "Trainer kernels").
-fn backward_rows(head_dim: usize) -> u32 {
+/// The forward's blocking by head width. lavapipe runs 8 invocations side by side (its 8-wide vectors), so
+/// 8 invocations of 4 rows keep them all busy. Mesa 22.3's LLVM schedules the unrolled row loops' large
+/// blocks in time that grows steeply with their size: at D = 128, 4 rows took about a minute longer to
+/// compile than 2 (README, "Trainer kernels").
+fn forward_blocking(head_dim: usize) -> Blocking {
+    let rows = if head_dim <= 64 { 4 } else { 2 };
+    Blocking {
+        rows,
+        invocations: 8,
+    }
+}
+
+/// The one-pass backward's blocking by head width: each key row's k, v and dk/dv sums stay in registers,
+/// so at D = 128 2 rows took about 70 s longer to compile than 1 and 4 rows minutes; wide heads keep 1
+/// (README, "Trainer kernels").
+fn backward_blocking(head_dim: usize) -> Blocking {
     if head_dim <= 64 {
-        4
+        Blocking {
+            rows: 4,
+            invocations: 8,
+        }
     } else {
-        1
+        Blocking {
+            rows: 1,
+            invocations: TILE as u32,
+        }
     }
 }
 
@@ -124,14 +145,14 @@ fn backward_rows(head_dim: usize) -> u32 {
 const BACKWARD_WORKGROUPS: usize = 64;
 const MAX_BACKWARD_CHUNKS: usize = 8;
 
-/// How many chunks the one-pass backward splits each head's key tiles into: enough workgroups to keep the
+/// How many chunks the one-pass backward splits each head's key spans into: enough workgroups to keep the
 /// device busy when batch·heads are few, each chunk costing one f32 dq-sized partial. A function of the
 /// shape only, so the gradients' bits do not depend on the machine's thread count.
-fn backward_chunks(tiles: usize, batch_heads: usize) -> usize {
+fn backward_chunks(spans: usize, batch_heads: usize) -> usize {
     BACKWARD_WORKGROUPS
         .div_ceil(batch_heads)
         .clamp(1, MAX_BACKWARD_CHUNKS)
-        .min(tiles)
+        .min(spans)
 }
 
 fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElement) -> Setup {
@@ -155,7 +176,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         scale: layout.scale(),
         rows: rows as u32,
         row_items,
-        chunks: backward_chunks(tiles, b * h) as u32,
+        chunks: backward_chunks(s.div_ceil(backward_blocking(d).own()), b * h) as u32,
     };
     let device = q.handle.service;
     let mask = layout.device_cached(device, || MaskBuffers {
@@ -166,14 +187,13 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     Setup {
         params: layout.device_cached((device, dims), || upload(client, &[params])),
         mask,
-        tile_grid: [tiles as u32, (b * h) as u32],
+        forward_grid: [s.div_ceil(forward_blocking(d).own()) as u32, (b * h) as u32],
         chunk_grid: [params.chunks, (b * h) as u32],
         delta_grid,
         dims,
         constants: vec![
             ("dim", d as u32),
             ("lanes", lanes),
-            ("tile_vec4s", TILE as u32 * lanes),
             ("tile_pair_vec4s", 2 * TILE as u32 * lanes),
         ],
         io,
@@ -189,13 +209,17 @@ impl Setup {
         grid: [u32; 2],
         [q, k, v]: [&CubeTensor; 3],
         own: &[&Handle],
-        rows: u32,
+        blocking: Blocking,
     ) {
-        let mut kernel = kernel;
-        kernel.workgroup = TILE as u32 / rows;
+        let kernel = WgslKernel {
+            workgroup: blocking.invocations,
+            ..kernel
+        };
+        let lanes = self.dims[3].div_ceil(4) as u32;
         let mut constants = self.constants.clone();
-        constants.push(("rows", rows));
-        constants.push(("invocations", kernel.workgroup));
+        constants.push(("rows", blocking.rows));
+        constants.push(("invocations", blocking.invocations));
+        constants.push(("own_vec4s", blocking.own() as u32 * lanes));
         let shared = [
             &self.params,
             &q.handle,
@@ -234,10 +258,10 @@ impl FusedAttentionBackend for CubeBackend {
         setup.launch_tiles(
             &client,
             FORWARD,
-            setup.tile_grid,
+            setup.forward_grid,
             [&q, &k, &v],
             &[&out.handle, &lse.handle],
-            forward_rows(setup.dims[3]),
+            forward_blocking(setup.dims[3]),
         );
         (out, lse)
     }
@@ -282,7 +306,7 @@ impl FusedAttentionBackend for CubeBackend {
                 &dv.handle,
                 &dq_partial.handle,
             ],
-            backward_rows(setup.dims[3]),
+            backward_blocking(setup.dims[3]),
         );
         let dq = empty_as(&q, &setup.dims, io);
         launch_with_io(

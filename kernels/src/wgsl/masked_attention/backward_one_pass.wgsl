@@ -2,14 +2,14 @@
 // once, not once for dq and again for dk/dv (5 products of 16 × 16 × D per tile instead of 7).
 //   dv[j] = Σ_i p_ij dout_i;  dk[j] = scale · Σ_i ds_ij q_i;  dq[i] = scale · Σ_j ds_ij k_j,
 //   ds_ij = p_ij (dout_i · v_j − delta_i).
-// Workgroup (chunk, bh) takes the key tiles chunk, chunk + chunks, …; each of its INVOCATIONS invocations
-// owns ROWS of the tile's keys (slots lid, lid + INVOCATIONS, …) and holds their k, v and dk/dv sums in
-// registers while the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from
-// workgroup memory serves ROWS products. Each tile's ds goes to workgroup memory, where the invocation
-// owning the same slots of the query tile then sums those rows' dq contributions over the tile's keys into
-// the chunk's own f32 partial (dq_partial[chunk]): a read-modify-write by one invocation of one workgroup,
-// in tile order, so the result does not depend on scheduling. backward_dq_sum.wgsl adds
-// the chunks' partials in chunk order. Forbidden tiles are skipped; loops as common.wgsl says.
+// Workgroup (chunk, bh) takes the spans of OWN keys chunk, chunk + chunks, … of one (batch, head); each
+// invocation owns ROWS of a span's keys (tiles.wgsl) and holds their k, v and dk/dv sums in registers while
+// the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from workgroup memory
+// serves ROWS products. Each tile's ds goes to workgroup memory, where the invocation owning the same slots
+// of the query tile (DQ_ROWS of them) then sums those rows' dq contributions over the span's keys into the
+// chunk's own f32 partial (dq_partial[chunk]): a read-modify-write by one invocation of one workgroup, in
+// tile order, so the result does not depend on scheduling. backward_dq_sum.wgsl adds the chunks' partials
+// in chunk order. Query tiles that meet none of a span's keys are skipped; loops as common.wgsl says.
 @group(0) @binding(7) var<storage, read_write> dout: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
@@ -17,7 +17,8 @@
 @group(0) @binding(11) var<storage, read_write> dv: array<IO>;
 @group(0) @binding(12) var<storage, read_write> dq_partial: array<f32>;
 
-const ROWS: u32 = {{rows}}u;
+// Query rows of a tile per invocation in the dq sums.
+const DQ_ROWS: u32 = TILE / INVOCATIONS;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_q(start, c4, DIM);
@@ -27,10 +28,10 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_dout(start, c4, DIM);
 }
 
-// The current key tile's k rows (unscaled, zero past S) for the dq sums, and two tiles' ds, [half][query][key]
+// The current span's k rows (unscaled, zero past S) for the dq sums, and two tiles' ds, [half][query][key]
 // (see the query-tile loop).
-var<workgroup> own_keys: array<vec4<f32>, {{tile_vec4s}}>;
-var<workgroup> ds_tile: array<f32, 2 * TILE * TILE>;
+var<workgroup> own_keys: array<vec4<f32>, {{own_vec4s}}>;
+var<workgroup> ds_tile: array<f32, 2 * TILE * OWN>;
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -43,7 +44,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     for (var row = lid; row < params.seq; row = row + INVOCATIONS) {
         for (var c = 0u; c < DIM; c = c + 1u) { dq_partial[partial + row * DIM + c] = 0.0; }
     }
-    for (var kt = chunk; kt < params.tiles; kt = kt + params.chunks) {
+    let spans = (params.seq + OWN - 1u) / OWN;
+    for (var span = chunk; span < spans; span = span + params.chunks) {
+        let first = span * OWN;
         var krow: array<array<vec4<f32>, LANES>, ROWS>;
         var vrow: array<array<vec4<f32>, LANES>, ROWS>;
         var dk_acc: array<array<vec4<f32>, LANES>, ROWS>;
@@ -51,7 +54,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         var key_group: array<u32, ROWS>;
         for (var r = 0u; r < ROWS; r = r + 1u) {
             let slot = r * INVOCATIONS + lid;
-            let j = kt * TILE + slot;
+            let j = first + slot;
             let row = min(j, params.seq - 1u);
             key_group[r] = group_or_sentinel(j);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
@@ -63,7 +66,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 dv_acc[r][c4] = vec4<f32>(0.0);
             }
         }
-        // Step qt loads query tile qt (when it is not skipped) and, after that tile's barrier, adds the dq
+        // Step qt loads query tile qt (when it meets the span) and, after that tile's barrier, adds the dq
         // contributions of the tile before it, whose ds every invocation has written by then; the extra
         // last step only adds those of the last tile. So each tile costs one barrier (tiles.wgsl).
         var half = 0u;
@@ -71,8 +74,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         var pending_qt = 0u;
         for (var qt = 0u; qt <= params.tiles; qt = qt + 1u) {
             let last_step = qt == params.tiles;
-            let kind = select(tile_kind(min(qt, params.tiles - 1u), kt), 0u, last_step);
-            if (kind == 0u && !last_step) { continue; }
+            let span_class = select(span_kind(first, min(qt, params.tiles - 1u), false), 0u, last_step);
+            if (span_class == 0u && !last_step) { continue; }
             if (last_step) {
                 if (!pending) { break; }
                 workgroupBarrier();
@@ -83,21 +86,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             if (pending) {
                 // The previous tile's ds is in the other half of ds_tile.
                 let done = 1u - half;
-                var dq_acc: array<array<vec4<f32>, LANES>, ROWS>;
-                for (var r = 0u; r < ROWS; r = r + 1u) {
+                var dq_acc: array<array<vec4<f32>, LANES>, DQ_ROWS>;
+                for (var r = 0u; r < DQ_ROWS; r = r + 1u) {
                     for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dq_acc[r][c4] = vec4<f32>(0.0); }
                 }
-                for (var jj = 0u; jj < TILE; jj = jj + 1u) {
-                    var ds_row: array<f32, ROWS>;
-                    for (var r = 0u; r < ROWS; r = r + 1u) {
-                        ds_row[r] = ds_tile[(done * TILE + r * INVOCATIONS + lid) * TILE + jj];
+                for (var jj = 0u; jj < OWN; jj = jj + 1u) {
+                    var ds_row: array<f32, DQ_ROWS>;
+                    for (var r = 0u; r < DQ_ROWS; r = r + 1u) {
+                        ds_row[r] = ds_tile[(done * TILE + r * INVOCATIONS + lid) * OWN + jj];
                     }
                     for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                         let key = own_keys[jj * LANES + c4];
-                        for (var r = 0u; r < ROWS; r = r + 1u) { dq_acc[r][c4] = dq_acc[r][c4] + ds_row[r] * key; }
+                        for (var r = 0u; r < DQ_ROWS; r = r + 1u) { dq_acc[r][c4] = dq_acc[r][c4] + ds_row[r] * key; }
                     }
                 }
-                for (var r = 0u; r < ROWS; r = r + 1u) {
+                for (var r = 0u; r < DQ_ROWS; r = r + 1u) {
                     let i = pending_qt * TILE + r * INVOCATIONS + lid;
                     if (i < params.seq) {
                         let at = partial + i * DIM;
@@ -111,6 +114,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 }
             }
             if (last_step) { break; }
+            var kind: array<u32, ROWS>;
+            for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, qt, false); }
             for (var ii = 0u; ii < TILE; ii = ii + 1u) {
                 // The query's row statistics: one address for the whole workgroup (a broadcast read).
                 let query = bh * params.seq + min(qt * TILE + ii, params.seq - 1u);
@@ -136,10 +141,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 for (var r = 0u; r < ROWS; r = r + 1u) {
                     let s = (s4[r].x + s4[r].y) + (s4[r].z + s4[r].w);
                     let dp = (dp4[r].x + dp4[r].y) + (dp4[r].z + dp4[r].w);
-                    p[r] = select(0.0, exp(s - query_lse), pair_allowed(kind, query_group, key_group[r]));
+                    p[r] = select(0.0, exp(s - query_lse), pair_allowed(kind[r], query_group, key_group[r]));
                     ds[r] = p[r] * (dp - query_delta);
-                    // [half][query][key]
-                    ds_tile[(half * TILE + ii) * TILE + r * INVOCATIONS + lid] = ds[r];
+                    ds_tile[(half * TILE + ii) * OWN + r * INVOCATIONS + lid] = ds[r];
                 }
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                     let q4 = tile_a_at(half, ii, c4);
@@ -155,7 +159,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             half = 1u - half;
         }
         for (var r = 0u; r < ROWS; r = r + 1u) {
-            let j = kt * TILE + r * INVOCATIONS + lid;
+            let j = first + r * INVOCATIONS + lid;
             if (j < params.seq) {
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                     write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c4] * params.scale);
@@ -163,7 +167,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 }
             }
         }
-        // The last dq sums have read own_keys; the next key tile overwrites it.
+        // The last dq sums have read own_keys; the next span overwrites it.
         workgroupBarrier();
     }
 }

@@ -16,7 +16,8 @@
 const TILE: u32 = 16u;
 // Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
 // workgroup memory, never read or written past D. The launcher fills {{dim}} = D (tiles.wgsl), {{lanes}} =
-// ceil(D / 4) (one cached pipeline per width) and {{tile_vec4s}} = TILE · LANES. Every loop over a row's
+// ceil(D / 4) (one cached pipeline per width), {{tile_pair_vec4s}} = 2 · TILE · LANES and {{own_vec4s}} =
+// OWN · LANES (tiles.wgsl). Every loop over a row's
 // lanes has a compile-time trip count, so the shader compiler unrolls it and keeps the per-invocation row
 // arrays in registers; with run-time bounds they were private arrays indexed at run time, which lavapipe
 // keeps in memory (half the speed, against Burn's attention in the same run, at S = 1024, D = 64). No

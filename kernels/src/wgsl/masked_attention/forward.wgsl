@@ -1,12 +1,10 @@
-// Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. Each of
-// the workgroup's INVOCATIONS invocations owns ROWS of the tile's query rows (slots lid, lid + INVOCATIONS,
-// …), so each key or value element read from workgroup memory serves ROWS products. Key tiles (A = k,
-// B = v) are loaded by tiles.wgsl. Loops as common.wgsl says (the row loops have compile-time trip counts
+// Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. Workgroup
+// (x, bh) owns query rows x · OWN … of one (batch, head), ROWS per invocation (tiles.wgsl), so each key or
+// value element read from workgroup memory serves ROWS products. Key tiles (A = k, B = v) are loaded by
+// tiles.wgsl; one is skipped when it meets none of the workgroup's rows. Loops as common.wgsl says (the row loops have compile-time trip counts
 // too); masked pairs are excluded by select, not by branches, and get probability 0 exactly.
 @group(0) @binding(7) var<storage, read_write> out: array<IO>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
-
-const ROWS: u32 = {{rows}}u;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_k(start, c4, DIM);
@@ -22,11 +20,11 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
 // coroutine frame building) then took 16 s to compile this kernel at D = 64 and 85 s at D = 128, against
 // 1.5 s and 2.5 s this way, at the same run time. A masked pair is stored as NEG_INF, which no allowed
 // score of finite inputs reaches.
-var<workgroup> scores: array<f32, TILE * TILE>;
+var<workgroup> scores: array<f32, OWN * TILE>;
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let qt = wid.x;
+    let first = wid.x * OWN;
     let bh = wid.y;
     let base = bh * params.seq * DIM;
     var qrow: array<array<vec4<f32>, LANES>, ROWS>;
@@ -35,8 +33,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     var m: array<f32, ROWS>;
     var l: array<f32, ROWS>;
     for (var r = 0u; r < ROWS; r = r + 1u) {
-        let row = min(qt * TILE + r * INVOCATIONS + lid, params.seq - 1u);
-        row_group[r] = group_of[row];
+        let i = first + r * INVOCATIONS + lid;
+        let row = min(i, params.seq - 1u);
+        row_group[r] = group_or_sentinel(i);
         m[r] = NEG_INF;
         l[r] = 0.0;
         for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
@@ -46,8 +45,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     }
     var half = 0u;
     for (var kt = 0u; kt < params.tiles; kt = kt + 1u) {
-        let kind = tile_kind(qt, kt);
-        if (kind == 0u) { continue; }
+        if (span_kind(first, kt, true) == 0u) { continue; }
+        var kind: array<u32, ROWS>;
+        for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, kt, true); }
         open_tile(kt, lid, base, half);
         var tile_max: array<f32, ROWS>;
         for (var r = 0u; r < ROWS; r = r + 1u) { tile_max[r] = NEG_INF; }
@@ -60,7 +60,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
             let key_group = tile_group_at(half, jj);
             for (var r = 0u; r < ROWS; r = r + 1u) {
-                let ok = pair_allowed(kind, row_group[r], key_group);
+                let ok = pair_allowed(kind[r], row_group[r], key_group);
                 let score = select(NEG_INF, (dot4[r].x + dot4[r].y) + (dot4[r].z + dot4[r].w), ok);
                 scores[(r * INVOCATIONS + lid) * TILE + jj] = score;
                 tile_max[r] = max(tile_max[r], score);
@@ -89,7 +89,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         half = 1u - half;
     }
     for (var r = 0u; r < ROWS; r = r + 1u) {
-        let i = qt * TILE + r * INVOCATIONS + lid;
+        let i = first + r * INVOCATIONS + lid;
         if (i < params.seq) {
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_out(base + i * DIM, c4, DIM, acc[r][c4] / l[r]); }
             lse[bh * params.seq + i] = m[r] + log(l[r]);

@@ -49,9 +49,32 @@ var<workgroup> tile_a: array<vec4<f32>, {{tile_pair_vec4s}}>;
 var<workgroup> tile_b: array<vec4<f32>, {{tile_pair_vec4s}}>;
 var<workgroup> tile_groups: array<u32, 2 * TILE>;
 
-// The workgroup's invocations ({{invocations}}: TILE, or fewer when each owns several rows) load the tile's
-// TILE rows between them.
+// The workgroup's invocations ({{invocations}}, which divides TILE) load the tile's TILE rows between them.
+// Each owns ROWS rows of its own side (queries in the forward, keys in the backward): slots lid,
+// lid + INVOCATIONS, …, of the workgroup's OWN rows, which span one or two tiles.
 const INVOCATIONS: u32 = {{invocations}}u;
+const ROWS: u32 = {{rows}}u;
+const OWN: u32 = INVOCATIONS * ROWS;
+
+// The class of the tile that own row `own_row` (a token index, possibly past S) meets at the other side's
+// tile `other`; the query side is `own_row`'s when `own_is_query`. 0 for rows in no tile.
+fn row_tile_kind(own_row: u32, other: u32, own_is_query: bool) -> u32 {
+    let own = own_row / TILE;
+    let t = min(own, params.tiles - 1u);
+    let kind = select(tile_kind(other, t), tile_kind(t, other), own_is_query);
+    return select(0u, kind, own < params.tiles);
+}
+
+// The largest class over the workgroup's own tiles (own rows first … first + OWN − 1) at `other`: 0 when
+// the other side's tile meets none of them. The same value in every invocation (it depends on the
+// workgroup's rows only), so branching on it keeps the barriers uniform.
+fn span_kind(first: u32, other: u32, own_is_query: bool) -> u32 {
+    var kind = 0u;
+    for (var t = 0u; t < OWN / TILE; t = t + 1u) {
+        kind = max(kind, row_tile_kind(first + t * TILE, other, own_is_query));
+    }
+    return kind;
+}
 
 fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
     for (var slot = lid; slot < TILE; slot = slot + INVOCATIONS) {
