@@ -128,9 +128,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     s4[r] = vec4<f32>(0.0);
                     dp4[r] = vec4<f32>(0.0);
                 }
+                // The query's q and dout rows, read from workgroup memory once for both steps.
+                var qv: array<vec4<f32>, LANES>;
+                var doutv: array<vec4<f32>, LANES>;
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                     let q4 = tile_a_at(half, ii, c4);
                     let dout4 = tile_b_at(half, ii, c4);
+                    qv[c4] = q4;
+                    doutv[c4] = dout4;
                     for (var r = 0u; r < ROWS; r = r + 1u) {
                         s4[r] = s4[r] + q4 * krow[r][c4];
                         dp4[r] = dp4[r] + dout4 * vrow[r][c4];
@@ -146,8 +151,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     ds_tile[(half * TILE + ii) * OWN + r * INVOCATIONS + lid] = ds[r];
                 }
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    let q4 = tile_a_at(half, ii, c4);
-                    let dout4 = tile_b_at(half, ii, c4);
+                    let q4 = qv[c4];
+                    let dout4 = doutv[c4];
                     for (var r = 0u; r < ROWS; r = r + 1u) {
                         dv_acc[r][c4] = dv_acc[r][c4] + p[r] * dout4;
                         dk_acc[r][c4] = dk_acc[r][c4] + ds[r] * q4;
