@@ -85,14 +85,18 @@ struct MaskBuffers {
 struct Setup {
     params: Handle,
     mask: MaskBuffers,
+    /// How the forward's and the backward's workgroups divide their rows (by head width).
+    forward: Blocking,
+    backward: Blocking,
     /// The forward's grid: (query spans, batch·heads).
     forward_grid: [u32; 2],
     /// The one-pass backward's grid: (key-span chunks, batch·heads).
     chunk_grid: [u32; 2],
     delta_grid: [u32; 2],
     dims: [usize; 4],
-    /// The head width the kernels are compiled for.
+    /// The head width the kernels are compiled for, and its vec4 lanes.
     constants: Constants,
+    lanes: u32,
     /// The element type of q, k, v, out, dout and the gradients (f32 or f16; lse and delta are f32).
     io: IoElement,
 }
@@ -160,6 +164,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     let dims = [shape[0], shape[1], shape[2], shape[3]];
     let [b, h, s, d] = dims;
     let lanes = d.div_ceil(4) as u32;
+    let (forward, backward) = (forward_blocking(d), backward_blocking(d));
     let tiles = s.div_ceil(TILE);
     assert!(
         tiles <= MAX_WORKGROUPS as usize && b * h <= MAX_WORKGROUPS as usize,
@@ -176,7 +181,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         scale: layout.scale(),
         rows: rows as u32,
         row_items,
-        chunks: backward_chunks(s.div_ceil(backward_blocking(d).own()), b * h) as u32,
+        chunks: backward_chunks(s.div_ceil(backward.own()), b * h) as u32,
     };
     let device = q.handle.service;
     let mask = layout.device_cached(device, || MaskBuffers {
@@ -187,7 +192,9 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     Setup {
         params: layout.device_cached((device, dims), || upload(client, &[params])),
         mask,
-        forward_grid: [s.div_ceil(forward_blocking(d).own()) as u32, (b * h) as u32],
+        forward,
+        backward,
+        forward_grid: [s.div_ceil(forward.own()) as u32, (b * h) as u32],
         chunk_grid: [params.chunks, (b * h) as u32],
         delta_grid,
         dims,
@@ -196,6 +203,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
             ("lanes", lanes),
             ("tile_pair_vec4s", 2 * TILE as u32 * lanes),
         ],
+        lanes,
         io,
     }
 }
@@ -215,11 +223,10 @@ impl Setup {
             workgroup: blocking.invocations,
             ..kernel
         };
-        let lanes = self.dims[3].div_ceil(4) as u32;
         let mut constants = self.constants.clone();
         constants.push(("rows", blocking.rows));
         constants.push(("invocations", blocking.invocations));
-        constants.push(("own_vec4s", blocking.own() as u32 * lanes));
+        constants.push(("own_vec4s", blocking.own() as u32 * self.lanes));
         let shared = [
             &self.params,
             &q.handle,
@@ -261,7 +268,7 @@ impl FusedAttentionBackend for CubeBackend {
             setup.forward_grid,
             [&q, &k, &v],
             &[&out.handle, &lse.handle],
-            forward_blocking(setup.dims[3]),
+            setup.forward,
         );
         (out, lse)
     }
@@ -306,7 +313,7 @@ impl FusedAttentionBackend for CubeBackend {
                 &dv.handle,
                 &dq_partial.handle,
             ],
-            backward_blocking(setup.dims[3]),
+            setup.backward,
         );
         let dq = empty_as(&q, &setup.dims, io);
         launch_with_io(
