@@ -20,6 +20,8 @@ pub const MAX_WORKGROUPS: u32 = 65_535;
 
 /// `wgsl/row_access.wgsl`: vec4 row readers/writers, instantiated per buffer (`BUFFER` → its name).
 const ROW_ACCESS: &str = include_str!("wgsl/row_access.wgsl");
+/// `wgsl/row_access_vec4.wgsl`: the same for buffers declared `array<ROW>` of vec4s ([`RowIo::vec4`]).
+const ROW_ACCESS_VEC4: &str = include_str!("wgsl/row_access_vec4.wgsl");
 
 /// One entry point: `fn main` in the concatenation of `parts`, plus `read4_<b>`/`write4_<b>` for each
 /// buffer `b` in `row_buffers`.
@@ -76,10 +78,35 @@ impl IoElement {
     }
 }
 
+/// How a kernel's row buffers are declared and read: `array<ROW>` where the prelude makes `ROW` the io type,
+/// or, with `vec4`, a vec4 of it. The vec4 form needs every row width and start to be a multiple of 4; it
+/// exists for lavapipe, which reads a storage buffer one element of one invocation at a time, so one vec4
+/// read costs about what one scalar read does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct RowIo {
+    pub element: IoElement,
+    pub vec4: bool,
+}
+
+impl RowIo {
+    fn prelude(self) -> String {
+        let row = if self.vec4 { "vec4<IO>" } else { "IO" };
+        format!("{}alias ROW = {row};\n", self.element.prelude())
+    }
+
+    fn access(self) -> &'static str {
+        if self.vec4 {
+            ROW_ACCESS_VEC4
+        } else {
+            ROW_ACCESS
+        }
+    }
+}
+
 struct Source {
     kernel: WgslKernel,
     constants: Constants,
-    io: IoElement,
+    io: RowIo,
 }
 
 impl KernelSource for Source {
@@ -92,7 +119,7 @@ impl KernelSource for Source {
                 t.add_template(*part)
             });
         let template = self.kernel.row_buffers.iter().fold(template, |t, buffer| {
-            t.add_template(ROW_ACCESS.replace("BUFFER", buffer))
+            t.add_template(self.io.access().replace("BUFFER", buffer))
         });
         self.constants.iter().fold(template, |t, (name, value)| {
             t.register(*name, value.to_string())
@@ -126,6 +153,22 @@ pub fn launch_with_io(
     kernel: WgslKernel,
     constants: Constants,
     io: IoElement,
+    grid: [u32; 2],
+    buffers: &[&Handle],
+) {
+    let io = RowIo {
+        element: io,
+        vec4: false,
+    };
+    launch_with_rows(client, kernel, constants, io, grid, buffers);
+}
+
+/// [`launch_with_io`] with the row buffers declared and read as `io` says.
+pub fn launch_with_rows(
+    client: &Client,
+    kernel: WgslKernel,
+    constants: Constants,
+    io: RowIo,
     grid: [u32; 2],
     buffers: &[&Handle],
 ) {

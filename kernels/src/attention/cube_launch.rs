@@ -11,8 +11,8 @@ use burn::cubecl::server::Handle;
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 use super::group_mask::TILE;
 use crate::cube_wgsl::{
-    bindable, bindable_as, empty_as, empty_f32, grid_for_items, launch_with_io, upload, Constants,
-    IoElement, WgslKernel, MAX_WORKGROUPS,
+    bindable, bindable_as, empty_as, empty_f32, grid_for_items, launch_with_rows, upload,
+    Constants, IoElement, RowIo, WgslKernel, MAX_WORKGROUPS,
 };
 
 const COMMON: &str = include_str!("../wgsl/masked_attention/common.wgsl");
@@ -46,7 +46,7 @@ const BACKWARD_DQ_SUM: WgslKernel = WgslKernel {
         COMMON,
         include_str!("../wgsl/masked_attention/backward_dq_sum.wgsl"),
     ],
-    row_buffers: &[],
+    row_buffers: &["dq"],
     workgroup: 64,
 };
 const ROW_DELTA: WgslKernel = WgslKernel {
@@ -55,7 +55,7 @@ const ROW_DELTA: WgslKernel = WgslKernel {
         COMMON,
         include_str!("../wgsl/masked_attention/row_delta.wgsl"),
     ],
-    row_buffers: &[],
+    row_buffers: &["dout", "out"],
     workgroup: 64,
 };
 
@@ -97,13 +97,14 @@ struct Setup {
     /// The head width the kernels are compiled for, and its vec4 lanes.
     constants: Constants,
     lanes: u32,
-    /// The element type of q, k, v, out, dout and the gradients (f32 or f16; lse and delta are f32).
-    io: IoElement,
+    /// The element type of q, k, v, out, dout and the gradients (f32 or f16; lse and delta are f32), read
+    /// and written as vec4s when the head width allows.
+    io: RowIo,
 }
 
 /// How a tile kernel's workgroup divides its own side's rows (queries in the forward, keys in the backward):
 /// `invocations` (dividing TILE) own `rows` each, so each element read from workgroup memory serves `rows`
-/// products; the workgroup's rows (`own`) span one or two tiles.
+/// products; the workgroup's rows (`own`) span one or more tiles.
 #[derive(Clone, Copy)]
 struct Blocking {
     rows: u32,
@@ -114,14 +115,22 @@ impl Blocking {
     fn own(self) -> usize {
         (self.rows * self.invocations) as usize
     }
+
+    /// The one-pass backward's dq sums split a row's `lanes` vec4 columns among the invocations: this many
+    /// each, so a partial row is `dq_columns · invocations` vec4s (backward_one_pass.wgsl).
+    fn dq_columns(self, lanes: u32) -> u32 {
+        lanes.div_ceil(self.invocations)
+    }
 }
 
 /// The forward's blocking by head width. lavapipe runs 8 invocations side by side (its 8-wide vectors), so
-/// 8 invocations of 4 rows keep them all busy. Mesa 22.3's LLVM schedules the unrolled row loops' large
-/// blocks in time that grows steeply with their size: at D = 128, 4 rows took about a minute longer to
-/// compile than 2 (README, "Trainer kernels").
+/// 8 invocations keep them all busy, and it reads workgroup memory one element of one invocation at a time,
+/// so the more rows each key element read serves the better: 8 rows up to D = 64 (about 15 s more to
+/// compile at D = 64 than 4 rows, and faster, against Burn in the same run). Mesa 22.3's LLVM schedules the
+/// unrolled row loops' large blocks in time that grows steeply with their size: at D = 128, 4 rows took
+/// about a minute longer to compile than 2 (README, "Trainer kernels").
 fn forward_blocking(head_dim: usize) -> Blocking {
-    let rows = if head_dim <= 64 { 4 } else { 2 };
+    let rows = if head_dim <= 64 { 8 } else { 2 };
     Blocking {
         rows,
         invocations: 8,
@@ -204,7 +213,10 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
             ("tile_pair_vec4s", 2 * TILE as u32 * lanes),
         ],
         lanes,
-        io,
+        io: RowIo {
+            element: io,
+            vec4: d.is_multiple_of(4),
+        },
     }
 }
 
@@ -227,6 +239,8 @@ impl Setup {
         constants.push(("rows", blocking.rows));
         constants.push(("invocations", blocking.invocations));
         constants.push(("own_vec4s", blocking.own() as u32 * self.lanes));
+        // Only the backward reads it; the forward's source has no such placeholder.
+        constants.push(("dq_columns", blocking.dq_columns(self.lanes)));
         let shared = [
             &self.params,
             &q.handle,
@@ -237,7 +251,7 @@ impl Setup {
             &self.mask.tile_class,
         ];
         let buffers: Vec<&Handle> = shared.into_iter().chain(own.iter().copied()).collect();
-        launch_with_io(client, kernel, constants, self.io, grid, &buffers);
+        launch_with_rows(client, kernel, constants, self.io, grid, &buffers);
     }
 }
 
@@ -289,17 +303,20 @@ impl FusedAttentionBackend for CubeBackend {
         let setup = setup(&client, &q, &layout, io);
         let [b, h, s, _] = setup.dims;
         let delta = empty_f32(&q, &[b, h, s]);
-        launch_with_io(
+        launch_with_rows(
             &client,
             ROW_DELTA,
             setup.constants.clone(),
-            io,
+            setup.io,
             setup.delta_grid,
             &[&setup.params, &dout.handle, &out.handle, &delta.handle],
         );
         let (dk, dv) = (empty_as(&q, &setup.dims, io), empty_as(&q, &setup.dims, io));
         let chunks = setup.chunk_grid[0] as usize;
-        let dq_partial = empty_f32(&q, &[chunks, b, h, s, setup.dims[3]]);
+        let dq_columns = setup.backward.dq_columns(setup.lanes);
+        let dq_stride = dq_columns * setup.backward.invocations;
+        let padded_rows = s.div_ceil(TILE) * TILE;
+        let dq_partial = empty_f32(&q, &[chunks, b, h, padded_rows, 4 * dq_stride as usize]);
         setup.launch_tiles(
             &client,
             BACKWARD_ONE_PASS,
@@ -316,11 +333,13 @@ impl FusedAttentionBackend for CubeBackend {
             setup.backward,
         );
         let dq = empty_as(&q, &setup.dims, io);
-        launch_with_io(
+        let mut sum_constants = setup.constants.clone();
+        sum_constants.push(("dq_stride", dq_stride));
+        launch_with_rows(
             &client,
             BACKWARD_DQ_SUM,
-            setup.constants.clone(),
-            io,
+            sum_constants,
+            setup.io,
             setup.delta_grid,
             &[&setup.params, &dq_partial.handle, &dq.handle],
         );

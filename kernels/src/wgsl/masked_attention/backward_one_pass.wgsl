@@ -5,20 +5,27 @@
 // Workgroup (chunk, bh) takes the spans of OWN keys chunk, chunk + chunks, … of one (batch, head); each
 // invocation owns ROWS of a span's keys (tiles.wgsl) and holds their k, v and dk/dv sums in registers while
 // the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from workgroup memory
-// serves ROWS products. Each tile's ds goes to workgroup memory, where the invocation owning the same slots
-// of the query tile (DQ_ROWS of them) then sums those rows' dq contributions over the span's keys into the
-// chunk's own f32 partial (dq_partial[chunk]): a read-modify-write by one invocation of one workgroup, in
-// tile order, so the result does not depend on scheduling. backward_dq_sum.wgsl adds the chunks' partials
-// in chunk order. Query tiles that meet none of a span's keys are skipped; loops as common.wgsl says.
-@group(0) @binding(7) var<storage, read_write> dout: array<IO>;
+// serves ROWS products. Each tile's ds goes to workgroup memory; then each invocation sums the dq
+// contributions of all the tile's query rows over the span's keys for its own vec4 columns of dq (columns
+// lid, lid + INVOCATIONS, …: DQ_COLUMNS of them) into the chunk's own f32 partial (dq_partial[chunk]). Each
+// element has one writer, adding in tile order, so the result does not depend on scheduling;
+// backward_dq_sum.wgsl adds the chunks' partials in chunk order. Split by columns rather than by query rows:
+// lavapipe pays for every workgroup-memory read in every invocation, and a key's vec4 read this way serves
+// all TILE query rows, not TILE / INVOCATIONS of them. Query tiles that meet none of a span's keys are
+// skipped; loops as common.wgsl says.
+@group(0) @binding(7) var<storage, read_write> dout: array<ROW>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(10) var<storage, read_write> dk: array<IO>;
-@group(0) @binding(11) var<storage, read_write> dv: array<IO>;
-@group(0) @binding(12) var<storage, read_write> dq_partial: array<f32>;
+@group(0) @binding(10) var<storage, read_write> dk: array<ROW>;
+@group(0) @binding(11) var<storage, read_write> dv: array<ROW>;
+// [chunks][BH][tiles · TILE rows][DQ_STRIDE vec4 columns]: rows past S and columns past D are padding, added
+// to but never summed, so the dq sums need no bounds tests.
+@group(0) @binding(12) var<storage, read_write> dq_partial: array<vec4<f32>>;
 
-// Query rows of a tile per invocation in the dq sums.
-const DQ_ROWS: u32 = TILE / INVOCATIONS;
+// Vec4 columns of dq per invocation, and the partials' row stride in vec4s ({{dq_columns}} =
+// ceil(LANES / INVOCATIONS), set by the launcher).
+const DQ_COLUMNS: u32 = {{dq_columns}}u;
+const DQ_STRIDE: u32 = DQ_COLUMNS * INVOCATIONS;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_q(start, c4, DIM);
@@ -28,21 +35,23 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_dout(start, c4, DIM);
 }
 
-// The current span's k rows (unscaled, zero past S) for the dq sums, and two tiles' ds, [half][query][key]
-// (see the query-tile loop).
+// The current span's k rows (unscaled, zero past S) for the dq sums, and two tiles' ds, [half][key][query],
+// so one vec4 holds a key's ds for four queries (see the query-tile loop).
 var<workgroup> own_keys: array<vec4<f32>, {{own_vec4s}}>;
-var<workgroup> ds_tile: array<f32, 2 * TILE * OWN>;
+var<workgroup> ds_tile: array<vec4<f32>, 2 * OWN * TILE / 4u>;
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let chunk = wid.x;
     let bh = wid.y;
     let base = bh * params.seq * DIM;
-    let partial = (chunk * params.rows + bh * params.seq) * DIM;
-    // The rows this invocation will add to: slot lid + r · INVOCATIONS of every query tile, i.e. every row
-    // ≡ lid (mod INVOCATIONS), TILE being a multiple of INVOCATIONS.
-    for (var row = lid; row < params.seq; row = row + INVOCATIONS) {
-        for (var c = 0u; c < DIM; c = c + 1u) { dq_partial[partial + row * DIM + c] = 0.0; }
+    let padded_rows = params.tiles * TILE;
+    let partial = (chunk * (params.rows / params.seq) + bh) * padded_rows * DQ_STRIDE;
+    // The columns this invocation will add to, in every row.
+    for (var row = 0u; row < padded_rows; row = row + 1u) {
+        for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
+            dq_partial[partial + row * DQ_STRIDE + c * INVOCATIONS + lid] = vec4<f32>(0.0);
+        }
     }
     let spans = (params.seq + OWN - 1u) / OWN;
     for (var span = chunk; span < spans; span = span + params.chunks) {
@@ -86,30 +95,36 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             if (pending) {
                 // The previous tile's ds is in the other half of ds_tile.
                 let done = 1u - half;
-                var dq_acc: array<array<vec4<f32>, LANES>, DQ_ROWS>;
-                for (var r = 0u; r < DQ_ROWS; r = r + 1u) {
-                    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { dq_acc[r][c4] = vec4<f32>(0.0); }
+                var dq_acc: array<array<vec4<f32>, DQ_COLUMNS>, TILE>;
+                for (var ii = 0u; ii < TILE; ii = ii + 1u) {
+                    for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) { dq_acc[ii][c] = vec4<f32>(0.0); }
                 }
+                // Every private array here is indexed by the induction variable of a loop whose trip count is
+                // the array's length, which makes the shader compiler unroll the loop and keep the array in
+                // registers; an index like i4 * 4 + e left dq_acc an array indexed at run time, which lavapipe
+                // reads and writes one invocation at a time (a third of this kernel's time).
                 for (var jj = 0u; jj < OWN; jj = jj + 1u) {
-                    var ds_row: array<f32, DQ_ROWS>;
-                    for (var r = 0u; r < DQ_ROWS; r = r + 1u) {
-                        ds_row[r] = ds_tile[(done * TILE + r * INVOCATIONS + lid) * OWN + jj];
+                    var key: array<vec4<f32>, DQ_COLUMNS>;
+                    for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
+                        // A padding column reads the row's last lane; its sums are never read.
+                        key[c] = own_keys[jj * LANES + min(c * INVOCATIONS + lid, LANES - 1u)];
                     }
-                    for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                        let key = own_keys[jj * LANES + c4];
-                        for (var r = 0u; r < DQ_ROWS; r = r + 1u) { dq_acc[r][c4] = dq_acc[r][c4] + ds_row[r] * key; }
+                    var ds4: array<vec4<f32>, TILE / 4u>;
+                    for (var i4 = 0u; i4 < TILE / 4u; i4 = i4 + 1u) {
+                        ds4[i4] = ds_tile[(done * OWN + jj) * (TILE / 4u) + i4];
+                    }
+                    for (var ii = 0u; ii < TILE; ii = ii + 1u) {
+                        let ds_ij = ds4[ii / 4u][ii % 4u];
+                        for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
+                            dq_acc[ii][c] = dq_acc[ii][c] + ds_ij * key[c];
+                        }
                     }
                 }
-                for (var r = 0u; r < DQ_ROWS; r = r + 1u) {
-                    let i = pending_qt * TILE + r * INVOCATIONS + lid;
-                    if (i < params.seq) {
-                        let at = partial + i * DIM;
-                        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                            for (var e = 0u; e < 4u; e = e + 1u) {
-                                let c = c4 * 4u + e;
-                                if (c < DIM) { dq_partial[at + c] = dq_partial[at + c] + dq_acc[r][c4][e]; }
-                            }
-                        }
+                let tile_rows = partial + pending_qt * TILE * DQ_STRIDE;
+                for (var ii = 0u; ii < TILE; ii = ii + 1u) {
+                    for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
+                        let at = tile_rows + ii * DQ_STRIDE + c * INVOCATIONS + lid;
+                        dq_partial[at] = dq_partial[at] + dq_acc[ii][c];
                     }
                 }
             }
@@ -148,7 +163,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     let dp = (dp4[r].x + dp4[r].y) + (dp4[r].z + dp4[r].w);
                     p[r] = select(0.0, exp(s - query_lse), pair_allowed(kind[r], query_group, key_group[r]));
                     ds[r] = p[r] * (dp - query_delta);
-                    ds_tile[(half * TILE + ii) * OWN + r * INVOCATIONS + lid] = ds[r];
+                    ds_tile[((half * OWN + r * INVOCATIONS + lid) * TILE + ii) / 4u][ii % 4u] = ds[r];
                 }
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                     let q4 = qv[c4];

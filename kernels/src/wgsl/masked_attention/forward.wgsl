@@ -3,7 +3,7 @@
 // value element read from workgroup memory serves ROWS products. Key tiles (A = k, B = v) are loaded by
 // tiles.wgsl; one is skipped when it meets none of the workgroup's rows. Loops as common.wgsl says (the row loops have compile-time trip counts
 // too); masked pairs are excluded by select, not by branches, and get probability 0 exactly.
-@group(0) @binding(7) var<storage, read_write> out: array<IO>;
+@group(0) @binding(7) var<storage, read_write> out: array<ROW>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {

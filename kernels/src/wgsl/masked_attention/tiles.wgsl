@@ -3,9 +3,9 @@
 // (keys and values, or queries and output gradients), through workgroup memory; its own file says how a row
 // of each is read (`a_row` / `b_row`) and declares bindings 7 and up.
 @group(0) @binding(0) var<storage, read_write> params: Params;
-@group(0) @binding(1) var<storage, read_write> q: array<IO>;
-@group(0) @binding(2) var<storage, read_write> k: array<IO>;
-@group(0) @binding(3) var<storage, read_write> v: array<IO>;
+@group(0) @binding(1) var<storage, read_write> q: array<ROW>;
+@group(0) @binding(2) var<storage, read_write> k: array<ROW>;
+@group(0) @binding(3) var<storage, read_write> v: array<ROW>;
 @group(0) @binding(4) var<storage, read_write> group_of: array<u32>;
 @group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
 @group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
