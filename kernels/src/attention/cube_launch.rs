@@ -137,13 +137,15 @@ fn forward_blocking(head_dim: usize) -> Blocking {
     }
 }
 
-/// The one-pass backward's blocking by head width: each key row's k, v and dk/dv sums stay in registers,
-/// so at D = 128 2 rows took about 70 s longer to compile than 1 and 4 rows minutes; wide heads keep 1
-/// (README, "Trainer kernels").
+/// The one-pass backward's blocking by head width: each key row's k, v and dk/dv sums stay in registers.
+/// Up to D = 64, 8 rows per invocation: each query element read from workgroup memory serves 8 keys, which
+/// made the fused fwd+bwd 1.1–1.5× faster than 4 rows at S = 1024, D = 64 (two runs), for about 85 s
+/// of compiling at D = 64 (once per machine: Mesa caches the shader on disk). At D = 128 2 rows took about
+/// 70 s longer to compile than 1 and 4 rows minutes; wide heads keep 1 (README, "Trainer kernels").
 fn backward_blocking(head_dim: usize) -> Blocking {
     if head_dim <= 64 {
         Blocking {
-            rows: 4,
+            rows: 8,
             invocations: 8,
         }
     } else {
