@@ -51,12 +51,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
     let row_base = group * params.rows;
     let code_base = group * params.codes;
     let d = params.dim;
+    // Read once: inside the loops every use would reload it from the storage buffer (the compiler cannot
+    // keep a read_write buffer's value across the loops' stores), and lavapipe reads a storage buffer one
+    // invocation at a time.
+    let row_count = params.rows;
+    let code_count = params.codes;
+    let write_distances = params.write_distances != 0u;
     var zrows: array<array<vec4<f32>, D4>, R>;
     var z_norms: array<f32, R>;
     var bests: array<u32, R>;
     var best_distances: array<f32, R>;
     for (var r = 0u; r < R; r = r + 1u) {
-        let row = row_base + min(first + r, params.rows - 1u);
+        let row = row_base + min(first + r, row_count - 1u);
         var z_norm4 = vec4<f32>(0.0);
         for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
             zrows[r][c4] = read4_z(row * d, c4, d);
@@ -66,14 +72,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         bests[r] = 0u;
         best_distances[r] = 3.0e38;
     }
-    for (var start = 0u; start < params.codes; start = start + CHUNK) {
+    for (var start = 0u; start < code_count; start = start + CHUNK) {
         // Cooperative load of codes start..start+CHUNK (two codes per invocation at most).
         for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
             let code = start + slot;
             var norm4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
                 var value = vec4<f32>(0.0);
-                if (code < params.codes) { value = read4_codebook((code_base + code) * d, c4, d); }
+                if (code < code_count) { value = read4_codebook((code_base + code) * d, c4, d); }
                 chunk[slot * D4 + c4] = value;
                 norm4 = norm4 + value * value;
             }
@@ -83,7 +89,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         if (any_valid) {
             for (var slot = 0u; slot < CHUNK; slot = slot + 1u) {
                 let code = start + slot;
-                if (code >= params.codes) { break; }
+                if (code >= code_count) { break; }
                 var dots: array<vec4<f32>, R>;
                 for (var r = 0u; r < R; r = r + 1u) { dots[r] = vec4<f32>(0.0); }
                 for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
@@ -93,8 +99,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
                 for (var r = 0u; r < R; r = r + 1u) {
                     let i = first + r;
                     let distance = z_norms[r] - 2.0 * lane_sum(dots[r]) + chunk_norm[slot];
-                    if (params.write_distances != 0u && i < params.rows) {
-                        distances[(row_base + i) * params.codes + code] = distance;
+                    if (write_distances && i < row_count) {
+                        distances[(row_base + i) * code_count + code] = distance;
                     }
                     // Strictly smaller: the lowest index wins ties.
                     if (distance < best_distances[r]) {
@@ -108,7 +114,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
     }
     for (var r = 0u; r < R; r = r + 1u) {
         let i = row_base + first + r;
-        if (any_valid && first + r < params.rows) {
+        if (any_valid && first + r < row_count) {
             let best = bests[r];
             indices[i] = best;
             var error4 = vec4<f32>(0.0);

@@ -42,18 +42,20 @@ var<workgroup> ds_tile: array<vec4<f32>, 2 * OWN * TILE / 4u>;
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    load_sizes();
+    let scale = params.scale;
     let chunk = wid.x;
     let bh = wid.y;
-    let base = bh * params.seq * DIM;
-    let padded_rows = params.tiles * TILE;
-    let partial = (chunk * (params.rows / params.seq) + bh) * padded_rows * DQ_STRIDE;
+    let base = bh * seq_len * DIM;
+    let padded_rows = tile_count * TILE;
+    let partial = (chunk * (params.rows / seq_len) + bh) * padded_rows * DQ_STRIDE;
     // The columns this invocation will add to, in every row.
     for (var row = 0u; row < padded_rows; row = row + 1u) {
         for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
             dq_partial[partial + row * DQ_STRIDE + c * INVOCATIONS + lid] = vec4<f32>(0.0);
         }
     }
-    let spans = (params.seq + OWN - 1u) / OWN;
+    let spans = (seq_len + OWN - 1u) / OWN;
     for (var span = chunk; span < spans; span = span + params.chunks) {
         let first = span * OWN;
         var krow: array<array<vec4<f32>, LANES>, ROWS>;
@@ -64,12 +66,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         for (var r = 0u; r < ROWS; r = r + 1u) {
             let slot = r * INVOCATIONS + lid;
             let j = first + slot;
-            let row = min(j, params.seq - 1u);
+            let row = min(j, seq_len - 1u);
             key_group[r] = group_or_sentinel(j);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                let key = select(vec4<f32>(0.0), read4_k(base + row * DIM, c4, DIM), j < params.seq);
+                let key = select(vec4<f32>(0.0), read4_k(base + row * DIM, c4, DIM), j < seq_len);
                 own_keys[slot * LANES + c4] = key;
-                krow[r][c4] = key * params.scale;
+                krow[r][c4] = key * scale;
                 vrow[r][c4] = read4_v(base + row * DIM, c4, DIM);
                 dk_acc[r][c4] = vec4<f32>(0.0);
                 dv_acc[r][c4] = vec4<f32>(0.0);
@@ -81,9 +83,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         var half = 0u;
         var pending = false;
         var pending_qt = 0u;
-        for (var qt = 0u; qt <= params.tiles; qt = qt + 1u) {
-            let last_step = qt == params.tiles;
-            let span_class = select(span_kind(first, min(qt, params.tiles - 1u), false), 0u, last_step);
+        for (var qt = 0u; qt <= tile_count; qt = qt + 1u) {
+            let last_step = qt == tile_count;
+            let span_class = select(span_kind(first, min(qt, tile_count - 1u), false), 0u, last_step);
             if (span_class == 0u && !last_step) { continue; }
             if (last_step) {
                 if (!pending) { break; }
@@ -133,7 +135,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, qt, false); }
             for (var ii = 0u; ii < TILE; ii = ii + 1u) {
                 // The query's row statistics: one address for the whole workgroup (a broadcast read).
-                let query = bh * params.seq + min(qt * TILE + ii, params.seq - 1u);
+                let query = bh * seq_len + min(qt * TILE + ii, seq_len - 1u);
                 let query_lse = lse[query];
                 let query_delta = delta[query];
                 let query_group = tile_group_at(half, ii);
@@ -180,9 +182,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         for (var r = 0u; r < ROWS; r = r + 1u) {
             let j = first + r * INVOCATIONS + lid;
-            if (j < params.seq) {
+            if (j < seq_len) {
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c4] * params.scale);
+                    write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c4] * scale);
                     write4_dv(base + j * DIM, c4, DIM, dv_acc[r][c4]);
                 }
             }

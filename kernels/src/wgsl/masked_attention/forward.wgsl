@@ -24,9 +24,11 @@ var<workgroup> scores: array<f32, OWN * TILE>;
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    load_sizes();
+    let scale = params.scale;
     let first = wid.x * OWN;
     let bh = wid.y;
-    let base = bh * params.seq * DIM;
+    let base = bh * seq_len * DIM;
     var qrow: array<array<vec4<f32>, LANES>, ROWS>;
     var acc: array<array<vec4<f32>, LANES>, ROWS>;
     var row_group: array<u32, ROWS>;
@@ -34,17 +36,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     var l: array<f32, ROWS>;
     for (var r = 0u; r < ROWS; r = r + 1u) {
         let i = first + r * INVOCATIONS + lid;
-        let row = min(i, params.seq - 1u);
+        let row = min(i, seq_len - 1u);
         row_group[r] = group_or_sentinel(i);
         m[r] = NEG_INF;
         l[r] = 0.0;
         for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
             acc[r][c4] = vec4<f32>(0.0);
-            qrow[r][c4] = read4_q(base + row * DIM, c4, DIM) * params.scale;
+            qrow[r][c4] = read4_q(base + row * DIM, c4, DIM) * scale;
         }
     }
     var half = 0u;
-    for (var kt = 0u; kt < params.tiles; kt = kt + 1u) {
+    for (var kt = 0u; kt < tile_count; kt = kt + 1u) {
         if (span_kind(first, kt, true) == 0u) { continue; }
         var kind: array<u32, ROWS>;
         for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, kt, true); }
@@ -90,9 +92,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     }
     for (var r = 0u; r < ROWS; r = r + 1u) {
         let i = first + r * INVOCATIONS + lid;
-        if (i < params.seq) {
+        if (i < seq_len) {
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_out(base + i * DIM, c4, DIM, acc[r][c4] / l[r]); }
-            lse[bh * params.seq + i] = m[r] + log(l[r]);
+            lse[bh * seq_len + i] = m[r] + log(l[r]);
         }
     }
 }

@@ -10,6 +10,21 @@
 @group(0) @binding(5) var<storage, read_write> allowed: array<u32>;
 @group(0) @binding(6) var<storage, read_write> tile_class: array<u32>;
 
+// The sizes the tile loops test against, copied from `params` once per invocation (`load_sizes`, the first
+// statement of each tile kernel) into private variables, which stay in registers. Read from the storage
+// buffer inside the loops, they were reloaded at every use (the compiler cannot keep a read_write buffer's
+// value across the loops' stores), and lavapipe reads a storage buffer one invocation at a time: three such
+// reads per score in the mask test alone.
+var<private> seq_len: u32;
+var<private> group_count: u32;
+var<private> tile_count: u32;
+
+fn load_sizes() {
+    seq_len = params.seq;
+    group_count = params.groups;
+    tile_count = params.tiles;
+}
+
 // The head width (one pipeline per width: the row accesses' lane tests fold away).
 const DIM: u32 = {{dim}}u;
 
@@ -18,23 +33,23 @@ const DIM: u32 = {{dim}}u;
 // variable and workgroupUniformLoad: that load is two more barriers per tile, and lavapipe saves and
 // restores every live register of each invocation at every barrier.
 fn tile_kind(qt: u32, kt: u32) -> u32 {
-    return tile_class[qt * params.tiles + kt];
+    return tile_class[qt * tile_count + kt];
 }
 
-// The group of `token`; tokens past S are in group `params.groups`, which meets nothing.
+// The group of `token`; tokens past S are in group `group_count`, which meets nothing.
 fn group_or_sentinel(token: u32) -> u32 {
-    return select(params.groups, group_of[min(token, params.seq - 1u)], token < params.seq);
+    return select(group_count, group_of[min(token, seq_len - 1u)], token < seq_len);
 }
 
 // Whether a query of group `query` may attend to a key of group `key` in a tile of class `kind`. One of the
-// two is the tile's token, which past S is in the sentinel group `params.groups` and meets nothing.
+// two is the tile's token, which past S is in the sentinel group `group_count` and meets nothing.
 // Branch-free (non-short-circuit `&`, clamped indices), like every per-element step of the tile loops:
 // lavapipe compiles every compute shader as an LLVM coroutine, in time that grows steeply with its basic
 // blocks, and the unrolled loops would multiply each branch.
 fn pair_allowed(kind: u32, query: u32, key: u32) -> bool {
-    let last = params.groups - 1u;
-    let pair = min(query, last) * params.groups + min(key, last);
-    return (max(query, key) < params.groups) & ((kind == 1u) | (allowed[pair] != 0u));
+    let last = group_count - 1u;
+    let pair = min(query, last) * group_count + min(key, last);
+    return (max(query, key) < group_count) & ((kind == 1u) | (allowed[pair] != 0u));
 }
 
 // A tile's A and B rows (zero past S and D) and its tokens' groups, loaded once into workgroup memory by the
@@ -60,9 +75,9 @@ const OWN: u32 = INVOCATIONS * ROWS;
 // tile `other`; the query side is `own_row`'s when `own_is_query`. 0 for rows in no tile.
 fn row_tile_kind(own_row: u32, other: u32, own_is_query: bool) -> u32 {
     let own = own_row / TILE;
-    let t = min(own, params.tiles - 1u);
+    let t = min(own, tile_count - 1u);
     let kind = select(tile_kind(other, t), tile_kind(t, other), own_is_query);
-    return select(0u, kind, own < params.tiles);
+    return select(0u, kind, own < tile_count);
 }
 
 // The largest class over the workgroup's own tiles (own rows first … first + OWN − 1) at `other`: 0 when
@@ -79,8 +94,8 @@ fn span_kind(first: u32, other: u32, own_is_query: bool) -> u32 {
 fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
     for (var slot = lid; slot < TILE; slot = slot + INVOCATIONS) {
         let token = tile * TILE + slot;
-        let start = base + min(token, params.seq - 1u) * DIM;
-        let inside = token < params.seq;
+        let start = base + min(token, seq_len - 1u) * DIM;
+        let inside = token < seq_len;
         let at = half * TILE + slot;
         for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
             tile_a[at * LANES + c4] = select(vec4<f32>(0.0), a_row(start, c4), inside);
