@@ -66,7 +66,7 @@ var<workgroup> tile_groups: array<u32, 2 * TILE>;
 
 // The workgroup's invocations ({{invocations}}, which divides TILE) load the tile's TILE rows between them.
 // Each owns ROWS rows of its own side (queries in the forward, keys in the backward): slots lid,
-// lid + INVOCATIONS, …, of the workgroup's OWN rows, which span one or two tiles.
+// lid + INVOCATIONS, …, of the workgroup's OWN rows, which span one or more tiles.
 const INVOCATIONS: u32 = {{invocations}}u;
 const ROWS: u32 = {{rows}}u;
 const OWN: u32 = INVOCATIONS * ROWS;
