@@ -104,7 +104,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 // Every private array here is indexed by the induction variable of a loop whose trip count is
                 // the array's length, which makes the shader compiler unroll the loop and keep the array in
                 // registers; an index like i4 * 4 + e left dq_acc an array indexed at run time, which lavapipe
-                // reads and writes one invocation at a time (a third of this kernel's time).
+                // reads and writes one invocation at a time (it was the profile's hottest loop).
                 for (var jj = 0u; jj < OWN; jj = jj + 1u) {
                     var key: array<vec4<f32>, DQ_COLUMNS>;
                     for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
