@@ -4,11 +4,14 @@
 //!   boolean tensor, for the PWKE, CV-Atten and all-allowed masks; time, and device memory held by the
 //!   autodiff graph after the forward (what the backward has to keep: our q, k, v, out, lse vs Burn's
 //!   S × S scores). Achieved GFLOP/s counts only allowed score pairs (4·B·H·S²·D forward, 2.5× backward).
+//!   One extra pass of each, outside the timings, compares their outputs and q's gradients: where they
+//!   differ, or Burn's pass failed (at S = 4096, H = 4 its 256 MiB S × S buffers exceed what lavapipe
+//!   allocates, which surfaces only at that read), no speed-up is given.
 //! - VQ nearest code: the fused op vs the same computation in plain Burn ops (distance matrix, argmin,
 //!   gather); and three groups (LWVQ's modalities) in one dispatch vs three calls.
 //!
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
-//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_ROWS=4096,65536`, `DELTAVLA_BENCH_GROUP_ROWS=256,4096`, input
+//! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_HEADS=4`, `DELTAVLA_BENCH_ROWS=4096,65536`, `DELTAVLA_BENCH_GROUP_ROWS=256,4096`, input
 //! types `DELTAVLA_BENCH_DTYPE=f32,f16`; `DELTAVLA_BENCH_ONLY=vq` skips the attention and `=attention` the VQ; the defaults fit a
 //! 2-core CI machine).
 
@@ -121,10 +124,44 @@ fn measure(
     }
 }
 
+/// The forward's output and q's gradient under the bench's loss `sum(out ∘ g)`, read back as f32.
+/// An error is the pass's own (a buffer the device would not allocate surfaces here, at the first read).
+fn out_and_dq(
+    out: Tensor<4>,
+    q: &Tensor<4>,
+    g: &Tensor<4>,
+) -> Result<(Vec<f32>, Vec<f32>), String> {
+    let grads = (out.clone() * g.clone()).sum().backward();
+    let dq = q.grad(&grads).ok_or("no gradient for q")?;
+    let host = |t: Tensor<4>| t.try_into_vec_as::<f32>().map_err(|e| format!("{e:?}"));
+    Ok((host(out)?, host(dq)?))
+}
+
+/// The largest absolute difference, relative to the largest magnitude in `reference` (NaN-safe: a NaN
+/// anywhere makes it infinite).
+fn relative_difference(reference: &[f32], other: &[f32]) -> f64 {
+    let scale = reference
+        .iter()
+        .fold(0f64, |m, &x| m.max(f64::from(x).abs()));
+    let worst = reference.iter().zip(other).fold(0f64, |m, (&a, &b)| {
+        let d = (f64::from(a) - f64::from(b)).abs();
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            m.max(d)
+        }
+    });
+    if scale > 0.0 {
+        worst / scale
+    } else {
+        worst
+    }
+}
+
 fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
     println!("\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}");
-    println!("| S | D | dtype | mask | skipped tiles | fused ms | Burn ms | speed-up | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| S | D | dtype | mask | skipped tiles | fused ms | Burn ms | speed-up | max \\|Δ\\| out / dq | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let ad = device.clone().autodiff();
     for seq in list("DELTAVLA_BENCH_SEQ", &[256, 1024]) {
         for dim in list("DELTAVLA_BENCH_DIM", &[64]) {
@@ -140,12 +177,14 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                 let (q, k, v, g) = (input(), input(), input(), input().detach());
                 for (name, mask) in masks(seq) {
                     let layout = AttentionLayout::new(mask.clone(), dim).expect("layout");
+                    let fused_forward = || {
+                        fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
+                            .expect("fused attention")
+                    };
                     let fused = measure(&ad, runs, || {
-                        let out = fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
-                            .expect("fused attention");
                         let g = g.clone();
                         (
-                            out,
+                            fused_forward(),
                             Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
                         )
                     });
@@ -157,21 +196,52 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                         Tensor::<2, Bool>::from_data(TensorData::new(forbidden, [seq, seq]), &ad)
                             .unsqueeze::<4>()
                             .expand([batch, heads, seq, seq]);
-                    let burn = measure(&ad, runs, || {
-                        let out = attention(
+                    let burn_forward = || {
+                        attention(
                             q.clone(),
                             k.clone(),
                             v.clone(),
                             Some(dense.clone()),
                             None,
                             AttentionModuleOptions::default(),
-                        );
+                        )
+                    };
+                    let burn = measure(&ad, runs, || {
                         let g = g.clone();
                         (
-                            out,
+                            burn_forward(),
                             Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
                         )
                     });
+                    // One checked pass outside the timings: a baseline that computed something else (or
+                    // nothing: a dispatch the device refused leaves its buffers as they were) must not be
+                    // reported as a speed-up.
+                    let fused_check = out_and_dq(fused_forward(), &q, &g).expect("the fused pass");
+                    let burn_check = out_and_dq(burn_forward(), &q, &g);
+                    // f32 on both sides agrees to about 1e-6 of the largest value; Burn's f16 arithmetic
+                    // to about 1e-3.
+                    let burn_ran = burn_check.is_ok();
+                    let (speed_up, difference) = match burn_check {
+                        Ok((out, dq)) => {
+                            let difference = [
+                                relative_difference(&fused_check.0, &out),
+                                relative_difference(&fused_check.1, &dq),
+                            ];
+                            let speed_up = if difference.iter().all(|&d| d <= 2e-2) {
+                                format!("{:.2}×", burn.seconds / fused.seconds)
+                            } else {
+                                "none: results differ".into()
+                            };
+                            (
+                                speed_up,
+                                format!("{:.1e} / {:.1e}", difference[0], difference[1]),
+                            )
+                        }
+                        Err(e) => {
+                            eprintln!("Burn's attention at S={seq} D={dim} {dtype:?} {name}: {e}");
+                            ("none: Burn's pass failed (stderr)".into(), "n/a".into())
+                        }
+                    };
                     let flops = 4.0
                         * (batch * heads * seq * seq * dim) as f64
                         * layout.allowed_fraction()
@@ -179,18 +249,23 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                     let mib = |b: Option<u64>| {
                         b.map_or("n/a".into(), |b| format!("{:.1}", b as f64 / 1048576.0))
                     };
-                    let ratio = match (fused.graph_bytes, burn.graph_bytes) {
+                    // A failed pass's time and memory measure nothing.
+                    let burn_bytes = burn.graph_bytes.filter(|_| burn_ran);
+                    let burn_ms = if burn_ran {
+                        format!("{:.2}", burn.seconds * 1e3)
+                    } else {
+                        "n/a".into()
+                    };
+                    let ratio = match (fused.graph_bytes, burn_bytes) {
                         (Some(f), Some(b)) if b > 0 => format!("{:.3}", f as f64 / b as f64),
                         _ => "n/a".into(),
                     };
                     println!(
-                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} | {:.2} | {:.2}× | {} | {} | {ratio} | {:.2} | {:.1} / {:.1} |",
+                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} | {burn_ms} | {speed_up} | {difference} | {} | {} | {ratio} | {:.2} | {:.1} / {:.1} |",
                     100.0 * mask.skipped_tile_fraction(),
                     fused.seconds * 1e3,
-                    burn.seconds * 1e3,
-                    burn.seconds / fused.seconds,
                     mib(fused.graph_bytes),
-                    mib(burn.graph_bytes),
+                    mib(burn_bytes),
                     flops / fused.seconds / 1e9,
                     fused.first_seconds,
                     burn.first_seconds,
@@ -349,7 +424,8 @@ fn main() {
     let device = Device::wgpu(DeviceKind::DefaultDevice);
     println!("device: {device:?}");
     let runs = list("DELTAVLA_BENCH_RUNS", &[3])[0].max(1);
-    let (batch, heads) = (1, 4);
+    let batch = 1;
+    let heads = list("DELTAVLA_BENCH_HEADS", &[4])[0].max(1);
     let only = std::env::var("DELTAVLA_BENCH_ONLY").ok();
     if only.as_deref() != Some("vq") {
         attention_bench(&device, batch, heads, runs);

@@ -395,6 +395,17 @@ burn_device_tests! {
     fn any_sequence_length_and_head_dim_128(device) { ragged(device) }
 }
 
+/// A long sequence gets all of its gradients: lavapipe ends every loop of a shader invocation once they have
+/// run 65,535 iterations between them, which a backward workgroup walking all of its chunk's key spans in one
+/// dispatch passed at S = 4096 (dk and dv of the later spans stayed zero, and no error was raised).
+fn long_sequence(device: Device) {
+    ragged_case(&device, &[1500, 1300, 1296], 13);
+}
+
+burn_device_tests! {
+    fn long_sequences_get_every_gradient(device) { long_sequence(device) }
+}
+
 /// A slice of a larger tensor (its rows start 60 bytes in, not a multiple of wgpu's 256-byte binding
 /// alignment) gives the same result as a fresh tensor with the same values. (Burn 0.22 hands such a slice
 /// to the op as a fresh buffer, so `cube_wgsl::bindable`'s realignment copy stays a guard.)
@@ -453,7 +464,8 @@ fn uploads_once(device: Device) {
     );
     let first = pass(&layout, 1);
     let after_first = layout.device_uploads();
-    assert_eq!(after_first, if on_wgpu { 2 } else { 0 }, "{device:?}");
+    // The mask buffers, and the shape's parameters: the forward's and the backward dispatches' (one set).
+    assert_eq!(after_first, if on_wgpu { 3 } else { 0 }, "{device:?}");
     assert_eq!(pass(&layout.clone(), 1), first);
     let from_thread = {
         let layout = layout.clone();
@@ -463,7 +475,7 @@ fn uploads_once(device: Device) {
     assert_eq!(from_thread, first);
     assert_eq!(layout.device_uploads(), after_first);
     pass(&layout, 2);
-    assert_eq!(layout.device_uploads(), if on_wgpu { 3 } else { 0 });
+    assert_eq!(layout.device_uploads(), if on_wgpu { 5 } else { 0 });
 }
 
 burn_device_tests! {

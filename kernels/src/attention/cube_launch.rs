@@ -71,6 +71,7 @@ struct Params {
     rows: u32,
     row_items: u32,
     chunks: u32,
+    span_pass: u32,
 }
 
 /// The layout's mask on one device, uploaded once (`AttentionLayout::device_cached`).
@@ -84,6 +85,8 @@ struct MaskBuffers {
 /// Everything the kernels read besides the tensors: parameters and the mask buffers.
 struct Setup {
     params: Handle,
+    /// The one-pass backward's params, one per dispatch (`span_pass` 0, 1, …).
+    backward_passes: Vec<Handle>,
     mask: MaskBuffers,
     /// How the forward's and the backward's workgroups divide their rows (by head width).
     forward: Blocking,
@@ -193,6 +196,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         rows: rows as u32,
         row_items,
         chunks: backward_chunks(s.div_ceil(backward.own()), b * h) as u32,
+        span_pass: 0,
     };
     let device = q.handle.service;
     let mask = layout.device_cached(device, || MaskBuffers {
@@ -202,6 +206,17 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     });
     Setup {
         params: layout.device_cached((device, dims), || upload(client, &[params])),
+        backward_passes: layout.device_cached((device, dims, "backward passes"), || {
+            // One span per chunk per dispatch (backward_one_pass.wgsl): this many dispatches.
+            let passes = s.div_ceil(backward.own()).div_ceil(params.chunks as usize);
+            let pass = |span_pass| Params {
+                span_pass,
+                ..params
+            };
+            (0..passes as u32)
+                .map(|p| upload(client, &[pass(p)]))
+                .collect::<Vec<_>>()
+        }),
         mask,
         forward,
         backward,
@@ -224,9 +239,11 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
 
 impl Setup {
     /// Launches a tile kernel: tiles.wgsl's bindings 0..6 (params, q, k, v, mask), then `own` from 7 on.
+    #[allow(clippy::too_many_arguments)] // the launch's parts, each named where it is called
     fn launch_tiles(
         &self,
         client: &Client,
+        params: &Handle,
         kernel: WgslKernel,
         grid: [u32; 2],
         [q, k, v]: [&CubeTensor; 3],
@@ -244,7 +261,7 @@ impl Setup {
         // Only the backward reads it; the forward's source has no such placeholder.
         constants.push(("dq_columns", blocking.dq_columns(self.lanes)));
         let shared = [
-            &self.params,
+            params,
             &q.handle,
             &k.handle,
             &v.handle,
@@ -280,6 +297,7 @@ impl FusedAttentionBackend for CubeBackend {
         let lse = empty_f32(&q, &[b, h, s]);
         setup.launch_tiles(
             &client,
+            &setup.params,
             FORWARD,
             setup.forward_grid,
             [&q, &k, &v],
@@ -319,21 +337,25 @@ impl FusedAttentionBackend for CubeBackend {
         let dq_stride = dq_columns * setup.backward.invocations;
         let padded_rows = s.div_ceil(TILE) * TILE;
         let dq_partial = empty_f32(&q, &[chunks, b, h, padded_rows, 4 * dq_stride as usize]);
-        setup.launch_tiles(
-            &client,
-            BACKWARD_ONE_PASS,
-            setup.chunk_grid,
-            [&q, &k, &v],
-            &[
-                &dout.handle,
-                &lse.handle,
-                &delta.handle,
-                &dk.handle,
-                &dv.handle,
-                &dq_partial.handle,
-            ],
-            setup.backward,
-        );
+        // The dispatches run in submission order, so each chunk's dq partial gets its spans in order.
+        for pass_params in &setup.backward_passes {
+            setup.launch_tiles(
+                &client,
+                pass_params,
+                BACKWARD_ONE_PASS,
+                setup.chunk_grid,
+                [&q, &k, &v],
+                &[
+                    &dout.handle,
+                    &lse.handle,
+                    &delta.handle,
+                    &dk.handle,
+                    &dv.handle,
+                    &dq_partial.handle,
+                ],
+                setup.backward,
+            );
+        }
         let dq = empty_as(&q, &setup.dims, io);
         let mut sum_constants = setup.constants.clone();
         sum_constants.push(("dq_stride", dq_stride));

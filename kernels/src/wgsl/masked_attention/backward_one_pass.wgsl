@@ -2,7 +2,9 @@
 // once, not once for dq and again for dk/dv (5 products of 16 × 16 × D per tile instead of 7).
 //   dv[j] = Σ_i p_ij dout_i;  dk[j] = scale · Σ_i ds_ij q_i;  dq[i] = scale · Σ_j ds_ij k_j,
 //   ds_ij = p_ij (dout_i · v_j − delta_i).
-// Workgroup (chunk, bh) takes the spans of OWN keys chunk, chunk + chunks, … of one (batch, head); each
+// Workgroup (chunk, bh) takes the spans of OWN keys chunk, chunk + chunks, … of one (batch, head), one span
+// per dispatch (params.span_pass: lavapipe ends every loop of an invocation once all of them together have
+// run 65,535 iterations, so one dispatch must not walk all the spans of a long sequence); each
 // invocation owns ROWS of a span's keys (tiles.wgsl) and holds their k, v and dk/dv sums in registers while
 // the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from workgroup memory
 // serves ROWS products. Each tile's ds goes to workgroup memory; then each invocation sums the dq
@@ -49,14 +51,20 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let base = bh * seq_len * DIM;
     let padded_rows = tile_count * TILE;
     let partial = (chunk * (params.rows / seq_len) + bh) * padded_rows * DQ_STRIDE;
-    // The columns this invocation will add to, in every row.
-    for (var row = 0u; row < padded_rows; row = row + 1u) {
-        for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
-            dq_partial[partial + row * DQ_STRIDE + c * INVOCATIONS + lid] = vec4<f32>(0.0);
+    // The columns this invocation will add to, in every row, zeroed by the first dispatch (the next ones
+    // add to them in span order).
+    if (params.span_pass == 0u) {
+        for (var row = 0u; row < padded_rows; row = row + 1u) {
+            for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
+                dq_partial[partial + row * DQ_STRIDE + c * INVOCATIONS + lid] = vec4<f32>(0.0);
+            }
         }
     }
     let spans = (seq_len + OWN - 1u) / OWN;
-    for (var span = chunk; span < spans; span = span + params.chunks) {
+    // This dispatch's span of the chunk, if it has one: a loop of at most one trip.
+    let pass_first = params.span_pass * params.chunks + chunk;
+    let pass_end = min(spans, pass_first + 1u);
+    for (var span = pass_first; span < pass_end; span = span + 1u) {
         let first = span * OWN;
         var krow: array<array<vec4<f32>, LANES>, ROWS>;
         var vrow: array<array<vec4<f32>, LANES>, ROWS>;

@@ -38,4 +38,5 @@ struct Params {
     rows: u32,        // BH * S, for the delta kernel
     row_items: u32,   // dispatch stride of the delta kernel
     chunks: u32,      // key-tile chunks of the one-pass backward (its dq partials)
+    span_pass: u32,   // which of the one-pass backward's dispatches this is (one span per chunk each)
 }
