@@ -186,6 +186,8 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         b * h
     );
     let rows = (b * h * s) as u64;
+    // The one-pass backward's key spans (`backward.own()` keys each) per batch·head.
+    let spans = s.div_ceil(backward.own());
     let (delta_grid, row_items) = grid_for_items(rows, ROW_DELTA.workgroup);
     let params = Params {
         seq: s as u32,
@@ -195,7 +197,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         scale: layout.scale(),
         rows: rows as u32,
         row_items,
-        chunks: backward_chunks(s.div_ceil(backward.own()), b * h) as u32,
+        chunks: backward_chunks(spans, b * h) as u32,
         span_pass: 0,
     };
     let device = q.handle.service;
@@ -208,7 +210,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         params: layout.device_cached((device, dims), || upload(client, &[params])),
         backward_passes: layout.device_cached((device, dims, "backward passes"), || {
             // One span per chunk per dispatch (backward_one_pass.wgsl): this many dispatches.
-            let passes = s.div_ceil(backward.own()).div_ceil(params.chunks as usize);
+            let passes = spans.div_ceil(params.chunks as usize);
             let pass = |span_pass| Params {
                 span_pass,
                 ..params
