@@ -326,10 +326,24 @@ fn ragged(device: Device) {
 }
 
 fn ragged_case(device: &Device, sizes: &[usize], d: usize) {
+    ragged_outputs(device, sizes, d, None);
+}
+
+/// `ragged_case` with the layout's bound on the tiles one wgpu dispatch walks set to `tiles_per_dispatch`
+/// (default when `None`); returns out, lse, dq, dk and dv, all checked against the f64 reference.
+fn ragged_outputs(
+    device: &Device,
+    sizes: &[usize],
+    d: usize,
+    tiles_per_dispatch: Option<usize>,
+) -> Vec<Vec<f32>> {
     let (b, h, s) = (1, 2, sizes.iter().sum::<usize>());
     let allowed = vec![true, false, true, true, true, false, false, true, true];
     let mask = GroupMask::from_sizes(sizes, allowed).unwrap();
-    let layout = AttentionLayout::new(mask.clone(), d).unwrap();
+    let mut layout = AttentionLayout::new(mask.clone(), d).unwrap();
+    if let Some(tiles) = tiles_per_dispatch {
+        layout = layout.with_tiles_per_dispatch(tiles).unwrap();
+    }
     let n = b * h * s * d;
     let values = |seed: u32| -> Vec<f32> {
         (0..n as u32)
@@ -369,26 +383,36 @@ fn ragged_case(device: &Device, sizes: &[usize], d: usize) {
         &lse_ref,
         tolerance,
     );
-    let (dq, dk, dv) =
-        fused_masked_attention_backward(t(&q), t(&k), t(&v), out, lse, t(&dout), &layout).unwrap();
-    assert_close(
-        &format!("ragged dq S={s} D={d}"),
-        &host_values(dq),
-        &grads_ref.dq,
-        tolerance,
-    );
-    assert_close(
-        &format!("ragged dk S={s} D={d}"),
-        &host_values(dk),
-        &grads_ref.dk,
-        tolerance,
-    );
-    assert_close(
-        &format!("ragged dv S={s} D={d}"),
-        &host_values(dv),
-        &grads_ref.dv,
-        tolerance,
-    );
+    let (dq, dk, dv) = fused_masked_attention_backward(
+        t(&q),
+        t(&k),
+        t(&v),
+        out.clone(),
+        lse.clone(),
+        t(&dout),
+        &layout,
+    )
+    .unwrap();
+    let outputs = vec![
+        host_values(out),
+        host_values(lse),
+        host_values(dq),
+        host_values(dk),
+        host_values(dv),
+    ];
+    for (name, got, expected) in [
+        ("dq", &outputs[2], &grads_ref.dq),
+        ("dk", &outputs[3], &grads_ref.dk),
+        ("dv", &outputs[4], &grads_ref.dv),
+    ] {
+        assert_close(
+            &format!("ragged {name} S={s} D={d}"),
+            got,
+            expected,
+            tolerance,
+        );
+    }
+    outputs
 }
 
 burn_device_tests! {
@@ -404,6 +428,35 @@ fn long_sequence(device: Device) {
 
 burn_device_tests! {
     fn long_sequences_get_every_gradient(device) { long_sequence(device) }
+}
+
+/// A walk over the other side's tiles split across dispatches (the forward's over key tiles, the
+/// backward's over query tiles, for lavapipe's loop limit) carries each row's state between them exactly:
+/// the same bits as one dispatch per walk, and within the reference's tolerance. S = 700 has 44 tiles, and at
+/// D = 13 11 key spans in 8 chunks, so the backward's second span pass is split too; D = 128 blocks its
+/// rows differently. A bound of 1 tile makes a dispatch of every tile.
+fn split_walks(device: Device) {
+    for d in [13, 128] {
+        let sizes = [300, 250, 150];
+        let whole = ragged_outputs(&device, &sizes, d, Some(usize::MAX));
+        for tiles in [1, 5] {
+            let split = ragged_outputs(&device, &sizes, d, Some(tiles));
+            for (name, (a, b)) in ["out", "lse", "dq", "dk", "dv"]
+                .iter()
+                .zip(whole.iter().zip(&split))
+            {
+                let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same,
+                    "{name} at D = {d} differs with {tiles} tiles per dispatch"
+                );
+            }
+        }
+    }
+}
+
+burn_device_tests! {
+    fn split_walks_give_the_same_bits(device) { split_walks(device) }
 }
 
 /// A slice of a larger tensor (its rows start 60 bytes in, not a multiple of wgpu's 256-byte binding
@@ -464,8 +517,9 @@ fn uploads_once(device: Device) {
     );
     let first = pass(&layout, 1);
     let after_first = layout.device_uploads();
-    // The mask buffers, and the shape's parameters: the forward's and the backward dispatches' (one set).
-    assert_eq!(after_first, if on_wgpu { 3 } else { 0 }, "{device:?}");
+    // The mask buffers, and the shape's parameters: the common set, the forward dispatches' and the
+    // backward dispatches'.
+    assert_eq!(after_first, if on_wgpu { 4 } else { 0 }, "{device:?}");
     assert_eq!(pass(&layout.clone(), 1), first);
     let from_thread = {
         let layout = layout.clone();
@@ -475,7 +529,7 @@ fn uploads_once(device: Device) {
     assert_eq!(from_thread, first);
     assert_eq!(layout.device_uploads(), after_first);
     pass(&layout, 2);
-    assert_eq!(layout.device_uploads(), if on_wgpu { 5 } else { 0 });
+    assert_eq!(layout.device_uploads(), if on_wgpu { 7 } else { 0 });
 }
 
 burn_device_tests! {

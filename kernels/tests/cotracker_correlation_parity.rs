@@ -8,7 +8,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::correlation::{
-    correlation_volume, correlation_volume_plain, CorrelationVolume, MAX_RADIUS,
+    correlation_volume, correlation_volume_plain, CorrelationVolume, MAX_CHANNELS, MAX_RADIUS,
 };
 use deltavla_kernels::testing::{assert_close, host_values, Tolerance};
 
@@ -141,6 +141,11 @@ burn_device_tests! {
         }
     }
 
+    fn cotracker_correlation_parity_most_channels(device) {
+        // Every invocation walks all MAX_CHANNELS channels: within lavapipe's loop limit (volume.rs).
+        check(&device, spec(1, 1, 2, MAX_CHANNELS, [8, 8], MAX_RADIUS), 31);
+    }
+
     fn cotracker_correlation_parity_many_pairs(device) {
         // 70,000 (frame, query) pairs: more workgroups than one grid row takes.
         check(&device, spec(2, 5, 7_000, 1, [2, 3], 1), 23);
@@ -218,6 +223,13 @@ fn cotracker_correlation_rejects_shapes_that_do_not_fit() {
             5,
         ),
         ("empty maps", [4, 0, 6, 6], [4, 3, 2], [2, 3, 0, 9], 1),
+        (
+            "too many channels",
+            [1, MAX_CHANNELS + 1, 1, 1],
+            [1, 1, 2],
+            [1, 1, MAX_CHANNELS + 1, 9],
+            1,
+        ),
     ];
     for (what, maps, centres, support, radius) in cases {
         let result = correlation_volume(zeros4(maps), zeros3(centres), zeros4(support), radius);

@@ -5,7 +5,7 @@
 use deltavla_kernels::engine_tests;
 use deltavla_kernels::preprocess::{CotrackerPreprocess, ValueRange};
 use deltavla_kernels::testing::shared_gpu;
-use deltavla_kernels::tracking::LucasKanade;
+use deltavla_kernels::tracking::{LucasKanade, Tracks};
 use deltavla_kernels::{Engine, FrameBatch, KernelError, PlanarBatch};
 
 const SIZE: usize = 128;
@@ -80,18 +80,23 @@ engine_tests! {
     fn lucas_kanade_recovers_a_known_shift(engine) { check_recovers_shift(engine) }
 }
 
-#[test]
-fn engines_agree_lucas_kanade() {
+/// `lk`'s tracks of a 5.5, 3.25 px shift, both ways, on the CPU reference and on wgpu.
+fn on_both_engines(lk: &LucasKanade) -> (Tracks, Tracks) {
     let frames = shifted_pair([5.5, 3.25]);
     let queries = grid();
     let pairs = [(0, 1), (1, 0)];
-    let lk = LucasKanade::default();
     let cpu = lk
         .run(Engine::CpuReference, &frames, &pairs, &queries)
         .unwrap();
     let gpu = lk
         .run(Engine::Wgpu(shared_gpu()), &frames, &pairs, &queries)
         .unwrap();
+    (cpu, gpu)
+}
+
+#[test]
+fn engines_agree_lucas_kanade() {
+    let (cpu, gpu) = on_both_engines(&LucasKanade::default());
     let mut visibility_differs = 0;
     for i in 0..cpu.displacement.len() {
         if cpu.visible[i] != gpu.visible[i] {
@@ -188,4 +193,39 @@ fn bad_tracker_inputs_are_errors() {
     assert!(wide
         .run(Engine::CpuReference, &frames, &[(0, 1)], &grid())
         .is_err());
+}
+
+/// The largest configuration the tracker accepts — every pyramid level, the widest window, the most
+/// Gauss–Newton iterations, none ended early (epsilon 0) — gives the CPU reference's tracks on wgpu too.
+/// lavapipe ends all of a shader invocation's loops once they have run 65,535 iterations together, silently
+/// (README, "Trainer kernels"): with 42 iterations here its tracks were 15 px off, with 40 0.05 px, and the
+/// two engines' f32 arithmetic alone differs by under 0.01 px at 1 to 36 iterations.
+#[test]
+fn the_largest_configuration_tracks_alike_on_both_engines() {
+    use deltavla_kernels::tracking::{MAX_ITERATIONS, MAX_LEVELS, MAX_RADIUS};
+    let lk = LucasKanade {
+        levels: MAX_LEVELS,
+        radius: MAX_RADIUS,
+        iterations: MAX_ITERATIONS,
+        epsilon: 0.0,
+        ..LucasKanade::default()
+    };
+    let (cpu, gpu) = on_both_engines(&lk);
+    for (i, (c, g)) in cpu.displacement.iter().zip(&gpu.displacement).enumerate() {
+        let off = (c[0] - g[0]).abs().max((c[1] - g[1]).abs());
+        assert!(off <= 0.02, "track {i}: cpu {c:?} gpu {g:?}");
+    }
+    let too_many = LucasKanade {
+        iterations: MAX_ITERATIONS + 1,
+        ..lk
+    };
+    let err = too_many
+        .run(
+            Engine::CpuReference,
+            &shifted_pair([0.0, 0.0]),
+            &[(0, 1)],
+            &grid(),
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("iterations"), "{err}");
 }

@@ -267,6 +267,14 @@ fn vq_parity_cpu_reference_and_host_training_pieces() {
     assert_eq!(usage.used, k - 1);
 }
 
+/// The op's code indices as the reference's u32.
+fn code_indices(indices: Tensor<1, burn::tensor::Int>) -> Vec<u32> {
+    let wide: Vec<i64> = indices.try_into_vec_as::<i64>().unwrap();
+    wide.into_iter()
+        .map(|i| u32::try_from(i).unwrap())
+        .collect()
+}
+
 /// K = 512 streams the codebook through workgroup memory in 16 chunks; the op agrees with the reference.
 fn large_codebook(device: Device) {
     // K = 512 streams the codebook through workgroup memory in 16 chunks.
@@ -288,13 +296,7 @@ fn large_codebook(device: Device) {
     )
     .unwrap();
     // Rows whose two best codes are closer than the f32 error of the norm expansion may differ; none here.
-    let indices: Vec<u32> = op
-        .indices
-        .try_into_vec_as::<i64>()
-        .unwrap()
-        .into_iter()
-        .map(|i| i as u32)
-        .collect();
+    let indices = code_indices(op.indices);
     assert_eq!(cpu.indices, indices);
     assert_eq!(cpu.quantized, host_values(op.quantized));
     assert!(
@@ -307,6 +309,49 @@ fn large_codebook(device: Device) {
 
 burn_device_tests! {
     fn vq_op_agrees_with_the_reference_on_a_large_codebook(device) { large_codebook(device) }
+}
+
+/// A codebook of 100,000 codes whose last 64 are the rows themselves, so every row's nearest code lies past
+/// the first 64k: lavapipe ends all of a shader invocation's loops once they have run 65,535 iterations
+/// together, and one dispatch over all the codes returned codes from the first 64k for every row, silently.
+/// The walk is split over dispatches; indices and codes exactly the reference's, distances close.
+fn very_large_codebook(device: Device) {
+    let (n, k, d) = (64, 100_000, 32);
+    let value =
+        |i: usize, salt: usize| (((i * 2654435761 + salt * 40503) % 1000) as f32 / 250.0) - 2.0;
+    let z: Vec<f32> = (0..n * d).map(|i| value(i, 1)).collect();
+    let mut codebook: Vec<f32> = (0..k * d).map(|i| value(i, 7)).collect();
+    codebook[(k - n) * d..].copy_from_slice(&z);
+    let vq = VqNearest {
+        rows: n,
+        codes: k,
+        dim: d,
+    };
+    let cpu = vq.run(&z, &codebook, true).unwrap();
+    let op = nearest_codes(
+        Tensor::<2>::from_data(TensorData::new(z, [n, d]), &device),
+        Tensor::<2>::from_data(TensorData::new(codebook, [k, d]), &device),
+        true,
+    )
+    .unwrap();
+    let indices = code_indices(op.indices);
+    assert_eq!(indices, ((k - n) as u32..k as u32).collect::<Vec<_>>());
+    assert_eq!(cpu.indices, indices);
+    assert_eq!(cpu.quantized, host_values(op.quantized));
+    let distances = op.distances.expect("asked for");
+    assert_close(
+        "distances to 100,000 codes",
+        &host_values(distances),
+        &cpu.distances.unwrap(),
+        deltavla_kernels::testing::Tolerance {
+            max_abs: 1e-3,
+            max_rel: 1e-5,
+        },
+    );
+}
+
+burn_device_tests! {
+    fn vq_op_finds_codes_past_64k(device) { very_large_codebook(device) }
 }
 
 /// Several groups (LWVQ's modalities) in one dispatch: each group's rows are matched against its own

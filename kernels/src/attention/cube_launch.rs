@@ -72,6 +72,8 @@ struct Params {
     row_items: u32,
     chunks: u32,
     span_pass: u32,
+    walk_first: u32,
+    walk_end: u32,
 }
 
 /// The layout's mask on one device, uploaded once (`AttentionLayout::device_cached`).
@@ -85,8 +87,14 @@ struct MaskBuffers {
 /// Everything the kernels read besides the tensors: parameters and the mask buffers.
 struct Setup {
     params: Handle,
-    /// The one-pass backward's params, one per dispatch (`span_pass` 0, 1, …).
+    /// The forward's params, one per dispatch (its walk over the key tiles split by
+    /// `AttentionLayout::tiles_per_dispatch`).
+    forward_passes: Vec<Handle>,
+    /// The one-pass backward's params, one per dispatch: for each span of the chunks (`span_pass` 0, 1, …),
+    /// the walk over the query tiles split as the forward's.
     backward_passes: Vec<Handle>,
+    /// Whether a walk is split, so the kernels need a real `carry` buffer (tiles.wgsl).
+    split_walk: bool,
     mask: MaskBuffers,
     /// How the forward's and the backward's workgroups divide their rows (by head width).
     forward: Blocking,
@@ -199,6 +207,22 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         row_items,
         chunks: backward_chunks(spans, b * h) as u32,
         span_pass: 0,
+        walk_first: 0,
+        walk_end: tiles as u32,
+    };
+    // The other side's tile ranges each dispatch walks (tiles.wgsl).
+    let per_dispatch = layout.tiles_per_dispatch();
+    let walks: Vec<(u32, u32)> = (0..tiles.div_ceil(per_dispatch))
+        .map(|w| {
+            let first = w * per_dispatch;
+            (first as u32, tiles.min(first + per_dispatch) as u32)
+        })
+        .collect();
+    let walk = |span_pass, (walk_first, walk_end)| Params {
+        span_pass,
+        walk_first,
+        walk_end,
+        ..params
     };
     let device = q.handle.service;
     let mask = layout.device_cached(device, || MaskBuffers {
@@ -208,17 +232,21 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     });
     Setup {
         params: layout.device_cached((device, dims), || upload(client, &[params])),
-        backward_passes: layout.device_cached((device, dims, "backward passes"), || {
-            // One span per chunk per dispatch (backward_one_pass.wgsl): this many dispatches.
-            let passes = spans.div_ceil(params.chunks as usize);
-            let pass = |span_pass| Params {
-                span_pass,
-                ..params
-            };
-            (0..passes as u32)
-                .map(|p| upload(client, &[pass(p)]))
+        forward_passes: layout.device_cached((device, dims, "forward passes"), || {
+            walks
+                .iter()
+                .map(|&range| upload(client, &[walk(0, range)]))
                 .collect::<Vec<_>>()
         }),
+        backward_passes: layout.device_cached((device, dims, "backward passes"), || {
+            // One span per chunk per dispatch (backward_one_pass.wgsl), each span's walk split as above.
+            let span_passes = spans.div_ceil(params.chunks as usize) as u32;
+            (0..span_passes)
+                .flat_map(|span_pass| walks.iter().map(move |&range| (span_pass, range)))
+                .map(|(span_pass, range)| upload(client, &[walk(span_pass, range)]))
+                .collect::<Vec<_>>()
+        }),
+        split_walk: walks.len() > 1,
         mask,
         forward,
         backward,
@@ -240,6 +268,16 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
 }
 
 impl Setup {
+    /// The f32 buffer a split walk carries its rows' state in, of `shape`; one vec4 when no walk is split
+    /// (the kernels then never touch it, but their layout binds it).
+    fn carry(&self, like: &CubeTensor, shape: &[usize]) -> CubeTensor {
+        if self.split_walk {
+            empty_f32(like, shape)
+        } else {
+            empty_f32(like, &[4])
+        }
+    }
+
     /// Launches a tile kernel: tiles.wgsl's bindings 0..6 (params, q, k, v, mask), then `own` from 7 on.
     #[allow(clippy::too_many_arguments)] // the launch's parts, each named where it is called
     fn launch_tiles(
@@ -297,15 +335,21 @@ impl FusedAttentionBackend for CubeBackend {
         let [b, h, s, _] = setup.dims;
         let out = empty_as(&q, &setup.dims, io);
         let lse = empty_f32(&q, &[b, h, s]);
-        setup.launch_tiles(
-            &client,
-            &setup.params,
-            FORWARD,
-            setup.forward_grid,
-            [&q, &k, &v],
-            &[&out.handle, &lse.handle],
-            setup.forward,
-        );
+        // Each own row's acc (lanes vec4s) and (m, l) between dispatches (forward.wgsl).
+        let own_rows = setup.forward_grid[0] as usize * setup.forward.own();
+        let carry = setup.carry(&q, &[b * h, own_rows, setup.lanes as usize + 1, 4]);
+        // The dispatches run in submission order, each continuing the walk of the one before.
+        for pass_params in &setup.forward_passes {
+            setup.launch_tiles(
+                &client,
+                pass_params,
+                FORWARD,
+                setup.forward_grid,
+                [&q, &k, &v],
+                &[&out.handle, &lse.handle, &carry.handle],
+                setup.forward,
+            );
+        }
         (out, lse)
     }
 
@@ -339,7 +383,11 @@ impl FusedAttentionBackend for CubeBackend {
         let dq_stride = dq_columns * setup.backward.invocations;
         let padded_rows = s.div_ceil(TILE) * TILE;
         let dq_partial = empty_f32(&q, &[chunks, b, h, padded_rows, 4 * dq_stride as usize]);
-        // The dispatches run in submission order, so each chunk's dq partial gets its spans in order.
+        // Each own key's dk and dv sums between dispatches (backward_one_pass.wgsl).
+        let own_keys = s.div_ceil(setup.backward.own()) * setup.backward.own();
+        let carry = setup.carry(&q, &[b * h, own_keys, 2 * setup.lanes as usize, 4]);
+        // The dispatches run in submission order, so each chunk's dq partial gets its spans in order and
+        // each span's walk continues where the dispatch before left it.
         for pass_params in &setup.backward_passes {
             setup.launch_tiles(
                 &client,
@@ -354,6 +402,7 @@ impl FusedAttentionBackend for CubeBackend {
                     &dk.handle,
                     &dv.handle,
                     &dq_partial.handle,
+                    &carry.handle,
                 ],
                 setup.backward,
             );

@@ -12,6 +12,13 @@ use burn::tensor::{DType, Tensor};
 use super::group_mask::{GroupMask, KERNEL, MAX_DIM};
 use crate::error::{KernelError, Result};
 
+/// The default bound on the tiles of the other side one wgpu dispatch of the fused attention walks: 256 tiles
+/// (4,096 tokens). lavapipe ends all of a shader invocation's loops, silently, once they have run 65,535
+/// iterations together (Mesa's `LP_MAX_TGSI_LOOP_ITERATIONS`), and a walk costs about 50–110 of them per
+/// tile (README, "Trainer kernels"), so one dispatch over 1,025 tiles (S = 16,384) gave wrong gradients.
+/// 256 keeps each dispatch under half the limit; a GPU has no such limit and pays a few more dispatches.
+pub const DEFAULT_TILES_PER_DISPATCH: usize = 256;
+
 /// The group layout and softmax scale of one attention, with what the kernels derive from it (tile classes,
 /// the permission matrix as u32) computed once. Cheap to clone: models build it once and pass it every step.
 #[derive(Debug, Clone)]
@@ -25,6 +32,9 @@ struct LayoutInner {
     scale: f32,
     tile_classes: Vec<u32>,
     allowed_u32: Vec<u32>,
+    /// How many tiles of the other side (key tiles in the forward, query tiles in the backward) one of the
+    /// wgpu kernels' dispatches walks at most ([`AttentionLayout::with_tiles_per_dispatch`]).
+    tiles_per_dispatch: usize,
     /// What a backend uploaded from this layout, per device (`cube_launch.rs`: the mask's buffers, the
     /// parameters of each input shape), kept as long as the layout so each is uploaded once, not per call.
     device_buffers: Mutex<Vec<Box<dyn Any + Send + Sync>>>,
@@ -46,9 +56,39 @@ impl AttentionLayout {
                 scale,
                 tile_classes,
                 allowed_u32,
+                tiles_per_dispatch: DEFAULT_TILES_PER_DISPATCH,
                 device_buffers: Mutex::new(Vec::new()),
             }),
         })
+    }
+
+    /// The same layout with another bound on the tiles one wgpu dispatch walks (default
+    /// [`DEFAULT_TILES_PER_DISPATCH`]). A longer walk is split over several dispatches that carry the row
+    /// state between them in f32, so the results are the same bits for every bound; a bound of 1 makes the
+    /// most dispatches. Flex ignores it. Call it before the layout's first use: it starts a new device cache.
+    pub fn with_tiles_per_dispatch(self, tiles: usize) -> Result<Self> {
+        if tiles == 0 {
+            return Err(KernelError::invalid(
+                KERNEL,
+                "a dispatch must walk at least one tile",
+            ));
+        }
+        let inner = &self.inner;
+        Ok(AttentionLayout {
+            inner: Arc::new(LayoutInner {
+                mask: inner.mask.clone(),
+                scale: inner.scale,
+                tile_classes: inner.tile_classes.clone(),
+                allowed_u32: inner.allowed_u32.clone(),
+                tiles_per_dispatch: tiles,
+                device_buffers: Mutex::new(Vec::new()),
+            }),
+        })
+    }
+
+    /// The bound on the tiles one wgpu dispatch walks.
+    pub fn tiles_per_dispatch(&self) -> usize {
+        self.inner.tiles_per_dispatch
     }
 
     /// The value cached under `key` (a device, or a device and a shape), made by `make` on first use.

@@ -13,7 +13,7 @@ mod plain_burn;
 
 pub use fused_op::{
     fused_masked_attention, fused_masked_attention_backward, fused_masked_attention_forward,
-    AttentionLayout, FusedAttentionBackend,
+    AttentionLayout, FusedAttentionBackend, DEFAULT_TILES_PER_DISPATCH,
 };
 pub use group_mask::{AttentionShape, Gradients, GroupMask, MAX_DIM, TILE};
 pub use masked_attention_reference::MaskedAttention;

@@ -13,5 +13,5 @@ mod volume;
 mod volume_op;
 mod volume_reference;
 
-pub use volume::{support_offsets, CorrelationVolume, MAX_RADIUS};
+pub use volume::{support_offsets, CorrelationVolume, MAX_CHANNELS, MAX_RADIUS};
 pub use volume_op::{correlation_volume, correlation_volume_plain, CorrelationBackend};

@@ -7,6 +7,10 @@ pub const KERNEL: &str = "correlation_volume";
 /// Largest support radius the kernel takes (CoTracker3 uses 3): one invocation per `(2r+1)²` output block
 /// in a 64-wide workgroup.
 pub const MAX_RADIUS: usize = 3;
+/// Most feature channels the kernel sums (CoTracker3's maps have 128). Each of its invocations walks every
+/// channel, and lavapipe ends all of an invocation's loops once they have run 65,535 iterations together,
+/// silently: 32,768 channels were still right there, 70,000 gave volumes off by more than their scale.
+pub const MAX_CHANNELS: usize = 16_384;
 
 /// The `(2r+1)²` support offsets `(x, y)`, x-major: offset `k` is `(k / (2r+1) − r, k % (2r+1) − r)`, the
 /// order CoTracker3's support grid has.
@@ -92,6 +96,9 @@ impl CorrelationVolume {
             return fail(format!(
                 "empty input: maps {maps:?}, centres {centres:?}, support {support:?}"
             ));
+        }
+        if c > MAX_CHANNELS {
+            return fail(format!("{c} channels exceed {MAX_CHANNELS}"));
         }
         if m % b != 0 {
             return fail(format!(

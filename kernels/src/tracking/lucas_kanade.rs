@@ -18,6 +18,12 @@ const TRACK_SOURCE: &str = include_str!("../wgsl/lucas_kanade.wgsl");
 const WORKGROUP: u32 = 64;
 pub const MAX_LEVELS: usize = 6;
 pub const MAX_RADIUS: usize = 7;
+/// Gauss–Newton iterations per level at most (OpenCV's default criteria stop at 30 too). lavapipe ends
+/// all of a shader invocation's loops once they have run 65,535 iterations together, silently, and the
+/// tracker's window loops run over 240 per iteration per level at the widest window: at MAX_LEVELS and
+/// MAX_RADIUS with epsilon 0, 40 iterations already moved lavapipe's tracks 0.05 px from the CPU
+/// reference's and 42 by 15 px, while 32 agreed (tests/tracking.rs).
+pub const MAX_ITERATIONS: usize = 30;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct LucasKanade {
@@ -182,6 +188,12 @@ impl LucasKanade {
             return fail(format!(
                 "radius must be 1..={MAX_RADIUS}, got {}",
                 self.radius
+            ));
+        }
+        if self.iterations > MAX_ITERATIONS {
+            return fail(format!(
+                "iterations must be at most {MAX_ITERATIONS}, got {}",
+                self.iterations
             ));
         }
         if frames.frames == 0 || frames.width == 0 || frames.height == 0 {

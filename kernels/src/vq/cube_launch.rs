@@ -39,8 +39,16 @@ struct Params {
     write_distances: u32,
     groups: u32,
     group_workgroups: u32,
-    pad: u32,
+    code_first: u32,
+    code_end: u32,
+    pad: [u32; 2],
 }
+
+/// Codes one dispatch walks at most; a larger codebook is split over dispatches that carry each row's best
+/// code between them (vq_nearest.wgsl), because lavapipe ends all of a shader invocation's loops once they
+/// have run 65,535 iterations together, silently: at K = 100,000 (one dispatch) every row got a code from
+/// the first 64k, while K = 40,000 was right. 16,384 codes leave a factor of 4.
+const CODES_PER_DISPATCH: usize = 16_384;
 
 impl VqBackend for CubeBackend {
     fn vq_nearest_code(
@@ -69,19 +77,18 @@ impl VqBackend for CubeBackend {
             groups as u64 * group_workgroups * workgroup,
             NEAREST.workgroup,
         );
-        let params = upload(
-            &client,
-            &[Params {
-                rows: group_rows as u32,
-                codes: group_codes as u32,
-                dim: d as u32,
-                row_items,
-                write_distances: u32::from(with_distances),
-                groups: groups as u32,
-                group_workgroups: group_workgroups as u32,
-                pad: 0,
-            }],
-        );
+        let params = Params {
+            rows: group_rows as u32,
+            codes: group_codes as u32,
+            dim: d as u32,
+            row_items,
+            write_distances: u32::from(with_distances),
+            groups: groups as u32,
+            group_workgroups: group_workgroups as u32,
+            code_first: 0,
+            code_end: 0,
+            pad: [0; 2],
+        };
         let indices_handle = client.empty(n * 4);
         let quantized = empty_f32(&z, &[n, d]);
         let error = empty_f32(&z, &[n]);
@@ -91,25 +98,41 @@ impl VqBackend for CubeBackend {
             [1, 1]
         };
         let distances = empty_f32(&z, &distance_shape);
-        launch(
-            &client,
-            NEAREST,
-            vec![
-                ("d4", d4),
-                ("chunk_vec4s", 32 * d4),
-                ("rows_per_invocation", rows_per_invocation),
-            ],
-            grid,
-            &[
-                &params,
-                &z.handle,
-                &codebook.handle,
-                &indices_handle,
-                &quantized.handle,
-                &error.handle,
-                &distances.handle,
-            ],
-        );
+        let passes = group_codes.div_ceil(CODES_PER_DISPATCH);
+        // Each row's best code and distance between passes: two u32 per row.
+        let carry = empty_f32(&z, &[2 * if passes > 1 { n } else { 1 }]);
+        // The passes run in submission order, each continuing the walk of the one before.
+        for pass in 0..passes {
+            let first = pass * CODES_PER_DISPATCH;
+            let params = upload(
+                &client,
+                &[Params {
+                    code_first: first as u32,
+                    code_end: group_codes.min(first + CODES_PER_DISPATCH) as u32,
+                    ..params
+                }],
+            );
+            launch(
+                &client,
+                NEAREST,
+                vec![
+                    ("d4", d4),
+                    ("chunk_vec4s", 32 * d4),
+                    ("rows_per_invocation", rows_per_invocation),
+                ],
+                grid,
+                &[
+                    &params,
+                    &z.handle,
+                    &codebook.handle,
+                    &indices_handle,
+                    &quantized.handle,
+                    &error.handle,
+                    &distances.handle,
+                    &carry.handle,
+                ],
+            );
+        }
         let indices = CubeTensor::new_contiguous(
             client,
             z.device.clone(),

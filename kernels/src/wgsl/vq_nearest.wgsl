@@ -21,7 +21,10 @@ struct Params {
     write_distances: u32,
     groups: u32,
     group_workgroups: u32, // workgroups per group: ceil(N / (ROWS · R))
+    code_first: u32,       // the codes this dispatch walks: code_first … code_end − 1 of every group
+    code_end: u32,
     _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<storage, read_write> params: Params;
@@ -31,6 +34,12 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> quantized: array<f32>;
 @group(0) @binding(5) var<storage, read_write> sq_error: array<f32>;
 @group(0) @binding(6) var<storage, read_write> distances: array<f32>;
+// Each row's best code so far and its distance (as bits) between the dispatches of a split walk over the
+// codes: lavapipe ends all of an invocation's loops once they have run 65,535 iterations together, silently
+// (about one per code here: K = 100,000 returned codes from the first 64k), so the host splits a large
+// codebook over dispatches (cube_launch.rs). Exact, so the split changes no bit. One element when there is
+// one dispatch.
+@group(0) @binding(7) var<storage, read_write> carry: array<vec2<u32>>;
 
 var<workgroup> chunk: array<vec4<f32>, {{chunk_vec4s}}>;     // CHUNK × D4
 var<workgroup> chunk_norm: array<f32, 32>;
@@ -72,14 +81,25 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         bests[r] = 0u;
         best_distances[r] = 3.0e38;
     }
-    for (var start = 0u; start < code_count; start = start + CHUNK) {
+    let code_first = params.code_first;
+    let code_end = min(params.code_end, code_count);
+    let resuming = code_first > 0u;
+    let finishing = code_end >= code_count;
+    if (resuming && any_valid) {
+        for (var r = 0u; r < R; r = r + 1u) {
+            let state = carry[row_base + min(first + r, row_count - 1u)];
+            bests[r] = state.x;
+            best_distances[r] = bitcast<f32>(state.y);
+        }
+    }
+    for (var start = code_first; start < code_end; start = start + CHUNK) {
         // Cooperative load of codes start..start+CHUNK (two codes per invocation at most).
         for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
             let code = start + slot;
             var norm4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
                 var value = vec4<f32>(0.0);
-                if (code < code_count) { value = read4_codebook((code_base + code) * d, c4, d); }
+                if (code < code_end) { value = read4_codebook((code_base + code) * d, c4, d); }
                 chunk[slot * D4 + c4] = value;
                 norm4 = norm4 + value * value;
             }
@@ -89,7 +109,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         if (any_valid) {
             for (var slot = 0u; slot < CHUNK; slot = slot + 1u) {
                 let code = start + slot;
-                if (code >= code_count) { break; }
+                if (code >= code_end) { break; }
                 var dots: array<vec4<f32>, R>;
                 for (var r = 0u; r < R; r = r + 1u) { dots[r] = vec4<f32>(0.0); }
                 for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
@@ -111,6 +131,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
             }
         }
         workgroupBarrier();
+    }
+    if (!finishing) {
+        for (var r = 0u; r < R; r = r + 1u) {
+            if (any_valid && first + r < row_count) {
+                carry[row_base + first + r] = vec2<u32>(bests[r], bitcast<u32>(best_distances[r]));
+            }
+        }
+        return;
     }
     for (var r = 0u; r < R; r = r + 1u) {
         let i = row_base + first + r;

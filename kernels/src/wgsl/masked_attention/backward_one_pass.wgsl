@@ -4,7 +4,8 @@
 //   ds_ij = p_ij (dout_i · v_j − delta_i).
 // Workgroup (chunk, bh) takes the spans of OWN keys chunk, chunk + chunks, … of one (batch, head), one span
 // per dispatch (params.span_pass: lavapipe ends every loop of an invocation once all of them together have
-// run 65,535 iterations, so one dispatch must not walk all the spans of a long sequence); each
+// run 65,535 iterations, so one dispatch must not walk all the spans of a long sequence), and a span's walk
+// over the query tiles split over dispatches too (tiles.wgsl: walk_first … walk_end, dk/dv in `carry`); each
 // invocation owns ROWS of a span's keys (tiles.wgsl) and holds their k, v and dk/dv sums in registers while
 // the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from workgroup memory
 // serves ROWS products. Each tile's ds goes to workgroup memory; then each invocation sums the dq
@@ -23,6 +24,9 @@
 // [chunks][BH][tiles · TILE rows][DQ_STRIDE vec4 columns]: rows past S and columns past D are padding, added
 // to but never summed, so the dq sums need no bounds tests.
 @group(0) @binding(12) var<storage, read_write> dq_partial: array<vec4<f32>>;
+// Each own key's dk and dv sums between the dispatches of a split walk over the query tiles (tiles.wgsl):
+// [BH][spans · OWN keys][dk's LANES vec4s, then dv's]. A one-element dummy when there is one dispatch.
+@group(0) @binding(13) var<storage, read_write> carry: array<vec4<f32>>;
 
 // Vec4 columns of dq per invocation, and the partials' row stride in vec4s ({{dq_columns}} =
 // ceil(LANES / INVOCATIONS), set by the launcher).
@@ -51,10 +55,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let base = bh * seq_len * DIM;
     let padded_rows = tile_count * TILE;
     let partial = (chunk * (params.rows / seq_len) + bh) * padded_rows * DQ_STRIDE;
-    // The columns this invocation will add to, in every row, zeroed by the first dispatch (the next ones
-    // add to them in span order).
+    // The columns this invocation will add to, in the rows of this dispatch's query tiles, zeroed by the
+    // first span's dispatches (the next spans' add to them in span order).
     if (params.span_pass == 0u) {
-        for (var row = 0u; row < padded_rows; row = row + 1u) {
+        for (var row = walk_first * TILE; row < walk_end * TILE; row = row + 1u) {
             for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
                 dq_partial[partial + row * DQ_STRIDE + c * INVOCATIONS + lid] = vec4<f32>(0.0);
             }
@@ -85,14 +89,24 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 dv_acc[r][c4] = vec4<f32>(0.0);
             }
         }
+        let carried = (bh * spans * OWN + first) * 2u * LANES;
+        if (resuming()) {
+            for (var r = 0u; r < ROWS; r = r + 1u) {
+                let at = carried + (r * INVOCATIONS + lid) * 2u * LANES;
+                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                    dk_acc[r][c4] = carry[at + c4];
+                    dv_acc[r][c4] = carry[at + LANES + c4];
+                }
+            }
+        }
         // Step qt loads query tile qt (when it meets the span) and, after that tile's barrier, adds the dq
         // contributions of the tile before it, whose ds every invocation has written by then; the extra
         // last step only adds those of the last tile. So each tile costs one barrier (tiles.wgsl).
         var half = 0u;
         var pending = false;
         var pending_qt = 0u;
-        for (var qt = 0u; qt <= tile_count; qt = qt + 1u) {
-            let last_step = qt == tile_count;
+        for (var qt = walk_first; qt <= walk_end; qt = qt + 1u) {
+            let last_step = qt == walk_end;
             let span_class = select(span_kind(first, min(qt, tile_count - 1u), false), 0u, last_step);
             if (span_class == 0u && !last_step) { continue; }
             if (last_step) {
@@ -188,9 +202,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             pending_qt = qt;
             half = 1u - half;
         }
+        if (!finishing()) {
+            for (var r = 0u; r < ROWS; r = r + 1u) {
+                let at = carried + (r * INVOCATIONS + lid) * 2u * LANES;
+                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
+                    carry[at + c4] = dk_acc[r][c4];
+                    carry[at + LANES + c4] = dv_acc[r][c4];
+                }
+            }
+        }
         for (var r = 0u; r < ROWS; r = r + 1u) {
             let j = first + r * INVOCATIONS + lid;
-            if (j < seq_len) {
+            if (j < seq_len && finishing()) {
                 for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
                     write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c4] * scale);
                     write4_dv(base + j * DIM, c4, DIM, dv_acc[r][c4]);

@@ -38,5 +38,7 @@ struct Params {
     rows: u32,        // BH * S, for the delta kernel
     row_items: u32,   // dispatch stride of the delta kernel
     chunks: u32,      // key-tile chunks of the one-pass backward (its dq partials)
-    span_pass: u32,   // which of the one-pass backward's dispatches this is (one span per chunk each)
+    span_pass: u32,   // which span of each chunk this one-pass backward dispatch takes
+    walk_first: u32,  // the first tile of the other side (keys in the forward, queries in the backward) …
+    walk_end: u32,    // … and the end of the range this tile-kernel dispatch walks (tiles.wgsl)
 }

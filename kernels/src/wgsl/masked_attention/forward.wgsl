@@ -1,10 +1,17 @@
 // Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. Workgroup
 // (x, bh) owns query rows x · OWN … of one (batch, head), ROWS per invocation (tiles.wgsl), so each key or
 // value element read from workgroup memory serves ROWS products. Key tiles (A = k, B = v) are loaded by
-// tiles.wgsl; one is skipped when it meets none of the workgroup's rows. Loops as common.wgsl says (the row loops have compile-time trip counts
+// tiles.wgsl, those of walk_first … walk_end only (a long walk is split over dispatches, the running softmax
+// carried between them: tiles.wgsl); one is skipped when it meets none of the workgroup's rows. Loops as common.wgsl says (the row loops have compile-time trip counts
 // too); masked pairs are excluded by select, not by branches, and get probability 0 exactly.
 @group(0) @binding(7) var<storage, read_write> out: array<ROW>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
+// The running softmax of each own row between the dispatches of a split walk (tiles.wgsl):
+// [BH][query spans · OWN rows][acc's LANES vec4s, then (m, l, 0, 0)]. A one-element dummy when there is
+// one dispatch.
+@group(0) @binding(9) var<storage, read_write> carry: array<vec4<f32>>;
+
+const CARRY_STRIDE: u32 = LANES + 1u;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_k(start, c4, DIM);
@@ -45,8 +52,19 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             qrow[r][c4] = read4_q(base + row * DIM, c4, DIM) * scale;
         }
     }
+    let own_rows = (seq_len + OWN - 1u) / OWN * OWN;
+    let carried = (bh * own_rows + first) * CARRY_STRIDE;
+    if (resuming()) {
+        for (var r = 0u; r < ROWS; r = r + 1u) {
+            let at = carried + (r * INVOCATIONS + lid) * CARRY_STRIDE;
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[r][c4] = carry[at + c4]; }
+            let state = carry[at + LANES];
+            m[r] = state.x;
+            l[r] = state.y;
+        }
+    }
     var half = 0u;
-    for (var kt = 0u; kt < tile_count; kt = kt + 1u) {
+    for (var kt = walk_first; kt < walk_end; kt = kt + 1u) {
         if (span_kind(first, kt, true) == 0u) { continue; }
         var kind: array<u32, ROWS>;
         for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, kt, true); }
@@ -89,6 +107,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         for (var r = 0u; r < ROWS; r = r + 1u) { m[r] = m_new[r]; }
         half = 1u - half;
+    }
+    if (!finishing()) {
+        for (var r = 0u; r < ROWS; r = r + 1u) {
+            let at = carried + (r * INVOCATIONS + lid) * CARRY_STRIDE;
+            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { carry[at + c4] = acc[r][c4]; }
+            carry[at + LANES] = vec4<f32>(m[r], l[r], 0.0, 0.0);
+        }
+        return;
     }
     for (var r = 0u; r < ROWS; r = r + 1u) {
         let i = first + r * INVOCATIONS + lid;

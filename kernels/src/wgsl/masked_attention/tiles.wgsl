@@ -18,11 +18,29 @@
 var<private> seq_len: u32;
 var<private> group_count: u32;
 var<private> tile_count: u32;
+var<private> walk_first: u32;
+var<private> walk_end: u32;
 
 fn load_sizes() {
     seq_len = params.seq;
     group_count = params.groups;
     tile_count = params.tiles;
+    walk_first = params.walk_first;
+    walk_end = min(params.walk_end, params.tiles);
+}
+
+// Each dispatch walks the other side's tiles walk_first … walk_end − 1 only: lavapipe ends all of an
+// invocation's loops once they have run 65,535 iterations together, silently, so the host splits a long
+// walk over several dispatches (fused_op.rs, DEFAULT_TILES_PER_DISPATCH). The state an invocation's own
+// rows carry from one dispatch to the next (the forward's running softmax, the backward's dk/dv sums) goes
+// through `carry` in f32, exactly, so the split does not change a bit. `resuming` / `finishing`: whether
+// this dispatch continues a walk / ends it (the same in every invocation).
+fn resuming() -> bool {
+    return walk_first > 0u;
+}
+
+fn finishing() -> bool {
+    return walk_end >= tile_count;
 }
 
 // The head width (one pipeline per width: the row accesses' lane tests fold away).
