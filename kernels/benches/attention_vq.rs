@@ -256,19 +256,23 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                     } else {
                         "n/a".into()
                     };
+                    let burn_first = if burn_ran {
+                        format!("{:.1}", burn.first_seconds)
+                    } else {
+                        "n/a".into()
+                    };
                     let ratio = match (fused.graph_bytes, burn_bytes) {
                         (Some(f), Some(b)) if b > 0 => format!("{:.3}", f as f64 / b as f64),
                         _ => "n/a".into(),
                     };
                     println!(
-                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} | {burn_ms} | {speed_up} | {difference} | {} | {} | {ratio} | {:.2} | {:.1} / {:.1} |",
+                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} | {burn_ms} | {speed_up} | {difference} | {} | {} | {ratio} | {:.2} | {:.1} / {burn_first} |",
                     100.0 * mask.skipped_tile_fraction(),
                     fused.seconds * 1e3,
                     mib(fused.graph_bytes),
                     mib(burn_bytes),
                     flops / fused.seconds / 1e9,
                     fused.first_seconds,
-                    burn.first_seconds,
                 );
                 }
             }
