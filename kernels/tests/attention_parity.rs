@@ -433,10 +433,11 @@ burn_device_tests! {
 /// A walk over the other side's tiles split across dispatches (the forward's over key tiles, the
 /// backward's over query tiles, for lavapipe's loop limit) carries each row's state between them exactly:
 /// the same bits as one dispatch per walk, and within the reference's tolerance. S = 700 has 44 tiles, and at
-/// D = 13 11 key spans in 8 chunks, so the backward's second span pass is split too; D = 128 blocks its
-/// rows differently. A bound of 1 tile makes a dispatch of every tile.
+/// D = 13 11 key spans in 8 chunks, so the backward's second span pass is split too; D = 68 blocks its
+/// rows as the wide heads do (up to 128), for less compiling than D = 128 (lavapipe compiles the split
+/// kernels anew: this test is about a minute of a cold run). A bound of 1 tile makes a dispatch of every tile.
 fn split_walks(device: Device) {
-    for d in [13, 128] {
+    for d in [13, 68] {
         let sizes = [300, 250, 150];
         let whole = ragged_outputs(&device, &sizes, d, Some(usize::MAX));
         for tiles in [1, 5] {

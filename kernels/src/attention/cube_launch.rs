@@ -300,6 +300,7 @@ impl Setup {
         constants.push(("own_vec4s", blocking.own() as u32 * self.lanes));
         // Only the backward reads it; the forward's source has no such placeholder.
         constants.push(("dq_columns", blocking.dq_columns(self.lanes)));
+        constants.push(("split_walk", u32::from(self.split_walk)));
         let shared = [
             params,
             &q.handle,

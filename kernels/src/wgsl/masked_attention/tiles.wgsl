@@ -34,13 +34,17 @@ fn load_sizes() {
 // walk over several dispatches (fused_op.rs, DEFAULT_TILES_PER_DISPATCH). The state an invocation's own
 // rows carry from one dispatch to the next (the forward's running softmax, the backward's dk/dv sums) goes
 // through `carry` in f32, exactly, so the split does not change a bit. `resuming` / `finishing`: whether
-// this dispatch continues a walk / ends it (the same in every invocation).
+// this dispatch continues a walk / ends it (the same in every invocation). Whether any walk is split is a
+// compile-time constant ({{split_walk}}: one pipeline each way), so a shape walked in one dispatch gets no
+// carry code at all: with it, lavapipe took 183 s instead of 83 s to compile the D = 64 kernels.
+const SPLIT_WALK: bool = {{split_walk}}u != 0u;
+
 fn resuming() -> bool {
-    return walk_first > 0u;
+    return SPLIT_WALK && walk_first > 0u;
 }
 
 fn finishing() -> bool {
-    return walk_end >= tile_count;
+    return !SPLIT_WALK || walk_end >= tile_count;
 }
 
 // The head width (one pipeline per width: the row accesses' lane tests fold away).
