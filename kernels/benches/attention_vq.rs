@@ -12,7 +12,7 @@
 //!
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
 //! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_HEADS=4`, `DELTAVLA_BENCH_ROWS=4096,65536`, `DELTAVLA_BENCH_GROUP_ROWS=256,4096`, input
-//! types `DELTAVLA_BENCH_DTYPE=f32,f16`; `DELTAVLA_BENCH_ONLY=vq` skips the attention and `=attention` the VQ; the defaults fit a
+//! types `DELTAVLA_BENCH_DTYPE=f32,f16`, a workgroup-memory cap `DELTAVLA_BENCH_WORKGROUP_BYTES=32768`; `DELTAVLA_BENCH_ONLY=vq` skips the attention and `=attention` the VQ; the defaults fit a
 //! 2-core CI machine).
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
@@ -176,7 +176,9 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                 };
                 let (q, k, v, g) = (input(), input(), input(), input().detach());
                 for (name, mask) in masks(seq) {
-                    let layout = AttentionLayout::new(mask.clone(), dim).expect("layout");
+                    let layout = with_workgroup_cap(
+                        AttentionLayout::new(mask.clone(), dim).expect("layout"),
+                    );
                     let fused_forward = || {
                         fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
                             .expect("fused attention")
@@ -277,6 +279,19 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                 }
             }
         }
+    }
+}
+
+/// `DELTAVLA_BENCH_WORKGROUP_BYTES=N` holds the fused attention's kernels to N bytes of workgroup memory (to
+/// measure the blockings a smaller device gets); the device's own limit by default.
+fn with_workgroup_cap(layout: AttentionLayout) -> AttentionLayout {
+    match std::env::var("DELTAVLA_BENCH_WORKGROUP_BYTES") {
+        Ok(bytes) => layout.with_workgroup_memory(
+            bytes
+                .parse()
+                .expect("DELTAVLA_BENCH_WORKGROUP_BYTES: a byte count"),
+        ),
+        Err(_) => layout,
     }
 }
 

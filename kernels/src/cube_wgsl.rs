@@ -135,6 +135,18 @@ impl KernelSource for Source {
     }
 }
 
+/// The WGSL text `kernel` compiles to with `constants` and `io` (for tests that inspect a kernel's source).
+#[cfg(test)]
+pub(crate) fn source_text(kernel: WgslKernel, constants: Constants, io: RowIo) -> String {
+    Source {
+        kernel,
+        constants,
+        io,
+    }
+    .source()
+    .complete()
+}
+
 /// Enqueues `kernel` (its placeholders filled from `constants`) over `grid` workgroups with `buffers` bound
 /// as @binding(0..).
 pub fn launch(

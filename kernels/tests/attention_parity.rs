@@ -326,24 +326,21 @@ fn ragged(device: Device) {
 }
 
 fn ragged_case(device: &Device, sizes: &[usize], d: usize) {
-    ragged_outputs(device, sizes, d, None);
+    ragged_outputs(device, sizes, d, |layout| layout);
 }
 
-/// `ragged_case` with the layout's bound on the tiles one wgpu dispatch walks set to `tiles_per_dispatch`
-/// (default when `None`); returns out, lse, dq, dk and dv, all checked against the f64 reference.
+/// `ragged_case` with the layout as `adjust` makes it (its wgpu options); returns out, lse, dq, dk and dv,
+/// all checked against the f64 reference.
 fn ragged_outputs(
     device: &Device,
     sizes: &[usize],
     d: usize,
-    tiles_per_dispatch: Option<usize>,
+    adjust: impl Fn(AttentionLayout) -> AttentionLayout,
 ) -> Vec<Vec<f32>> {
     let (b, h, s) = (1, 2, sizes.iter().sum::<usize>());
     let allowed = vec![true, false, true, true, true, false, false, true, true];
     let mask = GroupMask::from_sizes(sizes, allowed).unwrap();
-    let mut layout = AttentionLayout::new(mask.clone(), d).unwrap();
-    if let Some(tiles) = tiles_per_dispatch {
-        layout = layout.with_tiles_per_dispatch(tiles).unwrap();
-    }
+    let layout = adjust(AttentionLayout::new(mask.clone(), d).unwrap());
     let n = b * h * s * d;
     let values = |seed: u32| -> Vec<f32> {
         (0..n as u32)
@@ -439,25 +436,79 @@ burn_device_tests! {
 fn split_walks(device: Device) {
     for d in [13, 68] {
         let sizes = [300, 250, 150];
-        let whole = ragged_outputs(&device, &sizes, d, Some(usize::MAX));
+        let tiles_per_dispatch =
+            |tiles| move |layout: AttentionLayout| layout.with_tiles_per_dispatch(tiles).unwrap();
+        let whole = ragged_outputs(&device, &sizes, d, tiles_per_dispatch(usize::MAX));
         for tiles in [1, 5] {
-            let split = ragged_outputs(&device, &sizes, d, Some(tiles));
-            for (name, (a, b)) in ["out", "lse", "dq", "dk", "dv"]
-                .iter()
-                .zip(whole.iter().zip(&split))
-            {
-                let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
-                assert!(
-                    same,
-                    "{name} at D = {d} differs with {tiles} tiles per dispatch"
-                );
-            }
+            let split = ragged_outputs(&device, &sizes, d, tiles_per_dispatch(tiles));
+            assert_same_bits(
+                &whole,
+                &split,
+                &format!("D = {d}, {tiles} tiles per dispatch"),
+            );
         }
+    }
+}
+
+fn assert_same_bits(expected: &[Vec<f32>], actual: &[Vec<f32>], case: &str) {
+    for (name, (a, b)) in ["out", "lse", "dq", "dk", "dv"]
+        .iter()
+        .zip(expected.iter().zip(actual))
+    {
+        let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same, "{name} differs at {case}");
     }
 }
 
 burn_device_tests! {
     fn split_walks_give_the_same_bits(device) { split_walks(device) }
+}
+
+/// Where a device's workgroup memory cannot hold the kernels' preferred blocking, they stage one tile at a
+/// time (the same arithmetic: the same bits) and then give each invocation fewer rows (a different order
+/// of sums: within the reference's tolerance, which `ragged_outputs` checks). At D = 13 the forward's 8
+/// rows per invocation need 8,320 bytes with two tiles staged and the backward's 12,416 (the host's count,
+/// tested against the kernels' declarations in blocking.rs), so 8 KiB leaves the rows and stages one
+/// tile, and 4 KiB also takes the rows down to 2. S = 303 in three groups, so a workgroup's rows meet
+/// tiles of every class.
+fn short_workgroup_memory(device: Device) {
+    let sizes = [101, 93, 109];
+    let cap = |bytes| move |layout: AttentionLayout| layout.with_workgroup_memory(bytes);
+    let preferred = ragged_outputs(&device, &sizes, 13, |layout| layout);
+    let one_tile = ragged_outputs(&device, &sizes, 13, cap(8 << 10));
+    assert_same_bits(
+        &preferred,
+        &one_tile,
+        "D = 13 with 8 KiB of workgroup memory",
+    );
+    ragged_outputs(&device, &sizes, 13, cap(4 << 10));
+}
+
+burn_device_tests! {
+    fn masked_attention_parity_short_workgroup_memory(device) { short_workgroup_memory(device) }
+}
+
+/// A workgroup-memory budget too small for any blocking is refused with the sizes, before anything runs.
+#[test]
+fn a_workgroup_memory_budget_too_small_is_refused() {
+    let device = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
+    let mask = GroupMask::from_sizes(&[20, 12], vec![true, true, true, true]).unwrap();
+    let layout = AttentionLayout::new(mask, 8)
+        .unwrap()
+        .with_workgroup_memory(1024);
+    let x = || Tensor::<4>::ones([1, 1, 32, 8], &device);
+    let refused = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        fused_masked_attention_forward(x(), x(), x(), &layout)
+    }));
+    let message = refused.expect_err("a 1 KiB budget must be refused");
+    let text = message
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .unwrap_or_default();
+    assert!(
+        text.contains("Forward kernel at head width 8") && text.contains("1024 are allowed"),
+        "{text}"
+    );
 }
 
 /// A slice of a larger tensor (its rows start 60 bytes in, not a multiple of wgpu's 256-byte binding

@@ -8,6 +8,7 @@ use burn::backend::{tensor::FloatTensor, TensorMetadata};
 use burn::cubecl::client::Client;
 use burn::cubecl::server::Handle;
 
+use super::blocking::{backward_blocking, forward_blocking, Blocking, TileKernel};
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 use super::group_mask::TILE;
 use crate::cube_wgsl::{
@@ -34,8 +35,9 @@ macro_rules! tile_kernel {
     };
 }
 
-const FORWARD: WgslKernel = tile_kernel!("forward", "forward.wgsl", &["q", "k", "v", "out"]);
-const BACKWARD_ONE_PASS: WgslKernel = tile_kernel!(
+pub(super) const FORWARD: WgslKernel =
+    tile_kernel!("forward", "forward.wgsl", &["q", "k", "v", "out"]);
+pub(super) const BACKWARD_ONE_PASS: WgslKernel = tile_kernel!(
     "backward_one_pass",
     "backward_one_pass.wgsl",
     &["q", "k", "v", "dout", "dk", "dv"]
@@ -113,60 +115,6 @@ struct Setup {
     io: RowIo,
 }
 
-/// How a tile kernel's workgroup divides its own side's rows (queries in the forward, keys in the backward):
-/// `invocations` (dividing TILE) own `rows` each, so each element read from workgroup memory serves `rows`
-/// products; the workgroup's rows (`own`) span one or more tiles.
-#[derive(Clone, Copy)]
-struct Blocking {
-    rows: u32,
-    invocations: u32,
-}
-
-impl Blocking {
-    fn own(self) -> usize {
-        (self.rows * self.invocations) as usize
-    }
-
-    /// The one-pass backward's dq sums split a row's `lanes` vec4 columns among the invocations: this many
-    /// each, so a partial row is `dq_columns · invocations` vec4s (backward_one_pass.wgsl).
-    fn dq_columns(self, lanes: u32) -> u32 {
-        lanes.div_ceil(self.invocations)
-    }
-}
-
-/// The forward's blocking by head width. lavapipe runs 8 invocations side by side (its 8-wide vectors), so
-/// 8 invocations keep them all busy, and it reads workgroup memory one element of one invocation at a time,
-/// so the more rows each key element read serves the better: 8 rows up to D = 64 (about 15 s more to
-/// compile at D = 64 than 4 rows, and faster, against Burn in the same run). Mesa 22.3's LLVM schedules the
-/// unrolled row loops' large blocks in time that grows steeply with their size: at D = 128, 4 rows took
-/// about a minute longer to compile than 2 (README, "Trainer kernels").
-fn forward_blocking(head_dim: usize) -> Blocking {
-    let rows = if head_dim <= 64 { 8 } else { 2 };
-    Blocking {
-        rows,
-        invocations: 8,
-    }
-}
-
-/// The one-pass backward's blocking by head width: each key row's k, v and dk/dv sums stay in registers.
-/// Up to D = 64, 8 rows per invocation: each query element read from workgroup memory serves 8 keys, which
-/// made the fused fwd+bwd 1.1–1.5× faster than 4 rows at S = 1024, D = 64 (two runs), for about 85 s
-/// of compiling at D = 64 (once per machine: Mesa caches the shader on disk). At D = 128 2 rows took about
-/// 70 s longer to compile than 1 and 4 rows minutes; wide heads keep 1 (README, "Trainer kernels").
-fn backward_blocking(head_dim: usize) -> Blocking {
-    if head_dim <= 64 {
-        Blocking {
-            rows: 8,
-            invocations: 8,
-        }
-    } else {
-        Blocking {
-            rows: 1,
-            invocations: TILE as u32,
-        }
-    }
-}
-
 /// Workgroups the one-pass backward aims for across all batch·heads, and at most this many dq partials.
 const BACKWARD_WORKGROUPS: usize = 64;
 const MAX_BACKWARD_CHUNKS: usize = 8;
@@ -186,7 +134,22 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     let dims = [shape[0], shape[1], shape[2], shape[3]];
     let [b, h, s, d] = dims;
     let lanes = d.div_ceil(4) as u32;
-    let (forward, backward) = (forward_blocking(d), backward_blocking(d));
+    let device_limit = client.properties().hardware.max_shared_memory_size;
+    let limit = layout
+        .workgroup_memory()
+        .map_or(device_limit, |cap| cap.min(device_limit));
+    // Too little workgroup memory for a head width of at most MAX_DIM is a device far below every native
+    // GPU's 32 KiB (WebGPU's minimum, 16 KiB, holds D ≤ 116), or a cap set on the layout.
+    let fit = |preferred: Blocking, kernel| {
+        preferred.fitting(kernel, lanes, limit).unwrap_or_else(|needed| {
+            panic!(
+                "masked attention: the {kernel:?} kernel at head width {d} needs at least {needed} bytes of \
+                 workgroup memory, and {limit} are allowed (the device's limit: {device_limit})"
+            )
+        })
+    };
+    let forward = fit(forward_blocking(d), TileKernel::Forward);
+    let backward = fit(backward_blocking(d), TileKernel::Backward);
     let tiles = s.div_ceil(TILE);
     assert!(
         tiles <= MAX_WORKGROUPS as usize && b * h <= MAX_WORKGROUPS as usize,
@@ -254,11 +217,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         chunk_grid: [params.chunks, (b * h) as u32],
         delta_grid,
         dims,
-        constants: vec![
-            ("dim", d as u32),
-            ("lanes", lanes),
-            ("tile_pair_vec4s", 2 * TILE as u32 * lanes),
-        ],
+        constants: vec![("dim", d as u32), ("lanes", lanes)],
         lanes,
         io: RowIo {
             element: io,
@@ -294,13 +253,7 @@ impl Setup {
             workgroup: blocking.invocations,
             ..kernel
         };
-        let mut constants = self.constants.clone();
-        constants.push(("rows", blocking.rows));
-        constants.push(("invocations", blocking.invocations));
-        constants.push(("own_vec4s", blocking.own() as u32 * self.lanes));
-        // Only the backward reads it; the forward's source has no such placeholder.
-        constants.push(("dq_columns", blocking.dq_columns(self.lanes)));
-        constants.push(("split_walk", u32::from(self.split_walk)));
+        let constants = tile_constants(self.dims[3], blocking, self.split_walk);
         let shared = [
             params,
             &q.handle,
@@ -313,6 +266,22 @@ impl Setup {
         let buffers: Vec<&Handle> = shared.into_iter().chain(own.iter().copied()).collect();
         launch_with_rows(client, kernel, constants, self.io, grid, &buffers);
     }
+}
+
+/// A tile kernel's compile-time constants at head width `dim` (common.wgsl, tiles.wgsl).
+pub(super) fn tile_constants(dim: usize, blocking: Blocking, split_walk: bool) -> Constants {
+    let lanes = dim.div_ceil(4) as u32;
+    vec![
+        ("dim", dim as u32),
+        ("lanes", lanes),
+        ("rows", blocking.rows),
+        ("invocations", blocking.invocations),
+        ("buffers", blocking.buffers),
+        ("tile_vec4s", blocking.buffers * TILE as u32 * lanes),
+        // Only the backward reads it; the forward's source has no such placeholder.
+        ("dq_columns", blocking.dq_columns(lanes)),
+        ("split_walk", u32::from(split_walk)),
+    ]
 }
 
 /// The io element type of the op's tensors: q's dtype (`fused_op.rs` has checked that k, v, out and dout

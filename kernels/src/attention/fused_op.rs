@@ -35,6 +35,9 @@ struct LayoutInner {
     /// How many tiles of the other side (key tiles in the forward, query tiles in the backward) one of the
     /// wgpu kernels' dispatches walks at most ([`AttentionLayout::with_tiles_per_dispatch`]).
     tiles_per_dispatch: usize,
+    /// The most workgroup memory one of the wgpu kernels' workgroups may use, in bytes, below the device's
+    /// own limit ([`AttentionLayout::with_workgroup_memory`]); `None`: the device's limit.
+    workgroup_memory: Option<usize>,
     /// What a backend uploaded from this layout, per device (`cube_launch.rs`: the mask's buffers, the
     /// parameters of each input shape), kept as long as the layout so each is uploaded once, not per call.
     device_buffers: Mutex<Vec<Box<dyn Any + Send + Sync>>>,
@@ -57,6 +60,7 @@ impl AttentionLayout {
                 tile_classes,
                 allowed_u32,
                 tiles_per_dispatch: DEFAULT_TILES_PER_DISPATCH,
+                workgroup_memory: None,
                 device_buffers: Mutex::new(Vec::new()),
             }),
         })
@@ -73,17 +77,36 @@ impl AttentionLayout {
                 "a dispatch must walk at least one tile",
             ));
         }
+        Ok(self.rebuilt(tiles, self.inner.workgroup_memory))
+    }
+
+    /// The same layout with its wgpu kernels held to at most `bytes` of workgroup memory per workgroup (by
+    /// default they fit the device's own limit). Where their preferred blocking needs more, they stage one
+    /// tile at a time instead of two (the same bits, one more barrier per tile), then give each invocation
+    /// fewer rows; a budget too small for even that is refused at the first call on wgpu. Flex ignores it.
+    /// Call it before the layout's first use: it starts a new device cache.
+    pub fn with_workgroup_memory(self, bytes: usize) -> Self {
+        self.rebuilt(self.inner.tiles_per_dispatch, Some(bytes))
+    }
+
+    /// The cap set by [`AttentionLayout::with_workgroup_memory`], if any.
+    pub fn workgroup_memory(&self) -> Option<usize> {
+        self.inner.workgroup_memory
+    }
+
+    fn rebuilt(&self, tiles_per_dispatch: usize, workgroup_memory: Option<usize>) -> Self {
         let inner = &self.inner;
-        Ok(AttentionLayout {
+        AttentionLayout {
             inner: Arc::new(LayoutInner {
                 mask: inner.mask.clone(),
                 scale: inner.scale,
                 tile_classes: inner.tile_classes.clone(),
                 allowed_u32: inner.allowed_u32.clone(),
-                tiles_per_dispatch: tiles,
+                tiles_per_dispatch,
+                workgroup_memory,
                 device_buffers: Mutex::new(Vec::new()),
             }),
-        })
+        }
     }
 
     /// The bound on the tiles one wgpu dispatch walks.

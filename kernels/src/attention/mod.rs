@@ -5,6 +5,7 @@
 //! reference ([`MaskedAttention`]) the parity tests hold both against.
 
 mod autodiff;
+mod blocking;
 mod cube_launch;
 mod fused_op;
 mod group_mask;

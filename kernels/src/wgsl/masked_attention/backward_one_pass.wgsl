@@ -41,10 +41,17 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_dout(start, c4, DIM);
 }
 
-// The current span's k rows (unscaled, zero past S) for the dq sums, and two tiles' ds, [half][key][query],
-// so one vec4 holds a key's ds for four queries (see the query-tile loop).
-var<workgroup> own_keys: array<vec4<f32>, {{own_vec4s}}>;
-var<workgroup> ds_tile: array<vec4<f32>, 2 * OWN * TILE / 4u>;
+// The ds of BUFFERS tiles (tiles.wgsl), [half][key][query], so one vec4 holds a key's ds for four queries
+// (see the query-tile loop). The dq sums read the span's k rows straight from `k`: staging them here too
+// took OWN · D · 4 bytes more (16 KiB at D = 64, which put the kernel past the 32 KiB some devices have),
+// and was no faster on lavapipe (S = 1024, D = 64, against Burn in the same run; README, "Trainer kernels").
+var<workgroup> ds_tile: array<vec4<f32>, BUFFERS * OWN * TILE / 4u>;
+
+// Vec4 column `c4` of the span's key `jj` (unscaled; zero past S) for the dq sums.
+fn span_key(base: u32, first: u32, jj: u32, c4: u32) -> vec4<f32> {
+    let j = first + jj;
+    return select(vec4<f32>(0.0), read4_k(base + min(j, seq_len - 1u) * DIM, c4, DIM), j < seq_len);
+}
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -81,9 +88,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             let row = min(j, seq_len - 1u);
             key_group[r] = group_or_sentinel(j);
             for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                let key = select(vec4<f32>(0.0), read4_k(base + row * DIM, c4, DIM), j < seq_len);
-                own_keys[slot * LANES + c4] = key;
-                krow[r][c4] = key * scale;
+                krow[r][c4] = span_key(base, first, slot, c4) * scale;
                 vrow[r][c4] = read4_v(base + row * DIM, c4, DIM);
                 dk_acc[r][c4] = vec4<f32>(0.0);
                 dv_acc[r][c4] = vec4<f32>(0.0);
@@ -113,12 +118,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 if (!pending) { break; }
                 workgroupBarrier();
             } else {
-                // Its barrier also publishes own_keys (written before the first step).
                 open_tile(qt, lid, base, half);
             }
             if (pending) {
-                // The previous tile's ds is in the other half of ds_tile.
-                let done = 1u - half;
+                // The previous tile's ds: in the other half of ds_tile, or with one buffer in the only one.
+                let done = next_half(half);
                 var dq_acc: array<array<vec4<f32>, DQ_COLUMNS>, TILE>;
                 for (var ii = 0u; ii < TILE; ii = ii + 1u) {
                     for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) { dq_acc[ii][c] = vec4<f32>(0.0); }
@@ -131,7 +135,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     var key: array<vec4<f32>, DQ_COLUMNS>;
                     for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
                         // A padding column reads the row's last lane; its sums are never read.
-                        key[c] = own_keys[jj * LANES + min(c * INVOCATIONS + lid, LANES - 1u)];
+                        key[c] = span_key(base, first, jj, min(c * INVOCATIONS + lid, LANES - 1u));
                     }
                     var ds4: array<vec4<f32>, TILE / 4u>;
                     for (var i4 = 0u; i4 < TILE / 4u; i4 = i4 + 1u) {
@@ -152,6 +156,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     }
                 }
             }
+            // With one buffer, this tile's ds overwrites the previous tile's, which the sums above read.
+            if (BUFFERS == 1u) { workgroupBarrier(); }
             if (last_step) { break; }
             var kind: array<u32, ROWS>;
             for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, qt, false); }
@@ -200,7 +206,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
             pending = true;
             pending_qt = qt;
-            half = 1u - half;
+            half = next_half(half);
         }
         if (!finishing()) {
             for (var r = 0u; r < ROWS; r = r + 1u) {
@@ -220,7 +226,5 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 }
             }
         }
-        // The last dq sums have read own_keys; the next span overwrites it.
-        workgroupBarrier();
     }
 }

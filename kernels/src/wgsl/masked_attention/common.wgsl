@@ -10,21 +10,22 @@
 // tile_class[qt * tiles + kt] classifies each 16 × 16 tile of the score matrix on the host:
 // 0 = no allowed pair (skipped: neither loaded nor computed), 1 = all pairs allowed (no per-element test),
 // 2 = mixed (per-element test). A forward workgroup handles one query tile of one (batch, head), a backward
-// workgroup a chunk of its key tiles; each invocation owns ROWS of the tile's rows (cube_launch.rs picks
-// the count by head width), so each element read from workgroup memory serves that many products.
+// workgroup a chunk of its key tiles; each invocation owns ROWS of the tile's rows (attention/blocking.rs
+// picks the count by head width and the device's workgroup memory), so each element read from workgroup
+// memory serves that many products.
 
 const TILE: u32 = 16u;
 // Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
 // workgroup memory, never read or written past D. The launcher fills {{dim}} = D (tiles.wgsl), {{lanes}} =
-// ceil(D / 4) (one cached pipeline per width), {{tile_pair_vec4s}} = 2 · TILE · LANES and {{own_vec4s}} =
-// OWN · LANES (tiles.wgsl). Every loop over a row's
-// lanes has a compile-time trip count, so the shader compiler unrolls it and keeps the per-invocation row
-// arrays in registers; with run-time bounds they were private arrays indexed at run time, which lavapipe
-// keeps in memory (half the speed, against Burn's attention in the same run, at S = 1024, D = 64). No
-// private array is indexed by a tile's token (see forward.wgsl's scores), and the per-element steps have no
-// branches: lavapipe compiles every compute shader as an LLVM coroutine, and building its frame takes time
-// that grows steeply with both. So does LLVM's instruction scheduling with the size of the unrolled blocks,
-// which is what limits the rows per invocation at wide heads (README, "Trainer kernels").
+// ceil(D / 4) (one cached pipeline per width) and {{tile_vec4s}} = BUFFERS · TILE · LANES (tiles.wgsl).
+// Every loop over a row's lanes has a compile-time trip count, so the shader compiler unrolls it and keeps
+// the per-invocation row arrays in registers; with run-time bounds they were private arrays indexed at run
+// time, which lavapipe keeps in memory (half the speed, against Burn's attention in the same run, at
+// S = 1024, D = 64). No private array is indexed by a tile's token (see forward.wgsl's scores), and the
+// per-element steps have no branches: lavapipe compiles every compute shader as an LLVM coroutine, and
+// building its frame takes time that grows steeply with both. So does LLVM's instruction scheduling with the
+// size of the unrolled blocks, which is what limits the rows per invocation at wide heads (README, "Trainer
+// kernels").
 const LANES: u32 = {{lanes}}u;
 const NEG_INF: f32 = -3.0e38;
 

@@ -106,7 +106,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
         }
         for (var r = 0u; r < ROWS; r = r + 1u) { m[r] = m_new[r]; }
-        half = 1u - half;
+        half = next_half(half);
     }
     if (!finishing()) {
         for (var r = 0u; r < ROWS; r = r + 1u) {

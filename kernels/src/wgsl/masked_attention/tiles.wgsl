@@ -78,13 +78,21 @@ fn pair_allowed(kind: u32, query: u32, key: u32) -> bool {
 // workgroup and read from there by every invocation. Not faster on lavapipe: every invocation reading the
 // rows straight from the storage buffers, with no barrier at all (README, "Trainer kernels").
 //
-// Two buffers, used in turn (`half` = 0, 1, 0, …): a tile's loads go to the buffer the tile before last
-// used, whose readers all passed the previous tile's barrier, so one barrier per tile suffices. lavapipe
-// runs each invocation group as a coroutine that saves and restores every live register at each barrier,
-// and the time to compile grows with them.
-var<workgroup> tile_a: array<vec4<f32>, {{tile_pair_vec4s}}>;
-var<workgroup> tile_b: array<vec4<f32>, {{tile_pair_vec4s}}>;
-var<workgroup> tile_groups: array<u32, 2 * TILE>;
+// BUFFERS ({{buffers}}) tiles at a time. Two, used in turn (`half` = 0, 1, 0, …): a tile's loads go to the
+// buffer the tile before last used, whose readers all passed the previous tile's barrier, so one barrier per
+// tile suffices; lavapipe runs each invocation group as a coroutine that saves and restores every live
+// register at each barrier, and the time to compile grows with them. One, when two do not fit the device's
+// workgroup memory (attention/blocking.rs picks): then a tile's loads wait for the previous tile's readers at a
+// barrier of their own. The arithmetic is the same either way, so are the results' bits.
+const BUFFERS: u32 = {{buffers}}u;
+var<workgroup> tile_a: array<vec4<f32>, {{tile_vec4s}}>;
+var<workgroup> tile_b: array<vec4<f32>, {{tile_vec4s}}>;
+var<workgroup> tile_groups: array<u32, BUFFERS * TILE>;
+
+// The buffer the tile after one in `half` goes to.
+fn next_half(half: u32) -> u32 {
+    return select(0u, 1u - half, BUFFERS > 1u);
+}
 
 // The workgroup's invocations ({{invocations}}, which divides TILE) load the tile's TILE rows between them.
 // Each owns ROWS rows of its own side (queries in the forward, keys in the backward): slots lid,
@@ -114,6 +122,7 @@ fn span_kind(first: u32, other: u32, own_is_query: bool) -> u32 {
 }
 
 fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
+    if (BUFFERS == 1u) { workgroupBarrier(); }
     for (var slot = lid; slot < TILE; slot = slot + INVOCATIONS) {
         let token = tile * TILE + slot;
         let start = base + min(token, seq_len - 1u) * DIM;
