@@ -277,38 +277,86 @@ fn code_indices(indices: Tensor<1, burn::tensor::Int>) -> Vec<u32> {
 
 /// K = 512 streams the codebook through workgroup memory in 16 chunks; the op agrees with the reference.
 fn large_codebook(device: Device) {
-    // K = 512 streams the codebook through workgroup memory in 16 chunks.
-    let (n, k, d) = (700, 512, 32);
-    let value =
-        |i: usize, salt: usize| (((i * 2654435761 + salt * 40503) % 1000) as f32 / 250.0) - 2.0;
-    let z: Vec<f32> = (0..n * d).map(|i| value(i, 1)).collect();
-    let codebook: Vec<f32> = (0..k * d).map(|i| value(i, 7)).collect();
+    agrees_with_the_reference(&device, 700, 512, 32);
+}
+
+/// A value in [-2, 2) from a hash of (`i`, `salt`): no pattern across rows, so no near-ties between codes.
+fn mixed_value(i: usize, salt: u64) -> f32 {
+    let h =
+        (i as u64 ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    let h = (h ^ (h >> 31)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (h >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
+}
+
+/// The op against the reference at `n` rows, `k` codes of width `d`: indices and quantised rows exactly,
+/// distances within the f32 error of the norm expansion.
+fn agrees_with_the_reference(device: &Device, n: usize, k: usize, d: usize) {
+    let z: Vec<f32> = (0..n * d).map(|i| mixed_value(i, 1)).collect();
+    let codebook: Vec<f32> = (0..k * d).map(|i| mixed_value(i, 7)).collect();
+    // Rows whose two best codes are closer than the f32 error of the norm expansion could go either way in
+    // any f32 implementation; the inputs must have none (a periodic pattern gave gaps of 1e-9).
+    for (row, z_row) in z.chunks(d).enumerate() {
+        let mut exact: Vec<f64> = codebook
+            .chunks(d)
+            .map(|code| {
+                z_row
+                    .iter()
+                    .zip(code)
+                    .map(|(a, b)| f64::from(a - b).powi(2))
+                    .sum()
+            })
+            .collect();
+        exact.sort_by(f64::total_cmp);
+        assert!(
+            exact[1] - exact[0] > 1e-3,
+            "row {row}'s two best codes are {} apart: the test's inputs need a wider gap",
+            exact[1] - exact[0]
+        );
+    }
     let vq = VqNearest {
         rows: n,
         codes: k,
         dim: d,
     };
-    let cpu = vq.run(&z, &codebook, false).unwrap();
+    let cpu = vq.run(&z, &codebook, true).unwrap();
     let op = nearest_codes(
-        Tensor::<2>::from_data(TensorData::new(z.clone(), [n, d]), &device),
-        Tensor::<2>::from_data(TensorData::new(codebook.clone(), [k, d]), &device),
-        false,
+        Tensor::<2>::from_data(TensorData::new(z.clone(), [n, d]), device),
+        Tensor::<2>::from_data(TensorData::new(codebook.clone(), [k, d]), device),
+        true,
     )
     .unwrap();
-    // Rows whose two best codes are closer than the f32 error of the norm expansion may differ; none here.
     let indices = code_indices(op.indices);
-    assert_eq!(cpu.indices, indices);
+    assert_eq!(cpu.indices, indices, "indices, N = {n}, K = {k}, D = {d}");
     assert_eq!(cpu.quantized, host_values(op.quantized));
+    assert_close(
+        &format!("distances, N = {n}, K = {k}, D = {d}"),
+        &host_values(op.distances.expect("asked for")),
+        &cpu.distances.unwrap(),
+        deltavla_kernels::testing::Tolerance {
+            max_abs: 1e-3,
+            max_rel: 1e-5,
+        },
+    );
     assert!(
         vq.run(&z[..10], &codebook, false).is_err(),
         "mismatched sizes are rejected"
     );
-    let wrong = Tensor::<2>::zeros([4, d + 1], &device);
-    assert!(nearest_codes(wrong, Tensor::<2>::zeros([k, d], &device), false).is_err());
+    let wrong = Tensor::<2>::zeros([4, d + 1], device);
+    assert!(nearest_codes(wrong, Tensor::<2>::zeros([k, d], device), false).is_err());
 }
 
 burn_device_tests! {
     fn vq_op_agrees_with_the_reference_on_a_large_codebook(device) { large_codebook(device) }
+}
+
+/// A codebook that ends in a short chunk (K = 45: 32 codes, then 13, not a whole group of four) at a width
+/// that is not a multiple of 4: the codes past the end never win, and no distance is written for them.
+fn ragged_codebook(device: Device) {
+    agrees_with_the_reference(&device, 300, 45, 13);
+}
+
+burn_device_tests! {
+    fn vq_op_agrees_with_the_reference_on_a_ragged_codebook(device) { ragged_codebook(device) }
 }
 
 /// A codebook of 100,000 codes whose last 64 are the rows themselves, so every row's nearest code lies past

@@ -119,6 +119,7 @@ impl VqBackend for CubeBackend {
                     ("d4", d4),
                     ("chunk_vec4s", 32 * d4),
                     ("rows_per_invocation", rows_per_invocation),
+                    ("write_distances", u32::from(with_distances)),
                 ],
                 grid,
                 &[

@@ -12,13 +12,16 @@ const ROWS: u32 = 64u;       // invocations per workgroup
 const CHUNK: u32 = 32u;
 const D4: u32 = {{d4}}u;      // rows are handled as vec4 lanes, zero-padded past D
 const R: u32 = {{rows_per_invocation}}u;
+// Whether the caller wants every distance (a compile-time constant: one pipeline each way, so the usual
+// launch has no store in its inner loop).
+const WRITE_DISTANCES: bool = {{write_distances}}u != 0u;
 
 struct Params {
     rows: u32,             // N: rows per group
     codes: u32,            // K: codes per group
     dim: u32,
     row_items: u32,
-    write_distances: u32,
+    write_distances: u32,  // also compiled in (WRITE_DISTANCES), which the loops use
     groups: u32,
     group_workgroups: u32, // workgroups per group: ceil(N / (ROWS · R))
     code_first: u32,       // the codes this dispatch walks: code_first … code_end − 1 of every group
@@ -41,8 +44,14 @@ struct Params {
 // one dispatch.
 @group(0) @binding(7) var<storage, read_write> carry: array<vec2<u32>>;
 
-var<workgroup> chunk: array<vec4<f32>, {{chunk_vec4s}}>;     // CHUNK × D4
-var<workgroup> chunk_norm: array<f32, 32>;
+// The chunk's codes transposed, [component][code / 4] (D4 · 4 × CHUNK / 4 vec4s), so one vec4 holds one
+// component of four codes: a row's dot products with four codes accumulate as one vec4, with no sums
+// across a vec4's lanes, and their distances are one vec4 too (on lavapipe at N = 65,536, K = 512, D = 32:
+// 186–204 ms against 238–268 ms with one code per step, three runs each in one session). Codes past the
+// walk's end are zero with norm 3.4e38, so they never beat a real code (distances start at 3.0e38 and
+// ties keep the first).
+var<workgroup> chunk: array<vec4<f32>, {{chunk_vec4s}}>;
+var<workgroup> chunk_norm: array<vec4<f32>, 8>;
 
 fn lane_sum(x: vec4<f32>) -> f32 {
     return (x.x + x.y) + (x.z + x.w);
@@ -65,7 +74,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
     // invocation at a time.
     let row_count = params.rows;
     let code_count = params.codes;
-    let write_distances = params.write_distances != 0u;
     var zrows: array<array<vec4<f32>, D4>, R>;
     var z_norms: array<f32, R>;
     var bests: array<u32, R>;
@@ -96,36 +104,47 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation
         // Cooperative load of codes start..start+CHUNK (two codes per invocation at most).
         for (var slot = lid; slot < CHUNK; slot = slot + ROWS) {
             let code = start + slot;
+            let inside = code < code_end;
+            let at = (code_base + min(code, code_end - 1u)) * d;
             var norm4 = vec4<f32>(0.0);
             for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
-                var value = vec4<f32>(0.0);
-                if (code < code_end) { value = read4_codebook((code_base + code) * d, c4, d); }
-                chunk[slot * D4 + c4] = value;
+                let value = select(vec4<f32>(0.0), read4_codebook(at, c4, d), inside);
+                for (var e = 0u; e < 4u; e = e + 1u) {
+                    chunk[((c4 * 4u + e) * CHUNK + slot) / 4u][slot % 4u] = value[e];
+                }
                 norm4 = norm4 + value * value;
             }
-            chunk_norm[slot] = lane_sum(norm4);
+            chunk_norm[slot / 4u][slot % 4u] = select(3.4e38, lane_sum(norm4), inside);
         }
         workgroupBarrier();
+        // The chunk's groups of four codes that hold a real one (the last chunk may be short: K = 8 has one).
+        let quads = (min(CHUNK, code_end - start) + 3u) / 4u;
         if (any_valid) {
-            for (var slot = 0u; slot < CHUNK; slot = slot + 1u) {
-                let code = start + slot;
-                if (code >= code_end) { break; }
+            for (var slot4 = 0u; slot4 < quads; slot4 = slot4 + 1u) {
                 var dots: array<vec4<f32>, R>;
                 for (var r = 0u; r < R; r = r + 1u) { dots[r] = vec4<f32>(0.0); }
                 for (var c4 = 0u; c4 < D4; c4 = c4 + 1u) {
-                    let e = chunk[slot * D4 + c4];
-                    for (var r = 0u; r < R; r = r + 1u) { dots[r] = dots[r] + zrows[r][c4] * e; }
+                    for (var e = 0u; e < 4u; e = e + 1u) {
+                        let codes4 = chunk[(c4 * 4u + e) * (CHUNK / 4u) + slot4];
+                        for (var r = 0u; r < R; r = r + 1u) {
+                            dots[r] = dots[r] + zrows[r][c4][e] * codes4;
+                        }
+                    }
                 }
+                let norms4 = chunk_norm[slot4];
                 for (var r = 0u; r < R; r = r + 1u) {
                     let i = first + r;
-                    let distance = z_norms[r] - 2.0 * lane_sum(dots[r]) + chunk_norm[slot];
-                    if (write_distances && i < row_count) {
-                        distances[(row_base + i) * code_count + code] = distance;
-                    }
-                    // Strictly smaller: the lowest index wins ties.
-                    if (distance < best_distances[r]) {
-                        best_distances[r] = distance;
-                        bests[r] = code;
+                    let distance4 = (vec4<f32>(z_norms[r]) - 2.0 * dots[r]) + norms4;
+                    for (var e = 0u; e < 4u; e = e + 1u) {
+                        let code = start + slot4 * 4u + e;
+                        if (WRITE_DISTANCES && i < row_count && code < code_end) {
+                            distances[(row_base + i) * code_count + code] = distance4[e];
+                        }
+                        // Strictly smaller: the lowest index wins ties.
+                        if (distance4[e] < best_distances[r]) {
+                            best_distances[r] = distance4[e];
+                            bests[r] = code;
+                        }
                     }
                 }
             }
