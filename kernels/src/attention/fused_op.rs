@@ -83,8 +83,9 @@ impl AttentionLayout {
     /// The same layout with its wgpu kernels held to at most `bytes` of workgroup memory per workgroup (by
     /// default they fit the device's own limit). Where their preferred blocking needs more, they stage one
     /// tile at a time instead of two (the same bits, one more barrier per tile), then give each invocation
-    /// fewer rows; a budget too small for even that is refused at the first call on wgpu. Flex ignores it.
-    /// Call it before the layout's first use: it starts a new device cache.
+    /// fewer rows. A budget too small for even that makes the first call on wgpu panic, with the bytes the
+    /// smallest blocking needs (WebGPU guarantees 16 KiB, which holds every D ≤ 116 without a cap). Flex
+    /// ignores it. Call it before the layout's first use: it starts a new device cache.
     pub fn with_workgroup_memory(self, bytes: usize) -> Self {
         self.rebuilt(self.inner.tiles_per_dispatch, Some(bytes))
     }
