@@ -81,14 +81,14 @@ impl Blocking {
 }
 
 /// The forward's preferred blocking by head width (`Blocking::fitting` gives way from it where the device has
-/// less workgroup memory). lavapipe runs 8 invocations side by side (its 8-wide vectors), so
-/// 8 invocations keep them all busy, and it reads workgroup memory one element of one invocation at a time,
-/// so the more rows each key element read serves the better: 8 rows up to D = 64 (about 15 s more to
-/// compile at D = 64 than 4 rows, and faster, against Burn in the same run). Mesa 22.3's LLVM schedules the
-/// unrolled row loops' large blocks in time that grows steeply with their size: at D = 128, 4 rows took
-/// about a minute longer to compile than 2 (README, "Trainer kernels").
+/// less workgroup memory). lavapipe runs 8 invocations side by side (its 8-wide vectors), so 8 invocations
+/// keep them all busy, and it reads workgroup memory one element of one invocation at a time, so the more
+/// rows each key element read serves the better: 8 rows up to D = 64 (about 15 s more to compile at D = 64
+/// than 4 rows, and faster, against Burn in the same run), 4 above, the same registers per invocation
+/// (q and acc: 8 × 16 or 4 × 32 vec4). Mesa 22.3's LLVM schedules the unrolled row loops' large blocks in
+/// time that grows steeply with their size, which is what bounds the rows (README, "Trainer kernels").
 pub(super) fn forward_blocking(head_dim: usize) -> Blocking {
-    let rows = if head_dim <= 64 { 8 } else { 2 };
+    let rows = if head_dim <= 64 { 8 } else { 4 };
     Blocking {
         rows,
         invocations: 8,
@@ -97,11 +97,12 @@ pub(super) fn forward_blocking(head_dim: usize) -> Blocking {
 }
 
 /// The one-pass backward's preferred blocking by head width (as the forward's): each key row's k, v and
-/// dk/dv sums stay in registers. Up to D = 64, 8 rows per invocation: each query element read from
-/// workgroup memory serves 8 keys, which made the fused fwd+bwd 1.1–1.5× faster than 4 rows at S = 1024,
-/// D = 64 (two runs), for about 85 s of compiling at D = 64 (once per machine: Mesa caches the shader on
-/// disk). At D = 128 2 rows took about 70 s longer to compile than 1 and 4 rows minutes; wide heads keep 1
-/// (README, "Trainer kernels").
+/// dk/dv sums stay in registers. Up to D = 64, 8 rows for each of 8 invocations: each query element read
+/// from workgroup memory serves 8 keys, which made the fused fwd+bwd 1.1–1.5× faster than 4 rows at
+/// S = 1024, D = 64 (two runs), for about 85 s of compiling at D = 64 on the older host (once per machine:
+/// Mesa caches the shader on disk). Wider heads: 4 rows for each of 16 invocations, the same registers per
+/// invocation (k, v, dk, dv: 8 × 16 or 4 × 32 vec4); with 4 forward rows, 2.1–2.2× faster at S = 1024,
+/// D = 128 than 1 row here and 2 forward rows, for 19 s more of compiling (README, "Trainer kernels").
 pub(super) fn backward_blocking(head_dim: usize) -> Blocking {
     if head_dim <= 64 {
         Blocking {
@@ -111,7 +112,7 @@ pub(super) fn backward_blocking(head_dim: usize) -> Blocking {
         }
     } else {
         Blocking {
-            rows: 1,
+            rows: 4,
             invocations: TILE as u32,
             buffers: 2,
         }
