@@ -1122,6 +1122,56 @@ fn a_training_run_stops_quietly_when_its_reader_goes() {
     );
 }
 
+/// Starts a training run in `run` and SIGKILLs it once `stage` has a checkpoint at `step` or later and has not
+/// finished, `delay_ms` after that (to land between two checkpoints); returns its manifest and the step of
+/// the checkpoint it left. A machine fast enough to finish the phase within the delay gets the run again
+/// with half the delay (the last try has none): what is tested is a kill inside the phase, not a time.
+fn kill_inside_phase(
+    run: &Path,
+    stage: &str,
+    step: u64,
+    delay_ms: u64,
+    point: &str,
+) -> (PathBuf, u64) {
+    let mut delay = delay_ms;
+    loop {
+        let _ = std::fs::remove_dir_all(run);
+        let manifest = manifest_in(run, shards(), "");
+        let mut child = train_command(&manifest, false)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let started = std::time::Instant::now();
+        while !latest_checkpoint(&run.join("checkpoints"), stage)
+            .is_some_and(|(s, finished, _)| s >= step && !finished)
+        {
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "{point}: train ended before the kill point"
+            );
+            assert!(
+                started.elapsed() < Duration::from_secs(300),
+                "{point}: never reached"
+            );
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        std::thread::sleep(Duration::from_millis(delay));
+        let still_running = child.try_wait().unwrap().is_none();
+        child.kill().unwrap(); // SIGKILL
+        let _ = child.wait();
+        let (kept, finished, _) = latest_checkpoint(&run.join("checkpoints"), stage).unwrap();
+        if still_running && !finished && kept >= step {
+            return (manifest, kept);
+        }
+        assert!(
+            delay > 0,
+            "{point}: killed right at the kill point, the phase must still be running"
+        );
+        delay /= 2;
+    }
+}
+
 #[test]
 fn killed_training_resumes_to_the_same_checkpoints_metrics_and_eval() {
     let dir = fresh_dir("train-kill");
@@ -1150,39 +1200,8 @@ fn killed_training_resumes_to_the_same_checkpoints_metrics_and_eval() {
     ];
     for (k, (stage, step, delay_ms)) in points.into_iter().enumerate() {
         let run = dir.join(format!("killed-{k}"));
-        let manifest = manifest_in(&run, shards(), "");
-        let mut child = train_command(&manifest, false)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
         let point = format!("{stage} after step {step} (+{delay_ms} ms)");
-        let started = std::time::Instant::now();
-        while !latest_checkpoint(&run.join("checkpoints"), stage)
-            .is_some_and(|(s, finished, _)| s >= step && !finished)
-        {
-            assert!(
-                child.try_wait().unwrap().is_none(),
-                "{point}: train ended before the kill point"
-            );
-            assert!(
-                started.elapsed() < Duration::from_secs(300),
-                "{point}: never reached"
-            );
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        std::thread::sleep(Duration::from_millis(delay_ms));
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "{point}: train ended before it was killed"
-        );
-        child.kill().unwrap(); // SIGKILL
-        let _ = child.wait();
-        let (kept, finished, _) = latest_checkpoint(&run.join("checkpoints"), stage).unwrap();
-        assert!(
-            !finished && kept >= step,
-            "{point}: killed inside the phase"
-        );
+        let (manifest, kept) = kill_inside_phase(&run, stage, step, delay_ms, &point);
         if k == 0 {
             // The position only means something under the shuffle window it was written with.
             let changed = run.join("other-window.toml");
