@@ -1122,6 +1122,37 @@ fn a_training_run_stops_quietly_when_its_reader_goes() {
     );
 }
 
+/// Starts `train --manifest manifest` (whose run directory is `run`) and returns it, still running, once
+/// `stage` has a checkpoint at `step` or later and has not finished.
+fn train_until_checkpoint(
+    manifest: &Path,
+    run: &Path,
+    stage: &str,
+    step: u64,
+    point: &str,
+) -> std::process::Child {
+    let mut child = train_command(manifest, false)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    while !latest_checkpoint(&run.join("checkpoints"), stage)
+        .is_some_and(|(s, finished, _)| s >= step && !finished)
+    {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "{point}: train ended before the kill point"
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "{point}: never reached"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child
+}
+
 /// Starts a training run in `run` and SIGKILLs it once `stage` has a checkpoint at `step` or later and has not
 /// finished, `delay_ms` after that (to land between two checkpoints); returns its manifest and the step of
 /// the checkpoint it left. A machine fast enough to finish the phase within the delay gets the run again
@@ -1137,25 +1168,7 @@ fn kill_inside_phase(
     loop {
         let _ = std::fs::remove_dir_all(run);
         let manifest = manifest_in(run, shards(), "");
-        let mut child = train_command(&manifest, false)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        let started = std::time::Instant::now();
-        while !latest_checkpoint(&run.join("checkpoints"), stage)
-            .is_some_and(|(s, finished, _)| s >= step && !finished)
-        {
-            assert!(
-                child.try_wait().unwrap().is_none(),
-                "{point}: train ended before the kill point"
-            );
-            assert!(
-                started.elapsed() < Duration::from_secs(300),
-                "{point}: never reached"
-            );
-            std::thread::sleep(Duration::from_millis(2));
-        }
+        let mut child = train_until_checkpoint(&manifest, run, stage, step, point);
         std::thread::sleep(Duration::from_millis(delay));
         let still_running = child.try_wait().unwrap().is_none();
         child.kill().unwrap(); // SIGKILL
@@ -1476,25 +1489,7 @@ fn openvla_training_killed_in_the_policy_phase_resumes_bit_identically() {
     assert!(out.status.success(), "{}", text(&out.stderr));
     let run = dir.join("killed");
     let manifest = manifest_for("killed");
-    let mut child = train_command(&manifest, false)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let started = std::time::Instant::now();
-    while !latest_checkpoint(&run.join("checkpoints"), "policy")
-        .is_some_and(|(s, finished, _)| s >= 8 && !finished)
-    {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "train ended before the kill point"
-        );
-        assert!(
-            started.elapsed() < Duration::from_secs(300),
-            "the kill point was never reached"
-        );
-        std::thread::sleep(Duration::from_millis(2));
-    }
+    let mut child = train_until_checkpoint(&manifest, &run, "policy", 8, "policy after step 8");
     child.kill().unwrap(); // SIGKILL
     let _ = child.wait();
     let (kept, finished, _) = latest_checkpoint(&run.join("checkpoints"), "policy").unwrap();

@@ -21,6 +21,16 @@ pub(super) enum TileKernel {
     Backward,
 }
 
+impl TileKernel {
+    /// The kernel's preferred blocking at `head_dim` ([`forward_blocking`], [`backward_blocking`]).
+    pub(super) fn preferred(self, head_dim: usize) -> Blocking {
+        match self {
+            TileKernel::Forward => forward_blocking(head_dim),
+            TileKernel::Backward => backward_blocking(head_dim),
+        }
+    }
+}
+
 impl Blocking {
     pub(super) fn own(self) -> usize {
         (self.rows * self.invocations) as usize
@@ -87,7 +97,7 @@ impl Blocking {
 /// than 4 rows, and faster, against Burn in the same run), 4 above, the same registers per invocation
 /// (q and acc: 8 × 16 or 4 × 32 vec4). Mesa 22.3's LLVM schedules the unrolled row loops' large blocks in
 /// time that grows steeply with their size, which is what bounds the rows (README, "Trainer kernels").
-pub(super) fn forward_blocking(head_dim: usize) -> Blocking {
+fn forward_blocking(head_dim: usize) -> Blocking {
     let rows = if head_dim <= 64 { 8 } else { 4 };
     Blocking {
         rows,
@@ -103,7 +113,7 @@ pub(super) fn forward_blocking(head_dim: usize) -> Blocking {
 /// Mesa caches the shader on disk). Wider heads: 4 rows for each of 16 invocations, the same registers per
 /// invocation (k, v, dk, dv: 8 × 16 or 4 × 32 vec4); with 4 forward rows, 2.1–2.2× faster at S = 1024,
 /// D = 128 than 1 row here and 2 forward rows, for 19 s more of compiling (README, "Trainer kernels").
-pub(super) fn backward_blocking(head_dim: usize) -> Blocking {
+fn backward_blocking(head_dim: usize) -> Blocking {
     if head_dim <= 64 {
         Blocking {
             rows: 8,
@@ -142,11 +152,8 @@ mod tests {
     fn cases() -> Vec<(TileKernel, usize, Blocking)> {
         let mut cases = Vec::new();
         for d in [1, 4, 13, 64, 68, 128] {
-            for (kernel, preferred) in [
-                (TileKernel::Forward, forward_blocking(d)),
-                (TileKernel::Backward, backward_blocking(d)),
-            ] {
-                cases.extend(preferred.smaller().map(|b| (kernel, d, b)));
+            for kernel in [TileKernel::Forward, TileKernel::Backward] {
+                cases.extend(kernel.preferred(d).smaller().map(|b| (kernel, d, b)));
             }
         }
         cases
@@ -178,10 +185,7 @@ mod tests {
     fn each_smaller_blocking_needs_less_and_still_covers_a_tile() {
         for (kernel, d, _) in cases() {
             let lanes = d.div_ceil(4) as u32;
-            let preferred = match kernel {
-                TileKernel::Forward => forward_blocking(d),
-                TileKernel::Backward => backward_blocking(d),
-            };
+            let preferred = kernel.preferred(d);
             let chain: Vec<Blocking> = preferred.smaller().collect();
             assert_eq!(chain[0], preferred);
             for pair in chain.windows(2) {
@@ -203,10 +207,8 @@ mod tests {
     fn the_kernels_fit_the_workgroup_memory_of_real_devices() {
         for d in 1..=MAX_DIM {
             let lanes = d.div_ceil(4) as u32;
-            for (kernel, preferred) in [
-                (TileKernel::Forward, forward_blocking(d)),
-                (TileKernel::Backward, backward_blocking(d)),
-            ] {
+            for kernel in [TileKernel::Forward, TileKernel::Backward] {
+                let preferred = kernel.preferred(d);
                 let on = |limit| preferred.fitting(kernel, lanes, limit);
                 assert_eq!(on(48 << 10), Ok(preferred), "{kernel:?} at D = {d}, 48 KiB");
                 assert!(on(32 << 10).is_ok(), "{kernel:?} at D = {d}, 32 KiB");
@@ -218,7 +220,8 @@ mod tests {
                 }
             }
         }
-        let needed = forward_blocking(117)
+        let needed = TileKernel::Forward
+            .preferred(117)
             .fitting(TileKernel::Forward, 117_u32.div_ceil(4), 16 << 10)
             .expect_err("D = 117 does not fit 16 KiB");
         assert!(needed > 16 << 10);

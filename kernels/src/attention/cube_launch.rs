@@ -8,7 +8,7 @@ use burn::backend::{tensor::FloatTensor, TensorMetadata};
 use burn::cubecl::client::Client;
 use burn::cubecl::server::Handle;
 
-use super::blocking::{backward_blocking, forward_blocking, Blocking, TileKernel};
+use super::blocking::{Blocking, TileKernel};
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 use super::group_mask::TILE;
 use crate::cube_wgsl::{
@@ -140,16 +140,15 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         .map_or(device_limit, |cap| cap.min(device_limit));
     // Too little workgroup memory for a head width of at most MAX_DIM is a device far below every native
     // GPU's 32 KiB (WebGPU's minimum, 16 KiB, holds D ≤ 116), or a cap set on the layout.
-    let fit = |preferred: Blocking, kernel| {
-        preferred.fitting(kernel, lanes, limit).unwrap_or_else(|needed| {
+    let fit = |kernel: TileKernel| {
+        kernel.preferred(d).fitting(kernel, lanes, limit).unwrap_or_else(|needed| {
             panic!(
                 "masked attention: the {kernel:?} kernel at head width {d} needs at least {needed} bytes of \
                  workgroup memory, and {limit} are allowed (the device's limit: {device_limit})"
             )
         })
     };
-    let forward = fit(forward_blocking(d), TileKernel::Forward);
-    let backward = fit(backward_blocking(d), TileKernel::Backward);
+    let (forward, backward) = (fit(TileKernel::Forward), fit(TileKernel::Backward));
     let tiles = s.div_ceil(TILE);
     assert!(
         tiles <= MAX_WORKGROUPS as usize && b * h <= MAX_WORKGROUPS as usize,

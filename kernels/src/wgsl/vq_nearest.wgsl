@@ -21,7 +21,6 @@ struct Params {
     codes: u32,            // K: codes per group
     dim: u32,
     row_items: u32,
-    write_distances: u32,  // also compiled in (WRITE_DISTANCES), which the loops use
     groups: u32,
     group_workgroups: u32, // workgroups per group: ceil(N / (ROWS · R))
     code_first: u32,       // the codes this dispatch walks: code_first … code_end − 1 of every group
