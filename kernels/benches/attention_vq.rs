@@ -12,7 +12,8 @@
 //!
 //! `cargo bench --workspace --bench attention_vq` (sizes: `DELTAVLA_BENCH_SEQ=256,1024,2048`,
 //! `DELTAVLA_BENCH_DIM=64,128`, `DELTAVLA_BENCH_HEADS=4`, `DELTAVLA_BENCH_ROWS=4096,65536`, `DELTAVLA_BENCH_GROUP_ROWS=256,4096`, input
-//! types `DELTAVLA_BENCH_DTYPE=f32,f16`, a workgroup-memory cap `DELTAVLA_BENCH_WORKGROUP_BYTES=32768`; `DELTAVLA_BENCH_ONLY=vq` skips the attention and `=attention` the VQ; the defaults fit a
+//! types `DELTAVLA_BENCH_DTYPE=f32,f16`, a workgroup-memory cap `DELTAVLA_BENCH_WORKGROUP_BYTES=32768`, the attention's blocking
+//! `DELTAVLA_BENCH_BLOCKING=auto|many-rows|whole-rows|split-heads|split-heads-shared`; `DELTAVLA_BENCH_ONLY=vq` skips the attention and `=attention` the VQ; the defaults fit a
 //! 2-core CI machine).
 
 #![allow(clippy::unwrap_used)] // Benchmarks may unwrap: a panic is their failure report.
@@ -24,7 +25,9 @@ use burn::cubecl::MemoryScope;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Device, DeviceKind, Distribution, FloatDType, Int, Tensor, TensorData};
-use deltavla_kernels::attention::{fused_masked_attention, AttentionLayout, GroupMask};
+use deltavla_kernels::attention::{
+    fused_masked_attention, AttentionLayout, GroupMask, TileBlocking,
+};
 use deltavla_kernels::vq::{nearest_codes, nearest_codes_grouped};
 
 fn list(name: &str, default: &[usize]) -> Vec<usize> {
@@ -159,8 +162,11 @@ fn relative_difference(reference: &[f32], other: &[f32]) -> f64 {
 }
 
 fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
-    println!("\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}");
-    println!("| S | D | dtype | mask | skipped tiles | fused ms | Burn ms | speed-up | max \\|Δ\\| out / dq | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
+    println!(
+        "\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}, blocking {}",
+        std::env::var("DELTAVLA_BENCH_BLOCKING").unwrap_or_else(|_| "auto".into())
+    );
+    println!("| S | D | dtype | mask | skipped tiles | fused ms (fwd alone) | Burn ms | speed-up | max \\|Δ\\| out / dq | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let ad = device.clone().autodiff();
     for seq in list("DELTAVLA_BENCH_SEQ", &[256, 1024]) {
@@ -189,6 +195,10 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                             fused_forward(),
                             Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
                         )
+                    });
+                    // The forward alone (no backward): where the fused pass's time goes.
+                    let fused_alone = measure(&ad, runs, || {
+                        (fused_forward(), Box::new(|out: Tensor<4>| drop(out)))
                     });
                     // Burn's mask: true = masked out, dense [B, H, S, S].
                     let forbidden: Vec<bool> = (0..seq * seq)
@@ -268,9 +278,10 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                         _ => "n/a".into(),
                     };
                     println!(
-                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} | {burn_ms} | {speed_up} | {difference} | {} | {} | {ratio} | {:.2} | {:.1} / {burn_first} |",
+                    "| {seq} | {dim} | {dtype:?} | {name} | {:.0} % | {:.2} ({:.2}) | {burn_ms} | {speed_up} | {difference} | {} | {} | {ratio} | {:.2} | {:.1} / {burn_first} |",
                     100.0 * mask.skipped_tile_fraction(),
                     fused.seconds * 1e3,
+                    fused_alone.seconds * 1e3,
                     mib(fused.graph_bytes),
                     mib(burn_bytes),
                     flops / fused.seconds / 1e9,
@@ -285,6 +296,7 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
 /// `DELTAVLA_BENCH_WORKGROUP_BYTES=N` holds the fused attention's kernels to N bytes of workgroup memory (to
 /// measure the blockings a smaller device gets); the device's own limit by default.
 fn with_workgroup_cap(layout: AttentionLayout) -> AttentionLayout {
+    let layout = with_blocking(layout);
     match std::env::var("DELTAVLA_BENCH_WORKGROUP_BYTES") {
         Ok(bytes) => layout.with_workgroup_memory(
             bytes
@@ -293,6 +305,23 @@ fn with_workgroup_cap(layout: AttentionLayout) -> AttentionLayout {
         ),
         Err(_) => layout,
     }
+}
+
+/// `DELTAVLA_BENCH_BLOCKING=many-rows|whole-rows|split-heads|split-heads-shared` picks the fused attention's
+/// blocking family (`TileBlocking`: lavapipe's, with subgroups or without; the GPUs', with subgroup
+/// shuffles or with its partials added through workgroup memory); the device's own choice (`auto`) by default.
+fn with_blocking(layout: AttentionLayout) -> AttentionLayout {
+    let blocking = match std::env::var("DELTAVLA_BENCH_BLOCKING").as_deref() {
+        Err(_) | Ok("auto") => TileBlocking::Auto,
+        Ok("many-rows") => TileBlocking::ManyRows { subgroups: true },
+        Ok("whole-rows") => TileBlocking::ManyRows { subgroups: false },
+        Ok("split-heads") => TileBlocking::SplitHeads { subgroups: true },
+        Ok("split-heads-shared") => TileBlocking::SplitHeads { subgroups: false },
+        Ok(other) => panic!(
+            "DELTAVLA_BENCH_BLOCKING: unknown blocking {other:?} (auto, many-rows, whole-rows, split-heads, split-heads-shared)"
+        ),
+    };
+    layout.with_blocking(blocking)
 }
 
 /// The input element types to measure: `DELTAVLA_BENCH_DTYPE=f32,f16` (both by default).

@@ -10,7 +10,7 @@ use burn::backend::DispatchDevice;
 use burn::tensor::{Device, Tensor, TensorData};
 use deltavla_kernels::attention::{
     fused_masked_attention, fused_masked_attention_backward, fused_masked_attention_forward,
-    AttentionLayout, AttentionShape, GroupMask, MaskedAttention,
+    AttentionLayout, AttentionShape, GroupMask, MaskedAttention, TileBlocking,
 };
 use deltavla_kernels::burn_device_tests;
 use deltavla_kernels::testing::fixtures::{as_usize, Consumer, Fixture, Manifest, TensorFile};
@@ -204,8 +204,12 @@ impl Case {
 
 /// The building blocks: forward (out, lse) and backward (dq, dk, dv) from the saved lse.
 fn blocks(device: Device, mask_name: &'static str) {
+    blocks_with(device, mask_name, TileBlocking::Auto);
+}
+
+fn blocks_with(device: Device, mask_name: &'static str, blocking: TileBlocking) {
     let case = Case::load(mask_name, true);
-    let layout = case.layout();
+    let layout = case.layout().with_blocking(blocking);
     let on = format!("{device:?}");
     let (q, k, v, dout) = (
         case.tensor("q", &device),
@@ -225,8 +229,12 @@ fn blocks(device: Device, mask_name: &'static str) {
 
 /// Through Autodiff: `sum(out · dout)`'s gradients come from the hand-written backward.
 fn autodiff(device: Device, mask_name: &'static str) {
+    autodiff_with(device, mask_name, TileBlocking::Auto);
+}
+
+fn autodiff_with(device: Device, mask_name: &'static str, blocking: TileBlocking) {
     let case = Case::load(mask_name, false);
-    let layout = case.layout();
+    let layout = case.layout().with_blocking(blocking);
     let device = device.autodiff();
     let on = format!("{device:?} (autodiff)");
     let (q, k, v) = (
@@ -270,7 +278,21 @@ fn reference(mask_name: &'static str) {
     case.check("dv", "cpu reference", &grads.dv);
 }
 
+/// The split-heads blocking (the one for GPUs: groups of invocations share each row's head dimension and add
+/// their partial dot products with subgroup shuffles or through workgroup memory) against the fixtures, on
+/// lavapipe, which has 8-wide subgroups; Flex ignores the blocking.
+fn split_heads(device: Device) {
+    for subgroups in [false, true] {
+        let blocking = TileBlocking::SplitHeads { subgroups };
+        for mask_name in ["pwke", "cv"] {
+            blocks_with(device.clone(), mask_name, blocking);
+            autodiff_with(device.clone(), mask_name, blocking);
+        }
+    }
+}
+
 burn_device_tests! {
+    fn masked_attention_parity_split_heads(device) { split_heads(device) }
     fn masked_attention_parity_pwke(device) { blocks(device, "pwke") }
     fn masked_attention_parity_cv(device) { blocks(device, "cv") }
     fn masked_attention_parity_autodiff_pwke(device) { autodiff(device, "pwke") }
@@ -323,6 +345,10 @@ fn ragged(device: Device) {
         ragged_case(&device, &[13, 11, 13], d);
     }
     ragged_case(&device, &[101, 93, 109], 13);
+    // lavapipe's wide heads without subgroups (4 whole rows; with them, the default, half rows in pairs).
+    ragged_outputs(&device, &[13, 11, 13], 128, |layout| {
+        layout.with_blocking(TileBlocking::ManyRows { subgroups: false })
+    });
 }
 
 fn ragged_case(device: &Device, sizes: &[usize], d: usize) {
@@ -414,6 +440,44 @@ fn ragged_outputs(
 
 burn_device_tests! {
     fn any_sequence_length_and_head_dim_128(device) { ragged(device) }
+}
+
+/// The split-heads blocking at widths its groups split differently: D = 20 (5 vec4s in 2 parts, so one
+/// padding lane), 68 (17 in 8: 7 padding lanes) and 128 (32 in 8), each within the reference's tolerance
+/// (`ragged_outputs`), with the same bits whether the groups add their partials with subgroup shuffles or
+/// through workgroup memory, and with the same bits when the walks are split (carrying a split row's state);
+/// S = 37 in three groups, and 303 at D = 20 (more key spans than the backward has chunks).
+fn split_heads_ragged(device: Device) {
+    let blocking = |subgroups| {
+        move |layout: AttentionLayout| layout.with_blocking(TileBlocking::SplitHeads { subgroups })
+    };
+    for (sizes, d) in [
+        (&[13, 11, 13][..], 20),
+        (&[13, 11, 13], 68),
+        (&[13, 11, 13], 128),
+        (&[101, 93, 109], 20),
+    ] {
+        let shared = ragged_outputs(&device, sizes, d, blocking(false));
+        let shuffled = ragged_outputs(&device, sizes, d, blocking(true));
+        assert_same_bits(
+            &shared,
+            &shuffled,
+            &format!("D = {d}, with and without subgroups"),
+        );
+    }
+    let split_walk = ragged_outputs(&device, &[101, 93, 109], 20, |layout| {
+        blocking(true)(layout).with_tiles_per_dispatch(3).unwrap()
+    });
+    let whole = ragged_outputs(&device, &[101, 93, 109], 20, blocking(true));
+    assert_same_bits(
+        &whole,
+        &split_walk,
+        "D = 20, split heads, 3 tiles per dispatch",
+    );
+}
+
+burn_device_tests! {
+    fn split_heads_agree_with_and_without_subgroups(device) { split_heads_ragged(device) }
 }
 
 /// A long sequence gets all of its gradients: lavapipe ends every loop of a shader invocation once they have
@@ -639,10 +703,28 @@ fn half_precision_case(
     dims: [usize; 4],
     inputs: [Vec<f32>; 4],
 ) {
+    // lavapipe's own blocking, and the GPUs' (split heads, subgroup shuffles).
+    for blocking in [
+        TileBlocking::Auto,
+        TileBlocking::SplitHeads { subgroups: true },
+    ] {
+        half_precision_blocking(device, label, mask, dims, &inputs, blocking);
+    }
+}
+
+fn half_precision_blocking(
+    device: &Device,
+    label: &str,
+    mask: &GroupMask,
+    dims: [usize; 4],
+    inputs: &[Vec<f32>; 4],
+    blocking: TileBlocking,
+) {
     use burn::tensor::{DType, FloatDType};
+    let label = &format!("{label} ({blocking:?})");
     let round =
         |x: &[f32]| -> Vec<f32> { x.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect() };
-    let [q, k, v, dout] = inputs.map(|x| round(&x));
+    let [q, k, v, dout] = inputs.clone().map(|x| round(&x));
     let [b, h, s, d] = dims;
     let shape = AttentionShape {
         batch_heads: b * h,
@@ -654,7 +736,9 @@ fn half_precision_case(
     let grads_ref = reference
         .backward(shape, &q, &k, &v, &round(&out_ref), &lse_ref, &dout)
         .unwrap();
-    let layout = AttentionLayout::new(mask.clone(), d).unwrap();
+    let layout = AttentionLayout::new(mask.clone(), d)
+        .unwrap()
+        .with_blocking(blocking);
     let half_tensor = |x: &[f32], device: &Device| {
         Tensor::<4>::from_data(TensorData::new(x.to_vec(), dims), device).cast(FloatDType::F16)
     };

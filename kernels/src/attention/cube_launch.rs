@@ -8,7 +8,7 @@ use burn::backend::{tensor::FloatTensor, TensorMetadata};
 use burn::cubecl::client::Client;
 use burn::cubecl::server::Handle;
 
-use super::blocking::{Blocking, TileKernel};
+use super::blocking::{split_heads_parts, Blocking, TileBlocking, TileKernel};
 use super::fused_op::{AttentionLayout, FusedAttentionBackend};
 use super::group_mask::TILE;
 use crate::cube_wgsl::{
@@ -18,15 +18,19 @@ use crate::cube_wgsl::{
 
 const COMMON: &str = include_str!("../wgsl/masked_attention/common.wgsl");
 const TILES: &str = include_str!("../wgsl/masked_attention/tiles.wgsl");
+const REDUCE_WORKGROUP: &str = include_str!("../wgsl/masked_attention/reduce_workgroup.wgsl");
+const REDUCE_SUBGROUP: &str = include_str!("../wgsl/masked_attention/reduce_subgroup.wgsl");
 
-/// A tile kernel: common.wgsl + tiles.wgsl + its own file.
+/// A tile kernel: common.wgsl + tiles.wgsl + how its groups add partials + its own file. The subgroup
+/// variant is a source of its own (subgroup operations do not validate on a device without them).
 macro_rules! tile_kernel {
-    ($name:literal, $file:literal, $row_buffers:expr) => {
+    ($name:literal, $reduce:expr, $file:literal, $row_buffers:expr) => {
         WgslKernel {
             name: concat!("masked_attention.", $name),
             parts: &[
                 COMMON,
                 TILES,
+                $reduce,
                 include_str!(concat!("../wgsl/masked_attention/", $file)),
             ],
             row_buffers: $row_buffers,
@@ -35,13 +39,61 @@ macro_rules! tile_kernel {
     };
 }
 
-pub(super) const FORWARD: WgslKernel =
-    tile_kernel!("forward", "forward.wgsl", &["q", "k", "v", "out"]);
-pub(super) const BACKWARD_ONE_PASS: WgslKernel = tile_kernel!(
-    "backward_one_pass",
-    "backward_one_pass.wgsl",
-    &["q", "k", "v", "dout", "dk", "dv"]
+const FORWARD_ROWS: &[&str] = &["q", "k", "v", "out"];
+const BACKWARD_ROWS: &[&str] = &["q", "k", "v", "dout", "dk", "dv"];
+const FORWARD: WgslKernel = tile_kernel!("forward", REDUCE_WORKGROUP, "forward.wgsl", FORWARD_ROWS);
+const FORWARD_SUBGROUPS: WgslKernel = tile_kernel!(
+    "forward.subgroups",
+    REDUCE_SUBGROUP,
+    "forward.wgsl",
+    FORWARD_ROWS
 );
+const BACKWARD_ONE_PASS: WgslKernel = tile_kernel!(
+    "backward_one_pass",
+    REDUCE_WORKGROUP,
+    "backward_one_pass.wgsl",
+    BACKWARD_ROWS
+);
+const BACKWARD_ONE_PASS_SUBGROUPS: WgslKernel = tile_kernel!(
+    "backward_one_pass.subgroups",
+    REDUCE_SUBGROUP,
+    "backward_one_pass.wgsl",
+    BACKWARD_ROWS
+);
+
+/// The source `kernel` compiles from with `blocking`.
+pub(super) fn tile_source(kernel: TileKernel, blocking: Blocking) -> WgslKernel {
+    match (kernel, blocking.subgroups) {
+        (TileKernel::Forward, false) => FORWARD,
+        (TileKernel::Forward, true) => FORWARD_SUBGROUPS,
+        (TileKernel::Backward, false) => BACKWARD_ONE_PASS,
+        (TileKernel::Backward, true) => BACKWARD_ONE_PASS_SUBGROUPS,
+    }
+}
+
+/// The family `layout` asks for on `client`'s device, `Auto` resolved: split heads on a GPU (a device that
+/// is a card, as cubecl reports it), with subgroups where cubecl found them (its plane feature, which it
+/// sets for GPUs only) at least as wide as a group at `head_dim`; many rows on a CPU adapter, with subgroups
+/// on one cubecl drives through Vulkan (its SPIR-V compiler: lavapipe, whose 8-wide subgroups wgpu enables;
+/// cubecl's plane feature leaves CPU adapters out whatever they have) and without them elsewhere (GL).
+fn family(client: &Client, layout: &AttentionLayout, head_dim: usize) -> TileBlocking {
+    if layout.blocking() != TileBlocking::Auto {
+        return layout.blocking();
+    }
+    let properties = client.properties();
+    if properties.identity.physical.is_none() {
+        let vulkan = properties.identity.fingerprint.starts_with("spirv");
+        return TileBlocking::ManyRows {
+            subgroups: vulkan && properties.hardware.plane_size_min >= 2,
+        };
+    }
+    let subgroups = properties
+        .features
+        .plane
+        .contains(burn::cubecl::features::Plane::Ops)
+        && properties.hardware.plane_size_min >= split_heads_parts(head_dim);
+    TileBlocking::SplitHeads { subgroups }
+}
 const BACKWARD_DQ_SUM: WgslKernel = WgslKernel {
     name: "masked_attention.backward_dq_sum",
     parts: &[
@@ -139,14 +191,21 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         .workgroup_memory()
         .map_or(device_limit, |cap| cap.min(device_limit));
     // Too little workgroup memory for a head width of at most MAX_DIM is a device far below every native
-    // GPU's 32 KiB (WebGPU's minimum, 16 KiB, holds D ≤ 116), or a cap set on the layout.
+    // GPU's 32 KiB (WebGPU's minimum, 16 KiB, holds D ≤ 116 with whole rows), or a cap set on the layout.
+    // Split heads give way to whole rows where none of theirs fits.
+    let family = family(client, layout, d);
     let fit = |kernel: TileKernel| {
-        kernel.preferred(d).fitting(kernel, lanes, limit).unwrap_or_else(|needed| {
-            panic!(
-                "masked attention: the {kernel:?} kernel at head width {d} needs at least {needed} bytes of \
-                 workgroup memory, and {limit} are allowed (the device's limit: {device_limit})"
-            )
-        })
+        let whole_rows = kernel.preferred(TileBlocking::ManyRows { subgroups: false }, d);
+        kernel
+            .preferred(family, d)
+            .fitting(kernel, lanes, limit)
+            .or_else(|_| whole_rows.fitting(kernel, lanes, limit))
+            .unwrap_or_else(|needed| {
+                panic!(
+                    "masked attention: the {kernel:?} kernel at head width {d} needs at least {needed} bytes \
+                     of workgroup memory, and {limit} are allowed (the device's limit: {device_limit})"
+                )
+            })
     };
     let (forward, backward) = (fit(TileKernel::Forward), fit(TileKernel::Backward));
     let tiles = s.div_ceil(TILE);
@@ -242,7 +301,7 @@ impl Setup {
         &self,
         client: &Client,
         params: &Handle,
-        kernel: WgslKernel,
+        kernel: TileKernel,
         grid: [u32; 2],
         [q, k, v]: [&CubeTensor; 3],
         own: &[&Handle],
@@ -250,7 +309,7 @@ impl Setup {
     ) {
         let kernel = WgslKernel {
             workgroup: blocking.invocations,
-            ..kernel
+            ..tile_source(kernel, blocking)
         };
         let constants = tile_constants(self.dims[3], blocking, self.split_walk);
         let shared = [
@@ -275,10 +334,17 @@ pub(super) fn tile_constants(dim: usize, blocking: Blocking, split_walk: bool) -
         ("lanes", lanes),
         ("rows", blocking.rows),
         ("invocations", blocking.invocations),
+        ("parts", blocking.parts),
+        ("log2_parts", blocking.parts.trailing_zeros()),
         ("buffers", blocking.buffers),
-        ("tile_vec4s", blocking.buffers * TILE as u32 * lanes),
-        // Only the backward reads it; the forward's source has no such placeholder.
+        (
+            "tile_vec4s",
+            blocking.buffers * TILE as u32 * blocking.tile_lanes(lanes),
+        ),
+        // Only the backward reads these; the forward's source has no such placeholders.
+        ("dq_row_groups", blocking.dq_row_groups(lanes)),
         ("dq_columns", blocking.dq_columns(lanes)),
+        ("exchange_len", blocking.exchange_len()),
         ("split_walk", u32::from(split_walk)),
     ]
 }
@@ -312,7 +378,7 @@ impl FusedAttentionBackend for CubeBackend {
             setup.launch_tiles(
                 &client,
                 pass_params,
-                FORWARD,
+                TileKernel::Forward,
                 setup.forward_grid,
                 [&q, &k, &v],
                 &[&out.handle, &lse.handle, &carry.handle],
@@ -348,8 +414,7 @@ impl FusedAttentionBackend for CubeBackend {
         );
         let (dk, dv) = (empty_as(&q, &setup.dims, io), empty_as(&q, &setup.dims, io));
         let chunks = setup.chunk_grid[0] as usize;
-        let dq_columns = setup.backward.dq_columns(setup.lanes);
-        let dq_stride = dq_columns * setup.backward.invocations;
+        let dq_stride = setup.backward.dq_stride(setup.lanes);
         let padded_rows = s.div_ceil(TILE) * TILE;
         let dq_partial = empty_f32(&q, &[chunks, b, h, padded_rows, 4 * dq_stride as usize]);
         // Each own key's dk and dv sums between dispatches (backward_one_pass.wgsl).
@@ -361,7 +426,7 @@ impl FusedAttentionBackend for CubeBackend {
             setup.launch_tiles(
                 &client,
                 pass_params,
-                BACKWARD_ONE_PASS,
+                TileKernel::Backward,
                 setup.chunk_grid,
                 [&q, &k, &v],
                 &[

@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use burn::backend::{backend_extension, tensor::FloatTensor, Backend};
 use burn::tensor::{DType, Tensor};
 
+use super::blocking::TileBlocking;
 use super::group_mask::{GroupMask, KERNEL, MAX_DIM};
 use crate::error::{KernelError, Result};
 
@@ -38,6 +39,8 @@ struct LayoutInner {
     /// The most workgroup memory one of the wgpu kernels' workgroups may use, in bytes, below the device's
     /// own limit ([`AttentionLayout::with_workgroup_memory`]); `None`: the device's limit.
     workgroup_memory: Option<usize>,
+    /// Which family of blockings the wgpu kernels take ([`AttentionLayout::with_blocking`]).
+    blocking: TileBlocking,
     /// What a backend uploaded from this layout, per device (`cube_launch.rs`: the mask's buffers, the
     /// parameters of each input shape), kept as long as the layout so each is uploaded once, not per call.
     device_buffers: Mutex<Vec<Box<dyn Any + Send + Sync>>>,
@@ -61,6 +64,7 @@ impl AttentionLayout {
                 allowed_u32,
                 tiles_per_dispatch: DEFAULT_TILES_PER_DISPATCH,
                 workgroup_memory: None,
+                blocking: TileBlocking::Auto,
                 device_buffers: Mutex::new(Vec::new()),
             }),
         })
@@ -77,7 +81,7 @@ impl AttentionLayout {
                 "a dispatch must walk at least one tile",
             ));
         }
-        Ok(self.rebuilt(tiles, self.inner.workgroup_memory))
+        Ok(self.rebuilt(|inner| inner.tiles_per_dispatch = tiles))
     }
 
     /// The same layout with its wgpu kernels held to at most `bytes` of workgroup memory per workgroup (by
@@ -87,7 +91,21 @@ impl AttentionLayout {
     /// smallest blocking needs (WebGPU guarantees 16 KiB, which holds every D ≤ 116 without a cap). Flex
     /// ignores it. Call it before the layout's first use: it starts a new device cache.
     pub fn with_workgroup_memory(self, bytes: usize) -> Self {
-        self.rebuilt(self.inner.tiles_per_dispatch, Some(bytes))
+        self.rebuilt(|inner| inner.workgroup_memory = Some(bytes))
+    }
+
+    /// The same layout with its wgpu kernels blocked as `blocking` says (default [`TileBlocking::Auto`]:
+    /// split heads with subgroups on a GPU that has them, whole rows on lavapipe). Every family computes the
+    /// same results within f32 rounding (the split-heads ones add a row's dot products in another order),
+    /// and the split-heads family gives the same bits with and without subgroups. Flex ignores it. Call it
+    /// before the layout's first use: it starts a new device cache.
+    pub fn with_blocking(self, blocking: TileBlocking) -> Self {
+        self.rebuilt(|inner| inner.blocking = blocking)
+    }
+
+    /// The family set by [`AttentionLayout::with_blocking`].
+    pub fn blocking(&self) -> TileBlocking {
+        self.inner.blocking
     }
 
     /// The cap set by [`AttentionLayout::with_workgroup_memory`], if any.
@@ -95,18 +113,22 @@ impl AttentionLayout {
         self.inner.workgroup_memory
     }
 
-    fn rebuilt(&self, tiles_per_dispatch: usize, workgroup_memory: Option<usize>) -> Self {
+    /// A copy of this layout with `change` applied to its options and an empty device cache.
+    fn rebuilt(&self, change: impl FnOnce(&mut LayoutInner)) -> Self {
         let inner = &self.inner;
+        let mut copy = LayoutInner {
+            mask: inner.mask.clone(),
+            scale: inner.scale,
+            tile_classes: inner.tile_classes.clone(),
+            allowed_u32: inner.allowed_u32.clone(),
+            tiles_per_dispatch: inner.tiles_per_dispatch,
+            workgroup_memory: inner.workgroup_memory,
+            blocking: inner.blocking,
+            device_buffers: Mutex::new(Vec::new()),
+        };
+        change(&mut copy);
         AttentionLayout {
-            inner: Arc::new(LayoutInner {
-                mask: inner.mask.clone(),
-                scale: inner.scale,
-                tile_classes: inner.tile_classes.clone(),
-                allowed_u32: inner.allowed_u32.clone(),
-                tiles_per_dispatch,
-                workgroup_memory,
-                device_buffers: Mutex::new(Vec::new()),
-            }),
+            inner: Arc::new(copy),
         }
     }
 

@@ -12,6 +12,7 @@ mod group_mask;
 mod masked_attention_reference;
 mod plain_burn;
 
+pub use blocking::TileBlocking;
 pub use fused_op::{
     fused_masked_attention, fused_masked_attention_backward, fused_masked_attention_forward,
     AttentionLayout, FusedAttentionBackend, DEFAULT_TILES_PER_DISPATCH,

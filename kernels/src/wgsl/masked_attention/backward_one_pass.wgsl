@@ -9,13 +9,14 @@
 // invocation owns ROWS of a span's keys (tiles.wgsl) and holds their k, v and dk/dv sums in registers while
 // the query tiles (A = q, B = dout) stream through tiles.wgsl, so each element read from workgroup memory
 // serves ROWS products. Each tile's ds goes to workgroup memory; then each invocation sums the dq
-// contributions of all the tile's query rows over the span's keys for its own vec4 columns of dq (columns
-// lid, lid + INVOCATIONS, …: DQ_COLUMNS of them) into the chunk's own f32 partial (dq_partial[chunk]). Each
-// element has one writer, adding in tile order, so the result does not depend on scheduling;
-// backward_dq_sum.wgsl adds the chunks' partials in chunk order. Split by columns rather than by query rows:
-// lavapipe pays for every workgroup-memory read in every invocation, and a key's vec4 read this way serves
-// all TILE query rows, not TILE / INVOCATIONS of them. Query tiles that meet none of a span's keys are
-// skipped; loops as common.wgsl says.
+// contributions of its share of the tile's query rows and dq's vec4 columns (DQ_ROW_GROUPS below) over the
+// span's keys into the chunk's own f32 partial (dq_partial[chunk]). Each element has one writer, adding in
+// tile order, so the result does not depend on scheduling; backward_dq_sum.wgsl adds the chunks' partials
+// in chunk order. Query tiles that meet none of a span's keys are
+// skipped; loops as common.wgsl says. Where a group's parts split the head dimension (tiles.wgsl), each
+// invocation holds its lanes of its keys' rows, and a query's partial scores and dout · v go across the group
+// with subgroup operations or through `exchange` (one barrier per query); the ds of a group's keys is
+// written by its part 0.
 @group(0) @binding(7) var<storage, read_write> dout: array<ROW>;
 @group(0) @binding(8) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(9) var<storage, read_write> delta: array<f32>;
@@ -28,10 +29,18 @@
 // [BH][spans · OWN keys][dk's LANES vec4s, then dv's]. A one-element dummy when there is one dispatch.
 @group(0) @binding(13) var<storage, read_write> carry: array<vec4<f32>>;
 
-// Vec4 columns of dq per invocation, and the partials' row stride in vec4s ({{dq_columns}} =
-// ceil(LANES / INVOCATIONS), set by the launcher).
+// The dq sums split a query tile's TILE rows into DQ_ROW_GROUPS groups ({{dq_row_groups}}: 1, 2 or 4, so a
+// group's rows are whole vec4s of ds_tile) of DQ_ROWS, and the row's vec4 columns among the
+// DQ_COLUMN_SLOTS invocations of each group: invocation lid takes rows dq_rows_first … of its group
+// lid / DQ_COLUMN_SLOTS and columns lid % DQ_COLUMN_SLOTS + c · DQ_COLUMN_SLOTS, DQ_COLUMNS of them
+// ({{dq_columns}}). The partials' rows are DQ_STRIDE vec4s (padding columns included). Workgroups with no
+// more invocations than a row has vec4s take whole tile columns (one group): lavapipe pays for every
+// workgroup-memory read in every invocation, and a key's vec4 read that way serves all TILE query rows.
+const DQ_ROW_GROUPS: u32 = {{dq_row_groups}}u;
+const DQ_ROWS: u32 = TILE / DQ_ROW_GROUPS;
+const DQ_COLUMN_SLOTS: u32 = INVOCATIONS / DQ_ROW_GROUPS;
 const DQ_COLUMNS: u32 = {{dq_columns}}u;
-const DQ_STRIDE: u32 = DQ_COLUMNS * INVOCATIONS;
+const DQ_STRIDE: u32 = DQ_COLUMNS * DQ_COLUMN_SLOTS;
 
 fn a_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_q(start, c4, DIM);
@@ -47,6 +56,25 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
 // and was no faster on lavapipe (S = 1024, D = 64, against Burn in the same run; README, "Trainer kernels").
 var<workgroup> ds_tile: array<vec4<f32>, BUFFERS * OWN * TILE / 4u>;
 
+// Each own key's partial (score, dout · v) of one query, per part, for the groups that add them through
+// workgroup memory (PARTS > 1 without subgroups): [query parity][own slot · PARTS + part]. One element
+// otherwise ({{exchange_len}}).
+var<workgroup> exchange: array<vec2<f32>, {{exchange_len}}>;
+
+const PARTIALS_IN_WORKGROUP: bool = PARTS > 1u && !SUBGROUP_REDUCE;
+
+// Own key r's (score, dout · v) from its group's partials in `exchange` half `parity`.
+fn group_sums(parity: u32, r: u32) -> vec2<f32> {
+    var scores: array<f32, PARTS>;
+    var products: array<f32, PARTS>;
+    for (var p = 0u; p < PARTS; p = p + 1u) {
+        let partial = exchange[(parity * OWN + own_slot(r)) * PARTS + p];
+        scores[p] = partial.x;
+        products[p] = partial.y;
+    }
+    return vec2<f32>(pairwise_sum(scores), pairwise_sum(products));
+}
+
 // Vec4 column `c4` of the span's key `jj` (unscaled; zero past S) for the dq sums.
 fn span_key(base: u32, first: u32, jj: u32, c4: u32) -> vec4<f32> {
     let j = first + jj;
@@ -56,6 +84,7 @@ fn span_key(base: u32, first: u32, jj: u32, c4: u32) -> vec4<f32> {
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     load_sizes();
+    take_place(lid);
     let scale = params.scale;
     let chunk = wid.x;
     let bh = wid.y;
@@ -64,10 +93,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let partial = (chunk * (params.rows / seq_len) + bh) * padded_rows * DQ_STRIDE;
     // The columns this invocation will add to, in the rows of this dispatch's query tiles, zeroed by the
     // first span's dispatches (the next spans' add to them in span order).
+    let column_slot = lid % DQ_COLUMN_SLOTS;
+    let dq_rows_first = lid / DQ_COLUMN_SLOTS * DQ_ROWS;
     if (params.span_pass == 0u) {
-        for (var row = walk_first * TILE; row < walk_end * TILE; row = row + 1u) {
-            for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
-                dq_partial[partial + row * DQ_STRIDE + c * INVOCATIONS + lid] = vec4<f32>(0.0);
+        for (var row = walk_first * TILE + dq_rows_first; row < walk_end * TILE; row = row + TILE) {
+            for (var i = 0u; i < DQ_ROWS; i = i + 1u) {
+                for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
+                    dq_partial[partial + (row + i) * DQ_STRIDE + c * DQ_COLUMN_SLOTS + column_slot] = vec4<f32>(0.0);
+                }
             }
         }
     }
@@ -77,30 +110,35 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let pass_end = min(spans, pass_first + 1u);
     for (var span = pass_first; span < pass_end; span = span + 1u) {
         let first = span * OWN;
-        var krow: array<array<vec4<f32>, LANES>, ROWS>;
-        var vrow: array<array<vec4<f32>, LANES>, ROWS>;
-        var dk_acc: array<array<vec4<f32>, LANES>, ROWS>;
-        var dv_acc: array<array<vec4<f32>, LANES>, ROWS>;
+        var krow: array<array<vec4<f32>, PART_LANES>, ROWS>;
+        var vrow: array<array<vec4<f32>, PART_LANES>, ROWS>;
+        var dk_acc: array<array<vec4<f32>, PART_LANES>, ROWS>;
+        var dv_acc: array<array<vec4<f32>, PART_LANES>, ROWS>;
         var key_group: array<u32, ROWS>;
         for (var r = 0u; r < ROWS; r = r + 1u) {
-            let slot = r * INVOCATIONS + lid;
-            let j = first + slot;
+            let key_slot = own_slot(r);
+            let j = first + key_slot;
             let row = min(j, seq_len - 1u);
             key_group[r] = group_or_sentinel(j);
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                krow[r][c4] = span_key(base, first, slot, c4) * scale;
-                vrow[r][c4] = read4_v(base + row * DIM, c4, DIM);
-                dk_acc[r][c4] = vec4<f32>(0.0);
-                dv_acc[r][c4] = vec4<f32>(0.0);
+            for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                let c4 = part_lane(c);
+                let lane = min(c4, LANES - 1u);
+                let real = c4 < LANES;
+                krow[r][c] = select(vec4<f32>(0.0), span_key(base, first, key_slot, lane), real) * scale;
+                vrow[r][c] = select(vec4<f32>(0.0), read4_v(base + row * DIM, lane, DIM), real);
+                dk_acc[r][c] = vec4<f32>(0.0);
+                dv_acc[r][c] = vec4<f32>(0.0);
             }
         }
         let carried = (bh * spans * OWN + first) * 2u * LANES;
         if (resuming()) {
             for (var r = 0u; r < ROWS; r = r + 1u) {
-                let at = carried + (r * INVOCATIONS + lid) * 2u * LANES;
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    dk_acc[r][c4] = carry[at + c4];
-                    dv_acc[r][c4] = carry[at + LANES + c4];
+                let at = carried + own_slot(r) * 2u * LANES;
+                for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                    let c4 = part_lane(c);
+                    let lane = min(c4, LANES - 1u);
+                    dk_acc[r][c] = select(vec4<f32>(0.0), carry[at + lane], c4 < LANES);
+                    dv_acc[r][c] = select(vec4<f32>(0.0), carry[at + LANES + lane], c4 < LANES);
                 }
             }
         }
@@ -123,9 +161,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             if (pending) {
                 // The previous tile's ds: in the other half of ds_tile, or with one buffer in the only one.
                 let done = next_half(half);
-                var dq_acc: array<array<vec4<f32>, DQ_COLUMNS>, TILE>;
-                for (var ii = 0u; ii < TILE; ii = ii + 1u) {
-                    for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) { dq_acc[ii][c] = vec4<f32>(0.0); }
+                var dq_acc: array<array<vec4<f32>, DQ_COLUMNS>, DQ_ROWS>;
+                for (var i = 0u; i < DQ_ROWS; i = i + 1u) {
+                    for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) { dq_acc[i][c] = vec4<f32>(0.0); }
                 }
                 // Every private array here is indexed by the induction variable of a loop whose trip count is
                 // the array's length, which makes the shader compiler unroll the loop and keep the array in
@@ -135,24 +173,24 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     var key: array<vec4<f32>, DQ_COLUMNS>;
                     for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
                         // A padding column reads the row's last lane; its sums are never read.
-                        key[c] = span_key(base, first, jj, min(c * INVOCATIONS + lid, LANES - 1u));
+                        key[c] = span_key(base, first, jj, min(c * DQ_COLUMN_SLOTS + column_slot, LANES - 1u));
                     }
-                    var ds4: array<vec4<f32>, TILE / 4u>;
-                    for (var i4 = 0u; i4 < TILE / 4u; i4 = i4 + 1u) {
-                        ds4[i4] = ds_tile[(done * OWN + jj) * (TILE / 4u) + i4];
+                    var ds4: array<vec4<f32>, DQ_ROWS / 4u>;
+                    for (var i4 = 0u; i4 < DQ_ROWS / 4u; i4 = i4 + 1u) {
+                        ds4[i4] = ds_tile[(done * OWN + jj) * (TILE / 4u) + dq_rows_first / 4u + i4];
                     }
-                    for (var ii = 0u; ii < TILE; ii = ii + 1u) {
-                        let ds_ij = ds4[ii / 4u][ii % 4u];
+                    for (var i = 0u; i < DQ_ROWS; i = i + 1u) {
+                        let ds_ij = ds4[i / 4u][i % 4u];
                         for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
-                            dq_acc[ii][c] = dq_acc[ii][c] + ds_ij * key[c];
+                            dq_acc[i][c] = dq_acc[i][c] + ds_ij * key[c];
                         }
                     }
                 }
-                let tile_rows = partial + pending_qt * TILE * DQ_STRIDE;
-                for (var ii = 0u; ii < TILE; ii = ii + 1u) {
+                let tile_rows = partial + (pending_qt * TILE + dq_rows_first) * DQ_STRIDE;
+                for (var i = 0u; i < DQ_ROWS; i = i + 1u) {
                     for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
-                        let at = tile_rows + ii * DQ_STRIDE + c * INVOCATIONS + lid;
-                        dq_partial[at] = dq_partial[at] + dq_acc[ii][c];
+                        let at = tile_rows + i * DQ_STRIDE + c * DQ_COLUMN_SLOTS + column_slot;
+                        dq_partial[at] = dq_partial[at] + dq_acc[i][c];
                     }
                 }
             }
@@ -160,7 +198,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             if (BUFFERS == 1u) { workgroupBarrier(); }
             if (last_step) { break; }
             var kind: array<u32, ROWS>;
-            for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, qt, false); }
+            for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + own_slot(r), qt, false); }
             for (var ii = 0u; ii < TILE; ii = ii + 1u) {
                 // The query's row statistics: one address for the whole workgroup (a broadcast read).
                 let query = bh * seq_len + min(qt * TILE + ii, seq_len - 1u);
@@ -173,34 +211,51 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     s4[r] = vec4<f32>(0.0);
                     dp4[r] = vec4<f32>(0.0);
                 }
-                // The query's q and dout rows, read from workgroup memory once for both steps.
-                var qv: array<vec4<f32>, LANES>;
-                var doutv: array<vec4<f32>, LANES>;
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    let q4 = tile_a_at(half, ii, c4);
-                    let dout4 = tile_b_at(half, ii, c4);
-                    qv[c4] = q4;
-                    doutv[c4] = dout4;
+                // The query's q and dout rows (this part's lanes), read from workgroup memory once for both
+                // steps.
+                var qv: array<vec4<f32>, PART_LANES>;
+                var doutv: array<vec4<f32>, PART_LANES>;
+                for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                    let q4 = tile_a_at(half, ii, part_lane(c));
+                    let dout4 = tile_b_at(half, ii, part_lane(c));
+                    qv[c] = q4;
+                    doutv[c] = dout4;
                     for (var r = 0u; r < ROWS; r = r + 1u) {
-                        s4[r] = s4[r] + q4 * krow[r][c4];
-                        dp4[r] = dp4[r] + dout4 * vrow[r][c4];
+                        s4[r] = s4[r] + q4 * krow[r][c];
+                        dp4[r] = dp4[r] + dout4 * vrow[r][c];
                     }
+                }
+                var sums: array<vec2<f32>, ROWS>;
+                for (var r = 0u; r < ROWS; r = r + 1u) {
+                    let s_part = (s4[r].x + s4[r].y) + (s4[r].z + s4[r].w);
+                    let dp_part = (dp4[r].x + dp4[r].y) + (dp4[r].z + dp4[r].w);
+                    sums[r] = vec2<f32>(across_parts(s_part), across_parts(dp_part));
+                    if (PARTIALS_IN_WORKGROUP) {
+                        exchange[((ii % 2u) * OWN + own_slot(r)) * PARTS + part] = sums[r];
+                    }
+                }
+                if (PARTIALS_IN_WORKGROUP) {
+                    // A query's partials go to the half of `exchange` its parity picks: the next query's
+                    // writes go to the other half, and the one after it comes after the next barrier, which
+                    // every part reaches only once it has read this query's.
+                    workgroupBarrier();
+                    for (var r = 0u; r < ROWS; r = r + 1u) { sums[r] = group_sums(ii % 2u, r); }
                 }
                 var p: array<f32, ROWS>;
                 var ds: array<f32, ROWS>;
                 for (var r = 0u; r < ROWS; r = r + 1u) {
-                    let s = (s4[r].x + s4[r].y) + (s4[r].z + s4[r].w);
-                    let dp = (dp4[r].x + dp4[r].y) + (dp4[r].z + dp4[r].w);
-                    p[r] = select(0.0, exp(s - query_lse), pair_allowed(kind[r], query_group, key_group[r]));
-                    ds[r] = p[r] * (dp - query_delta);
-                    ds_tile[((half * OWN + r * INVOCATIONS + lid) * TILE + ii) / 4u][ii % 4u] = ds[r];
+                    p[r] = select(0.0, exp(sums[r].x - query_lse), pair_allowed(kind[r], query_group, key_group[r]));
+                    ds[r] = p[r] * (sums[r].y - query_delta);
+                    if (part == 0u) {
+                        ds_tile[((half * OWN + own_slot(r)) * TILE + ii) / 4u][ii % 4u] = ds[r];
+                    }
                 }
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    let q4 = qv[c4];
-                    let dout4 = doutv[c4];
+                for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                    let q4 = qv[c];
+                    let dout4 = doutv[c];
                     for (var r = 0u; r < ROWS; r = r + 1u) {
-                        dv_acc[r][c4] = dv_acc[r][c4] + p[r] * dout4;
-                        dk_acc[r][c4] = dk_acc[r][c4] + ds[r] * q4;
+                        dv_acc[r][c] = dv_acc[r][c] + p[r] * dout4;
+                        dk_acc[r][c] = dk_acc[r][c] + ds[r] * q4;
                     }
                 }
             }
@@ -210,19 +265,25 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         if (!finishing()) {
             for (var r = 0u; r < ROWS; r = r + 1u) {
-                let at = carried + (r * INVOCATIONS + lid) * 2u * LANES;
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    carry[at + c4] = dk_acc[r][c4];
-                    carry[at + LANES + c4] = dv_acc[r][c4];
+                let at = carried + own_slot(r) * 2u * LANES;
+                for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                    let c4 = part_lane(c);
+                    if (c4 < LANES) {
+                        carry[at + c4] = dk_acc[r][c];
+                        carry[at + LANES + c4] = dv_acc[r][c];
+                    }
                 }
             }
         }
         for (var r = 0u; r < ROWS; r = r + 1u) {
-            let j = first + r * INVOCATIONS + lid;
+            let j = first + own_slot(r);
             if (j < seq_len && finishing()) {
-                for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                    write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c4] * scale);
-                    write4_dv(base + j * DIM, c4, DIM, dv_acc[r][c4]);
+                for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                    let c4 = part_lane(c);
+                    if (c4 < LANES) {
+                        write4_dk(base + j * DIM, c4, DIM, dk_acc[r][c] * scale);
+                        write4_dv(base + j * DIM, c4, DIM, dv_acc[r][c]);
+                    }
                 }
             }
         }

@@ -9,15 +9,16 @@
 // A token's group is group_of[token]; query i may attend to key j when allowed[g(i) * G + g(j)] != 0.
 // tile_class[qt * tiles + kt] classifies each 16 × 16 tile of the score matrix on the host:
 // 0 = no allowed pair (skipped: neither loaded nor computed), 1 = all pairs allowed (no per-element test),
-// 2 = mixed (per-element test). A forward workgroup handles one query tile of one (batch, head), a backward
-// workgroup a chunk of its key tiles; each invocation owns ROWS of the tile's rows (attention/blocking.rs
-// picks the count by head width and the device's workgroup memory), so each element read from workgroup
-// memory serves that many products.
+// 2 = mixed (per-element test). A forward workgroup handles one or more query tiles of one (batch, head), a
+// backward workgroup a chunk of its key tiles; each invocation (or group of PARTS invocations sharing the
+// head dimension: tiles.wgsl) owns ROWS of the tile's rows (attention/blocking.rs picks the blocking by head
+// width, kind of device and the device's workgroup memory), so each element read from workgroup memory
+// serves that many products.
 
 const TILE: u32 = 16u;
 // Rows are handled as vec4 lanes; a width that is not a multiple of 4 is zero-padded in registers and
 // workgroup memory, never read or written past D. The launcher fills {{dim}} = D (tiles.wgsl), {{lanes}} =
-// ceil(D / 4) (one cached pipeline per width) and {{tile_vec4s}} = BUFFERS · TILE · LANES (tiles.wgsl).
+// ceil(D / 4) (one cached pipeline per width) and {{tile_vec4s}} = BUFFERS · TILE · TILE_LANES (tiles.wgsl).
 // Every loop over a row's lanes has a compile-time trip count, so the shader compiler unrolls it and keeps
 // the per-invocation row arrays in registers; with run-time bounds they were private arrays indexed at run
 // time, which lavapipe keeps in memory (half the speed, against Burn's attention in the same run, at

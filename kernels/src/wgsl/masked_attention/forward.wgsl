@@ -21,43 +21,64 @@ fn b_row(start: u32, c4: u32) -> vec4<f32> {
     return read4_v(start, c4, DIM);
 }
 
-// Each row's TILE scores of the current key tile, between the max pass and the accumulate pass (each
-// invocation its own slots, so no barrier). They live in workgroup memory rather than a private array: the
-// token loop is not unrolled, so a private array indexed by it stays an array, and lavapipe (LLVM's
-// coroutine frame building) then took 16 s to compile this kernel at D = 64 and 85 s at D = 128, against
-// 1.5 s and 2.5 s this way, at the same run time. A masked pair is stored as NEG_INF, which no allowed
-// score of finite inputs reaches.
-var<workgroup> scores: array<f32, OWN * TILE>;
+// Each row's TILE scores of the current key tile, between the max pass and the accumulate pass, one copy per
+// part (`score_at`: each invocation its own slots, so no barrier). They live in workgroup memory rather than
+// a private array: the token loop is not unrolled, so a private array indexed by it stays an array, and
+// lavapipe (LLVM's coroutine frame building) then took 16 s to compile this kernel at D = 64 and 85 s at
+// D = 128, against 1.5 s and 2.5 s this way, at the same run time. A masked pair is stored as NEG_INF, which
+// no allowed score of finite inputs reaches. When a group's parts add their partial dots through workgroup
+// memory (PARTS > 1 without subgroups), these slots hold the partials instead, and every part adds its
+// group's after a barrier, each time it needs a score (`group_score`).
+var<workgroup> scores: array<f32, ROWS * INVOCATIONS * TILE>;
+
+const PARTIALS_IN_WORKGROUP: bool = PARTS > 1u && !SUBGROUP_REDUCE;
+
+fn score_at(r: u32, member: u32, jj: u32) -> u32 {
+    return ((own_slot(r) * PARTS) + member) * TILE + jj;
+}
+
+// Own row r's score at the tile's key jj from its group's partials (PARTIALS_IN_WORKGROUP), masked.
+fn group_score(r: u32, jj: u32, ok: bool) -> f32 {
+    var partials: array<f32, PARTS>;
+    for (var p = 0u; p < PARTS; p = p + 1u) { partials[p] = scores[score_at(r, p, jj)]; }
+    return select(NEG_INF, pairwise_sum(partials), ok);
+}
 
 @compute @workgroup_size({{invocations}})
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     load_sizes();
+    take_place(lid);
     let scale = params.scale;
     let first = wid.x * OWN;
     let bh = wid.y;
     let base = bh * seq_len * DIM;
-    var qrow: array<array<vec4<f32>, LANES>, ROWS>;
-    var acc: array<array<vec4<f32>, LANES>, ROWS>;
+    var qrow: array<array<vec4<f32>, PART_LANES>, ROWS>;
+    var acc: array<array<vec4<f32>, PART_LANES>, ROWS>;
     var row_group: array<u32, ROWS>;
     var m: array<f32, ROWS>;
     var l: array<f32, ROWS>;
     for (var r = 0u; r < ROWS; r = r + 1u) {
-        let i = first + r * INVOCATIONS + lid;
+        let i = first + own_slot(r);
         let row = min(i, seq_len - 1u);
         row_group[r] = group_or_sentinel(i);
         m[r] = NEG_INF;
         l[r] = 0.0;
-        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-            acc[r][c4] = vec4<f32>(0.0);
-            qrow[r][c4] = read4_q(base + row * DIM, c4, DIM) * scale;
+        for (var c = 0u; c < PART_LANES; c = c + 1u) {
+            let c4 = part_lane(c);
+            acc[r][c] = vec4<f32>(0.0);
+            let q4 = read4_q(base + row * DIM, min(c4, LANES - 1u), DIM);
+            qrow[r][c] = select(vec4<f32>(0.0), q4, c4 < LANES) * scale;
         }
     }
     let own_rows = (seq_len + OWN - 1u) / OWN * OWN;
     let carried = (bh * own_rows + first) * CARRY_STRIDE;
     if (resuming()) {
         for (var r = 0u; r < ROWS; r = r + 1u) {
-            let at = carried + (r * INVOCATIONS + lid) * CARRY_STRIDE;
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[r][c4] = carry[at + c4]; }
+            let at = carried + own_slot(r) * CARRY_STRIDE;
+            for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                let c4 = part_lane(c);
+                acc[r][c] = select(vec4<f32>(0.0), carry[at + min(c4, LANES - 1u)], c4 < LANES);
+            }
             let state = carry[at + LANES];
             m[r] = state.x;
             l[r] = state.y;
@@ -67,23 +88,36 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     for (var kt = walk_first; kt < walk_end; kt = kt + 1u) {
         if (span_kind(first, kt, true) == 0u) { continue; }
         var kind: array<u32, ROWS>;
-        for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + r * INVOCATIONS + lid, kt, true); }
+        for (var r = 0u; r < ROWS; r = r + 1u) { kind[r] = row_tile_kind(first + own_slot(r), kt, true); }
         open_tile(kt, lid, base, half);
         var tile_max: array<f32, ROWS>;
         for (var r = 0u; r < ROWS; r = r + 1u) { tile_max[r] = NEG_INF; }
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
             var dot4: array<vec4<f32>, ROWS>;
             for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = vec4<f32>(0.0); }
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                let key = tile_a_at(half, jj, c4);
-                for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = dot4[r] + qrow[r][c4] * key; }
+            for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                let key = tile_a_at(half, jj, part_lane(c));
+                for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = dot4[r] + qrow[r][c] * key; }
             }
             let key_group = tile_group_at(half, jj);
             for (var r = 0u; r < ROWS; r = r + 1u) {
+                let dot = across_parts((dot4[r].x + dot4[r].y) + (dot4[r].z + dot4[r].w));
                 let ok = pair_allowed(kind[r], row_group[r], key_group);
-                let score = select(NEG_INF, (dot4[r].x + dot4[r].y) + (dot4[r].z + dot4[r].w), ok);
-                scores[(r * INVOCATIONS + lid) * TILE + jj] = score;
+                let score = select(NEG_INF, dot, ok);
+                scores[score_at(r, part, jj)] = select(score, dot, PARTIALS_IN_WORKGROUP);
                 tile_max[r] = max(tile_max[r], score);
+            }
+        }
+        if (PARTIALS_IN_WORKGROUP) {
+            // Every part's partials are in; the maxima above were of partials.
+            workgroupBarrier();
+            for (var r = 0u; r < ROWS; r = r + 1u) { tile_max[r] = NEG_INF; }
+            for (var jj = 0u; jj < TILE; jj = jj + 1u) {
+                let key_group = tile_group_at(half, jj);
+                for (var r = 0u; r < ROWS; r = r + 1u) {
+                    let ok = pair_allowed(kind[r], row_group[r], key_group);
+                    tile_max[r] = max(tile_max[r], group_score(r, jj, ok));
+                }
             }
         }
         var m_new: array<f32, ROWS>;
@@ -91,18 +125,22 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             m_new[r] = max(m[r], tile_max[r]);
             let correction = exp(m[r] - m_new[r]);
             l[r] = l[r] * correction;
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { acc[r][c4] = acc[r][c4] * correction; }
+            for (var c = 0u; c < PART_LANES; c = c + 1u) { acc[r][c] = acc[r][c] * correction; }
         }
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
+            let key_group = tile_group_at(half, jj);
             var p: array<f32, ROWS>;
             for (var r = 0u; r < ROWS; r = r + 1u) {
-                let score = scores[(r * INVOCATIONS + lid) * TILE + jj];
+                var score = scores[score_at(r, part, jj)];
+                if (PARTIALS_IN_WORKGROUP) {
+                    score = group_score(r, jj, pair_allowed(kind[r], row_group[r], key_group));
+                }
                 p[r] = select(0.0, exp(score - m_new[r]), score > NEG_INF);
                 l[r] = l[r] + p[r];
             }
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-                let value = tile_b_at(half, jj, c4);
-                for (var r = 0u; r < ROWS; r = r + 1u) { acc[r][c4] = acc[r][c4] + p[r] * value; }
+            for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                let value = tile_b_at(half, jj, part_lane(c));
+                for (var r = 0u; r < ROWS; r = r + 1u) { acc[r][c] = acc[r][c] + p[r] * value; }
             }
         }
         for (var r = 0u; r < ROWS; r = r + 1u) { m[r] = m_new[r]; }
@@ -110,17 +148,23 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     }
     if (!finishing()) {
         for (var r = 0u; r < ROWS; r = r + 1u) {
-            let at = carried + (r * INVOCATIONS + lid) * CARRY_STRIDE;
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { carry[at + c4] = acc[r][c4]; }
-            carry[at + LANES] = vec4<f32>(m[r], l[r], 0.0, 0.0);
+            let at = carried + own_slot(r) * CARRY_STRIDE;
+            for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                let c4 = part_lane(c);
+                if (c4 < LANES) { carry[at + c4] = acc[r][c]; }
+            }
+            if (part == 0u) { carry[at + LANES] = vec4<f32>(m[r], l[r], 0.0, 0.0); }
         }
         return;
     }
     for (var r = 0u; r < ROWS; r = r + 1u) {
-        let i = first + r * INVOCATIONS + lid;
+        let i = first + own_slot(r);
         if (i < seq_len) {
-            for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) { write4_out(base + i * DIM, c4, DIM, acc[r][c4] / l[r]); }
-            lse[bh * seq_len + i] = m[r] + log(l[r]);
+            for (var c = 0u; c < PART_LANES; c = c + 1u) {
+                let c4 = part_lane(c);
+                if (c4 < LANES) { write4_out(base + i * DIM, c4, DIM, acc[r][c] / l[r]); }
+            }
+            if (part == 0u) { lse[bh * seq_len + i] = m[r] + log(l[r]); }
         }
     }
 }

@@ -94,12 +94,56 @@ fn next_half(half: u32) -> u32 {
     return select(0u, 1u - half, BUFFERS > 1u);
 }
 
-// The workgroup's invocations ({{invocations}}, which divides TILE) load the tile's TILE rows between them.
-// Each owns ROWS rows of its own side (queries in the forward, keys in the backward): slots lid,
-// lid + INVOCATIONS, …, of the workgroup's OWN rows, which span one or more tiles.
+// The workgroup's invocations ({{invocations}}, a multiple of PARTS) own ROWS rows of their own side each
+// (queries in the forward, keys in the backward) in groups of PARTS: the PARTS invocations of a group split
+// each of its rows' vec4 lanes between them (lanes part, part + PARTS, …: PART_LANES each, the last of them
+// zero where PARTS does not divide LANES), and add their partial dot products across the group (`across_parts`
+// with subgroup operations, or through workgroup memory: each kernel says how). PARTS = 1 is the blocking for
+// lavapipe, whose invocations run side by side in one thread and which pays for every workgroup-memory read
+// in every invocation, so each invocation holds whole rows; GPUs keep fewer registers per invocation and
+// split the head dimension (attention/blocking.rs). Group `slot` owns slots slot, slot + SLOTS, … of the
+// workgroup's OWN rows, which span one or more tiles.
 const INVOCATIONS: u32 = {{invocations}}u;
 const ROWS: u32 = {{rows}}u;
-const OWN: u32 = INVOCATIONS * ROWS;
+const PARTS: u32 = {{parts}}u;
+const SLOTS: u32 = INVOCATIONS / PARTS;
+const OWN: u32 = SLOTS * ROWS;
+const PART_LANES: u32 = (LANES + PARTS - 1u) / PARTS;
+// A staged row's vec4s: LANES, padded with zeros to PARTS · PART_LANES.
+const TILE_LANES: u32 = PARTS * PART_LANES;
+
+// This invocation's group (`slot`) and its place in it (`part`), set by `take_place` at the start.
+var<private> slot: u32;
+var<private> part: u32;
+
+fn take_place(lid: u32) {
+    slot = lid / PARTS;
+    part = lid % PARTS;
+}
+
+// The own-row slot of this invocation's r-th row.
+fn own_slot(r: u32) -> u32 {
+    return r * SLOTS + slot;
+}
+
+// The row lane of this invocation's c-th vec4 (LANES or more: padding).
+fn part_lane(c: u32) -> u32 {
+    return c * PARTS + part;
+}
+
+// The sum of `values` (one per part, in part order) added as pairs, then pairs of pairs: the order in which
+// subgroup butterflies add them (across_parts), so both ways give the same bits. Each level a loop of a
+// compile-time trip count, which the compiler unrolls: lavapipe counts every iteration of a loop it runs
+// against its limit of 65,535 per invocation (a loop doubling its step ran past it at S = 1024).
+const LOG2_PARTS: u32 = {{log2_parts}}u;
+
+fn pairwise_sum(values: array<f32, PARTS>) -> f32 {
+    var v = values;
+    for (var level = 1u; level <= LOG2_PARTS; level = level + 1u) {
+        for (var i = 0u; i < (PARTS >> level); i = i + 1u) { v[i] = v[2u * i] + v[2u * i + 1u]; }
+    }
+    return v[0];
+}
 
 // The class of the tile that own row `own_row` (a token index, possibly past S) meets at the other side's
 // tile `other`; the query side is `own_row`'s when `own_is_query`. 0 for rows in no tile.
@@ -121,28 +165,34 @@ fn span_kind(first: u32, other: u32, own_is_query: bool) -> u32 {
     return kind;
 }
 
+// The tile's TILE rows are loaded by all invocations: LOADERS of them per row (more than one only when the
+// workgroup has more invocations than the tile has rows), each taking every LOADERS-th lane of it.
+const LOADERS: u32 = max(1u, INVOCATIONS / TILE);
+
 fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
     if (BUFFERS == 1u) { workgroupBarrier(); }
-    for (var slot = lid; slot < TILE; slot = slot + INVOCATIONS) {
-        let token = tile * TILE + slot;
+    for (var row = lid / LOADERS; row < TILE; row = row + INVOCATIONS / LOADERS) {
+        let token = tile * TILE + row;
         let start = base + min(token, seq_len - 1u) * DIM;
         let inside = token < seq_len;
-        let at = half * TILE + slot;
-        for (var c4 = 0u; c4 < LANES; c4 = c4 + 1u) {
-            tile_a[at * LANES + c4] = select(vec4<f32>(0.0), a_row(start, c4), inside);
-            tile_b[at * LANES + c4] = select(vec4<f32>(0.0), b_row(start, c4), inside);
+        let at = half * TILE + row;
+        for (var c4 = lid % LOADERS; c4 < TILE_LANES; c4 = c4 + LOADERS) {
+            let lane = min(c4, LANES - 1u);
+            let real = inside & (c4 < LANES);
+            tile_a[at * TILE_LANES + c4] = select(vec4<f32>(0.0), a_row(start, lane), real);
+            tile_b[at * TILE_LANES + c4] = select(vec4<f32>(0.0), b_row(start, lane), real);
         }
-        tile_groups[at] = group_or_sentinel(token);
+        if (lid % LOADERS == 0u) { tile_groups[at] = group_or_sentinel(token); }
     }
     workgroupBarrier();
 }
 
 fn tile_a_at(half: u32, jj: u32, c4: u32) -> vec4<f32> {
-    return tile_a[(half * TILE + jj) * LANES + c4];
+    return tile_a[(half * TILE + jj) * TILE_LANES + c4];
 }
 
 fn tile_b_at(half: u32, jj: u32, c4: u32) -> vec4<f32> {
-    return tile_b[(half * TILE + jj) * LANES + c4];
+    return tile_b[(half * TILE + jj) * TILE_LANES + c4];
 }
 
 fn tile_group_at(half: u32, jj: u32) -> u32 {
