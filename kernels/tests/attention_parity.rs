@@ -345,10 +345,23 @@ fn ragged(device: Device) {
         ragged_case(&device, &[13, 11, 13], d);
     }
     ragged_case(&device, &[101, 93, 109], 13);
-    // lavapipe's wide heads without subgroups (4 whole rows; with them, the default, half rows in pairs).
-    ragged_outputs(&device, &[13, 11, 13], 128, |layout| {
-        layout.with_blocking(TileBlocking::ManyRows { subgroups: false })
-    });
+    // lavapipe's wide heads without subgroups (4 whole rows); with them, half rows in pairs, which is what
+    // the device's own choice is on lavapipe (the same bits).
+    let blocking = |blocking| move |layout: AttentionLayout| layout.with_blocking(blocking);
+    ragged_outputs(
+        &device,
+        &[13, 11, 13],
+        128,
+        blocking(TileBlocking::ManyRows { subgroups: false }),
+    );
+    let own_choice = ragged_outputs(&device, &[13, 11, 13], 128, |layout| layout);
+    let pairs = ragged_outputs(
+        &device,
+        &[13, 11, 13],
+        128,
+        blocking(TileBlocking::ManyRows { subgroups: true }),
+    );
+    assert_same_bits(&pairs, &own_choice, "D = 128, the device's own blocking");
 }
 
 fn ragged_case(device: &Device, sizes: &[usize], d: usize) {
