@@ -345,13 +345,14 @@ fn ragged(device: Device) {
         ragged_case(&device, &[13, 11, 13], d);
     }
     ragged_case(&device, &[101, 93, 109], 13);
-    // lavapipe's wide heads without subgroups (4 whole rows); with them, half rows in pairs, which is what
-    // the device's own choice is on lavapipe (the same bits).
+    // lavapipe's wide heads without subgroups (4 whole rows, at D = 68, the narrowest wide head: lavapipe
+    // compiles it faster than D = 128); with them, half rows in pairs, which is what the device's own
+    // choice is on lavapipe (the same bits).
     let blocking = |blocking| move |layout: AttentionLayout| layout.with_blocking(blocking);
     ragged_outputs(
         &device,
         &[13, 11, 13],
-        128,
+        68,
         blocking(TileBlocking::ManyRows { subgroups: false }),
     );
     let own_choice = ragged_outputs(&device, &[13, 11, 13], 128, |layout| layout);
