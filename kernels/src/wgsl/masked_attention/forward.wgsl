@@ -1,6 +1,7 @@
 // Online-softmax forward: out = softmax(q kᵀ · scale | mask) v and the natural-log lse of each row. Workgroup
-// (x, bh) owns query rows x · OWN … of one (batch, head), ROWS per invocation (tiles.wgsl), so each key or
-// value element read from workgroup memory serves ROWS products. Key tiles (A = k, B = v) are loaded by
+// (x, bh) owns query rows x · OWN … of one (batch, head), ROWS per invocation or per group of PARTS
+// invocations sharing their head dimension (tiles.wgsl), so each key or value element read from workgroup
+// memory serves ROWS products. Key tiles (A = k, B = v) are loaded by
 // tiles.wgsl, those of walk_first … walk_end only (a long walk is split over dispatches, the running softmax
 // carried between them: tiles.wgsl); one is skipped when it meets none of the workgroup's rows. Loops as common.wgsl says (the row loops have compile-time trip counts
 // too); masked pairs are excluded by select, not by branches, and get probability 0 exactly.
