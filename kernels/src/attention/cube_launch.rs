@@ -192,7 +192,7 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
         .map_or(device_limit, |cap| cap.min(device_limit));
     // Too little workgroup memory for a head width of at most MAX_DIM is a device far below every native
     // GPU's 32 KiB (WebGPU's minimum, 16 KiB, holds D ≤ 116 with whole rows), or a cap set on the layout.
-    // Split heads give way to whole rows where none of theirs fits.
+    // A family with no blocking that fits gives way to whole rows (the smallest).
     let family = family(client, layout, d);
     let fit = |kernel: TileKernel| {
         let whole_rows = kernel.preferred(TileBlocking::ManyRows { subgroups: false }, d);
