@@ -494,6 +494,32 @@ burn_device_tests! {
     fn split_heads_agree_with_and_without_subgroups(device) { split_heads_ragged(device) }
 }
 
+/// The many-rows blocking with subgroups reads each staged row once per subgroup and broadcasts it to the
+/// subgroup's lanes where the adapter's subgroups are 8 wide (lavapipe's; tiles.wgsl's BROADCAST), and
+/// without subgroups every invocation reads its own: within the reference's tolerance (`ragged_outputs`)
+/// and the same bits either way. D = 13: 4 vec4s a row, the last one padded, so half the lanes load past
+/// the row; S = 303, several key spans per backward chunk, so the dq sums read several buffers of ds. The
+/// broadcast kernels at D = 13 are those `any_sequence_length_and_head_dim_128` runs (lavapipe's own
+/// choice), so only the others compile anew; wider heads, whose lanes load two vec4s or more, broadcast in
+/// the other wgpu tests on lavapipe.
+fn many_rows_broadcast(device: Device) {
+    let blocking = |subgroups| {
+        move |layout: AttentionLayout| layout.with_blocking(TileBlocking::ManyRows { subgroups })
+    };
+    let sizes = [101, 93, 109];
+    let own_reads = ragged_outputs(&device, &sizes, 13, blocking(false));
+    let broadcast = ragged_outputs(&device, &sizes, 13, blocking(true));
+    assert_same_bits(
+        &own_reads,
+        &broadcast,
+        "D = 13, many rows with and without subgroups",
+    );
+}
+
+burn_device_tests! {
+    fn many_rows_agree_with_and_without_broadcasts(device) { many_rows_broadcast(device) }
+}
+
 /// A long sequence gets all of its gradients: lavapipe ends every loop of a shader invocation once they have
 /// run 65,535 iterations between them, which a backward workgroup walking all of its chunk's key spans in one
 /// dispatch passed at S = 4096 (dk and dv of the later spans stayed zero, and no error was raised).

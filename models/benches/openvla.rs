@@ -152,7 +152,10 @@ fn token_widths(
 /// Activation memory per sample, from the peak at batch 1 and 8 (the slope), for full and LoRA training,
 /// with and without gradient checkpointing, extrapolated to openvla-7b by tokens × width over the computed
 /// layers.
-fn memory_per_sample(run_ours: &dyn Fn(&[&str]) -> Option<(f64, f64)>, cfg: &OpenVlaConfig) {
+/// Runs our training child with extra flags: its (tokens/s, peak KiB), or None where it failed.
+type RunOurs<'a> = &'a dyn Fn(&[&str]) -> Option<(f64, f64)>;
+
+fn memory_per_sample(run_ours: RunOurs, cfg: &OpenVlaConfig) {
     let patches = cfg.patches();
     let reduced = token_widths(
         [

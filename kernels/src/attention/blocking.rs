@@ -8,8 +8,10 @@ use super::group_mask::TILE;
 /// groups of `parts` invocations (a power of two) own `rows` rows each, every invocation of a group a
 /// `1/parts` share of each row's head dimension, so each element read from workgroup memory serves `rows`
 /// products; the workgroup's rows (`own`) span one or more whole tiles. `buffers`: the other side's tiles
-/// staged at a time, 2 or 1 (tiles.wgsl). `subgroups`: a group adds its partial dot products with subgroup
-/// operations rather than through workgroup memory (reduce_*.wgsl).
+/// staged at a time, 2 or 1 (tiles.wgsl). `subgroups`: the kernel's source uses subgroup operations, so a
+/// group adds its partial dot products with them rather than through workgroup memory (reduce_*.wgsl).
+/// `broadcast` (with `subgroups`): each subgroup of [`BROADCAST_WIDTH`] invocations reads a staged row once,
+/// a share per lane, and broadcasts it (tiles.wgsl's BROADCAST; [`Blocking::broadcasting`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) struct Blocking {
     pub(super) rows: u32,
@@ -17,7 +19,11 @@ pub(super) struct Blocking {
     pub(super) parts: u32,
     pub(super) buffers: u32,
     pub(super) subgroups: bool,
+    pub(super) broadcast: bool,
 }
+
+/// The subgroup width tiles.wgsl's broadcasts are written for: lavapipe's with 256-bit vectors.
+pub(super) const BROADCAST_WIDTH: u32 = 8;
 
 /// Which family of blockings the wgpu kernels take ([`crate::attention::AttentionLayout::with_blocking`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -30,7 +36,9 @@ pub enum TileBlocking {
     /// halves added with a subgroup shuffle where `subgroups` (without, 4 whole rows). For lavapipe, which
     /// runs a workgroup's invocations side by side in one CPU thread, keeps "registers" in memory at little
     /// cost and pays for every workgroup-memory read in every invocation, so the more rows a read serves the
-    /// better, up to what LLVM compiles in reasonable time.
+    /// better, up to what LLVM compiles in reasonable time. With `subgroups`, where the adapter's subgroups
+    /// are 8 wide (lavapipe's), each subgroup also reads a staged row once, a share per lane, and hands it
+    /// to every lane by subgroup broadcasts ([`Blocking::broadcasting`]), at every width.
     ManyRows { subgroups: bool },
     /// 64 invocations in groups that split each row's head dimension (about 4 vec4s each), 2 rows a group:
     /// for GPUs, whose invocations have few registers each. `subgroups`: add the groups' partial dot
@@ -60,6 +68,23 @@ impl TileKernel {
 }
 
 impl Blocking {
+    /// This blocking reading its staged rows by subgroup broadcasts, where every subgroup of the device is
+    /// [`BROADCAST_WIDTH`] wide (`subgroup_widths`: the narrowest and widest it reports) and the workgroup
+    /// is whole subgroups; itself elsewhere. The results' bits do not change, only how rows are loaded.
+    pub(super) fn broadcasting(self, subgroup_widths: (u32, u32)) -> Blocking {
+        let fits = subgroup_widths == (BROADCAST_WIDTH, BROADCAST_WIDTH)
+            && self.invocations.is_multiple_of(BROADCAST_WIDTH);
+        if fits {
+            Blocking {
+                subgroups: true,
+                broadcast: true,
+                ..self
+            }
+        } else {
+            self
+        }
+    }
+
     pub(super) fn own(self) -> usize {
         (self.rows * self.invocations / self.parts) as usize
     }
@@ -167,7 +192,9 @@ impl Blocking {
 /// and 16 half rows (pairs) were slower (0.95× / 1.07× / 1.41× against 1.09× / 1.21× / 1.62× of Burn's
 /// time, same session). Wider heads: with subgroups, 16 invocations in pairs, each of 8 half rows, the
 /// same registers per invocation as at D = 64; without them (lavapipe always has them on Vulkan), 4 whole
-/// rows for each of 8 invocations in the forward and 16 in the backward.
+/// rows for each of 8 invocations in the forward and 16 in the backward. With 8-wide subgroups the launcher
+/// also has each subgroup share its row reads ([`Blocking::broadcasting`]): at S = 1024 that made the
+/// fused fwd+bwd 1.3–1.4× faster at both widths (README, "Trainer kernels").
 fn many_rows_blocking(kernel: TileKernel, head_dim: usize, subgroups: bool) -> Blocking {
     let whole = |rows, invocations| Blocking {
         rows,
@@ -175,6 +202,7 @@ fn many_rows_blocking(kernel: TileKernel, head_dim: usize, subgroups: bool) -> B
         parts: 1,
         buffers: 2,
         subgroups: false,
+        broadcast: false,
     };
     if head_dim <= 64 {
         return whole(8, 8);
@@ -186,6 +214,7 @@ fn many_rows_blocking(kernel: TileKernel, head_dim: usize, subgroups: bool) -> B
             parts: 2,
             buffers: 2,
             subgroups: true,
+            broadcast: false,
         };
     }
     match kernel {
@@ -213,6 +242,7 @@ fn split_heads_blocking(head_dim: usize, subgroups: bool) -> Blocking {
         parts: split_heads_parts(head_dim),
         buffers: 2,
         subgroups,
+        broadcast: false,
     }
 }
 
@@ -248,12 +278,11 @@ mod tests {
         for d in [1, 4, 13, 20, 64, 68, 128] {
             for kernel in [TileKernel::Forward, TileKernel::Backward] {
                 for family in FAMILIES {
-                    cases.extend(
-                        kernel
-                            .preferred(family, d)
-                            .smaller()
-                            .map(|b| (kernel, d, b)),
-                    );
+                    let preferred = kernel.preferred(family, d);
+                    let widths = (BROADCAST_WIDTH, BROADCAST_WIDTH);
+                    for blocking in [preferred, preferred.broadcasting(widths)] {
+                        cases.extend(blocking.smaller().map(|b| (kernel, d, b)));
+                    }
                 }
             }
         }

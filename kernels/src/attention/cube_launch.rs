@@ -61,8 +61,12 @@ const BACKWARD_ONE_PASS_SUBGROUPS: WgslKernel = tile_kernel!(
     BACKWARD_ROWS
 );
 
-/// The source `kernel` compiles from with `blocking`.
+/// The source `kernel` compiles from with `blocking` (broadcasts need the subgroup one).
 pub(super) fn tile_source(kernel: TileKernel, blocking: Blocking) -> WgslKernel {
+    assert!(
+        blocking.subgroups || !blocking.broadcast,
+        "masked attention: {blocking:?} broadcasts without subgroups"
+    );
     match (kernel, blocking.subgroups) {
         (TileKernel::Forward, false) => FORWARD,
         (TileKernel::Forward, true) => FORWARD_SUBGROUPS,
@@ -194,9 +198,14 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
     // GPU's 32 KiB (WebGPU's minimum, 16 KiB, holds D ≤ 116 with whole rows), or a cap set on the layout.
     // A family with no blocking that fits gives way to whole rows (the smallest).
     let family = family(client, layout, d);
+    // Many rows with subgroups (lavapipe on Vulkan) share each staged row's loads across a subgroup where
+    // the subgroups are as wide as the broadcasts are written for. GPUs broadcast a workgroup-memory read of
+    // one address to a whole warp by themselves.
+    let hardware = &client.properties().hardware;
+    let widths = (hardware.plane_size_min, hardware.plane_size_max);
     let fit = |kernel: TileKernel| {
         let whole_rows = kernel.preferred(TileBlocking::ManyRows { subgroups: false }, d);
-        kernel
+        let fitting = kernel
             .preferred(family, d)
             .fitting(kernel, lanes, limit)
             .or_else(|_| whole_rows.fitting(kernel, lanes, limit))
@@ -205,7 +214,12 @@ fn setup(client: &Client, q: &CubeTensor, layout: &AttentionLayout, io: IoElemen
                     "masked attention: the {kernel:?} kernel at head width {d} needs at least {needed} bytes \
                      of workgroup memory, and {limit} are allowed (the device's limit: {device_limit})"
                 )
-            })
+            });
+        if family == (TileBlocking::ManyRows { subgroups: true }) {
+            fitting.broadcasting(widths)
+        } else {
+            fitting
+        }
     };
     let (forward, backward) = (fit(TileKernel::Forward), fit(TileKernel::Backward));
     let tiles = s.div_ceil(TILE);
@@ -346,6 +360,7 @@ pub(super) fn tile_constants(dim: usize, blocking: Blocking, split_walk: bool) -
         ("dq_columns", blocking.dq_columns(lanes)),
         ("exchange_len", blocking.exchange_len()),
         ("split_walk", u32::from(split_walk)),
+        ("broadcast", u32::from(blocking.broadcast)),
     ]
 }
 

@@ -63,6 +63,21 @@ var<workgroup> exchange: array<vec2<f32>, {{exchange_len}}>;
 
 const PARTIALS_IN_WORKGROUP: bool = PARTS > 1u && !SUBGROUP_REDUCE;
 
+// The ds of key jj (of the span) for this invocation's dq rows dq_rows_first … in buffer `done`, as
+// DQ_ROWS / 4 vec4s. With BROADCAST and one group of dq rows every invocation of a subgroup reads the same
+// TILE / 4 vec4s, so lanes 0 … TILE / 4 − 1 read one each and broadcast it (tiles.wgsl).
+fn ds_of_key(done: u32, jj: u32, dq_rows_first: u32) -> array<vec4<f32>, DQ_ROWS / 4u> {
+    var ds4: array<vec4<f32>, DQ_ROWS / 4u>;
+    let row = (done * OWN + jj) * (TILE / 4u) + dq_rows_first / 4u;
+    if (BROADCAST && DQ_ROW_GROUPS == 1u) {
+        let values = lane_values(ds_tile[row + min(lane, DQ_ROWS / 4u - 1u)]);
+        for (var i4 = 0u; i4 < DQ_ROWS / 4u; i4 = i4 + 1u) { ds4[i4] = values[i4]; }
+        return ds4;
+    }
+    for (var i4 = 0u; i4 < DQ_ROWS / 4u; i4 = i4 + 1u) { ds4[i4] = ds_tile[row + i4]; }
+    return ds4;
+}
+
 // Own key r's (score, dout · v) from its group's partials in `exchange` half `parity`.
 fn group_sums(parity: u32, r: u32) -> vec2<f32> {
     var scores: array<f32, PARTS>;
@@ -175,10 +190,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                         // A padding column reads the row's last lane; its sums are never read.
                         key[c] = span_key(base, first, jj, min(c * DQ_COLUMN_SLOTS + column_slot, LANES - 1u));
                     }
-                    var ds4: array<vec4<f32>, DQ_ROWS / 4u>;
-                    for (var i4 = 0u; i4 < DQ_ROWS / 4u; i4 = i4 + 1u) {
-                        ds4[i4] = ds_tile[(done * OWN + jj) * (TILE / 4u) + dq_rows_first / 4u + i4];
-                    }
+                    let ds4 = ds_of_key(done, jj, dq_rows_first);
                     for (var i = 0u; i < DQ_ROWS; i = i + 1u) {
                         let ds_ij = ds4[i / 4u][i % 4u];
                         for (var c = 0u; c < DQ_COLUMNS; c = c + 1u) {
@@ -213,16 +225,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 }
                 // The query's q and dout rows (this part's lanes), read from workgroup memory once for both
                 // steps.
-                var qv: array<vec4<f32>, PART_LANES>;
-                var doutv: array<vec4<f32>, PART_LANES>;
+                let qv = staged_a(half, ii);
+                let doutv = staged_b(half, ii);
                 for (var c = 0u; c < PART_LANES; c = c + 1u) {
-                    let q4 = tile_a_at(half, ii, part_lane(c));
-                    let dout4 = tile_b_at(half, ii, part_lane(c));
-                    qv[c] = q4;
-                    doutv[c] = dout4;
                     for (var r = 0u; r < ROWS; r = r + 1u) {
-                        s4[r] = s4[r] + q4 * krow[r][c];
-                        dp4[r] = dp4[r] + dout4 * vrow[r][c];
+                        s4[r] = s4[r] + qv[c] * krow[r][c];
+                        dp4[r] = dp4[r] + doutv[c] * vrow[r][c];
                     }
                 }
                 var sums: array<vec2<f32>, ROWS>;

@@ -96,9 +96,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         for (var jj = 0u; jj < TILE; jj = jj + 1u) {
             var dot4: array<vec4<f32>, ROWS>;
             for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = vec4<f32>(0.0); }
+            let keys = staged_a(half, jj);
             for (var c = 0u; c < PART_LANES; c = c + 1u) {
-                let key = tile_a_at(half, jj, part_lane(c));
-                for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = dot4[r] + qrow[r][c] * key; }
+                for (var r = 0u; r < ROWS; r = r + 1u) { dot4[r] = dot4[r] + qrow[r][c] * keys[c]; }
             }
             let key_group = tile_group_at(half, jj);
             for (var r = 0u; r < ROWS; r = r + 1u) {
@@ -139,9 +139,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                 p[r] = select(0.0, exp(score - m_new[r]), score > NEG_INF);
                 l[r] = l[r] + p[r];
             }
+            let values = staged_b(half, jj);
             for (var c = 0u; c < PART_LANES; c = c + 1u) {
-                let value = tile_b_at(half, jj, part_lane(c));
-                for (var r = 0u; r < ROWS; r = r + 1u) { acc[r][c] = acc[r][c] + p[r] * value; }
+                for (var r = 0u; r < ROWS; r = r + 1u) { acc[r][c] = acc[r][c] + p[r] * values[c]; }
             }
         }
         for (var r = 0u; r < ROWS; r = r + 1u) { m[r] = m_new[r]; }

@@ -13,3 +13,11 @@ fn across_parts(x: f32) -> f32 {
     }
     return sum;
 }
+
+// The value x of each of the subgroup's BROADCAST_WIDTH lanes, in lane order (tiles.wgsl's BROADCAST).
+fn lane_values(x: vec4<f32>) -> array<vec4<f32>, BROADCAST_WIDTH> {
+    return array<vec4<f32>, BROADCAST_WIDTH>(
+        subgroupBroadcast(x, 0u), subgroupBroadcast(x, 1u), subgroupBroadcast(x, 2u), subgroupBroadcast(x, 3u),
+        subgroupBroadcast(x, 4u), subgroupBroadcast(x, 5u), subgroupBroadcast(x, 6u), subgroupBroadcast(x, 7u),
+    );
+}

@@ -6,3 +6,9 @@ const SUBGROUP_REDUCE: bool = false;
 fn across_parts(x: f32) -> f32 {
     return x;
 }
+
+// Without subgroup operations there are no broadcasts: the launcher never sets tiles.wgsl's BROADCAST with
+// this file (cube_launch.rs, `tile_source`), so this is never called; x in every slot keeps it well-typed.
+fn lane_values(x: vec4<f32>) -> array<vec4<f32>, BROADCAST_WIDTH> {
+    return array<vec4<f32>, BROADCAST_WIDTH>(x, x, x, x, x, x, x, x);
+}

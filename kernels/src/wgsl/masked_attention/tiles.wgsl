@@ -112,13 +112,16 @@ const PART_LANES: u32 = (LANES + PARTS - 1u) / PARTS;
 // A staged row's vec4s: LANES, padded with zeros to PARTS · PART_LANES.
 const TILE_LANES: u32 = PARTS * PART_LANES;
 
-// This invocation's group (`slot`) and its place in it (`part`), set by `take_place` at the start.
+// This invocation's group (`slot`) and its place in it (`part`), and its lane in its subgroup of
+// BROADCAST_WIDTH (`lane`, used by BROADCAST only), set by `take_place` at the start.
 var<private> slot: u32;
 var<private> part: u32;
+var<private> lane: u32;
 
 fn take_place(lid: u32) {
     slot = lid / PARTS;
     part = lid % PARTS;
+    lane = lid % BROADCAST_WIDTH;
 }
 
 // The own-row slot of this invocation's r-th row.
@@ -185,6 +188,61 @@ fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
         if (lid % LOADERS == 0u) { tile_groups[at] = group_or_sentinel(token); }
     }
     workgroupBarrier();
+}
+
+// Staged row jj's vec4s that this invocation multiplies: lanes part_lane(c), c < PART_LANES (`staged_a`,
+// `staged_b`). Read straight from workgroup memory, each invocation its own; or, with BROADCAST
+// ({{broadcast}}), once per subgroup: lane l of the BROADCAST_WIDTH invocations of a subgroup reads vec4s
+// l, l + BROADCAST_WIDTH, … and subgroup broadcasts (`lane_values`, reduce_subgroup.wgsl) hand each to
+// every lane. lavapipe reads workgroup memory one invocation at a time, so a row read by all 8 of its
+// lanes costs 8 reads of each vec4, and a broadcast is a register move; every invocation of a tile loop
+// reads the same row at the same time, so the subgroup's lanes share it. Only the loads change, not a
+// bit of the results. Lanes past TILE_LANES read its last vec4, which no invocation takes.
+const BROADCAST: bool = {{broadcast}}u != 0u;
+const BROADCAST_WIDTH: u32 = 8u;
+const BROADCAST_LOADS: u32 = (TILE_LANES + BROADCAST_WIDTH - 1u) / BROADCAST_WIDTH;
+
+fn staged_a(half: u32, jj: u32) -> array<vec4<f32>, PART_LANES> {
+    return staged_row(false, half, jj);
+}
+
+fn staged_b(half: u32, jj: u32) -> array<vec4<f32>, PART_LANES> {
+    return staged_row(true, half, jj);
+}
+
+// Row jj of the B tile (`of_b`, a constant at every call, so the branch folds away) or of the A tile.
+fn staged_row(of_b: bool, half: u32, jj: u32) -> array<vec4<f32>, PART_LANES> {
+    var row: array<vec4<f32>, PART_LANES>;
+    if (BROADCAST) {
+        var mine: array<vec4<f32>, BROADCAST_LOADS>;
+        for (var m = 0u; m < BROADCAST_LOADS; m = m + 1u) {
+            mine[m] = tile_at(of_b, half, jj, min(m * BROADCAST_WIDTH + lane, TILE_LANES - 1u));
+        }
+        return spread_lanes(mine);
+    }
+    for (var c = 0u; c < PART_LANES; c = c + 1u) { row[c] = tile_at(of_b, half, jj, part_lane(c)); }
+    return row;
+}
+
+fn tile_at(of_b: bool, half: u32, jj: u32, c4: u32) -> vec4<f32> {
+    if (of_b) { return tile_b_at(half, jj, c4); }
+    return tile_a_at(half, jj, c4);
+}
+
+// From the subgroup's loads of a staged row (lane l's m-th is the row's vec4 m · BROADCAST_WIDTH + l), the
+// vec4s this invocation takes: vec4 i goes to part i % PARTS as its lane i / PARTS. Every index is a
+// constant once the loops are unrolled, so `row` stays in registers.
+fn spread_lanes(mine: array<vec4<f32>, BROADCAST_LOADS>) -> array<vec4<f32>, PART_LANES> {
+    var row: array<vec4<f32>, PART_LANES>;
+    for (var m = 0u; m < BROADCAST_LOADS; m = m + 1u) {
+        let values = lane_values(mine[m]);
+        for (var l = 0u; l < BROADCAST_WIDTH; l = l + 1u) {
+            let i = m * BROADCAST_WIDTH + l;
+            let c = min(i / PARTS, PART_LANES - 1u);
+            row[c] = select(row[c], values[l], (i < TILE_LANES) & (i % PARTS == part));
+        }
+    }
+    return row;
 }
 
 fn tile_a_at(half: u32, jj: u32, c4: u32) -> vec4<f32> {
