@@ -4,6 +4,8 @@
 //!   boolean tensor, for the PWKE, CV-Atten and all-allowed masks; time, and device memory held by the
 //!   autodiff graph after the forward (what the backward has to keep: our q, k, v, out, lse vs Burn's
 //!   S × S scores). Achieved GFLOP/s counts only allowed score pairs (4·B·H·S²·D forward, 2.5× backward).
+//!   The fused pass, the fused forward alone and Burn's pass are timed in turn, round after round, and the
+//!   speed-up is the median of the rounds' ratios, so the drift of a shared machine's speed falls on both.
 //!   One extra pass of each, outside the timings, compares their outputs and q's gradients: where they
 //!   differ, or Burn's pass failed (at S = 4096, H = 4 its 256 MiB S × S buffers exceed what lavapipe
 //!   allocates, which surfaces only at that read), no speed-up is given.
@@ -92,39 +94,64 @@ struct Measured {
     graph_bytes: Option<u64>,
 }
 
-/// One warm-up pass that also reads the graph's device memory (bytes in use after the forward minus before
-/// it: what the autodiff graph holds for the backward, inputs excluded), then the median of `runs` timed
-/// fwd+bwd passes (no memory reads inside them: a read syncs the device).
-fn measure(
-    device: &Device,
-    runs: usize,
-    mut pass: impl FnMut() -> (Tensor<4>, Box<dyn FnOnce(Tensor<4>)>),
-) -> Measured {
+/// A timed pass: the forward's output, and what finishes the pass with it (the backward, or nothing).
+type Pass<'a> = Box<dyn FnMut() -> (Tensor<4>, Box<dyn FnOnce(Tensor<4>)>) + 'a>;
+
+/// One pass, synced before and after: its seconds.
+fn timed(device: &Device, pass: &mut Pass) -> f64 {
     sync(device);
-    let first = Instant::now();
-    let before = device_bytes_in_use(device);
+    let start = Instant::now();
     let (out, finish) = pass();
-    sync(device);
-    let after = device_bytes_in_use(device);
     finish(out);
     sync(device);
-    let first_seconds = first.elapsed().as_secs_f64();
-    let graph_bytes = before.zip(after).map(|(b, a)| a.saturating_sub(b));
-    let mut times = Vec::new();
-    for _ in 0..runs {
-        sync(device);
-        let start = Instant::now();
-        let (out, finish) = pass();
-        finish(out);
-        sync(device);
-        times.push(start.elapsed().as_secs_f64());
-    }
+    start.elapsed().as_secs_f64()
+}
+
+/// The bench's backward: of the loss `sum(out ∘ g)`.
+fn backward_with(g: Tensor<4>) -> Box<dyn FnOnce(Tensor<4>)> {
+    Box::new(move |out: Tensor<4>| drop((out * g).sum().backward()))
+}
+
+fn median(mut times: Vec<f64>) -> f64 {
     times.sort_by(f64::total_cmp);
-    Measured {
-        seconds: times[times.len() / 2],
-        first_seconds,
-        graph_bytes,
+    times[times.len() / 2]
+}
+
+/// Each pass's warm-up, which also reads the graph's device memory (bytes in use after the forward minus
+/// before it: what the autodiff graph holds for the backward, inputs excluded), then `runs` rounds of one
+/// timed pass each, in turn (no memory reads inside them: a read syncs the device). Interleaved, so a
+/// change in the machine's load falls on every pass alike: this 2-core VM's speed drifts by tens of percent
+/// within a minute. Each pass's median time, and the times of every round (`rounds[round][pass]`).
+fn measure_interleaved(
+    device: &Device,
+    runs: usize,
+    passes: &mut [Pass],
+) -> (Vec<Measured>, Vec<Vec<f64>>) {
+    let mut measured: Vec<Measured> = passes
+        .iter_mut()
+        .map(|pass| {
+            sync(device);
+            let first = Instant::now();
+            let before = device_bytes_in_use(device);
+            let (out, finish) = pass();
+            sync(device);
+            let after = device_bytes_in_use(device);
+            finish(out);
+            sync(device);
+            Measured {
+                seconds: 0.0,
+                first_seconds: first.elapsed().as_secs_f64(),
+                graph_bytes: before.zip(after).map(|(b, a)| a.saturating_sub(b)),
+            }
+        })
+        .collect();
+    let rounds: Vec<Vec<f64>> = (0..runs)
+        .map(|_| passes.iter_mut().map(|pass| timed(device, pass)).collect())
+        .collect();
+    for (i, m) in measured.iter_mut().enumerate() {
+        m.seconds = median(rounds.iter().map(|round| round[i]).collect());
     }
+    (measured, rounds)
 }
 
 /// The forward's output and q's gradient under the bench's loss `sum(out ∘ g)`, read back as f32.
@@ -163,7 +190,7 @@ fn relative_difference(reference: &[f32], other: &[f32]) -> f64 {
 
 fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
     println!(
-        "\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs}, blocking {}",
+        "\n## attention fwd+bwd under Autodiff, B={batch} H={heads}, median of {runs} interleaved rounds (speed-up: of the rounds' ratios), blocking {}",
         std::env::var("DELTAVLA_BENCH_BLOCKING").unwrap_or_else(|_| "auto".into())
     );
     println!("| S | D | dtype | mask | skipped tiles | fused ms (fwd alone) | Burn ms | speed-up | max \\|Δ\\| out / dq | fused graph MiB | Burn graph MiB | memory ratio | fused GFLOP/s | first pass s fused / Burn |");
@@ -189,17 +216,6 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                         fused_masked_attention(q.clone(), k.clone(), v.clone(), &layout)
                             .expect("fused attention")
                     };
-                    let fused = measure(&ad, runs, || {
-                        let g = g.clone();
-                        (
-                            fused_forward(),
-                            Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
-                        )
-                    });
-                    // The forward alone (no backward): where the fused pass's time goes.
-                    let fused_alone = measure(&ad, runs, || {
-                        (fused_forward(), Box::new(|out: Tensor<4>| drop(out)))
-                    });
                     // Burn's mask: true = masked out, dense [B, H, S, S].
                     let forbidden: Vec<bool> = (0..seq * seq)
                         .map(|p| !mask.allows(p / seq, p % seq))
@@ -218,13 +234,20 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                             AttentionModuleOptions::default(),
                         )
                     };
-                    let burn = measure(&ad, runs, || {
-                        let g = g.clone();
-                        (
-                            burn_forward(),
-                            Box::new(move |out: Tensor<4>| drop((out * g).sum().backward())),
-                        )
-                    });
+                    let (measured, rounds) = measure_interleaved(
+                        &ad,
+                        runs,
+                        &mut [
+                            Box::new(|| (fused_forward(), backward_with(g.clone()))),
+                            // The forward alone (no backward): where the fused pass's time goes.
+                            Box::new(|| (fused_forward(), Box::new(drop))),
+                            Box::new(|| (burn_forward(), backward_with(g.clone()))),
+                        ],
+                    );
+                    let [fused, fused_alone, burn] = <[Measured; 3]>::try_from(measured)
+                        .unwrap_or_else(|_| unreachable!("three passes"));
+                    // The speed-up is the median of each round's ratio (both sides timed back to back).
+                    let round_speed_up = median(rounds.iter().map(|r| r[2] / r[0]).collect());
                     // One checked pass outside the timings: a baseline that computed something else (or
                     // nothing: a dispatch the device refused leaves its buffers as they were) must not be
                     // reported as a speed-up.
@@ -240,7 +263,7 @@ fn attention_bench(device: &Device, batch: usize, heads: usize, runs: usize) {
                                 relative_difference(&fused_check.1, &dq),
                             ];
                             let speed_up = if difference.iter().all(|&d| d <= 2e-2) {
-                                format!("{:.2}×", burn.seconds / fused.seconds)
+                                format!("{round_speed_up:.2}×")
                             } else {
                                 "none: results differ".into()
                             };
