@@ -193,8 +193,8 @@ impl Blocking {
 /// time, same session). Wider heads: with subgroups, 16 invocations in pairs, each of 8 half rows, the
 /// same registers per invocation as at D = 64; without them (lavapipe always has them on Vulkan), 4 whole
 /// rows for each of 8 invocations in the forward and 16 in the backward. With 8-wide subgroups the launcher
-/// also has each subgroup share its row reads ([`Blocking::broadcasting`]): at S = 1024 that made the
-/// fused fwd+bwd 1.3–1.4× faster at both widths (README, "Trainer kernels").
+/// also has each subgroup share its row reads ([`Blocking::broadcasting`]): at S = 1024 that raised the
+/// fused fwd+bwd's same-run ratio to Burn by 1.1–1.3× at both widths (README, "Trainer kernels").
 fn many_rows_blocking(kernel: TileKernel, head_dim: usize, subgroups: bool) -> Blocking {
     let whole = |rows, invocations| Blocking {
         rows,
