@@ -38,7 +38,8 @@ pub enum TileBlocking {
     /// cost and pays for every workgroup-memory read in every invocation, so the more rows a read serves the
     /// better, up to what LLVM compiles in reasonable time. With `subgroups`, where the adapter's subgroups
     /// are 8 wide (lavapipe's), each subgroup also reads a staged row once, a share per lane, and hands it
-    /// to every lane by subgroup broadcasts ([`Blocking::broadcasting`]), at every width.
+    /// to every lane by subgroup broadcasts (`Blocking::broadcasting` in attention/blocking.rs), at every
+    /// width.
     ManyRows { subgroups: bool },
     /// 64 invocations in groups that split each row's head dimension (about 4 vec4s each), 2 rows a group:
     /// for GPUs, whose invocations have few registers each. `subgroups`: add the groups' partial dot
