@@ -127,7 +127,8 @@ fn measure_interleaved(
     runs: usize,
     passes: &mut [Pass],
 ) -> (Vec<Measured>, Vec<Vec<f64>>) {
-    let mut measured: Vec<Measured> = passes
+    // (first pass seconds, graph bytes) of each pass's warm-up.
+    let warm_ups: Vec<(f64, Option<u64>)> = passes
         .iter_mut()
         .map(|pass| {
             sync(device);
@@ -138,19 +139,22 @@ fn measure_interleaved(
             let after = device_bytes_in_use(device);
             finish(out);
             sync(device);
-            Measured {
-                seconds: 0.0,
-                first_seconds: first.elapsed().as_secs_f64(),
-                graph_bytes: before.zip(after).map(|(b, a)| a.saturating_sub(b)),
-            }
+            let graph_bytes = before.zip(after).map(|(b, a)| a.saturating_sub(b));
+            (first.elapsed().as_secs_f64(), graph_bytes)
         })
         .collect();
     let rounds: Vec<Vec<f64>> = (0..runs)
         .map(|_| passes.iter_mut().map(|pass| timed(device, pass)).collect())
         .collect();
-    for (i, m) in measured.iter_mut().enumerate() {
-        m.seconds = median(rounds.iter().map(|round| round[i]).collect());
-    }
+    let measured = warm_ups
+        .into_iter()
+        .enumerate()
+        .map(|(i, (first_seconds, graph_bytes))| Measured {
+            seconds: median(rounds.iter().map(|round| round[i]).collect()),
+            first_seconds,
+            graph_bytes,
+        })
+        .collect();
     (measured, rounds)
 }
 
