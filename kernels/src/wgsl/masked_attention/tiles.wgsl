@@ -199,6 +199,7 @@ fn open_tile(tile: u32, lid: u32, base: u32, half: u32) {
 // reads the same row at the same time, so the subgroup's lanes share it. Only the loads change, not a
 // bit of the results. Lanes past TILE_LANES read its last vec4, which no invocation takes.
 const BROADCAST: bool = {{broadcast}}u != 0u;
+// blocking.rs's BROADCAST_WIDTH, the width the launcher requires of the device's subgroups.
 const BROADCAST_WIDTH: u32 = 8u;
 const BROADCAST_LOADS: u32 = (TILE_LANES + BROADCAST_WIDTH - 1u) / BROADCAST_WIDTH;
 
